@@ -1,0 +1,131 @@
+//! Pinhole intrinsics and depth range.
+
+use glam::Vec3;
+use serde::{Deserialize, Serialize};
+
+/// Pinhole intrinsics of a depth camera, in pixels, for an image of
+/// `width` x `height`. Convention of OpenCV/ROS factory calibrations: the
+/// centre of integer pixel `(u, v)` is the ray through
+/// `((u - cx) / fx, (v - cy) / fy, 1)` in the optical frame (x right, y
+/// down, z forward); no lens distortion (depth streams are rectified).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PinholeIntrinsics {
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Focal length along x, pixels.
+    pub fx: f64,
+    /// Focal length along y, pixels.
+    pub fy: f64,
+    /// Principal point x, pixels.
+    pub cx: f64,
+    /// Principal point y, pixels.
+    pub cy: f64,
+}
+
+impl PinholeIntrinsics {
+    /// Projects a point in the optical frame (metres) to continuous pixel
+    /// coordinates `(u, v)` and its depth `z`; `None` behind or on the camera plane.
+    #[inline]
+    pub fn project(&self, p_cam: Vec3) -> Option<(f32, f32, f32)> {
+        if !(p_cam.z > 0.0) {
+            return None;
+        }
+        let iz = 1.0 / p_cam.z;
+        Some((
+            self.fx as f32 * p_cam.x * iz + self.cx as f32,
+            self.fy as f32 * p_cam.y * iz + self.cy as f32,
+            p_cam.z,
+        ))
+    }
+
+    /// Projects to the integer pixel that the ray falls in (`round` of the
+    /// continuous coordinates), or `None` when it is behind the camera or
+    /// outside the image.
+    #[inline]
+    pub fn project_to_pixel(&self, p_cam: Vec3) -> Option<(u32, u32, f32)> {
+        let (u, v, z) = self.project(p_cam)?;
+        let (ur, vr) = (u.round(), v.round());
+        if ur >= 0.0 && vr >= 0.0 && ur < self.width as f32 && vr < self.height as f32 {
+            Some((ur as u32, vr as u32, z))
+        } else {
+            None
+        }
+    }
+
+    /// Back-projects pixel `(u, v)` at depth `z` metres to the optical frame.
+    #[inline]
+    pub fn unproject(&self, u: f64, v: f64, z: f32) -> Vec3 {
+        Vec3::new(
+            (((u - self.cx) / self.fx) as f32) * z,
+            (((v - self.cy) / self.fy) as f32) * z,
+            z,
+        )
+    }
+
+    /// Horizontal and vertical field of view, radians.
+    pub fn fov(&self) -> (f64, f64) {
+        (
+            (self.cx / self.fx).atan() + ((self.width as f64 - self.cx) / self.fx).atan(),
+            (self.cy / self.fy).atan() + ((self.height as f64 - self.cy) / self.fy).atan(),
+        )
+    }
+
+    /// Checks the values are finite and positive where they must be.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.width == 0 || self.height == 0 {
+            return Err(format!(
+                "width/height must be > 0, got {}x{}",
+                self.width, self.height
+            ));
+        }
+        for (name, v) in [("fx", self.fx), ("fy", self.fy)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!(
+                    "{name} must be a finite positive number of pixels, got {v}"
+                ));
+            }
+        }
+        for (name, v) in [("cx", self.cx), ("cy", self.cy)] {
+            if !v.is_finite() {
+                return Err(format!("{name} must be finite, got {v}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Valid depth range of a sensor mode, metres along the optical axis (z).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthRange {
+    /// Nearest valid depth, metres.
+    pub min_m: f32,
+    /// Farthest valid depth, metres.
+    pub max_m: f32,
+}
+
+impl DepthRange {
+    /// True when `z` (metres) lies in `[min_m, max_m]`.
+    #[inline]
+    pub fn contains(&self, z: f32) -> bool {
+        z >= self.min_m && z <= self.max_m
+    }
+
+    /// Checks `0 <= min_m < max_m`, both finite.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.min_m.is_finite()
+            && self.max_m.is_finite()
+            && self.min_m >= 0.0
+            && self.min_m < self.max_m)
+        {
+            return Err(format!(
+                "need 0 <= min_m < max_m, got min_m {} max_m {}",
+                self.min_m, self.max_m
+            ));
+        }
+        Ok(())
+    }
+}

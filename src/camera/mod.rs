@@ -1,0 +1,53 @@
+//! Camera model: pinhole intrinsics with resolution and valid depth range,
+//! camera profiles loaded from TOML (`configs/cameras/*.toml`), depth image
+//! ↔ cloud conversion in the camera's optical frame (x right, y down, z
+//! forward, metres) and camera mounts (exterior on the base, or wrist).
+
+mod depth;
+mod intrinsics;
+mod mount;
+mod profile;
+
+pub use depth::{DepthImage, DepthUnprojector};
+pub use intrinsics::{DepthRange, PinholeIntrinsics};
+pub use mount::CameraMount;
+pub use profile::{CameraProfile, builtin_profile, builtin_profile_names};
+
+use std::path::PathBuf;
+
+/// Errors of the camera module.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    /// A profile file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A profile is malformed or has an invalid field.
+    #[error("{path}: {what}")]
+    Profile {
+        /// The file (or `builtin:NAME`).
+        path: PathBuf,
+        /// What is wrong, naming the field.
+        what: String,
+    },
+    /// A depth image does not match the intrinsics.
+    #[error(
+        "depth image is {got_w}x{got_h} with {got_len} pixels, camera expects {want_w}x{want_h}"
+    )]
+    ImageSize {
+        /// Image width given.
+        got_w: u32,
+        /// Image height given.
+        got_h: u32,
+        /// Pixel count given.
+        got_len: usize,
+        /// Expected width.
+        want_w: u32,
+        /// Expected height.
+        want_h: u32,
+    },
+}

@@ -1,0 +1,194 @@
+//! Downsampling: voxel grid (first point per voxel, iDP3's rule), uniform
+//! sampling to exactly N points (zero padding when short, iDP3's rule) and
+//! farthest-point sampling.
+
+use std::collections::HashSet;
+
+use glam::Vec3;
+use rand::Rng;
+
+use super::{GeomError, PointCloud};
+
+/// Occupancy grids larger than this many cells use a hash set instead of a bitset.
+const MAX_BITSET_CELLS: u64 = 1 << 27;
+
+/// Voxel-grid downsampler keeping the FIRST point (in input order) of every
+/// occupied voxel, iDP3's rule. Voxels are the cells `floor(p / size)`, so
+/// the grid is anchored at the frame origin, not at the cloud's minimum;
+/// output keeps input order. Non-finite points are dropped.
+///
+/// The occupancy bitset is kept between calls and only the bits that were
+/// set are cleared afterwards, so a downsampler reused per frame does not
+/// allocate once warmed up.
+#[derive(Debug, Default)]
+pub struct VoxelDownsampler {
+    bits: Vec<u64>,
+    set_words: Vec<usize>,
+    keys: HashSet<(i32, i32, i32)>,
+}
+
+impl VoxelDownsampler {
+    /// A downsampler with empty scratch space.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Downsamples `input` with cubic voxels of `size` metres into `out`
+    /// (cleared first; colours follow the kept points).
+    pub fn downsample(
+        &mut self,
+        input: &PointCloud,
+        size: f32,
+        out: &mut PointCloud,
+    ) -> Result<(), GeomError> {
+        if !(size.is_finite() && size > 0.0) {
+            return Err(GeomError::InvalidArgument {
+                name: "voxel size",
+                why: format!("must be > 0 m, got {size}"),
+            });
+        }
+        out.clear();
+        match (&input.rgb, &out.rgb) {
+            (Some(_), None) => out.rgb = Some(Vec::with_capacity(input.len())),
+            (None, Some(_)) => out.rgb = None,
+            _ => {}
+        }
+        let Some((lo, hi)) = input.bounds() else {
+            return Ok(());
+        };
+        let inv = 1.0 / size;
+        let cell = |p: Vec3| {
+            (
+                (p.x * inv).floor() as i32,
+                (p.y * inv).floor() as i32,
+                (p.z * inv).floor() as i32,
+            )
+        };
+        let (x0, y0, z0) = cell(lo);
+        let (x1, y1, z1) = cell(hi);
+        let nx = (x1 as i64 - x0 as i64 + 1) as u64;
+        let ny = (y1 as i64 - y0 as i64 + 1) as u64;
+        let nz = (z1 as i64 - z0 as i64 + 1) as u64;
+        let cells = nx.saturating_mul(ny).saturating_mul(nz);
+        if cells <= MAX_BITSET_CELLS {
+            let words = cells.div_ceil(64) as usize;
+            if self.bits.len() < words {
+                self.bits.resize(words, 0);
+            }
+            self.set_words.clear();
+            let (nx, ny) = (nx as usize, ny as usize);
+            for (i, p) in input.xyz.iter().enumerate() {
+                if !p.is_finite() {
+                    continue;
+                }
+                let (cx, cy, cz) = cell(*p);
+                // x fastest: neighbouring pixels along an image row share words
+                let idx = ((cz - z0) as usize * ny + (cy - y0) as usize) * nx + (cx - x0) as usize;
+                let (w, b) = (idx >> 6, 1u64 << (idx & 63));
+                let word = &mut self.bits[w];
+                if *word & b == 0 {
+                    if *word == 0 {
+                        self.set_words.push(w);
+                    }
+                    *word |= b;
+                    out.xyz.push(*p);
+                    if let (Some(oc), Some(ic)) = (out.rgb.as_mut(), input.rgb.as_ref()) {
+                        oc.push(ic[i]);
+                    }
+                }
+            }
+            for &w in &self.set_words {
+                self.bits[w] = 0;
+            }
+        } else {
+            self.keys.clear();
+            for (i, p) in input.xyz.iter().enumerate() {
+                if p.is_finite() && self.keys.insert(cell(*p)) {
+                    out.xyz.push(*p);
+                    if let (Some(oc), Some(ic)) = (out.rgb.as_mut(), input.rgb.as_ref()) {
+                        oc.push(ic[i]);
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Samples exactly `n` points from `input` into `out`, iDP3's rule: with at
+/// least `n` points, a uniform random choice of `n` distinct points;
+/// with fewer, all points followed by zero points (origin, black) up to `n`;
+/// then the result is shuffled. `scratch` holds indices between calls.
+pub fn uniform_sample_exact<R: Rng + ?Sized>(
+    input: &PointCloud,
+    n: usize,
+    rng: &mut R,
+    scratch: &mut Vec<usize>,
+    out: &mut PointCloud,
+) {
+    let m = input.len();
+    scratch.clear();
+    scratch.extend(0..m);
+    if m >= n {
+        // partial Fisher-Yates: the first n entries become a uniform random n-subset in random order
+        for i in 0..n {
+            let j = rng.random_range(i..m);
+            scratch.swap(i, j);
+        }
+        scratch.truncate(n);
+        input.select_into(scratch, out);
+    } else {
+        input.select_into(scratch, out);
+        out.xyz.resize(n, Vec3::ZERO);
+        if let Some(c) = out.rgb.as_mut() {
+            c.resize(n, [0, 0, 0]);
+        }
+        for i in (1..n).rev() {
+            let j = rng.random_range(0..=i);
+            out.xyz.swap(i, j);
+            if let Some(c) = out.rgb.as_mut() {
+                c.swap(i, j);
+            }
+        }
+    }
+}
+
+/// Farthest-point sampling: `k` indices into `points`, starting at
+/// `start`, each next index the point farthest (Euclidean) from those chosen
+/// so far; ties go to the lowest index. Returns all indices when `k >= len`.
+pub fn farthest_point_indices(
+    points: &[Vec3],
+    k: usize,
+    start: usize,
+) -> Result<Vec<usize>, GeomError> {
+    let n = points.len();
+    if n == 0 || k == 0 {
+        return Ok(Vec::new());
+    }
+    if start >= n {
+        return Err(GeomError::InvalidArgument {
+            name: "start",
+            why: format!("index {start} >= {n} points"),
+        });
+    }
+    let k = k.min(n);
+    let mut chosen = Vec::with_capacity(k);
+    let mut dist = vec![f32::INFINITY; n];
+    let mut cur = start;
+    for _ in 0..k {
+        chosen.push(cur);
+        let c = points[cur];
+        let mut best = (0usize, -1.0f32);
+        for (i, (p, d)) in points.iter().zip(dist.iter_mut()).enumerate() {
+            let dd = p.distance_squared(c);
+            if dd < *d {
+                *d = dd;
+            }
+            if *d > best.1 {
+                best = (i, *d);
+            }
+        }
+        cur = best.0;
+    }
+    Ok(chosen)
+}

@@ -1,0 +1,36 @@
+//! # r2rgen
+//!
+//! A Rust runtime for robot learning on the robot computer. From ONE human
+//! demonstration it synthesizes spatially diverse, sensor-realistic
+//! point-cloud demonstrations (the R2RGen method), and it runs the trained
+//! iDP3 policy on a mobile UR5e or a dual AgileX PiPER, feeding live frames
+//! through the same camera-aware processing.
+//!
+//! ```text
+//!  source bundle ──► parse (SP: world frame, objects, environment)
+//!                      │
+//!                      ▼
+//!                  augment (group-wise backtracking, base moves, planning, IK)
+//!                      │            ▲ robot: URDF, FK/IK, arm clouds
+//!                      ▼            │ geom: clouds, planes, sampling
+//!                  camera (CAP: project, z-buffer, fill, crop, 4096 points)
+//!                      │            ▲ same function on live frames at deploy
+//!                      ▼
+//!                  dataset (iDP3 zarr, MCAP) ──► train ──► policy ──► runtime
+//! ```
+//!
+//! Modules present so far: [`geom`] (SE(3) helpers, point clouds, planes,
+//! downsampling, nearest neighbours, Chamfer, PLY), [`camera`] (pinhole
+//! model, profiles, depth ↔ cloud, mounts) and [`robot`] (URDF, FK, IK, arm
+//! clouds, rigs).
+//!
+//! Frame naming: a transform is `a_from_b: Isometry3<f64>` mapping
+//! coordinates in frame `b` to frame `a`, so `a_from_c = a_from_b * b_from_c`.
+//! Points are `f32` metres, poses `f64`.
+
+pub mod camera;
+mod fsutil;
+pub mod geom;
+pub mod robot;
+
+pub use fsutil::write_atomic;

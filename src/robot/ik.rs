@@ -1,0 +1,588 @@
+//! Inverse kinematics: closed-form for UR arms (all 8 branches), damped
+//! least squares for any chain, and trajectory IK with continuity.
+
+use std::f64::consts::{PI, TAU};
+
+use nalgebra::{Isometry3, Matrix6, Matrix6xX, Translation3, UnitQuaternion, Vector3, Vector6};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{Chain, RobotError};
+
+/// Why an IK query failed. Every variant carries the target so a log line
+/// alone tells which pose failed.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum IkError {
+    /// No joint configuration within limits reaches the target.
+    #[error(
+        "IK failed for base_from_tip target xyz ({:.4}, {:.4}, {:.4}) m: {reason}; best residual {residual_m:.3e} m / {residual_rad:.3e} rad",
+        target.translation.x, target.translation.y, target.translation.z
+    )]
+    Unreachable {
+        /// The requested `base_from_tip`.
+        target: Isometry3<f64>,
+        /// Position residual of the best attempt (metres; inf when no candidate existed).
+        residual_m: f64,
+        /// Rotation residual of the best attempt (radians).
+        residual_rad: f64,
+        /// Which step failed.
+        reason: String,
+    },
+    /// In a trajectory, the nearest solution jumps more than allowed from the previous frame.
+    #[error(
+        "IK branch flip at frame {frame}: joint {joint} jumps {jump:.3} rad (max {max:.3}); target xyz ({:.4}, {:.4}, {:.4}) m",
+        target.translation.x, target.translation.y, target.translation.z
+    )]
+    BranchFlip {
+        /// Frame index in the trajectory.
+        frame: usize,
+        /// Joint name.
+        joint: String,
+        /// Jump (radians or metres).
+        jump: f64,
+        /// The allowed per-frame step.
+        max: f64,
+        /// The frame's `base_from_tip` target.
+        target: Isometry3<f64>,
+    },
+    /// A trajectory frame failed.
+    #[error("IK failed at trajectory frame {frame}: {source}")]
+    Frame {
+        /// Frame index.
+        frame: usize,
+        /// The failure.
+        #[source]
+        source: Box<IkError>,
+    },
+    /// The seed has the wrong length.
+    #[error("IK seed has {got} values, chain has {expected} joints")]
+    SeedLength {
+        /// Chain DOF.
+        expected: usize,
+        /// Seed length.
+        got: usize,
+    },
+}
+
+/// An IK solver for one chain: `base_from_tip` target → joint vector.
+pub trait IkSolver {
+    /// The chain solved for.
+    fn chain(&self) -> &Chain;
+    /// One solution within limits, nearest to `seed` (the previous frame),
+    /// whose FK matches `target` within the solver's tolerance.
+    fn solve(&self, target: &Isometry3<f64>, seed: &[f64]) -> Result<Vec<f64>, IkError>;
+}
+
+/// Wraps an angle to `(-π, π]`.
+#[inline]
+pub fn wrap_to_pi(a: f64) -> f64 {
+    let mut r = a % TAU;
+    if r <= -PI {
+        r += TAU;
+    } else if r > PI {
+        r -= TAU;
+    }
+    r
+}
+
+/// Standard-DH parameters of a UR arm (UR's published table, metres):
+/// `a = [0, a2, a3, 0, 0, 0]`, `d = [d1, 0, 0, d4, d5, d6]`,
+/// `alpha = [π/2, 0, 0, π/2, −π/2, 0]`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct UrDhParams {
+    /// Base to shoulder height.
+    pub d1: f64,
+    /// Upper-arm length (negative in UR's table).
+    pub a2: f64,
+    /// Forearm length (negative in UR's table).
+    pub a3: f64,
+    /// Shoulder-to-wrist lateral offset.
+    pub d4: f64,
+    /// Wrist 1 → wrist 2 offset.
+    pub d5: f64,
+    /// Wrist 2 → flange offset.
+    pub d6: f64,
+}
+
+impl UrDhParams {
+    /// The UR5e (Universal Robots, "DH parameters for calculations of kinematics and dynamics").
+    pub const UR5E: Self = Self {
+        d1: 0.1625,
+        a2: -0.425,
+        a3: -0.3922,
+        d4: 0.1333,
+        d5: 0.0997,
+        d6: 0.0996,
+    };
+
+    /// `frame(i-1)_from_frame(i)` of joint `i` (0-based) at angle `theta`.
+    #[inline]
+    pub fn link_transform(&self, i: usize, theta: f64) -> Isometry3<f64> {
+        let (a, d, alpha) = match i {
+            0 => (0.0, self.d1, PI / 2.0),
+            1 => (self.a2, 0.0, 0.0),
+            2 => (self.a3, 0.0, 0.0),
+            3 => (0.0, self.d4, PI / 2.0),
+            4 => (0.0, self.d5, -PI / 2.0),
+            _ => (0.0, self.d6, 0.0),
+        };
+        // Rz(theta) Tz(d) Tx(a) Rx(alpha)
+        let rz = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), theta);
+        let rx = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), alpha);
+        let t = rz * Vector3::new(a, 0.0, 0.0) + Vector3::new(0.0, 0.0, d);
+        Isometry3::from_parts(Translation3::from(t), rz * rx)
+    }
+
+    /// `dh0_from_dh6` at joint angles `q`.
+    pub fn fk(&self, q: &[f64; 6]) -> Isometry3<f64> {
+        (0..6).fold(Isometry3::identity(), |acc, i| {
+            acc * self.link_transform(i, q[i])
+        })
+    }
+}
+
+/// Closed-form IK of a UR arm. The chain's FK must factor as
+/// `base_from_tip(q) = base_from_dh0 * dh0_from_dh6(q) * dh6_from_tip`;
+/// [`UrAnalyticIk::new`] derives `dh6_from_tip` at q = 0 and verifies the
+/// factorisation at random configurations, so a URDF that does not match
+/// the DH table is refused instead of producing wrong answers.
+#[derive(Debug, Clone)]
+pub struct UrAnalyticIk {
+    chain: Chain,
+    dh: UrDhParams,
+    base_from_dh0: Isometry3<f64>,
+    dh0_from_base: Isometry3<f64>,
+    dh6_from_tip: Isometry3<f64>,
+    tip_from_dh6: Isometry3<f64>,
+    lower: [f64; 6],
+    upper: [f64; 6],
+    /// Position tolerance of the FK check of a returned solution (metres).
+    pub tol_m: f64,
+    /// Rotation tolerance of that check (radians).
+    pub tol_rad: f64,
+}
+
+impl UrAnalyticIk {
+    /// Builds the solver for a 6-joint `chain` with `dh` and `base_from_dh0`
+    /// (for UR descriptions, a yaw of π: `base_link` faces the opposite way of
+    /// UR's DH base frame), verifying the factorisation to 1e-9.
+    pub fn new(
+        chain: Chain,
+        dh: UrDhParams,
+        base_from_dh0: Isometry3<f64>,
+    ) -> Result<Self, RobotError> {
+        if chain.dof() != 6 {
+            return Err(RobotError::InvalidArgument {
+                name: "ur_analytic chain",
+                why: format!(
+                    "needs 6 joints, chain {} -> {} has {}",
+                    chain.base_link,
+                    chain.tip_link,
+                    chain.dof()
+                ),
+            });
+        }
+        let zero = [0.0; 6];
+        let dh6_from_tip = (base_from_dh0 * dh.fk(&zero)).inverse() * chain.fk_unchecked(&zero);
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for _ in 0..16 {
+            let q: [f64; 6] = std::array::from_fn(|_| rng.random_range(-PI..PI));
+            let a = chain.fk_unchecked(&q);
+            let b = base_from_dh0 * dh.fk(&q) * dh6_from_tip;
+            let (dt, dr) = crate::geom::pose_error(&a, &b);
+            if dt > 1e-9 || dr > 1e-9 {
+                return Err(RobotError::InvalidArgument {
+                    name: "ur_analytic DH parameters",
+                    why: format!(
+                        "chain {} -> {} does not match the DH table (error {dt:.2e} m / {dr:.2e} rad at q = {q:?})",
+                        chain.base_link, chain.tip_link
+                    ),
+                });
+            }
+        }
+        let lower = std::array::from_fn(|i| chain.joints[i].lower);
+        let upper = std::array::from_fn(|i| chain.joints[i].upper);
+        Ok(Self {
+            dh,
+            base_from_dh0,
+            dh0_from_base: base_from_dh0.inverse(),
+            dh6_from_tip,
+            tip_from_dh6: dh6_from_tip.inverse(),
+            chain,
+            lower,
+            upper,
+            tol_m: 1e-7,
+            tol_rad: 1e-7,
+        })
+    }
+
+    /// The DH parameters.
+    pub fn dh(&self) -> &UrDhParams {
+        &self.dh
+    }
+
+    /// `base_from_dh0`.
+    pub fn base_from_dh0(&self) -> &Isometry3<f64> {
+        &self.base_from_dh0
+    }
+
+    /// `dh6_from_tip`: the chain tip in UR's DH frame 6 (the flange).
+    pub fn dh6_from_tip(&self) -> &Isometry3<f64> {
+        &self.dh6_from_tip
+    }
+
+    /// All closed-form solutions for `base_from_tip` = `target` that lie
+    /// within the joint limits (up to 8, one per branch: shoulder, wrist,
+    /// elbow), each joint shifted by multiples of 2π to the value nearest
+    /// `seed` that the limits allow. At a wrist singularity (sin θ5 ≈ 0) θ6
+    /// is taken from the seed. Returns an empty vector when unreachable.
+    pub fn solve_all(&self, target: &Isometry3<f64>, seed: &[f64; 6]) -> Vec<[f64; 6]> {
+        let mut out = Vec::with_capacity(8);
+        self.solve_all_into(target, seed, &mut out);
+        out
+    }
+
+    /// [`Self::solve_all`] into a reused vector.
+    pub fn solve_all_into(
+        &self,
+        target: &Isometry3<f64>,
+        seed: &[f64; 6],
+        out: &mut Vec<[f64; 6]>,
+    ) {
+        out.clear();
+        let dh = &self.dh;
+        let t06 = self.dh0_from_base * target * self.tip_from_dh6;
+        let r = t06.rotation.to_rotation_matrix();
+        let r = r.matrix();
+        let p = t06.translation.vector;
+        let z6 = r.column(2);
+        // wrist centre (frame 5 origin)
+        let p05 = p - z6 * dh.d6;
+        let rho = p05.x.hypot(p05.y);
+        if rho < dh.d4.abs() || rho < 1e-12 {
+            return;
+        }
+        let psi = p05.y.atan2(p05.x);
+        let phi = (dh.d4 / rho).clamp(-1.0, 1.0).acos();
+        for s1 in [1.0, -1.0] {
+            let t1 = psi + s1 * phi + PI / 2.0;
+            let (st1, ct1) = t1.sin_cos();
+            let c5 = (p.x * st1 - p.y * ct1 - dh.d4) / dh.d6;
+            if c5.abs() > 1.0 + 1e-12 {
+                continue;
+            }
+            let a5 = c5.clamp(-1.0, 1.0).acos();
+            for s5 in [1.0, -1.0] {
+                let t5 = s5 * a5;
+                let st5 = t5.sin();
+                let t6 = if st5.abs() < 1e-10 {
+                    seed[5]
+                } else {
+                    // rows 0 and 1 of R06 are the x and y axes of frame 0 seen from frame 6
+                    let ny = (-r[(0, 1)] * st1 + r[(1, 1)] * ct1) / st5;
+                    let nx = (r[(0, 0)] * st1 - r[(1, 0)] * ct1) / st5;
+                    ny.atan2(nx)
+                };
+                // planar 2R problem for joints 2-4 in frame 1
+                let t01 = dh.link_transform(0, t1);
+                let t45 = dh.link_transform(4, t5);
+                let t56 = dh.link_transform(5, t6);
+                let t14 = t01.inverse() * t06 * (t45 * t56).inverse();
+                let (x, y) = (t14.translation.x, t14.translation.y);
+                let c3 = (x * x + y * y - dh.a2 * dh.a2 - dh.a3 * dh.a3) / (2.0 * dh.a2 * dh.a3);
+                if c3.abs() > 1.0 + 1e-12 {
+                    continue;
+                }
+                let a3 = c3.clamp(-1.0, 1.0).acos();
+                let r14 = t14.rotation.to_rotation_matrix();
+                let t234 = r14[(1, 0)].atan2(r14[(0, 0)]);
+                for s3 in [1.0, -1.0] {
+                    let t3 = s3 * a3;
+                    let (st3, ct3) = t3.sin_cos();
+                    let t2 = y.atan2(x) - (dh.a3 * st3).atan2(dh.a2 + dh.a3 * ct3);
+                    let t4 = t234 - t2 - t3;
+                    let raw = [t1, t2, t3, t4, t5, t6];
+                    if let Some(q) = self.fit_limits(&raw, seed) {
+                        out.push(q);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Shifts each angle by multiples of 2π to the value nearest `seed`
+    /// inside the limits; `None` when some joint has no such value.
+    fn fit_limits(&self, raw: &[f64; 6], seed: &[f64; 6]) -> Option<[f64; 6]> {
+        let mut q = [0.0; 6];
+        for i in 0..6 {
+            let base = seed[i] + wrap_to_pi(raw[i] - seed[i]);
+            let mut best: Option<f64> = None;
+            for k in [0.0, -TAU, TAU, -2.0 * TAU, 2.0 * TAU] {
+                let v = base + k;
+                if v >= self.lower[i] - 1e-12
+                    && v <= self.upper[i] + 1e-12
+                    && best.is_none_or(|b| (v - seed[i]).abs() < (b - seed[i]).abs())
+                {
+                    best = Some(v);
+                }
+            }
+            q[i] = best?.clamp(self.lower[i], self.upper[i]);
+        }
+        Some(q)
+    }
+}
+
+fn dist2(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+impl IkSolver for UrAnalyticIk {
+    fn chain(&self) -> &Chain {
+        &self.chain
+    }
+
+    fn solve(&self, target: &Isometry3<f64>, seed: &[f64]) -> Result<Vec<f64>, IkError> {
+        let seed: [f64; 6] = seed.try_into().map_err(|_| IkError::SeedLength {
+            expected: 6,
+            got: seed.len(),
+        })?;
+        let mut sols = Vec::with_capacity(8);
+        self.solve_all_into(target, &seed, &mut sols);
+        let best = sols
+            .iter()
+            .min_by(|a, b| dist2(*a, &seed).total_cmp(&dist2(*b, &seed)));
+        let Some(q) = best else {
+            return Err(IkError::Unreachable {
+                target: *target,
+                residual_m: f64::INFINITY,
+                residual_rad: f64::INFINITY,
+                reason: "no closed-form branch within joint limits".into(),
+            });
+        };
+        let (dt, dr) = crate::geom::pose_error(&self.chain.fk_unchecked(q), target);
+        if dt > self.tol_m || dr > self.tol_rad {
+            return Err(IkError::Unreachable {
+                target: *target,
+                residual_m: dt,
+                residual_rad: dr,
+                reason: "closed-form solution failed its FK check (numerically singular pose)"
+                    .into(),
+            });
+        }
+        Ok(q.to_vec())
+    }
+}
+
+/// Parameters of [`DlsIk`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DlsParams {
+    /// Iterations per attempt.
+    pub max_iters: usize,
+    /// Random restarts after the seeded attempt.
+    pub restarts: usize,
+    /// Initial damping λ (Levenberg-Marquardt style, adapted per step).
+    pub damping: f64,
+    /// Position tolerance (metres).
+    pub tol_m: f64,
+    /// Rotation tolerance (radians).
+    pub tol_rad: f64,
+    /// Largest joint step per iteration (radians / metres).
+    pub max_step: f64,
+    /// Seed of the restart sampler (same seed, same answers).
+    pub seed: u64,
+}
+
+impl Default for DlsParams {
+    fn default() -> Self {
+        Self {
+            max_iters: 150,
+            restarts: 30,
+            damping: 1e-2,
+            tol_m: 1e-7,
+            tol_rad: 1e-6,
+            max_step: 0.4,
+            seed: 0,
+        }
+    }
+}
+
+/// Damped-least-squares IK for any chain: Levenberg-Marquardt steps
+/// `dq = Jᵀ (J Jᵀ + λ² I)⁻¹ e` on the 6-D pose error in the base frame,
+/// projected onto the joint limits, from the seed first and then from
+/// up to `restarts` random configurations (seeded, deterministic).
+#[derive(Debug, Clone)]
+pub struct DlsIk {
+    chain: Chain,
+    /// Solver parameters.
+    pub params: DlsParams,
+}
+
+impl DlsIk {
+    /// A solver for `chain`.
+    pub fn new(chain: Chain, params: DlsParams) -> Self {
+        Self { chain, params }
+    }
+
+    fn pose_err(target: &Isometry3<f64>, cur: &Isometry3<f64>) -> Vector6<f64> {
+        let dp = target.translation.vector - cur.translation.vector;
+        let dr = (target.rotation * cur.rotation.inverse()).scaled_axis();
+        Vector6::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z)
+    }
+
+    /// One attempt from `q` (modified in place); returns the final residuals.
+    fn attempt(
+        &self,
+        target: &Isometry3<f64>,
+        q: &mut [f64],
+        jac: &mut Matrix6xX<f64>,
+    ) -> (f64, f64) {
+        let p = &self.params;
+        let n = q.len();
+        let clamp = |q: &mut [f64]| {
+            for (v, j) in q.iter_mut().zip(&self.chain.joints) {
+                *v = v.clamp(j.lower, j.upper);
+            }
+        };
+        clamp(q);
+        let mut cur = self.chain.fk_jacobian_into(q, jac);
+        let mut e = Self::pose_err(target, &cur);
+        let mut cost = e.norm_squared();
+        let mut lambda = p.damping;
+        let mut trial = vec![0.0; n];
+        for _ in 0..p.max_iters {
+            let (em, er) = (e.fixed_rows::<3>(0).norm(), e.fixed_rows::<3>(3).norm());
+            if em <= p.tol_m && er <= p.tol_rad {
+                return (em, er);
+            }
+            let jjt: Matrix6<f64> =
+                &*jac * jac.transpose() + Matrix6::identity() * (lambda * lambda);
+            let Some(y) = jjt.cholesky().map(|c| c.solve(&e)) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let dq = jac.transpose() * y;
+            let scale = {
+                let m = dq.amax();
+                if m > p.max_step { p.max_step / m } else { 1.0 }
+            };
+            for i in 0..n {
+                trial[i] = q[i] + dq[i] * scale;
+            }
+            clamp(&mut trial);
+            let t = self.chain.fk_unchecked(&trial);
+            let te = Self::pose_err(target, &t);
+            let tc = te.norm_squared();
+            if tc < cost {
+                q.copy_from_slice(&trial);
+                cur = self.chain.fk_jacobian_into(q, jac);
+                e = Self::pose_err(target, &cur);
+                cost = e.norm_squared();
+                lambda = (lambda * 0.3).max(1e-9);
+            } else {
+                lambda *= 4.0;
+                if lambda > 1e3 {
+                    break;
+                }
+            }
+        }
+        let _ = cur;
+        (e.fixed_rows::<3>(0).norm(), e.fixed_rows::<3>(3).norm())
+    }
+}
+
+impl IkSolver for DlsIk {
+    fn chain(&self) -> &Chain {
+        &self.chain
+    }
+
+    fn solve(&self, target: &Isometry3<f64>, seed: &[f64]) -> Result<Vec<f64>, IkError> {
+        let n = self.chain.dof();
+        if seed.len() != n {
+            return Err(IkError::SeedLength {
+                expected: n,
+                got: seed.len(),
+            });
+        }
+        let mut jac = Matrix6xX::zeros(n);
+        let mut rng = ChaCha8Rng::seed_from_u64(self.params.seed);
+        let mut best: Option<(Vec<f64>, f64, f64)> = None;
+        for attempt in 0..=self.params.restarts {
+            let mut q: Vec<f64> = if attempt == 0 {
+                seed.to_vec()
+            } else {
+                self.chain
+                    .joints
+                    .iter()
+                    .map(|j| {
+                        let (lo, hi) = (j.lower.max(-PI), j.upper.min(PI));
+                        if hi > lo {
+                            rng.random_range(lo..=hi)
+                        } else {
+                            lo
+                        }
+                    })
+                    .collect()
+            };
+            let (em, er) = self.attempt(target, &mut q, &mut jac);
+            if em <= self.params.tol_m && er <= self.params.tol_rad {
+                return Ok(q);
+            }
+            if best
+                .as_ref()
+                .is_none_or(|(_, bm, br)| em + 0.1 * er < bm + 0.1 * br)
+            {
+                best = Some((q, em, er));
+            }
+        }
+        let (_, residual_m, residual_rad) =
+            best.unwrap_or((Vec::new(), f64::INFINITY, f64::INFINITY));
+        Err(IkError::Unreachable {
+            target: *target,
+            residual_m,
+            residual_rad,
+            reason: format!(
+                "damped least squares did not converge in {} attempts",
+                self.params.restarts + 1
+            ),
+        })
+    }
+}
+
+/// Solves a trajectory of `base_from_tip` targets with continuity: frame 0
+/// is seeded with `seed`, each later frame with the previous solution, and
+/// a solution whose joint step from the previous frame exceeds `max_step`
+/// (radians / metres; e.g. velocity limit × frame period) is reported as a
+/// [`IkError::BranchFlip`] instead of being returned.
+pub fn solve_trajectory(
+    solver: &dyn IkSolver,
+    targets: &[Isometry3<f64>],
+    seed: &[f64],
+    max_step: f64,
+) -> Result<Vec<Vec<f64>>, IkError> {
+    let mut out: Vec<Vec<f64>> = Vec::with_capacity(targets.len());
+    for (frame, target) in targets.iter().enumerate() {
+        let prev = out.last().map(|v| v.as_slice()).unwrap_or(seed);
+        let q = solver.solve(target, prev).map_err(|e| IkError::Frame {
+            frame,
+            source: Box::new(e),
+        })?;
+        if frame > 0 {
+            for (i, (a, b)) in q.iter().zip(prev).enumerate() {
+                let jump = (a - b).abs();
+                if jump > max_step {
+                    return Err(IkError::BranchFlip {
+                        frame,
+                        joint: solver.chain().joints[i].name.clone(),
+                        jump,
+                        max: max_step,
+                        target: *target,
+                    });
+                }
+            }
+        }
+        out.push(q);
+    }
+    Ok(out)
+}

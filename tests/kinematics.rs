@@ -1,0 +1,317 @@
+//! Forward and inverse kinematics of the built-in arms against independent
+//! DH implementations written here from the published tables.
+
+use std::f64::consts::PI;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use r2rgen::geom::pose_error;
+use r2rgen::robot::{IkError, IkSolver, UrAnalyticIk, builtin_rig, solve_trajectory};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn rot_x(a: f64) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), a),
+    )
+}
+fn rot_z(a: f64) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), a),
+    )
+}
+fn trans(x: f64, y: f64, z: f64) -> Isometry3<f64> {
+    Isometry3::translation(x, y, z)
+}
+
+/// UR5e standard DH (Universal Robots' published table): Rz(θ) Tz(d) Tx(a) Rx(α).
+fn ur5e_standard_dh(q: &[f64]) -> Isometry3<f64> {
+    let a = [0.0, -0.425, -0.3922, 0.0, 0.0, 0.0];
+    let d = [0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996];
+    let alpha = [PI / 2.0, 0.0, 0.0, PI / 2.0, -PI / 2.0, 0.0];
+    (0..6).fold(Isometry3::identity(), |acc, i| {
+        acc * rot_z(q[i]) * trans(0.0, 0.0, d[i]) * trans(a[i], 0.0, 0.0) * rot_x(alpha[i])
+    })
+}
+
+/// PiPER modified (Craig) DH from the public piper_sdk: Rx(α_{i-1}) Tx(a_{i-1}) Rz(θ_i + offset_i) Tz(d_i).
+fn piper_modified_dh(q: &[f64]) -> Isometry3<f64> {
+    let a = [0.0, 0.0, 0.28503, -0.02198, 0.0, 0.0];
+    let alpha = [0.0, -PI / 2.0, 0.0, PI / 2.0, -PI / 2.0, PI / 2.0];
+    let d = [0.123, 0.0, 0.0, 0.25075, 0.0, 0.091];
+    let offset = [
+        0.0,
+        (-172.22f64).to_radians(),
+        (-102.78f64).to_radians(),
+        0.0,
+        0.0,
+        0.0,
+    ];
+    (0..6).fold(Isometry3::identity(), |acc, i| {
+        acc * rot_x(alpha[i])
+            * trans(a[i], 0.0, 0.0)
+            * rot_z(q[i] + offset[i])
+            * trans(0.0, 0.0, d[i])
+    })
+}
+
+fn random_q(rng: &mut ChaCha8Rng, chain: &r2rgen::robot::Chain) -> Vec<f64> {
+    chain
+        .joints
+        .iter()
+        .map(|j| rng.random_range(j.lower..=j.upper))
+        .collect()
+}
+
+#[test]
+fn ur5e_tool0_at_zero_joints_matches_published_check() {
+    let rig = builtin_rig("ur5e").unwrap();
+    let arm = &rig.arms[0];
+    let tool0 = arm.model.chain("base_link", "tool0").unwrap();
+    let p = tool0.fk(&[0.0; 6]).unwrap().translation.vector;
+    assert!(
+        (p - Vector3::new(0.8172, 0.2329, 0.0628)).norm() < 1e-9,
+        "tool0 at {p:?}"
+    );
+}
+
+#[test]
+fn ur5e_urdf_fk_equals_standard_dh_at_1000_configurations() {
+    // base_link is UR's DH base yawed by π; tool0 coincides with DH frame 6.
+    let rig = builtin_rig("ur5e").unwrap();
+    let tool0 = rig.arms[0].model.chain("base_link", "tool0").unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut worst = (0.0f64, 0.0f64);
+    for _ in 0..1000 {
+        let q = random_q(&mut rng, &tool0);
+        let urdf = tool0.fk(&q).unwrap();
+        let dh = rot_z(PI) * ur5e_standard_dh(&q);
+        let (dt, dr) = pose_error(&urdf, &dh);
+        worst = (worst.0.max(dt), worst.1.max(dr));
+    }
+    assert!(worst.0 < 1e-9 && worst.1 < 1e-9, "worst error {worst:?}");
+}
+
+#[test]
+fn piper_urdf_fk_equals_sdk_modified_dh_at_1000_configurations() {
+    // Convention found: the URDF zero pose is the SDK zero pose (the SDK's
+    // θ offsets -172.22° / -102.78° are baked into the URDF joint origins),
+    // joint directions agree, and link6 equals SDK frame 6 exactly (no
+    // constant flange transform). The URDF's published origins are rounded
+    // (1.5708 for π/2, -0.1359 rad for 7.78°, 4-5 digits), so the two
+    // agree to the rounding: measured 0.14 mm and 6.6e-5 rad at worst, asserted
+    // below 0.3 mm and 2e-4 rad.
+    let rig = builtin_rig("piper").unwrap();
+    let link6 = rig.arms[0].model.chain("base_link", "link6").unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut worst = (0.0f64, 0.0f64);
+    for _ in 0..1000 {
+        let q = random_q(&mut rng, &link6);
+        let (dt, dr) = pose_error(&link6.fk(&q).unwrap(), &piper_modified_dh(&q));
+        worst = (worst.0.max(dt), worst.1.max(dr));
+    }
+    eprintln!(
+        "PiPER URDF vs SDK modified DH, worst over 1000 configurations: {:.2e} m, {:.2e} rad",
+        worst.0, worst.1
+    );
+    assert!(worst.0 < 3e-4 && worst.1 < 2e-4, "worst error {worst:?}");
+    let zero = piper_modified_dh(&[0.0; 6]).translation.vector;
+    assert!(
+        (zero - Vector3::new(0.056128, 0.0, 0.213266)).norm() < 2e-4,
+        "SDK zero pose {zero:?}"
+    );
+}
+
+fn ur5e_solver() -> (UrAnalyticIk, r2rgen::robot::Chain) {
+    let rig = builtin_rig("ur5e").unwrap();
+    let arm = &rig.arms[0];
+    let r2rgen::robot::IkConfig::UrAnalytic { dh, base_from_dh0 } = &arm.ik else {
+        panic!("ur5e must be analytic")
+    };
+    (
+        UrAnalyticIk::new(arm.chain.clone(), *dh, *base_from_dh0).unwrap(),
+        arm.chain.clone(),
+    )
+}
+
+#[test]
+fn ur5e_analytic_ik_round_trip_10000_poses() {
+    let (ik, chain) = ur5e_solver();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (lower, upper) = chain.limits();
+    let (mut worst_t, mut worst_r, mut total) = (0.0f64, 0.0f64, 0usize);
+    for n in 0..10_000 {
+        let q = random_q(&mut rng, &chain);
+        let target = chain.fk(&q).unwrap();
+        // solve from an unrelated seed: every branch must still be found
+        let seed: [f64; 6] = std::array::from_fn(|_| rng.random_range(-PI..PI));
+        let sols = ik.solve_all(&target, &seed);
+        assert!(
+            !sols.is_empty() && sols.len() <= 8,
+            "pose {n}: {} solutions",
+            sols.len()
+        );
+        total += sols.len();
+        let mut contains = false;
+        for s in &sols {
+            for i in 0..6 {
+                assert!(
+                    s[i] >= lower[i] && s[i] <= upper[i],
+                    "pose {n}: joint {i} = {} outside limits",
+                    s[i]
+                );
+            }
+            let (dt, dr) = pose_error(&chain.fk(s).unwrap(), &target);
+            worst_t = worst_t.max(dt);
+            worst_r = worst_r.max(dr);
+            // the generating configuration, modulo 2π per joint
+            if (0..6).all(|i| r2rgen::robot::wrap_to_pi(s[i] - q[i]).abs() < 1e-6) {
+                contains = true;
+            }
+        }
+        assert!(
+            contains,
+            "pose {n}: solutions {sols:?} miss the generating configuration {q:?}"
+        );
+        // seeded with the generating configuration, solve() returns exactly it
+        let best = ik.solve(&target, &q).unwrap();
+        let d = best
+            .iter()
+            .zip(&q)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            d < 1e-6,
+            "pose {n}: nearest-to-seed solution differs by {d}"
+        );
+    }
+    eprintln!(
+        "UR5e analytic IK: worst {worst_t:.2e} m / {worst_r:.2e} rad, {:.2} solutions per pose",
+        total as f64 / 1e4
+    );
+    assert!(
+        worst_t < 1e-9 && worst_r < 1e-9,
+        "worst residual {worst_t:e} m, {worst_r:e} rad"
+    );
+}
+
+#[test]
+fn ur5e_unreachable_pose_is_an_error_with_target_and_residual() {
+    let (ik, _) = ur5e_solver();
+    let far = Isometry3::translation(1.5, 0.0, 0.3);
+    match ik.solve(&far, &[0.0; 6]) {
+        Err(IkError::Unreachable {
+            target, residual_m, ..
+        }) => {
+            assert_eq!(target, far);
+            assert!(residual_m.is_infinite() || residual_m > 0.1);
+        }
+        other => panic!("expected Unreachable, got {other:?}"),
+    }
+    assert!(ik.solve_all(&far, &[0.0; 6]).is_empty());
+    // inside the wrist's dead zone (closer to the base axis than d4 allows)
+    assert!(
+        ik.solve(&Isometry3::translation(0.0, 0.0, 0.3), &[0.0; 6])
+            .is_err()
+    );
+}
+
+#[test]
+fn ur_analytic_refuses_a_chain_that_does_not_match_the_dh_table() {
+    let rig = builtin_rig("ur5e").unwrap();
+    let arm = &rig.arms[0];
+    let r2rgen::robot::IkConfig::UrAnalytic { dh, base_from_dh0 } = &arm.ik else {
+        panic!()
+    };
+    let mut wrong = *dh;
+    wrong.a2 = -0.40;
+    assert!(UrAnalyticIk::new(arm.chain.clone(), wrong, *base_from_dh0).is_err());
+    // a non-UR chain (PiPER) is refused too
+    let piper = builtin_rig("piper").unwrap();
+    assert!(UrAnalyticIk::new(piper.arms[0].chain.clone(), *dh, *base_from_dh0).is_err());
+}
+
+#[test]
+fn piper_dls_ik_round_trip_with_success_rate() {
+    let rig = builtin_rig("piper").unwrap();
+    let arm = &rig.arms[0];
+    let ik = arm.ik_solver().unwrap();
+    let chain = &arm.chain;
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let n = 10_000;
+    let (mut ok, mut worst_t, mut worst_r) = (0usize, 0.0f64, 0.0f64);
+    for _ in 0..n {
+        let q = random_q(&mut rng, chain);
+        let target = chain.fk(&q).unwrap();
+        // seed: the home configuration, as a planner without history would
+        match ik.solve(&target, &arm.home) {
+            Ok(s) => {
+                chain.check_limits(&s, 1e-12).unwrap();
+                let (dt, dr) = pose_error(&chain.fk(&s).unwrap(), &target);
+                assert!(
+                    dt < 1e-5 && dr < 1e-4,
+                    "accepted a solution with residual {dt:e} m / {dr:e} rad"
+                );
+                worst_t = worst_t.max(dt);
+                worst_r = worst_r.max(dr);
+                ok += 1;
+            }
+            Err(IkError::Unreachable { residual_m, .. }) => assert!(residual_m > 0.0),
+            Err(e) => panic!("unexpected error {e}"),
+        }
+    }
+    let rate = ok as f64 / n as f64;
+    eprintln!(
+        "PiPER DLS IK from home: {:.2}% of {n} reachable poses, worst {worst_t:.2e} m / {worst_r:.2e} rad",
+        100.0 * rate
+    );
+    assert!(rate >= 0.99, "success rate {rate}");
+    // an unreachable pose returns an error, never a wrong answer
+    assert!(matches!(
+        ik.solve(&Isometry3::translation(0.9, 0.0, 0.2), &arm.home),
+        Err(IkError::Unreachable { .. })
+    ));
+}
+
+#[test]
+fn trajectory_ik_is_continuous_and_reports_branch_flips() {
+    let (ik, chain) = ur5e_solver();
+    let rig = builtin_rig("ur5e").unwrap();
+    let home = rig.arms[0].home.clone();
+    // a smooth straight-line move of the TCP, 40 frames
+    let start = chain.fk(&home).unwrap();
+    let targets: Vec<Isometry3<f64>> = (0..40)
+        .map(|k| Isometry3::translation(0.0, -0.006 * k as f64, 0.002 * k as f64) * start)
+        .collect();
+    let qs = solve_trajectory(&ik, &targets, &home, 0.2).unwrap();
+    assert_eq!(qs.len(), 40);
+    for w in qs.windows(2) {
+        let step = w[0]
+            .iter()
+            .zip(&w[1])
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(step < 0.2, "step {step}");
+    }
+    // seeded on another branch (elbow down) the first frame still solves, but
+    // a jump to it after frame 0 is a flip: emulate by seeding far away with a tiny max step
+    let far_seed = [home[0] + 3.0, home[1], -home[2], home[3], home[4], home[5]];
+    let mut seq = vec![targets[0]];
+    seq.push(targets[1]);
+    let r = solve_trajectory(&ik, &seq, &far_seed, 0.2);
+    assert!(
+        r.is_ok(),
+        "frame 0 takes the branch nearest the seed, frame 1 follows it: {r:?}"
+    );
+    // a discontinuous target (a 90° wrist turn in one frame) must be reported
+    let mut jumpy = targets[..3].to_vec();
+    jumpy.push(targets[3] * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), PI / 2.0));
+    match solve_trajectory(&ik, &jumpy, &home, 0.2) {
+        Err(IkError::BranchFlip { frame, jump, .. }) => {
+            assert_eq!(frame, 3);
+            assert!(jump > 0.2);
+        }
+        other => panic!("expected a branch flip, got {other:?}"),
+    }
+}

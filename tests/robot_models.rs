@@ -1,0 +1,261 @@
+//! URDF loading (with package:// meshes), arm point clouds, rigs.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use nalgebra::Isometry3;
+use r2rgen::camera::CameraMount;
+use r2rgen::geom::PointCloud;
+use r2rgen::robot::{ArmCloudSampler, Rig, RobotModel, builtin_rig, resolve_mesh_path};
+
+/// A binary STL of an axis-aligned box `size` centred on the origin.
+fn write_box_stl(path: &Path, size: [f32; 3]) {
+    let h = [size[0] / 2.0, size[1] / 2.0, size[2] / 2.0];
+    let c = |x: f32, y: f32, z: f32| [x * h[0], y * h[1], z * h[2]];
+    let quads = [
+        [c(1., -1., -1.), c(1., 1., -1.), c(1., 1., 1.), c(1., -1., 1.)],
+        [c(-1., 1., -1.), c(-1., -1., -1.), c(-1., -1., 1.), c(-1., 1., 1.)],
+        [c(1., 1., -1.), c(-1., 1., -1.), c(-1., 1., 1.), c(1., 1., 1.)],
+        [c(-1., -1., -1.), c(1., -1., -1.), c(1., -1., 1.), c(-1., -1., 1.)],
+        [c(-1., -1., 1.), c(1., -1., 1.), c(1., 1., 1.), c(-1., 1., 1.)],
+        [c(-1., 1., -1.), c(1., 1., -1.), c(1., -1., -1.), c(-1., -1., -1.)],
+    ];
+    let mut b = vec![0u8; 80];
+    b.extend_from_slice(&12u32.to_le_bytes());
+    for q in quads {
+        for t in [[q[0], q[1], q[2]], [q[0], q[2], q[3]]] {
+            b.extend_from_slice(&[0u8; 12]);
+            for v in t {
+                for x in v {
+                    b.extend_from_slice(&x.to_le_bytes());
+                }
+            }
+            b.extend_from_slice(&[0u8; 2]);
+        }
+    }
+    std::fs::write(path, b).unwrap();
+}
+
+fn write_tetra_obj(path: &Path) {
+    let mut f = std::fs::File::create(path).unwrap();
+    writeln!(f, "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4").unwrap();
+}
+
+fn write_triangle_dae(path: &Path) {
+    let dae = r##"<?xml version="1.0" encoding="utf-8"?>
+<COLLADA xmlns="http://www.collada.org/2005/11/COLLADASchema" version="1.4.1">
+  <asset><unit name="meter" meter="1"/><up_axis>Z_UP</up_axis></asset>
+  <library_geometries>
+    <geometry id="tri" name="tri">
+      <mesh>
+        <source id="tri-pos">
+          <float_array id="tri-pos-array" count="12">0 0 0 0.2 0 0 0 0.2 0 0.2 0.2 0</float_array>
+          <technique_common><accessor source="#tri-pos-array" count="4" stride="3">
+            <param name="X" type="float"/><param name="Y" type="float"/><param name="Z" type="float"/>
+          </accessor></technique_common>
+        </source>
+        <vertices id="tri-vtx"><input semantic="POSITION" source="#tri-pos"/></vertices>
+        <triangles count="2"><input semantic="VERTEX" source="#tri-vtx" offset="0"/><p>0 1 2 1 3 2</p></triangles>
+      </mesh>
+    </geometry>
+  </library_geometries>
+  <library_visual_scenes>
+    <visual_scene id="Scene" name="Scene">
+      <node id="n" name="n"><instance_geometry url="#tri"/></node>
+    </visual_scene>
+  </library_visual_scenes>
+  <scene><instance_visual_scene url="#Scene"/></scene>
+</COLLADA>"##;
+    std::fs::write(path, dae).unwrap();
+}
+
+/// A two-link arm whose links are meshes from a ROS-style package `my_arm`.
+fn mesh_robot(dir: &Path) -> (PathBuf, PathBuf) {
+    let share = dir.join("share");
+    let meshes = share.join("my_arm").join("meshes");
+    std::fs::create_dir_all(&meshes).unwrap();
+    write_box_stl(&meshes.join("link.stl"), [0.1, 0.2, 0.3]);
+    write_tetra_obj(&meshes.join("tip.obj"));
+    write_triangle_dae(&meshes.join("plate.dae"));
+    let urdf = dir.join("my_arm.urdf");
+    std::fs::write(
+        &urdf,
+        r#"<robot name="my_arm">
+  <link name="base"><visual><geometry><mesh filename="package://my_arm/meshes/link.stl"/></geometry></visual></link>
+  <link name="tip">
+    <visual><geometry><mesh filename="package://my_arm/meshes/tip.obj" scale="2 2 2"/></geometry></visual>
+    <visual><origin xyz="0 0 0.5"/><geometry><mesh filename="package://my_arm/meshes/plate.dae"/></geometry></visual>
+  </link>
+  <joint name="j" type="revolute"><parent link="base"/><child link="tip"/>
+    <origin xyz="0 0 1"/><axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+</robot>"#,
+    )
+    .unwrap();
+    (urdf, share)
+}
+
+#[test]
+fn urdf_meshes_resolve_through_package_search_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let (urdf, share) = mesh_robot(dir.path());
+    let model = RobotModel::load(&urdf).unwrap();
+    assert_eq!(model.dof(), 1);
+    // without a search path the error names the package and how to fix it
+    let e = model.visual_meshes(&[]).unwrap_err().to_string();
+    assert!(e.contains("my_arm.urdf") && e.contains("link base") && e.contains("package-path"), "{e}");
+    let meshes = model.visual_meshes(&[dir.path().join("nowhere"), share.clone()]).unwrap();
+    let area = |i: usize| meshes[i].iter().map(|(m, _)| m.area()).sum::<f64>();
+    // box 0.1 x 0.2 x 0.3: 2 (0.02 + 0.03 + 0.06)
+    assert!((area(0) - 0.22).abs() < 1e-6, "stl area {}", area(0));
+    // tetra scaled x2 (legs 0.2): 3 right triangles of 0.02 + one equilateral of side 0.2√2, plus the DAE square 0.04
+    let tetra = 3.0 * 0.02 + 3f64.sqrt() / 4.0 * (0.2f64 * 2f64.sqrt()).powi(2);
+    assert!((area(1) - (tetra + 0.04)).abs() < 1e-6, "obj+dae area {}", area(1));
+    // a directory named like the package also works
+    let direct = resolve_mesh_path("package://my_arm/meshes/link.stl", dir.path(), &[share.join("my_arm")]).unwrap();
+    assert!(direct.ends_with("link.stl"));
+    let e = resolve_mesh_path("package://my_arm/meshes/none.stl", dir.path(), &[share.clone()]).unwrap_err();
+    assert!(e.contains("none.stl"), "{e}");
+    // the arm cloud samples the meshes, moved by FK
+    let sampler = ArmCloudSampler::new(&model, &[share], 50_000.0, 1).unwrap();
+    assert_eq!(sampler.len(), (0.22f64 * 50_000.0).round() as usize + ((tetra * 50_000.0).round() + (0.04f64 * 50_000.0).round()) as usize);
+    let poses = model.link_poses(&[0.7]).unwrap();
+    let mut cloud = PointCloud::new();
+    sampler.sample_into(&poses, &Isometry3::identity(), &mut cloud);
+    let plate: Vec<&Vec3> = cloud.xyz.iter().filter(|p| (p.z - 1.5).abs() < 1e-5).collect();
+    assert_eq!(plate.len(), 2000);
+    // the plate square [0,0.2]² rotated by 0.7 rad about z
+    for p in plate {
+        let (c, s) = (0.7f32.cos(), 0.7f32.sin());
+        let (x, y) = (c * p.x + s * p.y, -s * p.x + c * p.y);
+        assert!((-1e-5..=0.2 + 1e-5).contains(&x) && (-1e-5..=0.2 + 1e-5).contains(&y), "({x}, {y})");
+    }
+}
+
+#[test]
+fn bad_urdfs_are_refused_with_the_name_of_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        ("two roots", r#"<robot name="r"><link name="a"/><link name="b"/></robot>"#, "one root"),
+        (
+            "unknown parent",
+            r#"<robot name="r"><link name="a"/><joint name="j" type="fixed"><parent link="x"/><child link="a"/></joint></robot>"#,
+            "joint j",
+        ),
+        (
+            "floating",
+            r#"<robot name="r"><link name="a"/><link name="b"/><joint name="f" type="floating"><parent link="a"/><child link="b"/></joint></robot>"#,
+            "joint f",
+        ),
+        ("not xml", "this is not a robot", "URDF"),
+    ];
+    for (what, text, needle) in cases {
+        let p = dir.path().join("bad.urdf");
+        std::fs::write(&p, text).unwrap();
+        let e = RobotModel::load(&p).unwrap_err().to_string();
+        assert!(e.contains("bad.urdf") && e.contains(needle), "{what}: {e}");
+    }
+    let rig = builtin_rig("ur5e").unwrap();
+    assert!(rig.arms[0].model.chain("tcp", "base_link").unwrap_err().to_string().contains("ancestor"));
+    assert!(rig.arms[0].model.chain("base_link", "nope").unwrap_err().to_string().contains("nope"));
+    assert!(rig.arms[0].chain.fk(&[0.0; 5]).is_err());
+}
+
+#[test]
+fn arm_cloud_is_deterministic_area_weighted_and_follows_the_gripper() {
+    let rig = builtin_rig("ur5e").unwrap();
+    let arm = &rig.arms[0];
+    let density = 40_000.0;
+    let a = ArmCloudSampler::new(&arm.model, &[], density, 7).unwrap();
+    let b = ArmCloudSampler::new(&arm.model, &[], density, 7).unwrap();
+    let c = ArmCloudSampler::new(&arm.model, &[], density, 8).unwrap();
+    let q = arm.home.clone();
+    let poses = arm.model.link_poses(&arm.model_q(&q, 0.06).unwrap()).unwrap();
+    let run = |s: &ArmCloudSampler| {
+        let mut out = PointCloud::with_capacity(0, true);
+        s.sample_into(&poses, &Isometry3::identity(), &mut out);
+        out
+    };
+    let (ca, cb, cc) = (run(&a), run(&b), run(&c));
+    assert_eq!(ca, cb, "same seed, same cloud");
+    assert_ne!(ca.xyz, cc.xyz, "another seed, another cloud");
+    // count = density × visual area
+    let area: f64 = arm.model.visual_meshes(&[]).unwrap().iter().flatten().map(|(m, _)| m.area()).sum();
+    assert!(((ca.len() as f64) - density * area).abs() <= 20.0, "{} points for {area} m²", ca.len());
+    // every sample lies on the surface of its link's geometry: the upper-arm tube
+    // (radius 0.054) has its points at that radius from its axis
+    let upper = arm.model.link_index("upper_arm_link").unwrap();
+    let ls = a.links().iter().find(|l| l.link == upper).unwrap();
+    let on_tube = ls
+        .points
+        .iter()
+        .filter(|p| p.x < -0.07 && p.x > -0.36)
+        .map(|p| ((p.y).hypot(p.z - 0.138) - 0.054).abs())
+        .fold(0.0f32, f32::max);
+    assert!(on_tube < 0.054 * (1.0 - (std::f32::consts::PI / 32.0).cos()) + 1e-4, "off the tube by {on_tube}");
+    // opening the gripper moves the fingers apart by the width change
+    let finger = arm.model.link_index("wsg50_finger_left").unwrap();
+    let right = arm.model.link_index("wsg50_finger_right").unwrap();
+    let gap = |w: f64| {
+        let p = arm.model.link_poses(&arm.model_q(&q, w).unwrap()).unwrap();
+        (p[finger].translation.vector - p[right].translation.vector).norm()
+    };
+    assert!((gap(0.08) - 0.08).abs() < 1e-12 && gap(0.0) < 1e-12);
+    assert!(arm.model_q(&q, 0.2).is_err(), "wider than the WSG-50's 110 mm");
+    assert!(ArmCloudSampler::new(&arm.model, &[], 0.0, 1).is_err());
+}
+
+#[test]
+fn rigs_place_arms_and_cameras_on_the_base() {
+    let dual = builtin_rig("dual_piper").unwrap();
+    assert_eq!(dual.arms.len(), 2);
+    let lift = dual.lift_position(None).unwrap();
+    assert_eq!(lift, -0.45);
+    let left = dual.mobile_base_from_arm_base(dual.arm_index("left").unwrap(), lift);
+    let right = dual.mobile_base_from_arm_base(dual.arm_index("right").unwrap(), lift);
+    // arm bases 0.612 m apart, at carriage + (0.144, ±0.306, 0.138)
+    assert!((left.translation.vector - right.translation.vector).norm() - 0.612 < 1e-12);
+    assert!((left.translation.z - (1.1147 + 0.138 + lift)).abs() < 1e-12);
+    assert!((left.translation.x - (0.22448 + 0.144)).abs() < 1e-12);
+    assert!(dual.lift_position(Some(0.1)).is_err());
+    // the head camera looks forward and down, and rides the lift
+    let head = dual.cameras.iter().position(|c| c.name == "head").unwrap();
+    let CameraMount::Exterior { base_from_cam } = dual.camera_mount(head, 0, lift) else { panic!("head is exterior") };
+    let mb_from_cam = left * base_from_cam;
+    let view = mb_from_cam.rotation * nalgebra::Vector3::z();
+    assert!(view.x > 0.5 && view.z < -0.3, "view direction {view:?}");
+    assert!((mb_from_cam.translation.z - (1.1147 + 0.29838 + lift)).abs() < 1e-9);
+    let ur = builtin_rig("ur5e").unwrap();
+    assert_eq!(ur.arms[0].chain.tip_link, "tcp");
+    let wrist = ur.cameras.iter().position(|c| c.name == "wrist").unwrap();
+    assert!(matches!(ur.camera_mount(wrist, 0, 0.0), CameraMount::Wrist { .. }));
+    let piper = builtin_rig("piper").unwrap();
+    assert_eq!(piper.arms[0].chain.dof(), 6);
+    assert!(builtin_rig("kuka").unwrap_err().to_string().contains("dual_piper"));
+}
+
+#[test]
+fn rig_file_errors_name_the_file_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("robots/ur5e");
+    for f in ["ur5e_wsg50.urdf", "mobile_base.urdf"] {
+        std::fs::copy(src.join(f), dir.path().join(f)).unwrap();
+    }
+    let good = std::fs::read_to_string(src.join("rig.toml")).unwrap();
+    let path = dir.path().join("rig.toml");
+    std::fs::write(&path, &good).unwrap();
+    let rig = Rig::load(&path, &[]).unwrap();
+    assert_eq!(rig.name, "ur5e");
+    for (bad, needle) in [
+        (good.replace("tip_link = \"tcp\"", "tip_link = \"tcpx\""), "tcpx"),
+        (good.replace("a2 = -0.425", "a2 = -0.5"), "DH"),
+        (good.replace("default = 0.0", "default = 0.5"), "lift"),
+        (good.replace("max_width = 0.11", "max_widht = 0.11"), "max_widht"),
+        (good.replace("attach = \"wrist:arm\"", "attach = \"wrist:left\""), "left"),
+        (good.replace("home = [0.0, -1.5707963267948966", "home = [9.0, -1.5707963267948966"), "home"),
+    ] {
+        std::fs::write(&path, bad).unwrap();
+        let e = Rig::load(&path, &[]).unwrap_err().to_string();
+        assert!(e.contains("rig.toml") && e.contains(needle), "expected '{needle}' in: {e}");
+    }
+}

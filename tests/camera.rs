@@ -17,10 +17,17 @@ fn femto_bolt_profile_has_the_published_nfov_numbers() {
     let (h, v) = k.fov();
     let h_ref = (338.7f64 / 505.3).atan() + ((640.0 - 338.7f64) / 505.3).atan();
     let v_ref = (325.5f64 / 505.2).atan() + ((576.0 - 325.5f64) / 505.2).atan();
-    assert!((h - h_ref).abs() < 1e-12 && (v - v_ref).abs() < 1e-12, "fov {h} {v}");
+    assert!(
+        (h - h_ref).abs() < 1e-12 && (v - v_ref).abs() < 1e-12,
+        "fov {h} {v}"
+    );
     assert!((h.to_degrees() - 64.6).abs() < 0.1 && (v.to_degrees() - 59.2).abs() < 0.1);
     // the shipped file and the built-in copy are the same profile
-    let file = CameraProfile::load(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/cameras/femto_bolt_nfov.toml"))).unwrap();
+    let file = CameraProfile::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/cameras/femto_bolt_nfov.toml"
+    )))
+    .unwrap();
     assert_eq!(file, p);
 }
 
@@ -30,14 +37,22 @@ fn profile_errors_name_the_file_and_field() {
     let path = dir.path().join("bad.toml");
     std::fs::write(&path, "name = \"x\"\n[intrinsics]\nwidth = 640\nheight = 0\nfx = 500.0\nfy = 500.0\ncx = 320.0\ncy = 240.0\n[depth_range]\nmin_m = 0.5\nmax_m = 3.0\n").unwrap();
     let e = CameraProfile::load(&path).unwrap_err().to_string();
-    assert!(e.contains("bad.toml") && e.contains("intrinsics") && e.contains("height"), "{e}");
+    assert!(
+        e.contains("bad.toml") && e.contains("intrinsics") && e.contains("height"),
+        "{e}"
+    );
     std::fs::write(&path, "name = \"x\"\n[intrinsics]\nwidth = 640\nheight = 480\nfx = 500.0\nfy = 500.0\ncx = 320.0\ncy = 240.0\n[depth_range]\nmin_m = 3.0\nmax_m = 0.5\n").unwrap();
     let e = CameraProfile::load(&path).unwrap_err().to_string();
     assert!(e.contains("depth_range"), "{e}");
     std::fs::write(&path, "name = \"x\"\nfocal = 3\n").unwrap();
     let e = CameraProfile::load(&path).unwrap_err().to_string();
     assert!(e.contains("bad.toml") && e.contains("focal"), "{e}");
-    assert!(builtin_profile("nope").unwrap_err().to_string().contains("femto_bolt_nfov"));
+    assert!(
+        builtin_profile("nope")
+            .unwrap_err()
+            .to_string()
+            .contains("femto_bolt_nfov")
+    );
 }
 
 #[test]
@@ -49,11 +64,15 @@ fn depth_to_cloud_and_back_hits_the_same_pixels() {
     let mut data = vec![0u16; (w * h) as usize];
     for v in 0..h {
         for u in 0..w {
-            let d = 400 + (v as u32 * 3) + (u as u32 % 7);
+            let d = 400 + (v * 3) + (u % 7);
             data[(v * w + u) as usize] = if (u + v) % 11 == 0 { 0 } else { d as u16 };
         }
     }
-    let img = DepthImage::Millimetres { width: w, height: h, data: data.clone() };
+    let img = DepthImage::Millimetres {
+        width: w,
+        height: h,
+        data: data.clone(),
+    };
     let un = DepthUnprojector::new(k, p.depth_range);
     let mut cloud = PointCloud::new();
     un.unproject(&img, &mut cloud).unwrap();
@@ -68,17 +87,30 @@ fn depth_to_cloud_and_back_hits_the_same_pixels() {
         assert!((uf - u as f32).abs() < 1e-3 && (vf - v as f32).abs() < 1e-3);
     }
     // metres give the same cloud
-    let metres = DepthImage::Metres { width: w, height: h, data: data.iter().map(|d| *d as f32 * 1e-3).collect() };
+    let metres = DepthImage::Metres {
+        width: w,
+        height: h,
+        data: data.iter().map(|d| *d as f32 * 1e-3).collect(),
+    };
     let mut cloud_m = PointCloud::new();
     un.unproject(&metres, &mut cloud_m).unwrap();
     assert_eq!(cloud_m.len(), cloud.len());
-    let worst = cloud.xyz.iter().zip(&cloud_m.xyz).map(|(a, b)| (*a - *b).length()).fold(0.0f32, f32::max);
+    let worst = cloud
+        .xyz
+        .iter()
+        .zip(&cloud_m.xyz)
+        .map(|(a, b)| (*a - *b).length())
+        .fold(0.0f32, f32::max);
     assert!(worst < 1e-6, "{worst}");
     // the principal point back-projects onto the optical axis
     let c = k.unproject(k.cx, k.cy, 2.0);
     assert!((c - Vec3::new(0.0, 0.0, 2.0)).length() < 1e-6);
     // wrong size is refused
-    let small = DepthImage::Millimetres { width: 320, height: 288, data: vec![0; 320 * 288] };
+    let small = DepthImage::Millimetres {
+        width: 320,
+        height: 288,
+        data: vec![0; 320 * 288],
+    };
     assert!(un.unproject(&small, &mut cloud).is_err());
     // points behind the camera or outside the image do not project
     assert!(k.project_to_pixel(Vec3::new(0.0, 0.0, -1.0)).is_none());
@@ -92,11 +124,68 @@ fn mounts_give_world_from_cam() {
     let base_from_cam = iso_from_xyz_rpy([0.0, 0.3, 1.4], [-2.0, 0.0, -1.6]);
     let ext = CameraMount::Exterior { base_from_cam };
     let got = ext.world_from_cam(&world_from_base, &world_from_ee);
-    assert!((got.to_homogeneous() - (world_from_base * base_from_cam).to_homogeneous()).abs().max() < 1e-12);
+    assert!(
+        (got.to_homogeneous() - (world_from_base * base_from_cam).to_homogeneous())
+            .abs()
+            .max()
+            < 1e-12
+    );
     let ee_from_cam = iso_from_xyz_rpy([0.0, 0.08, 0.03], [0.0; 3]);
     let wrist = CameraMount::Wrist { ee_from_cam };
     let got = wrist.world_from_cam(&world_from_base, &world_from_ee);
     let origin = got * nalgebra::Point3::origin();
     let expected = world_from_ee * nalgebra::Point3::from(Vector3::new(0.0, 0.08, 0.03));
     assert!((origin - expected).norm() < 1e-12);
+}
+
+#[test]
+fn depth_to_cloud_equals_a_per_pixel_reference_on_mixed_images() {
+    // valid runs longer than the converter's blocks, clustered holes, out-of-range spans
+    let p = builtin_profile("femto_bolt_nfov").unwrap();
+    let k = p.intrinsics;
+    let (w, h) = (k.width, k.height);
+    let mut data = vec![0u16; (w * h) as usize];
+    for v in 0..h {
+        for u in 0..w {
+            let mut d = 600 + v as u16 + (u as u16 % 50);
+            if (100..140).contains(&u) && v % 3 == 0 {
+                d = 0; // a hole cluster
+            }
+            if u > 600 {
+                d = 4200; // beyond max range
+            }
+            if u == 7 || (v == 5 && u % 16 == 3) {
+                d = 200; // below min range, inside otherwise valid blocks
+            }
+            data[(v * w + u) as usize] = d;
+        }
+    }
+    let mut expected = Vec::new();
+    for v in 0..h {
+        for u in 0..w {
+            let d = data[(v * w + u) as usize];
+            if (500..=3860).contains(&d) {
+                expected.push(k.unproject(u as f64, v as f64, d as f32 * 1e-3));
+            }
+        }
+    }
+    let un = DepthUnprojector::new(k, p.depth_range);
+    let mut cloud = PointCloud::new();
+    un.unproject(
+        &DepthImage::Millimetres {
+            width: w,
+            height: h,
+            data,
+        },
+        &mut cloud,
+    )
+    .unwrap();
+    assert_eq!(cloud.len(), expected.len());
+    let worst = cloud
+        .xyz
+        .iter()
+        .zip(&expected)
+        .map(|(a, b)| (*a - *b).length())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-6, "worst {worst}");
 }

@@ -3,8 +3,16 @@
 use std::process::Command;
 
 fn r2rgen(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_r2rgen")).args(args).env_remove("ROS_PACKAGE_PATH").output().unwrap();
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+    let out = Command::new(env!("CARGO_BIN_EXE_r2rgen"))
+        .args(args)
+        .env_remove("ROS_PACKAGE_PATH")
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }
 
 fn json(s: &str) -> serde_json::Value {
@@ -13,36 +21,87 @@ fn json(s: &str) -> serde_json::Value {
 
 #[test]
 fn fk_prints_base_from_ee_json() {
-    let (code, out, err) = r2rgen(&["robot", "fk", "--robot", "ur5e", "--joints", "0,0,0,0,0,0", "--links"]);
+    let (code, out, err) = r2rgen(&[
+        "robot",
+        "fk",
+        "--robot",
+        "ur5e",
+        "--joints",
+        "0,0,0,0,0,0",
+        "--links",
+    ]);
     assert_eq!(code, 0, "{err}");
     let v = json(&out);
     let tool0 = &v["root_from_link"]["tool0"]["xyz"];
-    let xyz: Vec<f64> = tool0.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-    assert!((xyz[0] - 0.8172).abs() < 1e-9 && (xyz[1] - 0.2329).abs() < 1e-9 && (xyz[2] - 0.0628).abs() < 1e-9);
+    let xyz: Vec<f64> = tool0
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert!(
+        (xyz[0] - 0.8172).abs() < 1e-9
+            && (xyz[1] - 0.2329).abs() < 1e-9
+            && (xyz[2] - 0.0628).abs() < 1e-9
+    );
     // tcp is 0.14 m further along the tool axis
-    let ee = v["base_from_ee"]["xyz"].as_array().unwrap()[1].as_f64().unwrap();
+    let ee = v["base_from_ee"]["xyz"].as_array().unwrap()[1]
+        .as_f64()
+        .unwrap();
     assert!((ee - (0.2329 + 0.14)).abs() < 1e-9, "{ee}");
     assert_eq!(v["frame"], "base_link_from_tcp");
 }
 
 #[test]
 fn ik_round_trips_fk_on_every_builtin_arm() {
-    for (robot, joints) in [("ur5e", "0.3,-1.2,1.4,-1.7,-1.5,0.2"), ("piper", "0.2,1.0,-0.9,0.1,0.5,0.3"), ("dual_piper", "-0.2,1.1,-1.0,0.0,0.4,0.0")] {
+    for (robot, joints) in [
+        ("ur5e", "0.3,-1.2,1.4,-1.7,-1.5,0.2"),
+        ("piper", "0.2,1.0,-0.9,0.1,0.5,0.3"),
+        ("dual_piper", "-0.2,1.1,-1.0,0.0,0.4,0.0"),
+    ] {
         let (code, out, err) = r2rgen(&["robot", "fk", "--robot", robot, "--joints", joints]);
         assert_eq!(code, 0, "{robot}: {err}");
         let v = json(&out);
-        let xyz = v["base_from_ee"]["xyz"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap().to_string()).collect::<Vec<_>>();
-        let rpy = v["base_from_ee"]["rpy"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap().to_string()).collect::<Vec<_>>();
+        let xyz = v["base_from_ee"]["xyz"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap().to_string())
+            .collect::<Vec<_>>();
+        let rpy = v["base_from_ee"]["rpy"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap().to_string())
+            .collect::<Vec<_>>();
         let pose = format!("{},{}", xyz.join(","), rpy.join(","));
-        let (code, out, err) = r2rgen(&["robot", "ik", "--robot", robot, "--pose", &pose, "--seed", joints]);
+        let (code, out, err) = r2rgen(&[
+            "robot", "ik", "--robot", robot, "--pose", &pose, "--seed", joints,
+        ]);
         assert_eq!(code, 0, "{robot}: {err}");
         let v = json(&out);
         assert!(v["residual_m"].as_f64().unwrap() < 1e-6, "{robot}: {out}");
-        let q: Vec<f64> = v["joints"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        let q: Vec<f64> = v["joints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
         let q0: Vec<f64> = joints.split(',').map(|x| x.parse().unwrap()).collect();
-        assert!(q.iter().zip(&q0).all(|(a, b)| (a - b).abs() < 1e-4), "{robot}: {q:?} vs {q0:?}");
+        assert!(
+            q.iter().zip(&q0).all(|(a, b)| (a - b).abs() < 1e-4),
+            "{robot}: {q:?} vs {q0:?}"
+        );
     }
-    let (code, out, _) = r2rgen(&["robot", "ik", "--robot", "ur5e", "--pose", "0.4,0.2,0.3,3.14159,0,0", "--all"]);
+    let (code, out, _) = r2rgen(&[
+        "robot",
+        "ik",
+        "--robot",
+        "ur5e",
+        "--pose",
+        "0.4,0.2,0.3,3.14159,0,0",
+        "--all",
+    ]);
     assert_eq!(code, 0);
     assert!(json(&out)["solutions"].as_array().unwrap().len() >= 4);
 }
@@ -53,18 +112,70 @@ fn unreachable_pose_exits_1_and_bad_input_exits_2() {
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("IK failed") && err.contains("3.0000"), "{err}");
     for (args, needle) in [
-        (vec!["robot", "fk", "--robot", "ur5e", "--joints", "0,0,0"], "6 joint values"),
-        (vec!["robot", "fk", "--robot", "ur5e", "--joints", "0,0,x,0,0,0"], "'x'"),
-        (vec!["robot", "fk", "--robot", "ur5e", "--joints", "0,0,4,0,0,0"], "elbow_joint"),
-        (vec!["robot", "fk", "--robot", "kuka", "--joints", "0"], "kuka"),
-        (vec!["robot", "fk", "--robot", "/nonexistent/arm.urdf", "--joints", "0"], "arm.urdf"),
-        (vec!["robot", "ik", "--robot", "ur5e", "--pose", "1,2,3"], "6 values"),
-        (vec!["robot", "fk", "--robot", "dual_piper", "--arm", "middle", "--joints", "0,0,0,0,0,0"], "middle"),
-        (vec!["robot", "cloud", "--robot", "ur5e", "--density", "0", "--out", "/tmp/never.ply"], "density"),
+        (
+            vec!["robot", "fk", "--robot", "ur5e", "--joints", "0,0,0"],
+            "6 joint values",
+        ),
+        (
+            vec!["robot", "fk", "--robot", "ur5e", "--joints", "0,0,x,0,0,0"],
+            "'x'",
+        ),
+        (
+            vec!["robot", "fk", "--robot", "ur5e", "--joints", "0,0,4,0,0,0"],
+            "elbow_joint",
+        ),
+        (
+            vec!["robot", "fk", "--robot", "kuka", "--joints", "0"],
+            "kuka",
+        ),
+        (
+            vec![
+                "robot",
+                "fk",
+                "--robot",
+                "/nonexistent/arm.urdf",
+                "--joints",
+                "0",
+            ],
+            "arm.urdf",
+        ),
+        (
+            vec!["robot", "ik", "--robot", "ur5e", "--pose", "1,2,3"],
+            "6 values",
+        ),
+        (
+            vec![
+                "robot",
+                "fk",
+                "--robot",
+                "dual_piper",
+                "--arm",
+                "middle",
+                "--joints",
+                "0,0,0,0,0,0",
+            ],
+            "middle",
+        ),
+        (
+            vec![
+                "robot",
+                "cloud",
+                "--robot",
+                "ur5e",
+                "--density",
+                "0",
+                "--out",
+                "/tmp/never.ply",
+            ],
+            "density",
+        ),
     ] {
         let (code, _, err) = r2rgen(&args);
         assert_eq!(code, 2, "{args:?}: {err}");
-        assert!(err.contains(needle), "{args:?}: expected '{needle}' in {err}");
+        assert!(
+            err.contains(needle),
+            "{args:?}: expected '{needle}' in {err}"
+        );
     }
 }
 
@@ -73,7 +184,17 @@ fn cloud_writes_a_ply_of_both_arms_in_the_mobile_base_frame() {
     let dir = tempfile::tempdir().unwrap();
     let out_path = dir.path().join("dual.ply");
     let p = out_path.to_str().unwrap();
-    let (code, out, err) = r2rgen(&["robot", "cloud", "--robot", "dual_piper", "--density", "10000", "--out", p, "--with-base"]);
+    let (code, out, err) = r2rgen(&[
+        "robot",
+        "cloud",
+        "--robot",
+        "dual_piper",
+        "--density",
+        "10000",
+        "--out",
+        p,
+        "--with-base",
+    ]);
     assert_eq!(code, 0, "{err}");
     let v = json(&out);
     assert_eq!(v["frame"], "mobile_base");
@@ -81,17 +202,42 @@ fn cloud_writes_a_ply_of_both_arms_in_the_mobile_base_frame() {
     assert_eq!(cloud.len() as u64, v["points"].as_u64().unwrap());
     assert!(cloud.rgb.is_some());
     // both arms: points on each side of the base
-    assert!(cloud.xyz.iter().any(|q| q.y > 0.25 && q.z > 0.7) && cloud.xyz.iter().any(|q| q.y < -0.25 && q.z > 0.7));
+    assert!(
+        cloud.xyz.iter().any(|q| q.y > 0.25 && q.z > 0.7)
+            && cloud.xyz.iter().any(|q| q.y < -0.25 && q.z > 0.7)
+    );
     // same seed, byte-identical file
     let again = dir.path().join("again.ply");
-    r2rgen(&["robot", "cloud", "--robot", "dual_piper", "--density", "10000", "--out", again.to_str().unwrap(), "--with-base"]);
-    assert_eq!(std::fs::read(&out_path).unwrap(), std::fs::read(&again).unwrap());
+    r2rgen(&[
+        "robot",
+        "cloud",
+        "--robot",
+        "dual_piper",
+        "--density",
+        "10000",
+        "--out",
+        again.to_str().unwrap(),
+        "--with-base",
+    ]);
+    assert_eq!(
+        std::fs::read(&out_path).unwrap(),
+        std::fs::read(&again).unwrap()
+    );
 }
 
 #[test]
 fn bare_urdf_uses_its_deepest_link_and_dls() {
     let urdf = concat!(env!("CARGO_MANIFEST_DIR"), "/robots/piper/piper.urdf");
-    let (code, out, err) = r2rgen(&["robot", "fk", "--robot", urdf, "--tip-link", "tcp", "--joints", "0,1,-1,0,0.5,0"]);
+    let (code, out, err) = r2rgen(&[
+        "robot",
+        "fk",
+        "--robot",
+        urdf,
+        "--tip-link",
+        "tcp",
+        "--joints",
+        "0,1,-1,0,0.5,0",
+    ]);
     assert_eq!(code, 0, "{err}");
     let v = json(&out);
     assert_eq!(v["frame"], "base_link_from_tcp");

@@ -175,7 +175,7 @@ fn uniform_sample_takes_distinct_points_or_pads_with_zeros() {
         .collect();
     assert_eq!(kept.len(), 100);
     assert!(
-        out.xyz[..100].iter().any(|p| *p == Vec3::ZERO),
+        out.xyz[..100].contains(&Vec3::ZERO),
         "padding must be shuffled in"
     );
     // every point is equally likely: each of 10 points chosen ~half the time when taking 5

@@ -14,12 +14,42 @@ fn write_box_stl(path: &Path, size: [f32; 3]) {
     let h = [size[0] / 2.0, size[1] / 2.0, size[2] / 2.0];
     let c = |x: f32, y: f32, z: f32| [x * h[0], y * h[1], z * h[2]];
     let quads = [
-        [c(1., -1., -1.), c(1., 1., -1.), c(1., 1., 1.), c(1., -1., 1.)],
-        [c(-1., 1., -1.), c(-1., -1., -1.), c(-1., -1., 1.), c(-1., 1., 1.)],
-        [c(1., 1., -1.), c(-1., 1., -1.), c(-1., 1., 1.), c(1., 1., 1.)],
-        [c(-1., -1., -1.), c(1., -1., -1.), c(1., -1., 1.), c(-1., -1., 1.)],
-        [c(-1., -1., 1.), c(1., -1., 1.), c(1., 1., 1.), c(-1., 1., 1.)],
-        [c(-1., 1., -1.), c(1., 1., -1.), c(1., -1., -1.), c(-1., -1., -1.)],
+        [
+            c(1., -1., -1.),
+            c(1., 1., -1.),
+            c(1., 1., 1.),
+            c(1., -1., 1.),
+        ],
+        [
+            c(-1., 1., -1.),
+            c(-1., -1., -1.),
+            c(-1., -1., 1.),
+            c(-1., 1., 1.),
+        ],
+        [
+            c(1., 1., -1.),
+            c(-1., 1., -1.),
+            c(-1., 1., 1.),
+            c(1., 1., 1.),
+        ],
+        [
+            c(-1., -1., -1.),
+            c(1., -1., -1.),
+            c(1., -1., 1.),
+            c(-1., -1., 1.),
+        ],
+        [
+            c(-1., -1., 1.),
+            c(1., -1., 1.),
+            c(1., 1., 1.),
+            c(-1., 1., 1.),
+        ],
+        [
+            c(-1., 1., -1.),
+            c(1., 1., -1.),
+            c(1., -1., -1.),
+            c(-1., -1., -1.),
+        ],
     ];
     let mut b = vec![0u8; 80];
     b.extend_from_slice(&12u32.to_le_bytes());
@@ -39,7 +69,11 @@ fn write_box_stl(path: &Path, size: [f32; 3]) {
 
 fn write_tetra_obj(path: &Path) {
     let mut f = std::fs::File::create(path).unwrap();
-    writeln!(f, "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4").unwrap();
+    writeln!(
+        f,
+        "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4"
+    )
+    .unwrap();
 }
 
 fn write_triangle_dae(path: &Path) {
@@ -103,32 +137,62 @@ fn urdf_meshes_resolve_through_package_search_path() {
     assert_eq!(model.dof(), 1);
     // without a search path the error names the package and how to fix it
     let e = model.visual_meshes(&[]).unwrap_err().to_string();
-    assert!(e.contains("my_arm.urdf") && e.contains("link base") && e.contains("package-path"), "{e}");
-    let meshes = model.visual_meshes(&[dir.path().join("nowhere"), share.clone()]).unwrap();
+    assert!(
+        e.contains("my_arm.urdf") && e.contains("link base") && e.contains("package-path"),
+        "{e}"
+    );
+    let meshes = model
+        .visual_meshes(&[dir.path().join("nowhere"), share.clone()])
+        .unwrap();
     let area = |i: usize| meshes[i].iter().map(|(m, _)| m.area()).sum::<f64>();
     // box 0.1 x 0.2 x 0.3: 2 (0.02 + 0.03 + 0.06)
     assert!((area(0) - 0.22).abs() < 1e-6, "stl area {}", area(0));
     // tetra scaled x2 (legs 0.2): 3 right triangles of 0.02 + one equilateral of side 0.2√2, plus the DAE square 0.04
     let tetra = 3.0 * 0.02 + 3f64.sqrt() / 4.0 * (0.2f64 * 2f64.sqrt()).powi(2);
-    assert!((area(1) - (tetra + 0.04)).abs() < 1e-6, "obj+dae area {}", area(1));
+    assert!(
+        (area(1) - (tetra + 0.04)).abs() < 1e-6,
+        "obj+dae area {}",
+        area(1)
+    );
     // a directory named like the package also works
-    let direct = resolve_mesh_path("package://my_arm/meshes/link.stl", dir.path(), &[share.join("my_arm")]).unwrap();
+    let direct = resolve_mesh_path(
+        "package://my_arm/meshes/link.stl",
+        dir.path(),
+        &[share.join("my_arm")],
+    )
+    .unwrap();
     assert!(direct.ends_with("link.stl"));
-    let e = resolve_mesh_path("package://my_arm/meshes/none.stl", dir.path(), &[share.clone()]).unwrap_err();
+    let e = resolve_mesh_path(
+        "package://my_arm/meshes/none.stl",
+        dir.path(),
+        std::slice::from_ref(&share),
+    )
+    .unwrap_err();
     assert!(e.contains("none.stl"), "{e}");
     // the arm cloud samples the meshes, moved by FK
     let sampler = ArmCloudSampler::new(&model, &[share], 50_000.0, 1).unwrap();
-    assert_eq!(sampler.len(), (0.22f64 * 50_000.0).round() as usize + ((tetra * 50_000.0).round() + (0.04f64 * 50_000.0).round()) as usize);
+    assert_eq!(
+        sampler.len(),
+        (0.22f64 * 50_000.0).round() as usize
+            + ((tetra * 50_000.0).round() + (0.04f64 * 50_000.0).round()) as usize
+    );
     let poses = model.link_poses(&[0.7]).unwrap();
     let mut cloud = PointCloud::new();
     sampler.sample_into(&poses, &Isometry3::identity(), &mut cloud);
-    let plate: Vec<&Vec3> = cloud.xyz.iter().filter(|p| (p.z - 1.5).abs() < 1e-5).collect();
+    let plate: Vec<&Vec3> = cloud
+        .xyz
+        .iter()
+        .filter(|p| (p.z - 1.5).abs() < 1e-5)
+        .collect();
     assert_eq!(plate.len(), 2000);
     // the plate square [0,0.2]² rotated by 0.7 rad about z
     for p in plate {
         let (c, s) = (0.7f32.cos(), 0.7f32.sin());
         let (x, y) = (c * p.x + s * p.y, -s * p.x + c * p.y);
-        assert!((-1e-5..=0.2 + 1e-5).contains(&x) && (-1e-5..=0.2 + 1e-5).contains(&y), "({x}, {y})");
+        assert!(
+            (-1e-5..=0.2 + 1e-5).contains(&x) && (-1e-5..=0.2 + 1e-5).contains(&y),
+            "({x}, {y})"
+        );
     }
 }
 
@@ -136,7 +200,11 @@ fn urdf_meshes_resolve_through_package_search_path() {
 fn bad_urdfs_are_refused_with_the_name_of_the_problem() {
     let dir = tempfile::tempdir().unwrap();
     let cases = [
-        ("two roots", r#"<robot name="r"><link name="a"/><link name="b"/></robot>"#, "one root"),
+        (
+            "two roots",
+            r#"<robot name="r"><link name="a"/><link name="b"/></robot>"#,
+            "one root",
+        ),
         (
             "unknown parent",
             r#"<robot name="r"><link name="a"/><joint name="j" type="fixed"><parent link="x"/><child link="a"/></joint></robot>"#,
@@ -156,8 +224,22 @@ fn bad_urdfs_are_refused_with_the_name_of_the_problem() {
         assert!(e.contains("bad.urdf") && e.contains(needle), "{what}: {e}");
     }
     let rig = builtin_rig("ur5e").unwrap();
-    assert!(rig.arms[0].model.chain("tcp", "base_link").unwrap_err().to_string().contains("ancestor"));
-    assert!(rig.arms[0].model.chain("base_link", "nope").unwrap_err().to_string().contains("nope"));
+    assert!(
+        rig.arms[0]
+            .model
+            .chain("tcp", "base_link")
+            .unwrap_err()
+            .to_string()
+            .contains("ancestor")
+    );
+    assert!(
+        rig.arms[0]
+            .model
+            .chain("base_link", "nope")
+            .unwrap_err()
+            .to_string()
+            .contains("nope")
+    );
     assert!(rig.arms[0].chain.fk(&[0.0; 5]).is_err());
 }
 
@@ -170,7 +252,10 @@ fn arm_cloud_is_deterministic_area_weighted_and_follows_the_gripper() {
     let b = ArmCloudSampler::new(&arm.model, &[], density, 7).unwrap();
     let c = ArmCloudSampler::new(&arm.model, &[], density, 8).unwrap();
     let q = arm.home.clone();
-    let poses = arm.model.link_poses(&arm.model_q(&q, 0.06).unwrap()).unwrap();
+    let poses = arm
+        .model
+        .link_poses(&arm.model_q(&q, 0.06).unwrap())
+        .unwrap();
     let run = |s: &ArmCloudSampler| {
         let mut out = PointCloud::with_capacity(0, true);
         s.sample_into(&poses, &Isometry3::identity(), &mut out);
@@ -180,8 +265,19 @@ fn arm_cloud_is_deterministic_area_weighted_and_follows_the_gripper() {
     assert_eq!(ca, cb, "same seed, same cloud");
     assert_ne!(ca.xyz, cc.xyz, "another seed, another cloud");
     // count = density × visual area
-    let area: f64 = arm.model.visual_meshes(&[]).unwrap().iter().flatten().map(|(m, _)| m.area()).sum();
-    assert!(((ca.len() as f64) - density * area).abs() <= 20.0, "{} points for {area} m²", ca.len());
+    let area: f64 = arm
+        .model
+        .visual_meshes(&[])
+        .unwrap()
+        .iter()
+        .flatten()
+        .map(|(m, _)| m.area())
+        .sum();
+    assert!(
+        ((ca.len() as f64) - density * area).abs() <= 20.0,
+        "{} points for {area} m²",
+        ca.len()
+    );
     // every sample lies on the surface of its link's geometry: the upper-arm tube
     // (radius 0.054) has its points at that radius from its axis
     let upper = arm.model.link_index("upper_arm_link").unwrap();
@@ -192,7 +288,10 @@ fn arm_cloud_is_deterministic_area_weighted_and_follows_the_gripper() {
         .filter(|p| p.x < -0.07 && p.x > -0.36)
         .map(|p| ((p.y).hypot(p.z - 0.138) - 0.054).abs())
         .fold(0.0f32, f32::max);
-    assert!(on_tube < 0.054 * (1.0 - (std::f32::consts::PI / 32.0).cos()) + 1e-4, "off the tube by {on_tube}");
+    assert!(
+        on_tube < 0.054 * (1.0 - (std::f32::consts::PI / 32.0).cos()) + 1e-4,
+        "off the tube by {on_tube}"
+    );
     // opening the gripper moves the fingers apart by the width change
     let finger = arm.model.link_index("wsg50_finger_left").unwrap();
     let right = arm.model.link_index("wsg50_finger_right").unwrap();
@@ -201,7 +300,10 @@ fn arm_cloud_is_deterministic_area_weighted_and_follows_the_gripper() {
         (p[finger].translation.vector - p[right].translation.vector).norm()
     };
     assert!((gap(0.08) - 0.08).abs() < 1e-12 && gap(0.0) < 1e-12);
-    assert!(arm.model_q(&q, 0.2).is_err(), "wider than the WSG-50's 110 mm");
+    assert!(
+        arm.model_q(&q, 0.2).is_err(),
+        "wider than the WSG-50's 110 mm"
+    );
     assert!(ArmCloudSampler::new(&arm.model, &[], 0.0, 1).is_err());
 }
 
@@ -220,7 +322,9 @@ fn rigs_place_arms_and_cameras_on_the_base() {
     assert!(dual.lift_position(Some(0.1)).is_err());
     // the head camera looks forward and down, and rides the lift
     let head = dual.cameras.iter().position(|c| c.name == "head").unwrap();
-    let CameraMount::Exterior { base_from_cam } = dual.camera_mount(head, 0, lift) else { panic!("head is exterior") };
+    let CameraMount::Exterior { base_from_cam } = dual.camera_mount(head, 0, lift) else {
+        panic!("head is exterior")
+    };
     let mb_from_cam = left * base_from_cam;
     let view = mb_from_cam.rotation * nalgebra::Vector3::z();
     assert!(view.x > 0.5 && view.z < -0.3, "view direction {view:?}");
@@ -228,10 +332,18 @@ fn rigs_place_arms_and_cameras_on_the_base() {
     let ur = builtin_rig("ur5e").unwrap();
     assert_eq!(ur.arms[0].chain.tip_link, "tcp");
     let wrist = ur.cameras.iter().position(|c| c.name == "wrist").unwrap();
-    assert!(matches!(ur.camera_mount(wrist, 0, 0.0), CameraMount::Wrist { .. }));
+    assert!(matches!(
+        ur.camera_mount(wrist, 0, 0.0),
+        CameraMount::Wrist { .. }
+    ));
     let piper = builtin_rig("piper").unwrap();
     assert_eq!(piper.arms[0].chain.dof(), 6);
-    assert!(builtin_rig("kuka").unwrap_err().to_string().contains("dual_piper"));
+    assert!(
+        builtin_rig("kuka")
+            .unwrap_err()
+            .to_string()
+            .contains("dual_piper")
+    );
 }
 
 #[test]
@@ -247,15 +359,33 @@ fn rig_file_errors_name_the_file_and_field() {
     let rig = Rig::load(&path, &[]).unwrap();
     assert_eq!(rig.name, "ur5e");
     for (bad, needle) in [
-        (good.replace("tip_link = \"tcp\"", "tip_link = \"tcpx\""), "tcpx"),
+        (
+            good.replace("tip_link = \"tcp\"", "tip_link = \"tcpx\""),
+            "tcpx",
+        ),
         (good.replace("a2 = -0.425", "a2 = -0.5"), "DH"),
         (good.replace("default = 0.0", "default = 0.5"), "lift"),
-        (good.replace("max_width = 0.11", "max_widht = 0.11"), "max_widht"),
-        (good.replace("attach = \"wrist:arm\"", "attach = \"wrist:left\""), "left"),
-        (good.replace("home = [0.0, -1.5707963267948966", "home = [9.0, -1.5707963267948966"), "home"),
+        (
+            good.replace("max_width = 0.11", "max_widht = 0.11"),
+            "max_widht",
+        ),
+        (
+            good.replace("attach = \"wrist:arm\"", "attach = \"wrist:left\""),
+            "left",
+        ),
+        (
+            good.replace(
+                "home = [0.0, -1.5707963267948966",
+                "home = [9.0, -1.5707963267948966",
+            ),
+            "home",
+        ),
     ] {
         std::fs::write(&path, bad).unwrap();
         let e = Rig::load(&path, &[]).unwrap_err().to_string();
-        assert!(e.contains("rig.toml") && e.contains(needle), "expected '{needle}' in: {e}");
+        assert!(
+            e.contains("rig.toml") && e.contains(needle),
+            "expected '{needle}' in: {e}"
+        );
     }
 }

@@ -60,6 +60,27 @@ impl DepthImage {
     }
 }
 
+/// Writes point `(x, y, z)` at `dst`. On x86-64 one unaligned 16-byte store
+/// (the 4th lane spills into the next slot, which the next point overwrites
+/// or which lies past the length); elsewhere a plain 12-byte write.
+///
+/// # Safety
+/// `dst` and the 4 bytes after it must lie in the vector's allocation.
+#[inline(always)]
+unsafe fn store_point(dst: *mut std::mem::MaybeUninit<Vec3>, x: f32, y: f32, z: f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_set_ps, _mm_storeu_ps};
+        // SAFETY: SSE is part of the x86-64 baseline; the caller guarantees 16 writable bytes.
+        unsafe { _mm_storeu_ps(dst.cast::<f32>(), _mm_set_ps(0.0, z, y, x)) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        // SAFETY: the caller guarantees `dst` is writable.
+        unsafe { (*dst).write(Vec3::new(x, y, z)) };
+    }
+}
+
 /// Back-projects depth images of one camera into clouds in its optical
 /// frame. The per-column `(u - cx) / fx` and per-row `(v - cy) / fy` rays are
 /// computed once, so a conversion is one multiply per coordinate.
@@ -112,19 +133,53 @@ impl DepthUnprojector {
         }
         out.xyz.clear();
         out.rgb = None;
-        out.xyz.reserve(depth.len());
+        // one spare slot: the 16-byte store of the last point spills 4 bytes past it
+        out.xyz.reserve(depth.len() + 1);
         let (lo, hi) = (self.range.min_m, self.range.max_m);
+        // Branch-free compaction: every pixel writes its point into the next free
+        // slot of the spare capacity, and only valid pixels advance the cursor.
+        let spare = out.xyz.spare_capacity_mut().as_mut_ptr();
+        let mut k = 0usize;
         match depth {
             DepthImage::Millimetres { data, .. } => {
                 // integer range test on raw millimetres avoids a float compare per pixel
                 let lo_mm = (lo * 1000.0).ceil().max(1.0) as u16;
                 let hi_mm = (hi * 1000.0).floor().min(u16::MAX as f32) as u16;
+                const BLOCK: usize = 16;
                 for (row, ry) in data.chunks_exact(w as usize).zip(&self.ray_y) {
-                    for (d, rx) in row.iter().zip(&self.ray_x) {
-                        if *d >= lo_mm && *d <= hi_mm {
-                            let z = *d as f32 * 1e-3;
-                            out.xyz.push(Vec3::new(rx * z, ry * z, z));
+                    let ry = *ry;
+                    let mut rest_d = row;
+                    let mut rest_r = &self.ray_x[..];
+                    // blocks whose pixels are all valid (the common case) are written
+                    // without the per-pixel cursor dependency, so they vectorise
+                    while rest_d.len() >= BLOCK {
+                        let (bd, td) = rest_d.split_at(BLOCK);
+                        let (br, tr) = rest_r.split_at(BLOCK);
+                        if bd.iter().all(|d| *d >= lo_mm && *d <= hi_mm) {
+                            for j in 0..BLOCK {
+                                let z = bd[j] as f32 * 1e-3;
+                                // SAFETY: k + j < pixels visited <= reserved capacity (see below)
+                                unsafe {
+                                    (*spare.add(k + j)).write(Vec3::new(br[j] * z, ry * z, z))
+                                };
+                            }
+                            k += BLOCK;
+                        } else {
+                            for (d, rx) in bd.iter().zip(br) {
+                                let z = *d as f32 * 1e-3;
+                                // SAFETY: as above
+                                unsafe { store_point(spare.add(k), rx * z, ry * z, z) };
+                                k += (*d >= lo_mm && *d <= hi_mm) as usize;
+                            }
                         }
+                        rest_d = td;
+                        rest_r = tr;
+                    }
+                    for (d, rx) in rest_d.iter().zip(rest_r) {
+                        let z = *d as f32 * 1e-3;
+                        // SAFETY: as above
+                        unsafe { store_point(spare.add(k), rx * z, ry * z, z) };
+                        k += (*d >= lo_mm && *d <= hi_mm) as usize;
                     }
                 }
             }
@@ -132,13 +187,17 @@ impl DepthUnprojector {
                 for (row, ry) in data.chunks_exact(w as usize).zip(&self.ray_y) {
                     for (z, rx) in row.iter().zip(&self.ray_x) {
                         let z = *z;
-                        if z > 0.0 && z >= lo && z <= hi {
-                            out.xyz.push(Vec3::new(rx * z, ry * z, z));
-                        }
+                        // SAFETY: as above
+                        unsafe { store_point(spare.add(k), rx * z, ry * z, z) };
+                        k += (z > 0.0 && z >= lo && z <= hi) as usize;
                     }
                 }
             }
         }
+        // SAFETY: `spare` points to at least `depth.len()` slots (reserved above), the
+        // cursor never exceeds the number of pixels visited, and every slot
+        // below `k` was written in the loop.
+        unsafe { out.xyz.set_len(k) };
         Ok(())
     }
 }

@@ -30,7 +30,7 @@ impl PinholeIntrinsics {
     /// coordinates `(u, v)` and its depth `z`; `None` behind or on the camera plane.
     #[inline]
     pub fn project(&self, p_cam: Vec3) -> Option<(f32, f32, f32)> {
-        if !(p_cam.z > 0.0) {
+        if p_cam.z.is_nan() || p_cam.z <= 0.0 {
             return None;
         }
         let iz = 1.0 / p_cam.z;

@@ -24,6 +24,7 @@ const MAX_BITSET_CELLS: u64 = 1 << 27;
 pub struct VoxelDownsampler {
     bits: Vec<u64>,
     set_words: Vec<usize>,
+    cells: Vec<u32>,
     keys: HashSet<(i32, i32, i32)>,
 }
 
@@ -59,9 +60,9 @@ impl VoxelDownsampler {
         let inv = 1.0 / size;
         let cell = |p: Vec3| {
             (
-                (p.x * inv).floor() as i32,
-                (p.y * inv).floor() as i32,
-                (p.z * inv).floor() as i32,
+                floor_i32(p.x * inv),
+                floor_i32(p.y * inv),
+                floor_i32(p.z * inv),
             )
         };
         let (x0, y0, z0) = cell(lo);
@@ -76,22 +77,34 @@ impl VoxelDownsampler {
                 self.bits.resize(words, 0);
             }
             self.set_words.clear();
-            let (nx, ny) = (nx as usize, ny as usize);
-            for (i, p) in input.xyz.iter().enumerate() {
-                if !p.is_finite() {
+            // pass 1 (vectorisable): linear cell index per point, u32::MAX for non-finite
+            // points; x fastest, so neighbouring pixels along an image row share words
+            let (nx, ny) = (nx as u32, ny as u32);
+            self.cells.clear();
+            self.cells.extend(input.xyz.iter().map(|p| {
+                let cx = floor_i32(p.x * inv).wrapping_sub(x0) as u32;
+                let cy = floor_i32(p.y * inv).wrapping_sub(y0) as u32;
+                let cz = floor_i32(p.z * inv).wrapping_sub(z0) as u32;
+                let idx = cz
+                    .wrapping_mul(ny)
+                    .wrapping_add(cy)
+                    .wrapping_mul(nx)
+                    .wrapping_add(cx);
+                if p.is_finite() { idx } else { u32::MAX }
+            }));
+            // pass 2: first point per cell
+            for (i, &idx) in self.cells.iter().enumerate() {
+                if idx == u32::MAX {
                     continue;
                 }
-                let (cx, cy, cz) = cell(*p);
-                // x fastest: neighbouring pixels along an image row share words
-                let idx = ((cz - z0) as usize * ny + (cy - y0) as usize) * nx + (cx - x0) as usize;
-                let (w, b) = (idx >> 6, 1u64 << (idx & 63));
+                let (w, b) = ((idx >> 6) as usize, 1u64 << (idx & 63));
                 let word = &mut self.bits[w];
                 if *word & b == 0 {
                     if *word == 0 {
                         self.set_words.push(w);
                     }
                     *word |= b;
-                    out.xyz.push(*p);
+                    out.xyz.push(input.xyz[i]);
                     if let (Some(oc), Some(ic)) = (out.rgb.as_mut(), input.rgb.as_ref()) {
                         oc.push(ic[i]);
                     }
@@ -113,6 +126,14 @@ impl VoxelDownsampler {
         }
         Ok(())
     }
+}
+
+/// `floor(x)` as `i32` (saturating), without the libm call that `f32::floor`
+/// becomes on baseline x86-64.
+#[inline(always)]
+fn floor_i32(x: f32) -> i32 {
+    let t = x as i32;
+    t - ((x < t as f32) as i32)
 }
 
 /// Samples exactly `n` points from `input` into `out`, iDP3's rule: with at

@@ -3,7 +3,9 @@
 
 use std::f64::consts::{PI, TAU};
 
-use nalgebra::{Isometry3, Matrix6, Matrix6xX, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Matrix6, Matrix6xX, Translation3, UnitQuaternion, Vector3, Vector6,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -252,55 +254,59 @@ impl UrAnalyticIk {
     ) {
         out.clear();
         let dh = &self.dh;
-        let t06 = self.dh0_from_base * target * self.tip_from_dh6;
-        let r = t06.rotation.to_rotation_matrix();
-        let r = r.matrix();
-        let p = t06.translation.vector;
-        let z6 = r.column(2);
-        // wrist centre (frame 5 origin)
-        let p05 = p - z6 * dh.d6;
-        let rho = p05.x.hypot(p05.y);
+        let t06 = (self.dh0_from_base * target * self.tip_from_dh6).to_homogeneous();
+        let (px, py) = (t06[(0, 3)], t06[(1, 3)]);
+        // wrist centre (frame 5 origin) = p - d6 z6
+        let p05x = px - dh.d6 * t06[(0, 2)];
+        let p05y = py - dh.d6 * t06[(1, 2)];
+        let rho = p05x.hypot(p05y);
         if rho < dh.d4.abs() || rho < 1e-12 {
             return;
         }
-        let psi = p05.y.atan2(p05.x);
+        let psi = p05y.atan2(p05x);
         let phi = (dh.d4 / rho).clamp(-1.0, 1.0).acos();
         for s1 in [1.0, -1.0] {
             let t1 = psi + s1 * phi + PI / 2.0;
             let (st1, ct1) = t1.sin_cos();
-            let c5 = (p.x * st1 - p.y * ct1 - dh.d4) / dh.d6;
+            let c5 = (px * st1 - py * ct1 - dh.d4) / dh.d6;
             if c5.abs() > 1.0 + 1e-12 {
                 continue;
             }
-            let a5 = c5.clamp(-1.0, 1.0).acos();
+            let c5 = c5.clamp(-1.0, 1.0);
+            let a5 = c5.acos();
+            let s5abs = (1.0 - c5 * c5).max(0.0).sqrt();
+            // frame 1 from frame 0: inverse of Rz(t1) Tz(d1) Rx(π/2)
+            let a1_inv = dh_inverse(st1, ct1, 0.0, dh.d1, 1.0, 0.0);
+            let t16 = a1_inv * t06;
             for s5 in [1.0, -1.0] {
                 let t5 = s5 * a5;
-                let st5 = t5.sin();
+                let st5 = s5 * s5abs;
                 let t6 = if st5.abs() < 1e-10 {
                     seed[5]
                 } else {
                     // rows 0 and 1 of R06 are the x and y axes of frame 0 seen from frame 6
-                    let ny = (-r[(0, 1)] * st1 + r[(1, 1)] * ct1) / st5;
-                    let nx = (r[(0, 0)] * st1 - r[(1, 0)] * ct1) / st5;
+                    let ny = (-t06[(0, 1)] * st1 + t06[(1, 1)] * ct1) / st5;
+                    let nx = (t06[(0, 0)] * st1 - t06[(1, 0)] * ct1) / st5;
                     ny.atan2(nx)
                 };
-                // planar 2R problem for joints 2-4 in frame 1
-                let t01 = dh.link_transform(0, t1);
-                let t45 = dh.link_transform(4, t5);
-                let t56 = dh.link_transform(5, t6);
-                let t14 = t01.inverse() * t06 * (t45 * t56).inverse();
-                let (x, y) = (t14.translation.x, t14.translation.y);
+                let (st6, ct6) = t6.sin_cos();
+                // planar 2R problem for joints 2-4 in frame 1: T14 = A1⁻¹ T06 A6⁻¹ A5⁻¹
+                let a6_inv = dh_inverse(st6, ct6, 0.0, dh.d6, 0.0, 1.0);
+                let a5_inv = dh_inverse(st5, c5, 0.0, dh.d5, -1.0, 0.0);
+                let t14 = t16 * a6_inv * a5_inv;
+                let (x, y) = (t14[(0, 3)], t14[(1, 3)]);
                 let c3 = (x * x + y * y - dh.a2 * dh.a2 - dh.a3 * dh.a3) / (2.0 * dh.a2 * dh.a3);
                 if c3.abs() > 1.0 + 1e-12 {
                     continue;
                 }
-                let a3 = c3.clamp(-1.0, 1.0).acos();
-                let r14 = t14.rotation.to_rotation_matrix();
-                let t234 = r14[(1, 0)].atan2(r14[(0, 0)]);
+                let c3 = c3.clamp(-1.0, 1.0);
+                let a3 = c3.acos();
+                let s3abs = (1.0 - c3 * c3).max(0.0).sqrt();
+                let t234 = t14[(1, 0)].atan2(t14[(0, 0)]);
+                let gamma = y.atan2(x);
                 for s3 in [1.0, -1.0] {
                     let t3 = s3 * a3;
-                    let (st3, ct3) = t3.sin_cos();
-                    let t2 = y.atan2(x) - (dh.a3 * st3).atan2(dh.a2 + dh.a3 * ct3);
+                    let t2 = gamma - (dh.a3 * s3 * s3abs).atan2(dh.a2 + dh.a3 * c3);
                     let t4 = t234 - t2 - t3;
                     let raw = [t1, t2, t3, t4, t5, t6];
                     if let Some(q) = self.fit_limits(&raw, seed) {
@@ -331,6 +337,21 @@ impl UrAnalyticIk {
         }
         Some(q)
     }
+}
+
+/// Inverse of the standard-DH link transform `Rz(θ) Tz(d) Tx(a) Rx(α)`
+/// given `sin θ, cos θ, a, d, sin α, cos α`, as a 4x4 matrix.
+#[inline]
+fn dh_inverse(st: f64, ct: f64, a: f64, d: f64, sa: f64, ca: f64) -> Matrix4<f64> {
+    // A = [R p; 0 1] with R = [[ct, -st ca, st sa], [st, ct ca, -ct sa], [0, sa, ca]], p = (a ct, a st, d)
+    let r = Matrix3::new(ct, -st * ca, st * sa, st, ct * ca, -ct * sa, 0.0, sa, ca);
+    let p = Vector3::new(a * ct, a * st, d);
+    let rt = r.transpose();
+    let t = -(rt * p);
+    let mut m = Matrix4::identity();
+    m.fixed_view_mut::<3, 3>(0, 0).copy_from(&rt);
+    m.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
+    m
 }
 
 fn dist2(a: &[f64], b: &[f64]) -> f64 {

@@ -355,7 +355,9 @@ impl Rig {
         for a in &f.arms {
             let aerr = |what: String| err(format!("arm {}: {what}", a.name));
             let model = load_urdf(&a.urdf)?;
-            let chain = model.chain(&a.base_link, &a.tip_link).map_err(|e| aerr(e.to_string()))?;
+            let chain = model
+                .chain(&a.base_link, &a.tip_link)
+                .map_err(|e| aerr(e.to_string()))?;
             let ik = match &a.ik {
                 IkFile::UrAnalytic {
                     dh,
@@ -368,7 +370,9 @@ impl Rig {
             };
             let gripper = match &a.gripper {
                 Some(g) => {
-                    let ji = model.joint_index(&g.joint).map_err(|e| aerr(format!("gripper: {e}")))?;
+                    let ji = model
+                        .joint_index(&g.joint)
+                        .map_err(|e| aerr(format!("gripper: {e}")))?;
                     let variable = model.joints[ji].variable.ok_or_else(|| {
                         aerr(format!("gripper joint {} is not actuated", g.joint))
                     })?;

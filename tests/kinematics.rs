@@ -315,3 +315,13 @@ fn trajectory_ik_is_continuous_and_reports_branch_flips() {
         other => panic!("expected a branch flip, got {other:?}"),
     }
 }
+
+proptest::proptest! {
+    #[test]
+    fn wrap_to_pi_lands_in_the_half_open_interval(a in -1e4f64..1e4) {
+        let r = r2rgen::robot::wrap_to_pi(a);
+        proptest::prop_assert!(r > -PI - 1e-12 && r <= PI + 1e-12, "{a} -> {r}");
+        let k = (a - r) / (2.0 * PI);
+        proptest::prop_assert!((k - k.round()).abs() < 1e-9, "{a} -> {r}");
+    }
+}

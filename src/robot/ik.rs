@@ -75,10 +75,11 @@ pub trait IkSolver {
     fn solve(&self, target: &Isometry3<f64>, seed: &[f64]) -> Result<Vec<f64>, IkError>;
 }
 
-/// Wraps an angle to `(-π, π]`.
+/// Wraps an angle to `(-π, π]` (finite input; exact for |a| < 2⁶³·2π).
 #[inline]
 pub fn wrap_to_pi(a: f64) -> f64 {
-    let mut r = a % TAU;
+    // truncation is one SSE2 instruction; `%` would call fmod
+    let mut r = a - TAU * ((a / TAU) as i64 as f64);
     if r <= -PI {
         r += TAU;
     } else if r > PI {
@@ -304,9 +305,11 @@ impl UrAnalyticIk {
                 let s3abs = (1.0 - c3 * c3).max(0.0).sqrt();
                 let t234 = t14[(1, 0)].atan2(t14[(0, 0)]);
                 let gamma = y.atan2(x);
+                // atan2(-y, x) = -atan2(y, x): one call serves both elbow branches
+                let beta = (dh.a3 * s3abs).atan2(dh.a2 + dh.a3 * c3);
                 for s3 in [1.0, -1.0] {
                     let t3 = s3 * a3;
-                    let t2 = gamma - (dh.a3 * s3 * s3abs).atan2(dh.a2 + dh.a3 * c3);
+                    let t2 = gamma - s3 * beta;
                     let t4 = t234 - t2 - t3;
                     let raw = [t1, t2, t3, t4, t5, t6];
                     if let Some(q) = self.fit_limits(&raw, seed) {

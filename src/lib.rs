@@ -28,6 +28,8 @@
 //! coordinates in frame `b` to frame `a`, so `a_from_c = a_from_b * b_from_c`.
 //! Points are `f32` metres, poses `f64`.
 
+#![warn(missing_docs)]
+
 pub mod camera;
 mod fsutil;
 pub mod geom;

@@ -325,3 +325,41 @@ proptest::proptest! {
         proptest::prop_assert!((k - k.round()).abs() < 1e-9, "{a} -> {r}");
     }
 }
+
+#[test]
+fn geometric_jacobian_matches_finite_differences() {
+    for robot in ["ur5e", "piper"] {
+        let rig = builtin_rig(robot).unwrap();
+        let chain = &rig.arms[0].chain;
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..50 {
+            let q: Vec<f64> = chain
+                .joints
+                .iter()
+                .map(|j| rng.random_range((j.lower + 0.01).max(-3.0)..=(j.upper - 0.01).min(3.0)))
+                .collect();
+            let (tip, jac) = chain.fk_jacobian(&q).unwrap();
+            assert!(pose_error(&tip, &chain.fk(&q).unwrap()).0 < 1e-12);
+            let h = 1e-6;
+            for c in 0..chain.dof() {
+                let mut qp = q.clone();
+                qp[c] += h;
+                let mut qm = q.clone();
+                qm[c] -= h;
+                let (tp, tm) = (chain.fk(&qp).unwrap(), chain.fk(&qm).unwrap());
+                let lin = (tp.translation.vector - tm.translation.vector) / (2.0 * h);
+                let ang = (tp.rotation * tm.rotation.inverse()).scaled_axis() / (2.0 * h);
+                for r in 0..3 {
+                    assert!(
+                        (jac[(r, c)] - lin[r]).abs() < 1e-6,
+                        "{robot} linear J[{r},{c}]"
+                    );
+                    assert!(
+                        (jac[(r + 3, c)] - ang[r]).abs() < 1e-6,
+                        "{robot} angular J[{r},{c}]"
+                    );
+                }
+            }
+        }
+    }
+}

@@ -208,9 +208,49 @@ fn camera_and_sampling(c: &mut Criterion) {
     });
 }
 
+fn sim_rendering(c: &mut Criterion) {
+    use r2rgen::sim::{
+        RenderTarget, SensorModel, SimRobot, TableSpec, TriangleSoup, World, tabletop_environment,
+    };
+    let table = TableSpec::default();
+    let robot = SimRobot::docked(builtin_rig("ur5e").unwrap(), &table).unwrap();
+    let world_from_cam = robot.world_from_cam(0).unwrap();
+    let profile = robot.rig.cameras[0].profile.clone();
+    let world = World {
+        bodies: tabletop_environment(&table),
+        robot: Some(robot),
+    };
+    let mut soup = TriangleSoup::default();
+    let mut target = RenderTarget::new(profile.intrinsics.width, profile.intrinsics.height);
+    let cam_from_world = world_from_cam.inverse();
+    world
+        .render(&cam_from_world, &profile.intrinsics, &mut soup, &mut target)
+        .unwrap();
+    eprintln!("default UR5e scene: {} triangles", soup.len());
+    c.bench_function("sim_render_640x576_default_scene", |b| {
+        b.iter(|| {
+            world
+                .render(&cam_from_world, &profile.intrinsics, &mut soup, &mut target)
+                .unwrap();
+            black_box(target.depth[1000])
+        })
+    });
+    let sensor = SensorModel {
+        range: profile.depth_range,
+        ..Default::default()
+    };
+    let mut seed = 0;
+    c.bench_function("sim_sensor_capture_640x576", |b| {
+        b.iter(|| {
+            seed += 1;
+            black_box(sensor.capture(&target, seed))
+        })
+    });
+}
+
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(30).measurement_time(std::time::Duration::from_secs(2)).warm_up_time(std::time::Duration::from_millis(500));
-    targets = kinematics, arm_cloud, camera_and_sampling
+    targets = kinematics, arm_cloud, camera_and_sampling, sim_rendering
 }
 criterion_main!(benches);

@@ -34,5 +34,6 @@ pub mod camera;
 mod fsutil;
 pub mod geom;
 pub mod robot;
+pub mod sim;
 
 pub use fsutil::write_atomic;

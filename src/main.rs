@@ -29,6 +29,34 @@ enum Command {
     /// Robot models: forward and inverse kinematics, arm point clouds.
     #[command(subcommand)]
     Robot(RobotCmd),
+    /// The kinematic tabletop simulator.
+    #[command(subcommand)]
+    Sim(SimCmd),
+}
+
+#[derive(Subcommand)]
+enum SimCmd {
+    /// Render one frame of the default scene and write a PNG: depth colour map, colour, segmentation.
+    Render(RenderArgs),
+}
+
+#[derive(Args)]
+struct RenderArgs {
+    /// Built-in rig (ur5e, piper, dual_piper) or a rig.toml.
+    #[arg(long, default_value = "ur5e")]
+    robot: String,
+    /// Rig camera to render (default: the rig's first camera).
+    #[arg(long)]
+    camera: Option<String>,
+    /// Sensor noise seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Exact depth: no noise, no dropped edge pixels (range limits still apply).
+    #[arg(long)]
+    exact: bool,
+    /// Output PNG.
+    #[arg(long, default_value = "render.png")]
+    out: PathBuf,
 }
 
 #[derive(Subcommand)]
@@ -148,6 +176,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Robot(cmd) => robot_cmd(cmd),
+        Command::Sim(SimCmd::Render(args)) => sim_render(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -555,4 +584,90 @@ fn cloud(args: &CloudArgs) -> anyhow::Result<()> {
     print_json(
         &serde_json::json!({ "out": args.out, "points": cloud.len(), "frame": frame, "density": args.density }),
     )
+}
+
+fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
+    use r2rgen::sim::{
+        RenderTarget, SensorModel, SimRobot, TableSpec, TriangleSoup, World, preview,
+        tabletop_environment,
+    };
+    let rig = if args.robot.ends_with(".toml") {
+        Rig::load(&PathBuf::from(&args.robot), &[]).map_err(user)?
+    } else {
+        builtin_rig(&args.robot).map_err(user)?
+    };
+    let cam = match &args.camera {
+        Some(name) => rig
+            .cameras
+            .iter()
+            .position(|c| &c.name == name)
+            .ok_or_else(|| {
+                user(anyhow!(
+                    "rig {} has no camera '{name}' (has: {})",
+                    rig.name,
+                    rig.cameras
+                        .iter()
+                        .map(|c| c.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ))
+            })?,
+        None if rig.cameras.is_empty() => {
+            return Err(user(anyhow!("rig {} has no camera", rig.name)));
+        }
+        None => 0,
+    };
+    let profile = rig.cameras[cam].profile.clone();
+    let table = TableSpec::default();
+    let robot = SimRobot::docked(rig, &table).map_err(user)?;
+    let world = World {
+        bodies: tabletop_environment(&table),
+        robot: Some(robot),
+    };
+    let world_from_cam = world
+        .robot
+        .as_ref()
+        .map(|r| r.world_from_cam(cam))
+        .transpose()
+        .map_err(user)?
+        .unwrap_or_default();
+    let mut soup = TriangleSoup::default();
+    let mut target = RenderTarget::new(profile.intrinsics.width, profile.intrinsics.height);
+    let t0 = std::time::Instant::now();
+    world.render(
+        &world_from_cam.inverse(),
+        &profile.intrinsics,
+        &mut soup,
+        &mut target,
+    )?;
+    let render_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let sensor = if args.exact {
+        SensorModel::exact(profile.depth_range)
+    } else {
+        SensorModel {
+            range: profile.depth_range,
+            ..Default::default()
+        }
+    };
+    let depth = sensor.capture(&target, args.seed);
+    let (w, h) = (target.width, target.height);
+    let pic = preview::Picture::side_by_side(&[
+        preview::depth_picture(&depth, profile.depth_range.min_m, 2.5),
+        preview::colour_picture(w, h, &target.rgb, &target.depth),
+        preview::segmentation_picture(w, h, &target.body),
+    ]);
+    pic.write_png(&args.out)
+        .map_err(|e| user(anyhow!("{}: {e}", args.out.display())))?;
+    let valid = match &depth {
+        r2rgen::camera::DepthImage::Millimetres { data, .. } => {
+            data.iter().filter(|d| **d > 0).count()
+        }
+        r2rgen::camera::DepthImage::Metres { data, .. } => {
+            data.iter().filter(|d| **d > 0.0).count()
+        }
+    };
+    print_json(&serde_json::json!({
+        "out": args.out, "camera": profile.name, "triangles": soup.len(),
+        "valid_pixels": valid, "render_ms": render_ms,
+    }))
 }

@@ -2,7 +2,7 @@
 <!--
   Mobile base of the UR5e rig, written for r2rgen: a wheeled chassis, a
   height-adjustable table column carrying the arm plate (prismatic joint "lift",
-  travel given by rig.toml) and the exterior camera mast. Sizes are those of a
+  travel given by rig.toml) and the exterior camera mast (behind the camera). Sizes are those of a
   typical AGV-mounted cobot cart (chassis 0.60 x 0.50 x 0.30 m); they only need
   to look right to a depth camera. Root frame mobile_base: on the floor, x forward.
 -->
@@ -17,8 +17,8 @@
       <material name="chassis"/>
     </visual>
     <visual>
-      <origin xyz="-0.10 0.30 0.85" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.02" length="1.10"/></geometry>
+      <origin xyz="-0.36 -0.40 0.90" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.02" length="1.20"/></geometry>
       <material name="mast"/>
     </visual>
     <visual>

@@ -507,27 +507,38 @@ impl Rig {
         }
     }
 
-    /// The mount of camera `cam` as seen by arm `arm` at lift position `lift`:
-    /// exterior `base_from_cam` (base = that arm's base) or wrist `ee_from_cam`.
-    pub fn camera_mount(&self, cam: usize, arm: usize, lift: f64) -> CameraMount {
+    /// `mobile_base_from_cam` of a base-mounted camera at lift position
+    /// `lift`; `None` for a wrist camera.
+    pub fn mobile_base_from_cam(&self, cam: usize, lift: f64) -> Option<Isometry3<f64>> {
         match &self.cameras[cam].attach {
             CameraAttach::Base {
                 mobile_base_from_cam,
                 on_lift,
-            } => {
-                let mb_from_cam = if *on_lift {
-                    Translation3::new(0.0, 0.0, lift) * mobile_base_from_cam
-                } else {
-                    *mobile_base_from_cam
-                };
+            } => Some(if *on_lift {
+                Translation3::new(0.0, 0.0, lift) * mobile_base_from_cam
+            } else {
+                *mobile_base_from_cam
+            }),
+            CameraAttach::Wrist { .. } => None,
+        }
+    }
+
+    /// The mount of camera `cam` as seen by arm `arm` at lift position `lift`:
+    /// exterior `base_from_cam` (base = that arm's base) or wrist `ee_from_cam`.
+    pub fn camera_mount(&self, cam: usize, arm: usize, lift: f64) -> CameraMount {
+        match &self.cameras[cam].attach {
+            CameraAttach::Wrist { ee_from_cam, .. } => CameraMount::Wrist {
+                ee_from_cam: *ee_from_cam,
+            },
+            CameraAttach::Base { .. } => {
+                let mb_from_cam = self
+                    .mobile_base_from_cam(cam, lift)
+                    .unwrap_or_else(Isometry3::identity);
                 CameraMount::Exterior {
                     base_from_cam: self.mobile_base_from_arm_base(arm, lift).inverse()
                         * mb_from_cam,
                 }
             }
-            CameraAttach::Wrist { ee_from_cam, .. } => CameraMount::Wrist {
-                ee_from_cam: *ee_from_cam,
-            },
         }
     }
 }

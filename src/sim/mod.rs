@@ -1,0 +1,17 @@
+//! The hardware-free world: a deterministic kinematic tabletop simulator
+//! with a depth camera. It is the sim backend of the drivers and the ground
+//! truth the generator is measured against.
+//!
+//! - [`world`]: static cluttered environment, task objects, the robot rig on the floor;
+//! - [`raster`]: z-buffer rasterizer giving depth and body ids per pixel;
+//! - [`sensor`]: the depth camera's noise, flying pixels, range and quantisation;
+//! - [`preview`]: PNG pictures of rendered frames for people to look at.
+
+pub mod preview;
+pub mod raster;
+pub mod sensor;
+pub mod world;
+
+pub use raster::{NO_BODY, RenderTarget, TriangleSoup, render};
+pub use sensor::SensorModel;
+pub use world::{Body, BodyInfo, BodyRole, SimRobot, TableSpec, World, tabletop_environment};

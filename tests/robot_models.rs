@@ -374,10 +374,7 @@ fn rig_file_errors_name_the_file_and_field() {
             "left",
         ),
         (
-            good.replace(
-                "home = [0.0, -1.5707963267948966",
-                "home = [9.0, -1.5707963267948966",
-            ),
+            good.replace("home = [0.0, -1.2,", "home = [9.0, -1.2,"),
             "home",
         ),
     ] {

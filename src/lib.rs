@@ -35,5 +35,6 @@ mod fsutil;
 pub mod geom;
 pub mod robot;
 pub mod sim;
+pub mod source;
 
 pub use fsutil::write_atomic;

@@ -1,0 +1,821 @@
+//! The source-demonstration bundle: a directory holding one demonstration
+//! as a real recording or the sim writes it.
+//!
+//! ```text
+//! DIR/
+//!   setup.toml               robot, camera setup + calibration, base pose, profile, rate
+//!   annotation.json          masks, arms, segments (see annotation.rs)
+//!   recording.mcap           replay 0: per frame depth, colour, calibration, transforms, state, action
+//!   recording_1.mcap …       replays 1, 2: the same trajectory, independent sensor noise
+//!   masks/<id>.png           first-frame object masks (8-bit, 255 = object)
+//!   objects/<id>.ply         complete object templates, object frame
+//!   poses/<id>/<frame>.txt   4x4 cam_from_obj per frame (FoundationPose layout, %06d)
+//!   empty_scene/depth.png    the scene without objects: 16-bit depth, millimetres
+//!   empty_scene/colour.png   and its colour
+//! ```
+//!
+//! MCAP topics (Foxglove well-known schemas, protobuf; state and action JSON):
+//! `/camera/depth` (foxglove.RawImage, 16UC1 mm), `/camera/color`
+//! (foxglove.RawImage, rgb8, registered to depth), `/camera/calibration`
+//! (foxglove.CameraCalibration), `/tf` (foxglove.FrameTransforms: world →
+//! each arm base, base → ee, world → camera), `/robot/state` and
+//! `/robot/action` (JSON: per arm joints, gripper width, `base_from_ee`).
+//! Message `k` of every topic belongs to frame `k`; log time is `k / rate`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use foxglove::schemas::{
+    CameraCalibration, FrameTransform, FrameTransforms, Quaternion, RawImage, Timestamp, Vector3,
+};
+use foxglove::{Decode, Encode};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use serde::{Deserialize, Serialize};
+
+use super::SourceError;
+use super::annotation::Annotation;
+use super::image::{PngKind, encode_depth_png, encode_png, encode_rgb_png, read_png};
+use super::setup::{Setup, iso_from_rows, rows_from_iso};
+use crate::geom::{PlyFormat, PointCloud, Rgb, read_ply, write_ply};
+
+/// One arm's state and commanded action in a frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ArmFrame {
+    /// Arm name (`arm`, `left`, `right`).
+    pub name: String,
+    /// Joint positions, chain order (radians).
+    pub joints: Vec<f64>,
+    /// Gripper opening (metres).
+    pub gripper_width: f64,
+    /// Measured `base_from_ee`.
+    #[serde(with = "pose_json")]
+    pub base_from_ee: Isometry3<f64>,
+    /// `world_from_base` of this arm.
+    #[serde(with = "pose_json")]
+    pub world_from_base: Isometry3<f64>,
+    /// Commanded `base_from_ee` (the action).
+    #[serde(with = "pose_json")]
+    pub action_base_from_ee: Isometry3<f64>,
+    /// Commanded gripper width (metres).
+    pub action_gripper_width: f64,
+}
+
+/// One recorded frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Depth, millimetres, row-major (0 = no return).
+    pub depth_mm: Vec<u16>,
+    /// Colour registered to depth.
+    pub colour: Vec<Rgb>,
+    /// `world_from_cam` at this frame.
+    pub world_from_cam: Isometry3<f64>,
+    /// Per-arm state and action.
+    pub arms: Vec<ArmFrame>,
+}
+
+/// A recording: frames at the setup's rate.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Recording {
+    /// Frames in order.
+    pub frames: Vec<Frame>,
+}
+
+/// An object: complete template, first-frame mask and per-frame pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectTrack {
+    /// Object id (1..K).
+    pub id: u32,
+    /// Template cloud in the object frame (metres).
+    pub template: PointCloud,
+    /// First-frame mask, row-major, 255 = object.
+    pub mask: Vec<u8>,
+    /// `cam_from_obj` per frame.
+    pub cam_from_obj: Vec<Isometry3<f64>>,
+}
+
+/// The empty-scene scan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EmptyScene {
+    /// Depth, millimetres.
+    pub depth_mm: Vec<u16>,
+    /// Colour.
+    pub colour: Vec<Rgb>,
+}
+
+/// A source demonstration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Bundle {
+    /// setup.toml.
+    pub setup: Setup,
+    /// annotation.json.
+    pub annotation: Annotation,
+    /// One to three recordings of the same trajectory.
+    pub recordings: Vec<Recording>,
+    /// Objects, by id order.
+    pub objects: Vec<ObjectTrack>,
+    /// The empty-scene scan.
+    pub empty_scene: EmptyScene,
+}
+
+/// File name of replay `k`'s MCAP.
+pub fn recording_name(k: usize) -> String {
+    if k == 0 {
+        "recording.mcap".into()
+    } else {
+        format!("recording_{k}.mcap")
+    }
+}
+
+mod pose_json {
+    use nalgebra::{Isometry3, Quaternion, Translation3};
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    #[derive(Serialize, Deserialize)]
+    struct Pose {
+        xyz: [f64; 3],
+        quat_xyzw: [f64; 4],
+    }
+
+    pub fn serialize<S: Serializer>(p: &Isometry3<f64>, s: S) -> Result<S::Ok, S::Error> {
+        let q = p.rotation.coords;
+        Pose {
+            xyz: p.translation.vector.into(),
+            quat_xyzw: [q.x, q.y, q.z, q.w],
+        }
+        .serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Isometry3<f64>, D::Error> {
+        let p = Pose::deserialize(d)?;
+        let [x, y, z, w] = p.quat_xyzw;
+        if p.xyz.iter().chain(&p.quat_xyzw).any(|v| !v.is_finite()) {
+            return Err(serde::de::Error::custom("pose has a non-finite value"));
+        }
+        let q = Quaternion::new(w, x, y, z);
+        if (q.norm() - 1.0).abs() > 1e-3 {
+            return Err(serde::de::Error::custom(format!(
+                "quaternion norm {} is not 1",
+                q.norm()
+            )));
+        }
+        Ok(Isometry3::from_parts(
+            Translation3::from(p.xyz),
+            super::unit_quaternion(q),
+        ))
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct ArmsMessage {
+    arms: Vec<ArmFrame>,
+}
+
+fn timestamp(k: usize, rate_hz: f64) -> (Timestamp, u64) {
+    let ns = (k as f64 / rate_hz * 1e9).round() as u64;
+    (
+        Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32),
+        ns,
+    )
+}
+
+fn tf(
+    parent: &str,
+    child: &str,
+    parent_from_child: &Isometry3<f64>,
+    ts: Timestamp,
+) -> FrameTransform {
+    let t = parent_from_child.translation.vector;
+    let q = parent_from_child.rotation.coords;
+    FrameTransform {
+        timestamp: Some(ts),
+        parent_frame_id: parent.into(),
+        child_frame_id: child.into(),
+        translation: Some(Vector3 {
+            x: t.x,
+            y: t.y,
+            z: t.z,
+        }),
+        rotation: Some(Quaternion {
+            x: q.x,
+            y: q.y,
+            z: q.z,
+            w: q.w,
+        }),
+    }
+}
+
+fn base_frame_name(arm: &str, arms: usize) -> String {
+    if arms > 1 {
+        format!("{arm}_base")
+    } else {
+        "base".into()
+    }
+}
+
+fn ee_frame_name(arm: &str, arms: usize) -> String {
+    if arms > 1 {
+        format!("{arm}_ee")
+    } else {
+        "ee".into()
+    }
+}
+
+/// Encodes one recording as MCAP bytes.
+fn write_mcap(rec: &Recording, setup: &Setup) -> Result<Vec<u8>, String> {
+    let e = |x: mcap::McapError| x.to_string();
+    let mut cursor = std::io::Cursor::new(Vec::new());
+    {
+        let opts = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("");
+        let mut w = opts.create(&mut cursor).map_err(e)?;
+        let mut channel = |topic: &str,
+                           schema: Option<foxglove::Schema>,
+                           json_schema: &str|
+         -> Result<u16, String> {
+            let (sid, enc) = match schema {
+                Some(s) => (
+                    w.add_schema(&s.name, &s.encoding, &s.data).map_err(e)?,
+                    "protobuf",
+                ),
+                None => (
+                    w.add_schema("r2rgen.Arms", "jsonschema", json_schema.as_bytes())
+                        .map_err(e)?,
+                    "json",
+                ),
+            };
+            w.add_channel(sid, topic, enc, &BTreeMap::new()).map_err(e)
+        };
+        let depth_ch = channel("/camera/depth", RawImage::get_schema(), "")?;
+        let colour_ch = channel("/camera/color", RawImage::get_schema(), "")?;
+        let calib_ch = channel("/camera/calibration", CameraCalibration::get_schema(), "")?;
+        let tf_ch = channel("/tf", FrameTransforms::get_schema(), "")?;
+        let arms_schema = r#"{"type":"object","properties":{"arms":{"type":"array"}}}"#;
+        let state_ch = channel("/robot/state", None, arms_schema)?;
+        let action_ch = channel("/robot/action", None, arms_schema)?;
+        let k = &setup.camera.profile.intrinsics;
+        let (wd, ht) = (k.width, k.height);
+        let mut buf = Vec::new();
+        for (i, f) in rec.frames.iter().enumerate() {
+            let (ts, ns) = timestamp(i, setup.rate_hz);
+            let put = |w: &mut mcap::Writer<_>, ch: u16, bytes: &[u8]| {
+                let header = mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: i as u32,
+                    log_time: ns,
+                    publish_time: ns,
+                };
+                w.write_to_known_channel(&header, bytes).map_err(e)
+            };
+            let depth = RawImage {
+                timestamp: Some(ts),
+                frame_id: "cam".into(),
+                width: wd,
+                height: ht,
+                encoding: "16UC1".into(),
+                step: wd * 2,
+                data: f
+                    .depth_mm
+                    .iter()
+                    .flat_map(|d| d.to_le_bytes())
+                    .collect::<Vec<u8>>()
+                    .into(),
+            };
+            buf.clear();
+            depth.encode(&mut buf).map_err(|x| x.to_string())?;
+            put(&mut w, depth_ch, &buf)?;
+            let colour = RawImage {
+                timestamp: Some(ts),
+                frame_id: "cam".into(),
+                width: wd,
+                height: ht,
+                encoding: "rgb8".into(),
+                step: wd * 3,
+                data: f.colour.as_flattened().to_vec().into(),
+            };
+            buf.clear();
+            colour.encode(&mut buf).map_err(|x| x.to_string())?;
+            put(&mut w, colour_ch, &buf)?;
+            let calib = CameraCalibration {
+                timestamp: Some(ts),
+                frame_id: "cam".into(),
+                width: wd,
+                height: ht,
+                distortion_model: "plumb_bob".into(),
+                d: vec![0.0; 5],
+                k: vec![k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+                r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                p: vec![
+                    k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+                ],
+            };
+            buf.clear();
+            calib.encode(&mut buf).map_err(|x| x.to_string())?;
+            put(&mut w, calib_ch, &buf)?;
+            let n = f.arms.len();
+            let mut transforms = vec![tf("world", "cam", &f.world_from_cam, ts)];
+            for a in &f.arms {
+                transforms.push(tf(
+                    "world",
+                    &base_frame_name(&a.name, n),
+                    &a.world_from_base,
+                    ts,
+                ));
+                transforms.push(tf(
+                    &base_frame_name(&a.name, n),
+                    &ee_frame_name(&a.name, n),
+                    &a.base_from_ee,
+                    ts,
+                ));
+            }
+            buf.clear();
+            FrameTransforms { transforms }
+                .encode(&mut buf)
+                .map_err(|x| x.to_string())?;
+            put(&mut w, tf_ch, &buf)?;
+            let state = serde_json::to_vec(&ArmsMessage {
+                arms: f.arms.clone(),
+            })
+            .map_err(|x| x.to_string())?;
+            put(&mut w, state_ch, &state)?;
+            put(&mut w, action_ch, &state)?;
+        }
+        w.finish().map_err(e)?;
+    }
+    Ok(cursor.into_inner())
+}
+
+/// Decodes one recording from MCAP bytes, checking every frame against the
+/// setup; `path` names the file in errors.
+fn read_mcap(bytes: &[u8], setup: &Setup, path: &Path) -> Result<Recording, SourceError> {
+    let bad = |field: &str, frame: Option<usize>, what: String| SourceError::Field {
+        path: path.into(),
+        field: field.into(),
+        frame,
+        what,
+    };
+    let k = &setup.camera.profile.intrinsics;
+    let pixels = (k.width * k.height) as usize;
+    let mut depth: Vec<Vec<u16>> = Vec::new();
+    let mut colour: Vec<Vec<Rgb>> = Vec::new();
+    let mut cams: Vec<Isometry3<f64>> = Vec::new();
+    let mut arms: Vec<Vec<ArmFrame>> = Vec::new();
+    let stream = mcap::MessageStream::new(bytes).map_err(|e| bad("mcap", None, e.to_string()))?;
+    for msg in stream {
+        let msg = msg.map_err(|e| bad("mcap", None, e.to_string()))?;
+        let topic = msg.channel.topic.as_str();
+        let frame = Some(msg.sequence as usize);
+        match topic {
+            "/camera/depth" | "/camera/color" => {
+                let img = RawImage::decode(&msg.data[..])
+                    .map_err(|e| bad(topic, frame, e.to_string()))?;
+                if img.width != k.width || img.height != k.height {
+                    return Err(bad(
+                        topic,
+                        frame,
+                        format!(
+                            "image is {}x{}, camera profile says {}x{}",
+                            img.width, img.height, k.width, k.height
+                        ),
+                    ));
+                }
+                if topic == "/camera/depth" {
+                    if img.encoding != "16UC1" || img.data.len() != pixels * 2 {
+                        return Err(bad(
+                            topic,
+                            frame,
+                            format!(
+                                "expected 16UC1 with {} bytes, got {} with {}",
+                                pixels * 2,
+                                img.encoding,
+                                img.data.len()
+                            ),
+                        ));
+                    }
+                    depth.push(
+                        img.data
+                            .chunks_exact(2)
+                            .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                            .collect(),
+                    );
+                } else {
+                    if img.encoding != "rgb8" || img.data.len() != pixels * 3 {
+                        return Err(bad(
+                            topic,
+                            frame,
+                            format!(
+                                "expected rgb8 with {} bytes, got {} with {}",
+                                pixels * 3,
+                                img.encoding,
+                                img.data.len()
+                            ),
+                        ));
+                    }
+                    colour.push(
+                        img.data
+                            .chunks_exact(3)
+                            .map(|b| [b[0], b[1], b[2]])
+                            .collect(),
+                    );
+                }
+            }
+            "/tf" => {
+                let t = FrameTransforms::decode(&msg.data[..])
+                    .map_err(|e| bad(topic, frame, e.to_string()))?;
+                let cam = t
+                    .transforms
+                    .iter()
+                    .find(|x| x.parent_frame_id == "world" && x.child_frame_id == "cam");
+                let cam =
+                    cam.ok_or_else(|| bad(topic, frame, "no world -> cam transform".into()))?;
+                let (Some(tr), Some(q)) = (&cam.translation, &cam.rotation) else {
+                    return Err(bad(
+                        topic,
+                        frame,
+                        "world -> cam transform without translation or rotation".into(),
+                    ));
+                };
+                let vals = [tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w];
+                if vals.iter().any(|v| !v.is_finite()) {
+                    return Err(bad(topic, frame, "world -> cam transform has a NaN".into()));
+                }
+                let rot = unit_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+                cams.push(Isometry3::from_parts(
+                    Translation3::new(tr.x, tr.y, tr.z),
+                    rot,
+                ));
+            }
+            "/robot/state" => {
+                let m: ArmsMessage = serde_json::from_slice(&msg.data)
+                    .map_err(|e| bad(topic, frame, e.to_string()))?;
+                arms.push(m.arms);
+            }
+            _ => {}
+        }
+    }
+    let n = depth.len();
+    for (what, len) in [
+        ("/camera/color", colour.len()),
+        ("/tf", cams.len()),
+        ("/robot/state", arms.len()),
+    ] {
+        if len != n {
+            return Err(bad(
+                what,
+                None,
+                format!("{len} messages, but /camera/depth has {n} frames"),
+            ));
+        }
+    }
+    let frames = depth
+        .into_iter()
+        .zip(colour)
+        .zip(cams)
+        .zip(arms)
+        .map(|(((depth_mm, colour), world_from_cam), arms)| Frame {
+            depth_mm,
+            colour,
+            world_from_cam,
+            arms,
+        })
+        .collect();
+    Ok(Recording { frames })
+}
+
+/// A unit quaternion from `q`, bit-exact when `q` already has unit norm (as
+/// written by this module), renormalised otherwise.
+fn unit_quaternion(q: nalgebra::Quaternion<f64>) -> UnitQuaternion<f64> {
+    if (q.norm_squared() - 1.0).abs() < 1e-12 {
+        UnitQuaternion::new_unchecked(q)
+    } else {
+        UnitQuaternion::from_quaternion(q)
+    }
+}
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SourceError + '_ {
+    move |source| SourceError::Io {
+        path: path.into(),
+        source,
+    }
+}
+
+impl Bundle {
+    /// Number of frames (of the first recording).
+    pub fn frame_count(&self) -> usize {
+        self.recordings.first().map_or(0, |r| r.frames.len())
+    }
+
+    /// Checks internal consistency (the same checks the reader applies).
+    pub fn validate(&self, dir: &Path) -> Result<(), SourceError> {
+        let field =
+            |file: &str, field: &str, frame: Option<usize>, what: String| SourceError::Field {
+                path: dir.join(file),
+                field: field.into(),
+                frame,
+                what,
+            };
+        let n = self.frame_count();
+        if self.recordings.is_empty() || self.recordings.len() > 3 {
+            return Err(field(
+                "setup.toml",
+                "replays",
+                None,
+                format!("need 1 to 3 recordings, have {}", self.recordings.len()),
+            ));
+        }
+        if self.setup.replays != self.recordings.len() {
+            return Err(field(
+                "setup.toml",
+                "replays",
+                None,
+                format!(
+                    "says {}, bundle has {} recordings",
+                    self.setup.replays,
+                    self.recordings.len()
+                ),
+            ));
+        }
+        for (r, rec) in self.recordings.iter().enumerate() {
+            if rec.frames.len() != n {
+                return Err(field(
+                    &recording_name(r),
+                    "frames",
+                    None,
+                    format!(
+                        "{} frames, but {} has {n}",
+                        rec.frames.len(),
+                        recording_name(0)
+                    ),
+                ));
+            }
+        }
+        self.annotation
+            .validate(n)
+            .map_err(|w| field("annotation.json", "annotations", None, w))?;
+        let ids: Vec<u32> = self.objects.iter().map(|o| o.id).collect();
+        let masks: Vec<u32> = self.annotation.masks.keys().copied().collect();
+        if ids != masks {
+            return Err(field(
+                "annotation.json",
+                "masks",
+                None,
+                format!("objects {ids:?} do not match masks {masks:?}"),
+            ));
+        }
+        let pixels = (self.setup.camera.profile.intrinsics.width
+            * self.setup.camera.profile.intrinsics.height) as usize;
+        for o in &self.objects {
+            if o.cam_from_obj.len() != n {
+                return Err(field(
+                    &format!("poses/{}", o.id),
+                    "poses",
+                    None,
+                    format!(
+                        "{} pose files, recording has {n} frames",
+                        o.cam_from_obj.len()
+                    ),
+                ));
+            }
+            if o.mask.len() != pixels {
+                return Err(field(
+                    &format!("masks/{}.png", o.id),
+                    "size",
+                    None,
+                    format!("{} pixels, camera has {pixels}", o.mask.len()),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the bundle to `dir` (which must not exist): everything goes
+    /// into a temporary sibling directory renamed into place at the end, so
+    /// a failure leaves no half-written bundle.
+    pub fn write(&self, dir: &Path) -> Result<(), SourceError> {
+        self.validate(dir)?;
+        if dir.exists() {
+            return Err(SourceError::Field {
+                path: dir.into(),
+                field: "output".into(),
+                frame: None,
+                what: "already exists; choose a new directory".into(),
+            });
+        }
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "bundle".into());
+        let tmp = dir.with_file_name(format!(".{name}.tmp.{}", std::process::id()));
+        let result = self
+            .write_into(&tmp)
+            .and_then(|()| std::fs::rename(&tmp, dir).map_err(io_err(dir)));
+        if result.is_err() {
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+        result
+    }
+
+    fn write_into(&self, tmp: &Path) -> Result<(), SourceError> {
+        let enc = |path: &Path| {
+            let p = path.to_path_buf();
+            move |what: String| SourceError::Field {
+                path: p.clone(),
+                field: "encode".into(),
+                frame: None,
+                what,
+            }
+        };
+        for sub in ["masks", "objects", "poses", "empty_scene"] {
+            std::fs::create_dir_all(tmp.join(sub)).map_err(io_err(tmp))?;
+        }
+        let put = |rel: &str, bytes: &[u8]| {
+            std::fs::write(tmp.join(rel), bytes).map_err(io_err(&tmp.join(rel)))
+        };
+        let setup = toml::to_string(&self.setup)
+            .map_err(|e| enc(&tmp.join("setup.toml"))(e.to_string()))?;
+        put("setup.toml", setup.as_bytes())?;
+        let ann = serde_json::to_string_pretty(&self.annotation)
+            .map_err(|e| enc(&tmp.join("annotation.json"))(e.to_string()))?;
+        put("annotation.json", ann.as_bytes())?;
+        for (r, rec) in self.recordings.iter().enumerate() {
+            let name = recording_name(r);
+            put(
+                &name,
+                &write_mcap(rec, &self.setup).map_err(enc(&tmp.join(&name)))?,
+            )?;
+        }
+        let k = &self.setup.camera.profile.intrinsics;
+        for o in &self.objects {
+            let mask = format!("masks/{}.png", o.id);
+            put(
+                &mask,
+                &encode_png(k.width, k.height, PngKind::Grey8, &o.mask)
+                    .map_err(enc(&tmp.join(&mask)))?,
+            )?;
+            write_ply(
+                &tmp.join(format!("objects/{}.ply", o.id)),
+                &o.template,
+                PlyFormat::BinaryLittleEndian,
+            )
+            .map_err(|e| SourceError::Field {
+                path: tmp.join("objects"),
+                field: "template".into(),
+                frame: None,
+                what: e.to_string(),
+            })?;
+            let pdir = tmp.join(format!("poses/{}", o.id));
+            std::fs::create_dir_all(&pdir).map_err(io_err(&pdir))?;
+            for (f, p) in o.cam_from_obj.iter().enumerate() {
+                let rows = rows_from_iso(p);
+                let text: String = rows
+                    .iter()
+                    .map(|r| format!("{:.9} {:.9} {:.9} {:.9}\n", r[0], r[1], r[2], r[3]))
+                    .collect();
+                put(&format!("poses/{}/{f:06}.txt", o.id), text.as_bytes())?;
+            }
+        }
+        put(
+            "empty_scene/depth.png",
+            &encode_depth_png(k.width, k.height, &self.empty_scene.depth_mm)
+                .map_err(enc(&tmp.join("empty_scene")))?,
+        )?;
+        put(
+            "empty_scene/colour.png",
+            &encode_rgb_png(k.width, k.height, &self.empty_scene.colour)
+                .map_err(enc(&tmp.join("empty_scene")))?,
+        )?;
+        Ok(())
+    }
+
+    /// Reads and validates a bundle; the first problem is one error naming
+    /// the file, the field and (where it applies) the frame.
+    pub fn read(dir: &Path) -> Result<Self, SourceError> {
+        let field =
+            |file: PathBuf, field: &str, frame: Option<usize>, what: String| SourceError::Field {
+                path: file,
+                field: field.into(),
+                frame,
+                what,
+            };
+        let text =
+            |rel: &str| std::fs::read_to_string(dir.join(rel)).map_err(io_err(&dir.join(rel)));
+        let setup: Setup = toml::from_str(&text("setup.toml")?)
+            .map_err(|e| field(dir.join("setup.toml"), "toml", None, e.to_string()))?;
+        iso_from_rows(&setup.camera.calibration)
+            .map_err(|w| field(dir.join("setup.toml"), "camera.calibration", None, w))?;
+        iso_from_rows(&setup.base.world_from_mobile_base).map_err(|w| {
+            field(
+                dir.join("setup.toml"),
+                "base.world_from_mobile_base",
+                None,
+                w,
+            )
+        })?;
+        let annotation: Annotation = serde_json::from_str(&text("annotation.json")?)
+            .map_err(|e| field(dir.join("annotation.json"), "json", None, e.to_string()))?;
+        let mut recordings = Vec::new();
+        for r in 0..setup.replays.clamp(1, 3) {
+            let p = dir.join(recording_name(r));
+            let bytes = std::fs::read(&p).map_err(io_err(&p))?;
+            recordings.push(read_mcap(&bytes, &setup, &p)?);
+        }
+        let n = recordings.first().map_or(0, |r| r.frames.len());
+        let k = &setup.camera.profile.intrinsics;
+        let mut objects = Vec::new();
+        for (&id, mask_rel) in &annotation.masks {
+            let mp = dir.join(mask_rel);
+            let png = read_png(&mp).map_err(|w| field(mp.clone(), "mask", None, w))?;
+            if png.width != k.width || png.height != k.height || png.kind != PngKind::Grey8 {
+                return Err(field(
+                    mp,
+                    "mask",
+                    Some(0),
+                    format!(
+                        "mask is {}x{} {:?}, camera is {}x{} (8-bit grey expected)",
+                        png.width, png.height, png.kind, k.width, k.height
+                    ),
+                ));
+            }
+            let tp = dir.join(format!("objects/{id}.ply"));
+            let template =
+                read_ply(&tp).map_err(|e| field(tp.clone(), "template", None, e.to_string()))?;
+            let mut cam_from_obj = Vec::with_capacity(n);
+            for f in 0..n {
+                let pp = dir.join(format!("poses/{id}/{f:06}.txt"));
+                let t = std::fs::read_to_string(&pp).map_err(|e| {
+                    field(
+                        pp.clone(),
+                        "pose",
+                        Some(f),
+                        format!("missing or unreadable: {e}"),
+                    )
+                })?;
+                let vals: Vec<f64> = t
+                    .split_whitespace()
+                    .map(|s| s.parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| {
+                        field(pp.clone(), "pose", Some(f), format!("not a number: {e}"))
+                    })?;
+                if vals.len() != 16 {
+                    return Err(field(
+                        pp,
+                        "pose",
+                        Some(f),
+                        format!("expected 16 numbers (4x4), got {}", vals.len()),
+                    ));
+                }
+                let rows: [[f64; 4]; 4] =
+                    std::array::from_fn(|r| std::array::from_fn(|c| vals[r * 4 + c]));
+                cam_from_obj.push(iso_from_rows(&rows).map_err(|w| field(pp, "pose", Some(f), w))?);
+            }
+            if dir.join(format!("poses/{id}/{n:06}.txt")).exists() {
+                return Err(field(
+                    dir.join(format!("poses/{id}")),
+                    "pose",
+                    Some(n),
+                    format!("more pose files than the {n} recorded frames"),
+                ));
+            }
+            objects.push(ObjectTrack {
+                id,
+                template,
+                mask: png.bytes,
+                cam_from_obj,
+            });
+        }
+        let read_img = |rel: &str, kind: PngKind| -> Result<Vec<u8>, SourceError> {
+            let p = dir.join(rel);
+            let png = read_png(&p).map_err(|w| field(p.clone(), "image", None, w))?;
+            if png.width != k.width || png.height != k.height || png.kind != kind {
+                return Err(field(
+                    p,
+                    "image",
+                    None,
+                    format!(
+                        "{}x{} {:?}, camera is {}x{} ({kind:?} expected)",
+                        png.width, png.height, png.kind, k.width, k.height
+                    ),
+                ));
+            }
+            Ok(png.bytes)
+        };
+        let depth_mm = read_img("empty_scene/depth.png", PngKind::Grey16)?
+            .chunks_exact(2)
+            .map(|b| u16::from_be_bytes([b[0], b[1]]))
+            .collect();
+        let colour = read_img("empty_scene/colour.png", PngKind::Rgb8)?
+            .chunks_exact(3)
+            .map(|b| [b[0], b[1], b[2]])
+            .collect();
+        let bundle = Bundle {
+            setup,
+            annotation,
+            recordings,
+            objects,
+            empty_scene: EmptyScene { depth_mm, colour },
+        };
+        bundle.validate(dir)?;
+        Ok(bundle)
+    }
+}

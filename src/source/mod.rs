@@ -1,0 +1,40 @@
+//! A source demonstration: the bundle on disk (setup, annotation, MCAP
+//! recordings, object templates and per-frame poses, masks, empty-scene
+//! scan), its writer and its validating reader.
+
+pub mod annotation;
+pub mod bundle;
+pub mod image;
+pub mod setup;
+
+pub use annotation::{Annotation, Segment, SegmentKind};
+pub use bundle::{ArmFrame, Bundle, EmptyScene, Frame, ObjectTrack, Recording, recording_name};
+pub use setup::{BaseSection, CameraSection, CameraSetup, Setup, iso_from_rows, rows_from_iso};
+
+use std::path::PathBuf;
+
+/// Errors reading or writing a source bundle: one line naming the file, the
+/// field and, where it applies, the frame.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A field is missing, malformed or inconsistent.
+    #[error("{path}: {field}{}: {what}", frame.map(|f| format!(" (frame {f})")).unwrap_or_default())]
+    Field {
+        /// The file.
+        path: PathBuf,
+        /// The field or topic.
+        field: String,
+        /// The frame, when the problem is in one.
+        frame: Option<usize>,
+        /// What is wrong.
+        what: String,
+    },
+}

@@ -60,31 +60,9 @@ impl ArmCloudSampler {
             let mut points = Vec::new();
             let mut rgb = Vec::new();
             for (mesh, colour) in parts {
-                let areas: Vec<f64> = mesh
-                    .triangles
-                    .iter()
-                    .map(|t| mesh.triangle_area(t) as f64)
-                    .collect();
-                let area: f64 = areas.iter().sum();
-                let n = (area * density_per_m2).round() as usize;
-                if n == 0 || area <= 0.0 {
-                    continue;
-                }
-                let mut cdf = Vec::with_capacity(areas.len());
-                let mut acc = 0.0;
-                for a in &areas {
-                    acc += a;
-                    cdf.push(acc / area);
-                }
-                for _ in 0..n {
-                    let u: f64 = rng.random();
-                    let k = cdf.partition_point(|c| *c < u).min(cdf.len() - 1);
-                    let [a, b, c] = mesh.triangles[k].map(|i| mesh.vertices[i as usize]);
-                    let (r1, r2): (f32, f32) = (rng.random(), rng.random());
-                    let s = r1.sqrt();
-                    points.push(a * (1.0 - s) + b * (s * (1.0 - r2)) + c * (s * r2));
-                    rgb.push(*colour);
-                }
+                let before = points.len();
+                sample_surface(mesh, density_per_m2, &mut rng, &mut points);
+                rgb.resize(points.len().max(before), *colour);
             }
             if !points.is_empty() {
                 total += points.len();
@@ -144,6 +122,32 @@ impl ArmCloudSampler {
                 c.extend_from_slice(&ls.rgb);
             }
         }
+    }
+}
+
+/// Appends `round(density × area)` points drawn uniformly by area on the
+/// triangles of `mesh` (its frame, metres) to `out`.
+pub fn sample_surface<R: Rng + ?Sized>(mesh: &super::TriMesh, density_per_m2: f64, rng: &mut R, out: &mut Vec<Vec3>) {
+    let areas: Vec<f64> = mesh.triangles.iter().map(|t| mesh.triangle_area(t) as f64).collect();
+    let area: f64 = areas.iter().sum();
+    let n = (area * density_per_m2).round() as usize;
+    if n == 0 || area <= 0.0 {
+        return;
+    }
+    let mut cdf = Vec::with_capacity(areas.len());
+    let mut acc = 0.0;
+    for a in &areas {
+        acc += a;
+        cdf.push(acc / area);
+    }
+    out.reserve(n);
+    for _ in 0..n {
+        let u: f64 = rng.random();
+        let k = cdf.partition_point(|c| *c < u).min(cdf.len() - 1);
+        let [a, b, c] = mesh.triangles[k].map(|i| mesh.vertices[i as usize]);
+        let (r1, r2): (f32, f32) = (rng.random(), rng.random());
+        let s = r1.sqrt();
+        out.push(a * (1.0 - s) + b * (s * (1.0 - r2)) + c * (s * r2));
     }
 }
 

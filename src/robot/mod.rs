@@ -16,7 +16,7 @@ mod model;
 mod rig;
 
 pub use chain::{Chain, ChainJoint, JointKind};
-pub use cloud::{ArmCloudSampler, LinkSamples};
+pub use cloud::{ArmCloudSampler, LinkSamples, sample_surface};
 pub use geometry::{TriMesh, VisualShape, resolve_mesh_path};
 pub use ik::{
     DlsIk, DlsParams, IkError, IkSolver, UrAnalyticIk, UrDhParams, solve_trajectory, wrap_to_pi,

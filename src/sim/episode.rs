@@ -1,0 +1,181 @@
+//! A running task episode: the world, the robot following end-effector
+//! commands through IK, and the kinematic grasp model.
+//!
+//! Grasp model (kinematic, deterministic): closing the gripper while the TCP
+//! lies inside an object's grasp zone (within its footprint radius and
+//! height) attaches that object with its current `ee_from_obj`, and the
+//! fingers stop at the object's grasp width; while attached the object
+//! follows the TCP; opening releases it, and it settles on the highest
+//! support below its frame origin (tabletop or another object's top),
+//! keeping its yaw and standing upright. Closing on air attaches nothing.
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+use super::task::TaskSpec;
+use super::world::{SimRobot, TableSpec, World, tabletop_environment};
+use crate::robot::{IkError, IkSolver, RobotError};
+
+/// Errors while running an episode.
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeError {
+    /// The commanded pose is unreachable or flips branch.
+    #[error("frame {frame}: {source}")]
+    Ik {
+        /// Frame index.
+        frame: usize,
+        /// Why.
+        #[source]
+        source: IkError,
+    },
+    /// A robot model error.
+    #[error(transparent)]
+    Robot(#[from] RobotError),
+}
+
+/// An episode of one task on one arm.
+pub struct Episode {
+    /// The task.
+    pub task: TaskSpec,
+    /// The scene (environment bodies, then the task objects in id order);
+    /// private so that it always holds the robot.
+    world: World,
+    /// Index in `world.bodies` of object id 1.
+    pub first_object: usize,
+    /// The attached object (index into the task objects) and `ee_from_obj`.
+    pub attached: Option<(usize, Isometry3<f64>)>,
+    solver: Box<dyn IkSolver + Send + Sync>,
+    /// Largest joint step per frame (rad).
+    pub max_joint_step: f64,
+}
+
+impl Episode {
+    /// The task at `layout` (one table pose per object) with its rig docked at the table.
+    pub fn new(task: TaskSpec, rig: crate::robot::Rig, layout: &[super::task::TablePose]) -> Result<Self, EpisodeError> {
+        let table = TableSpec::default();
+        let robot = SimRobot::docked(rig, &table)?;
+        let solver = robot.rig.arms[0].ik_solver()?;
+        let mut bodies = tabletop_environment(&table);
+        let first_object = bodies.len();
+        bodies.extend(task.bodies(layout));
+        // at 5 Hz a UR joint at 180 deg/s moves 0.63 rad per frame; stay well inside
+        Ok(Self { task, world: World { bodies, robot: Some(robot) }, first_object, attached: None, solver, max_joint_step: 0.5 })
+    }
+
+    /// The scene.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The robot (always present in an episode).
+    pub fn robot(&self) -> &SimRobot {
+        // an Episode is only built with a robot
+        self.world.robot.as_ref().unwrap_or_else(|| unreachable_robot())
+    }
+
+    fn robot_mut(&mut self) -> &mut SimRobot {
+        self.world.robot.as_mut().unwrap_or_else(|| unreachable_robot())
+    }
+
+    /// `world_from_obj` of every task object, id order.
+    pub fn object_poses(&self) -> Vec<Isometry3<f64>> {
+        self.world.bodies[self.first_object..].iter().map(|b| b.world_from_body).collect()
+    }
+
+    /// `world_from_ee` now.
+    pub fn world_from_ee(&self) -> Result<Isometry3<f64>, RobotError> {
+        self.robot().world_from_ee(0)
+    }
+
+    /// Executes one command: TCP to `world_from_ee` (via IK seeded with the
+    /// current joints; a jump larger than `max_joint_step` is an error) and
+    /// the gripper to `width` (limited by a grasped object).
+    pub fn step(&mut self, frame: usize, world_from_ee: &Isometry3<f64>, width: f64) -> Result<(), EpisodeError> {
+        let base_from_ee = self.robot().world_from_arm_base(0).inverse() * world_from_ee;
+        let seed = self.robot().q[0].clone();
+        let q = self.solver.solve(&base_from_ee, &seed).map_err(|source| EpisodeError::Ik { frame, source })?;
+        for (i, (a, b)) in q.iter().zip(&seed).enumerate() {
+            if (a - b).abs() > self.max_joint_step {
+                let joint = self.robot().rig.arms[0].chain.joints[i].name.clone();
+                return Err(EpisodeError::Ik {
+                    frame,
+                    source: IkError::BranchFlip { frame, joint, jump: (a - b).abs(), max: self.max_joint_step, target: base_from_ee },
+                });
+            }
+        }
+        let was_width = self.robot().width[0];
+        self.robot_mut().q[0] = q;
+        let world_from_ee = self.world_from_ee()?;
+        let closing = width < was_width - 1e-6;
+        let opening = width > was_width + 1e-6;
+        if opening {
+            if let Some((k, _)) = self.attached.take() {
+                self.settle(k);
+            }
+        }
+        if closing && self.attached.is_none() {
+            self.attached = self.object_between_fingers(&world_from_ee).map(|k| {
+                let obj = self.world.bodies[self.first_object + k].world_from_body;
+                (k, world_from_ee.inverse() * obj)
+            });
+        }
+        let mut w = width;
+        if let Some((k, ee_from_obj)) = self.attached {
+            if let Some(g) = self.task.objects[k].grasp {
+                w = w.max(g.width);
+            }
+            self.world.bodies[self.first_object + k].world_from_body = world_from_ee * ee_from_obj;
+        }
+        let max_w = self.robot().rig.arms[0].gripper.as_ref().map_or(0.0, |g| g.max_width);
+        self.robot_mut().width[0] = w.clamp(0.0, max_w);
+        Ok(())
+    }
+
+    /// The graspable object whose grasp zone holds the TCP, if any.
+    fn object_between_fingers(&self, world_from_ee: &Isometry3<f64>) -> Option<usize> {
+        let tcp = world_from_ee.translation.vector;
+        self.task.objects.iter().enumerate().find_map(|(k, o)| {
+            o.grasp?;
+            let obj = self.world.bodies[self.first_object + k].world_from_body;
+            let local = obj.inverse() * nalgebra::Point3::from(tcp);
+            let inside = local.coords.xy().norm() <= o.footprint_radius() && local.z >= 0.0 && local.z <= o.height();
+            inside.then_some(k)
+        })
+    }
+
+    /// Drops task object `k` onto the highest support below its origin, upright, same yaw.
+    fn settle(&mut self, k: usize) {
+        let pose = self.world.bodies[self.first_object + k].world_from_body;
+        let p = pose.translation.vector;
+        let mut support = 0.0f64; // the tabletop
+        for (j, o) in self.task.objects.iter().enumerate() {
+            if j == k {
+                continue;
+            }
+            let other = self.world.bodies[self.first_object + j].world_from_body;
+            let top = other.translation.z + o.height();
+            let d = (p.xy() - other.translation.vector.xy()).norm();
+            if d <= o.footprint_radius() && top <= p.z + 0.02 && top > support {
+                support = top;
+            }
+        }
+        let yaw = (pose.rotation * Vector3::x()).y.atan2((pose.rotation * Vector3::x()).x);
+        self.world.bodies[self.first_object + k].world_from_body =
+            Isometry3::from_parts(Translation3::new(p.x, p.y, support), UnitQuaternion::from_euler_angles(0.0, 0.0, yaw));
+    }
+
+    /// Whether the task's success predicate holds now.
+    pub fn succeeded(&self) -> bool {
+        self.task.succeeded(&self.object_poses())
+    }
+}
+
+impl std::fmt::Debug for Episode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Episode").field("task", &self.task.name).field("attached", &self.attached).finish_non_exhaustive()
+    }
+}
+
+#[cold]
+fn unreachable_robot() -> ! {
+    panic!("an Episode always holds a robot")
+}

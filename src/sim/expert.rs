@@ -1,0 +1,139 @@
+//! Scripted experts: from any valid layout, the end-effector commands (at
+//! the policy rate) and the annotation segments that solve the task.
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+use super::task::{Success, TaskSpec};
+use crate::source::{Segment, SegmentKind};
+
+/// One command: TCP pose in the world and gripper width (m).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Command {
+    /// Target `world_from_ee`.
+    pub world_from_ee: Isometry3<f64>,
+    /// Target gripper width.
+    pub width: f64,
+}
+
+/// An expert plan: one command per frame after frame 0, and the segments
+/// as (kind, target ids, in-hand ids, number of commands).
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// Commands; command `t` is the action recorded at frame `t`.
+    pub commands: Vec<Command>,
+    /// Segments in order: kind, targets, objects in hand, command count.
+    pub segments: Vec<(SegmentKind, Vec<u32>, Vec<u32>, usize)>,
+}
+
+impl Plan {
+    /// The annotation segments (frame = last frame of each, inclusive).
+    pub fn annotation_segments(&self) -> Vec<Segment> {
+        let mut end = 0usize;
+        self.segments
+            .iter()
+            .map(|(kind, target, hand, n)| {
+                end += n;
+                Segment {
+                    frame: end - 1,
+                    kind: *kind,
+                    target: target.clone(),
+                    hand: hand.clone(),
+                    left_hand: Vec::new(),
+                    right_hand: Vec::new(),
+                }
+            })
+            .collect()
+    }
+}
+
+/// Speed limits of the expert's straight-line moves.
+const MAX_STEP_M: f64 = 0.03; // per frame at 5 Hz: 0.15 m/s
+const MAX_TURN_RAD: f64 = 0.25; // per frame
+
+struct Builder {
+    cur: Command,
+    plan: Plan,
+}
+
+impl Builder {
+    fn segment(&mut self, kind: SegmentKind, target: Vec<u32>, hand: Vec<u32>, moves: &[(Isometry3<f64>, f64)]) {
+        let start = self.plan.commands.len();
+        for (pose, width) in moves {
+            self.move_to(*pose, *width);
+        }
+        self.plan.segments.push((kind, target, hand, self.plan.commands.len() - start));
+    }
+
+    /// Straight line (slerped rotation) to `pose`, then the gripper to `width` over two frames.
+    fn move_to(&mut self, pose: Isometry3<f64>, width: f64) {
+        let a = self.cur.world_from_ee;
+        let dist = (pose.translation.vector - a.translation.vector).norm();
+        let turn = a.rotation.angle_to(&pose.rotation);
+        let n = ((dist / MAX_STEP_M).max(turn / MAX_TURN_RAD)).ceil().max(1.0) as usize;
+        if dist > 1e-9 || turn > 1e-9 {
+            for k in 1..=n {
+                let s = k as f64 / n as f64;
+                let t = a.translation.vector.lerp(&pose.translation.vector, s);
+                let r = a.rotation.slerp(&pose.rotation, s);
+                self.cur.world_from_ee = Isometry3::from_parts(Translation3::from(t), r);
+                self.plan.commands.push(self.cur);
+            }
+        }
+        if (width - self.cur.width).abs() > 1e-9 {
+            for k in 1..=2 {
+                self.cur.width = self.cur.width + (width - self.cur.width) * (k as f64 / 2.0);
+                self.plan.commands.push(self.cur);
+            }
+            self.cur.width = width;
+        }
+    }
+}
+
+/// A TCP pose pointing straight down at `xyz` with the fingers closing along world `yaw`.
+fn down(xyz: Vector3<f64>, yaw: f64) -> Isometry3<f64> {
+    let r = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw) * UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+    Isometry3::from_parts(Translation3::from(xyz), r)
+}
+
+/// The yaw (about world z) of a downward TCP's finger axis.
+fn finger_yaw(world_from_ee: &Isometry3<f64>) -> f64 {
+    let x = world_from_ee.rotation * Vector3::x();
+    x.y.atan2(x.x)
+}
+
+/// Plans the task from the current state: `start` is the TCP now, `objects`
+/// the object poses (id order). Pick-and-place tasks grasp from above,
+/// lift, carry at a safe height, place and retreat.
+pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan {
+    let mut b = Builder { cur: start, plan: Plan { commands: Vec::new(), segments: Vec::new() } };
+    let yaw = finger_yaw(&start.world_from_ee);
+    match &task.success {
+        Success::UprightOn { object, support, .. } => {
+            let (oi, si) = (*object as usize - 1, *support as usize - 1);
+            let obj = &task.objects[oi];
+            let grasp = obj.grasp.map_or((obj.height() * 0.7, 0.0), |g| (g.height, g.width));
+            let open = (grasp.1 + 0.03).min(0.105);
+            let o = objects[oi].translation.vector;
+            let s = objects[si].translation.vector;
+            let place_z = s.z + task.objects[si].height();
+            let above = 0.10;
+            let carry = obj.height() + 0.12;
+            let at = |p: Vector3<f64>, z: f64| down(Vector3::new(p.x, p.y, z), yaw);
+            b.segment(SegmentKind::Motion, vec![], vec![], &[(at(o, o.z + grasp.0 + above), open)]);
+            b.segment(
+                SegmentKind::Skill,
+                vec![*object],
+                vec![],
+                &[(at(o, o.z + grasp.0), open), (at(o, o.z + grasp.0), 0.0), (at(o, o.z + carry), 0.0)],
+            );
+            b.segment(SegmentKind::Motion, vec![], vec![], &[(at(s, place_z + carry), 0.0), (at(s, place_z + grasp.0 + 0.02), 0.0)]);
+            b.segment(
+                SegmentKind::Skill,
+                vec![*support],
+                vec![*object],
+                &[(at(s, place_z + grasp.0), 0.0), (at(s, place_z + grasp.0), open), (at(s, place_z + grasp.0 + above), open)],
+            );
+        }
+    }
+    b.plan
+}

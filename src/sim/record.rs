@@ -1,0 +1,196 @@
+//! Recording a task in the sim: the expert's commands executed frame by
+//! frame, every frame rendered and captured by the sensor model, written as
+//! a source bundle (the same layout a real recording produces).
+
+use nalgebra::Isometry3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::episode::{Episode, EpisodeError};
+use super::expert::{Command, plan};
+use super::raster::{RenderTarget, TriangleSoup};
+use super::sensor::SensorModel;
+use super::task::{TablePose, TaskSpec};
+use super::world::World;
+use crate::camera::DepthImage;
+use crate::geom::PointCloud;
+use crate::robot::{Rig, sample_surface};
+use crate::source::{
+    Annotation, ArmFrame, BaseSection, Bundle, CameraSection, CameraSetup, EmptyScene, Frame, ObjectTrack, Recording, Setup,
+    rows_from_iso,
+};
+
+/// What to record.
+#[derive(Debug, Clone)]
+pub struct RecordOptions {
+    /// Rig camera name.
+    pub camera: String,
+    /// Recordings of the same trajectory with independent noise (1 to 3).
+    pub replays: usize,
+    /// Seed: sensor noise and, with `layout: None`, the layout.
+    pub seed: u64,
+    /// Layout (one pose per object); `None` samples one from the seed.
+    pub layout: Option<Vec<TablePose>>,
+    /// Sensor model (its range is replaced by the camera profile's).
+    pub sensor: SensorModel,
+    /// Object template density, points per m².
+    pub template_density: f64,
+}
+
+/// The result of running the expert without rendering.
+#[derive(Debug)]
+pub struct Rollout {
+    /// Joint, gripper and object states per frame, with the commands.
+    pub episode: Episode,
+    /// Commands, one per frame.
+    pub commands: Vec<Command>,
+    /// Annotation segments over those frames.
+    pub segments: Vec<crate::source::Segment>,
+    /// Whether the task succeeded at the end.
+    pub success: bool,
+}
+
+/// Runs the expert from `layout` without rendering; `on_frame` sees the
+/// episode before each command is executed (frame `t` observation).
+pub fn run_expert(
+    task: &TaskSpec,
+    rig: Rig,
+    layout: &[TablePose],
+    mut on_frame: impl FnMut(usize, &Episode, &Command) -> Result<(), EpisodeError>,
+) -> Result<Rollout, EpisodeError> {
+    let mut ep = Episode::new(task.clone(), rig, layout)?;
+    let start = Command { world_from_ee: ep.world_from_ee()?, width: ep.robot().width[0] };
+    let p = plan(task, start, &ep.object_poses());
+    let mut commands = p.commands.clone();
+    // the last frame holds its pose
+    if let Some(last) = commands.last().copied() {
+        commands.push(last);
+    }
+    for (t, c) in commands.iter().enumerate() {
+        on_frame(t, &ep, c)?;
+        if t + 1 < commands.len() {
+            ep.step(t, &c.world_from_ee, c.width)?;
+        }
+    }
+    let success = ep.succeeded();
+    let mut segments = p.annotation_segments();
+    // the held last frame belongs to the last segment
+    if let Some(last) = segments.last_mut() {
+        last.frame = commands.len() - 1;
+    }
+    Ok(Rollout { episode: ep, commands, segments, success })
+}
+
+/// Errors of recording.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    /// The episode failed.
+    #[error(transparent)]
+    Episode(#[from] EpisodeError),
+    /// The task or options are invalid.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// Records `task` into a [`Bundle`] (not yet written).
+pub fn record(task: &TaskSpec, rig: Rig, opts: &RecordOptions, mut progress: impl FnMut(usize, usize)) -> Result<Bundle, RecordError> {
+    let cam = rig
+        .cameras
+        .iter()
+        .position(|c| c.name == opts.camera)
+        .ok_or_else(|| RecordError::Invalid(format!("rig {} has no camera '{}'", rig.name, opts.camera)))?;
+    if !(1..=3).contains(&opts.replays) {
+        return Err(RecordError::Invalid(format!("replays must be 1 to 3, got {}", opts.replays)));
+    }
+    let layout = match &opts.layout {
+        Some(l) => l.clone(),
+        None => task.sample_layout(opts.seed).map_err(|e| RecordError::Invalid(e.to_string()))?,
+    };
+    let profile = rig.cameras[cam].profile.clone();
+    let sensor = SensorModel { range: profile.depth_range, ..opts.sensor };
+    let k = profile.intrinsics;
+    let mut soup = TriangleSoup::default();
+    let mut target = RenderTarget::new(k.width, k.height);
+    let mut recordings = vec![Recording::default(); opts.replays];
+    let mut poses: Vec<Vec<Isometry3<f64>>> = vec![Vec::new(); task.objects.len()];
+    let mut masks: Vec<Vec<u8>> = Vec::new();
+    let mut first_world: Option<World> = None;
+    let mut total = 0;
+    let arm_name = rig.arms[0].name.clone();
+    let rollout = run_expert(task, rig.clone(), &layout, |t, ep, c| {
+        let robot = ep.robot();
+        let world_from_cam = robot.world_from_cam(cam)?;
+        let cam_from_world = world_from_cam.inverse();
+        ep.world().render(&cam_from_world, &k, &mut soup, &mut target)?;
+        if t == 0 {
+            masks = (0..task.objects.len())
+                .map(|j| {
+                    let id = (ep.first_object + j + 1) as u16;
+                    target.body.iter().map(|b| if *b == id { 255 } else { 0 }).collect()
+                })
+                .collect();
+            first_world = Some(ep.world().clone());
+        }
+        for (j, p) in ep.object_poses().iter().enumerate() {
+            poses[j].push(cam_from_world * p);
+        }
+        let world_from_base = robot.world_from_arm_base(0);
+        let chain = &robot.rig.arms[0].chain;
+        let arm = ArmFrame {
+            name: arm_name.clone(),
+            joints: robot.q[0].clone(),
+            gripper_width: robot.width[0],
+            base_from_ee: chain.fk(&robot.q[0])?,
+            world_from_base,
+            action_base_from_ee: world_from_base.inverse() * c.world_from_ee,
+            action_gripper_width: c.width,
+        };
+        for (r, rec) in recordings.iter_mut().enumerate() {
+            let seed = opts.seed.wrapping_mul(1_000_003).wrapping_add((r as u64) << 32).wrapping_add(t as u64);
+            let DepthImage::Millimetres { data, .. } = sensor.capture(&target, seed) else {
+                return Err(EpisodeError::Robot(crate::robot::RobotError::InvalidArgument { name: "sensor", why: "expected millimetres".into() }));
+            };
+            rec.frames.push(Frame { depth_mm: data, colour: target.rgb.clone(), world_from_cam, arms: vec![arm.clone()] });
+        }
+        total += 1;
+        progress(total, 0);
+        Ok(())
+    })?;
+    if !rollout.success {
+        return Err(RecordError::Invalid(format!("the expert did not solve {} from layout {layout:?}", task.name)));
+    }
+    // the empty scene: the first frame's world without the task objects
+    let mut empty = first_world.ok_or_else(|| RecordError::Invalid("no frames".into()))?;
+    empty.bodies.truncate(rollout.episode.first_object);
+    let robot0 = empty.robot.clone().ok_or_else(|| RecordError::Invalid("no robot".into()))?;
+    let world_from_cam0 = robot0.world_from_cam(cam).map_err(EpisodeError::from)?;
+    empty.render(&world_from_cam0.inverse(), &k, &mut soup, &mut target).map_err(EpisodeError::from)?;
+    let DepthImage::Millimetres { data: empty_depth, .. } = sensor.capture(&target, opts.seed ^ 0xE3E3) else {
+        return Err(RecordError::Invalid("sensor returned metres".into()));
+    };
+    let mut objects = Vec::new();
+    for (j, o) in task.objects.iter().enumerate() {
+        let mut rng = ChaCha8Rng::seed_from_u64(o.id as u64);
+        let mut pts = Vec::new();
+        sample_surface(&o.mesh(), opts.template_density, &mut rng, &mut pts);
+        objects.push(ObjectTrack { id: o.id, template: PointCloud::from_xyz(pts), mask: masks[j].clone(), cam_from_obj: poses[j].clone() });
+    }
+    let annotation = Annotation {
+        masks: task.objects.iter().map(|o| (o.id, format!("masks/{}.png", o.id))).collect(),
+        arms: vec![arm_name],
+        annotations: rollout.segments.clone(),
+    };
+    let (setup_kind, calibration) = match rig.camera_mount(cam, 0, robot0.lift) {
+        crate::camera::CameraMount::Exterior { base_from_cam } => (CameraSetup::Exterior, base_from_cam),
+        crate::camera::CameraMount::Wrist { ee_from_cam } => (CameraSetup::Wrist, ee_from_cam),
+    };
+    let setup = Setup {
+        robot: rig.name.clone(),
+        task: Some(task.name.clone()),
+        rate_hz: 5.0,
+        replays: opts.replays,
+        camera: CameraSection { name: opts.camera.clone(), setup: setup_kind, arm: rig.arms[0].name.clone(), calibration: rows_from_iso(&calibration), profile },
+        base: BaseSection { world_from_mobile_base: rows_from_iso(&robot0.world_from_mobile_base), lift: robot0.lift },
+    };
+    Ok(Bundle { setup, annotation, recordings, objects, empty_scene: EmptyScene { depth_mm: empty_depth, colour: target.rgb.clone() } })
+}

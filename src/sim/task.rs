@@ -1,0 +1,302 @@
+//! Tasks: the objects of a task (composites of primitives), their default
+//! layout and workspace regions, and the success predicate, from
+//! `configs/tasks/NAME.toml`.
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Isometry3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Deserialize;
+
+use super::world::{Body, BodyRole};
+use crate::geom::{Rgb, iso_from_xyz_rpy};
+use crate::robot::TriMesh;
+
+/// Tasks compiled into the binary: name → TOML.
+const BUILTIN: &[(&str, &str)] = &[("place_bottle", include_str!("../../configs/tasks/place_bottle.toml"))];
+
+/// Names of the built-in tasks.
+pub fn builtin_task_names() -> impl Iterator<Item = &'static str> {
+    BUILTIN.iter().map(|(n, _)| *n)
+}
+
+/// Errors loading or using a task.
+#[derive(Debug, thiserror::Error)]
+pub enum TaskError {
+    /// The task file is malformed.
+    #[error("{path}: {what}")]
+    Config {
+        /// The file (or `builtin:NAME`).
+        path: PathBuf,
+        /// What is wrong, naming the field.
+        what: String,
+    },
+    /// No layout could be sampled.
+    #[error("task {task}: no collision-free layout in {tries} tries")]
+    NoLayout {
+        /// Task name.
+        task: String,
+        /// Tries made.
+        tries: usize,
+    },
+}
+
+/// A primitive part of an object, in the object frame.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, tag = "shape", rename_all = "snake_case")]
+pub enum Part {
+    /// A box.
+    Box {
+        /// Edge lengths (m).
+        size: [f64; 3],
+        /// Centre (m).
+        #[serde(default)]
+        xyz: [f64; 3],
+        /// Orientation (rad).
+        #[serde(default)]
+        rpy: [f64; 3],
+    },
+    /// A cylinder along z (before `rpy`).
+    Cylinder {
+        /// Radius (m).
+        radius: f64,
+        /// Length (m).
+        length: f64,
+        /// Centre (m).
+        #[serde(default)]
+        xyz: [f64; 3],
+        /// Orientation (rad).
+        #[serde(default)]
+        rpy: [f64; 3],
+    },
+}
+
+/// A planar pose on the table: position of the object frame and yaw.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TablePose {
+    /// x (m, world).
+    pub x: f64,
+    /// y (m, world).
+    pub y: f64,
+    /// Yaw about world z (rad).
+    pub yaw: f64,
+}
+
+impl TablePose {
+    /// `world_from_obj` of an object resting on the tabletop (z = 0).
+    pub fn world_from_obj(&self) -> Isometry3<f64> {
+        iso_from_xyz_rpy([self.x, self.y, 0.0], [0.0, 0.0, self.yaw])
+    }
+}
+
+/// Where an object may be placed: ranges of x, y (m) and yaw (rad).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Region {
+    /// x range.
+    pub x: [f64; 2],
+    /// y range.
+    pub y: [f64; 2],
+    /// yaw range.
+    pub yaw: [f64; 2],
+}
+
+impl Region {
+    /// True when `p` lies in the region.
+    pub fn contains(&self, p: &TablePose) -> bool {
+        (self.x[0]..=self.x[1]).contains(&p.x) && (self.y[0]..=self.y[1]).contains(&p.y)
+    }
+}
+
+/// How the expert grasps an object from above.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GraspSpec {
+    /// TCP height above the object frame (m).
+    pub height: f64,
+    /// Gripper width when closed on the object (m).
+    pub width: f64,
+}
+
+/// A task object.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectSpec {
+    /// Annotation id (1..K).
+    pub id: u32,
+    /// Name.
+    pub name: String,
+    /// Flat colour.
+    pub colour: Rgb,
+    /// Primitive parts.
+    pub parts: Vec<Part>,
+    /// Default layout.
+    pub layout: TablePose,
+    /// Workspace region.
+    pub region: Region,
+    /// Grasp, for objects the expert picks up.
+    #[serde(default)]
+    pub grasp: Option<GraspSpec>,
+}
+
+impl ObjectSpec {
+    /// The object's surface, object frame.
+    pub fn mesh(&self) -> TriMesh {
+        let mut m = TriMesh::default();
+        for p in &self.parts {
+            let (local, xyz, rpy) = match p {
+                Part::Box { size, xyz, rpy } => (TriMesh::cuboid(*size), xyz, rpy),
+                Part::Cylinder { radius, length, xyz, rpy } => (TriMesh::cylinder(*radius, *length, 32), xyz, rpy),
+            };
+            m.append_transformed(&local, &iso_from_xyz_rpy(*xyz, *rpy));
+        }
+        m
+    }
+
+    /// Radius of the object's footprint around its frame origin (m).
+    pub fn footprint_radius(&self) -> f64 {
+        self.mesh().vertices.iter().map(|v| (v.x as f64).hypot(v.y as f64)).fold(0.0, f64::max)
+    }
+
+    /// Height of the object's top above its frame (m).
+    pub fn height(&self) -> f64 {
+        self.mesh().vertices.iter().map(|v| v.z as f64).fold(0.0, f64::max)
+    }
+}
+
+/// What counts as success.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
+pub enum Success {
+    /// `object` stands upright on `support`: its frame within `tolerance_m`
+    /// (horizontally) of the support's centre, resting on the support's
+    /// top, tilted less than `max_tilt_deg`.
+    UprightOn {
+        /// The placed object.
+        object: u32,
+        /// The support.
+        support: u32,
+        /// Horizontal tolerance (m).
+        tolerance_m: f64,
+        /// Largest tilt (deg).
+        max_tilt_deg: f64,
+    },
+}
+
+/// A task.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskSpec {
+    /// Task name.
+    pub name: String,
+    /// Rig the task is for.
+    pub robot: String,
+    /// Free text.
+    #[serde(default)]
+    pub description: String,
+    /// Camera setups the expert supports.
+    pub cameras: Vec<String>,
+    /// Objects.
+    pub objects: Vec<ObjectSpec>,
+    /// Success predicate.
+    pub success: Success,
+}
+
+impl TaskSpec {
+    /// A built-in task by name.
+    pub fn builtin(name: &str) -> Result<Self, TaskError> {
+        let (_, text) = BUILTIN.iter().find(|(n, _)| *n == name).ok_or_else(|| TaskError::Config {
+            path: PathBuf::from(format!("builtin:{name}")),
+            what: format!("no built-in task '{name}' (have: {})", builtin_task_names().collect::<Vec<_>>().join(", ")),
+        })?;
+        Self::from_toml_str(text, Path::new(&format!("builtin:{name}")))
+    }
+
+    /// Parses and checks a task file.
+    pub fn from_toml_str(text: &str, path: &Path) -> Result<Self, TaskError> {
+        let err = |what: String| TaskError::Config { path: path.into(), what };
+        let t: Self = toml::from_str(text).map_err(|e| err(e.to_string()))?;
+        for (i, o) in t.objects.iter().enumerate() {
+            if o.id as usize != i + 1 {
+                return Err(err(format!("objects[{i}]: ids must be 1..K in order, got {}", o.id)));
+            }
+            if o.parts.is_empty() {
+                return Err(err(format!("object {}: no parts", o.name)));
+            }
+            if !o.region.contains(&o.layout) {
+                return Err(err(format!("object {}: default layout is outside its region", o.name)));
+            }
+        }
+        let known = |id: u32| id >= 1 && id as usize <= t.objects.len();
+        let Success::UprightOn { object, support, .. } = &t.success;
+        if !known(*object) || !known(*support) {
+            return Err(err(format!("success: unknown object id (have 1..{})", t.objects.len())));
+        }
+        Ok(t)
+    }
+
+    /// The task's bodies at `layout` (one pose per object, id order).
+    pub fn bodies(&self, layout: &[TablePose]) -> Vec<Body> {
+        self.objects
+            .iter()
+            .zip(layout)
+            .map(|(o, p)| Body {
+                name: o.name.clone(),
+                role: BodyRole::Object { id: o.id },
+                mesh: o.mesh(),
+                rgb: o.colour,
+                world_from_body: p.world_from_obj(),
+            })
+            .collect()
+    }
+
+    /// The default layout.
+    pub fn default_layout(&self) -> Vec<TablePose> {
+        self.objects.iter().map(|o| o.layout).collect()
+    }
+
+    /// A random valid layout: each object uniformly in its region, footprints
+    /// at least 2 cm apart; seeded.
+    pub fn sample_layout(&self, seed: u64) -> Result<Vec<TablePose>, TaskError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let radii: Vec<f64> = self.objects.iter().map(|o| o.footprint_radius()).collect();
+        let tries = 1000;
+        for _ in 0..tries {
+            let layout: Vec<TablePose> = self
+                .objects
+                .iter()
+                .map(|o| {
+                    let r = &o.region;
+                    let pick = |rng: &mut ChaCha8Rng, a: [f64; 2]| if a[1] > a[0] { rng.random_range(a[0]..=a[1]) } else { a[0] };
+                    TablePose { x: pick(&mut rng, r.x), y: pick(&mut rng, r.y), yaw: pick(&mut rng, r.yaw) }
+                })
+                .collect();
+            let clear = (0..layout.len()).all(|i| {
+                (i + 1..layout.len()).all(|j| {
+                    (layout[i].x - layout[j].x).hypot(layout[i].y - layout[j].y) > radii[i] + radii[j] + 0.02
+                })
+            });
+            if clear {
+                return Ok(layout);
+            }
+        }
+        Err(TaskError::NoLayout { task: self.name.clone(), tries })
+    }
+
+    /// Whether the task is solved with the objects at `world_from_obj` (id order).
+    pub fn succeeded(&self, world_from_obj: &[Isometry3<f64>]) -> bool {
+        match &self.success {
+            Success::UprightOn { object, support, tolerance_m, max_tilt_deg } => {
+                let (o, s) = (&world_from_obj[*object as usize - 1], &world_from_obj[*support as usize - 1]);
+                let d = o.translation.vector - s.translation.vector;
+                let up = o.rotation * Vector3::z();
+                let support_top = s.translation.z + self.objects[*support as usize - 1].height();
+                d.xy().norm() <= *tolerance_m
+                    && (o.translation.z - support_top).abs() < 0.005
+                    && up.z.clamp(-1.0, 1.0).acos().to_degrees() <= *max_tilt_deg
+            }
+        }
+    }
+}

@@ -1,0 +1,89 @@
+//! Tasks, the grasp model and the scripted experts.
+
+use nalgebra::{Isometry3, Vector3};
+use r2rgen::geom::iso_from_xyz_rpy;
+use r2rgen::robot::builtin_rig;
+use r2rgen::sim::episode::Episode;
+use r2rgen::sim::record::run_expert;
+use r2rgen::sim::task::TaskSpec;
+
+#[test]
+fn place_bottle_expert_succeeds_on_50_random_layouts() {
+    let task = TaskSpec::builtin("place_bottle").unwrap();
+    let mut ok = 0;
+    for seed in 0..50 {
+        let layout = task.sample_layout(seed).unwrap();
+        let r = run_expert(&task, builtin_rig("ur5e").unwrap(), &layout, |_, _, _| Ok(())).unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+        assert!(r.success, "seed {seed}: layout {layout:?} not solved; objects end at {:?}", r.episode.object_poses());
+        // the bottle ended upright on the coaster, nothing else moved
+        let poses = r.episode.object_poses();
+        assert!((poses[1].translation.vector - layout[1].world_from_obj().translation.vector).norm() < 1e-12);
+        ok += 1;
+    }
+    assert_eq!(ok, 50);
+}
+
+#[test]
+fn upright_on_rejects_wrong_end_states() {
+    let task = TaskSpec::builtin("place_bottle").unwrap();
+    let coaster = iso_from_xyz_rpy([-0.2, 0.1, 0.0], [0.0; 3]);
+    let top = task.objects[1].height();
+    let good = iso_from_xyz_rpy([-0.2, 0.1, top], [0.0, 0.0, 1.0]);
+    assert!(task.succeeded(&[good, coaster]));
+    for (what, bottle) in [
+        ("3 cm off centre", iso_from_xyz_rpy([-0.17, 0.1, top], [0.0; 3])),
+        ("on the table beside it", iso_from_xyz_rpy([-0.2, 0.2, 0.0], [0.0; 3])),
+        ("tilted 20 degrees", iso_from_xyz_rpy([-0.2, 0.1, top], [0.35, 0.0, 0.0])),
+        ("floating above it", iso_from_xyz_rpy([-0.2, 0.1, top + 0.05], [0.0; 3])),
+    ] {
+        assert!(!task.succeeded(&[bottle, coaster]), "{what} must fail");
+    }
+}
+
+#[test]
+fn grasp_attaches_follows_and_settles_and_never_grabs_air() {
+    let task = TaskSpec::builtin("place_bottle").unwrap();
+    let layout = task.default_layout();
+    let mut ep = Episode::new(task.clone(), builtin_rig("ur5e").unwrap(), &layout).unwrap();
+    let bottle0 = ep.object_poses()[0];
+    // keep the start orientation (tool pointing down)
+    let rot = ep.world_from_ee().unwrap().rotation;
+    let down = move |p: Vector3<f64>| Isometry3::from_parts(nalgebra::Translation3::from(p), rot);
+    let grasp_h = task.objects[0].grasp.unwrap().height;
+    let over = bottle0.translation.vector + Vector3::new(0.0, 0.0, grasp_h);
+    // closing on air (10 cm beside the bottle) attaches nothing
+    let mut frame = 0;
+    let mut go = |ep: &mut Episode, p: Vector3<f64>, w: f64| {
+        // straight line in 1 cm steps so IK stays continuous
+        let from = ep.world_from_ee().unwrap().translation.vector;
+        let n = ((p - from).norm() / 0.01).ceil().max(1.0) as usize;
+        for k in 1..=n {
+            frame += 1;
+            ep.step(frame, &down(from.lerp(&p, k as f64 / n as f64)), ep.robot().width[0]).unwrap();
+        }
+        frame += 1;
+        ep.step(frame, &down(p), w).unwrap();
+    };
+    go(&mut ep, over + Vector3::new(0.1, 0.0, 0.1), 0.09);
+    go(&mut ep, over + Vector3::new(0.1, 0.0, 0.0), 0.0);
+    assert!(ep.attached.is_none(), "closed on air");
+    assert_eq!(ep.object_poses()[0], bottle0);
+    go(&mut ep, over + Vector3::new(0.1, 0.0, 0.1), 0.09);
+    // closing around the bottle attaches it; the fingers stop at its width
+    go(&mut ep, over + Vector3::new(0.0, 0.0, 0.1), 0.09);
+    go(&mut ep, over, 0.0);
+    assert!(ep.attached.is_some());
+    assert!((ep.robot().width[0] - task.objects[0].grasp.unwrap().width).abs() < 1e-12);
+    let ee_from_obj = ep.world_from_ee().unwrap().inverse() * ep.object_poses()[0];
+    // it keeps its relative pose while carried
+    go(&mut ep, over + Vector3::new(0.05, 0.15, 0.12), 0.0);
+    let rel = ep.world_from_ee().unwrap().inverse() * ep.object_poses()[0];
+    let (dt, dr) = r2rgen::geom::pose_error(&rel, &ee_from_obj);
+    assert!(dt < 1e-9 && dr < 1e-9);
+    // released in the air above the table, it settles upright on the tabletop
+    go(&mut ep, over + Vector3::new(0.05, 0.15, 0.12), 0.09);
+    assert!(ep.attached.is_none());
+    let p = ep.object_poses()[0];
+    assert!(p.translation.z.abs() < 1e-12, "rests on the table, z = {}", p.translation.z);
+    assert!((p.rotation * Vector3::z()).z > 1.0 - 1e-12, "upright");
+}

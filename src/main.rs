@@ -32,12 +32,50 @@ enum Command {
     /// The kinematic tabletop simulator.
     #[command(subcommand)]
     Sim(SimCmd),
+    /// Summarize a source bundle (and optionally write a PNG of a frame).
+    Inspect(InspectArgs),
+}
+
+#[derive(Args)]
+struct InspectArgs {
+    /// Bundle directory.
+    dir: PathBuf,
+    /// Write depth / colour / first-frame masks of frame `--frame` as PNG.
+    #[arg(long)]
+    png: Option<PathBuf>,
+    /// Frame for --png.
+    #[arg(long, default_value_t = 0)]
+    frame: usize,
+}
+
+#[derive(Args)]
+struct RecordArgs {
+    /// Task (built-in name: place_bottle).
+    #[arg(long, default_value = "place_bottle")]
+    task: String,
+    /// Rig camera: exterior or wrist.
+    #[arg(long, default_value = "exterior")]
+    camera: String,
+    /// Seed of the layout and the sensor noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Recordings of the same trajectory with independent noise (1 to 3).
+    #[arg(long, default_value_t = 3)]
+    replays: usize,
+    /// Use the task's default layout instead of a sampled one.
+    #[arg(long)]
+    default_layout: bool,
+    /// Output bundle directory (must not exist).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Subcommand)]
 enum SimCmd {
     /// Render one frame of the default scene and write a PNG: depth colour map, colour, segmentation.
     Render(RenderArgs),
+    /// Run a task's scripted expert and write a source bundle.
+    Record(RecordArgs),
 }
 
 #[derive(Args)]
@@ -177,6 +215,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Robot(cmd) => robot_cmd(cmd),
         Command::Sim(SimCmd::Render(args)) => sim_render(&args),
+        Command::Sim(SimCmd::Record(args)) => sim_record(&args),
+        Command::Inspect(args) => inspect(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -669,5 +709,116 @@ fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
     print_json(&serde_json::json!({
         "out": args.out, "camera": profile.name, "triangles": soup.len(),
         "valid_pixels": valid, "render_ms": render_ms,
+    }))
+}
+
+fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
+    use r2rgen::sim::record::{RecordOptions, record};
+    use r2rgen::sim::task::TaskSpec;
+    let task = TaskSpec::builtin(&args.task).map_err(user)?;
+    if !task.cameras.iter().any(|c| c == &args.camera) {
+        return Err(user(anyhow!(
+            "task {} supports cameras {:?}, not '{}'",
+            task.name,
+            task.cameras,
+            args.camera
+        )));
+    }
+    if args.out.exists() {
+        return Err(user(anyhow!(
+            "{}: already exists; choose a new directory",
+            args.out.display()
+        )));
+    }
+    let rig = builtin_rig(&task.robot).map_err(user)?;
+    let opts = RecordOptions {
+        camera: args.camera.clone(),
+        replays: args.replays,
+        seed: args.seed,
+        layout: args.default_layout.then(|| task.default_layout()),
+        sensor: r2rgen::sim::SensorModel::default(),
+        template_density: 40_000.0,
+    };
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.set_message(format!("recording {} ({} camera)", task.name, args.camera));
+    let t0 = std::time::Instant::now();
+    let bundle = record(&task, rig, &opts, |done, _| {
+        bar.set_message(format!("recording {}: frame {done}", task.name));
+        bar.tick();
+    })
+    .map_err(user)?;
+    bar.set_message("writing the bundle");
+    bundle.write(&args.out).map_err(user)?;
+    bar.finish_and_clear();
+    tracing::info!(frames = bundle.frame_count(), "recorded");
+    print_json(&serde_json::json!({
+        "out": args.out, "task": task.name, "camera": args.camera, "frames": bundle.frame_count(),
+        "replays": bundle.recordings.len(), "segments": bundle.annotation.annotations.len(),
+        "seconds": t0.elapsed().as_secs_f64(),
+    }))
+}
+
+fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
+    use r2rgen::sim::preview;
+    use r2rgen::source::Bundle;
+    let b = Bundle::read(&args.dir).map_err(user)?;
+    let k = b.setup.camera.profile.intrinsics;
+    let n = b.frame_count();
+    let ranges = b.annotation.ranges();
+    let segments: Vec<serde_json::Value> = b
+        .annotation
+        .annotations
+        .iter()
+        .zip(&ranges)
+        .map(|(s, (a, z))| serde_json::json!({"type": s.kind, "frames": [a, z], "target": s.target, "in_hand": s.in_hand().collect::<Vec<_>>()}))
+        .collect();
+    let valid: Vec<f64> = b.recordings[0]
+        .frames
+        .iter()
+        .map(|f| f.depth_mm.iter().filter(|d| **d > 0).count() as f64 / f.depth_mm.len() as f64)
+        .collect();
+    if let Some(png) = &args.png {
+        let f = b.recordings[0].frames.get(args.frame).ok_or_else(|| {
+            user(anyhow!(
+                "--frame {} is out of range ({n} frames)",
+                args.frame
+            ))
+        })?;
+        let depth = r2rgen::camera::DepthImage::Millimetres {
+            width: k.width,
+            height: k.height,
+            data: f.depth_mm.clone(),
+        };
+        let mut masks = vec![[0u8, 0, 0]; (k.width * k.height) as usize];
+        for (j, o) in b.objects.iter().enumerate() {
+            let c = preview::ramp(((j as f32 + 1.0) * 0.618_034).fract());
+            for (m, px) in o.mask.iter().zip(masks.iter_mut()) {
+                if *m > 0 {
+                    *px = c;
+                }
+            }
+        }
+        let pic = preview::Picture::side_by_side(&[
+            preview::depth_picture(&depth, b.setup.camera.profile.depth_range.min_m, 2.5),
+            preview::Picture {
+                width: k.width,
+                height: k.height,
+                rgb: f.colour.clone(),
+            },
+            preview::Picture {
+                width: k.width,
+                height: k.height,
+                rgb: masks,
+            },
+        ]);
+        pic.write_png(png)
+            .map_err(|e| user(anyhow!("{}: {e}", png.display())))?;
+    }
+    print_json(&serde_json::json!({
+        "dir": args.dir, "robot": b.setup.robot, "task": b.setup.task, "camera": b.setup.camera.name,
+        "setup": b.setup.camera.setup, "rate_hz": b.setup.rate_hz, "frames": n, "replays": b.recordings.len(),
+        "resolution": [k.width, k.height], "objects": b.objects.iter().map(|o| serde_json::json!({"id": o.id, "template_points": o.template.len(), "mask_pixels": o.mask.iter().filter(|m| **m > 0).count()})).collect::<Vec<_>>(),
+        "segments": segments,
+        "valid_depth_fraction": {"min": valid.iter().cloned().fold(1.0, f64::min), "max": valid.iter().cloned().fold(0.0, f64::max)},
     }))
 }

@@ -246,3 +246,123 @@ fn bare_urdf_uses_its_deepest_link_and_dls() {
     let info = json(&out);
     assert_eq!(info["arms"][0]["ik"], "dls");
 }
+
+#[test]
+fn sim_record_writes_a_bundle_that_inspect_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bottle");
+    let o = out.to_str().unwrap();
+    let (code, stdout, err) = r2rgen(&[
+        "sim",
+        "record",
+        "--task",
+        "place_bottle",
+        "--seed",
+        "3",
+        "--replays",
+        "2",
+        "--out",
+        o,
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v = json(&stdout);
+    let frames = v["frames"].as_u64().unwrap();
+    assert!(frames > 20, "{frames} frames");
+    let png = dir.path().join("frame.png");
+    let (code, stdout, err) =
+        r2rgen(&["inspect", o, "--png", png.to_str().unwrap(), "--frame", "3"]);
+    assert_eq!(code, 0, "{err}");
+    let info = json(&stdout);
+    assert_eq!(info["frames"].as_u64().unwrap(), frames);
+    assert_eq!(info["replays"], 2);
+    assert_eq!(info["task"], "place_bottle");
+    // motion, grasp skill on the bottle, motion, place skill on the coaster with the bottle in hand
+    let seg = info["segments"].as_array().unwrap();
+    assert_eq!(seg.len(), 4);
+    assert_eq!(seg[1]["target"], serde_json::json!([1]));
+    assert_eq!(seg[3]["target"], serde_json::json!([2]));
+    assert_eq!(seg[3]["in_hand"], serde_json::json!([1]));
+    assert!(
+        info["objects"][0]["mask_pixels"].as_u64().unwrap() > 300,
+        "the bottle is visible in frame 0"
+    );
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+    // the same seed records the same bundle
+    let out2 = dir.path().join("bottle2");
+    r2rgen(&[
+        "sim",
+        "record",
+        "--task",
+        "place_bottle",
+        "--seed",
+        "3",
+        "--replays",
+        "2",
+        "--out",
+        out2.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        std::fs::read(out.join("recording_1.mcap")).unwrap(),
+        std::fs::read(out2.join("recording_1.mcap")).unwrap()
+    );
+    // refusing to overwrite, unknown task / camera, missing bundle: user errors
+    for (args, needle) in [
+        (vec!["sim", "record", "--out", o], "already exists"),
+        (
+            vec![
+                "sim",
+                "record",
+                "--task",
+                "juggle",
+                "--out",
+                "/tmp/r2rgen-never",
+            ],
+            "juggle",
+        ),
+        (
+            vec![
+                "sim",
+                "record",
+                "--camera",
+                "top",
+                "--out",
+                "/tmp/r2rgen-never",
+            ],
+            "top",
+        ),
+        (vec!["inspect", "/nonexistent/bundle"], "setup.toml"),
+    ] {
+        let (code, _, err) = r2rgen(&args);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn sim_render_writes_a_picture() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("r.png");
+    let (code, out, err) = r2rgen(&[
+        "sim",
+        "render",
+        "--robot",
+        "dual_piper",
+        "--exact",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v = json(&out);
+    assert!(v["valid_pixels"].as_u64().unwrap() > 100_000);
+    let (code, _, err) = r2rgen(&[
+        "sim",
+        "render",
+        "--camera",
+        "nope",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2);
+    assert!(err.contains("exterior"), "{err}");
+}

@@ -13,11 +13,21 @@ fn place_bottle_expert_succeeds_on_50_random_layouts() {
     let mut ok = 0;
     for seed in 0..50 {
         let layout = task.sample_layout(seed).unwrap();
-        let r = run_expert(&task, builtin_rig("ur5e").unwrap(), &layout, |_, _, _| Ok(())).unwrap_or_else(|e| panic!("seed {seed}: {e}"));
-        assert!(r.success, "seed {seed}: layout {layout:?} not solved; objects end at {:?}", r.episode.object_poses());
+        let r = run_expert(&task, builtin_rig("ur5e").unwrap(), &layout, |_, _, _| {
+            Ok(())
+        })
+        .unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+        assert!(
+            r.success,
+            "seed {seed}: layout {layout:?} not solved; objects end at {:?}",
+            r.episode.object_poses()
+        );
         // the bottle ended upright on the coaster, nothing else moved
         let poses = r.episode.object_poses();
-        assert!((poses[1].translation.vector - layout[1].world_from_obj().translation.vector).norm() < 1e-12);
+        assert!(
+            (poses[1].translation.vector - layout[1].world_from_obj().translation.vector).norm()
+                < 1e-12
+        );
         ok += 1;
     }
     assert_eq!(ok, 50);
@@ -31,10 +41,22 @@ fn upright_on_rejects_wrong_end_states() {
     let good = iso_from_xyz_rpy([-0.2, 0.1, top], [0.0, 0.0, 1.0]);
     assert!(task.succeeded(&[good, coaster]));
     for (what, bottle) in [
-        ("3 cm off centre", iso_from_xyz_rpy([-0.17, 0.1, top], [0.0; 3])),
-        ("on the table beside it", iso_from_xyz_rpy([-0.2, 0.2, 0.0], [0.0; 3])),
-        ("tilted 20 degrees", iso_from_xyz_rpy([-0.2, 0.1, top], [0.35, 0.0, 0.0])),
-        ("floating above it", iso_from_xyz_rpy([-0.2, 0.1, top + 0.05], [0.0; 3])),
+        (
+            "3 cm off centre",
+            iso_from_xyz_rpy([-0.17, 0.1, top], [0.0; 3]),
+        ),
+        (
+            "on the table beside it",
+            iso_from_xyz_rpy([-0.2, 0.2, 0.0], [0.0; 3]),
+        ),
+        (
+            "tilted 20 degrees",
+            iso_from_xyz_rpy([-0.2, 0.1, top], [0.35, 0.0, 0.0]),
+        ),
+        (
+            "floating above it",
+            iso_from_xyz_rpy([-0.2, 0.1, top + 0.05], [0.0; 3]),
+        ),
     ] {
         assert!(!task.succeeded(&[bottle, coaster]), "{what} must fail");
     }
@@ -59,7 +81,12 @@ fn grasp_attaches_follows_and_settles_and_never_grabs_air() {
         let n = ((p - from).norm() / 0.01).ceil().max(1.0) as usize;
         for k in 1..=n {
             frame += 1;
-            ep.step(frame, &down(from.lerp(&p, k as f64 / n as f64)), ep.robot().width[0]).unwrap();
+            ep.step(
+                frame,
+                &down(from.lerp(&p, k as f64 / n as f64)),
+                ep.robot().width[0],
+            )
+            .unwrap();
         }
         frame += 1;
         ep.step(frame, &down(p), w).unwrap();
@@ -84,6 +111,10 @@ fn grasp_attaches_follows_and_settles_and_never_grabs_air() {
     go(&mut ep, over + Vector3::new(0.05, 0.15, 0.12), 0.09);
     assert!(ep.attached.is_none());
     let p = ep.object_poses()[0];
-    assert!(p.translation.z.abs() < 1e-12, "rests on the table, z = {}", p.translation.z);
+    assert!(
+        p.translation.z.abs() < 1e-12,
+        "rests on the table, z = {}",
+        p.translation.z
+    );
     assert!((p.rotation * Vector3::z()).z > 1.0 - 1e-12, "upright");
 }

@@ -19,12 +19,12 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum CameraError {
     /// A profile file could not be read.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
         /// The underlying error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// A profile is malformed or has an invalid field.
     #[error("{path}: {what}")]

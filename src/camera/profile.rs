@@ -70,7 +70,7 @@ impl CameraProfile {
     pub fn load(path: &Path) -> Result<Self, CameraError> {
         let text = std::fs::read_to_string(path).map_err(|source| CameraError::Io {
             path: path.into(),
-            source,
+            error: source,
         })?;
         Self::from_toml_str(&text, path)
     }

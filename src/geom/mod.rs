@@ -29,12 +29,12 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum GeomError {
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
         /// The underlying error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// A PLY file is malformed.
     #[error("{path}: PLY {what}")]

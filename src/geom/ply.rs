@@ -104,7 +104,7 @@ struct Element {
 pub fn read_ply(path: &Path) -> Result<PointCloud, GeomError> {
     let bytes = std::fs::read(path).map_err(|source| GeomError::Io {
         path: path.into(),
-        source,
+        error: source,
     })?;
     parse_ply(&bytes).map_err(|what| GeomError::Ply {
         path: path.into(),
@@ -318,7 +318,7 @@ fn push_vertex(cloud: &mut PointCloud, vals: &[f64], xyz: [usize; 3], colour: Op
 pub fn write_ply(path: &Path, cloud: &PointCloud, format: PlyFormat) -> Result<(), GeomError> {
     let io = |source| GeomError::Io {
         path: path.into(),
-        source,
+        error: source,
     };
     let mut buf: Vec<u8> = Vec::with_capacity(200 + cloud.len() * 15);
     let fmt = match format {

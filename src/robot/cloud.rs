@@ -127,8 +127,17 @@ impl ArmCloudSampler {
 
 /// Appends `round(density × area)` points drawn uniformly by area on the
 /// triangles of `mesh` (its frame, metres) to `out`.
-pub fn sample_surface<R: Rng + ?Sized>(mesh: &super::TriMesh, density_per_m2: f64, rng: &mut R, out: &mut Vec<Vec3>) {
-    let areas: Vec<f64> = mesh.triangles.iter().map(|t| mesh.triangle_area(t) as f64).collect();
+pub fn sample_surface<R: Rng + ?Sized>(
+    mesh: &super::TriMesh,
+    density_per_m2: f64,
+    rng: &mut R,
+    out: &mut Vec<Vec3>,
+) {
+    let areas: Vec<f64> = mesh
+        .triangles
+        .iter()
+        .map(|t| mesh.triangle_area(t) as f64)
+        .collect();
     let area: f64 = areas.iter().sum();
     let n = (area * density_per_m2).round() as usize;
     if n == 0 || area <= 0.0 {

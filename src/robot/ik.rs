@@ -48,13 +48,12 @@ pub enum IkError {
         target: Isometry3<f64>,
     },
     /// A trajectory frame failed.
-    #[error("IK failed at trajectory frame {frame}: {source}")]
+    #[error("IK failed at trajectory frame {frame}: {error}")]
     Frame {
         /// Frame index.
         frame: usize,
         /// The failure.
-        #[source]
-        source: Box<IkError>,
+        error: Box<IkError>,
     },
     /// The seed has the wrong length.
     #[error("IK seed has {got} values, chain has {expected} joints")]
@@ -590,7 +589,7 @@ pub fn solve_trajectory(
         let prev = out.last().map(|v| v.as_slice()).unwrap_or(seed);
         let q = solver.solve(target, prev).map_err(|e| IkError::Frame {
             frame,
-            source: Box::new(e),
+            error: Box::new(e),
         })?;
         if frame > 0 {
             for (i, (a, b)) in q.iter().zip(prev).enumerate() {

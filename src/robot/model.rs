@@ -81,7 +81,7 @@ impl RobotModel {
     pub fn load(path: &Path) -> Result<Self, RobotError> {
         let text = std::fs::read_to_string(path).map_err(|source| RobotError::Io {
             path: path.into(),
-            source,
+            error: source,
         })?;
         Self::from_urdf_str(&text, path)
     }

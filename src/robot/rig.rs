@@ -326,7 +326,7 @@ impl Rig {
         };
         let text = read(path).map_err(|source| RobotError::Io {
             path: path.into(),
-            source,
+            error: source,
         })?;
         let f: RigFile = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
         let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
@@ -334,7 +334,7 @@ impl Rig {
             let p = dir.join(rel);
             let t = read(&p).map_err(|source| RobotError::Io {
                 path: p.clone(),
-                source,
+                error: source,
             })?;
             RobotModel::from_urdf_str(&t, &p)
         };

@@ -19,13 +19,12 @@ use crate::robot::{IkError, IkSolver, RobotError};
 #[derive(Debug, thiserror::Error)]
 pub enum EpisodeError {
     /// The commanded pose is unreachable or flips branch.
-    #[error("frame {frame}: {source}")]
+    #[error("frame {frame}: {error}")]
     Ik {
         /// Frame index.
         frame: usize,
         /// Why.
-        #[source]
-        source: IkError,
+        error: IkError,
     },
     /// A robot model error.
     #[error(transparent)]
@@ -50,7 +49,11 @@ pub struct Episode {
 
 impl Episode {
     /// The task at `layout` (one table pose per object) with its rig docked at the table.
-    pub fn new(task: TaskSpec, rig: crate::robot::Rig, layout: &[super::task::TablePose]) -> Result<Self, EpisodeError> {
+    pub fn new(
+        task: TaskSpec,
+        rig: crate::robot::Rig,
+        layout: &[super::task::TablePose],
+    ) -> Result<Self, EpisodeError> {
         let table = TableSpec::default();
         let robot = SimRobot::docked(rig, &table)?;
         let solver = robot.rig.arms[0].ik_solver()?;
@@ -58,7 +61,17 @@ impl Episode {
         let first_object = bodies.len();
         bodies.extend(task.bodies(layout));
         // at 5 Hz a UR joint at 180 deg/s moves 0.63 rad per frame; stay well inside
-        Ok(Self { task, world: World { bodies, robot: Some(robot) }, first_object, attached: None, solver, max_joint_step: 0.5 })
+        Ok(Self {
+            task,
+            world: World {
+                bodies,
+                robot: Some(robot),
+            },
+            first_object,
+            attached: None,
+            solver,
+            max_joint_step: 0.5,
+        })
     }
 
     /// The scene.
@@ -69,16 +82,25 @@ impl Episode {
     /// The robot (always present in an episode).
     pub fn robot(&self) -> &SimRobot {
         // an Episode is only built with a robot
-        self.world.robot.as_ref().unwrap_or_else(|| unreachable_robot())
+        self.world
+            .robot
+            .as_ref()
+            .unwrap_or_else(|| unreachable_robot())
     }
 
     fn robot_mut(&mut self) -> &mut SimRobot {
-        self.world.robot.as_mut().unwrap_or_else(|| unreachable_robot())
+        self.world
+            .robot
+            .as_mut()
+            .unwrap_or_else(|| unreachable_robot())
     }
 
     /// `world_from_obj` of every task object, id order.
     pub fn object_poses(&self) -> Vec<Isometry3<f64>> {
-        self.world.bodies[self.first_object..].iter().map(|b| b.world_from_body).collect()
+        self.world.bodies[self.first_object..]
+            .iter()
+            .map(|b| b.world_from_body)
+            .collect()
     }
 
     /// `world_from_ee` now.
@@ -89,16 +111,30 @@ impl Episode {
     /// Executes one command: TCP to `world_from_ee` (via IK seeded with the
     /// current joints; a jump larger than `max_joint_step` is an error) and
     /// the gripper to `width` (limited by a grasped object).
-    pub fn step(&mut self, frame: usize, world_from_ee: &Isometry3<f64>, width: f64) -> Result<(), EpisodeError> {
+    pub fn step(
+        &mut self,
+        frame: usize,
+        world_from_ee: &Isometry3<f64>,
+        width: f64,
+    ) -> Result<(), EpisodeError> {
         let base_from_ee = self.robot().world_from_arm_base(0).inverse() * world_from_ee;
         let seed = self.robot().q[0].clone();
-        let q = self.solver.solve(&base_from_ee, &seed).map_err(|source| EpisodeError::Ik { frame, source })?;
+        let q = self
+            .solver
+            .solve(&base_from_ee, &seed)
+            .map_err(|error| EpisodeError::Ik { frame, error })?;
         for (i, (a, b)) in q.iter().zip(&seed).enumerate() {
             if (a - b).abs() > self.max_joint_step {
                 let joint = self.robot().rig.arms[0].chain.joints[i].name.clone();
                 return Err(EpisodeError::Ik {
                     frame,
-                    source: IkError::BranchFlip { frame, joint, jump: (a - b).abs(), max: self.max_joint_step, target: base_from_ee },
+                    error: IkError::BranchFlip {
+                        frame,
+                        joint,
+                        jump: (a - b).abs(),
+                        max: self.max_joint_step,
+                        target: base_from_ee,
+                    },
                 });
             }
         }
@@ -107,10 +143,8 @@ impl Episode {
         let world_from_ee = self.world_from_ee()?;
         let closing = width < was_width - 1e-6;
         let opening = width > was_width + 1e-6;
-        if opening {
-            if let Some((k, _)) = self.attached.take() {
-                self.settle(k);
-            }
+        if opening && let Some((k, _)) = self.attached.take() {
+            self.settle(k);
         }
         if closing && self.attached.is_none() {
             self.attached = self.object_between_fingers(&world_from_ee).map(|k| {
@@ -125,7 +159,10 @@ impl Episode {
             }
             self.world.bodies[self.first_object + k].world_from_body = world_from_ee * ee_from_obj;
         }
-        let max_w = self.robot().rig.arms[0].gripper.as_ref().map_or(0.0, |g| g.max_width);
+        let max_w = self.robot().rig.arms[0]
+            .gripper
+            .as_ref()
+            .map_or(0.0, |g| g.max_width);
         self.robot_mut().width[0] = w.clamp(0.0, max_w);
         Ok(())
     }
@@ -137,7 +174,9 @@ impl Episode {
             o.grasp?;
             let obj = self.world.bodies[self.first_object + k].world_from_body;
             let local = obj.inverse() * nalgebra::Point3::from(tcp);
-            let inside = local.coords.xy().norm() <= o.footprint_radius() && local.z >= 0.0 && local.z <= o.height();
+            let inside = local.coords.xy().norm() <= o.footprint_radius()
+                && local.z >= 0.0
+                && local.z <= o.height();
             inside.then_some(k)
         })
     }
@@ -158,9 +197,13 @@ impl Episode {
                 support = top;
             }
         }
-        let yaw = (pose.rotation * Vector3::x()).y.atan2((pose.rotation * Vector3::x()).x);
-        self.world.bodies[self.first_object + k].world_from_body =
-            Isometry3::from_parts(Translation3::new(p.x, p.y, support), UnitQuaternion::from_euler_angles(0.0, 0.0, yaw));
+        let yaw = (pose.rotation * Vector3::x())
+            .y
+            .atan2((pose.rotation * Vector3::x()).x);
+        self.world.bodies[self.first_object + k].world_from_body = Isometry3::from_parts(
+            Translation3::new(p.x, p.y, support),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+        );
     }
 
     /// Whether the task's success predicate holds now.
@@ -171,7 +214,10 @@ impl Episode {
 
 impl std::fmt::Debug for Episode {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Episode").field("task", &self.task.name).field("attached", &self.attached).finish_non_exhaustive()
+        f.debug_struct("Episode")
+            .field("task", &self.task.name)
+            .field("attached", &self.attached)
+            .finish_non_exhaustive()
     }
 }
 

@@ -56,12 +56,20 @@ struct Builder {
 }
 
 impl Builder {
-    fn segment(&mut self, kind: SegmentKind, target: Vec<u32>, hand: Vec<u32>, moves: &[(Isometry3<f64>, f64)]) {
+    fn segment(
+        &mut self,
+        kind: SegmentKind,
+        target: Vec<u32>,
+        hand: Vec<u32>,
+        moves: &[(Isometry3<f64>, f64)],
+    ) {
         let start = self.plan.commands.len();
         for (pose, width) in moves {
             self.move_to(*pose, *width);
         }
-        self.plan.segments.push((kind, target, hand, self.plan.commands.len() - start));
+        self.plan
+            .segments
+            .push((kind, target, hand, self.plan.commands.len() - start));
     }
 
     /// Straight line (slerped rotation) to `pose`, then the gripper to `width` over two frames.
@@ -69,7 +77,9 @@ impl Builder {
         let a = self.cur.world_from_ee;
         let dist = (pose.translation.vector - a.translation.vector).norm();
         let turn = a.rotation.angle_to(&pose.rotation);
-        let n = ((dist / MAX_STEP_M).max(turn / MAX_TURN_RAD)).ceil().max(1.0) as usize;
+        let n = ((dist / MAX_STEP_M).max(turn / MAX_TURN_RAD))
+            .ceil()
+            .max(1.0) as usize;
         if dist > 1e-9 || turn > 1e-9 {
             for k in 1..=n {
                 let s = k as f64 / n as f64;
@@ -91,7 +101,8 @@ impl Builder {
 
 /// A TCP pose pointing straight down at `xyz` with the fingers closing along world `yaw`.
 fn down(xyz: Vector3<f64>, yaw: f64) -> Isometry3<f64> {
-    let r = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw) * UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+    let r = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw)
+        * UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
     Isometry3::from_parts(Translation3::from(xyz), r)
 }
 
@@ -105,13 +116,23 @@ fn finger_yaw(world_from_ee: &Isometry3<f64>) -> f64 {
 /// the object poses (id order). Pick-and-place tasks grasp from above,
 /// lift, carry at a safe height, place and retreat.
 pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan {
-    let mut b = Builder { cur: start, plan: Plan { commands: Vec::new(), segments: Vec::new() } };
+    let mut b = Builder {
+        cur: start,
+        plan: Plan {
+            commands: Vec::new(),
+            segments: Vec::new(),
+        },
+    };
     let yaw = finger_yaw(&start.world_from_ee);
     match &task.success {
-        Success::UprightOn { object, support, .. } => {
+        Success::UprightOn {
+            object, support, ..
+        } => {
             let (oi, si) = (*object as usize - 1, *support as usize - 1);
             let obj = &task.objects[oi];
-            let grasp = obj.grasp.map_or((obj.height() * 0.7, 0.0), |g| (g.height, g.width));
+            let grasp = obj
+                .grasp
+                .map_or((obj.height() * 0.7, 0.0), |g| (g.height, g.width));
             let open = (grasp.1 + 0.03).min(0.105);
             let o = objects[oi].translation.vector;
             let s = objects[si].translation.vector;
@@ -119,19 +140,40 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
             let above = 0.10;
             let carry = obj.height() + 0.12;
             let at = |p: Vector3<f64>, z: f64| down(Vector3::new(p.x, p.y, z), yaw);
-            b.segment(SegmentKind::Motion, vec![], vec![], &[(at(o, o.z + grasp.0 + above), open)]);
+            b.segment(
+                SegmentKind::Motion,
+                vec![],
+                vec![],
+                &[(at(o, o.z + grasp.0 + above), open)],
+            );
             b.segment(
                 SegmentKind::Skill,
                 vec![*object],
                 vec![],
-                &[(at(o, o.z + grasp.0), open), (at(o, o.z + grasp.0), 0.0), (at(o, o.z + carry), 0.0)],
+                &[
+                    (at(o, o.z + grasp.0), open),
+                    (at(o, o.z + grasp.0), 0.0),
+                    (at(o, o.z + carry), 0.0),
+                ],
             );
-            b.segment(SegmentKind::Motion, vec![], vec![], &[(at(s, place_z + carry), 0.0), (at(s, place_z + grasp.0 + 0.02), 0.0)]);
+            b.segment(
+                SegmentKind::Motion,
+                vec![],
+                vec![],
+                &[
+                    (at(s, place_z + carry), 0.0),
+                    (at(s, place_z + grasp.0 + 0.02), 0.0),
+                ],
+            );
             b.segment(
                 SegmentKind::Skill,
                 vec![*support],
                 vec![*object],
-                &[(at(s, place_z + grasp.0), 0.0), (at(s, place_z + grasp.0), open), (at(s, place_z + grasp.0 + above), open)],
+                &[
+                    (at(s, place_z + grasp.0), 0.0),
+                    (at(s, place_z + grasp.0), open),
+                    (at(s, place_z + grasp.0 + above), open),
+                ],
             );
         }
     }

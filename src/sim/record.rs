@@ -16,8 +16,8 @@ use crate::camera::DepthImage;
 use crate::geom::PointCloud;
 use crate::robot::{Rig, sample_surface};
 use crate::source::{
-    Annotation, ArmFrame, BaseSection, Bundle, CameraSection, CameraSetup, EmptyScene, Frame, ObjectTrack, Recording, Setup,
-    rows_from_iso,
+    Annotation, ArmFrame, BaseSection, Bundle, CameraSection, CameraSetup, EmptyScene, Frame,
+    ObjectTrack, Recording, Setup, rows_from_iso,
 };
 
 /// What to record.
@@ -59,7 +59,10 @@ pub fn run_expert(
     mut on_frame: impl FnMut(usize, &Episode, &Command) -> Result<(), EpisodeError>,
 ) -> Result<Rollout, EpisodeError> {
     let mut ep = Episode::new(task.clone(), rig, layout)?;
-    let start = Command { world_from_ee: ep.world_from_ee()?, width: ep.robot().width[0] };
+    let start = Command {
+        world_from_ee: ep.world_from_ee()?,
+        width: ep.robot().width[0],
+    };
     let p = plan(task, start, &ep.object_poses());
     let mut commands = p.commands.clone();
     // the last frame holds its pose
@@ -78,7 +81,12 @@ pub fn run_expert(
     if let Some(last) = segments.last_mut() {
         last.frame = commands.len() - 1;
     }
-    Ok(Rollout { episode: ep, commands, segments, success })
+    Ok(Rollout {
+        episode: ep,
+        commands,
+        segments,
+        success,
+    })
 }
 
 /// Errors of recording.
@@ -93,21 +101,36 @@ pub enum RecordError {
 }
 
 /// Records `task` into a [`Bundle`] (not yet written).
-pub fn record(task: &TaskSpec, rig: Rig, opts: &RecordOptions, mut progress: impl FnMut(usize, usize)) -> Result<Bundle, RecordError> {
+pub fn record(
+    task: &TaskSpec,
+    rig: Rig,
+    opts: &RecordOptions,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Bundle, RecordError> {
     let cam = rig
         .cameras
         .iter()
         .position(|c| c.name == opts.camera)
-        .ok_or_else(|| RecordError::Invalid(format!("rig {} has no camera '{}'", rig.name, opts.camera)))?;
+        .ok_or_else(|| {
+            RecordError::Invalid(format!("rig {} has no camera '{}'", rig.name, opts.camera))
+        })?;
     if !(1..=3).contains(&opts.replays) {
-        return Err(RecordError::Invalid(format!("replays must be 1 to 3, got {}", opts.replays)));
+        return Err(RecordError::Invalid(format!(
+            "replays must be 1 to 3, got {}",
+            opts.replays
+        )));
     }
     let layout = match &opts.layout {
         Some(l) => l.clone(),
-        None => task.sample_layout(opts.seed).map_err(|e| RecordError::Invalid(e.to_string()))?,
+        None => task
+            .sample_layout(opts.seed)
+            .map_err(|e| RecordError::Invalid(e.to_string()))?,
     };
     let profile = rig.cameras[cam].profile.clone();
-    let sensor = SensorModel { range: profile.depth_range, ..opts.sensor };
+    let sensor = SensorModel {
+        range: profile.depth_range,
+        ..opts.sensor
+    };
     let k = profile.intrinsics;
     let mut soup = TriangleSoup::default();
     let mut target = RenderTarget::new(k.width, k.height);
@@ -121,12 +144,17 @@ pub fn record(task: &TaskSpec, rig: Rig, opts: &RecordOptions, mut progress: imp
         let robot = ep.robot();
         let world_from_cam = robot.world_from_cam(cam)?;
         let cam_from_world = world_from_cam.inverse();
-        ep.world().render(&cam_from_world, &k, &mut soup, &mut target)?;
+        ep.world()
+            .render(&cam_from_world, &k, &mut soup, &mut target)?;
         if t == 0 {
             masks = (0..task.objects.len())
                 .map(|j| {
                     let id = (ep.first_object + j + 1) as u16;
-                    target.body.iter().map(|b| if *b == id { 255 } else { 0 }).collect()
+                    target
+                        .body
+                        .iter()
+                        .map(|b| if *b == id { 255 } else { 0 })
+                        .collect()
                 })
                 .collect();
             first_world = Some(ep.world().clone());
@@ -146,26 +174,51 @@ pub fn record(task: &TaskSpec, rig: Rig, opts: &RecordOptions, mut progress: imp
             action_gripper_width: c.width,
         };
         for (r, rec) in recordings.iter_mut().enumerate() {
-            let seed = opts.seed.wrapping_mul(1_000_003).wrapping_add((r as u64) << 32).wrapping_add(t as u64);
+            let seed = opts
+                .seed
+                .wrapping_mul(1_000_003)
+                .wrapping_add((r as u64) << 32)
+                .wrapping_add(t as u64);
             let DepthImage::Millimetres { data, .. } = sensor.capture(&target, seed) else {
-                return Err(EpisodeError::Robot(crate::robot::RobotError::InvalidArgument { name: "sensor", why: "expected millimetres".into() }));
+                return Err(EpisodeError::Robot(
+                    crate::robot::RobotError::InvalidArgument {
+                        name: "sensor",
+                        why: "expected millimetres".into(),
+                    },
+                ));
             };
-            rec.frames.push(Frame { depth_mm: data, colour: target.rgb.clone(), world_from_cam, arms: vec![arm.clone()] });
+            rec.frames.push(Frame {
+                depth_mm: data,
+                colour: target.rgb.clone(),
+                world_from_cam,
+                arms: vec![arm.clone()],
+            });
         }
         total += 1;
         progress(total, 0);
         Ok(())
     })?;
     if !rollout.success {
-        return Err(RecordError::Invalid(format!("the expert did not solve {} from layout {layout:?}", task.name)));
+        return Err(RecordError::Invalid(format!(
+            "the expert did not solve {} from layout {layout:?}",
+            task.name
+        )));
     }
     // the empty scene: the first frame's world without the task objects
     let mut empty = first_world.ok_or_else(|| RecordError::Invalid("no frames".into()))?;
     empty.bodies.truncate(rollout.episode.first_object);
-    let robot0 = empty.robot.clone().ok_or_else(|| RecordError::Invalid("no robot".into()))?;
+    let robot0 = empty
+        .robot
+        .clone()
+        .ok_or_else(|| RecordError::Invalid("no robot".into()))?;
     let world_from_cam0 = robot0.world_from_cam(cam).map_err(EpisodeError::from)?;
-    empty.render(&world_from_cam0.inverse(), &k, &mut soup, &mut target).map_err(EpisodeError::from)?;
-    let DepthImage::Millimetres { data: empty_depth, .. } = sensor.capture(&target, opts.seed ^ 0xE3E3) else {
+    empty
+        .render(&world_from_cam0.inverse(), &k, &mut soup, &mut target)
+        .map_err(EpisodeError::from)?;
+    let DepthImage::Millimetres {
+        data: empty_depth, ..
+    } = sensor.capture(&target, opts.seed ^ 0xE3E3)
+    else {
         return Err(RecordError::Invalid("sensor returned metres".into()));
     };
     let mut objects = Vec::new();
@@ -173,15 +226,26 @@ pub fn record(task: &TaskSpec, rig: Rig, opts: &RecordOptions, mut progress: imp
         let mut rng = ChaCha8Rng::seed_from_u64(o.id as u64);
         let mut pts = Vec::new();
         sample_surface(&o.mesh(), opts.template_density, &mut rng, &mut pts);
-        objects.push(ObjectTrack { id: o.id, template: PointCloud::from_xyz(pts), mask: masks[j].clone(), cam_from_obj: poses[j].clone() });
+        objects.push(ObjectTrack {
+            id: o.id,
+            template: PointCloud::from_xyz(pts),
+            mask: masks[j].clone(),
+            cam_from_obj: poses[j].clone(),
+        });
     }
     let annotation = Annotation {
-        masks: task.objects.iter().map(|o| (o.id, format!("masks/{}.png", o.id))).collect(),
+        masks: task
+            .objects
+            .iter()
+            .map(|o| (o.id, format!("masks/{}.png", o.id)))
+            .collect(),
         arms: vec![arm_name],
         annotations: rollout.segments.clone(),
     };
     let (setup_kind, calibration) = match rig.camera_mount(cam, 0, robot0.lift) {
-        crate::camera::CameraMount::Exterior { base_from_cam } => (CameraSetup::Exterior, base_from_cam),
+        crate::camera::CameraMount::Exterior { base_from_cam } => {
+            (CameraSetup::Exterior, base_from_cam)
+        }
         crate::camera::CameraMount::Wrist { ee_from_cam } => (CameraSetup::Wrist, ee_from_cam),
     };
     let setup = Setup {
@@ -189,8 +253,26 @@ pub fn record(task: &TaskSpec, rig: Rig, opts: &RecordOptions, mut progress: imp
         task: Some(task.name.clone()),
         rate_hz: 5.0,
         replays: opts.replays,
-        camera: CameraSection { name: opts.camera.clone(), setup: setup_kind, arm: rig.arms[0].name.clone(), calibration: rows_from_iso(&calibration), profile },
-        base: BaseSection { world_from_mobile_base: rows_from_iso(&robot0.world_from_mobile_base), lift: robot0.lift },
+        camera: CameraSection {
+            name: opts.camera.clone(),
+            setup: setup_kind,
+            arm: rig.arms[0].name.clone(),
+            calibration: rows_from_iso(&calibration),
+            profile,
+        },
+        base: BaseSection {
+            world_from_mobile_base: rows_from_iso(&robot0.world_from_mobile_base),
+            lift: robot0.lift,
+        },
     };
-    Ok(Bundle { setup, annotation, recordings, objects, empty_scene: EmptyScene { depth_mm: empty_depth, colour: target.rgb.clone() } })
+    Ok(Bundle {
+        setup,
+        annotation,
+        recordings,
+        objects,
+        empty_scene: EmptyScene {
+            depth_mm: empty_depth,
+            colour: target.rgb.clone(),
+        },
+    })
 }

@@ -14,7 +14,10 @@ use crate::geom::{Rgb, iso_from_xyz_rpy};
 use crate::robot::TriMesh;
 
 /// Tasks compiled into the binary: name → TOML.
-const BUILTIN: &[(&str, &str)] = &[("place_bottle", include_str!("../../configs/tasks/place_bottle.toml"))];
+const BUILTIN: &[(&str, &str)] = &[(
+    "place_bottle",
+    include_str!("../../configs/tasks/place_bottle.toml"),
+)];
 
 /// Names of the built-in tasks.
 pub fn builtin_task_names() -> impl Iterator<Item = &'static str> {
@@ -148,7 +151,12 @@ impl ObjectSpec {
         for p in &self.parts {
             let (local, xyz, rpy) = match p {
                 Part::Box { size, xyz, rpy } => (TriMesh::cuboid(*size), xyz, rpy),
-                Part::Cylinder { radius, length, xyz, rpy } => (TriMesh::cylinder(*radius, *length, 32), xyz, rpy),
+                Part::Cylinder {
+                    radius,
+                    length,
+                    xyz,
+                    rpy,
+                } => (TriMesh::cylinder(*radius, *length, 32), xyz, rpy),
             };
             m.append_transformed(&local, &iso_from_xyz_rpy(*xyz, *rpy));
         }
@@ -157,12 +165,20 @@ impl ObjectSpec {
 
     /// Radius of the object's footprint around its frame origin (m).
     pub fn footprint_radius(&self) -> f64 {
-        self.mesh().vertices.iter().map(|v| (v.x as f64).hypot(v.y as f64)).fold(0.0, f64::max)
+        self.mesh()
+            .vertices
+            .iter()
+            .map(|v| (v.x as f64).hypot(v.y as f64))
+            .fold(0.0, f64::max)
     }
 
     /// Height of the object's top above its frame (m).
     pub fn height(&self) -> f64 {
-        self.mesh().vertices.iter().map(|v| v.z as f64).fold(0.0, f64::max)
+        self.mesh()
+            .vertices
+            .iter()
+            .map(|v| v.z as f64)
+            .fold(0.0, f64::max)
     }
 }
 
@@ -207,32 +223,53 @@ pub struct TaskSpec {
 impl TaskSpec {
     /// A built-in task by name.
     pub fn builtin(name: &str) -> Result<Self, TaskError> {
-        let (_, text) = BUILTIN.iter().find(|(n, _)| *n == name).ok_or_else(|| TaskError::Config {
-            path: PathBuf::from(format!("builtin:{name}")),
-            what: format!("no built-in task '{name}' (have: {})", builtin_task_names().collect::<Vec<_>>().join(", ")),
-        })?;
+        let (_, text) =
+            BUILTIN
+                .iter()
+                .find(|(n, _)| *n == name)
+                .ok_or_else(|| TaskError::Config {
+                    path: PathBuf::from(format!("builtin:{name}")),
+                    what: format!(
+                        "no built-in task '{name}' (have: {})",
+                        builtin_task_names().collect::<Vec<_>>().join(", ")
+                    ),
+                })?;
         Self::from_toml_str(text, Path::new(&format!("builtin:{name}")))
     }
 
     /// Parses and checks a task file.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self, TaskError> {
-        let err = |what: String| TaskError::Config { path: path.into(), what };
+        let err = |what: String| TaskError::Config {
+            path: path.into(),
+            what,
+        };
         let t: Self = toml::from_str(text).map_err(|e| err(e.to_string()))?;
         for (i, o) in t.objects.iter().enumerate() {
             if o.id as usize != i + 1 {
-                return Err(err(format!("objects[{i}]: ids must be 1..K in order, got {}", o.id)));
+                return Err(err(format!(
+                    "objects[{i}]: ids must be 1..K in order, got {}",
+                    o.id
+                )));
             }
             if o.parts.is_empty() {
                 return Err(err(format!("object {}: no parts", o.name)));
             }
             if !o.region.contains(&o.layout) {
-                return Err(err(format!("object {}: default layout is outside its region", o.name)));
+                return Err(err(format!(
+                    "object {}: default layout is outside its region",
+                    o.name
+                )));
             }
         }
         let known = |id: u32| id >= 1 && id as usize <= t.objects.len();
-        let Success::UprightOn { object, support, .. } = &t.success;
+        let Success::UprightOn {
+            object, support, ..
+        } = &t.success;
         if !known(*object) || !known(*support) {
-            return Err(err(format!("success: unknown object id (have 1..{})", t.objects.len())));
+            return Err(err(format!(
+                "success: unknown object id (have 1..{})",
+                t.objects.len()
+            )));
         }
         Ok(t)
     }
@@ -269,27 +306,49 @@ impl TaskSpec {
                 .iter()
                 .map(|o| {
                     let r = &o.region;
-                    let pick = |rng: &mut ChaCha8Rng, a: [f64; 2]| if a[1] > a[0] { rng.random_range(a[0]..=a[1]) } else { a[0] };
-                    TablePose { x: pick(&mut rng, r.x), y: pick(&mut rng, r.y), yaw: pick(&mut rng, r.yaw) }
+                    let pick = |rng: &mut ChaCha8Rng, a: [f64; 2]| {
+                        if a[1] > a[0] {
+                            rng.random_range(a[0]..=a[1])
+                        } else {
+                            a[0]
+                        }
+                    };
+                    TablePose {
+                        x: pick(&mut rng, r.x),
+                        y: pick(&mut rng, r.y),
+                        yaw: pick(&mut rng, r.yaw),
+                    }
                 })
                 .collect();
             let clear = (0..layout.len()).all(|i| {
                 (i + 1..layout.len()).all(|j| {
-                    (layout[i].x - layout[j].x).hypot(layout[i].y - layout[j].y) > radii[i] + radii[j] + 0.02
+                    (layout[i].x - layout[j].x).hypot(layout[i].y - layout[j].y)
+                        > radii[i] + radii[j] + 0.02
                 })
             });
             if clear {
                 return Ok(layout);
             }
         }
-        Err(TaskError::NoLayout { task: self.name.clone(), tries })
+        Err(TaskError::NoLayout {
+            task: self.name.clone(),
+            tries,
+        })
     }
 
     /// Whether the task is solved with the objects at `world_from_obj` (id order).
     pub fn succeeded(&self, world_from_obj: &[Isometry3<f64>]) -> bool {
         match &self.success {
-            Success::UprightOn { object, support, tolerance_m, max_tilt_deg } => {
-                let (o, s) = (&world_from_obj[*object as usize - 1], &world_from_obj[*support as usize - 1]);
+            Success::UprightOn {
+                object,
+                support,
+                tolerance_m,
+                max_tilt_deg,
+            } => {
+                let (o, s) = (
+                    &world_from_obj[*object as usize - 1],
+                    &world_from_obj[*support as usize - 1],
+                );
                 let d = o.translation.vector - s.translation.vector;
                 let up = o.rotation * Vector3::z();
                 let support_top = s.translation.z + self.objects[*support as usize - 1].height();

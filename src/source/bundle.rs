@@ -495,7 +495,7 @@ fn unit_quaternion(q: nalgebra::Quaternion<f64>) -> UnitQuaternion<f64> {
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> SourceError + '_ {
     move |source| SourceError::Io {
         path: path.into(),
-        source,
+        error: source,
     }
 }
 

@@ -18,12 +18,12 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum SourceError {
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
         /// The underlying error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// A field is missing, malformed or inconsistent.
     #[error("{path}: {field}{}: {what}", frame.map(|f| format!(" (frame {f})")).unwrap_or_default())]

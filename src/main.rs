@@ -76,6 +76,14 @@ enum SimCmd {
     Render(RenderArgs),
     /// Run a task's scripted expert and write a source bundle.
     Record(RecordArgs),
+    /// Execute a bundle's recorded actions in the sim from its first-frame layout; prints whether the task succeeded.
+    Replay(ReplayArgs),
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    /// Bundle directory.
+    dir: PathBuf,
 }
 
 #[derive(Args)]
@@ -216,6 +224,7 @@ fn main() -> ExitCode {
         Command::Robot(cmd) => robot_cmd(cmd),
         Command::Sim(SimCmd::Render(args)) => sim_render(&args),
         Command::Sim(SimCmd::Record(args)) => sim_record(&args),
+        Command::Sim(SimCmd::Replay(args)) => sim_replay(&args),
         Command::Inspect(args) => inspect(&args),
     };
     match result {
@@ -821,4 +830,34 @@ fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
         "segments": segments,
         "valid_depth_fraction": {"min": valid.iter().cloned().fold(1.0, f64::min), "max": valid.iter().cloned().fold(0.0, f64::max)},
     }))
+}
+
+fn sim_replay(args: &ReplayArgs) -> anyhow::Result<()> {
+    use r2rgen::sim::episode::Episode;
+    use r2rgen::sim::task::{TablePose, TaskSpec};
+    use r2rgen::source::Bundle;
+    let b = Bundle::read(&args.dir).map_err(user)?;
+    let task_name = b.setup.task.clone().ok_or_else(|| user(anyhow!("{}: setup.toml names no task", args.dir.display())))?;
+    let task = TaskSpec::builtin(&task_name).map_err(user)?;
+    let rig = builtin_rig(&b.setup.robot).map_err(user)?;
+    let frames = &b.recordings[0].frames;
+    let first = frames.first().ok_or_else(|| user(anyhow!("{}: no frames", args.dir.display())))?;
+    // the initial layout: first-frame object poses in the world, as table poses
+    let layout: Vec<TablePose> = b
+        .objects
+        .iter()
+        .map(|o| {
+            let w = first.world_from_cam * o.cam_from_obj[0];
+            let x = w.rotation * nalgebra::Vector3::x();
+            TablePose { x: w.translation.x, y: w.translation.y, yaw: x.y.atan2(x.x) }
+        })
+        .collect();
+    let mut ep = Episode::new(task, rig, &layout).map_err(user)?;
+    for (t, f) in frames.iter().enumerate().take(frames.len().saturating_sub(1)) {
+        let a = &f.arms[0];
+        ep.step(t, &(a.world_from_base * a.action_base_from_ee), a.action_gripper_width).map_err(user)?;
+    }
+    let success = ep.succeeded();
+    print_json(&serde_json::json!({ "dir": args.dir, "task": task_name, "frames": frames.len(), "success": success }))?;
+    if success { Ok(()) } else { bail!("the task did not succeed") }
 }

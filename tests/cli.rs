@@ -288,6 +288,10 @@ fn sim_record_writes_a_bundle_that_inspect_reads() {
     );
     let bytes = std::fs::read(&png).unwrap();
     assert_eq!(&bytes[1..4], b"PNG");
+    // executing the recorded actions from the first-frame layout solves the task again
+    let (code, stdout, err) = r2rgen(&["sim", "replay", o]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(json(&stdout)["success"], true);
     // the same seed records the same bundle
     let out2 = dir.path().join("bottle2");
     r2rgen(&[

@@ -65,9 +65,9 @@ struct RecordArgs {
     /// Use the task's default layout instead of a sampled one.
     #[arg(long)]
     default_layout: bool,
-    /// Output bundle directory (must not exist).
+    /// Output bundle directory (must not exist; default TASK_seedN).
     #[arg(long)]
-    out: PathBuf,
+    out: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -733,10 +733,14 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
             args.camera
         )));
     }
-    if args.out.exists() {
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("{}_seed{}", task.name, args.seed)));
+    if out.exists() {
         return Err(user(anyhow!(
             "{}: already exists; choose a new directory",
-            args.out.display()
+            out.display()
         )));
     }
     let rig = builtin_rig(&task.robot).map_err(user)?;
@@ -757,11 +761,11 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
     })
     .map_err(user)?;
     bar.set_message("writing the bundle");
-    bundle.write(&args.out).map_err(user)?;
+    bundle.write(&out).map_err(user)?;
     bar.finish_and_clear();
     tracing::info!(frames = bundle.frame_count(), "recorded");
     print_json(&serde_json::json!({
-        "out": args.out, "task": task.name, "camera": args.camera, "frames": bundle.frame_count(),
+        "out": out, "task": task.name, "camera": args.camera, "frames": bundle.frame_count(),
         "replays": bundle.recordings.len(), "segments": bundle.annotation.annotations.len(),
         "seconds": t0.elapsed().as_secs_f64(),
     }))
@@ -837,11 +841,17 @@ fn sim_replay(args: &ReplayArgs) -> anyhow::Result<()> {
     use r2rgen::sim::task::{TablePose, TaskSpec};
     use r2rgen::source::Bundle;
     let b = Bundle::read(&args.dir).map_err(user)?;
-    let task_name = b.setup.task.clone().ok_or_else(|| user(anyhow!("{}: setup.toml names no task", args.dir.display())))?;
+    let task_name = b
+        .setup
+        .task
+        .clone()
+        .ok_or_else(|| user(anyhow!("{}: setup.toml names no task", args.dir.display())))?;
     let task = TaskSpec::builtin(&task_name).map_err(user)?;
     let rig = builtin_rig(&b.setup.robot).map_err(user)?;
     let frames = &b.recordings[0].frames;
-    let first = frames.first().ok_or_else(|| user(anyhow!("{}: no frames", args.dir.display())))?;
+    let first = frames
+        .first()
+        .ok_or_else(|| user(anyhow!("{}: no frames", args.dir.display())))?;
     // the initial layout: first-frame object poses in the world, as table poses
     let layout: Vec<TablePose> = b
         .objects
@@ -849,15 +859,34 @@ fn sim_replay(args: &ReplayArgs) -> anyhow::Result<()> {
         .map(|o| {
             let w = first.world_from_cam * o.cam_from_obj[0];
             let x = w.rotation * nalgebra::Vector3::x();
-            TablePose { x: w.translation.x, y: w.translation.y, yaw: x.y.atan2(x.x) }
+            TablePose {
+                x: w.translation.x,
+                y: w.translation.y,
+                yaw: x.y.atan2(x.x),
+            }
         })
         .collect();
     let mut ep = Episode::new(task, rig, &layout).map_err(user)?;
-    for (t, f) in frames.iter().enumerate().take(frames.len().saturating_sub(1)) {
+    for (t, f) in frames
+        .iter()
+        .enumerate()
+        .take(frames.len().saturating_sub(1))
+    {
         let a = &f.arms[0];
-        ep.step(t, &(a.world_from_base * a.action_base_from_ee), a.action_gripper_width).map_err(user)?;
+        ep.step(
+            t,
+            &(a.world_from_base * a.action_base_from_ee),
+            a.action_gripper_width,
+        )
+        .map_err(user)?;
     }
     let success = ep.succeeded();
-    print_json(&serde_json::json!({ "dir": args.dir, "task": task_name, "frames": frames.len(), "success": success }))?;
-    if success { Ok(()) } else { bail!("the task did not succeed") }
+    print_json(
+        &serde_json::json!({ "dir": args.dir, "task": task_name, "frames": frames.len(), "success": success }),
+    )?;
+    if success {
+        Ok(())
+    } else {
+        bail!("the task did not succeed")
+    }
 }

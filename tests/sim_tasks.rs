@@ -7,30 +7,66 @@ use r2rgen::sim::episode::Episode;
 use r2rgen::sim::record::run_expert;
 use r2rgen::sim::task::TaskSpec;
 
-#[test]
-fn place_bottle_expert_succeeds_on_50_random_layouts() {
-    let task = TaskSpec::builtin("place_bottle").unwrap();
-    let mut ok = 0;
+fn expert_solves_50_random_layouts(name: &str) {
+    let task = TaskSpec::builtin(name).unwrap();
     for seed in 0..50 {
         let layout = task.sample_layout(seed).unwrap();
-        let r = run_expert(&task, builtin_rig("ur5e").unwrap(), &layout, |_, _, _| {
-            Ok(())
-        })
-        .unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+        let r = run_expert(
+            &task,
+            builtin_rig(&task.robot).unwrap(),
+            &layout,
+            |_, _, _| Ok(()),
+        )
+        .unwrap_or_else(|e| panic!("{name} seed {seed}: {e}"));
         assert!(
             r.success,
-            "seed {seed}: layout {layout:?} not solved; objects end at {:?}",
+            "{name} seed {seed}: layout {layout:?} not solved; objects end at {:?}",
             r.episode.object_poses()
         );
-        // the bottle ended upright on the coaster, nothing else moved
+        // the first step's target never moved
+        let onto = task.steps[0].onto as usize - 1;
         let poses = r.episode.object_poses();
         assert!(
-            (poses[1].translation.vector - layout[1].world_from_obj().translation.vector).norm()
+            (poses[onto].translation.vector - layout[onto].world_from_obj().translation.vector)
+                .norm()
                 < 1e-12
         );
-        ok += 1;
+        // one grasp and one place skill per step, each preceded by a motion
+        assert_eq!(r.segments.len(), 4 * task.steps.len());
     }
-    assert_eq!(ok, 50);
+}
+
+#[test]
+fn place_bottle_expert_succeeds_on_50_random_layouts() {
+    expert_solves_50_random_layouts("place_bottle");
+}
+
+#[test]
+fn stack_brick_expert_succeeds_on_50_random_layouts() {
+    expert_solves_50_random_layouts("stack_brick");
+}
+
+#[test]
+fn stacked_rejects_wrong_end_states() {
+    let task = TaskSpec::builtin("stack_brick").unwrap();
+    let h = task.objects[0].height();
+    let at = |x: f64, y: f64, z: f64, yaw: f64| iso_from_xyz_rpy([x, y, z], [0.0, 0.0, yaw]);
+    let good = [
+        at(-0.2, 0.0, 0.0, 0.1),
+        at(-0.2, 0.005, h, 0.4),
+        at(-0.195, 0.0, 2.0 * h, -0.2),
+    ];
+    assert!(task.succeeded(&good));
+    let mut wrong_order = good;
+    wrong_order.swap(1, 2);
+    assert!(!task.succeeded(&wrong_order), "brick 3 under brick 2");
+    let mut beside = good;
+    beside[2] = at(-0.2, 0.15, 0.0, 0.0);
+    assert!(!task.succeeded(&beside), "only two stacked");
+    let mut slid = good;
+    slid[1] = at(-0.2, 0.03, h, 0.0);
+    slid[2] = at(-0.2, 0.03, 2.0 * h, 0.0);
+    assert!(!task.succeeded(&slid), "3 cm off the base brick");
 }
 
 #[test]

@@ -3,7 +3,7 @@
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-use super::task::{Success, TaskSpec};
+use super::task::{GraspAxis, TaskSpec};
 use crate::source::{Segment, SegmentKind};
 
 /// One command: TCP pose in the world and gripper width (m).
@@ -113,8 +113,10 @@ fn finger_yaw(world_from_ee: &Isometry3<f64>) -> f64 {
 }
 
 /// Plans the task from the current state: `start` is the TCP now, `objects`
-/// the object poses (id order). Pick-and-place tasks grasp from above,
-/// lift, carry at a safe height, place and retreat.
+/// the object poses (id order). Each step of the task's program grasps its
+/// object from above (fingers across the grasp axis, the turn nearest the
+/// current wrist), lifts, carries at a safe height, places it on top of its
+/// target and retreats. Later steps use the poses earlier steps leave.
 pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan {
     let mut b = Builder {
         cur: start,
@@ -123,59 +125,90 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
             segments: Vec::new(),
         },
     };
-    let yaw = finger_yaw(&start.world_from_ee);
-    match &task.success {
-        Success::UprightOn {
-            object, support, ..
-        } => {
-            let (oi, si) = (*object as usize - 1, *support as usize - 1);
-            let obj = &task.objects[oi];
-            let grasp = obj
-                .grasp
-                .map_or((obj.height() * 0.7, 0.0), |g| (g.height, g.width));
-            let open = (grasp.1 + 0.03).min(0.105);
-            let o = objects[oi].translation.vector;
-            let s = objects[si].translation.vector;
-            let place_z = s.z + task.objects[si].height();
-            let above = 0.10;
-            let carry = obj.height() + 0.12;
-            let at = |p: Vector3<f64>, z: f64| down(Vector3::new(p.x, p.y, z), yaw);
-            b.segment(
-                SegmentKind::Motion,
-                vec![],
-                vec![],
-                &[(at(o, o.z + grasp.0 + above), open)],
-            );
-            b.segment(
-                SegmentKind::Skill,
-                vec![*object],
-                vec![],
-                &[
-                    (at(o, o.z + grasp.0), open),
-                    (at(o, o.z + grasp.0), 0.0),
-                    (at(o, o.z + carry), 0.0),
-                ],
-            );
-            b.segment(
-                SegmentKind::Motion,
-                vec![],
-                vec![],
-                &[
-                    (at(s, place_z + carry), 0.0),
-                    (at(s, place_z + grasp.0 + 0.02), 0.0),
-                ],
-            );
-            b.segment(
-                SegmentKind::Skill,
-                vec![*support],
-                vec![*object],
-                &[
-                    (at(s, place_z + grasp.0), 0.0),
-                    (at(s, place_z + grasp.0), open),
-                    (at(s, place_z + grasp.0 + above), open),
-                ],
-            );
-        }
+    let mut poses = objects.to_vec();
+    for step in &task.steps {
+        let (pi, oi) = (step.pick as usize - 1, step.onto as usize - 1);
+        let obj = &task.objects[pi];
+        let Some(grasp) = obj.grasp else { continue };
+        let open = (grasp.width + 0.03).min(0.105);
+        let o_pose = poses[pi];
+        let o = o_pose.translation.vector;
+        let obj_yaw = yaw_of(&o_pose);
+        let current = finger_yaw(&b.cur.world_from_ee);
+        let yaw = match grasp.across {
+            GraspAxis::Any => current,
+            GraspAxis::X => nearest_turn(current, obj_yaw),
+            GraspAxis::Y => nearest_turn(current, obj_yaw + std::f64::consts::FRAC_PI_2),
+        };
+        let onto = poses[oi];
+        let off = onto.rotation * Vector3::new(step.offset[0], step.offset[1], 0.0);
+        let s = onto.translation.vector + off;
+        let place_z = onto.translation.z + task.objects[oi].height();
+        let above = 0.10;
+        let carry_top = poses
+            .iter()
+            .enumerate()
+            .map(|(j, p)| p.translation.z + task.objects[j].height())
+            .fold(0.0, f64::max);
+        let carry = carry_top.max(place_z + obj.height()) + 0.08 + grasp.height;
+        let at = |p: Vector3<f64>, z: f64| down(Vector3::new(p.x, p.y, z), yaw);
+        b.segment(
+            SegmentKind::Motion,
+            vec![],
+            vec![],
+            &[(at(o, o.z + grasp.height + above), open)],
+        );
+        b.segment(
+            SegmentKind::Skill,
+            vec![step.pick],
+            vec![],
+            &[
+                (at(o, o.z + grasp.height), open),
+                (at(o, o.z + grasp.height), 0.0),
+                (at(o, carry), 0.0),
+            ],
+        );
+        b.segment(
+            SegmentKind::Motion,
+            vec![],
+            vec![],
+            &[
+                (at(s, carry), 0.0),
+                (at(s, place_z + grasp.height + 0.02), 0.0),
+            ],
+        );
+        b.segment(
+            SegmentKind::Skill,
+            vec![step.onto],
+            vec![step.pick],
+            &[
+                (at(s, place_z + grasp.height), 0.0),
+                (at(s, place_z + grasp.height), open),
+                (at(s, place_z + grasp.height + above), open),
+            ],
+        );
+        // the placed object keeps its yaw (the wrist does not turn while carrying)
+        poses[pi] = Isometry3::from_parts(
+            Translation3::new(s.x, s.y, place_z),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, obj_yaw),
+        );
     }
     b.plan
+}
+
+/// Yaw about world z of a pose's x axis.
+fn yaw_of(p: &Isometry3<f64>) -> f64 {
+    let x = p.rotation * Vector3::x();
+    x.y.atan2(x.x)
+}
+
+/// `target` shifted by a multiple of π (parallel fingers are symmetric) to lie nearest `current`.
+fn nearest_turn(current: f64, target: f64) -> f64 {
+    let pi = std::f64::consts::PI;
+    let d = (target - current).rem_euclid(pi);
+    if d > pi / 2.0 {
+        current + d - pi
+    } else {
+        current + d
+    }
 }

@@ -14,10 +14,16 @@ use crate::geom::{Rgb, iso_from_xyz_rpy};
 use crate::robot::TriMesh;
 
 /// Tasks compiled into the binary: name → TOML.
-const BUILTIN: &[(&str, &str)] = &[(
-    "place_bottle",
-    include_str!("../../configs/tasks/place_bottle.toml"),
-)];
+const BUILTIN: &[(&str, &str)] = &[
+    (
+        "place_bottle",
+        include_str!("../../configs/tasks/place_bottle.toml"),
+    ),
+    (
+        "stack_brick",
+        include_str!("../../configs/tasks/stack_brick.toml"),
+    ),
+];
 
 /// Names of the built-in tasks.
 pub fn builtin_task_names() -> impl Iterator<Item = &'static str> {
@@ -113,6 +119,19 @@ impl Region {
     }
 }
 
+/// Which object axis the fingers close along.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GraspAxis {
+    /// Rotationally symmetric object: any finger direction.
+    #[default]
+    Any,
+    /// Fingers close along the object's x axis.
+    X,
+    /// Fingers close along the object's y axis.
+    Y,
+}
+
 /// How the expert grasps an object from above.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -121,6 +140,23 @@ pub struct GraspSpec {
     pub height: f64,
     /// Gripper width when closed on the object (m).
     pub width: f64,
+    /// Object axis the fingers close along.
+    #[serde(default)]
+    pub across: GraspAxis,
+}
+
+/// One step of the expert's program: pick object `pick` and place it on
+/// top of object `onto`, its frame at `offset` (m, in `onto`'s frame) in xy.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepSpec {
+    /// Object to pick.
+    pub pick: u32,
+    /// Object to place it on.
+    pub onto: u32,
+    /// xy offset in `onto`'s frame.
+    #[serde(default)]
+    pub offset: [f64; 2],
 }
 
 /// A task object.
@@ -199,6 +235,16 @@ pub enum Success {
         /// Largest tilt (deg).
         max_tilt_deg: f64,
     },
+    /// `objects` form a stack, each resting on the previous one's top, their
+    /// frames within `tolerance_m` horizontally, none tilted more than `max_tilt_deg`.
+    Stacked {
+        /// Bottom to top.
+        objects: Vec<u32>,
+        /// Horizontal tolerance between neighbours (m).
+        tolerance_m: f64,
+        /// Largest tilt (deg).
+        max_tilt_deg: f64,
+    },
 }
 
 /// A task.
@@ -216,6 +262,8 @@ pub struct TaskSpec {
     pub cameras: Vec<String>,
     /// Objects.
     pub objects: Vec<ObjectSpec>,
+    /// The expert's program.
+    pub steps: Vec<StepSpec>,
     /// Success predicate.
     pub success: Success,
 }
@@ -262,14 +310,30 @@ impl TaskSpec {
             }
         }
         let known = |id: u32| id >= 1 && id as usize <= t.objects.len();
-        let Success::UprightOn {
-            object, support, ..
-        } = &t.success;
-        if !known(*object) || !known(*support) {
+        let ids: Vec<u32> = match &t.success {
+            Success::UprightOn {
+                object, support, ..
+            } => vec![*object, *support],
+            Success::Stacked { objects, .. } => objects.clone(),
+        };
+        if let Some(bad) = ids.iter().find(|i| !known(**i)) {
             return Err(err(format!(
-                "success: unknown object id (have 1..{})",
+                "success: unknown object id {bad} (have 1..{})",
                 t.objects.len()
             )));
+        }
+        for (i, st) in t.steps.iter().enumerate() {
+            if !known(st.pick) || !known(st.onto) || st.pick == st.onto {
+                return Err(err(format!(
+                    "steps[{i}]: pick {} onto {} must name two different objects 1..{}",
+                    st.pick,
+                    st.onto,
+                    t.objects.len()
+                )));
+            }
+            if t.objects[st.pick as usize - 1].grasp.is_none() {
+                return Err(err(format!("steps[{i}]: object {} has no grasp", st.pick)));
+            }
         }
         Ok(t)
     }
@@ -338,24 +402,32 @@ impl TaskSpec {
 
     /// Whether the task is solved with the objects at `world_from_obj` (id order).
     pub fn succeeded(&self, world_from_obj: &[Isometry3<f64>]) -> bool {
+        let on = |upper: u32, lower: u32, tol: f64, tilt: f64| {
+            let (o, s) = (
+                &world_from_obj[upper as usize - 1],
+                &world_from_obj[lower as usize - 1],
+            );
+            let d = o.translation.vector - s.translation.vector;
+            let up = o.rotation * Vector3::z();
+            let support_top = s.translation.z + self.objects[lower as usize - 1].height();
+            d.xy().norm() <= tol
+                && (o.translation.z - support_top).abs() < 0.005
+                && up.z.clamp(-1.0, 1.0).acos().to_degrees() <= tilt
+        };
         match &self.success {
             Success::UprightOn {
                 object,
                 support,
                 tolerance_m,
                 max_tilt_deg,
-            } => {
-                let (o, s) = (
-                    &world_from_obj[*object as usize - 1],
-                    &world_from_obj[*support as usize - 1],
-                );
-                let d = o.translation.vector - s.translation.vector;
-                let up = o.rotation * Vector3::z();
-                let support_top = s.translation.z + self.objects[*support as usize - 1].height();
-                d.xy().norm() <= *tolerance_m
-                    && (o.translation.z - support_top).abs() < 0.005
-                    && up.z.clamp(-1.0, 1.0).acos().to_degrees() <= *max_tilt_deg
-            }
+            } => on(*object, *support, *tolerance_m, *max_tilt_deg),
+            Success::Stacked {
+                objects,
+                tolerance_m,
+                max_tilt_deg,
+            } => objects
+                .windows(2)
+                .all(|w| on(w[1], w[0], *tolerance_m, *max_tilt_deg)),
         }
     }
 }

@@ -23,14 +23,23 @@ fn expert_solves_50_random_layouts(name: &str) {
             "{name} seed {seed}: layout {layout:?} not solved; objects end at {:?}",
             r.episode.object_poses()
         );
-        // the first step's target never moved
-        let onto = task.steps[0].onto as usize - 1;
+        // objects that no step picks never moved
         let poses = r.episode.object_poses();
-        assert!(
-            (poses[onto].translation.vector - layout[onto].world_from_obj().translation.vector)
-                .norm()
-                < 1e-12
-        );
+        for o in task
+            .objects
+            .iter()
+            .filter(|o| task.steps.iter().all(|s| s.pick != o.id))
+        {
+            let j = o.id as usize - 1;
+            let moved = (poses[j].translation.vector
+                - layout[j].world_from_obj().translation.vector)
+                .norm();
+            assert!(
+                moved < 1e-12,
+                "{name} seed {seed}: object {} moved {moved} m",
+                o.id
+            );
+        }
         // one grasp and one place skill per step, each preceded by a motion
         assert_eq!(r.segments.len(), 4 * task.steps.len());
     }
@@ -44,6 +53,36 @@ fn place_bottle_expert_succeeds_on_50_random_layouts() {
 #[test]
 fn stack_brick_expert_succeeds_on_50_random_layouts() {
     expert_solves_50_random_layouts("stack_brick");
+}
+
+#[test]
+fn build_bridge_expert_succeeds_on_50_random_layouts() {
+    expert_solves_50_random_layouts("build_bridge");
+}
+
+#[test]
+fn resting_on_all_rejects_a_deck_on_one_pier() {
+    let task = TaskSpec::builtin("build_bridge").unwrap();
+    let h = task.objects[0].height();
+    let at = |x: f64, y: f64, z: f64, yaw: f64| iso_from_xyz_rpy([x, y, z], [0.0, 0.0, yaw]);
+    let piers = [at(-0.2, -0.07, 0.0, 0.0), at(-0.2, 0.07, 0.0, 0.0)];
+    assert!(task.succeeded(&[piers[0], piers[1], at(-0.2, 0.0, h, 0.0)]));
+    assert!(
+        !task.succeeded(&[
+            piers[0],
+            piers[1],
+            at(-0.2, 0.0, h, std::f64::consts::FRAC_PI_2)
+        ]),
+        "deck across, not along"
+    );
+    assert!(
+        !task.succeeded(&[piers[0], piers[1], at(-0.2, -0.09, h, 0.0)]),
+        "deck off pier 2"
+    );
+    assert!(
+        !task.succeeded(&[piers[0], piers[1], at(-0.2, 0.0, 0.0, 0.0)]),
+        "deck on the table"
+    );
 }
 
 #[test]

@@ -186,14 +186,20 @@ impl Episode {
         let pose = self.world.bodies[self.first_object + k].world_from_body;
         let p = pose.translation.vector;
         let mut support = 0.0f64; // the tabletop
+        let (lo, hi) = self.task.objects[k].footprint_box();
         for (j, o) in self.task.objects.iter().enumerate() {
             if j == k {
                 continue;
             }
             let other = self.world.bodies[self.first_object + j].world_from_body;
             let top = other.translation.z + o.height();
+            // under the released object: its centre within the other's footprint,
+            // or the other's centre within the released object's footprint
             let d = (p.xy() - other.translation.vector.xy()).norm();
-            if d <= o.footprint_radius() && top <= p.z + 0.02 && top > support {
+            let c = pose.inverse() * nalgebra::Point3::from(other.translation.vector);
+            let under = d <= o.footprint_radius()
+                || (c.x >= lo[0] && c.x <= hi[0] && c.y >= lo[1] && c.y <= hi[1]);
+            if under && top <= p.z + 0.02 && top > support {
                 support = top;
             }
         }

@@ -3,7 +3,7 @@
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-use super::task::{GraspAxis, TaskSpec};
+use super::task::{GraspAxis, Placement, TaskSpec};
 use crate::source::{Segment, SegmentKind};
 
 /// One command: TCP pose in the world and gripper width (m).
@@ -127,7 +127,7 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
     };
     let mut poses = objects.to_vec();
     for step in &task.steps {
-        let (pi, oi) = (step.pick as usize - 1, step.onto as usize - 1);
+        let pi = step.pick as usize - 1;
         let obj = &task.objects[pi];
         let Some(grasp) = obj.grasp else { continue };
         let open = (grasp.width + 0.03).min(0.105);
@@ -140,10 +140,42 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
             GraspAxis::X => nearest_turn(current, obj_yaw),
             GraspAxis::Y => nearest_turn(current, obj_yaw + std::f64::consts::FRAC_PI_2),
         };
-        let onto = poses[oi];
-        let off = onto.rotation * Vector3::new(step.offset[0], step.offset[1], 0.0);
-        let s = onto.translation.vector + off;
-        let place_z = onto.translation.z + task.objects[oi].height();
+        // where the object's frame goes (s) and the height of its bottom there
+        let top =
+            |j: u32| poses[j as usize - 1].translation.z + task.objects[j as usize - 1].height();
+        let (s, place_z) = match &step.place {
+            Placement::Onto { onto, offset } => {
+                let first = poses[onto[0] as usize - 1];
+                let centre = onto.iter().fold(Vector3::zeros(), |c, j| {
+                    c + poses[*j as usize - 1].translation.vector
+                }) / onto.len() as f64;
+                let off = first.rotation * Vector3::new(offset[0], offset[1], 0.0);
+                (
+                    centre + off,
+                    onto.iter().map(|j| top(*j)).fold(0.0, f64::max),
+                )
+            }
+            Placement::Beside { beside, offset } => {
+                let r = poses[*beside as usize - 1];
+                (
+                    r.translation.vector + r.rotation * Vector3::new(offset[0], offset[1], 0.0),
+                    0.0,
+                )
+            }
+            Placement::At { at } => (Vector3::new(at[0], at[1], 0.0), 0.0),
+        };
+        // spanning several supports: turn the object so its y axis runs from
+        // the first support to the second (mod π), by turning the wrist
+        let turn = match &step.place {
+            Placement::Onto { onto, .. } if onto.len() >= 2 => {
+                let d = poses[onto[1] as usize - 1].translation.vector
+                    - poses[onto[0] as usize - 1].translation.vector;
+                let want = d.y.atan2(d.x) - std::f64::consts::FRAC_PI_2;
+                nearest_turn(obj_yaw, want) - obj_yaw
+            }
+            _ => 0.0,
+        };
+        let place_yaw = yaw + turn;
         let above = 0.10;
         let carry_top = poses
             .iter()
@@ -168,29 +200,30 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
                 (at(o, carry), 0.0),
             ],
         );
+        let put = |p: Vector3<f64>, z: f64| down(Vector3::new(p.x, p.y, z), place_yaw);
         b.segment(
             SegmentKind::Motion,
             vec![],
             vec![],
             &[
-                (at(s, carry), 0.0),
-                (at(s, place_z + grasp.height + 0.02), 0.0),
+                (put(s, carry), 0.0),
+                (put(s, place_z + grasp.height + 0.02), 0.0),
             ],
         );
         b.segment(
             SegmentKind::Skill,
-            vec![step.onto],
+            step.place_targets(),
             vec![step.pick],
             &[
-                (at(s, place_z + grasp.height), 0.0),
-                (at(s, place_z + grasp.height), open),
-                (at(s, place_z + grasp.height + above), open),
+                (put(s, place_z + grasp.height), 0.0),
+                (put(s, place_z + grasp.height), open),
+                (put(s, place_z + grasp.height + above), open),
             ],
         );
-        // the placed object keeps its yaw (the wrist does not turn while carrying)
+        // the placed object turned with the wrist
         poses[pi] = Isometry3::from_parts(
             Translation3::new(s.x, s.y, place_z),
-            UnitQuaternion::from_euler_angles(0.0, 0.0, obj_yaw),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, obj_yaw + turn),
         );
     }
     b.plan

@@ -23,6 +23,10 @@ const BUILTIN: &[(&str, &str)] = &[
         "stack_brick",
         include_str!("../../configs/tasks/stack_brick.toml"),
     ),
+    (
+        "build_bridge",
+        include_str!("../../configs/tasks/build_bridge.toml"),
+    ),
 ];
 
 /// Names of the built-in tasks.
@@ -145,18 +149,61 @@ pub struct GraspSpec {
     pub across: GraspAxis,
 }
 
-/// One step of the expert's program: pick object `pick` and place it on
-/// top of object `onto`, its frame at `offset` (m, in `onto`'s frame) in xy.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+/// Where a step puts its object down.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, untagged)]
+pub enum Placement {
+    /// On top of `onto` (one object, or several spanned by the object:
+    /// centred between them), at `offset` (m, xy in the first one's frame).
+    Onto {
+        /// Supporting objects.
+        onto: Vec<u32>,
+        /// xy offset in the first support's frame.
+        #[serde(default)]
+        offset: [f64; 2],
+    },
+    /// On the table beside object `beside`, at `offset` (m, xy in its frame).
+    Beside {
+        /// Reference object.
+        beside: u32,
+        /// xy offset in its frame.
+        offset: [f64; 2],
+    },
+    /// On the table at world `at` (m, xy).
+    At {
+        /// World xy.
+        at: [f64; 2],
+    },
+}
+
+/// One step of the expert's program: pick object `pick` (grasped from
+/// above) and put it down at `place`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StepSpec {
     /// Object to pick.
     pub pick: u32,
-    /// Object to place it on.
-    pub onto: u32,
-    /// xy offset in `onto`'s frame.
-    #[serde(default)]
-    pub offset: [f64; 2],
+    /// Where it goes.
+    pub place: Placement,
+}
+
+impl StepSpec {
+    /// The objects the placement refers to (supports or reference).
+    pub fn references(&self) -> Vec<u32> {
+        match &self.place {
+            Placement::Onto { onto, .. } => onto.clone(),
+            Placement::Beside { beside, .. } => vec![*beside],
+            Placement::At { .. } => Vec::new(),
+        }
+    }
+
+    /// The annotated target of the place skill: the supports it rests on.
+    pub fn place_targets(&self) -> Vec<u32> {
+        match &self.place {
+            Placement::Onto { onto, .. } => onto.clone(),
+            _ => Vec::new(),
+        }
+    }
 }
 
 /// A task object.
@@ -208,6 +255,18 @@ impl ObjectSpec {
             .fold(0.0, f64::max)
     }
 
+    /// The object's footprint in its own frame: `([min x, min y], [max x, max y])` (m).
+    pub fn footprint_box(&self) -> ([f64; 2], [f64; 2]) {
+        let m = self.mesh();
+        let mut lo = [f64::INFINITY; 2];
+        let mut hi = [f64::NEG_INFINITY; 2];
+        for v in &m.vertices {
+            lo = [lo[0].min(v.x as f64), lo[1].min(v.y as f64)];
+            hi = [hi[0].max(v.x as f64), hi[1].max(v.y as f64)];
+        }
+        (lo, hi)
+    }
+
     /// Height of the object's top above its frame (m).
     pub fn height(&self) -> f64 {
         self.mesh()
@@ -232,6 +291,16 @@ pub enum Success {
         support: u32,
         /// Horizontal tolerance (m).
         tolerance_m: f64,
+        /// Largest tilt (deg).
+        max_tilt_deg: f64,
+    },
+    /// `object` rests on all of `supports` at once (a deck on two piers):
+    /// its bottom at their top, each support's centre under its footprint.
+    RestingOnAll {
+        /// The spanning object.
+        object: u32,
+        /// Its supports.
+        supports: Vec<u32>,
         /// Largest tilt (deg).
         max_tilt_deg: f64,
     },
@@ -315,6 +384,9 @@ impl TaskSpec {
                 object, support, ..
             } => vec![*object, *support],
             Success::Stacked { objects, .. } => objects.clone(),
+            Success::RestingOnAll {
+                object, supports, ..
+            } => [vec![*object], supports.clone()].concat(),
         };
         if let Some(bad) = ids.iter().find(|i| !known(**i)) {
             return Err(err(format!(
@@ -323,13 +395,16 @@ impl TaskSpec {
             )));
         }
         for (i, st) in t.steps.iter().enumerate() {
-            if !known(st.pick) || !known(st.onto) || st.pick == st.onto {
+            let refs = st.references();
+            if !known(st.pick) || refs.iter().any(|r| !known(*r) || *r == st.pick) {
                 return Err(err(format!(
-                    "steps[{i}]: pick {} onto {} must name two different objects 1..{}",
+                    "steps[{i}]: pick {} and its placement {refs:?} must name different objects 1..{}",
                     st.pick,
-                    st.onto,
                     t.objects.len()
                 )));
+            }
+            if matches!(&st.place, Placement::Onto { onto, .. } if onto.is_empty()) {
+                return Err(err(format!("steps[{i}]: place.onto is empty")));
             }
             if t.objects[st.pick as usize - 1].grasp.is_none() {
                 return Err(err(format!("steps[{i}]: object {} has no grasp", st.pick)));
@@ -428,6 +503,26 @@ impl TaskSpec {
             } => objects
                 .windows(2)
                 .all(|w| on(w[1], w[0], *tolerance_m, *max_tilt_deg)),
+            Success::RestingOnAll {
+                object,
+                supports,
+                max_tilt_deg,
+            } => {
+                let o = &world_from_obj[*object as usize - 1];
+                let up = o.rotation * Vector3::z();
+                let (lo, hi) = self.objects[*object as usize - 1].footprint_box();
+                up.z.clamp(-1.0, 1.0).acos().to_degrees() <= *max_tilt_deg
+                    && supports.iter().all(|sid| {
+                        let s = &world_from_obj[*sid as usize - 1];
+                        let top = s.translation.z + self.objects[*sid as usize - 1].height();
+                        let c = o.inverse() * nalgebra::Point3::from(s.translation.vector);
+                        (o.translation.z - top).abs() < 0.005
+                            && c.x >= lo[0]
+                            && c.x <= hi[0]
+                            && c.y >= lo[1]
+                            && c.y <= hi[1]
+                    })
+            }
         }
     }
 }

@@ -32,7 +32,7 @@ fn expert_solves_50_random_layouts(name: &str) {
         {
             let j = o.id as usize - 1;
             let moved = (poses[j].translation.vector
-                - layout[j].world_from_obj().translation.vector)
+                - task.world_poses(&layout)[j].translation.vector)
                 .norm();
             assert!(
                 moved < 1e-12,
@@ -82,6 +82,39 @@ fn resting_on_all_rejects_a_deck_on_one_pier() {
     assert!(
         !task.succeeded(&[piers[0], piers[1], at(-0.2, 0.0, 0.0, 0.0)]),
         "deck on the table"
+    );
+}
+
+#[test]
+fn pot_food_expert_succeeds_on_50_random_layouts() {
+    expert_solves_50_random_layouts("pot_food");
+}
+
+#[test]
+fn inside_and_lid_on_reject_wrong_end_states() {
+    let task = TaskSpec::builtin("pot_food").unwrap();
+    let (inner, floor) = task.objects[0].container().unwrap();
+    let rim = task.objects[0].height();
+    let at = |x: f64, y: f64, z: f64| iso_from_xyz_rpy([x, y, z], [0.0; 3]);
+    let pot = at(-0.2, 0.0, 0.0);
+    let lid_on = at(-0.2, 0.0, rim);
+    let food_in = at(-0.2 + inner * 0.5, 0.0, floor);
+    assert!(task.succeeded(&[pot, lid_on, food_in]));
+    assert!(
+        !task.succeeded(&[pot, at(-0.2, 0.25, 0.0), food_in]),
+        "lid left on the table"
+    );
+    assert!(
+        !task.succeeded(&[pot, lid_on, at(-0.2, 0.2, 0.0)]),
+        "food outside"
+    );
+    assert!(
+        !task.succeeded(&[pot, lid_on, at(-0.2, 0.0, rim)]),
+        "food on the rim, not inside"
+    );
+    assert!(
+        !task.succeeded(&[pot, lid_on, at(-0.2 + inner, 0.0, floor)]),
+        "food through the wall"
     );
 }
 

@@ -180,6 +180,62 @@ impl TriMesh {
         m
     }
 
+    /// An open-top container along z: outer wall of `radius`, inner wall
+    /// `wall` thinner, a rim, and a floor `floor` thick; its bottom at z = 0
+    /// and its rim at z = `height`.
+    pub fn cup(radius: f64, height: f64, wall: f64, floor: f64, segments: usize) -> Self {
+        let n = segments.max(3);
+        let (ro, ri, h, f) = (
+            radius as f32,
+            (radius - wall) as f32,
+            height as f32,
+            floor as f32,
+        );
+        let mut m = Self::default();
+        let ring = |r: f32, k: usize| {
+            let a = TAU * k as f32 / n as f32;
+            (r * a.cos(), r * a.sin())
+        };
+        for k in 0..n {
+            let ((ox0, oy0), (ox1, oy1)) = (ring(ro, k), ring(ro, k + 1));
+            let ((ix0, iy0), (ix1, iy1)) = (ring(ri, k), ring(ri, k + 1));
+            // outer wall, inner wall, rim, outer bottom, inner floor
+            m.push_quad(
+                Vec3::new(ox0, oy0, 0.0),
+                Vec3::new(ox1, oy1, 0.0),
+                Vec3::new(ox1, oy1, h),
+                Vec3::new(ox0, oy0, h),
+            );
+            m.push_quad(
+                Vec3::new(ix1, iy1, f),
+                Vec3::new(ix0, iy0, f),
+                Vec3::new(ix0, iy0, h),
+                Vec3::new(ix1, iy1, h),
+            );
+            m.push_quad(
+                Vec3::new(ox0, oy0, h),
+                Vec3::new(ox1, oy1, h),
+                Vec3::new(ix1, iy1, h),
+                Vec3::new(ix0, iy0, h),
+            );
+            let i = m.vertices.len() as u32;
+            m.vertices.extend([
+                Vec3::ZERO,
+                Vec3::new(ox1, oy1, 0.0),
+                Vec3::new(ox0, oy0, 0.0),
+            ]);
+            m.triangles.push([i, i + 1, i + 2]);
+            let i = m.vertices.len() as u32;
+            m.vertices.extend([
+                Vec3::new(0.0, 0.0, f),
+                Vec3::new(ix0, iy0, f),
+                Vec3::new(ix1, iy1, f),
+            ]);
+            m.triangles.push([i, i + 1, i + 2]);
+        }
+        m
+    }
+
     /// A UV sphere of `radius`, centred at `(0, 0, z_offset)`, optionally only
     /// one hemisphere (`hemi = 1` upper, `-1` lower, `0` full).
     pub fn sphere(radius: f64, segments: usize, z_offset: f64, hemi: i32) -> Self {

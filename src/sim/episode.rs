@@ -199,6 +199,13 @@ impl Episode {
             let c = pose.inverse() * nalgebra::Point3::from(other.translation.vector);
             let under = d <= o.footprint_radius()
                 || (c.x >= lo[0] && c.x <= hi[0] && c.y >= lo[1] && c.y <= hi[1]);
+            // an object that fits through a container's opening drops onto its floor
+            let top = match o.container() {
+                Some((inner, floor)) if d + self.task.objects[k].footprint_radius() <= inner => {
+                    other.translation.z + floor
+                }
+                _ => top,
+            };
             if under && top <= p.z + 0.02 && top > support {
                 support = top;
             }

@@ -27,6 +27,10 @@ const BUILTIN: &[(&str, &str)] = &[
         "build_bridge",
         include_str!("../../configs/tasks/build_bridge.toml"),
     ),
+    (
+        "pot_food",
+        include_str!("../../configs/tasks/pot_food.toml"),
+    ),
 ];
 
 /// Names of the built-in tasks.
@@ -69,6 +73,21 @@ pub enum Part {
         /// Orientation (rad).
         #[serde(default)]
         rpy: [f64; 3],
+    },
+    /// An open-top container (pot, box with an opening) standing on z = 0:
+    /// its bottom at `xyz`, rim `height` above, walls `wall` thick, floor `floor` thick.
+    Cup {
+        /// Outer radius (m).
+        radius: f64,
+        /// Height (m).
+        height: f64,
+        /// Wall thickness (m).
+        wall: f64,
+        /// Floor thickness (m).
+        floor: f64,
+        /// Bottom centre (m).
+        #[serde(default)]
+        xyz: [f64; 3],
     },
     /// A cylinder along z (before `rpy`).
     Cylinder {
@@ -225,6 +244,10 @@ pub struct ObjectSpec {
     /// Grasp, for objects the expert picks up.
     #[serde(default)]
     pub grasp: Option<GraspSpec>,
+    /// At the start the object rests on this object (a lid on its pot):
+    /// centred on it, on its top, with its own yaw; `layout` x, y are ignored.
+    #[serde(default)]
+    pub rests_on: Option<u32>,
 }
 
 impl ObjectSpec {
@@ -240,10 +263,36 @@ impl ObjectSpec {
                     xyz,
                     rpy,
                 } => (TriMesh::cylinder(*radius, *length, 32), xyz, rpy),
+                Part::Cup {
+                    radius,
+                    height,
+                    wall,
+                    floor,
+                    xyz,
+                } => (
+                    TriMesh::cup(*radius, *height, *wall, *floor, 32),
+                    xyz,
+                    &[0.0; 3],
+                ),
             };
             m.append_transformed(&local, &iso_from_xyz_rpy(*xyz, *rpy));
         }
         m
+    }
+
+    /// For a container (an object with a cup part): its inner radius and the
+    /// height of its inner floor above the object frame (m).
+    pub fn container(&self) -> Option<(f64, f64)> {
+        self.parts.iter().find_map(|p| match p {
+            Part::Cup {
+                radius,
+                wall,
+                floor,
+                xyz,
+                ..
+            } => Some((radius - wall, xyz[2] + floor)),
+            _ => None,
+        })
     }
 
     /// Radius of the object's footprint around its frame origin (m).
@@ -304,6 +353,19 @@ pub enum Success {
         /// Largest tilt (deg).
         max_tilt_deg: f64,
     },
+    /// `object` lies inside container `container`: within its inner radius,
+    /// resting on its floor.
+    Inside {
+        /// The contained object.
+        object: u32,
+        /// The container.
+        container: u32,
+    },
+    /// Every listed predicate holds.
+    All {
+        /// The predicates.
+        all: Vec<Success>,
+    },
     /// `objects` form a stack, each resting on the previous one's top, their
     /// frames within `tolerance_m` horizontally, none tilted more than `max_tilt_deg`.
     Stacked {
@@ -335,6 +397,23 @@ pub struct TaskSpec {
     pub steps: Vec<StepSpec>,
     /// Success predicate.
     pub success: Success,
+}
+
+impl Success {
+    /// Every object id the predicate mentions.
+    pub fn object_ids(&self) -> Vec<u32> {
+        match self {
+            Success::UprightOn {
+                object, support, ..
+            } => vec![*object, *support],
+            Success::Stacked { objects, .. } => objects.clone(),
+            Success::RestingOnAll {
+                object, supports, ..
+            } => [vec![*object], supports.clone()].concat(),
+            Success::Inside { object, container } => vec![*object, *container],
+            Success::All { all } => all.iter().flat_map(Success::object_ids).collect(),
+        }
+    }
 }
 
 impl TaskSpec {
@@ -371,7 +450,18 @@ impl TaskSpec {
             if o.parts.is_empty() {
                 return Err(err(format!("object {}: no parts", o.name)));
             }
-            if !o.region.contains(&o.layout) {
+            if o.rests_on.is_some_and(|j| {
+                j == 0
+                    || j == o.id
+                    || j as usize > t.objects.len()
+                    || t.objects[j as usize - 1].rests_on.is_some()
+            }) {
+                return Err(err(format!(
+                    "object {}: rests_on must name another object that stands on the table",
+                    o.name
+                )));
+            }
+            if o.rests_on.is_none() && !o.region.contains(&o.layout) {
                 return Err(err(format!(
                     "object {}: default layout is outside its region",
                     o.name
@@ -379,15 +469,7 @@ impl TaskSpec {
             }
         }
         let known = |id: u32| id >= 1 && id as usize <= t.objects.len();
-        let ids: Vec<u32> = match &t.success {
-            Success::UprightOn {
-                object, support, ..
-            } => vec![*object, *support],
-            Success::Stacked { objects, .. } => objects.clone(),
-            Success::RestingOnAll {
-                object, supports, ..
-            } => [vec![*object], supports.clone()].concat(),
-        };
+        let ids = t.success.object_ids();
         if let Some(bad) = ids.iter().find(|i| !known(**i)) {
             return Err(err(format!(
                 "success: unknown object id {bad} (have 1..{})",
@@ -413,17 +495,31 @@ impl TaskSpec {
         Ok(t)
     }
 
+    /// `world_from_obj` of every object at `layout`: on the table, or, for an
+    /// object that `rests_on` another, centred on that object's top.
+    pub fn world_poses(&self, layout: &[TablePose]) -> Vec<Isometry3<f64>> {
+        let mut poses: Vec<Isometry3<f64>> = layout.iter().map(TablePose::world_from_obj).collect();
+        for (i, o) in self.objects.iter().enumerate() {
+            if let Some(j) = o.rests_on {
+                let s = poses[j as usize - 1].translation.vector;
+                let top = s.z + self.objects[j as usize - 1].height();
+                poses[i] = iso_from_xyz_rpy([s.x, s.y, top], [0.0, 0.0, layout[i].yaw]);
+            }
+        }
+        poses
+    }
+
     /// The task's bodies at `layout` (one pose per object, id order).
     pub fn bodies(&self, layout: &[TablePose]) -> Vec<Body> {
         self.objects
             .iter()
-            .zip(layout)
+            .zip(self.world_poses(layout))
             .map(|(o, p)| Body {
                 name: o.name.clone(),
                 role: BodyRole::Object { id: o.id },
                 mesh: o.mesh(),
                 rgb: o.colour,
-                world_from_body: p.world_from_obj(),
+                world_from_body: p,
             })
             .collect()
     }
@@ -459,8 +555,9 @@ impl TaskSpec {
                     }
                 })
                 .collect();
-            let clear = (0..layout.len()).all(|i| {
-                (i + 1..layout.len()).all(|j| {
+            let on_table = |i: usize| self.objects[i].rests_on.is_none();
+            let clear = (0..layout.len()).filter(|i| on_table(*i)).all(|i| {
+                (i + 1..layout.len()).filter(|j| on_table(*j)).all(|j| {
                     (layout[i].x - layout[j].x).hypot(layout[i].y - layout[j].y)
                         > radii[i] + radii[j] + 0.02
                 })
@@ -477,19 +574,29 @@ impl TaskSpec {
 
     /// Whether the task is solved with the objects at `world_from_obj` (id order).
     pub fn succeeded(&self, world_from_obj: &[Isometry3<f64>]) -> bool {
-        let on = |upper: u32, lower: u32, tol: f64, tilt: f64| {
-            let (o, s) = (
-                &world_from_obj[upper as usize - 1],
-                &world_from_obj[lower as usize - 1],
-            );
+        self.holds(&self.success, world_from_obj)
+    }
+
+    /// Whether predicate `p` holds with the objects at `world_from_obj`.
+    pub fn holds(&self, p: &Success, world_from_obj: &[Isometry3<f64>]) -> bool {
+        let pose = |id: u32| &world_from_obj[id as usize - 1];
+        let spec = |id: u32| &self.objects[id as usize - 1];
+        let tilt = |o: &Isometry3<f64>| {
+            (o.rotation * Vector3::z())
+                .z
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees()
+        };
+        let on = |upper: u32, lower: u32, tol: f64, max_tilt: f64| {
+            let (o, s) = (pose(upper), pose(lower));
             let d = o.translation.vector - s.translation.vector;
-            let up = o.rotation * Vector3::z();
-            let support_top = s.translation.z + self.objects[lower as usize - 1].height();
+            let support_top = s.translation.z + spec(lower).height();
             d.xy().norm() <= tol
                 && (o.translation.z - support_top).abs() < 0.005
-                && up.z.clamp(-1.0, 1.0).acos().to_degrees() <= tilt
+                && tilt(o) <= max_tilt
         };
-        match &self.success {
+        match p {
             Success::UprightOn {
                 object,
                 support,
@@ -508,13 +615,12 @@ impl TaskSpec {
                 supports,
                 max_tilt_deg,
             } => {
-                let o = &world_from_obj[*object as usize - 1];
-                let up = o.rotation * Vector3::z();
-                let (lo, hi) = self.objects[*object as usize - 1].footprint_box();
-                up.z.clamp(-1.0, 1.0).acos().to_degrees() <= *max_tilt_deg
+                let o = pose(*object);
+                let (lo, hi) = spec(*object).footprint_box();
+                tilt(o) <= *max_tilt_deg
                     && supports.iter().all(|sid| {
-                        let s = &world_from_obj[*sid as usize - 1];
-                        let top = s.translation.z + self.objects[*sid as usize - 1].height();
+                        let s = pose(*sid);
+                        let top = s.translation.z + spec(*sid).height();
                         let c = o.inverse() * nalgebra::Point3::from(s.translation.vector);
                         (o.translation.z - top).abs() < 0.005
                             && c.x >= lo[0]
@@ -523,6 +629,16 @@ impl TaskSpec {
                             && c.y <= hi[1]
                     })
             }
+            Success::Inside { object, container } => {
+                let (o, c) = (pose(*object), pose(*container));
+                let Some((inner, floor)) = spec(*container).container() else {
+                    return false;
+                };
+                let local = c.inverse() * nalgebra::Point3::from(o.translation.vector);
+                local.coords.xy().norm() + spec(*object).footprint_radius() <= inner + 1e-9
+                    && (local.z - floor).abs() < 0.005
+            }
+            Success::All { all } => all.iter().all(|q| self.holds(q, world_from_obj)),
         }
     }
 }

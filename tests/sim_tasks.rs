@@ -40,8 +40,19 @@ fn expert_solves_50_random_layouts(name: &str) {
                 o.id
             );
         }
-        // one grasp and one place skill per step, each preceded by a motion
-        assert_eq!(r.segments.len(), 4 * task.steps.len());
+        // pick-and-place steps: motion, grasp, motion, place; a turn: motion, turn skill
+        let expected: usize = task
+            .steps
+            .iter()
+            .map(|s| {
+                if matches!(s.place, r2rgen::sim::task::Placement::Turn { .. }) {
+                    2
+                } else {
+                    4
+                }
+            })
+            .sum();
+        assert_eq!(r.segments.len(), expected);
     }
 }
 
@@ -116,6 +127,38 @@ fn inside_and_lid_on_reject_wrong_end_states() {
         !task.succeeded(&[pot, lid_on, at(-0.2 + inner, 0.0, floor)]),
         "food through the wall"
     );
+}
+
+#[test]
+fn open_jar_expert_succeeds_on_50_random_layouts() {
+    expert_solves_50_random_layouts("open_jar");
+}
+
+#[test]
+fn turned_rejects_a_lid_turned_too_little() {
+    let task = TaskSpec::builtin("open_jar").unwrap();
+    let jar = iso_from_xyz_rpy([-0.2, 0.0, 0.0], [0.0, 0.0, 0.4]);
+    let lid = |deg: f64| iso_from_xyz_rpy([-0.2, 0.0, 0.12], [0.0, 0.0, 0.4 + deg.to_radians()]);
+    assert!(task.succeeded(&[jar, lid(75.0)]));
+    assert!(task.succeeded(&[jar, lid(-90.0)]));
+    assert!(!task.succeeded(&[jar, lid(30.0)]));
+    assert!(!task.succeeded(&[jar, lid(0.0)]));
+}
+
+#[test]
+fn a_screwed_lid_turns_in_place_and_stays_when_released() {
+    let task = TaskSpec::builtin("open_jar").unwrap();
+    let layout = task.sample_layout(3).unwrap();
+    let start = task.world_poses(&layout);
+    let r = run_expert(&task, builtin_rig("ur5e").unwrap(), &layout, |_, ep, _| {
+        // the lid never leaves the jar's top centre
+        let lid = ep.object_poses()[1];
+        assert!((lid.translation.vector - start[1].translation.vector).norm() < 1e-12);
+        Ok(())
+    })
+    .unwrap();
+    assert!(r.success);
+    assert!(r.episode.attached.is_none());
 }
 
 #[test]

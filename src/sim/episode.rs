@@ -157,7 +157,18 @@ impl Episode {
             if let Some(g) = self.task.objects[k].grasp {
                 w = w.max(g.width);
             }
-            self.world.bodies[self.first_object + k].world_from_body = world_from_ee * ee_from_obj;
+            let follow = world_from_ee * ee_from_obj;
+            let body = &mut self.world.bodies[self.first_object + k].world_from_body;
+            *body = if self.task.objects[k].screwed {
+                // a screwed lid only turns about its own vertical axis, in place
+                let yaw = super::task::yaw_of(&follow);
+                Isometry3::from_parts(
+                    body.translation,
+                    UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+                )
+            } else {
+                follow
+            };
         }
         let max_w = self.robot().rig.arms[0]
             .gripper
@@ -183,6 +194,9 @@ impl Episode {
 
     /// Drops task object `k` onto the highest support below its origin, upright, same yaw.
     fn settle(&mut self, k: usize) {
+        if self.task.objects[k].screwed {
+            return;
+        }
         let pose = self.world.bodies[self.first_object + k].world_from_body;
         let p = pose.translation.vector;
         let mut support = 0.0f64; // the tabletop

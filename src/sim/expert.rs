@@ -131,6 +131,40 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
         let obj = &task.objects[pi];
         let Some(grasp) = obj.grasp else { continue };
         let open = (grasp.width + 0.03).min(0.105);
+        if let Placement::Turn { turn_deg } = &step.place {
+            // grasp from above, turn the wrist about the vertical, release, retreat
+            let o = poses[pi].translation.vector;
+            let yaw = finger_yaw(&b.cur.world_from_ee);
+            let turned = yaw + turn_deg.to_radians();
+            let at = |z: f64, y: f64| down(Vector3::new(o.x, o.y, z), y);
+            let grasp_z = o.z + grasp.height;
+            b.segment(
+                SegmentKind::Motion,
+                vec![],
+                vec![],
+                &[(at(grasp_z + 0.10, yaw), open)],
+            );
+            let mut targets: Vec<u32> = obj.rests_on.into_iter().collect();
+            targets.push(step.pick);
+            b.segment(
+                SegmentKind::Skill,
+                targets,
+                vec![],
+                &[
+                    (at(grasp_z, yaw), open),
+                    (at(grasp_z, yaw), 0.0),
+                    (at(grasp_z, turned), 0.0),
+                    (at(grasp_z, turned), open),
+                    (at(grasp_z + 0.10, turned), open),
+                ],
+            );
+            poses[pi] = Isometry3::from_parts(
+                poses[pi].translation,
+                UnitQuaternion::from_euler_angles(0.0, 0.0, turn_deg.to_radians())
+                    * poses[pi].rotation,
+            );
+            continue;
+        }
         let o_pose = poses[pi];
         let o = o_pose.translation.vector;
         let obj_yaw = yaw_of(&o_pose);
@@ -163,6 +197,7 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
                 )
             }
             Placement::At { at } => (Vector3::new(at[0], at[1], 0.0), 0.0),
+            Placement::Turn { .. } => continue,
         };
         // spanning several supports: turn the object so its y axis runs from
         // the first support to the second (mod π), by turning the wrist

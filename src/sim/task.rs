@@ -31,6 +31,10 @@ const BUILTIN: &[(&str, &str)] = &[
         "pot_food",
         include_str!("../../configs/tasks/pot_food.toml"),
     ),
+    (
+        "open_jar",
+        include_str!("../../configs/tasks/open_jar.toml"),
+    ),
 ];
 
 /// Names of the built-in tasks.
@@ -123,6 +127,12 @@ impl TablePose {
     }
 }
 
+/// Yaw about world z of a pose's x axis (rad).
+pub fn yaw_of(p: &Isometry3<f64>) -> f64 {
+    let x = p.rotation * Vector3::x();
+    x.y.atan2(x.x)
+}
+
 /// Where an object may be placed: ranges of x, y (m) and yaw (rad).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -193,6 +203,12 @@ pub enum Placement {
         /// World xy.
         at: [f64; 2],
     },
+    /// Not moved but turned in place about the vertical by `turn_deg`
+    /// (a jar lid unscrewed): grasp, turn the wrist, release.
+    Turn {
+        /// Turn angle (deg, counter-clockwise seen from above).
+        turn_deg: f64,
+    },
 }
 
 /// One step of the expert's program: pick object `pick` (grasped from
@@ -212,7 +228,7 @@ impl StepSpec {
         match &self.place {
             Placement::Onto { onto, .. } => onto.clone(),
             Placement::Beside { beside, .. } => vec![*beside],
-            Placement::At { .. } => Vec::new(),
+            Placement::At { .. } | Placement::Turn { .. } => Vec::new(),
         }
     }
 
@@ -248,6 +264,10 @@ pub struct ObjectSpec {
     /// centred on it, on its top, with its own yaw; `layout` x, y are ignored.
     #[serde(default)]
     pub rests_on: Option<u32>,
+    /// The object is screwed onto its `rests_on` support (a jar lid): held,
+    /// it only turns about the support's vertical axis; released, it stays.
+    #[serde(default)]
+    pub screwed: bool,
 }
 
 impl ObjectSpec {
@@ -361,6 +381,16 @@ pub enum Success {
         /// The container.
         container: u32,
     },
+    /// `object` is turned by at least `min_deg` about the vertical
+    /// relative to `reference` (a lid relative to its jar; both start aligned).
+    Turned {
+        /// The turned object.
+        object: u32,
+        /// The reference object.
+        reference: u32,
+        /// Smallest turn (deg).
+        min_deg: f64,
+    },
     /// Every listed predicate holds.
     All {
         /// The predicates.
@@ -411,6 +441,9 @@ impl Success {
                 object, supports, ..
             } => [vec![*object], supports.clone()].concat(),
             Success::Inside { object, container } => vec![*object, *container],
+            Success::Turned {
+                object, reference, ..
+            } => vec![*object, *reference],
             Success::All { all } => all.iter().flat_map(Success::object_ids).collect(),
         }
     }
@@ -461,6 +494,9 @@ impl TaskSpec {
                     o.name
                 )));
             }
+            if o.screwed && o.rests_on.is_none() {
+                return Err(err(format!("object {}: screwed needs rests_on", o.name)));
+            }
             if o.rests_on.is_none() && !o.region.contains(&o.layout) {
                 return Err(err(format!(
                     "object {}: default layout is outside its region",
@@ -503,7 +539,12 @@ impl TaskSpec {
             if let Some(j) = o.rests_on {
                 let s = poses[j as usize - 1].translation.vector;
                 let top = s.z + self.objects[j as usize - 1].height();
-                poses[i] = iso_from_xyz_rpy([s.x, s.y, top], [0.0, 0.0, layout[i].yaw]);
+                let yaw = if o.screwed {
+                    yaw_of(&poses[j as usize - 1])
+                } else {
+                    layout[i].yaw
+                };
+                poses[i] = iso_from_xyz_rpy([s.x, s.y, top], [0.0, 0.0, yaw]);
             }
         }
         poses
@@ -637,6 +678,15 @@ impl TaskSpec {
                 let local = c.inverse() * nalgebra::Point3::from(o.translation.vector);
                 local.coords.xy().norm() + spec(*object).footprint_radius() <= inner + 1e-9
                     && (local.z - floor).abs() < 0.005
+            }
+            Success::Turned {
+                object,
+                reference,
+                min_deg,
+            } => {
+                let rel = pose(*reference).rotation.inverse() * pose(*object).rotation;
+                let x = rel * Vector3::x();
+                x.y.atan2(x.x).abs().to_degrees() >= *min_deg && tilt(pose(*object)) < 1.0
             }
             Success::All { all } => all.iter().all(|q| self.holds(q, world_from_obj)),
         }

@@ -218,7 +218,7 @@ fn sim_rendering(c: &mut Criterion) {
     let profile = robot.rig.cameras[0].profile.clone();
     let world = World {
         bodies: tabletop_environment(&table),
-        robot: Some(robot),
+        robot,
     };
     let mut soup = TriangleSoup::default();
     let mut target = RenderTarget::new(profile.intrinsics.width, profile.intrinsics.height);

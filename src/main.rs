@@ -671,15 +671,9 @@ fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
     let robot = SimRobot::docked(rig, &table).map_err(user)?;
     let world = World {
         bodies: tabletop_environment(&table),
-        robot: Some(robot),
+        robot,
     };
-    let world_from_cam = world
-        .robot
-        .as_ref()
-        .map(|r| r.world_from_cam(cam))
-        .transpose()
-        .map_err(user)?
-        .unwrap_or_default();
+    let world_from_cam = world.robot.world_from_cam(cam).map_err(user)?;
     let mut soup = TriangleSoup::default();
     let mut target = RenderTarget::new(profile.intrinsics.width, profile.intrinsics.height);
     let t0 = std::time::Instant::now();
@@ -755,7 +749,7 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
     let bar = indicatif::ProgressBar::new_spinner();
     bar.set_message(format!("recording {} ({} camera)", task.name, args.camera));
     let t0 = std::time::Instant::now();
-    let bundle = record(&task, rig, &opts, |done, _| {
+    let bundle = record(&task, rig, &opts, |done| {
         bar.set_message(format!("recording {}: frame {done}", task.name));
         bar.tick();
     })

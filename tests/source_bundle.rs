@@ -25,7 +25,7 @@ fn sim_bundle(replays: usize) -> Bundle {
     let profile = robot.rig.cameras[cam].profile.clone();
     let mut world = World {
         bodies: tabletop_environment(&table),
-        robot: Some(robot),
+        robot,
     };
     let obj_index = world.bodies.len();
     world.bodies.push(r2rgen::sim::Body {
@@ -43,7 +43,7 @@ fn sim_bundle(replays: usize) -> Bundle {
         ..Default::default()
     };
     let cam_from_world = world_from_cam.inverse();
-    let robot = world.robot.clone().unwrap();
+    let robot = world.robot.clone();
     let arm = ArmFrame {
         name: "arm".into(),
         joints: robot.q[0].clone(),

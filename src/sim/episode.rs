@@ -35,8 +35,7 @@ pub enum EpisodeError {
 pub struct Episode {
     /// The task.
     pub task: TaskSpec,
-    /// The scene (environment bodies, then the task objects in id order);
-    /// private so that it always holds the robot.
+    /// The scene (environment bodies, then the task objects in id order).
     world: World,
     /// Index in `world.bodies` of object id 1.
     pub first_object: usize,
@@ -63,10 +62,7 @@ impl Episode {
         // at 5 Hz a UR joint at 180 deg/s moves 0.63 rad per frame; stay well inside
         Ok(Self {
             task,
-            world: World {
-                bodies,
-                robot: Some(robot),
-            },
+            world: World { bodies, robot },
             first_object,
             attached: None,
             solver,
@@ -79,20 +75,13 @@ impl Episode {
         &self.world
     }
 
-    /// The robot (always present in an episode).
+    /// The robot.
     pub fn robot(&self) -> &SimRobot {
-        // an Episode is only built with a robot
-        self.world
-            .robot
-            .as_ref()
-            .unwrap_or_else(|| unreachable_robot())
+        &self.world.robot
     }
 
     fn robot_mut(&mut self) -> &mut SimRobot {
-        self.world
-            .robot
-            .as_mut()
-            .unwrap_or_else(|| unreachable_robot())
+        &mut self.world.robot
     }
 
     /// `world_from_obj` of every task object, id order.
@@ -246,9 +235,4 @@ impl std::fmt::Debug for Episode {
             .field("attached", &self.attached)
             .finish_non_exhaustive()
     }
-}
-
-#[cold]
-fn unreachable_robot() -> ! {
-    panic!("an Episode always holds a robot")
 }

@@ -12,7 +12,6 @@ use super::raster::{RenderTarget, TriangleSoup};
 use super::sensor::SensorModel;
 use super::task::{TablePose, TaskSpec};
 use super::world::World;
-use crate::camera::DepthImage;
 use crate::geom::PointCloud;
 use crate::robot::{Rig, sample_surface};
 use crate::source::{
@@ -105,7 +104,7 @@ pub fn record(
     task: &TaskSpec,
     rig: Rig,
     opts: &RecordOptions,
-    mut progress: impl FnMut(usize, usize),
+    mut progress: impl FnMut(usize),
 ) -> Result<Bundle, RecordError> {
     let cam = rig
         .cameras
@@ -179,23 +178,15 @@ pub fn record(
                 .wrapping_mul(1_000_003)
                 .wrapping_add((r as u64) << 32)
                 .wrapping_add(t as u64);
-            let DepthImage::Millimetres { data, .. } = sensor.capture(&target, seed) else {
-                return Err(EpisodeError::Robot(
-                    crate::robot::RobotError::InvalidArgument {
-                        name: "sensor",
-                        why: "expected millimetres".into(),
-                    },
-                ));
-            };
             rec.frames.push(Frame {
-                depth_mm: data,
+                depth_mm: sensor.capture_mm(&target, seed),
                 colour: target.rgb.clone(),
                 world_from_cam,
                 arms: vec![arm.clone()],
             });
         }
         total += 1;
-        progress(total, 0);
+        progress(total);
         Ok(())
     })?;
     if !rollout.success {
@@ -207,20 +198,12 @@ pub fn record(
     // the empty scene: the first frame's world without the task objects
     let mut empty = first_world.ok_or_else(|| RecordError::Invalid("no frames".into()))?;
     empty.bodies.truncate(rollout.episode.first_object);
-    let robot0 = empty
-        .robot
-        .clone()
-        .ok_or_else(|| RecordError::Invalid("no robot".into()))?;
+    let robot0 = empty.robot.clone();
     let world_from_cam0 = robot0.world_from_cam(cam).map_err(EpisodeError::from)?;
     empty
         .render(&world_from_cam0.inverse(), &k, &mut soup, &mut target)
         .map_err(EpisodeError::from)?;
-    let DepthImage::Millimetres {
-        data: empty_depth, ..
-    } = sensor.capture(&target, opts.seed ^ 0xE3E3)
-    else {
-        return Err(RecordError::Invalid("sensor returned metres".into()));
-    };
+    let empty_depth = sensor.capture_mm(&target, opts.seed ^ 0xE3E3);
     let mut objects = Vec::new();
     for (j, o) in task.objects.iter().enumerate() {
         let mut rng = ChaCha8Rng::seed_from_u64(o.id as u64);

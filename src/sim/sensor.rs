@@ -60,6 +60,15 @@ impl SensorModel {
     /// with noise drawn from a generator seeded by `seed`: the same frame and
     /// seed give the same image.
     pub fn capture(&self, frame: &RenderTarget, seed: u64) -> DepthImage {
+        DepthImage::Millimetres {
+            width: frame.width,
+            height: frame.height,
+            data: self.capture_mm(frame, seed),
+        }
+    }
+
+    /// [`Self::capture`]'s pixels: depth in millimetres, row-major, 0 = no return.
+    pub fn capture_mm(&self, frame: &RenderTarget, seed: u64) -> Vec<u16> {
         let (w, h) = (frame.width as usize, frame.height as usize);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut data = vec![0u16; w * h];
@@ -101,11 +110,7 @@ impl SensorModel {
                 }
             }
         }
-        DepthImage::Millimetres {
-            width: frame.width,
-            height: frame.height,
-            data,
-        }
+        data
     }
 
     /// The exact depth (f32 metres, 0 outside the range or where nothing is hit).

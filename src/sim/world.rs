@@ -358,8 +358,8 @@ impl SimRobot {
 pub struct World {
     /// Environment and object bodies; body `i` renders with id `i + 1`.
     pub bodies: Vec<Body>,
-    /// The robot, if any; its bodies follow the world bodies' ids.
-    pub robot: Option<SimRobot>,
+    /// The robot; its bodies follow the world bodies' ids.
+    pub robot: SimRobot,
 }
 
 /// What a rendered body id stands for.
@@ -386,7 +386,8 @@ impl World {
             role: Some(b.role.clone()),
             rgb: b.rgb,
         }));
-        if let Some(r) = &self.robot {
+        {
+            let r = &self.robot;
             let colours = r.colours();
             for (k, a) in r.rig.arms.iter().enumerate() {
                 t.push(BodyInfo {
@@ -410,9 +411,8 @@ impl World {
         for (i, b) in self.bodies.iter().enumerate() {
             soup.push_mesh(&b.mesh, &b.world_from_body, (i + 1) as u16, b.rgb);
         }
-        if let Some(r) = &self.robot {
-            r.push_triangles(soup, (self.bodies.len() + 1) as u16)?;
-        }
+        self.robot
+            .push_triangles(soup, (self.bodies.len() + 1) as u16)?;
         Ok(())
     }
 

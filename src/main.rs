@@ -866,13 +866,17 @@ fn sim_replay(args: &ReplayArgs) -> anyhow::Result<()> {
         .enumerate()
         .take(frames.len().saturating_sub(1))
     {
-        let a = &f.arms[0];
-        ep.step(
-            t,
-            &(a.world_from_base * a.action_base_from_ee),
-            a.action_gripper_width,
-        )
-        .map_err(user)?;
+        let cmds: Vec<(nalgebra::Isometry3<f64>, f64)> = f
+            .arms
+            .iter()
+            .map(|a| {
+                (
+                    a.world_from_base * a.action_base_from_ee,
+                    a.action_gripper_width,
+                )
+            })
+            .collect();
+        ep.step_all(t, &cmds).map_err(user)?;
     }
     let success = ep.succeeded();
     print_json(

@@ -41,15 +41,14 @@ fn expert_solves_50_random_layouts(name: &str) {
             );
         }
         // pick-and-place steps: motion, grasp, motion, place; a turn: motion, turn skill
+        use r2rgen::sim::task::Placement;
         let expected: usize = task
             .steps
             .iter()
-            .map(|s| {
-                if matches!(s.place, r2rgen::sim::task::Placement::Turn { .. }) {
-                    2
-                } else {
-                    4
-                }
+            .map(|s| match s.place {
+                Placement::Turn { .. } => 2,
+                Placement::Lift { .. } => 3,
+                _ => 4,
             })
             .sum();
         assert_eq!(r.segments.len(), expected);
@@ -158,7 +157,40 @@ fn a_screwed_lid_turns_in_place_and_stays_when_released() {
     })
     .unwrap();
     assert!(r.success);
-    assert!(r.episode.attached.is_none());
+    assert!(r.episode.attached.iter().all(Option::is_none));
+}
+
+#[test]
+fn grasp_box_is_lifted_by_both_grippers_from_50_random_layouts() {
+    expert_solves_50_random_layouts("grasp_box");
+    let task = TaskSpec::builtin("grasp_box").unwrap();
+    let layout = task.sample_layout(9).unwrap();
+    let r = run_expert(
+        &task,
+        builtin_rig("dual_piper").unwrap(),
+        &layout,
+        |_, _, _| Ok(()),
+    )
+    .unwrap();
+    assert_eq!(
+        r.episode
+            .attached
+            .iter()
+            .filter(|a| a.is_some_and(|(k, _)| k == 0))
+            .count(),
+        2,
+        "held by both grippers"
+    );
+    let z = r.episode.object_poses()[0].translation.z;
+    assert!((z - 0.08).abs() < 1e-9, "lifted by 8 cm, at {z}");
+    // the bimanual lift is annotated with both hands
+    let lift = r.segments.last().unwrap();
+    assert_eq!(
+        (lift.left_hand.clone(), lift.right_hand.clone()),
+        (vec![1], vec![1])
+    );
+    // on the table it is not lifted
+    assert!(!task.succeeded(&[layout[0].world_from_obj()]));
 }
 
 #[test]
@@ -244,13 +276,13 @@ fn grasp_attaches_follows_and_settles_and_never_grabs_air() {
     };
     go(&mut ep, over + Vector3::new(0.1, 0.0, 0.1), 0.09);
     go(&mut ep, over + Vector3::new(0.1, 0.0, 0.0), 0.0);
-    assert!(ep.attached.is_none(), "closed on air");
+    assert!(ep.attached[0].is_none(), "closed on air");
     assert_eq!(ep.object_poses()[0], bottle0);
     go(&mut ep, over + Vector3::new(0.1, 0.0, 0.1), 0.09);
     // closing around the bottle attaches it; the fingers stop at its width
     go(&mut ep, over + Vector3::new(0.0, 0.0, 0.1), 0.09);
     go(&mut ep, over, 0.0);
-    assert!(ep.attached.is_some());
+    assert!(ep.attached[0].is_some());
     assert!((ep.robot().width[0] - task.objects[0].grasp.unwrap().width).abs() < 1e-12);
     let ee_from_obj = ep.world_from_ee().unwrap().inverse() * ep.object_poses()[0];
     // it keeps its relative pose while carried
@@ -260,7 +292,7 @@ fn grasp_attaches_follows_and_settles_and_never_grabs_air() {
     assert!(dt < 1e-9 && dr < 1e-9);
     // released in the air above the table, it settles upright on the tabletop
     go(&mut ep, over + Vector3::new(0.05, 0.15, 0.12), 0.09);
-    assert!(ep.attached.is_none());
+    assert!(ep.attached[0].is_none());
     let p = ep.object_poses()[0];
     assert!(
         p.translation.z.abs() < 1e-12,

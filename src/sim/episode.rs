@@ -39,9 +39,9 @@ pub struct Episode {
     world: World,
     /// Index in `world.bodies` of object id 1.
     pub first_object: usize,
-    /// The attached object (index into the task objects) and `ee_from_obj`.
-    pub attached: Option<(usize, Isometry3<f64>)>,
-    solver: Box<dyn IkSolver + Send + Sync>,
+    /// Per arm, the attached object (index into the task objects) and `ee_from_obj`.
+    pub attached: Vec<Option<(usize, Isometry3<f64>)>>,
+    solvers: Vec<Box<dyn IkSolver + Send + Sync>>,
     /// Largest joint step per frame (rad).
     pub max_joint_step: f64,
 }
@@ -55,7 +55,13 @@ impl Episode {
     ) -> Result<Self, EpisodeError> {
         let table = TableSpec::default();
         let robot = SimRobot::docked(rig, &table)?;
-        let solver = robot.rig.arms[0].ik_solver()?;
+        let solvers = robot
+            .rig
+            .arms
+            .iter()
+            .map(|a| a.ik_solver())
+            .collect::<Result<Vec<_>, _>>()?;
+        let arms = robot.rig.arms.len();
         let mut bodies = tabletop_environment(&table);
         let first_object = bodies.len();
         bodies.extend(task.bodies(layout));
@@ -64,8 +70,8 @@ impl Episode {
             task,
             world: World { bodies, robot },
             first_object,
-            attached: None,
-            solver,
+            attached: vec![None; arms],
+            solvers,
             max_joint_step: 0.5,
         })
     }
@@ -92,78 +98,124 @@ impl Episode {
             .collect()
     }
 
-    /// `world_from_ee` now.
+    /// `world_from_ee` of arm 0 now.
     pub fn world_from_ee(&self) -> Result<Isometry3<f64>, RobotError> {
         self.robot().world_from_ee(0)
     }
 
-    /// Executes one command: TCP to `world_from_ee` (via IK seeded with the
-    /// current joints; a jump larger than `max_joint_step` is an error) and
-    /// the gripper to `width` (limited by a grasped object).
+    /// Executes one command on arm 0 (the other arms hold); see [`Self::step_all`].
     pub fn step(
         &mut self,
         frame: usize,
         world_from_ee: &Isometry3<f64>,
         width: f64,
     ) -> Result<(), EpisodeError> {
-        let base_from_ee = self.robot().world_from_arm_base(0).inverse() * world_from_ee;
-        let seed = self.robot().q[0].clone();
-        let q = self
-            .solver
-            .solve(&base_from_ee, &seed)
-            .map_err(|error| EpisodeError::Ik { frame, error })?;
-        for (i, (a, b)) in q.iter().zip(&seed).enumerate() {
-            if (a - b).abs() > self.max_joint_step {
-                let joint = self.robot().rig.arms[0].chain.joints[i].name.clone();
-                return Err(EpisodeError::Ik {
-                    frame,
-                    error: IkError::BranchFlip {
+        let mut cmds: Vec<(Isometry3<f64>, f64)> = Vec::with_capacity(self.arm_count());
+        for arm in 0..self.arm_count() {
+            cmds.push((self.robot().world_from_ee(arm)?, self.robot().width[arm]));
+        }
+        cmds[0] = (*world_from_ee, width);
+        self.step_all(frame, &cmds)
+    }
+
+    /// Number of arms.
+    pub fn arm_count(&self) -> usize {
+        self.robot().rig.arms.len()
+    }
+
+    /// Executes one command per arm: each TCP to its `world_from_ee` (IK
+    /// seeded with the current joints; a jump larger than `max_joint_step`
+    /// is an error) and each gripper to its width (limited by a grasped
+    /// object). An object held by several grippers follows the first of
+    /// them; it is released when the last one opens.
+    pub fn step_all(
+        &mut self,
+        frame: usize,
+        cmds: &[(Isometry3<f64>, f64)],
+    ) -> Result<(), EpisodeError> {
+        let n = self.arm_count();
+        if cmds.len() != n {
+            return Err(EpisodeError::Robot(RobotError::JointCount {
+                what: "commands per arm",
+                expected: n,
+                got: cmds.len(),
+            }));
+        }
+        let mut was_width = Vec::with_capacity(n);
+        for (arm, (world_from_ee, _)) in cmds.iter().enumerate() {
+            let base_from_ee = self.robot().world_from_arm_base(arm).inverse() * world_from_ee;
+            let seed = self.robot().q[arm].clone();
+            let q = self.solvers[arm]
+                .solve(&base_from_ee, &seed)
+                .map_err(|error| EpisodeError::Ik { frame, error })?;
+            for (i, (a, b)) in q.iter().zip(&seed).enumerate() {
+                if (a - b).abs() > self.max_joint_step {
+                    let joint = self.robot().rig.arms[arm].chain.joints[i].name.clone();
+                    return Err(EpisodeError::Ik {
                         frame,
-                        joint,
-                        jump: (a - b).abs(),
-                        max: self.max_joint_step,
-                        target: base_from_ee,
-                    },
+                        error: IkError::BranchFlip {
+                            frame,
+                            joint,
+                            jump: (a - b).abs(),
+                            max: self.max_joint_step,
+                            target: base_from_ee,
+                        },
+                    });
+                }
+            }
+            was_width.push(self.robot().width[arm]);
+            self.robot_mut().q[arm] = q;
+        }
+        let mut ees = Vec::with_capacity(n);
+        for arm in 0..n {
+            ees.push(self.robot().world_from_ee(arm)?);
+        }
+        // releases first, then grasps
+        for arm in 0..n {
+            if cmds[arm].1 > was_width[arm] + 1e-6
+                && let Some((k, _)) = self.attached[arm].take()
+                && !self.attached.iter().flatten().any(|(j, _)| *j == k)
+            {
+                self.settle(k);
+            }
+        }
+        for arm in 0..n {
+            if cmds[arm].1 < was_width[arm] - 1e-6 && self.attached[arm].is_none() {
+                self.attached[arm] = self.object_between_fingers(&ees[arm]).map(|k| {
+                    let obj = self.world.bodies[self.first_object + k].world_from_body;
+                    (k, ees[arm].inverse() * obj)
                 });
             }
         }
-        let was_width = self.robot().width[0];
-        self.robot_mut().q[0] = q;
-        let world_from_ee = self.world_from_ee()?;
-        let closing = width < was_width - 1e-6;
-        let opening = width > was_width + 1e-6;
-        if opening && let Some((k, _)) = self.attached.take() {
-            self.settle(k);
-        }
-        if closing && self.attached.is_none() {
-            self.attached = self.object_between_fingers(&world_from_ee).map(|k| {
-                let obj = self.world.bodies[self.first_object + k].world_from_body;
-                (k, world_from_ee.inverse() * obj)
-            });
-        }
-        let mut w = width;
-        if let Some((k, ee_from_obj)) = self.attached {
-            if let Some(g) = self.task.objects[k].grasp {
-                w = w.max(g.width);
+        let mut moved: Vec<usize> = Vec::new();
+        for arm in 0..n {
+            let mut w = cmds[arm].1;
+            if let Some((k, ee_from_obj)) = self.attached[arm] {
+                if let Some(g) = self.task.objects[k].grasp {
+                    w = w.max(g.width);
+                }
+                if !moved.contains(&k) {
+                    moved.push(k);
+                    let follow = ees[arm] * ee_from_obj;
+                    let body = &mut self.world.bodies[self.first_object + k].world_from_body;
+                    *body = if self.task.objects[k].screwed {
+                        // a screwed lid only turns about its own vertical axis, in place
+                        let yaw = super::task::yaw_of(&follow);
+                        Isometry3::from_parts(
+                            body.translation,
+                            UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+                        )
+                    } else {
+                        follow
+                    };
+                }
             }
-            let follow = world_from_ee * ee_from_obj;
-            let body = &mut self.world.bodies[self.first_object + k].world_from_body;
-            *body = if self.task.objects[k].screwed {
-                // a screwed lid only turns about its own vertical axis, in place
-                let yaw = super::task::yaw_of(&follow);
-                Isometry3::from_parts(
-                    body.translation,
-                    UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
-                )
-            } else {
-                follow
-            };
+            let max_w = self.robot().rig.arms[arm]
+                .gripper
+                .as_ref()
+                .map_or(0.0, |g| g.max_width);
+            self.robot_mut().width[arm] = w.clamp(0.0, max_w);
         }
-        let max_w = self.robot().rig.arms[0]
-            .gripper
-            .as_ref()
-            .map_or(0.0, |g| g.max_width);
-        self.robot_mut().width[0] = w.clamp(0.0, max_w);
         Ok(())
     }
 

@@ -15,14 +15,30 @@ pub struct Command {
     pub width: f64,
 }
 
-/// An expert plan: one command per frame after frame 0, and the segments
-/// as (kind, target ids, in-hand ids, number of commands).
+/// One annotated segment of a plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanSegment {
+    /// Skill or motion.
+    pub kind: SegmentKind,
+    /// Target objects.
+    pub target: Vec<u32>,
+    /// Objects in the single arm's hand.
+    pub hand: Vec<u32>,
+    /// Objects in the left hand (bimanual).
+    pub left_hand: Vec<u32>,
+    /// Objects in the right hand (bimanual).
+    pub right_hand: Vec<u32>,
+    /// Number of commands.
+    pub count: usize,
+}
+
+/// An expert plan: per frame one command per arm, and the segments.
 #[derive(Debug, Clone)]
 pub struct Plan {
-    /// Commands; command `t` is the action recorded at frame `t`.
-    pub commands: Vec<Command>,
-    /// Segments in order: kind, targets, objects in hand, command count.
-    pub segments: Vec<(SegmentKind, Vec<u32>, Vec<u32>, usize)>,
+    /// Commands; `commands[t][arm]` is the action recorded at frame `t`.
+    pub commands: Vec<Vec<Command>>,
+    /// Segments in order.
+    pub segments: Vec<PlanSegment>,
 }
 
 impl Plan {
@@ -31,15 +47,15 @@ impl Plan {
         let mut end = 0usize;
         self.segments
             .iter()
-            .map(|(kind, target, hand, n)| {
-                end += n;
+            .map(|p| {
+                end += p.count;
                 Segment {
                     frame: end - 1,
-                    kind: *kind,
-                    target: target.clone(),
-                    hand: hand.clone(),
-                    left_hand: Vec::new(),
-                    right_hand: Vec::new(),
+                    kind: p.kind,
+                    target: p.target.clone(),
+                    hand: p.hand.clone(),
+                    left_hand: p.left_hand.clone(),
+                    right_hand: p.right_hand.clone(),
                 }
             })
             .collect()
@@ -51,11 +67,15 @@ const MAX_STEP_M: f64 = 0.03; // per frame at 5 Hz: 0.15 m/s
 const MAX_TURN_RAD: f64 = 0.25; // per frame
 
 struct Builder {
-    cur: Command,
+    /// Current command of every arm.
+    cur: Vec<Command>,
+    /// The arm single-arm segments move.
+    arm: usize,
     plan: Plan,
 }
 
 impl Builder {
+    /// A segment moving the active arm through `moves` (the others hold).
     fn segment(
         &mut self,
         kind: SegmentKind,
@@ -65,36 +85,88 @@ impl Builder {
     ) {
         let start = self.plan.commands.len();
         for (pose, width) in moves {
-            self.move_to(*pose, *width);
+            let mut all: Vec<(Isometry3<f64>, f64)> = self
+                .cur
+                .iter()
+                .map(|c| (c.world_from_ee, c.width))
+                .collect();
+            all[self.arm] = (*pose, *width);
+            self.move_all(&all);
         }
-        self.plan
-            .segments
-            .push((kind, target, hand, self.plan.commands.len() - start));
+        let count = self.plan.commands.len() - start;
+        self.plan.segments.push(PlanSegment {
+            kind,
+            target,
+            hand,
+            left_hand: vec![],
+            right_hand: vec![],
+            count,
+        });
     }
 
-    /// Straight line (slerped rotation) to `pose`, then the gripper to `width` over two frames.
-    fn move_to(&mut self, pose: Isometry3<f64>, width: f64) {
-        let a = self.cur.world_from_ee;
-        let dist = (pose.translation.vector - a.translation.vector).norm();
-        let turn = a.rotation.angle_to(&pose.rotation);
-        let n = ((dist / MAX_STEP_M).max(turn / MAX_TURN_RAD))
-            .ceil()
-            .max(1.0) as usize;
-        if dist > 1e-9 || turn > 1e-9 {
-            for k in 1..=n {
-                let s = k as f64 / n as f64;
-                let t = a.translation.vector.lerp(&pose.translation.vector, s);
-                let r = a.rotation.slerp(&pose.rotation, s);
-                self.cur.world_from_ee = Isometry3::from_parts(Translation3::from(t), r);
-                self.plan.commands.push(self.cur);
+    /// A bimanual segment: every element of `moves` moves all arms together.
+    fn segment_all(
+        &mut self,
+        kind: SegmentKind,
+        target: Vec<u32>,
+        (left_hand, right_hand): (Vec<u32>, Vec<u32>),
+        moves: &[Vec<(Isometry3<f64>, f64)>],
+    ) {
+        let start = self.plan.commands.len();
+        for m in moves {
+            self.move_all(m);
+        }
+        let count = self.plan.commands.len() - start;
+        self.plan.segments.push(PlanSegment {
+            kind,
+            target,
+            hand: vec![],
+            left_hand,
+            right_hand,
+            count,
+        });
+    }
+
+    /// Straight lines (slerped rotations) of all arms to their poses in the
+    /// same number of frames, then the grippers to their widths over two frames.
+    fn move_all(&mut self, targets: &[(Isometry3<f64>, f64)]) {
+        let from: Vec<Isometry3<f64>> = self.cur.iter().map(|c| c.world_from_ee).collect();
+        let mut n = 0usize;
+        for (a, (pose, _)) in from.iter().zip(targets) {
+            let dist = (pose.translation.vector - a.translation.vector).norm();
+            let turn = a.rotation.angle_to(&pose.rotation);
+            if dist > 1e-9 || turn > 1e-9 {
+                n = n.max(
+                    ((dist / MAX_STEP_M).max(turn / MAX_TURN_RAD))
+                        .ceil()
+                        .max(1.0) as usize,
+                );
             }
         }
-        if (width - self.cur.width).abs() > 1e-9 {
-            for k in 1..=2 {
-                self.cur.width = self.cur.width + (width - self.cur.width) * (k as f64 / 2.0);
-                self.plan.commands.push(self.cur);
+        for k in 1..=n {
+            let s = k as f64 / n as f64;
+            for ((c, a), (pose, _)) in self.cur.iter_mut().zip(&from).zip(targets) {
+                let t = a.translation.vector.lerp(&pose.translation.vector, s);
+                c.world_from_ee = Isometry3::from_parts(
+                    Translation3::from(t),
+                    a.rotation.slerp(&pose.rotation, s),
+                );
             }
-            self.cur.width = width;
+            self.plan.commands.push(self.cur.clone());
+        }
+        if self
+            .cur
+            .iter()
+            .zip(targets)
+            .any(|(c, (_, w))| (w - c.width).abs() > 1e-9)
+        {
+            let w0: Vec<f64> = self.cur.iter().map(|c| c.width).collect();
+            for k in 1..=2 {
+                for ((c, w), (_, wt)) in self.cur.iter_mut().zip(&w0).zip(targets) {
+                    c.width = w + (wt - w) * (k as f64 / 2.0);
+                }
+                self.plan.commands.push(self.cur.clone());
+            }
         }
     }
 }
@@ -117,9 +189,10 @@ fn finger_yaw(world_from_ee: &Isometry3<f64>) -> f64 {
 /// object from above (fingers across the grasp axis, the turn nearest the
 /// current wrist), lifts, carries at a safe height, places it on top of its
 /// target and retreats. Later steps use the poses earlier steps leave.
-pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan {
+pub fn plan(task: &TaskSpec, start: &[Command], objects: &[Isometry3<f64>]) -> Plan {
     let mut b = Builder {
-        cur: start,
+        cur: start.to_vec(),
+        arm: 0,
         plan: Plan {
             commands: Vec::new(),
             segments: Vec::new(),
@@ -131,10 +204,58 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
         let obj = &task.objects[pi];
         let Some(grasp) = obj.grasp else { continue };
         let open = (grasp.width + 0.03).min(0.105);
+        if let Placement::Lift { lift } = &step.place {
+            // both arms: above the handles, down, close, lift together, hold
+            let o_pose = poses[pi];
+            let obj_yaw = yaw_of(&o_pose);
+            let arms = b.cur.len().min(obj.handles.len());
+            let mut above = Vec::new();
+            let mut at = Vec::new();
+            let mut lifted = Vec::new();
+            for arm in 0..b.cur.len() {
+                if arm >= arms {
+                    let c = b.cur[arm];
+                    above.push((c.world_from_ee, c.width));
+                    at.push((c.world_from_ee, c.width));
+                    lifted.push((c.world_from_ee, c.width));
+                    continue;
+                }
+                let h = obj.handles[arm];
+                let p = o_pose * nalgebra::Point3::new(h[0], h[1], 0.0);
+                let yaw = match grasp.across {
+                    GraspAxis::Any => finger_yaw(&b.cur[arm].world_from_ee),
+                    GraspAxis::X => nearest_turn(finger_yaw(&b.cur[arm].world_from_ee), obj_yaw),
+                    GraspAxis::Y => nearest_turn(
+                        finger_yaw(&b.cur[arm].world_from_ee),
+                        obj_yaw + std::f64::consts::FRAC_PI_2,
+                    ),
+                };
+                let z = p.z + grasp.height;
+                above.push((down(Vector3::new(p.x, p.y, z + 0.05), yaw), open));
+                at.push((down(Vector3::new(p.x, p.y, z), yaw), open));
+                lifted.push((down(Vector3::new(p.x, p.y, z + lift), yaw), 0.0));
+            }
+            let closed: Vec<(Isometry3<f64>, f64)> = at.iter().map(|(p, _)| (*p, 0.0)).collect();
+            b.segment_all(SegmentKind::Motion, vec![], (vec![], vec![]), &[above]);
+            b.segment_all(
+                SegmentKind::Skill,
+                vec![step.pick],
+                (vec![], vec![]),
+                &[at, closed],
+            );
+            b.segment_all(
+                SegmentKind::Skill,
+                vec![],
+                (vec![step.pick], vec![step.pick]),
+                &[lifted],
+            );
+            poses[pi] = Translation3::new(0.0, 0.0, *lift) * poses[pi];
+            continue;
+        }
         if let Placement::Turn { turn_deg } = &step.place {
             // grasp from above, turn the wrist about the vertical, release, retreat
             let o = poses[pi].translation.vector;
-            let yaw = finger_yaw(&b.cur.world_from_ee);
+            let yaw = finger_yaw(&b.cur[b.arm].world_from_ee);
             let turned = yaw + turn_deg.to_radians();
             let at = |z: f64, y: f64| down(Vector3::new(o.x, o.y, z), y);
             let grasp_z = o.z + grasp.height;
@@ -168,7 +289,7 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
         let o_pose = poses[pi];
         let o = o_pose.translation.vector;
         let obj_yaw = yaw_of(&o_pose);
-        let current = finger_yaw(&b.cur.world_from_ee);
+        let current = finger_yaw(&b.cur[b.arm].world_from_ee);
         let yaw = match grasp.across {
             GraspAxis::Any => current,
             GraspAxis::X => nearest_turn(current, obj_yaw),
@@ -197,7 +318,7 @@ pub fn plan(task: &TaskSpec, start: Command, objects: &[Isometry3<f64>]) -> Plan
                 )
             }
             Placement::At { at } => (Vector3::new(at[0], at[1], 0.0), 0.0),
-            Placement::Turn { .. } => continue,
+            Placement::Turn { .. } | Placement::Lift { .. } => continue,
         };
         // spanning several supports: turn the object so its y axis runs from
         // the first support to the second (mod π), by turning the wrist

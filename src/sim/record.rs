@@ -41,8 +41,8 @@ pub struct RecordOptions {
 pub struct Rollout {
     /// Joint, gripper and object states per frame, with the commands.
     pub episode: Episode,
-    /// Commands, one per frame.
-    pub commands: Vec<Command>,
+    /// Commands, per frame one per arm.
+    pub commands: Vec<Vec<Command>>,
     /// Annotation segments over those frames.
     pub segments: Vec<crate::source::Segment>,
     /// Whether the task succeeded at the end.
@@ -55,23 +55,28 @@ pub fn run_expert(
     task: &TaskSpec,
     rig: Rig,
     layout: &[TablePose],
-    mut on_frame: impl FnMut(usize, &Episode, &Command) -> Result<(), EpisodeError>,
+    mut on_frame: impl FnMut(usize, &Episode, &[Command]) -> Result<(), EpisodeError>,
 ) -> Result<Rollout, EpisodeError> {
     let mut ep = Episode::new(task.clone(), rig, layout)?;
-    let start = Command {
-        world_from_ee: ep.world_from_ee()?,
-        width: ep.robot().width[0],
-    };
-    let p = plan(task, start, &ep.object_poses());
+    let mut start = Vec::with_capacity(ep.arm_count());
+    for arm in 0..ep.arm_count() {
+        start.push(Command {
+            world_from_ee: ep.robot().world_from_ee(arm)?,
+            width: ep.robot().width[arm],
+        });
+    }
+    let p = plan(task, &start, &ep.object_poses());
     let mut commands = p.commands.clone();
     // the last frame holds its pose
-    if let Some(last) = commands.last().copied() {
+    if let Some(last) = commands.last().cloned() {
         commands.push(last);
     }
     for (t, c) in commands.iter().enumerate() {
         on_frame(t, &ep, c)?;
         if t + 1 < commands.len() {
-            ep.step(t, &c.world_from_ee, c.width)?;
+            let cmds: Vec<(Isometry3<f64>, f64)> =
+                c.iter().map(|x| (x.world_from_ee, x.width)).collect();
+            ep.step_all(t, &cmds)?;
         }
     }
     let success = ep.succeeded();
@@ -138,7 +143,6 @@ pub fn record(
     let mut masks: Vec<Vec<u8>> = Vec::new();
     let mut first_world: Option<World> = None;
     let mut total = 0;
-    let arm_name = rig.arms[0].name.clone();
     let rollout = run_expert(task, rig.clone(), &layout, |t, ep, c| {
         let robot = ep.robot();
         let world_from_cam = robot.world_from_cam(cam)?;
@@ -161,17 +165,19 @@ pub fn record(
         for (j, p) in ep.object_poses().iter().enumerate() {
             poses[j].push(cam_from_world * p);
         }
-        let world_from_base = robot.world_from_arm_base(0);
-        let chain = &robot.rig.arms[0].chain;
-        let arm = ArmFrame {
-            name: arm_name.clone(),
-            joints: robot.q[0].clone(),
-            gripper_width: robot.width[0],
-            base_from_ee: chain.fk(&robot.q[0])?,
-            world_from_base,
-            action_base_from_ee: world_from_base.inverse() * c.world_from_ee,
-            action_gripper_width: c.width,
-        };
+        let mut arms = Vec::with_capacity(c.len());
+        for (k, cmd) in c.iter().enumerate() {
+            let world_from_base = robot.world_from_arm_base(k);
+            arms.push(ArmFrame {
+                name: robot.rig.arms[k].name.clone(),
+                joints: robot.q[k].clone(),
+                gripper_width: robot.width[k],
+                base_from_ee: robot.rig.arms[k].chain.fk(&robot.q[k])?,
+                world_from_base,
+                action_base_from_ee: world_from_base.inverse() * cmd.world_from_ee,
+                action_gripper_width: cmd.width,
+            });
+        }
         for (r, rec) in recordings.iter_mut().enumerate() {
             let seed = opts
                 .seed
@@ -182,7 +188,7 @@ pub fn record(
                 depth_mm: sensor.capture_mm(&target, seed),
                 colour: target.rgb.clone(),
                 world_from_cam,
-                arms: vec![arm.clone()],
+                arms: arms.clone(),
             });
         }
         total += 1;
@@ -222,7 +228,7 @@ pub fn record(
             .iter()
             .map(|o| (o.id, format!("masks/{}.png", o.id)))
             .collect(),
-        arms: vec![arm_name],
+        arms: rig.arms.iter().map(|a| a.name.clone()).collect(),
         annotations: rollout.segments.clone(),
     };
     let (setup_kind, calibration) = match rig.camera_mount(cam, 0, robot0.lift) {

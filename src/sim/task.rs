@@ -35,6 +35,10 @@ const BUILTIN: &[(&str, &str)] = &[
         "open_jar",
         include_str!("../../configs/tasks/open_jar.toml"),
     ),
+    (
+        "grasp_box",
+        include_str!("../../configs/tasks/grasp_box.toml"),
+    ),
 ];
 
 /// Names of the built-in tasks.
@@ -203,6 +207,12 @@ pub enum Placement {
         /// World xy.
         at: [f64; 2],
     },
+    /// Grasped by both arms at its `handles` (left, right) and lifted by
+    /// `lift` metres, then held (bimanual).
+    Lift {
+        /// Lift height (m).
+        lift: f64,
+    },
     /// Not moved but turned in place about the vertical by `turn_deg`
     /// (a jar lid unscrewed): grasp, turn the wrist, release.
     Turn {
@@ -228,7 +238,7 @@ impl StepSpec {
         match &self.place {
             Placement::Onto { onto, .. } => onto.clone(),
             Placement::Beside { beside, .. } => vec![*beside],
-            Placement::At { .. } | Placement::Turn { .. } => Vec::new(),
+            Placement::At { .. } | Placement::Turn { .. } | Placement::Lift { .. } => Vec::new(),
         }
     }
 
@@ -264,6 +274,10 @@ pub struct ObjectSpec {
     /// centred on it, on its top, with its own yaw; `layout` x, y are ignored.
     #[serde(default)]
     pub rests_on: Option<u32>,
+    /// TCP positions (xy in the object frame) where the left and the right
+    /// arm grasp the object for a bimanual lift.
+    #[serde(default)]
+    pub handles: Vec<[f64; 2]>,
     /// The object is screwed onto its `rests_on` support (a jar lid): held,
     /// it only turns about the support's vertical axis; released, it stays.
     #[serde(default)]
@@ -381,6 +395,16 @@ pub enum Success {
         /// The container.
         container: u32,
     },
+    /// `object` is lifted: its frame at least `min_height` above the
+    /// tabletop, tilted less than `max_tilt_deg`.
+    Lifted {
+        /// The object.
+        object: u32,
+        /// Smallest height (m).
+        min_height: f64,
+        /// Largest tilt (deg).
+        max_tilt_deg: f64,
+    },
     /// `object` is turned by at least `min_deg` about the vertical
     /// relative to `reference` (a lid relative to its jar; both start aligned).
     Turned {
@@ -444,6 +468,7 @@ impl Success {
             Success::Turned {
                 object, reference, ..
             } => vec![*object, *reference],
+            Success::Lifted { object, .. } => vec![*object],
             Success::All { all } => all.iter().flat_map(Success::object_ids).collect(),
         }
     }
@@ -523,6 +548,14 @@ impl TaskSpec {
             }
             if matches!(&st.place, Placement::Onto { onto, .. } if onto.is_empty()) {
                 return Err(err(format!("steps[{i}]: place.onto is empty")));
+            }
+            if matches!(st.place, Placement::Lift { .. })
+                && t.objects[st.pick as usize - 1].handles.len() != 2
+            {
+                return Err(err(format!(
+                    "steps[{i}]: a bimanual lift needs two handles on object {}",
+                    st.pick
+                )));
             }
             if t.objects[st.pick as usize - 1].grasp.is_none() {
                 return Err(err(format!("steps[{i}]: object {} has no grasp", st.pick)));
@@ -688,6 +721,11 @@ impl TaskSpec {
                 let x = rel * Vector3::x();
                 x.y.atan2(x.x).abs().to_degrees() >= *min_deg && tilt(pose(*object)) < 1.0
             }
+            Success::Lifted {
+                object,
+                min_height,
+                max_tilt_deg,
+            } => pose(*object).translation.z >= *min_height && tilt(pose(*object)) <= *max_tilt_deg,
             Success::All { all } => all.iter().all(|q| self.holds(q, world_from_obj)),
         }
     }

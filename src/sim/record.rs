@@ -237,6 +237,11 @@ pub fn record(
         }
         crate::camera::CameraMount::Wrist { ee_from_cam } => (CameraSetup::Wrist, ee_from_cam),
     };
+    // the arm the calibration refers to: the wrist camera's arm, else the first arm
+    let camera_arm = match &rig.cameras[cam].attach {
+        crate::robot::CameraAttach::Wrist { arm, .. } => rig.arms[*arm].name.clone(),
+        crate::robot::CameraAttach::Base { .. } => rig.arms[0].name.clone(),
+    };
     let setup = Setup {
         robot: rig.name.clone(),
         task: Some(task.name.clone()),
@@ -245,7 +250,7 @@ pub fn record(
         camera: CameraSection {
             name: opts.camera.clone(),
             setup: setup_kind,
-            arm: rig.arms[0].name.clone(),
+            arm: camera_arm,
             calibration: rows_from_iso(&calibration),
             profile,
         },

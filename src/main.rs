@@ -606,11 +606,7 @@ fn cloud(args: &CloudArgs) -> anyhow::Result<()> {
             .as_ref()
             .ok_or_else(|| user(anyhow!("--with-base needs a rig")))?;
         if let Some(base) = &rig.base_model {
-            let q: Vec<f64> = base
-                .variable_names()
-                .iter()
-                .map(|n| if *n == "lift" { lift } else { 0.0 })
-                .collect();
+            let q = rig.base_joints(lift);
             base.link_poses_into(&q, &mut poses).map_err(user)?;
             let s = ArmCloudSampler::new(base, &t.search_path, args.density, args.seed)
                 .map_err(user)?;

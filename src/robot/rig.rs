@@ -480,6 +480,20 @@ impl Rig {
         }
     }
 
+    /// The base model's joint vector at lift position `lift` (the joint
+    /// named `lift` takes it, any other base joint is 0); empty without a base model.
+    pub fn base_joints(&self, lift: f64) -> Vec<f64> {
+        self.base_model
+            .as_ref()
+            .map(|b| {
+                b.variable_names()
+                    .iter()
+                    .map(|n| if *n == "lift" { lift } else { 0.0 })
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
     /// Index of an arm by name.
     pub fn arm_index(&self, name: &str) -> Result<usize, RobotError> {
         self.arms

@@ -241,11 +241,7 @@ impl SimRobot {
             .map(|(k, _)| rig.mobile_base_from_arm_base(k, lift).translation.x + 0.05)
             .fold(f64::NEG_INFINITY, f64::max);
         if let Some(base) = &rig.base_model {
-            let q: Vec<f64> = base
-                .variable_names()
-                .iter()
-                .map(|n| if *n == "lift" { lift } else { 0.0 })
-                .collect();
+            let q = rig.base_joints(lift);
             let poses = base.link_poses(&q)?;
             for (li, parts) in base.visual_meshes(&[])?.iter().enumerate() {
                 for (mesh, _) in parts {
@@ -307,11 +303,7 @@ impl SimRobot {
             }
         }
         if let Some(base) = &self.rig.base_model {
-            let q: Vec<f64> = base
-                .variable_names()
-                .iter()
-                .map(|n| if *n == "lift" { self.lift } else { 0.0 })
-                .collect();
+            let q = self.rig.base_joints(self.lift);
             base.link_poses_into(&q, &mut poses)?;
             for (li, parts) in self.base_meshes.iter().enumerate() {
                 for (mesh, rgb) in parts {

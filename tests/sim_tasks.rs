@@ -103,7 +103,8 @@ fn pot_food_expert_succeeds_on_50_random_layouts() {
 #[test]
 fn inside_and_lid_on_reject_wrong_end_states() {
     let task = TaskSpec::builtin("pot_food").unwrap();
-    let (inner, floor) = task.objects[0].container().unwrap();
+    let inside = task.objects[0].container().unwrap();
+    let (inner, floor) = (inside.radius, inside.floor);
     let rim = task.objects[0].height();
     let at = |x: f64, y: f64, z: f64| iso_from_xyz_rpy([x, y, z], [0.0; 3]);
     let pot = at(-0.2, 0.0, 0.0);
@@ -191,6 +192,39 @@ fn grasp_box_is_lifted_by_both_grippers_from_50_random_layouts() {
     );
     // on the table it is not lifted
     assert!(!task.succeeded(&[layout[0].world_from_obj()]));
+}
+
+#[test]
+fn store_item_expert_succeeds_on_50_random_layouts_with_the_right_arm() {
+    expert_solves_50_random_layouts("store_item");
+    let task = TaskSpec::builtin("store_item").unwrap();
+    let r = run_expert(
+        &task,
+        builtin_rig("dual_piper").unwrap(),
+        &task.sample_layout(4).unwrap(),
+        |_, _, _| Ok(()),
+    )
+    .unwrap();
+    // the place skill has the banana in the right hand
+    let place = r.segments.last().unwrap();
+    assert_eq!(
+        (
+            place.right_hand.clone(),
+            place.left_hand.clone(),
+            place.target.clone()
+        ),
+        (vec![2], vec![], vec![1])
+    );
+    // a banana beside the box, or on its rim, is not stored
+    let tray = iso_from_xyz_rpy([-0.24, 0.0, 0.0], [0.0; 3]);
+    let floor = task.objects[0].container().unwrap().floor;
+    assert!(task.succeeded(&[tray, iso_from_xyz_rpy([-0.24, 0.0, floor], [0.0; 3])]));
+    assert!(!task.succeeded(&[tray, iso_from_xyz_rpy([-0.24, 0.2, 0.0], [0.0; 3])]));
+    assert!(!task.succeeded(&[tray, iso_from_xyz_rpy([-0.24, 0.0, 0.06], [0.0; 3])]));
+    assert!(
+        !task.succeeded(&[tray, iso_from_xyz_rpy([-0.24, 0.05, floor], [0.0; 3])]),
+        "through the wall"
+    );
 }
 
 #[test]

@@ -255,9 +255,12 @@ impl Episode {
             let under = d <= o.footprint_radius()
                 || (c.x >= lo[0] && c.x <= hi[0] && c.y >= lo[1] && c.y <= hi[1]);
             // an object that fits through a container's opening drops onto its floor
+            let local = other.inverse() * nalgebra::Point3::from(p);
             let top = match o.container() {
-                Some((inner, floor)) if d + self.task.objects[k].footprint_radius() <= inner => {
-                    other.translation.z + floor
+                Some(inside)
+                    if inside.fits([local.x, local.y], self.task.objects[k].footprint_radius()) =>
+                {
+                    other.translation.z + inside.floor
                 }
                 _ => top,
             };

@@ -94,12 +94,18 @@ impl Builder {
             self.move_all(&all);
         }
         let count = self.plan.commands.len() - start;
+        // on a two-arm rig the in-hand objects are the active arm's
+        let (hand, left_hand, right_hand) = match (self.cur.len(), self.arm) {
+            (1, _) => (hand, vec![], vec![]),
+            (_, 0) => (vec![], hand, vec![]),
+            _ => (vec![], vec![], hand),
+        };
         self.plan.segments.push(PlanSegment {
             kind,
             target,
             hand,
-            left_hand: vec![],
-            right_hand: vec![],
+            left_hand,
+            right_hand,
             count,
         });
     }
@@ -189,7 +195,12 @@ fn finger_yaw(world_from_ee: &Isometry3<f64>) -> f64 {
 /// object from above (fingers across the grasp axis, the turn nearest the
 /// current wrist), lifts, carries at a safe height, places it on top of its
 /// target and retreats. Later steps use the poses earlier steps leave.
-pub fn plan(task: &TaskSpec, start: &[Command], objects: &[Isometry3<f64>]) -> Plan {
+pub fn plan(
+    task: &TaskSpec,
+    arm_names: &[String],
+    start: &[Command],
+    objects: &[Isometry3<f64>],
+) -> Plan {
     let mut b = Builder {
         cur: start.to_vec(),
         arm: 0,
@@ -200,6 +211,12 @@ pub fn plan(task: &TaskSpec, start: &[Command], objects: &[Isometry3<f64>]) -> P
     };
     let mut poses = objects.to_vec();
     for step in &task.steps {
+        b.arm = step
+            .arm
+            .as_ref()
+            .and_then(|n| arm_names.iter().position(|a| a == n))
+            .unwrap_or(0)
+            .min(b.cur.len() - 1);
         let pi = step.pick as usize - 1;
         let obj = &task.objects[pi];
         let Some(grasp) = obj.grasp else { continue };
@@ -231,7 +248,10 @@ pub fn plan(task: &TaskSpec, start: &[Command], objects: &[Isometry3<f64>]) -> P
                     ),
                 };
                 let z = p.z + grasp.height;
-                above.push((down(Vector3::new(p.x, p.y, z + 0.05), yaw), open));
+                above.push((
+                    down(Vector3::new(p.x, p.y, z + task.expert.approach), yaw),
+                    open,
+                ));
                 at.push((down(Vector3::new(p.x, p.y, z), yaw), open));
                 lifted.push((down(Vector3::new(p.x, p.y, z + lift), yaw), 0.0));
             }
@@ -263,7 +283,7 @@ pub fn plan(task: &TaskSpec, start: &[Command], objects: &[Isometry3<f64>]) -> P
                 SegmentKind::Motion,
                 vec![],
                 vec![],
-                &[(at(grasp_z + 0.10, yaw), open)],
+                &[(at(grasp_z + task.expert.approach, yaw), open)],
             );
             let mut targets: Vec<u32> = obj.rests_on.into_iter().collect();
             targets.push(step.pick);
@@ -276,7 +296,7 @@ pub fn plan(task: &TaskSpec, start: &[Command], objects: &[Isometry3<f64>]) -> P
                     (at(grasp_z, yaw), 0.0),
                     (at(grasp_z, turned), 0.0),
                     (at(grasp_z, turned), open),
-                    (at(grasp_z + 0.10, turned), open),
+                    (at(grasp_z + task.expert.approach, turned), open),
                 ],
             );
             poses[pi] = Isometry3::from_parts(
@@ -332,13 +352,13 @@ pub fn plan(task: &TaskSpec, start: &[Command], objects: &[Isometry3<f64>]) -> P
             _ => 0.0,
         };
         let place_yaw = yaw + turn;
-        let above = 0.10;
+        let above = task.expert.approach;
         let carry_top = poses
             .iter()
             .enumerate()
             .map(|(j, p)| p.translation.z + task.objects[j].height())
             .fold(0.0, f64::max);
-        let carry = carry_top.max(place_z + obj.height()) + 0.08 + grasp.height;
+        let carry = carry_top.max(place_z + obj.height()) + task.expert.clearance + grasp.height;
         let at = |p: Vector3<f64>, z: f64| down(Vector3::new(p.x, p.y, z), yaw);
         b.segment(
             SegmentKind::Motion,

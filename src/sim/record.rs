@@ -65,7 +65,20 @@ pub fn run_expert(
             width: ep.robot().width[arm],
         });
     }
-    let p = plan(task, &start, &ep.object_poses());
+    let names: Vec<String> = ep.robot().rig.arms.iter().map(|a| a.name.clone()).collect();
+    if let Some(bad) = task
+        .steps
+        .iter()
+        .filter_map(|s| s.arm.as_ref())
+        .find(|n| !names.contains(n))
+    {
+        return Err(EpisodeError::Robot(crate::robot::RobotError::UnknownName {
+            kind: "arm",
+            name: bad.clone(),
+            known: names.join(", "),
+        }));
+    }
+    let p = plan(task, &names, &start, &ep.object_poses());
     let mut commands = p.commands.clone();
     // the last frame holds its pose
     if let Some(last) = commands.last().cloned() {

@@ -39,6 +39,10 @@ const BUILTIN: &[(&str, &str)] = &[
         "grasp_box",
         include_str!("../../configs/tasks/grasp_box.toml"),
     ),
+    (
+        "store_item",
+        include_str!("../../configs/tasks/store_item.toml"),
+    ),
 ];
 
 /// Names of the built-in tasks.
@@ -97,6 +101,19 @@ pub enum Part {
         #[serde(default)]
         xyz: [f64; 3],
     },
+    /// An open-top rectangular container (a box with an opening) standing
+    /// on z = 0: outer `size`, walls `wall` thick, floor `floor` thick, bottom centre at `xyz`.
+    Tray {
+        /// Outer size x, y, z (m).
+        size: [f64; 3],
+        /// Wall thickness (m).
+        wall: f64,
+        /// Floor thickness (m).
+        floor: f64,
+        /// Bottom centre (m).
+        #[serde(default)]
+        xyz: [f64; 3],
+    },
     /// A cylinder along z (before `rpy`).
     Cylinder {
         /// Radius (m).
@@ -110,6 +127,45 @@ pub enum Part {
         #[serde(default)]
         rpy: [f64; 3],
     },
+}
+
+/// The inside of a container, in the container's object frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Container {
+    /// Centre of the opening (m, xy).
+    pub centre: [f64; 2],
+    /// Inner half extents of a rectangular container (m), `None` for a round one.
+    pub half: Option<[f64; 2]>,
+    /// Inner radius of a round container (m).
+    pub radius: f64,
+    /// Height of the inner floor (m).
+    pub floor: f64,
+}
+
+impl Container {
+    /// True when an object of footprint radius `r` centred at `xy` (container frame) fits inside.
+    pub fn fits(&self, xy: [f64; 2], r: f64) -> bool {
+        let (dx, dy) = (xy[0] - self.centre[0], xy[1] - self.centre[1]);
+        match self.half {
+            Some([hx, hy]) => dx.abs() + r <= hx + 1e-9 && dy.abs() + r <= hy + 1e-9,
+            None => dx.hypot(dy) + r <= self.radius + 1e-9,
+        }
+    }
+}
+
+/// An open-top box: floor slab and four walls, bottom at z = 0.
+fn tray_mesh(size: [f64; 3], wall: f64, floor: f64) -> TriMesh {
+    let [x, y, z] = size;
+    let mut m = TriMesh::default();
+    let mut add = |s: [f64; 3], c: [f64; 3]| {
+        m.append_transformed(&TriMesh::cuboid(s), &iso_from_xyz_rpy(c, [0.0; 3]))
+    };
+    add([x, y, floor], [0.0, 0.0, floor / 2.0]);
+    add([wall, y, z], [(x - wall) / 2.0, 0.0, z / 2.0]);
+    add([wall, y, z], [-(x - wall) / 2.0, 0.0, z / 2.0]);
+    add([x - 2.0 * wall, wall, z], [0.0, (y - wall) / 2.0, z / 2.0]);
+    add([x - 2.0 * wall, wall, z], [0.0, -(y - wall) / 2.0, z / 2.0]);
+    m
 }
 
 /// A planar pose on the table: position of the object frame and yaw.
@@ -182,6 +238,25 @@ pub struct GraspSpec {
     pub across: GraspAxis,
 }
 
+/// Motion parameters of the scripted expert (metres).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExpertSpec {
+    /// Height above a grasp or place pose where the straight descent starts.
+    pub approach: f64,
+    /// Clearance of a carried object over everything on the table.
+    pub clearance: f64,
+}
+
+impl Default for ExpertSpec {
+    fn default() -> Self {
+        Self {
+            approach: 0.10,
+            clearance: 0.08,
+        }
+    }
+}
+
 /// Where a step puts its object down.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, untagged)]
@@ -226,6 +301,9 @@ pub enum Placement {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StepSpec {
+    /// Arm that does a one-arm step (rig arm name; default: the first arm).
+    #[serde(default)]
+    pub arm: Option<String>,
     /// Object to pick.
     pub pick: u32,
     /// Where it goes.
@@ -308,15 +386,20 @@ impl ObjectSpec {
                     xyz,
                     &[0.0; 3],
                 ),
+                Part::Tray {
+                    size,
+                    wall,
+                    floor,
+                    xyz,
+                } => (tray_mesh(*size, *wall, *floor), xyz, &[0.0; 3]),
             };
             m.append_transformed(&local, &iso_from_xyz_rpy(*xyz, *rpy));
         }
         m
     }
 
-    /// For a container (an object with a cup part): its inner radius and the
-    /// height of its inner floor above the object frame (m).
-    pub fn container(&self) -> Option<(f64, f64)> {
+    /// The inside of the object when it is a container (a cup or tray part).
+    pub fn container(&self) -> Option<Container> {
         self.parts.iter().find_map(|p| match p {
             Part::Cup {
                 radius,
@@ -324,7 +407,23 @@ impl ObjectSpec {
                 floor,
                 xyz,
                 ..
-            } => Some((radius - wall, xyz[2] + floor)),
+            } => Some(Container {
+                centre: [xyz[0], xyz[1]],
+                half: None,
+                radius: radius - wall,
+                floor: xyz[2] + floor,
+            }),
+            Part::Tray {
+                size,
+                wall,
+                floor,
+                xyz,
+            } => Some(Container {
+                centre: [xyz[0], xyz[1]],
+                half: Some([size[0] / 2.0 - wall, size[1] / 2.0 - wall]),
+                radius: 0.0,
+                floor: xyz[2] + floor,
+            }),
             _ => None,
         })
     }
@@ -447,6 +546,9 @@ pub struct TaskSpec {
     pub cameras: Vec<String>,
     /// Objects.
     pub objects: Vec<ObjectSpec>,
+    /// The expert's motion parameters.
+    #[serde(default)]
+    pub expert: ExpertSpec,
     /// The expert's program.
     pub steps: Vec<StepSpec>,
     /// Success predicate.
@@ -705,12 +807,12 @@ impl TaskSpec {
             }
             Success::Inside { object, container } => {
                 let (o, c) = (pose(*object), pose(*container));
-                let Some((inner, floor)) = spec(*container).container() else {
+                let Some(inside) = spec(*container).container() else {
                     return false;
                 };
                 let local = c.inverse() * nalgebra::Point3::from(o.translation.vector);
-                local.coords.xy().norm() + spec(*object).footprint_radius() <= inner + 1e-9
-                    && (local.z - floor).abs() < 0.005
+                inside.fits([local.x, local.y], spec(*object).footprint_radius())
+                    && (local.z - inside.floor).abs() < 0.005
             }
             Success::Turned {
                 object,

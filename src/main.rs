@@ -750,6 +750,25 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
         bar.tick();
     })
     .map_err(user)?;
+    // a camera that sees little (too close for its depth range, looking away) makes a useless bundle
+    let valid: f64 = {
+        let frames = &bundle.recordings[0].frames;
+        let px: usize = frames.iter().map(|f| f.depth_mm.len()).sum();
+        frames
+            .iter()
+            .map(|f| f.depth_mm.iter().filter(|d| **d > 0).count())
+            .sum::<usize>() as f64
+            / px.max(1) as f64
+    };
+    if valid < 0.2 {
+        tracing::warn!(
+            "camera {} returns depth for only {:.0}% of the pixels (depth range {:.2}-{:.2} m): the scene is mostly out of range",
+            args.camera,
+            100.0 * valid,
+            bundle.setup.camera.profile.depth_range.min_m,
+            bundle.setup.camera.profile.depth_range.max_m
+        );
+    }
     bar.set_message("writing the bundle");
     bundle.write(&out).map_err(user)?;
     bar.finish_and_clear();
@@ -757,7 +776,7 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
     print_json(&serde_json::json!({
         "out": out, "task": task.name, "camera": args.camera, "frames": bundle.frame_count(),
         "replays": bundle.recordings.len(), "segments": bundle.annotation.annotations.len(),
-        "seconds": t0.elapsed().as_secs_f64(),
+        "seconds": t0.elapsed().as_secs_f64(), "valid_depth_fraction": valid,
     }))
 }
 

@@ -88,9 +88,15 @@ struct ReplayArgs {
 
 #[derive(Args)]
 struct RenderArgs {
-    /// Built-in rig (ur5e, piper, dual_piper) or a rig.toml.
-    #[arg(long, default_value = "ur5e")]
-    robot: String,
+    /// Built-in rig (ur5e, piper, dual_piper) or a rig.toml (default: the task's rig, else ur5e).
+    #[arg(long)]
+    robot: Option<String>,
+    /// Put this task's objects on the table (its default layout, or a sampled one with --layout-seed).
+    #[arg(long)]
+    task: Option<String>,
+    /// Sample the task layout from this seed instead of using the default layout.
+    #[arg(long)]
+    layout_seed: Option<u64>,
     /// Rig camera to render (default: the rig's first camera).
     #[arg(long)]
     camera: Option<String>,
@@ -636,10 +642,21 @@ fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
         RenderTarget, SensorModel, SimRobot, TableSpec, TriangleSoup, World, preview,
         tabletop_environment,
     };
-    let rig = if args.robot.ends_with(".toml") {
-        Rig::load(&PathBuf::from(&args.robot), &[]).map_err(user)?
+    let task = args
+        .task
+        .as_deref()
+        .map(r2rgen::sim::task::TaskSpec::builtin)
+        .transpose()
+        .map_err(user)?;
+    let robot_name = args
+        .robot
+        .clone()
+        .or_else(|| task.as_ref().map(|t| t.robot.clone()))
+        .unwrap_or_else(|| "ur5e".into());
+    let rig = if robot_name.ends_with(".toml") {
+        Rig::load(&PathBuf::from(&robot_name), &[]).map_err(user)?
     } else {
-        builtin_rig(&args.robot).map_err(user)?
+        builtin_rig(&robot_name).map_err(user)?
     };
     let cam = match &args.camera {
         Some(name) => rig
@@ -665,10 +682,15 @@ fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
     let profile = rig.cameras[cam].profile.clone();
     let table = TableSpec::default();
     let robot = SimRobot::docked(rig, &table).map_err(user)?;
-    let world = World {
-        bodies: tabletop_environment(&table),
-        robot,
-    };
+    let mut bodies = tabletop_environment(&table);
+    if let Some(t) = &task {
+        let layout = match args.layout_seed {
+            Some(seed) => t.sample_layout(seed).map_err(user)?,
+            None => t.default_layout(),
+        };
+        bodies.extend(t.bodies(&layout));
+    }
+    let world = World { bodies, robot };
     let world_from_cam = world.robot.world_from_cam(cam).map_err(user)?;
     let mut soup = TriangleSoup::default();
     let mut target = RenderTarget::new(profile.intrinsics.width, profile.intrinsics.height);

@@ -228,6 +228,29 @@ fn store_item_expert_succeeds_on_50_random_layouts_with_the_right_arm() {
 }
 
 #[test]
+fn hang_cup_expert_hangs_both_cups_from_50_random_layouts() {
+    expert_solves_50_random_layouts("hang_cup");
+    let task = TaskSpec::builtin("hang_cup").unwrap();
+    let layout = task.sample_layout(2).unwrap();
+    let r = run_expert(&task, builtin_rig("ur5e").unwrap(), &layout, |_, _, _| {
+        Ok(())
+    })
+    .unwrap();
+    let poses = r.episode.object_poses();
+    assert_eq!(
+        (task.hook_of(1, 3, &poses), task.hook_of(2, 3, &poses)),
+        (Some(0), Some(1))
+    );
+    // both cups on one hook, or a cup on the table, fail
+    let mut same = poses.clone();
+    same[1] = same[0];
+    assert!(!task.succeeded(&same));
+    let mut down = poses.clone();
+    down[0] = task.world_poses(&layout)[0];
+    assert!(!task.succeeded(&down));
+}
+
+#[test]
 fn stacked_rejects_wrong_end_states() {
     let task = TaskSpec::builtin("stack_brick").unwrap();
     let h = task.objects[0].height();

@@ -238,6 +238,17 @@ impl Episode {
         if self.task.objects[k].screwed {
             return;
         }
+        // released with its handle on a hook, it hangs there
+        let poses = self.object_poses();
+        let id = self.task.objects[k].id;
+        if self
+            .task
+            .objects
+            .iter()
+            .any(|r| !r.hooks.is_empty() && self.task.hook_of(id, r.id, &poses).is_some())
+        {
+            return;
+        }
         let pose = self.world.bodies[self.first_object + k].world_from_body;
         let p = pose.translation.vector;
         let mut support = 0.0f64; // the tabletop

@@ -272,6 +272,72 @@ pub fn plan(
             poses[pi] = Translation3::new(0.0, 0.0, *lift) * poses[pi];
             continue;
         }
+        if let Placement::Hang { hang_on, hook } = &step.place {
+            let ri = *hang_on as usize - 1;
+            let rack = poses[ri];
+            let Some(tip) = task.objects[ri].hooks.get(*hook).copied() else {
+                continue;
+            };
+            let handle = obj.handle.unwrap_or([0.0; 3]);
+            let o_pose = poses[pi];
+            let o = o_pose.translation.vector;
+            let obj_yaw = yaw_of(&o_pose);
+            let yaw = finger_yaw(&b.cur[b.arm].world_from_ee);
+            // the handle (object +x) points along the peg toward the rack's post
+            let turn = crate::robot::wrap_to_pi(yaw_of(&rack) - obj_yaw);
+            let rot = UnitQuaternion::from_euler_angles(0.0, 0.0, obj_yaw + turn);
+            let hang = rack * nalgebra::Point3::new(tip[0] + 0.02, tip[1], tip[2]);
+            let cup = hang.coords - rot * Vector3::from(handle);
+            let tcp = cup + Vector3::new(0.0, 0.0, grasp.height);
+            let back = rack.rotation * Vector3::new(-0.08, 0.0, 0.0);
+            let carry_top = poses
+                .iter()
+                .enumerate()
+                .map(|(j, p)| p.translation.z + task.objects[j].height())
+                .fold(0.0, f64::max);
+            let carry = carry_top + task.expert.clearance + grasp.height;
+            let at = |p: Vector3<f64>, z: f64, y: f64| down(Vector3::new(p.x, p.y, z), y);
+            let (approach, place_yaw) = (task.expert.approach, yaw + turn);
+            b.segment(
+                SegmentKind::Motion,
+                vec![],
+                vec![],
+                &[(at(o, o.z + grasp.height + approach, yaw), open)],
+            );
+            b.segment(
+                SegmentKind::Skill,
+                vec![step.pick],
+                vec![],
+                &[
+                    (at(o, o.z + grasp.height, yaw), open),
+                    (at(o, o.z + grasp.height, yaw), 0.0),
+                    (at(o, carry, yaw), 0.0),
+                ],
+            );
+            let front = tcp + back;
+            b.segment(
+                SegmentKind::Motion,
+                vec![],
+                vec![],
+                &[
+                    (at(front, carry.max(tcp.z), place_yaw), 0.0),
+                    (at(front, tcp.z, place_yaw), 0.0),
+                ],
+            );
+            b.segment(
+                SegmentKind::Skill,
+                vec![*hang_on],
+                vec![step.pick],
+                &[
+                    (at(tcp, tcp.z, place_yaw), 0.0),
+                    (at(tcp, tcp.z, place_yaw), open),
+                    (at(front, tcp.z, place_yaw), open),
+                    (at(front, tcp.z + approach, place_yaw), open),
+                ],
+            );
+            poses[pi] = Isometry3::from_parts(Translation3::from(cup), rot);
+            continue;
+        }
         if let Placement::Turn { turn_deg } = &step.place {
             // grasp from above, turn the wrist about the vertical, release, retreat
             let o = poses[pi].translation.vector;
@@ -338,7 +404,7 @@ pub fn plan(
                 )
             }
             Placement::At { at } => (Vector3::new(at[0], at[1], 0.0), 0.0),
-            Placement::Turn { .. } | Placement::Lift { .. } => continue,
+            Placement::Turn { .. } | Placement::Lift { .. } | Placement::Hang { .. } => continue,
         };
         // spanning several supports: turn the object so its y axis runs from
         // the first support to the second (mod π), by turning the wrist

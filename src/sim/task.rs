@@ -43,6 +43,10 @@ const BUILTIN: &[(&str, &str)] = &[
         "store_item",
         include_str!("../../configs/tasks/store_item.toml"),
     ),
+    (
+        "hang_cup",
+        include_str!("../../configs/tasks/hang_cup.toml"),
+    ),
 ];
 
 /// Names of the built-in tasks.
@@ -282,6 +286,13 @@ pub enum Placement {
         /// World xy.
         at: [f64; 2],
     },
+    /// Hung by its `handle` on hook `hook` of object `hang_on` (a rack).
+    Hang {
+        /// The rack.
+        hang_on: u32,
+        /// Hook index on the rack.
+        hook: usize,
+    },
     /// Grasped by both arms at its `handles` (left, right) and lifted by
     /// `lift` metres, then held (bimanual).
     Lift {
@@ -316,6 +327,7 @@ impl StepSpec {
         match &self.place {
             Placement::Onto { onto, .. } => onto.clone(),
             Placement::Beside { beside, .. } => vec![*beside],
+            Placement::Hang { hang_on, .. } => vec![*hang_on],
             Placement::At { .. } | Placement::Turn { .. } | Placement::Lift { .. } => Vec::new(),
         }
     }
@@ -324,6 +336,7 @@ impl StepSpec {
     pub fn place_targets(&self) -> Vec<u32> {
         match &self.place {
             Placement::Onto { onto, .. } => onto.clone(),
+            Placement::Hang { hang_on, .. } => vec![*hang_on],
             _ => Vec::new(),
         }
     }
@@ -352,6 +365,13 @@ pub struct ObjectSpec {
     /// centred on it, on its top, with its own yaw; `layout` x, y are ignored.
     #[serde(default)]
     pub rests_on: Option<u32>,
+    /// Hook tips of a rack (object frame, m); each hook is a peg along the
+    /// rack's +x axis ending at its tip, so things hang on it from the -x side.
+    #[serde(default)]
+    pub hooks: Vec<[f64; 3]>,
+    /// Centre of the handle's opening (object frame, m), for hanging.
+    #[serde(default)]
+    pub handle: Option<[f64; 3]>,
     /// TCP positions (xy in the object frame) where the left and the right
     /// arm grasp the object for a bimanual lift.
     #[serde(default)]
@@ -494,6 +514,13 @@ pub enum Success {
         /// The container.
         container: u32,
     },
+    /// Every one of `objects` hangs by its handle on a different hook of `rack`.
+    Hung {
+        /// The hanging objects.
+        objects: Vec<u32>,
+        /// The rack.
+        rack: u32,
+    },
     /// `object` is lifted: its frame at least `min_height` above the
     /// tabletop, tilted less than `max_tilt_deg`.
     Lifted {
@@ -571,6 +598,7 @@ impl Success {
                 object, reference, ..
             } => vec![*object, *reference],
             Success::Lifted { object, .. } => vec![*object],
+            Success::Hung { objects, rack } => [objects.clone(), vec![*rack]].concat(),
             Success::All { all } => all.iter().flat_map(Success::object_ids).collect(),
         }
     }
@@ -753,6 +781,26 @@ impl TaskSpec {
         self.holds(&self.success, world_from_obj)
     }
 
+    /// The hook of `rack` that object `object`'s handle hangs on (its handle
+    /// within 1.5 cm of the hook's hanging point, 2 cm in from the tip), if any.
+    pub fn hook_of(
+        &self,
+        object: u32,
+        rack: u32,
+        world_from_obj: &[Isometry3<f64>],
+    ) -> Option<usize> {
+        let handle = self.objects[object as usize - 1].handle?;
+        let h = world_from_obj[object as usize - 1] * nalgebra::Point3::from(handle);
+        let r = &world_from_obj[rack as usize - 1];
+        self.objects[rack as usize - 1]
+            .hooks
+            .iter()
+            .position(|tip| {
+                let hang = r * nalgebra::Point3::new(tip[0] + 0.02, tip[1], tip[2]);
+                (hang - h).norm() <= 0.015
+            })
+    }
+
     /// Whether predicate `p` holds with the objects at `world_from_obj`.
     pub fn holds(&self, p: &Success, world_from_obj: &[Isometry3<f64>]) -> bool {
         let pose = |id: u32| &world_from_obj[id as usize - 1];
@@ -828,6 +876,18 @@ impl TaskSpec {
                 min_height,
                 max_tilt_deg,
             } => pose(*object).translation.z >= *min_height && tilt(pose(*object)) <= *max_tilt_deg,
+            Success::Hung { objects, rack } => {
+                let mut used = Vec::new();
+                objects
+                    .iter()
+                    .all(|o| match self.hook_of(*o, *rack, world_from_obj) {
+                        Some(h) if !used.contains(&h) => {
+                            used.push(h);
+                            true
+                        }
+                        _ => false,
+                    })
+            }
             Success::All { all } => all.iter().all(|q| self.holds(q, world_from_obj)),
         }
     }

@@ -358,3 +358,48 @@ fn grasp_attaches_follows_and_settles_and_never_grabs_air() {
     );
     assert!((p.rotation * Vector3::z()).z > 1.0 - 1e-12, "upright");
 }
+
+#[test]
+fn every_task_records_a_valid_bundle_with_each_camera_it_supports() {
+    use r2rgen::sim::record::{RecordOptions, record};
+    let names = [
+        "place_bottle",
+        "stack_brick",
+        "build_bridge",
+        "pot_food",
+        "open_jar",
+        "hang_cup",
+        "grasp_box",
+        "store_item",
+    ];
+    assert_eq!(
+        r2rgen::sim::task::builtin_task_names().count(),
+        names.len(),
+        "the paper's eight tasks"
+    );
+    for name in names {
+        let task = TaskSpec::builtin(name).unwrap();
+        for camera in &task.cameras {
+            let opts = RecordOptions {
+                camera: camera.clone(),
+                replays: 1,
+                seed: 5,
+                layout: None,
+                sensor: r2rgen::sim::SensorModel::default(),
+                template_density: 10_000.0,
+            };
+            let b = record(&task, builtin_rig(&task.robot).unwrap(), &opts, |_| {})
+                .unwrap_or_else(|e| panic!("{name} / {camera}: {e}"));
+            b.validate(std::path::Path::new(name))
+                .unwrap_or_else(|e| panic!("{name} / {camera}: {e}"));
+            assert_eq!(
+                b.annotation.annotations.last().unwrap().frame + 1,
+                b.frame_count()
+            );
+            assert_eq!(
+                b.recordings[0].frames[0].arms.len(),
+                builtin_rig(&task.robot).unwrap().arms.len()
+            );
+        }
+    }
+}

@@ -21,8 +21,10 @@
 //!
 //! Modules present so far: [`geom`] (SE(3) helpers, point clouds, planes,
 //! downsampling, nearest neighbours, Chamfer, PLY), [`camera`] (pinhole
-//! model, profiles, depth ↔ cloud, mounts) and [`robot`] (URDF, FK, IK, arm
-//! clouds, rigs).
+//! model, profiles, depth ↔ cloud, mounts), [`robot`] (URDF, FK, IK, arm
+//! clouds, rigs), [`sim`] (the kinematic tabletop world, depth renderer,
+//! sensor model, tasks, experts, recorder), [`source`] (source-demonstration
+//! bundles) and [`policy`] (so far the DDIM sampler and the normalizer).
 //!
 //! Frame naming: a transform is `a_from_b: Isometry3<f64>` mapping
 //! coordinates in frame `b` to frame `a`, so `a_from_c = a_from_b * b_from_c`.
@@ -33,6 +35,7 @@
 pub mod camera;
 mod fsutil;
 pub mod geom;
+pub mod policy;
 pub mod robot;
 pub mod sim;
 pub mod source;

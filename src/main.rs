@@ -889,11 +889,10 @@ fn sim_replay(args: &ReplayArgs) -> anyhow::Result<()> {
         .iter()
         .map(|o| {
             let w = first.world_from_cam * o.cam_from_obj[0];
-            let x = w.rotation * nalgebra::Vector3::x();
             TablePose {
                 x: w.translation.x,
                 y: w.translation.y,
-                yaw: x.y.atan2(x.x),
+                yaw: r2rgen::sim::task::yaw_of(&w),
             }
         })
         .collect();

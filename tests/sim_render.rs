@@ -1,6 +1,6 @@
 //! Depth rendering and the sensor model against analytic depth.
 
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::Vector3;
 use r2rgen::camera::{DepthImage, DepthRange, PinholeIntrinsics, builtin_profile};
 use r2rgen::geom::{iso_from_xyz_rpy, look_at};
 use r2rgen::robot::TriMesh;
@@ -248,5 +248,4 @@ fn flying_pixels_are_dropped_only_at_depth_discontinuities() {
         }
     }
     assert!(dropped > 400, "{dropped}");
-    let _ = Isometry3::<f64>::identity();
 }

@@ -2,7 +2,6 @@
 
 use std::path::Path;
 
-use nalgebra::Isometry3;
 use r2rgen::geom::{PointCloud, iso_from_xyz_rpy};
 use r2rgen::robot::{TriMesh, builtin_rig};
 use r2rgen::sim::{
@@ -351,5 +350,4 @@ fn reader_errors_name_file_field_and_frame() {
     let d = fresh(r, "corrupt", 1);
     std::fs::write(d.join("recording.mcap"), b"not an mcap").unwrap();
     expect_error(&d, &["recording.mcap", "mcap"]);
-    let _ = Isometry3::<f64>::identity();
 }

@@ -469,8 +469,7 @@ impl DlsIk {
             }
         };
         clamp(q);
-        let mut cur = self.chain.fk_jacobian_into(q, jac);
-        let mut e = Self::pose_err(target, &cur);
+        let mut e = Self::pose_err(target, &self.chain.fk_jacobian_into(q, jac));
         let mut cost = e.norm_squared();
         let mut lambda = p.damping;
         let mut trial = vec![0.0; n];
@@ -499,8 +498,7 @@ impl DlsIk {
             let tc = te.norm_squared();
             if tc < cost {
                 q.copy_from_slice(&trial);
-                cur = self.chain.fk_jacobian_into(q, jac);
-                e = Self::pose_err(target, &cur);
+                e = Self::pose_err(target, &self.chain.fk_jacobian_into(q, jac));
                 cost = e.norm_squared();
                 lambda = (lambda * 0.3).max(1e-9);
             } else {
@@ -510,7 +508,6 @@ impl DlsIk {
                 }
             }
         }
-        let _ = cur;
         (e.fixed_rows::<3>(0).norm(), e.fixed_rows::<3>(3).norm())
     }
 }

@@ -24,7 +24,6 @@ pub use ik::{
 pub use model::{Joint, Link, RobotModel, Visual};
 pub use rig::{
     Arm, CameraAttach, Gripper, IkConfig, MountedCamera, Rig, builtin_rig, builtin_rig_names,
-    mobile_base_frame,
 };
 
 use std::path::PathBuf;

@@ -218,6 +218,8 @@ pub struct Rig {
     pub cameras: Vec<MountedCamera>,
     /// Lift travel `(min, max)` in metres along the mobile base's z and its default position.
     pub lift: Option<(f64, f64, f64)>,
+    /// Directories searched for `package://` meshes of its URDFs.
+    pub search_path: Vec<PathBuf>,
 }
 
 #[derive(Deserialize)]
@@ -317,7 +319,7 @@ impl Rig {
 
     fn load_with(
         path: &Path,
-        _search_path: &[PathBuf],
+        search_path: &[PathBuf],
         read: &dyn Fn(&Path) -> std::io::Result<String>,
     ) -> Result<Self, RobotError> {
         let err = |what: String| RobotError::Description {
@@ -460,6 +462,7 @@ impl Rig {
             arms,
             cameras,
             lift,
+            search_path: search_path.to_vec(),
         })
     }
 
@@ -555,11 +558,4 @@ impl Rig {
             }
         }
     }
-}
-
-/// `world_from_mobile_base` for a base standing on the floor at `(x, y)`
-/// with heading `yaw` (radians), with the world frame's floor at height
-/// `floor_z` (negative when the world frame is on a table above the floor).
-pub fn mobile_base_frame(x: f64, y: f64, yaw: f64, floor_z: f64) -> Isometry3<f64> {
-    iso_from_xyz_rpy([x, y, floor_z], [0.0, 0.0, yaw])
 }

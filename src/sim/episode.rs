@@ -9,7 +9,7 @@
 //! support below its frame origin (tabletop or another object's top),
 //! keeping its yaw and standing upright. Closing on air attaches nothing.
 
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
 use super::task::TaskSpec;
 use super::world::{SimRobot, TableSpec, World, tabletop_environment};
@@ -279,9 +279,7 @@ impl Episode {
                 support = top;
             }
         }
-        let yaw = (pose.rotation * Vector3::x())
-            .y
-            .atan2((pose.rotation * Vector3::x()).x);
+        let yaw = super::task::yaw_of(&pose);
         self.world.bodies[self.first_object + k].world_from_body = Isometry3::from_parts(
             Translation3::new(p.x, p.y, support),
             UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),

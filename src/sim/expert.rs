@@ -3,7 +3,7 @@
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-use super::task::{GraspAxis, Placement, TaskSpec};
+use super::task::{GraspAxis, Placement, TaskSpec, yaw_of};
 use crate::source::{Segment, SegmentKind};
 
 /// One command: TCP pose in the world and gripper width (m).
@@ -184,12 +184,6 @@ fn down(xyz: Vector3<f64>, yaw: f64) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::from(xyz), r)
 }
 
-/// The yaw (about world z) of a downward TCP's finger axis.
-fn finger_yaw(world_from_ee: &Isometry3<f64>) -> f64 {
-    let x = world_from_ee.rotation * Vector3::x();
-    x.y.atan2(x.x)
-}
-
 /// Plans the task from the current state: `start` is the TCP now, `objects`
 /// the object poses (id order). Each step of the task's program grasps its
 /// object from above (fingers across the grasp axis, the turn nearest the
@@ -240,10 +234,10 @@ pub fn plan(
                 let h = obj.handles[arm];
                 let p = o_pose * nalgebra::Point3::new(h[0], h[1], 0.0);
                 let yaw = match grasp.across {
-                    GraspAxis::Any => finger_yaw(&b.cur[arm].world_from_ee),
-                    GraspAxis::X => nearest_turn(finger_yaw(&b.cur[arm].world_from_ee), obj_yaw),
+                    GraspAxis::Any => yaw_of(&b.cur[arm].world_from_ee),
+                    GraspAxis::X => nearest_turn(yaw_of(&b.cur[arm].world_from_ee), obj_yaw),
                     GraspAxis::Y => nearest_turn(
-                        finger_yaw(&b.cur[arm].world_from_ee),
+                        yaw_of(&b.cur[arm].world_from_ee),
                         obj_yaw + std::f64::consts::FRAC_PI_2,
                     ),
                 };
@@ -282,7 +276,7 @@ pub fn plan(
             let o_pose = poses[pi];
             let o = o_pose.translation.vector;
             let obj_yaw = yaw_of(&o_pose);
-            let yaw = finger_yaw(&b.cur[b.arm].world_from_ee);
+            let yaw = yaw_of(&b.cur[b.arm].world_from_ee);
             // the handle (object +x) points along the peg toward the rack's post
             let turn = crate::robot::wrap_to_pi(yaw_of(&rack) - obj_yaw);
             let rot = UnitQuaternion::from_euler_angles(0.0, 0.0, obj_yaw + turn);
@@ -290,11 +284,7 @@ pub fn plan(
             let cup = hang.coords - rot * Vector3::from(handle);
             let tcp = cup + Vector3::new(0.0, 0.0, grasp.height);
             let back = rack.rotation * Vector3::new(-0.08, 0.0, 0.0);
-            let carry_top = poses
-                .iter()
-                .enumerate()
-                .map(|(j, p)| p.translation.z + task.objects[j].height())
-                .fold(0.0, f64::max);
+            let carry_top = highest_top(task, &poses);
             let carry = carry_top + task.expert.clearance + grasp.height;
             let at = |p: Vector3<f64>, z: f64, y: f64| down(Vector3::new(p.x, p.y, z), y);
             let (approach, place_yaw) = (task.expert.approach, yaw + turn);
@@ -341,7 +331,7 @@ pub fn plan(
         if let Placement::Turn { turn_deg } = &step.place {
             // grasp from above, turn the wrist about the vertical, release, retreat
             let o = poses[pi].translation.vector;
-            let yaw = finger_yaw(&b.cur[b.arm].world_from_ee);
+            let yaw = yaw_of(&b.cur[b.arm].world_from_ee);
             let turned = yaw + turn_deg.to_radians();
             let at = |z: f64, y: f64| down(Vector3::new(o.x, o.y, z), y);
             let grasp_z = o.z + grasp.height;
@@ -375,7 +365,7 @@ pub fn plan(
         let o_pose = poses[pi];
         let o = o_pose.translation.vector;
         let obj_yaw = yaw_of(&o_pose);
-        let current = finger_yaw(&b.cur[b.arm].world_from_ee);
+        let current = yaw_of(&b.cur[b.arm].world_from_ee);
         let yaw = match grasp.across {
             GraspAxis::Any => current,
             GraspAxis::X => nearest_turn(current, obj_yaw),
@@ -419,11 +409,7 @@ pub fn plan(
         };
         let place_yaw = yaw + turn;
         let above = task.expert.approach;
-        let carry_top = poses
-            .iter()
-            .enumerate()
-            .map(|(j, p)| p.translation.z + task.objects[j].height())
-            .fold(0.0, f64::max);
+        let carry_top = highest_top(task, &poses);
         let carry = carry_top.max(place_z + obj.height()) + task.expert.clearance + grasp.height;
         let at = |p: Vector3<f64>, z: f64| down(Vector3::new(p.x, p.y, z), yaw);
         b.segment(
@@ -471,10 +457,13 @@ pub fn plan(
     b.plan
 }
 
-/// Yaw about world z of a pose's x axis.
-fn yaw_of(p: &Isometry3<f64>) -> f64 {
-    let x = p.rotation * Vector3::x();
-    x.y.atan2(x.x)
+/// Height of the highest object top on the table (m, world z).
+fn highest_top(task: &TaskSpec, poses: &[Isometry3<f64>]) -> f64 {
+    poses
+        .iter()
+        .zip(&task.objects)
+        .map(|(p, o)| p.translation.z + o.height())
+        .fold(0.0, f64::max)
 }
 
 /// `target` shifted by a multiple of π (parallel fingers are symmetric) to lie nearest `current`.

@@ -22,4 +22,4 @@ pub mod world;
 
 pub use raster::{NO_BODY, RenderTarget, TriangleSoup, render};
 pub use sensor::SensorModel;
-pub use world::{Body, BodyInfo, BodyRole, SimRobot, TableSpec, World, tabletop_environment};
+pub use world::{Body, BodyRole, SimRobot, TableSpec, World, tabletop_environment};

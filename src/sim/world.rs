@@ -205,10 +205,10 @@ impl SimRobot {
         let arm_meshes = rig
             .arms
             .iter()
-            .map(|a| a.model.visual_meshes(&[]))
+            .map(|a| a.model.visual_meshes(&rig.search_path))
             .collect::<Result<Vec<_>, _>>()?;
         let base_meshes = match &rig.base_model {
-            Some(m) => m.visual_meshes(&[])?,
+            Some(m) => m.visual_meshes(&rig.search_path)?,
             None => Vec::new(),
         };
         let lift = rig.lift_position(None)?;
@@ -243,7 +243,7 @@ impl SimRobot {
         if let Some(base) = &rig.base_model {
             let q = rig.base_joints(lift);
             let poses = base.link_poses(&q)?;
-            for (li, parts) in base.visual_meshes(&[])?.iter().enumerate() {
+            for (li, parts) in base.visual_meshes(&rig.search_path)?.iter().enumerate() {
                 for (mesh, _) in parts {
                     let m = crate::geom::affine_f32(&poses[li]);
                     for v in &mesh.vertices {
@@ -318,31 +318,6 @@ impl SimRobot {
         }
         Ok(())
     }
-
-    /// Flat colour of each robot body id, in [`Self::push_triangles`] order.
-    pub fn colours(&self) -> Vec<Rgb> {
-        let mut c: Vec<Rgb> = self
-            .arm_meshes
-            .iter()
-            .map(|links| {
-                links
-                    .iter()
-                    .flatten()
-                    .map(|(_, rgb)| *rgb)
-                    .next()
-                    .unwrap_or([128, 128, 128])
-            })
-            .collect();
-        c.push(
-            self.base_meshes
-                .iter()
-                .flatten()
-                .map(|(_, rgb)| *rgb)
-                .next()
-                .unwrap_or([60, 60, 60]),
-        );
-        c
-    }
 }
 
 /// The whole sim scene.
@@ -354,49 +329,7 @@ pub struct World {
     pub robot: SimRobot,
 }
 
-/// What a rendered body id stands for.
-#[derive(Debug, Clone, PartialEq)]
-pub struct BodyInfo {
-    /// Body name (`robot_arm_<name>`, `robot_base` for the robot).
-    pub name: String,
-    /// Role, `None` for the robot.
-    pub role: Option<BodyRole>,
-    /// Flat colour.
-    pub rgb: Rgb,
-}
-
 impl World {
-    /// The id table: entry `i` describes body id `i` (entry 0 is "nothing").
-    pub fn body_table(&self) -> Vec<BodyInfo> {
-        let mut t = vec![BodyInfo {
-            name: "none".into(),
-            role: None,
-            rgb: [0, 0, 0],
-        }];
-        t.extend(self.bodies.iter().map(|b| BodyInfo {
-            name: b.name.clone(),
-            role: Some(b.role.clone()),
-            rgb: b.rgb,
-        }));
-        {
-            let r = &self.robot;
-            let colours = r.colours();
-            for (k, a) in r.rig.arms.iter().enumerate() {
-                t.push(BodyInfo {
-                    name: format!("robot_arm_{}", a.name),
-                    role: None,
-                    rgb: colours[k],
-                });
-            }
-            t.push(BodyInfo {
-                name: "robot_base".into(),
-                role: None,
-                rgb: colours[r.rig.arms.len()],
-            });
-        }
-        t
-    }
-
     /// All triangles of the scene, world frame, with their body ids.
     pub fn triangles(&self, soup: &mut TriangleSoup) -> Result<(), RobotError> {
         soup.clear();

@@ -24,7 +24,11 @@
 //! model, profiles, depth ↔ cloud, mounts), [`robot`] (URDF, FK, IK, arm
 //! clouds, rigs), [`sim`] (the kinematic tabletop world, depth renderer,
 //! sensor model, tasks, experts, recorder), [`source`] (source-demonstration
-//! bundles) and [`policy`] (so far the DDIM sampler and the normalizer).
+//! bundles), [`parse`] (source pre-processing), [`augment`] (backtracking,
+//! sampling, motion planning, observation synthesis), [`dataset`] (iDP3
+//! zarr, state layout, preview), [`generate`] (the pipeline), [`eval`]
+//! (fidelity against the sim) and [`policy`] (so far the DDIM sampler and
+//! the normalizer).
 //!
 //! Frame naming: a transform is `a_from_b: Isometry3<f64>` mapping
 //! coordinates in frame `b` to frame `a`, so `a_from_c = a_from_b * b_from_c`.
@@ -32,9 +36,14 @@
 
 #![warn(missing_docs)]
 
+pub mod augment;
 pub mod camera;
+pub mod dataset;
+pub mod eval;
 mod fsutil;
+pub mod generate;
 pub mod geom;
+pub mod parse;
 pub mod policy;
 pub mod robot;
 pub mod sim;

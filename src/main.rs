@@ -13,6 +13,8 @@ use r2rgen::robot::{
 };
 use serde::Serialize;
 
+mod generate_cmd;
+
 #[derive(Parser)]
 #[command(
     name = "r2rgen",
@@ -32,8 +34,19 @@ enum Command {
     /// The kinematic tabletop simulator.
     #[command(subcommand)]
     Sim(SimCmd),
+    /// Generate demonstrations from one source bundle (no arguments: the embedded place_bottle default).
+    Generate(generate_cmd::GenerateArgs),
+    /// Evaluations against the sim's ground truth.
+    #[command(subcommand)]
+    Eval(EvalCmd),
     /// Summarize a source bundle (and optionally write a PNG of a frame).
     Inspect(InspectArgs),
+}
+
+#[derive(Subcommand)]
+enum EvalCmd {
+    /// Generate, replay every generated demo in the sim and compare its clouds with the rendered truth.
+    Fidelity(generate_cmd::FidelityArgs),
 }
 
 #[derive(Args)]
@@ -232,6 +245,8 @@ fn main() -> ExitCode {
         Command::Sim(SimCmd::Record(args)) => sim_record(&args),
         Command::Sim(SimCmd::Replay(args)) => sim_replay(&args),
         Command::Inspect(args) => inspect(&args),
+        Command::Generate(args) => generate_cmd::generate(&args),
+        Command::Eval(EvalCmd::Fidelity(args)) => generate_cmd::eval_fidelity(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

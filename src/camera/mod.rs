@@ -6,11 +6,15 @@
 mod depth;
 mod intrinsics;
 mod mount;
+mod process;
 mod profile;
 
 pub use depth::{DepthImage, DepthUnprojector};
 pub use intrinsics::{DepthRange, PinholeIntrinsics};
 pub use mount::CameraMount;
+pub use process::{
+    CameraAwareProcessor, CapSteps, CapTimings, PixelRect, ProcessingConfig, xyzrgb_rows,
+};
 pub use profile::{CameraProfile, builtin_profile, builtin_profile_names};
 
 use std::path::PathBuf;

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::{CameraError, DepthRange, PinholeIntrinsics};
+use super::{CameraError, DepthRange, PinholeIntrinsics, ProcessingConfig};
 
 /// A depth camera mode as deployed: intrinsics at its resolution and the
 /// valid depth range. Loaded from `configs/cameras/NAME.toml`:
@@ -35,6 +35,11 @@ pub struct CameraProfile {
     pub intrinsics: PinholeIntrinsics,
     /// Valid depth range, metres.
     pub depth_range: DepthRange,
+    /// Camera-aware processing and policy preprocessing (`[processing]`);
+    /// when absent, [`ProcessingConfig::with_range`] over the depth range
+    /// capped at 2 m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub processing: Option<ProcessingConfig>,
 }
 
 /// Profiles compiled into the binary, by name: `(name, TOML text)`.
@@ -66,6 +71,19 @@ pub fn builtin_profile(name: &str) -> Result<CameraProfile, CameraError> {
 }
 
 impl CameraProfile {
+    /// The processing parameters (the `[processing]` section or its defaults).
+    pub fn processing(&self) -> ProcessingConfig {
+        self.processing.clone().unwrap_or_else(|| {
+            ProcessingConfig::with_range(
+                self.depth_range.min_m,
+                self.depth_range
+                    .max_m
+                    .min(2.0)
+                    .max(self.depth_range.min_m + 0.1),
+            )
+        })
+    }
+
     /// Loads and validates a profile file.
     pub fn load(path: &Path) -> Result<Self, CameraError> {
         let text = std::fs::read_to_string(path).map_err(|source| CameraError::Io {
@@ -88,6 +106,9 @@ impl CameraProfile {
         p.depth_range
             .validate()
             .map_err(|w| err(format!("field depth_range: {w}")))?;
+        p.processing()
+            .validate(&p.intrinsics)
+            .map_err(|w| err(format!("field {w}")))?;
         Ok(p)
     }
 }

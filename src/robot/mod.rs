@@ -14,6 +14,7 @@ mod geometry;
 mod ik;
 mod model;
 mod rig;
+mod rig_cloud;
 
 pub use chain::{Chain, ChainJoint, JointKind};
 pub use cloud::{ArmCloudSampler, LinkSamples, sample_surface};
@@ -25,6 +26,7 @@ pub use model::{Joint, Link, RobotModel, Visual};
 pub use rig::{
     Arm, CameraAttach, Gripper, IkConfig, MountedCamera, Rig, builtin_rig, builtin_rig_names,
 };
+pub use rig_cloud::RigCloudSampler;
 
 use std::path::PathBuf;
 

@@ -55,6 +55,27 @@ impl Episode {
     ) -> Result<Self, EpisodeError> {
         let table = TableSpec::default();
         let robot = SimRobot::docked(rig, &table)?;
+        Self::with_robot(task, robot, layout)
+    }
+
+    /// The task at `layout` with the rig's mobile base at `world_from_mobile_base`
+    /// (an augmented docking pose) instead of the default dock.
+    pub fn with_base(
+        task: TaskSpec,
+        rig: crate::robot::Rig,
+        layout: &[super::task::TablePose],
+        world_from_mobile_base: Isometry3<f64>,
+    ) -> Result<Self, EpisodeError> {
+        let robot = SimRobot::new(rig, world_from_mobile_base)?;
+        Self::with_robot(task, robot, layout)
+    }
+
+    fn with_robot(
+        task: TaskSpec,
+        robot: SimRobot,
+        layout: &[super::task::TablePose],
+    ) -> Result<Self, EpisodeError> {
+        let table = TableSpec::default();
         let solvers = robot
             .rig
             .arms

@@ -580,6 +580,21 @@ pub struct TaskSpec {
     pub steps: Vec<StepSpec>,
     /// Success predicate.
     pub success: Success,
+    /// Generation settings (`[generation]`).
+    #[serde(default)]
+    pub generation: GenerationSpec,
+}
+
+/// The `[generation]` section of a task: augmentation ranges beyond the
+/// objects' regions.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GenerationSpec {
+    /// Base displacement range relative to the source docking pose: x, y
+    /// (metres, world) and yaw (radians, about the base origin); default
+    /// ±5 cm, ±10 cm, ±0.15 rad.
+    #[serde(default)]
+    pub base: Option<Region>,
 }
 
 impl Success {

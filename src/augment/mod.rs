@@ -1,0 +1,633 @@
+//! Group-wise augmentation (Aug): sampled object-group and base transforms,
+//! backtracking, skill transforms, motion re-planning, IK and the in-hand
+//! object bookkeeping. One [`DemoSpec`] → one [`AugmentedDemo`] or a
+//! counted [`Rejection`].
+//!
+//! Frames (DESIGN.md): `X_i` and `X_b` act on the world (table) frame from
+//! the left: `world_from_ee_hat(t) = X_i * world_from_ee(t)` in skills,
+//! `world_from_mobile_base_hat = X_b * world_from_mobile_base`.
+
+pub mod backtrack;
+pub mod collide;
+pub mod observe;
+pub mod plan;
+
+use std::collections::BTreeMap;
+use std::f64::consts::PI;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+pub use backtrack::{
+    Backtrack, BacktrackError, SkillObjects, TransformOrigin, backtrack, rest_skill,
+};
+pub use collide::{LinkShapes, ObstacleGrid};
+pub use observe::{DeployCamera, Observer, SceneParts};
+pub use plan::{MotionPlanner, PlanFailure};
+
+use crate::parse::ParsedSource;
+use crate::source::SegmentKind;
+
+/// A planar range: x, y (metres, world) and yaw (radians).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanarRange {
+    /// x range.
+    pub x: [f64; 2],
+    /// y range.
+    pub y: [f64; 2],
+    /// yaw range.
+    pub yaw: [f64; 2],
+}
+
+impl PlanarRange {
+    fn draw(&self, rng: &mut ChaCha8Rng) -> [f64; 3] {
+        let pick = |rng: &mut ChaCha8Rng, a: [f64; 2]| {
+            if a[1] > a[0] {
+                rng.random_range(a[0]..=a[1])
+            } else {
+                a[0]
+            }
+        };
+        [pick(rng, self.x), pick(rng, self.y), pick(rng, self.yaw)]
+    }
+
+    /// Whether `(x, y)` lies inside (yaw is not checked: it is a sampling range).
+    pub fn contains_xy(&self, x: f64, y: f64) -> bool {
+        x >= self.x[0] - 1e-9
+            && x <= self.x[1] + 1e-9
+            && y >= self.y[0] - 1e-9
+            && y <= self.y[1] + 1e-9
+    }
+}
+
+/// Where things may go: per object id its workspace region (absolute
+/// table poses), and the base's displacement range relative to the source
+/// docking pose (x, y in the world frame, yaw about the base origin).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Workspace {
+    /// Object id → region of its resting pose.
+    pub regions: BTreeMap<u32, PlanarRange>,
+    /// Base displacement range.
+    pub base: PlanarRange,
+}
+
+/// Options of the augmentation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AugmentOptions {
+    /// The workspace.
+    pub workspace: Workspace,
+    /// Number of layouts N.
+    pub layouts: usize,
+    /// Perturbations per layout (3 in the paper).
+    pub perturbations: usize,
+    /// Perturbation translation radius (metres; 0.015).
+    pub perturb_radius_m: f64,
+    /// Perturbation rotation bound (radians; 20°).
+    pub perturb_yaw_rad: f64,
+    /// Move the base (false: the `base` ablation).
+    pub move_base: bool,
+    /// Master seed.
+    pub seed: u64,
+    /// Largest joint step between frames (radians).
+    pub max_joint_step: f64,
+    /// Object footprints closer than this are "into each other" (metres).
+    pub min_gap_m: f64,
+}
+
+impl AugmentOptions {
+    /// Defaults for `workspace`: 3 perturbations of 1.5 cm / 20°, base moved.
+    pub fn new(workspace: Workspace, layouts: usize, seed: u64) -> Self {
+        Self {
+            workspace,
+            layouts,
+            perturbations: 3,
+            perturb_radius_m: 0.015,
+            perturb_yaw_rad: 20f64.to_radians(),
+            move_base: true,
+            seed,
+            max_joint_step: 0.5,
+            min_gap_m: 0.005,
+        }
+    }
+}
+
+/// Why a sampled demo was not written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rejection {
+    /// An object would rest outside its workspace region.
+    OutsideWorkspace,
+    /// Two resting objects would be inside each other.
+    ObjectsOverlap,
+    /// Backtracking: fixed objects carry different transforms.
+    InconsistentGroups,
+    /// IK found no solution within the joint limits for some frame.
+    Unreachable,
+    /// IK solutions jump more than the joint-step limit between frames.
+    JointJump,
+    /// No collision-free motion between two skills.
+    Collision,
+    /// A task object is not seen by the deployment camera in the first frame.
+    Unseen,
+}
+
+impl Rejection {
+    /// All reasons, in report order.
+    pub const ALL: [Rejection; 7] = [
+        Rejection::OutsideWorkspace,
+        Rejection::ObjectsOverlap,
+        Rejection::InconsistentGroups,
+        Rejection::Unreachable,
+        Rejection::JointJump,
+        Rejection::Collision,
+        Rejection::Unseen,
+    ];
+
+    /// snake_case name as in the report.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Rejection::OutsideWorkspace => "outside_workspace",
+            Rejection::ObjectsOverlap => "objects_overlap",
+            Rejection::InconsistentGroups => "inconsistent_groups",
+            Rejection::Unreachable => "unreachable",
+            Rejection::JointJump => "joint_jump",
+            Rejection::Collision => "collision",
+            Rejection::Unseen => "unseen",
+        }
+    }
+}
+
+/// One sample: which layout, perturbation and replay, and its transforms.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoSpec {
+    /// Layout index (0..N).
+    pub layout: usize,
+    /// Perturbation index (0..3).
+    pub perturbation: usize,
+    /// Source recording used (0..3).
+    pub replay: usize,
+    /// Per skill (time order), its transform `X` (fresh or inherited).
+    pub skill_x: Vec<Isometry3<f64>>,
+    /// Base transform `X_b` (world frame, left-multiplied).
+    pub base_x: Isometry3<f64>,
+    /// Seed of this demo's observation sampling.
+    pub seed: u64,
+}
+
+/// One arm of an augmented demo.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AugmentedArm {
+    /// `world_from_base_hat` of the arm.
+    pub world_from_base: Isometry3<f64>,
+    /// `world_from_ee_hat` per frame.
+    pub world_from_ee: Vec<Isometry3<f64>>,
+    /// Gripper opening per frame (metres).
+    pub width: Vec<f64>,
+    /// Joints per frame (chain order).
+    pub q: Vec<Vec<f64>>,
+    /// Commanded gripper width per frame (metres).
+    pub action_width: Vec<f64>,
+}
+
+impl AugmentedArm {
+    /// Commanded `world_from_ee` at frame `t`: the next frame's pose (the last frame holds).
+    pub fn action_world_from_ee(&self, t: usize) -> Isometry3<f64> {
+        let n = self.world_from_ee.len();
+        self.world_from_ee[(t + 1).min(n.saturating_sub(1))]
+    }
+}
+
+/// A generated demonstration before observation synthesis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AugmentedDemo {
+    /// The sample.
+    pub spec: DemoSpec,
+    /// `world_from_mobile_base_hat`.
+    pub world_from_mobile_base: Isometry3<f64>,
+    /// Per arm (rig order).
+    pub arms: Vec<AugmentedArm>,
+    /// Per object (source order), `world_from_obj_hat` per frame.
+    pub world_from_obj: Vec<Vec<Isometry3<f64>>>,
+    /// Segments: `(kind, first, last)` frame ranges of the new timeline.
+    pub segments: Vec<(SegmentKind, usize, usize)>,
+}
+
+impl AugmentedDemo {
+    /// Frames.
+    pub fn len(&self) -> usize {
+        self.arms.first().map_or(0, |a| a.world_from_ee.len())
+    }
+
+    /// True without frames.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// A planar transform `T(c + t) Rz(yaw) T(-c)` (world frame): rotation by
+/// `yaw` about the vertical through `c`, then translation by `t`.
+pub fn planar_about(c: [f64; 2], t: [f64; 2], yaw: f64) -> Isometry3<f64> {
+    Translation3::new(c[0] + t[0], c[1] + t[1], 0.0)
+        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)
+        * Translation3::new(-c[0], -c[1], 0.0)
+}
+
+fn yaw_of(p: &Isometry3<f64>) -> f64 {
+    let x = p.rotation * Vector3::x();
+    x.y.atan2(x.x)
+}
+
+/// The source's skills, their backtracking and per-skill anchors.
+#[derive(Debug, Clone)]
+pub struct SkillPlan {
+    /// Skill objects in time order.
+    pub skills: Vec<SkillObjects>,
+    /// Segment index of each skill.
+    pub segment_of: Vec<usize>,
+    /// The backtracking result.
+    pub backtrack: Backtrack,
+}
+
+impl SkillPlan {
+    /// From the parsed source's segments.
+    pub fn new(src: &ParsedSource) -> Result<Self, BacktrackError> {
+        let mut skills = Vec::new();
+        let mut segment_of = Vec::new();
+        for (i, s) in src.segments.iter().enumerate() {
+            if s.is_skill() {
+                skills.push(SkillObjects {
+                    target: s.segment.target.clone(),
+                    hand: s.segment.in_hand().collect(),
+                });
+                segment_of.push(i);
+            }
+        }
+        let backtrack = backtrack(&skills)?;
+        Ok(Self {
+            skills,
+            segment_of,
+            backtrack,
+        })
+    }
+}
+
+/// Samples the `3 × N × 3` specs (layouts × perturbations × replays) of
+/// `src`, deterministic in `opts.seed`. Fresh transforms are drawn so the
+/// skill's anchor object (its first target, else its first in-hand object
+/// at the skill's end) lands uniformly in its region.
+pub fn sample_specs(src: &ParsedSource, plan: &SkillPlan, opts: &AugmentOptions) -> Vec<DemoSpec> {
+    let mut specs = Vec::new();
+    let replays = src.replays.len().clamp(1, 3);
+    for l in 0..opts.layouts {
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(opts.seed ^ (l as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        // fresh transforms per skill, with their anchor positions after the move
+        let mut fresh: BTreeMap<usize, (Isometry3<f64>, [f64; 2])> = BTreeMap::new();
+        for (i, origin) in plan.backtrack.origin.iter().enumerate() {
+            if *origin != TransformOrigin::Fresh {
+                continue;
+            }
+            let s = &plan.skills[i];
+            let seg = &src.segments[plan.segment_of[i]];
+            let (anchor, frame) = match s.target.first() {
+                Some(a) => (*a, seg.first),
+                None => (s.hand.first().copied().unwrap_or(0), seg.last),
+            };
+            let x = match (
+                src.object_index(anchor),
+                opts.workspace.regions.get(&anchor),
+            ) {
+                (Some(k), Some(region)) => {
+                    let p = src.objects[k].world_from_obj[frame];
+                    let [nx, ny, nyaw] = region.draw(&mut rng);
+                    let c = [p.translation.x, p.translation.y];
+                    let x = planar_about(c, [nx - c[0], ny - c[1]], wrap(nyaw - yaw_of(&p)));
+                    (x, [nx, ny])
+                }
+                _ => (Isometry3::identity(), [0.0, 0.0]),
+            };
+            fresh.insert(i, x);
+        }
+        let base_draw = opts.workspace.base.draw(&mut rng);
+        for p in 0..opts.perturbations {
+            let mut prng = ChaCha8Rng::seed_from_u64(
+                opts.seed ^ (l as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((p as u64 + 1) << 48),
+            );
+            let mut perturbed: BTreeMap<usize, Isometry3<f64>> = BTreeMap::new();
+            for (i, (x, c)) in &fresh {
+                let r = opts.perturb_radius_m * prng.random::<f64>().sqrt();
+                let a = prng.random_range(0.0..2.0 * PI);
+                let yaw = prng.random_range(-opts.perturb_yaw_rad..=opts.perturb_yaw_rad);
+                perturbed.insert(*i, planar_about(*c, [r * a.cos(), r * a.sin()], yaw) * x);
+            }
+            let skill_x: Vec<Isometry3<f64>> = plan
+                .backtrack
+                .transform_of
+                .iter()
+                .map(|j| {
+                    perturbed
+                        .get(j)
+                        .copied()
+                        .unwrap_or_else(Isometry3::identity)
+                })
+                .collect();
+            let base_x = if opts.move_base {
+                let b = src.world_from_mobile_base.translation.vector;
+                planar_about([b.x, b.y], [base_draw[0], base_draw[1]], base_draw[2])
+            } else {
+                Isometry3::identity()
+            };
+            for r in 0..replays {
+                specs.push(DemoSpec {
+                    layout: l,
+                    perturbation: p,
+                    replay: r,
+                    skill_x: skill_x.clone(),
+                    base_x,
+                    seed: opts
+                        .seed
+                        .wrapping_mul(6_364_136_223_846_793_005)
+                        .wrapping_add(((l * 16 + p * 4 + r) as u64) << 20),
+                });
+            }
+        }
+    }
+    specs
+}
+
+fn wrap(a: f64) -> f64 {
+    crate::robot::wrap_to_pi(a)
+}
+
+/// Builds the augmented demo of `spec`, or says why it is rejected.
+pub fn augment(
+    src: &ParsedSource,
+    plan: &SkillPlan,
+    planner: &MotionPlanner,
+    spec: &DemoSpec,
+    opts: &AugmentOptions,
+) -> Result<AugmentedDemo, Rejection> {
+    let nobj = src.objects.len();
+    // transform of each object at rest in segment `seg`
+    let rest_x = |k: usize, seg: usize| -> Isometry3<f64> {
+        rest_skill(&plan.skills, &plan.segment_of, src.objects[k].id, seg)
+            .map(|i| spec.skill_x[i])
+            .unwrap_or_else(Isometry3::identity)
+    };
+    // 1. initial resting poses: regions and overlaps
+    let init: Vec<Isometry3<f64>> = (0..nobj)
+        .map(|k| rest_x(k, 0) * src.objects[k].world_from_obj[0])
+        .collect();
+    for (k, p) in init.iter().enumerate() {
+        if let Some(r) = opts.workspace.regions.get(&src.objects[k].id)
+            && !r.contains_xy(p.translation.x, p.translation.y)
+        {
+            return Err(Rejection::OutsideWorkspace);
+        }
+    }
+    let radius: Vec<f64> = src
+        .objects
+        .iter()
+        .map(|o| {
+            o.cloud
+                .xyz
+                .iter()
+                .map(|p| (p.x as f64).hypot(p.y as f64))
+                .fold(0.0, f64::max)
+        })
+        .collect();
+    for a in 0..nobj {
+        for b in a + 1..nobj {
+            let d_src = (src.objects[a].world_from_obj[0].translation.vector
+                - src.objects[b].world_from_obj[0].translation.vector)
+                .xy()
+                .norm();
+            let d = (init[a].translation.vector - init[b].translation.vector)
+                .xy()
+                .norm();
+            let need = radius[a] + radius[b] + opts.min_gap_m;
+            // objects that touched in the source (stacked, nested) may keep doing so
+            if d < need && d_src >= need {
+                return Err(Rejection::ObjectsOverlap);
+            }
+        }
+    }
+    // 2. the trajectory, segment by segment
+    let replay = &src.replays[spec.replay.min(src.replays.len() - 1)];
+    let world_from_mobile_base = spec.base_x * src.world_from_mobile_base;
+    let narms = src.rig.arms.len();
+    let mut arms: Vec<AugmentedArm> = (0..narms)
+        .map(|k| AugmentedArm {
+            world_from_base: world_from_mobile_base
+                * src.rig.mobile_base_from_arm_base(k, src.lift),
+            world_from_ee: Vec::new(),
+            width: Vec::new(),
+            q: Vec::new(),
+            action_width: Vec::new(),
+        })
+        .collect();
+    let mut objs: Vec<Vec<Isometry3<f64>>> = vec![Vec::new(); nobj];
+    let mut segments = Vec::new();
+    let mut skill_idx = 0usize;
+    for (si, seg) in src.segments.iter().enumerate() {
+        let start = arms[0].world_from_ee.len();
+        if seg.is_skill() {
+            let x = spec.skill_x[skill_idx];
+            let hand: Vec<u32> = seg.segment.in_hand().collect();
+            for t in seg.first..=seg.last {
+                for (k, a) in arms.iter_mut().enumerate() {
+                    let tr = &replay.arms[k];
+                    solve_push(planner, k, a, x * tr.world_from_ee[t], &tr.joints[0], opts)?;
+                    a.width.push(tr.width[t]);
+                    a.action_width.push(tr.action_width[t]);
+                }
+                for (k, o) in src.objects.iter().enumerate() {
+                    let xo = if hand.contains(&o.id) {
+                        x
+                    } else {
+                        rest_x(k, si)
+                    };
+                    objs[k].push(xo * o.world_from_obj[t]);
+                }
+            }
+            skill_idx += 1;
+        } else {
+            // a motion: from where the last segment ended (or the start pose) to
+            // the next skill's first frame; after the last skill, it copies
+            let next_skill = plan.segment_of.get(skill_idx).copied();
+            let begin: Vec<Isometry3<f64>> = if start == 0 {
+                (0..narms)
+                    .map(|k| spec.base_x * replay.arms[k].world_from_ee[seg.first])
+                    .collect()
+            } else {
+                arms.iter().map(|a| a.world_from_ee[start - 1]).collect()
+            };
+            match next_skill {
+                Some(ns) => {
+                    let x = spec.skill_x[skill_idx];
+                    let first = src.segments[ns].first;
+                    let goal: Vec<Isometry3<f64>> = (0..narms)
+                        .map(|k| x * replay.arms[k].world_from_ee[first])
+                        .collect();
+                    // objects held during the motion: those in hand in the next skill
+                    let held: Vec<(usize, u32)> = (0..narms)
+                        .flat_map(|k| {
+                            let s = &src.segments[ns].segment;
+                            let ids: Vec<u32> = if narms == 1 {
+                                s.in_hand().collect()
+                            } else if src.rig.arms[k].name == "left" {
+                                s.left_hand.clone()
+                            } else {
+                                s.right_hand.iter().chain(&s.hand).copied().collect()
+                            };
+                            ids.into_iter().map(move |id| (k, id))
+                        })
+                        .collect();
+                    let resting: Vec<(usize, Isometry3<f64>)> = (0..nobj)
+                        .filter(|k| !held.iter().any(|(_, id)| *id == src.objects[*k].id))
+                        .map(|k| (k, rest_x(k, si) * src.objects[k].world_from_obj[seg.first]))
+                        .collect();
+                    let in_hand: Vec<(usize, usize, Isometry3<f64>)> = held
+                        .iter()
+                        .filter_map(|(arm, id)| {
+                            let k = src.object_index(*id)?;
+                            // grip as in the source at the start of the next skill
+                            let ee_from_obj = replay.arms[*arm].world_from_ee[first].inverse()
+                                * src.objects[k].world_from_obj[first];
+                            Some((*arm, k, ee_from_obj))
+                        })
+                        .collect();
+                    let widths: Vec<(f64, f64)> = (0..narms)
+                        .map(|k| {
+                            if start == 0 {
+                                (
+                                    replay.arms[k].width[seg.first],
+                                    replay.arms[k].action_width[seg.first],
+                                )
+                            } else {
+                                (arms[k].width[start - 1], arms[k].action_width[start - 1])
+                            }
+                        })
+                        .collect();
+                    let seeds: Vec<Vec<f64>> = (0..narms)
+                        .map(|k| {
+                            if start == 0 {
+                                replay.arms[k].joints[seg.first].clone()
+                            } else {
+                                arms[k].q[start - 1].clone()
+                            }
+                        })
+                        .collect();
+                    let src_path: Vec<Vec<Isometry3<f64>>> = (0..narms)
+                        .map(|k| {
+                            let lo = seg.first.saturating_sub(1);
+                            replay.arms[k].world_from_ee[lo..=first].to_vec()
+                        })
+                        .collect();
+                    let motion = planner
+                        .plan(plan::MotionRequest {
+                            rig: &src.rig,
+                            world_from_base: arms.iter().map(|a| a.world_from_base).collect(),
+                            begin,
+                            goal,
+                            include_begin: start == 0,
+                            source_path: src_path,
+                            seeds,
+                            widths: widths.iter().map(|w| w.0).collect(),
+                            in_hand: in_hand.clone(),
+                            resting: resting.clone(),
+                            objects: src,
+                            max_joint_step: opts.max_joint_step,
+                        })
+                        .map_err(|f| match f {
+                            PlanFailure::Unreachable => Rejection::Unreachable,
+                            PlanFailure::JointJump => Rejection::JointJump,
+                            PlanFailure::Collision => Rejection::Collision,
+                        })?;
+                    for (poses, qs) in motion.world_from_ee.iter().zip(&motion.q) {
+                        for (k, a) in arms.iter_mut().enumerate() {
+                            a.world_from_ee.push(poses[k]);
+                            a.q.push(qs[k].clone());
+                            a.width.push(widths[k].0);
+                            a.action_width.push(widths[k].1);
+                        }
+                        for (k, track) in objs.iter_mut().enumerate() {
+                            let p = match in_hand.iter().find(|(_, j, _)| *j == k) {
+                                Some((arm, _, ee_from_obj)) => poses[*arm] * ee_from_obj,
+                                None => rest_x(k, si) * src.objects[k].world_from_obj[seg.first],
+                            };
+                            track.push(p);
+                        }
+                    }
+                }
+                None => {
+                    let x = spec
+                        .skill_x
+                        .last()
+                        .copied()
+                        .unwrap_or_else(Isometry3::identity);
+                    for t in seg.first..=seg.last {
+                        for (k, a) in arms.iter_mut().enumerate() {
+                            let tr = &replay.arms[k];
+                            solve_push(
+                                planner,
+                                k,
+                                a,
+                                x * tr.world_from_ee[t],
+                                &tr.joints[0],
+                                opts,
+                            )?;
+                            a.width.push(tr.width[t]);
+                            a.action_width.push(tr.action_width[t]);
+                        }
+                        for (k, o) in src.objects.iter().enumerate() {
+                            objs[k].push(rest_x(k, si) * o.world_from_obj[t]);
+                        }
+                    }
+                }
+            }
+        }
+        let end = arms[0].world_from_ee.len();
+        if end > start {
+            segments.push((seg.segment.kind, start, end - 1));
+        }
+    }
+    Ok(AugmentedDemo {
+        spec: spec.clone(),
+        world_from_mobile_base,
+        arms,
+        world_from_obj: objs,
+        segments,
+    })
+}
+
+/// Solves IK for `world_from_ee` on arm `k` seeded by the previous frame
+/// (or `first_seed`), checks the joint step, and appends pose and joints.
+fn solve_push(
+    planner: &MotionPlanner,
+    k: usize,
+    a: &mut AugmentedArm,
+    world_from_ee: Isometry3<f64>,
+    first_seed: &[f64],
+    opts: &AugmentOptions,
+) -> Result<(), Rejection> {
+    let target = a.world_from_base.inverse() * world_from_ee;
+    let prev = a.q.last().map(|q| q.as_slice()).unwrap_or(first_seed);
+    let q = planner
+        .solver(k)
+        .solve(&target, prev)
+        .map_err(|_| Rejection::Unreachable)?;
+    if !a.q.is_empty()
+        && q.iter()
+            .zip(prev)
+            .any(|(x, y)| (x - y).abs() > opts.max_joint_step)
+    {
+        return Err(Rejection::JointJump);
+    }
+    a.world_from_ee.push(world_from_ee);
+    a.q.push(q);
+    Ok(())
+}

@@ -1,0 +1,231 @@
+//! Observation synthesis: per frame of an augmented demo, the environment,
+//! the objects at their augmented poses and the arm regenerated from URDF,
+//! moved into the deployment camera and run through the one camera-aware
+//! processing function ([`crate::camera::CameraAwareProcessor`]).
+
+use nalgebra::Isometry3;
+
+use super::AugmentedDemo;
+use crate::camera::{CameraAwareProcessor, CameraError, CapSteps, ProcessingConfig};
+use crate::geom::PointCloud;
+use crate::parse::ParsedSource;
+use crate::robot::{CameraAttach, RigCloudSampler, RobotError};
+use crate::source::CameraSetup;
+
+/// Where the deployment camera sits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DeployCamera {
+    /// Fixed to the mobile base: `mobile_base_from_cam`.
+    Exterior {
+        /// Optical frame in the mobile base frame.
+        mobile_base_from_cam: Isometry3<f64>,
+    },
+    /// On arm `arm`'s TCP: `ee_from_cam`.
+    Wrist {
+        /// Arm index.
+        arm: usize,
+        /// Optical frame in the TCP frame.
+        ee_from_cam: Isometry3<f64>,
+    },
+}
+
+impl DeployCamera {
+    /// The rig camera `name` of the source's rig; an exterior camera that
+    /// recorded the source keeps the source's calibration.
+    pub fn of_rig(src: &ParsedSource, name: &str) -> Result<Self, RobotError> {
+        let cam = src
+            .rig
+            .cameras
+            .iter()
+            .position(|c| c.name == name)
+            .ok_or_else(|| RobotError::UnknownName {
+                kind: "camera",
+                name: name.into(),
+                known: src
+                    .rig
+                    .cameras
+                    .iter()
+                    .map(|c| c.name.clone())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            })?;
+        if name == src.camera_name && src.camera_setup == CameraSetup::Exterior {
+            return Ok(Self::Exterior {
+                mobile_base_from_cam: src.world_from_mobile_base.inverse() * src.world_from_cam[0],
+            });
+        }
+        Ok(
+            match (
+                &src.rig.cameras[cam].attach,
+                src.rig.mobile_base_from_cam(cam, src.lift),
+            ) {
+                (_, Some(mobile_base_from_cam)) => Self::Exterior {
+                    mobile_base_from_cam,
+                },
+                (CameraAttach::Wrist { arm, ee_from_cam }, None) => Self::Wrist {
+                    arm: *arm,
+                    ee_from_cam: *ee_from_cam,
+                },
+                (CameraAttach::Base { .. }, None) => {
+                    return Err(RobotError::InvalidArgument {
+                        name: "camera",
+                        why: format!("camera {name} has no pose"),
+                    });
+                }
+            },
+        )
+    }
+
+    /// `world_from_cam` at frame `t` of `demo`.
+    pub fn world_from_cam(&self, demo: &AugmentedDemo, t: usize) -> Isometry3<f64> {
+        match self {
+            Self::Exterior {
+                mobile_base_from_cam,
+            } => demo.world_from_mobile_base * mobile_base_from_cam,
+            Self::Wrist { arm, ee_from_cam } => demo.arms[*arm].world_from_ee[t] * ee_from_cam,
+        }
+    }
+}
+
+/// What goes into the synthetic scene (the `env`/`arm` ablations switch parts off).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SceneParts {
+    /// The environment cloud.
+    pub env: bool,
+    /// The regenerated robot.
+    pub arm: bool,
+    /// CAP steps.
+    pub steps: CapSteps,
+}
+
+impl Default for SceneParts {
+    fn default() -> Self {
+        Self {
+            env: true,
+            arm: true,
+            steps: CapSteps::default(),
+        }
+    }
+}
+
+/// Per-demo observation synthesis with the environment cached in the
+/// camera frame while the camera is fixed to the base.
+#[derive(Debug)]
+pub struct Observer {
+    processor: CameraAwareProcessor,
+    camera: DeployCamera,
+    parts: SceneParts,
+    robot: RigCloudSampler,
+    env_cam: PointCloud,
+    env_for: Option<Isometry3<f64>>,
+    scene: PointCloud,
+    /// `(first, end)` index range of each object in the last scene.
+    object_ranges: Vec<(usize, usize)>,
+    visible: Vec<usize>,
+}
+
+impl Observer {
+    /// An observer for `src` with the deployment `camera` and `config`.
+    pub fn new(
+        src: &ParsedSource,
+        camera: DeployCamera,
+        intrinsics: crate::camera::PinholeIntrinsics,
+        config: ProcessingConfig,
+        parts: SceneParts,
+    ) -> Result<Self, CameraError> {
+        let robot =
+            RigCloudSampler::new(&src.rig, 40_000.0, 11).map_err(|e| CameraError::Profile {
+                path: "rig".into(),
+                what: e.to_string(),
+            })?;
+        Ok(Self {
+            processor: CameraAwareProcessor::new(intrinsics, config)?,
+            camera,
+            parts,
+            robot,
+            env_cam: PointCloud::with_capacity(0, true),
+            env_for: None,
+            scene: PointCloud::with_capacity(0, true),
+            object_ranges: Vec::new(),
+            visible: Vec::new(),
+        })
+    }
+
+    /// The processor (for timings and the configuration).
+    pub fn processor(&self) -> &CameraAwareProcessor {
+        &self.processor
+    }
+
+    /// Synthesizes the observation of frame `t` into `out` (camera frame,
+    /// `config.points` points), seeded by `seed`.
+    pub fn observe(
+        &mut self,
+        src: &ParsedSource,
+        demo: &AugmentedDemo,
+        t: usize,
+        seed: u64,
+        out: &mut PointCloud,
+    ) -> Result<(), CameraError> {
+        let world_from_cam = self.camera.world_from_cam(demo, t);
+        let cam_from_world = world_from_cam.inverse();
+        self.scene.clear();
+        if self.scene.rgb.is_none() {
+            self.scene.rgb = Some(Vec::new());
+        }
+        if self.parts.env {
+            // the environment in the camera frame only changes with the camera
+            if self.env_for != Some(world_from_cam) {
+                self.env_cam.clear();
+                self.env_cam
+                    .extend_transformed(&src.env, &cam_from_world, [128; 3]);
+                self.env_for = Some(world_from_cam);
+            }
+            self.scene.extend_from(&self.env_cam, [128; 3]);
+        }
+        self.object_ranges.clear();
+        for (k, o) in src.objects.iter().enumerate() {
+            let begin = self.scene.len();
+            self.scene.extend_transformed(
+                &o.cloud,
+                &(cam_from_world * demo.world_from_obj[k][t]),
+                [128; 3],
+            );
+            self.object_ranges.push((begin, self.scene.len()));
+        }
+        if self.parts.arm {
+            let q: Vec<Vec<f64>> = demo.arms.iter().map(|a| a.q[t].clone()).collect();
+            let w: Vec<f64> = demo.arms.iter().map(|a| a.width[t]).collect();
+            self.robot
+                .sample_into(
+                    &src.rig,
+                    &demo.world_from_mobile_base,
+                    src.lift,
+                    &q,
+                    &w,
+                    true,
+                    &cam_from_world,
+                    &mut self.scene,
+                )
+                .map_err(|e| CameraError::Profile {
+                    path: "rig".into(),
+                    what: e.to_string(),
+                })?;
+        }
+        self.processor
+            .process_points(&self.scene, self.parts.steps, seed, out)?;
+        let kept = self.processor.last_kept_indices();
+        self.visible.clear();
+        for (a, b) in &self.object_ranges {
+            let lo = kept.partition_point(|i| (*i as usize) < *a);
+            let hi = kept.partition_point(|i| (*i as usize) < *b);
+            self.visible.push(hi - lo);
+        }
+        Ok(())
+    }
+
+    /// Per object, points of its cloud that survived the CAP steps in the
+    /// last frame (before the near/far crop and downsampling).
+    pub fn visible_object_points(&self) -> &[usize] {
+        &self.visible
+    }
+}

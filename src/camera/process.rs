@@ -1,0 +1,493 @@
+//! Camera-aware processing (CAP) and the policy's point-cloud
+//! preprocessing: ONE code path for generated clouds and live depth frames.
+//!
+//! ```text
+//! points in cam_dp ─► project (P) ─► crop to image ─► patch z-buffer (r px)
+//!   ─► fill: shrink rectangle ─► back-project (P⁻¹: the kept points)
+//!   ─► near/far crop (z) ─► 5 mm voxel, first point per voxel ─► exactly N points
+//! ```
+//!
+//! A live depth frame enters through [`CameraAwareProcessor::process_depth`]
+//! (back-projection, then the same steps); generation enters through
+//! [`CameraAwareProcessor::process_points`] with the synthetic scene (the
+//! environment, the objects and the regenerated arm) already moved into the
+//! deployment camera's optical frame. Both end in the same private function,
+//! so a point the policy sees at deployment went through exactly what the
+//! training clouds went through.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::{CameraError, DepthImage, DepthUnprojector, PinholeIntrinsics};
+use crate::geom::{PointCloud, Rgb, VoxelDownsampler, uniform_sample_exact};
+
+/// A pixel rectangle `[u0, u1) × [v0, v1)` of the image (pixels).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PixelRect {
+    /// First column kept.
+    pub u0: u32,
+    /// First row kept.
+    pub v0: u32,
+    /// One past the last column kept.
+    pub u1: u32,
+    /// One past the last row kept.
+    pub v1: u32,
+}
+
+impl PixelRect {
+    /// Whether pixel `(u, v)` lies inside.
+    #[inline]
+    pub fn contains(&self, u: u32, v: u32) -> bool {
+        u >= self.u0 && u < self.u1 && v >= self.v0 && v < self.v1
+    }
+}
+
+/// The camera-aware processing and policy preprocessing parameters of a
+/// camera profile (`[processing]` in its TOML). Defaults follow iDP3's
+/// deployment preprocessing (5 mm voxel, 4096 points) and the R2RGen
+/// paper's patch z-buffer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessingConfig {
+    /// Patch z-buffer half-width `r` (pixels): a point is hidden when a
+    /// point nearer than it by more than `zbuffer_margin_m` projects within
+    /// the `(2r+1)²` window around its pixel. 0 is a plain per-pixel z-buffer.
+    #[serde(default = "default_radius")]
+    pub zbuffer_radius_px: u32,
+    /// The range `[min, max]` of `zbuffer_radius_px` this camera accepts
+    /// (radii larger than the object's projected thickness erase thin parts).
+    #[serde(default = "default_radius_range")]
+    pub zbuffer_radius_range: [u32; 2],
+    /// Depth margin (metres) within which points of one surface do not hide each other.
+    #[serde(default = "default_margin")]
+    pub zbuffer_margin_m: f32,
+    /// Shrink fill: only points projecting inside this rectangle are kept,
+    /// in generation and on live frames alike. `None` keeps the whole image.
+    #[serde(default)]
+    pub shrink: Option<PixelRect>,
+    /// Workspace crop: nearest optical-axis depth kept (metres).
+    pub near_m: f32,
+    /// Workspace crop: farthest optical-axis depth kept (metres).
+    pub far_m: f32,
+    /// Voxel edge of the downsampling (metres), first point per voxel.
+    #[serde(default = "default_voxel")]
+    pub voxel_m: f32,
+    /// Points per observation (iDP3: 4096): uniform choice or zero padding.
+    #[serde(default = "default_points")]
+    pub points: usize,
+}
+
+fn default_radius() -> u32 {
+    2
+}
+fn default_radius_range() -> [u32; 2] {
+    [0, 8]
+}
+fn default_margin() -> f32 {
+    0.0105
+}
+fn default_voxel() -> f32 {
+    0.005
+}
+fn default_points() -> usize {
+    4096
+}
+
+impl ProcessingConfig {
+    /// Defaults for a camera with `intrinsics` whose workspace lies between
+    /// `near_m` and `far_m` (no shrink rectangle).
+    pub fn with_range(near_m: f32, far_m: f32) -> Self {
+        Self {
+            zbuffer_radius_px: default_radius(),
+            zbuffer_radius_range: default_radius_range(),
+            zbuffer_margin_m: default_margin(),
+            shrink: None,
+            near_m,
+            far_m,
+            voxel_m: default_voxel(),
+            points: default_points(),
+        }
+    }
+
+    /// Checks the fields against the image size; the message names the field.
+    pub fn validate(&self, intrinsics: &PinholeIntrinsics) -> Result<(), String> {
+        let [lo, hi] = self.zbuffer_radius_range;
+        if lo > hi || hi > 64 {
+            return Err(format!(
+                "processing.zbuffer_radius_range: [{lo}, {hi}] must be ordered and at most 64 px"
+            ));
+        }
+        if self.zbuffer_radius_px < lo || self.zbuffer_radius_px > hi {
+            return Err(format!(
+                "processing.zbuffer_radius_px: {} is outside the profile's range [{lo}, {hi}]",
+                self.zbuffer_radius_px
+            ));
+        }
+        if !(self.zbuffer_margin_m.is_finite() && self.zbuffer_margin_m >= 0.0) {
+            return Err(format!(
+                "processing.zbuffer_margin_m: must be >= 0 m, got {}",
+                self.zbuffer_margin_m
+            ));
+        }
+        if !(self.near_m.is_finite() && self.near_m > 0.0 && self.far_m > self.near_m) {
+            return Err(format!(
+                "processing.near_m/far_m: need 0 < near < far, got {} and {}",
+                self.near_m, self.far_m
+            ));
+        }
+        if !(self.voxel_m.is_finite() && self.voxel_m > 0.0) {
+            return Err(format!(
+                "processing.voxel_m: must be > 0 m, got {}",
+                self.voxel_m
+            ));
+        }
+        if self.points == 0 {
+            return Err("processing.points: must be > 0".into());
+        }
+        if let Some(r) = self.shrink
+            && (r.u0 >= r.u1 || r.v0 >= r.v1 || r.u1 > intrinsics.width || r.v1 > intrinsics.height)
+        {
+            return Err(format!(
+                "processing.shrink: {r:?} is empty or outside the {}x{} image",
+                intrinsics.width, intrinsics.height
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Which CAP steps run (all of them by default); the ablations of the
+/// generation switch single steps off. Live frames always use the default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CapSteps {
+    /// Drop points that project outside the image (or behind the camera).
+    pub crop: bool,
+    /// Patch z-buffer (occlusion).
+    pub zbuffer: bool,
+    /// Shrink fill (the profile's rectangle).
+    pub fill: bool,
+}
+
+impl Default for CapSteps {
+    fn default() -> Self {
+        Self {
+            crop: true,
+            zbuffer: true,
+            fill: true,
+        }
+    }
+}
+
+/// Timings of the last call (seconds), for reports.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CapTimings {
+    /// Projection, crop, z-buffer and fill.
+    pub cap_s: f64,
+    /// Near/far crop, voxel grid and the final sampling.
+    pub downsample_s: f64,
+}
+
+/// The camera-aware processor of one deployment camera: its intrinsics,
+/// processing parameters and reusable scratch buffers (no allocation per
+/// frame once warmed up).
+///
+/// Properties:
+/// - points are in the camera's optical frame (x right, y down, z forward, metres);
+/// - the output always has exactly `config.points` points with colours
+///   (padding points are the origin, black), in a random order fixed by `seed`;
+/// - the same input and seed give the same output bit for bit.
+#[derive(Debug)]
+pub struct CameraAwareProcessor {
+    intrinsics: PinholeIntrinsics,
+    config: ProcessingConfig,
+    unprojector: DepthUnprojector,
+    /// Per-pixel nearest depth (+inf where empty).
+    zmin: Vec<f32>,
+    /// Row-window minimum of `zmin`.
+    zrow: Vec<f32>,
+    /// Patch minimum of `zmin`.
+    zpatch: Vec<f32>,
+    /// Pixel index per input point (u32::MAX: dropped by the crop).
+    pixel: Vec<u32>,
+    kept: PointCloud,
+    kept_index: Vec<u32>,
+    cropped: PointCloud,
+    cropped_index: Vec<u32>,
+    voxels: PointCloud,
+    voxel: VoxelDownsampler,
+    scratch: Vec<usize>,
+    live: PointCloud,
+    timings: CapTimings,
+}
+
+impl CameraAwareProcessor {
+    /// A processor for a camera with `intrinsics`; `config` is validated.
+    pub fn new(
+        intrinsics: PinholeIntrinsics,
+        config: ProcessingConfig,
+    ) -> Result<Self, CameraError> {
+        config
+            .validate(&intrinsics)
+            .map_err(|what| CameraError::Profile {
+                path: "processing".into(),
+                what,
+            })?;
+        let n = (intrinsics.width as usize) * (intrinsics.height as usize);
+        let range = super::DepthRange {
+            min_m: f32::MIN_POSITIVE,
+            max_m: f32::MAX,
+        };
+        Ok(Self {
+            unprojector: DepthUnprojector::new(intrinsics, range),
+            intrinsics,
+            config,
+            zmin: vec![f32::INFINITY; n],
+            zrow: vec![f32::INFINITY; n],
+            zpatch: vec![f32::INFINITY; n],
+            pixel: Vec::new(),
+            kept: PointCloud::with_capacity(0, true),
+            kept_index: Vec::new(),
+            cropped: PointCloud::with_capacity(0, true),
+            cropped_index: Vec::new(),
+            voxels: PointCloud::with_capacity(0, true),
+            voxel: VoxelDownsampler::new(),
+            scratch: Vec::new(),
+            live: PointCloud::with_capacity(0, true),
+            timings: CapTimings::default(),
+        })
+    }
+
+    /// The deployment camera's intrinsics.
+    pub fn intrinsics(&self) -> &PinholeIntrinsics {
+        &self.intrinsics
+    }
+
+    /// The processing parameters.
+    pub fn config(&self) -> &ProcessingConfig {
+        &self.config
+    }
+
+    /// Timings of the last call.
+    pub fn timings(&self) -> CapTimings {
+        self.timings
+    }
+
+    /// The live path: a depth frame of this camera (and its registered
+    /// colour, or grey) back-projected, then the same processing as
+    /// generated clouds. `out` receives `config.points` points, camera frame.
+    pub fn process_depth(
+        &mut self,
+        depth: &DepthImage,
+        colour: Option<&[Rgb]>,
+        seed: u64,
+        out: &mut PointCloud,
+    ) -> Result<(), CameraError> {
+        let mut live = std::mem::take(&mut self.live);
+        self.unprojector.unproject(depth, &mut live)?;
+        // colours follow the pixels the unprojector kept (row-major, valid depth)
+        let mut rgb = live.rgb.take().unwrap_or_default();
+        rgb.clear();
+        let w = self.intrinsics.width as usize;
+        let k = &self.intrinsics;
+        for p in &live.xyz {
+            let c = colour.and_then(|c| {
+                let u = (p.x / p.z * k.fx as f32 + k.cx as f32).round() as usize;
+                let v = (p.y / p.z * k.fy as f32 + k.cy as f32).round() as usize;
+                c.get(v * w + u).copied()
+            });
+            rgb.push(c.unwrap_or([128, 128, 128]));
+        }
+        live.rgb = Some(rgb);
+        let r = self.process_points(&live, CapSteps::default(), seed, out);
+        self.live = live;
+        r
+    }
+
+    /// The generation path: `points` (optical frame of the deployment
+    /// camera, coloured or not) through the CAP `steps` and the policy
+    /// preprocessing into `out` (`config.points` points).
+    pub fn process_points(
+        &mut self,
+        points: &PointCloud,
+        steps: CapSteps,
+        seed: u64,
+        out: &mut PointCloud,
+    ) -> Result<(), CameraError> {
+        let t0 = std::time::Instant::now();
+        self.cap(points, steps);
+        let t1 = std::time::Instant::now();
+        self.downsample(seed, out)?;
+        self.timings = CapTimings {
+            cap_s: (t1 - t0).as_secs_f64(),
+            downsample_s: t1.elapsed().as_secs_f64(),
+        };
+        Ok(())
+    }
+
+    /// Projection, crop, patch z-buffer and shrink fill into `self.kept`.
+    fn cap(&mut self, points: &PointCloud, steps: CapSteps) {
+        let k = self.intrinsics;
+        let (w, h) = (k.width as usize, k.height as usize);
+        let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
+        self.pixel.clear();
+        self.pixel.reserve(points.len());
+        for p in &points.xyz {
+            let idx = if p.z > 0.0 && p.is_finite() {
+                // pixel centres sit at integer coordinates (the unprojector's
+                // convention), so a point belongs to the nearest one
+                let u = (p.x / p.z).mul_add(fx, cx) + 0.5;
+                let v = (p.y / p.z).mul_add(fy, cy) + 0.5;
+                if u >= 0.0 && v >= 0.0 && (u as usize) < w && (v as usize) < h {
+                    (v as usize * w + u as usize) as u32
+                } else {
+                    u32::MAX
+                }
+            } else {
+                u32::MAX
+            };
+            self.pixel.push(idx);
+        }
+        let zb = steps.zbuffer;
+        if zb {
+            self.zmin.fill(f32::INFINITY);
+            for (p, &i) in points.xyz.iter().zip(&self.pixel) {
+                if i != u32::MAX {
+                    let z = &mut self.zmin[i as usize];
+                    *z = z.min(p.z);
+                }
+            }
+            let r = self.config.zbuffer_radius_px as usize;
+            patch_min(&self.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
+        }
+        let margin = self.config.zbuffer_margin_m;
+        let rect = if steps.fill { self.config.shrink } else { None };
+        self.kept.clear();
+        self.kept_index.clear();
+        let (kx, kc) = (
+            &mut self.kept.xyz,
+            self.kept.rgb.get_or_insert_with(Vec::new),
+        );
+        for (j, (p, &i)) in points.xyz.iter().zip(&self.pixel).enumerate() {
+            if i == u32::MAX {
+                if steps.crop {
+                    continue;
+                }
+            } else {
+                if zb && p.z > self.zpatch[i as usize] + margin {
+                    continue;
+                }
+                if let Some(r) = rect
+                    && !r.contains(i % w as u32, i / w as u32)
+                {
+                    continue;
+                }
+            }
+            kx.push(*p);
+            self.kept_index.push(j as u32);
+            kc.push(points.rgb.as_ref().map_or([128, 128, 128], |c| c[j]));
+        }
+    }
+
+    /// Near/far crop, voxel grid, exactly N points.
+    fn downsample(&mut self, seed: u64, out: &mut PointCloud) -> Result<(), CameraError> {
+        let (near, far) = (self.config.near_m, self.config.far_m);
+        self.cropped.clear();
+        self.cropped_index.clear();
+        let dst = self.cropped.rgb.get_or_insert_with(Vec::new);
+        if let Some(src) = &self.kept.rgb {
+            for ((p, c), j) in self.kept.xyz.iter().zip(src).zip(&self.kept_index) {
+                if p.z >= near && p.z <= far {
+                    self.cropped.xyz.push(*p);
+                    self.cropped_index.push(*j);
+                    dst.push(*c);
+                }
+            }
+        }
+        self.voxel
+            .downsample(&self.cropped, self.config.voxel_m, &mut self.voxels)
+            .map_err(|e| CameraError::Profile {
+                path: "processing".into(),
+                what: e.to_string(),
+            })?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        if out.rgb.is_none() {
+            out.rgb = Some(Vec::new());
+        }
+        uniform_sample_exact(
+            &self.voxels,
+            self.config.points,
+            &mut rng,
+            &mut self.scratch,
+            out,
+        );
+        Ok(())
+    }
+
+    /// Points that survived the CAP steps of the last call, before the
+    /// near/far crop and downsampling (camera frame).
+    pub fn last_visible(&self) -> &PointCloud {
+        &self.kept
+    }
+
+    /// Input indices (ascending) of the points that survived the CAP steps
+    /// and the near/far crop in the last call, before downsampling.
+    pub fn last_kept_indices(&self) -> &[u32] {
+        &self.cropped_index
+    }
+
+    /// The voxel-grid cloud of the last call (camera frame), before the
+    /// random choice of N points: the deterministic part of the preprocessing.
+    pub fn last_voxels(&self) -> &PointCloud {
+        &self.voxels
+    }
+
+    /// Number of points after the voxel grid in the last call (before
+    /// sampling or padding to N).
+    pub fn last_voxel_count(&self) -> usize {
+        self.voxels.len()
+    }
+}
+
+/// Square-window minimum filter of half-width `r` over a `w × h` image:
+/// rows first into `row`, then columns into `out` (both vectorise).
+fn patch_min(src: &[f32], row: &mut [f32], out: &mut [f32], w: usize, h: usize, r: usize) {
+    if r == 0 {
+        out.copy_from_slice(src);
+        return;
+    }
+    for (s, d) in src.chunks_exact(w).zip(row.chunks_exact_mut(w)) {
+        d.copy_from_slice(s);
+        for k in 1..=r.min(w - 1) {
+            // d[u] = min(d[u], s[u-k], s[u+k])
+            for (a, b) in d[k..].iter_mut().zip(&s[..w - k]) {
+                *a = a.min(*b);
+            }
+            for (a, b) in d[..w - k].iter_mut().zip(&s[k..]) {
+                *a = a.min(*b);
+            }
+        }
+    }
+    for v in 0..h {
+        let lo = v.saturating_sub(r);
+        let hi = (v + r).min(h - 1);
+        let (dst, _) = out[v * w..].split_at_mut(w);
+        dst.copy_from_slice(&row[lo * w..lo * w + w]);
+        for rr in lo + 1..=hi {
+            for (a, b) in dst.iter_mut().zip(&row[rr * w..rr * w + w]) {
+                *a = a.min(*b);
+            }
+        }
+    }
+}
+
+/// Converts processed points to the dataset's per-point record
+/// `[x, y, z, r, g, b]` (metres in the camera frame; colour 0–255 as float).
+pub fn xyzrgb_rows(cloud: &PointCloud, out: &mut Vec<f32>) {
+    let grey = [0u8; 3];
+    for (i, p) in cloud.xyz.iter().enumerate() {
+        let c = cloud.rgb.as_ref().and_then(|c| c.get(i)).unwrap_or(&grey);
+        out.extend_from_slice(&[p.x, p.y, p.z, c[0] as f32, c[1] as f32, c[2] as f32]);
+    }
+}

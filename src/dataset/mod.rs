@@ -1,0 +1,150 @@
+//! Dataset writers: the iDP3/DP3 zarr v2 replay buffer, the state/action
+//! layout, and the generation report.
+//!
+//! State and action rows (float32), per arm in rig order (`arm`; or
+//! `left`, `right`), in the augmented arm base frame (`base_from_ee`):
+//!
+//! | columns | meaning |
+//! |---|---|
+//! | 0..3 | TCP position x, y, z (metres) |
+//! | 3..3+R | TCP orientation, `R` = 3 (`rotvec_home`, default), 6 (`rot6d`) or 4 (`quat`) |
+//! | 3+R | gripper opening (metres) |
+//!
+//! `rotvec_home` is the rotation vector (axis × angle, radians) of
+//! `R_home⁻¹ · R`, with `R_home` the TCP orientation at the arm's home
+//! joints: continuous around the working orientations (a top-down gripper
+//! is near zero), where a plain rotation vector flips sign at 180°.
+//! `rot6d` is the first two columns of the rotation matrix (Zhou et al.
+//! 2019), `quat` is `x, y, z, w` with `w ≥ 0`. So one UR5e arm gives 7
+//! columns and the dual PiPER 14 with the default.
+//! The state is the measured TCP at frame `t`; the action is the commanded
+//! TCP (the next frame's) and the commanded gripper width.
+
+pub mod preview;
+pub mod zarr;
+
+use nalgebra::{Isometry3, UnitQuaternion};
+use serde::{Deserialize, Serialize};
+
+pub use zarr::{ZarrError, ZarrWriter};
+
+/// Rotation representation of state and action rows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rotation {
+    /// Rotation vector relative to the home TCP orientation (3 numbers).
+    #[default]
+    RotvecHome,
+    /// First two rotation-matrix columns (6 numbers).
+    Rot6d,
+    /// Quaternion x, y, z, w with w ≥ 0 (4 numbers).
+    Quat,
+}
+
+impl Rotation {
+    /// Numbers per orientation.
+    pub fn dims(&self) -> usize {
+        match self {
+            Rotation::RotvecHome => 3,
+            Rotation::Rot6d => 6,
+            Rotation::Quat => 4,
+        }
+    }
+
+    /// Parses `rotvec_home`, `rot6d` or `quat`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "rotvec_home" => Some(Self::RotvecHome),
+            "rot6d" => Some(Self::Rot6d),
+            "quat" => Some(Self::Quat),
+            _ => None,
+        }
+    }
+}
+
+/// The state/action row layout of a rig.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateLayout {
+    /// Rotation representation.
+    pub rotation: Rotation,
+    /// Per arm the home TCP orientation `base_from_ee` rotation.
+    pub home: Vec<UnitQuaternion<f64>>,
+}
+
+impl StateLayout {
+    /// Columns per row.
+    pub fn dims(&self) -> usize {
+        self.home.len() * (4 + self.rotation.dims())
+    }
+
+    /// Appends arm `k`'s columns for `base_from_ee` and `width`.
+    pub fn push_arm(
+        &self,
+        k: usize,
+        base_from_ee: &Isometry3<f64>,
+        width: f64,
+        out: &mut Vec<f32>,
+    ) {
+        let t = base_from_ee.translation.vector;
+        out.extend_from_slice(&[t.x as f32, t.y as f32, t.z as f32]);
+        let r = base_from_ee.rotation;
+        match self.rotation {
+            Rotation::RotvecHome => {
+                let rel = self.home[k].inverse() * r;
+                let v = rel.scaled_axis();
+                out.extend_from_slice(&[v.x as f32, v.y as f32, v.z as f32]);
+            }
+            Rotation::Rot6d => {
+                let m = r.to_rotation_matrix();
+                let m = m.matrix();
+                for c in 0..2 {
+                    for row in 0..3 {
+                        out.push(m[(row, c)] as f32);
+                    }
+                }
+            }
+            Rotation::Quat => {
+                let q = r.quaternion();
+                let s = if q.w < 0.0 { -1.0 } else { 1.0 };
+                out.extend_from_slice(&[
+                    (s * q.i) as f32,
+                    (s * q.j) as f32,
+                    (s * q.k) as f32,
+                    (s * q.w) as f32,
+                ]);
+            }
+        }
+        out.push(width as f32);
+    }
+
+    /// Inverse of [`Self::push_arm`] for arm `k`: `(base_from_ee, width)` of a row slice.
+    pub fn decode_arm(&self, k: usize, row: &[f32]) -> Option<(Isometry3<f64>, f64)> {
+        let d = 4 + self.rotation.dims();
+        let c = row.get(k * d..(k + 1) * d)?;
+        let t = nalgebra::Translation3::new(c[0] as f64, c[1] as f64, c[2] as f64);
+        let r = match self.rotation {
+            Rotation::RotvecHome => {
+                self.home[k]
+                    * UnitQuaternion::from_scaled_axis(nalgebra::Vector3::new(
+                        c[3] as f64,
+                        c[4] as f64,
+                        c[5] as f64,
+                    ))
+            }
+            Rotation::Rot6d => {
+                let a = nalgebra::Vector3::new(c[3] as f64, c[4] as f64, c[5] as f64).normalize();
+                let b = nalgebra::Vector3::new(c[6] as f64, c[7] as f64, c[8] as f64);
+                let b = (b - a * a.dot(&b)).normalize();
+                let m = nalgebra::Matrix3::from_columns(&[a, b, a.cross(&b)]);
+                UnitQuaternion::from_matrix(&m)
+            }
+            Rotation::Quat => UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                c[6] as f64,
+                c[3] as f64,
+                c[4] as f64,
+                c[5] as f64,
+            )),
+        };
+        Some((Isometry3::from_parts(t, r), c[d - 1] as f64))
+    }
+}

@@ -1,0 +1,325 @@
+//! The iDP3/DP3 replay-buffer zarr (v2) written with the zarrs crate:
+//!
+//! ```text
+//! OUT.zarr/
+//!   .zgroup                      {"zarr_format": 2}
+//!   data/point_cloud             float32 (T, N, 6): x, y, z (m, camera frame), r, g, b (0-255)
+//!   data/state                   float32 (T, D)
+//!   data/action                  float32 (T, D)
+//!   meta/episode_ends            int64 (E,): exclusive end frame of each episode
+//! ```
+//!
+//! Chunks of 100 frames along T, Blosc(zstd, clevel 3, byte shuffle) — the
+//! layout of the reference iDP3 / DemoGen datasets. Frames are streamed:
+//! a chunk is compressed and stored as soon as it is full; the shapes are
+//! written at [`ZarrWriter::finish`]. Everything goes to `OUT.zarr.partial`
+//! first and is renamed at the end, so an interrupted run leaves nothing
+//! that looks like a dataset.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use zarrs::array::{Array, ArrayMetadata};
+use zarrs::filesystem::FilesystemStore;
+use zarrs::metadata::v2::ArrayMetadataV2;
+
+/// Frames per chunk along T.
+pub const CHUNK_FRAMES: usize = 100;
+
+/// Errors writing the dataset; each names the path.
+#[derive(Debug, thiserror::Error)]
+pub enum ZarrError {
+    /// File system.
+    #[error("{path}: {error}")]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The error.
+        error: std::io::Error,
+    },
+    /// zarrs refused something.
+    #[error("{path}: {what}")]
+    Zarr {
+        /// The array path.
+        path: String,
+        /// What.
+        what: String,
+    },
+    /// A frame of the wrong size.
+    #[error("{array}: a frame has {got} values, expected {expected}")]
+    FrameSize {
+        /// Array.
+        array: &'static str,
+        /// Values given.
+        got: usize,
+        /// Values expected.
+        expected: usize,
+    },
+}
+
+struct Stream {
+    name: &'static str,
+    array: Array<FilesystemStore>,
+    /// Values per frame.
+    per_frame: usize,
+    /// Trailing shape after T.
+    inner: Vec<u64>,
+    buffer: Vec<f32>,
+    chunks: u64,
+}
+
+fn zerr(path: &str, e: impl std::fmt::Display) -> ZarrError {
+    ZarrError::Zarr {
+        path: path.into(),
+        what: e.to_string(),
+    }
+}
+
+fn v2_meta(
+    shape: &[u64],
+    chunks: &[u64],
+    dtype: &str,
+    fill: serde_json::Value,
+) -> Result<ArrayMetadataV2, ZarrError> {
+    let json = serde_json::json!({
+        "zarr_format": 2,
+        "shape": shape,
+        "chunks": chunks,
+        "dtype": dtype,
+        "compressor": {"id": "blosc", "cname": "zstd", "clevel": 3, "shuffle": 1, "blocksize": 0},
+        "fill_value": fill,
+        "order": "C",
+        "filters": null,
+    });
+    serde_json::from_value(json).map_err(|e| zerr("metadata", e))
+}
+
+impl Stream {
+    fn new(
+        store: &Arc<FilesystemStore>,
+        name: &'static str,
+        inner: Vec<u64>,
+    ) -> Result<Self, ZarrError> {
+        let mut shape = vec![0u64];
+        shape.extend(&inner);
+        let mut chunks = vec![CHUNK_FRAMES as u64];
+        chunks.extend(&inner);
+        let meta = v2_meta(&shape, &chunks, "<f4", serde_json::json!(0.0))?;
+        let array = Array::new_with_metadata(store.clone(), name, ArrayMetadata::V2(meta))
+            .map_err(|e| zerr(name, e))?;
+        let per_frame = inner.iter().product::<u64>() as usize;
+        Ok(Self {
+            name,
+            array,
+            per_frame,
+            inner,
+            buffer: Vec::with_capacity(per_frame * CHUNK_FRAMES),
+            chunks: 0,
+        })
+    }
+
+    fn push(&mut self, frame: &[f32]) -> Result<(), ZarrError> {
+        if frame.len() != self.per_frame {
+            return Err(ZarrError::FrameSize {
+                array: self.name,
+                got: frame.len(),
+                expected: self.per_frame,
+            });
+        }
+        self.buffer.extend_from_slice(frame);
+        if self.buffer.len() == self.per_frame * CHUNK_FRAMES {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    fn frames(&self) -> u64 {
+        self.chunks * CHUNK_FRAMES as u64 + (self.buffer.len() / self.per_frame.max(1)) as u64
+    }
+
+    fn flush(&mut self) -> Result<(), ZarrError> {
+        if self.buffer.is_empty() {
+            return Ok(());
+        }
+        // the edge chunk is stored full size, padded with the fill value (zarr v2)
+        self.buffer.resize(self.per_frame * CHUNK_FRAMES, 0.0);
+        let mut shape = vec![(self.chunks + 1) * CHUNK_FRAMES as u64];
+        shape.extend(&self.inner);
+        self.array
+            .set_shape(shape)
+            .map_err(|e| zerr(self.name, e))?;
+        let mut idx = vec![self.chunks];
+        idx.extend(self.inner.iter().map(|_| 0u64));
+        self.array
+            .store_chunk(&idx, self.buffer.as_slice())
+            .map_err(|e| zerr(self.name, e))?;
+        self.chunks += 1;
+        self.buffer.clear();
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<u64, ZarrError> {
+        let frames = self.frames();
+        self.flush()?;
+        let mut shape = vec![frames];
+        shape.extend(&self.inner);
+        self.array
+            .set_shape(shape)
+            .map_err(|e| zerr(self.name, e))?;
+        self.array
+            .store_metadata()
+            .map_err(|e| zerr(self.name, e))?;
+        Ok(frames)
+    }
+}
+
+/// Streams episodes into an iDP3 zarr.
+pub struct ZarrWriter {
+    out: PathBuf,
+    partial: PathBuf,
+    store: Arc<FilesystemStore>,
+    points: Stream,
+    state: Stream,
+    action: Stream,
+    episode_ends: Vec<i64>,
+}
+
+impl std::fmt::Debug for ZarrWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ZarrWriter")
+            .field("out", &self.out)
+            .field("episodes", &self.episode_ends.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl ZarrWriter {
+    /// Starts `out` (which must not exist unless `replace`) with `points` points per frame
+    /// and `dims` state/action columns; writes into `out.partial` until
+    /// [`Self::finish`].
+    pub fn create(
+        out: &Path,
+        points: usize,
+        dims: usize,
+        replace: bool,
+    ) -> Result<Self, ZarrError> {
+        let io = |path: &Path, error| ZarrError::Io {
+            path: path.into(),
+            error,
+        };
+        if out.exists() && !replace {
+            return Err(io(
+                out,
+                std::io::Error::new(std::io::ErrorKind::AlreadyExists, "output already exists"),
+            ));
+        }
+        let mut partial = out.as_os_str().to_owned();
+        partial.push(".partial");
+        let partial = PathBuf::from(partial);
+        if partial.exists() {
+            std::fs::remove_dir_all(&partial).map_err(|e| io(&partial, e))?;
+        }
+        for d in ["", "data", "meta"] {
+            let dir = partial.join(d);
+            std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+            std::fs::write(dir.join(".zgroup"), "{\n    \"zarr_format\": 2\n}")
+                .map_err(|e| io(&dir, e))?;
+        }
+        let store = Arc::new(FilesystemStore::new(&partial).map_err(|e| zerr("store", e))?);
+        Ok(Self {
+            points: Stream::new(&store, "/data/point_cloud", vec![points as u64, 6])?,
+            state: Stream::new(&store, "/data/state", vec![dims as u64])?,
+            action: Stream::new(&store, "/data/action", vec![dims as u64])?,
+            store,
+            out: out.into(),
+            partial,
+            episode_ends: Vec::new(),
+        })
+    }
+
+    /// Appends one episode: `frames` frames of point rows (N × 6 each,
+    /// concatenated), state rows and action rows.
+    pub fn push_episode(
+        &mut self,
+        frames: usize,
+        points: &[f32],
+        state: &[f32],
+        action: &[f32],
+    ) -> Result<(), ZarrError> {
+        let (pp, sp) = (self.points.per_frame, self.state.per_frame);
+        if points.len() != frames * pp || state.len() != frames * sp || action.len() != frames * sp
+        {
+            return Err(ZarrError::FrameSize {
+                array: "episode",
+                got: points.len() + state.len() + action.len(),
+                expected: frames * (pp + 2 * sp),
+            });
+        }
+        for t in 0..frames {
+            self.points.push(&points[t * pp..(t + 1) * pp])?;
+            self.state.push(&state[t * sp..(t + 1) * sp])?;
+            self.action.push(&action[t * sp..(t + 1) * sp])?;
+        }
+        self.episode_ends.push(self.points.frames() as i64);
+        Ok(())
+    }
+
+    /// Episodes so far.
+    pub fn episodes(&self) -> usize {
+        self.episode_ends.len()
+    }
+
+    /// Frames so far.
+    pub fn frames(&self) -> u64 {
+        self.points.frames()
+    }
+
+    /// The directory being written (renamed to the output at the end).
+    pub fn partial_path(&self) -> &Path {
+        &self.partial
+    }
+
+    /// Writes the shapes, `meta/episode_ends` and the `extras` files
+    /// (name, bytes: the report, the preview), then renames the dataset
+    /// into place (replacing `out` only when `replace` is set).
+    pub fn finish(
+        mut self,
+        extras: &[(&str, Vec<u8>)],
+        replace: bool,
+    ) -> Result<PathBuf, ZarrError> {
+        self.points.finish()?;
+        self.state.finish()?;
+        self.action.finish()?;
+        let e = self.episode_ends.len().max(1) as u64;
+        let meta = v2_meta(
+            &[self.episode_ends.len() as u64],
+            &[e],
+            "<i8",
+            serde_json::json!(0),
+        )?;
+        let name = "/meta/episode_ends";
+        let array = Array::new_with_metadata(self.store.clone(), name, ArrayMetadata::V2(meta))
+            .map_err(|err| zerr(name, err))?;
+        if !self.episode_ends.is_empty() {
+            array
+                .store_chunk(&[0], self.episode_ends.as_slice())
+                .map_err(|err| zerr(name, err))?;
+        }
+        array.store_metadata().map_err(|err| zerr(name, err))?;
+        for (file, bytes) in extras {
+            let path = self.partial.join(file);
+            std::fs::write(&path, bytes).map_err(|error| ZarrError::Io { path, error })?;
+        }
+        if replace && self.out.exists() {
+            std::fs::remove_dir_all(&self.out).map_err(|error| ZarrError::Io {
+                path: self.out.clone(),
+                error,
+            })?;
+        }
+        std::fs::rename(&self.partial, &self.out).map_err(|error| ZarrError::Io {
+            path: self.out.clone(),
+            error,
+        })?;
+        Ok(self.out)
+    }
+}

@@ -1,0 +1,390 @@
+//! The generation pipeline: parsed source → sampled specs → augmented demos
+//! → synthesized observations → zarr + report + preview.
+//!
+//! Specs are processed in batches in parallel (rayon); each demo depends
+//! only on its spec and the source, and demos are written in spec order,
+//! so the dataset is byte-identical for a seed whatever the thread count.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::augment::{
+    AugmentOptions, AugmentedDemo, DemoSpec, DeployCamera, MotionPlanner, Observer, Rejection,
+    SceneParts, SkillPlan, augment, sample_specs,
+};
+use crate::camera::{CameraError, PinholeIntrinsics, ProcessingConfig, xyzrgb_rows};
+use crate::dataset::{Rotation, StateLayout, ZarrError, ZarrWriter};
+use crate::geom::PointCloud;
+use crate::parse::ParsedSource;
+
+/// Errors of the pipeline (not rejections: those are counted).
+#[derive(Debug, thiserror::Error)]
+pub enum GenerateError {
+    /// The source cannot be augmented at all.
+    #[error("{0}")]
+    Source(String),
+    /// Camera processing.
+    #[error(transparent)]
+    Camera(#[from] CameraError),
+    /// Writing the dataset.
+    #[error(transparent)]
+    Zarr(#[from] ZarrError),
+    /// Writing the report or preview.
+    #[error("{path}: {what}")]
+    Output {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        what: String,
+    },
+}
+
+/// Options of a generation run.
+#[derive(Debug, Clone)]
+pub struct GenerateOptions {
+    /// Augmentation (layouts, seed, workspace).
+    pub augment: AugmentOptions,
+    /// Deployment camera (a rig camera name).
+    pub camera: String,
+    /// Scene parts and CAP steps.
+    pub parts: SceneParts,
+    /// State/action rotation representation.
+    pub rotation: Rotation,
+    /// Minimum points of every object visible in the first frame.
+    pub min_visible_points: usize,
+    /// Demos processed per parallel batch.
+    pub batch: usize,
+}
+
+impl GenerateOptions {
+    /// Defaults around `augment` for camera `camera`.
+    pub fn new(augment: AugmentOptions, camera: &str) -> Self {
+        Self {
+            augment,
+            camera: camera.into(),
+            parts: SceneParts::default(),
+            rotation: Rotation::default(),
+            min_visible_points: 30,
+            batch: 8,
+        }
+    }
+}
+
+/// A synthesized demo: its augmented trajectory and its dataset rows.
+#[derive(Debug, Clone)]
+pub struct GeneratedDemo {
+    /// The augmented demo (poses, joints, objects).
+    pub demo: AugmentedDemo,
+    /// Point rows, `frames × N × 6`.
+    pub points: Vec<f32>,
+    /// State rows, `frames × D`.
+    pub state: Vec<f32>,
+    /// Action rows, `frames × D`.
+    pub action: Vec<f32>,
+    /// Seconds spent augmenting (planning, IK) and observing.
+    pub seconds: (f64, f64),
+}
+
+impl GeneratedDemo {
+    /// Frames.
+    pub fn frames(&self) -> usize {
+        self.demo.len()
+    }
+}
+
+/// Everything a run needs that is shared by its demos.
+pub struct Pipeline<'a> {
+    /// The source.
+    pub src: &'a ParsedSource,
+    /// Skills and backtracking.
+    pub plan: SkillPlan,
+    /// The motion planner.
+    pub planner: MotionPlanner,
+    /// The deployment camera.
+    pub camera: DeployCamera,
+    /// Its intrinsics.
+    pub intrinsics: PinholeIntrinsics,
+    /// Its processing parameters.
+    pub processing: ProcessingConfig,
+    /// State layout.
+    pub layout: StateLayout,
+    /// Options.
+    pub opts: GenerateOptions,
+}
+
+impl<'a> Pipeline<'a> {
+    /// Prepares the pipeline of `src`.
+    pub fn new(src: &'a ParsedSource, opts: GenerateOptions) -> Result<Self, GenerateError> {
+        let plan = SkillPlan::new(src).map_err(|e| GenerateError::Source(e.to_string()))?;
+        if plan.skills.is_empty() {
+            return Err(GenerateError::Source(
+                "annotation.json: the demonstration has no skill segment".into(),
+            ));
+        }
+        let planner =
+            MotionPlanner::new(src, 0.01).map_err(|e| GenerateError::Source(e.to_string()))?;
+        let camera = DeployCamera::of_rig(src, &opts.camera)
+            .map_err(|e| GenerateError::Source(format!("--camera: {e}")))?;
+        let profile = src
+            .rig
+            .cameras
+            .iter()
+            .find(|c| c.name == opts.camera)
+            .map(|c| c.profile.clone())
+            .unwrap_or_else(|| src.profile.clone());
+        let home = src
+            .rig
+            .arms
+            .iter()
+            .map(|a| a.chain.fk(&a.home).map(|p| p.rotation))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| GenerateError::Source(e.to_string()))?;
+        Ok(Self {
+            src,
+            plan,
+            planner,
+            camera,
+            intrinsics: profile.intrinsics,
+            processing: profile.processing(),
+            layout: StateLayout {
+                rotation: opts.rotation,
+                home,
+            },
+            opts,
+        })
+    }
+
+    /// A fresh observer (one per thread).
+    pub fn observer(&self) -> Result<Observer, GenerateError> {
+        Ok(Observer::new(
+            self.src,
+            self.camera,
+            self.intrinsics,
+            self.processing.clone(),
+            self.opts.parts,
+        )?)
+    }
+
+    /// The specs of this run.
+    pub fn specs(&self) -> Vec<DemoSpec> {
+        sample_specs(self.src, &self.plan, &self.opts.augment)
+    }
+
+    /// Augments and observes one spec.
+    pub fn synthesize(
+        &self,
+        spec: &DemoSpec,
+        observer: &mut Observer,
+    ) -> Result<Result<GeneratedDemo, Rejection>, GenerateError> {
+        let t0 = Instant::now();
+        let demo = match augment(
+            self.src,
+            &self.plan,
+            &self.planner,
+            spec,
+            &self.opts.augment,
+        ) {
+            Ok(d) => d,
+            Err(r) => return Ok(Err(r)),
+        };
+        let t1 = Instant::now();
+        let n = self.processing.points;
+        let frames = demo.len();
+        let mut points = Vec::with_capacity(frames * n * 6);
+        let dims = self.layout.dims();
+        let mut state = Vec::with_capacity(frames * dims);
+        let mut action = Vec::with_capacity(frames * dims);
+        let mut cloud = PointCloud::with_capacity(n, true);
+        for t in 0..frames {
+            let seed = spec.seed.wrapping_add(t as u64);
+            observer.observe(self.src, &demo, t, seed, &mut cloud)?;
+            if t == 0
+                && observer
+                    .visible_object_points()
+                    .iter()
+                    .any(|v| *v < self.opts.min_visible_points)
+            {
+                return Ok(Err(Rejection::Unseen));
+            }
+            xyzrgb_rows(&cloud, &mut points);
+            for (k, a) in demo.arms.iter().enumerate() {
+                let base_from_world = a.world_from_base.inverse();
+                self.layout.push_arm(
+                    k,
+                    &(base_from_world * a.world_from_ee[t]),
+                    a.width[t],
+                    &mut state,
+                );
+            }
+            for (k, a) in demo.arms.iter().enumerate() {
+                let base_from_world = a.world_from_base.inverse();
+                self.layout.push_arm(
+                    k,
+                    &(base_from_world * a.action_world_from_ee(t)),
+                    a.action_width[t],
+                    &mut action,
+                );
+            }
+        }
+        let seconds = ((t1 - t0).as_secs_f64(), t1.elapsed().as_secs_f64());
+        Ok(Ok(GeneratedDemo {
+            demo,
+            points,
+            state,
+            action,
+            seconds,
+        }))
+    }
+}
+
+/// The generation report (`report.json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    /// Output dataset.
+    pub dataset: PathBuf,
+    /// Task name, when known.
+    pub task: Option<String>,
+    /// Deployment camera.
+    pub camera: String,
+    /// Master seed.
+    pub seed: u64,
+    /// Layouts N.
+    pub layouts: usize,
+    /// Perturbations per layout.
+    pub perturbations: usize,
+    /// Source recordings used.
+    pub replays: usize,
+    /// Samples tried (layouts × perturbations × replays).
+    pub candidates: usize,
+    /// Demos written.
+    pub written: usize,
+    /// Rejections by reason (all reasons listed; written + rejected = candidates).
+    pub rejected: BTreeMap<String, usize>,
+    /// Frames written.
+    pub frames: u64,
+    /// Points per frame.
+    pub points_per_frame: usize,
+    /// State/action columns.
+    pub state_dims: usize,
+    /// Rotation representation.
+    pub rotation: Rotation,
+    /// Ablation applied, if any.
+    pub ablation: Option<String>,
+    /// Per-stage seconds: wall-clock of the run, and CPU seconds summed over threads.
+    pub timings: BTreeMap<String, f64>,
+    /// Output frames per wall-clock second (whole run including writing).
+    pub frames_per_s: f64,
+    /// Layout, perturbation and replay of every written demo, in order.
+    pub demos: Vec<[usize; 3]>,
+}
+
+/// Runs the pipeline into `out` (a `.zarr` directory that must not exist);
+/// `progress(done, total)` is called after each batch. Returns the report
+/// and the first clouds of up to 8 written demos (for the preview).
+pub fn run(
+    pipe: &Pipeline<'_>,
+    out: &Path,
+    replace: bool,
+    ablation: Option<String>,
+    task: Option<String>,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Report, GenerateError> {
+    let t_start = Instant::now();
+    let specs = pipe.specs();
+    let n = pipe.processing.points;
+    let mut writer = ZarrWriter::create(out, n, pipe.layout.dims(), replace)?;
+    let mut rejected: BTreeMap<String, usize> = Rejection::ALL
+        .iter()
+        .map(|r| (r.name().to_string(), 0))
+        .collect();
+    let (mut aug_s, mut obs_s, mut write_s) = (0.0, 0.0, 0.0);
+    let mut demos = Vec::new();
+    let mut previews = Vec::new();
+    let threads = rayon::current_num_threads().max(1);
+    let batch = pipe.opts.batch.max(threads);
+    let mut done = 0;
+    for chunk in specs.chunks(batch) {
+        let results: Vec<Result<Result<GeneratedDemo, Rejection>, GenerateError>> = chunk
+            .par_iter()
+            .map_init(
+                || pipe.observer(),
+                |obs, spec| match obs {
+                    Ok(o) => pipe.synthesize(spec, o),
+                    Err(e) => Err(GenerateError::Source(e.to_string())),
+                },
+            )
+            .collect();
+        for r in results {
+            match r? {
+                Ok(g) => {
+                    aug_s += g.seconds.0;
+                    obs_s += g.seconds.1;
+                    let tw = Instant::now();
+                    writer.push_episode(g.frames(), &g.points, &g.state, &g.action)?;
+                    write_s += tw.elapsed().as_secs_f64();
+                    if previews.len() < 8 {
+                        previews.push(g.points[..n * 6].to_vec());
+                    }
+                    demos.push([
+                        g.demo.spec.layout,
+                        g.demo.spec.perturbation,
+                        g.demo.spec.replay,
+                    ]);
+                }
+                Err(reason) => *rejected.entry(reason.name().to_string()).or_default() += 1,
+            }
+        }
+        done += chunk.len();
+        progress(done, specs.len());
+    }
+    let frames = writer.frames();
+    let written = writer.episodes();
+    let total = t_start.elapsed().as_secs_f64();
+    let mut timings = BTreeMap::new();
+    timings.insert("wall_total_s".to_string(), total);
+    timings.insert("cpu_augment_s".to_string(), aug_s);
+    timings.insert("cpu_observe_s".to_string(), obs_s);
+    timings.insert("write_s".to_string(), write_s);
+    timings.insert("threads".to_string(), threads as f64);
+    let mut report = Report {
+        dataset: out.to_path_buf(),
+        task,
+        camera: pipe.opts.camera.clone(),
+        seed: pipe.opts.augment.seed,
+        layouts: pipe.opts.augment.layouts,
+        perturbations: pipe.opts.augment.perturbations,
+        replays: pipe.src.replays.len(),
+        candidates: specs.len(),
+        written,
+        rejected,
+        frames,
+        points_per_frame: n,
+        state_dims: pipe.layout.dims(),
+        rotation: pipe.layout.rotation,
+        ablation,
+        timings,
+        frames_per_s: frames as f64 / total.max(1e-9),
+        demos,
+    };
+    let preview =
+        crate::dataset::preview::preview_png(&previews, n, &pipe.intrinsics).map_err(|what| {
+            GenerateError::Output {
+                path: out.join("preview.png"),
+                what,
+            }
+        })?;
+    let tw = Instant::now();
+    let json = |r: &Report| serde_json::to_vec_pretty(r).unwrap_or_default();
+    let extras = [("report.json", json(&report)), ("preview.png", preview)];
+    writer.finish(&extras, replace)?;
+    // the report inside the dataset has the timings up to the rename; the
+    // returned one adds the rename
+    report
+        .timings
+        .insert("write_s".into(), write_s + tw.elapsed().as_secs_f64());
+    Ok(report)
+}

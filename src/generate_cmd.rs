@@ -1,0 +1,401 @@
+//! `r2rgen generate`: the CLI of the generation pipeline.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, anyhow};
+use clap::Args;
+use r2rgen::augment::{AugmentOptions, PlanarRange, Workspace};
+use r2rgen::dataset::Rotation;
+use r2rgen::generate::{GenerateOptions, Pipeline, run};
+use r2rgen::parse::{ParseOptions, ParsedSource};
+use r2rgen::robot::builtin_rig;
+use r2rgen::sim::task::TaskSpec;
+use r2rgen::source::Bundle;
+
+use crate::{print_json, user};
+
+/// `r2rgen generate` arguments.
+#[derive(Args)]
+pub struct GenerateArgs {
+    /// Source bundle directory (default: record place_bottle in the sim into a temporary bundle).
+    #[arg(long)]
+    pub source: Option<PathBuf>,
+    /// Task: a built-in name or a task TOML (workspace regions); default: the bundle's task.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Output dataset directory (.zarr); default generated/TASK_seedS.zarr (replaced if it exists).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Layouts N (demos = 3 × N × 3 before rejections).
+    #[arg(long, default_value_t = 3)]
+    pub layouts: usize,
+    /// Master seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Deployment camera (rig camera name; default: the source's).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Switch one step off: crop, zbuffer, fill, completion, env, arm, base.
+    #[arg(long)]
+    pub ablate: Option<String>,
+    /// State/action rotation: rotvec_home (default), rot6d, quat.
+    #[arg(long, default_value = "rotvec_home")]
+    pub rotation: String,
+    /// Replace an existing output.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Loads a task by built-in name or TOML path.
+pub fn load_task(name: &str) -> anyhow::Result<TaskSpec> {
+    let p = PathBuf::from(name);
+    if p.extension().is_some_and(|e| e == "toml") || p.exists() {
+        let text = std::fs::read_to_string(&p)
+            .with_context(|| format!("{}: cannot read the task file", p.display()))
+            .map_err(user)?;
+        TaskSpec::from_toml_str(&text, &p).map_err(user)
+    } else {
+        TaskSpec::builtin(name).map_err(user)
+    }
+}
+
+/// The augmentation workspace of a task: object regions and the base range.
+pub fn workspace_of(task: &TaskSpec) -> Workspace {
+    let range = |r: &r2rgen::sim::task::Region| PlanarRange {
+        x: r.x,
+        y: r.y,
+        yaw: r.yaw,
+    };
+    Workspace {
+        regions: task
+            .objects
+            .iter()
+            .map(|o| (o.id, range(&o.region)))
+            .collect(),
+        base: task
+            .generation
+            .base
+            .as_ref()
+            .map(range)
+            .unwrap_or(PlanarRange {
+                x: [-0.05, 0.05],
+                y: [-0.10, 0.10],
+                yaw: [-0.15, 0.15],
+            }),
+    }
+}
+
+/// Applies an ablation name; returns (parse options, generate options) changes.
+pub fn apply_ablation(
+    ablate: Option<&str>,
+    parse: &mut ParseOptions,
+    gen_opts: &mut GenerateOptions,
+) -> anyhow::Result<()> {
+    match ablate {
+        None => {}
+        Some("crop") => gen_opts.parts.steps.crop = false,
+        Some("zbuffer") => gen_opts.parts.steps.zbuffer = false,
+        Some("fill") => gen_opts.parts.steps.fill = false,
+        Some("completion") => parse.completion = false,
+        Some("env") => gen_opts.parts.env = false,
+        Some("arm") => gen_opts.parts.arm = false,
+        Some("base") => gen_opts.augment.move_base = false,
+        Some(other) => {
+            return Err(user(anyhow!(
+                "--ablate {other}: expected one of crop, zbuffer, fill, completion, env, arm, base"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Runs `r2rgen generate`.
+pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
+    let t0 = std::time::Instant::now();
+    let tmp;
+    let (bundle, source_dir) = match &args.source {
+        Some(dir) => (Bundle::read(dir).map_err(user)?, dir.clone()),
+        None => {
+            use r2rgen::sim::record::{RecordOptions, record};
+            let task = TaskSpec::builtin("place_bottle").map_err(user)?;
+            let rig = builtin_rig(&task.robot).map_err(user)?;
+            let opts = RecordOptions {
+                camera: "exterior".into(),
+                replays: 3,
+                seed: args.seed,
+                layout: Some(task.default_layout()),
+                sensor: r2rgen::sim::SensorModel::default(),
+                template_density: 40_000.0,
+            };
+            eprintln!("recording the place_bottle source demonstration in the sim ...");
+            let b = record(&task, rig, &opts, |_| {})?;
+            tmp = tempdir_path("r2rgen-source")?;
+            b.write(&tmp)?;
+            eprintln!("source bundle: {}", tmp.display());
+            (b, tmp.clone())
+        }
+    };
+    let task_name = match (&args.task, &bundle.setup.task) {
+        (Some(t), _) => t.clone(),
+        (None, Some(t)) => t.clone(),
+        (None, None) => {
+            return Err(user(anyhow!(
+                "{}: setup.toml names no task; pass --task",
+                source_dir.display()
+            )));
+        }
+    };
+    let task = load_task(&task_name)?;
+    let rig = builtin_rig(&bundle.setup.robot).map_err(user)?;
+    let rotation = Rotation::parse(&args.rotation).ok_or_else(|| {
+        user(anyhow!(
+            "--rotation {}: expected rotvec_home, rot6d or quat",
+            args.rotation
+        ))
+    })?;
+    let camera = args
+        .camera
+        .clone()
+        .unwrap_or_else(|| bundle.setup.camera.name.clone());
+    let mut parse_opts = ParseOptions::default();
+    let mut gen_opts = GenerateOptions::new(
+        AugmentOptions::new(workspace_of(&task), args.layouts, args.seed),
+        &camera,
+    );
+    gen_opts.rotation = rotation;
+    apply_ablation(args.ablate.as_deref(), &mut parse_opts, &mut gen_opts)?;
+    let tp = std::time::Instant::now();
+    let src = ParsedSource::new(&bundle, rig, &parse_opts).map_err(user)?;
+    let parse_s = tp.elapsed().as_secs_f64();
+    let pipe = Pipeline::new(&src, gen_opts).map_err(user)?;
+    let default_out = args.out.is_none();
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from(format!("generated/{}_seed{}.zarr", task.name, args.seed))
+    });
+    if out.exists() && !(args.force || default_out) {
+        return Err(user(anyhow!(
+            "{}: already exists; choose another --out or pass --force",
+            out.display()
+        )));
+    }
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("{}: cannot create", parent.display()))?;
+    }
+    let total = pipe.specs().len() as u64;
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} demos ({eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(format!("generating {}", task.name));
+    let mut report = run(
+        &pipe,
+        &out,
+        args.force || default_out,
+        args.ablate.clone(),
+        Some(task.name.clone()),
+        |done, _| bar.set_position(done as u64),
+    )?;
+    bar.finish_and_clear();
+    report.timings.insert("parse_s".into(), parse_s);
+    tracing::info!(written = report.written, "generated");
+    eprintln!(
+        "wrote {} demos ({} frames) of {} candidates to {} (report.json, preview.png inside) in {:.1} s",
+        report.written,
+        report.frames,
+        report.candidates,
+        out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    print_json(&report)
+}
+
+/// A fresh directory path under the system temp dir (not created).
+pub fn tempdir_path(prefix: &str) -> anyhow::Result<PathBuf> {
+    let base = std::env::temp_dir();
+    for i in 0..10_000u32 {
+        let p = base.join(format!("{prefix}-{}-{i}", std::process::id()));
+        if !p.exists() {
+            return Ok(p);
+        }
+    }
+    Err(anyhow!(
+        "{}: no free temporary directory name",
+        base.display()
+    ))
+}
+
+/// `r2rgen eval fidelity` arguments.
+#[derive(Args)]
+pub struct FidelityArgs {
+    /// Task (built-in name or TOML).
+    #[arg(long, default_value = "place_bottle")]
+    pub task: String,
+    /// Source camera (exterior or wrist).
+    #[arg(long, default_value = "exterior")]
+    pub camera: String,
+    /// Deployment camera (default: the source camera).
+    #[arg(long)]
+    pub deploy_camera: Option<String>,
+    /// Layouts N.
+    #[arg(long, default_value_t = 2)]
+    pub layouts: usize,
+    /// Recordings of the source (1 to 3).
+    #[arg(long, default_value_t = 1)]
+    pub replays: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Ablations to compare besides the full method (comma list; `none` for only the full method).
+    #[arg(long, default_value = "zbuffer,completion")]
+    pub ablations: String,
+    /// Compare every k-th frame.
+    #[arg(long, default_value_t = 5)]
+    pub stride: usize,
+    /// Output JSON (default fidelity_TASK.json).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Records a source for `task` in the sim.
+pub fn record_source(
+    task: &TaskSpec,
+    camera: &str,
+    replays: usize,
+    seed: u64,
+) -> anyhow::Result<Bundle> {
+    use r2rgen::sim::record::{RecordOptions, record};
+    let rig = builtin_rig(&task.robot).map_err(user)?;
+    let opts = RecordOptions {
+        camera: camera.into(),
+        replays,
+        seed,
+        layout: Some(task.default_layout()),
+        sensor: r2rgen::sim::SensorModel::default(),
+        template_density: 40_000.0,
+    };
+    record(task, rig, &opts, |_| {}).map_err(user)
+}
+
+/// Runs `r2rgen eval fidelity`.
+pub fn eval_fidelity(args: &FidelityArgs) -> anyhow::Result<()> {
+    use r2rgen::eval::{FidelityRow, demo_fidelity};
+    let task = load_task(&args.task)?;
+    if !task.cameras.iter().any(|c| c == &args.camera) {
+        return Err(user(anyhow!(
+            "task {} supports cameras {:?}, not '{}'",
+            task.name,
+            task.cameras,
+            args.camera
+        )));
+    }
+    eprintln!(
+        "recording the {} source ({} camera) ...",
+        task.name, args.camera
+    );
+    let bundle = record_source(&task, &args.camera, args.replays, args.seed)?;
+    let deploy = args
+        .deploy_camera
+        .clone()
+        .unwrap_or_else(|| args.camera.clone());
+    let mut ablations: Vec<Option<String>> = vec![None];
+    for a in args
+        .ablations
+        .split(',')
+        .map(str::trim)
+        .filter(|a| !a.is_empty() && *a != "none")
+    {
+        ablations.push(Some(a.to_string()));
+    }
+    let mut rows = Vec::new();
+    for ablation in &ablations {
+        let mut parse_opts = ParseOptions::default();
+        let mut gen_opts = GenerateOptions::new(
+            AugmentOptions::new(workspace_of(&task), args.layouts, args.seed),
+            &deploy,
+        );
+        apply_ablation(ablation.as_deref(), &mut parse_opts, &mut gen_opts)?;
+        let rig = builtin_rig(&task.robot).map_err(user)?;
+        let src = ParsedSource::new(&bundle, rig, &parse_opts).map_err(user)?;
+        let pipe = Pipeline::new(&src, gen_opts).map_err(user)?;
+        let mut obs = pipe.observer()?;
+        let specs = pipe.specs();
+        let sensor = r2rgen::sim::SensorModel {
+            range: pipe_range(&pipe),
+            ..r2rgen::sim::SensorModel::default()
+        };
+        let bar = indicatif::ProgressBar::new(specs.len() as u64);
+        bar.set_message(format!(
+            "{} {}",
+            task.name,
+            ablation.as_deref().unwrap_or("full")
+        ));
+        let mut results = Vec::new();
+        for spec in &specs {
+            if let Ok(g) = pipe.synthesize(spec, &mut obs)? {
+                results.push(demo_fidelity(&task, &src, &pipe, &g, &sensor, args.stride)?);
+            }
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let n = results.len().max(1) as f64;
+        rows.push(FidelityRow {
+            task: task.name.clone(),
+            setup: format!("{} -> {}", args.camera, deploy),
+            ablation: ablation.clone().unwrap_or_else(|| "none".into()),
+            candidates: specs.len(),
+            demos: results.len(),
+            success_rate: results.iter().filter(|r| r.success).count() as f64 / n,
+            chamfer_mean_mm: results.iter().map(|r| r.chamfer_mean_mm).sum::<f64>() / n,
+            chamfer_median_mm: results.iter().map(|r| r.chamfer_median_mm).sum::<f64>() / n,
+            within_5mm: results.iter().map(|r| r.within_5mm).sum::<f64>() / n,
+            object_chamfer_mean_mm: results
+                .iter()
+                .map(|r| r.object_chamfer_mean_mm)
+                .sum::<f64>()
+                / n,
+            object_within_5mm: results.iter().map(|r| r.object_within_5mm).sum::<f64>() / n,
+        });
+    }
+    eprintln!(
+        "{:<14} {:<22} {:<11} {:>6} {:>8} {:>10} {:>10} {:>8} {:>10} {:>8}",
+        "task",
+        "setup",
+        "ablation",
+        "demos",
+        "success",
+        "mean mm",
+        "median mm",
+        "<5 mm",
+        "obj mm",
+        "obj<5mm"
+    );
+    for r in &rows {
+        eprintln!(
+            "{:<14} {:<22} {:<11} {:>6} {:>7.1}% {:>10.2} {:>10.2} {:>7.1}% {:>10.2} {:>7.1}%",
+            r.task,
+            r.setup,
+            r.ablation,
+            format!("{}/{}", r.demos, r.candidates),
+            100.0 * r.success_rate,
+            r.chamfer_mean_mm,
+            r.chamfer_median_mm,
+            100.0 * r.within_5mm,
+            r.object_chamfer_mean_mm,
+            100.0 * r.object_within_5mm
+        );
+    }
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("fidelity_{}.json", task.name)));
+    let json = serde_json::to_vec_pretty(&rows)?;
+    r2rgen::write_atomic(&out, &json).map_err(|e| anyhow!("{}: {e}", out.display()))?;
+    eprintln!("wrote {}", out.display());
+    Ok(())
+}
+
+fn pipe_range(pipe: &Pipeline<'_>) -> r2rgen::camera::DepthRange {
+    pipe.src.profile.depth_range
+}

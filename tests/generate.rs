@@ -1,0 +1,316 @@
+//! Generation (issue 4): backtracking bookkeeping, the one CAP function on
+//! live and generated inputs, dataset determinism and report counts, the
+//! in-hand object, and fidelity against the sim's ground truth.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+
+use r2rgen::augment::{
+    AugmentOptions, PlanarRange, SkillObjects, TransformOrigin, Workspace, backtrack, rest_skill,
+};
+use r2rgen::camera::{CameraAwareProcessor, CapSteps, DepthImage, builtin_profile};
+use r2rgen::generate::{GenerateOptions, Pipeline, run};
+use r2rgen::geom::PointCloud;
+use r2rgen::parse::{ParseOptions, ParsedSource};
+use r2rgen::robot::builtin_rig;
+use r2rgen::sim::SensorModel;
+use r2rgen::sim::record::{RecordOptions, record};
+use r2rgen::sim::task::TaskSpec;
+use r2rgen::source::Bundle;
+
+fn skill(target: &[u32], hand: &[u32]) -> SkillObjects {
+    SkillObjects {
+        target: target.to_vec(),
+        hand: hand.to_vec(),
+    }
+}
+
+#[test]
+fn build_bridge_backtracking_matches_the_worked_example_of_design_md() {
+    // S1 grasp pier 1, S2 place pier 1, S3 grasp pier 2, S4 place pier 2,
+    // S5 grasp deck, S6 place deck on the piers
+    let skills = [
+        skill(&[1], &[]),
+        skill(&[], &[1]),
+        skill(&[2], &[]),
+        skill(&[], &[2]),
+        skill(&[3], &[]),
+        skill(&[1, 2], &[3]),
+    ];
+    let bt = backtrack(&skills).unwrap();
+    use TransformOrigin::{Fresh, Inherited};
+    assert_eq!(
+        bt.origin,
+        vec![Fresh, Inherited(5), Fresh, Inherited(5), Fresh, Fresh]
+    );
+    assert_eq!(bt.transform_of, vec![0, 5, 2, 5, 4, 5]);
+    let set = |v: &[u32]| v.iter().copied().collect::<BTreeSet<u32>>();
+    // F after S6 = {1,2}; S5 {1,2,3}; S4 {1,3}; S3 {1,2,3}; S2 {2,3}; S1 {1,2,3}
+    assert_eq!(bt.fixed_after[5], set(&[1, 2]));
+    assert_eq!(bt.fixed_after[4], set(&[1, 2, 3]));
+    assert_eq!(bt.fixed_after[3], set(&[1, 3]));
+    assert_eq!(bt.fixed_after[2], set(&[1, 2, 3]));
+    assert_eq!(bt.fixed_after[1], set(&[2, 3]));
+    assert_eq!(bt.fixed_after[0], set(&[1, 2, 3]));
+    // resting objects take the transform of their next skill: segments are
+    // motion, skill alternating, skill i at segment 2i+1
+    let segs: Vec<usize> = (0..6).map(|i| 2 * i + 1).collect();
+    let x = |id: u32, seg: usize| bt.transform_of[rest_skill(&skills, &segs, id, seg).unwrap()];
+    assert_eq!(x(1, 0), 0, "pier 1 rests at X1 until S1");
+    assert_eq!(x(1, 4), 5, "pier 1 rests at X6 after S2");
+    assert_eq!(x(2, 0), 2, "pier 2 rests at X3 until S3");
+    assert_eq!(x(2, 8), 5, "pier 2 rests at X6 after S4");
+    assert_eq!(x(3, 0), 4, "the deck rests at X5");
+    assert_eq!(x(3, 12), 5, "the deck ends at X6");
+}
+
+#[test]
+fn backtracking_refuses_fixed_objects_with_different_transforms() {
+    // a skill acting on two objects that were placed by different later skills
+    let skills = [skill(&[1, 2], &[]), skill(&[1], &[]), skill(&[2], &[])];
+    assert!(backtrack(&skills).is_err());
+}
+
+fn place_bottle_source(replays: usize) -> (TaskSpec, Bundle) {
+    let task = TaskSpec::builtin("place_bottle").unwrap();
+    let rig = builtin_rig(&task.robot).unwrap();
+    let opts = RecordOptions {
+        camera: "exterior".into(),
+        replays,
+        seed: 0,
+        layout: Some(task.default_layout()),
+        sensor: SensorModel::default(),
+        template_density: 40_000.0,
+    };
+    let b = record(&task, rig, &opts, |_| {}).unwrap();
+    (task, b)
+}
+
+fn workspace(task: &TaskSpec) -> Workspace {
+    Workspace {
+        regions: task
+            .objects
+            .iter()
+            .map(|o| {
+                (
+                    o.id,
+                    PlanarRange {
+                        x: o.region.x,
+                        y: o.region.y,
+                        yaw: o.region.yaw,
+                    },
+                )
+            })
+            .collect(),
+        base: PlanarRange {
+            x: [-0.05, 0.05],
+            y: [-0.1, 0.1],
+            yaw: [-0.15, 0.15],
+        },
+    }
+}
+
+#[test]
+fn a_sim_depth_frame_gives_the_same_points_through_the_live_and_the_generation_path() {
+    let (_, b) = place_bottle_source(1);
+    let profile = builtin_profile("femto_bolt_nfov").unwrap();
+    let k = profile.intrinsics;
+    let frame = &b.recordings[0].frames[20];
+    let depth = DepthImage::Millimetres {
+        width: k.width,
+        height: k.height,
+        data: frame.depth_mm.clone(),
+    };
+    for radius in [0u32, 2] {
+        let mut cfg = profile.processing();
+        cfg.zbuffer_radius_px = radius;
+        let mut live = CameraAwareProcessor::new(k, cfg.clone()).unwrap();
+        let mut out_live = PointCloud::new();
+        live.process_depth(&depth, Some(&frame.colour), 7, &mut out_live)
+            .unwrap();
+        // generation path: the same pixels as world points, moved back into the camera
+        let mut world = PointCloud::new();
+        r2rgen::camera::DepthUnprojector::new(k, profile.depth_range)
+            .unproject(&depth, &mut world)
+            .unwrap();
+        let n = world.len();
+        world.transform_in_place(&frame.world_from_cam);
+        let mut cam = PointCloud::new();
+        cam.extend_transformed(&world, &frame.world_from_cam.inverse(), [128; 3]);
+        let mut gen_p = CameraAwareProcessor::new(k, cfg).unwrap();
+        let mut out_gen = PointCloud::new();
+        gen_p
+            .process_points(&cam, CapSteps::default(), 7, &mut out_gen)
+            .unwrap();
+        assert_eq!(out_live.len(), 4096);
+        assert_eq!(out_gen.len(), 4096);
+        // the same visible points up to the float round trip of the two transforms
+        let (a, g) = (live.last_visible(), gen_p.last_visible());
+        let diff = (a.len() as f64 - g.len() as f64).abs() / a.len() as f64;
+        assert!(
+            diff < 0.005,
+            "r={radius}: {} vs {} visible points",
+            a.len(),
+            g.len()
+        );
+        let c = r2rgen::geom::chamfer(&a.xyz, &g.xyz, 1e-4).unwrap();
+        assert!(
+            c.within_ab > 0.995 && c.within_ba > 0.995,
+            "r={radius}: {c:?}"
+        );
+        // depth is quantised to 1 mm, so many points sit exactly on 5 mm voxel
+        // faces, where a 1e-7 m round trip may pick the neighbouring voxel
+        let (va, vg) = (
+            live.last_voxel_count() as f64,
+            gen_p.last_voxel_count() as f64,
+        );
+        assert!(
+            (va - vg).abs() / va < 0.03,
+            "r={radius}: {va} vs {vg} voxels"
+        );
+        assert!(n > 100_000);
+    }
+}
+
+fn generate_into(b: &Bundle, task: &TaskSpec, seed: u64, out: &Path) -> r2rgen::generate::Report {
+    let src = ParsedSource::new(
+        b,
+        builtin_rig(&task.robot).unwrap(),
+        &ParseOptions::default(),
+    )
+    .unwrap();
+    let opts = GenerateOptions::new(AugmentOptions::new(workspace(task), 1, seed), "exterior");
+    let pipe = Pipeline::new(&src, opts).unwrap();
+    run(&pipe, out, false, None, Some(task.name.clone()), |_, _| {}).unwrap()
+}
+
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.file_name().is_some_and(|n| n != "report.json") {
+                out.push((
+                    p.strip_prefix(dir).unwrap().display().to_string(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn same_seed_gives_identical_bytes_and_counts_add_up() {
+    let (task, b) = place_bottle_source(1);
+    let tmp = tempfile::tempdir().unwrap();
+    let r1 = generate_into(&b, &task, 3, &tmp.path().join("a.zarr"));
+    let r2 = generate_into(&b, &task, 3, &tmp.path().join("b.zarr"));
+    let r3 = generate_into(&b, &task, 4, &tmp.path().join("c.zarr"));
+    assert_eq!(r1.demos, r2.demos);
+    assert_eq!(r3.candidates, r1.candidates);
+    assert_eq!(r1.candidates, 3);
+    assert_eq!(
+        r1.written + r1.rejected.values().sum::<usize>(),
+        r1.candidates,
+        "{r1:?}"
+    );
+    assert_eq!(r1.demos.len(), r1.written);
+    assert!(r1.written >= 1, "{r1:?}");
+    let (fa, fb, fc) = (
+        files(&tmp.path().join("a.zarr")),
+        files(&tmp.path().join("b.zarr")),
+        files(&tmp.path().join("c.zarr")),
+    );
+    assert_eq!(fa, fb, "same seed, different bytes");
+    assert_ne!(fa, fc, "different seeds gave the same dataset");
+    assert!(!tmp.path().join("a.zarr.partial").exists());
+    // the episode ends match the written frames: rejected samples add no frame
+    let ends: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(tmp.path().join("a.zarr/meta/episode_ends/.zarray")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(ends["shape"][0].as_u64(), Some(r1.written as u64));
+    let pc: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(tmp.path().join("a.zarr/data/point_cloud/.zarray")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(pc["shape"][0].as_u64(), Some(r1.frames));
+    // CI keeps a copy for tools/check_zarr.py (Python zarr 2.x and 3.x)
+    if let Ok(keep) = std::env::var("R2RGEN_DATASET_OUT") {
+        let keep = std::path::PathBuf::from(keep);
+        let _ = std::fs::remove_dir_all(&keep);
+        std::fs::rename(tmp.path().join("a.zarr"), &keep).unwrap();
+    }
+}
+
+#[test]
+fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth() {
+    use r2rgen::eval::demo_fidelity;
+    let (task, b) = place_bottle_source(1);
+    let mut rows = Vec::new();
+    for ablate in [None, Some("zbuffer")] {
+        let src = ParsedSource::new(
+            &b,
+            builtin_rig(&task.robot).unwrap(),
+            &ParseOptions::default(),
+        )
+        .unwrap();
+        let mut opts =
+            GenerateOptions::new(AugmentOptions::new(workspace(&task), 1, 1), "exterior");
+        if ablate.is_some() {
+            opts.parts.steps.zbuffer = false;
+        }
+        let pipe = Pipeline::new(&src, opts).unwrap();
+        let mut obs = pipe.observer().unwrap();
+        let sensor = SensorModel {
+            range: src.profile.depth_range,
+            ..SensorModel::default()
+        };
+        let (mut ok, mut n, mut mean, mut obj) = (0, 0, 0.0, 0.0);
+        for spec in pipe.specs() {
+            let Ok(g) = pipe.synthesize(&spec, &mut obs).unwrap() else {
+                continue;
+            };
+            // the in-hand bottle follows the gripper in every frame of the carry
+            let d = &g.demo;
+            let (_, first, last) = d.segments[2];
+            let ee_from_obj = d.arms[0].world_from_ee[first].inverse() * d.world_from_obj[0][first];
+            for t in first..=last {
+                let now = d.arms[0].world_from_ee[t].inverse() * d.world_from_obj[0][t];
+                let (dt, dr) = r2rgen::geom::pose_error(&now, &ee_from_obj);
+                assert!(dt < 1e-9 && dr < 1e-9, "frame {t}: bottle left the gripper");
+            }
+            let f = demo_fidelity(&task, &src, &pipe, &g, &sensor, 10).unwrap();
+            n += 1;
+            ok += f.success as usize;
+            mean += f.chamfer_mean_mm;
+            obj += f.object_chamfer_mean_mm;
+        }
+        assert!(n >= 2, "{ablate:?}: only {n} demos generated");
+        rows.push((ok as f64 / n as f64, mean / n as f64, obj / n as f64));
+    }
+    let (full, zb) = (rows[0], rows[1]);
+    eprintln!("full {full:?} zbuffer ablation {zb:?}");
+    assert!(full.0 >= 0.95, "replay success {}", full.0);
+    // bound: the voxel grid is 5 mm, sensor noise at 1-1.5 m is 2-3 mm;
+    // the scene-wide mean also pays for environment the one scan never saw
+    assert!(full.2 < 5.0, "object-region Chamfer {} mm", full.2);
+    assert!(full.1 < 10.0, "scene Chamfer {} mm", full.1);
+    assert!(
+        zb.1 > 2.0 * full.1,
+        "z-buffer ablation {} vs {}",
+        zb.1,
+        full.1
+    );
+    assert!(
+        zb.2 > 2.0 * full.2,
+        "z-buffer ablation (objects) {} vs {}",
+        zb.2,
+        full.2
+    );
+}

@@ -116,19 +116,9 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     let (bundle, source_dir) = match &args.source {
         Some(dir) => (Bundle::read(dir).map_err(user)?, dir.clone()),
         None => {
-            use r2rgen::sim::record::{RecordOptions, record};
             let task = TaskSpec::builtin("place_bottle").map_err(user)?;
-            let rig = builtin_rig(&task.robot).map_err(user)?;
-            let opts = RecordOptions {
-                camera: "exterior".into(),
-                replays: 3,
-                seed: args.seed,
-                layout: Some(task.default_layout()),
-                sensor: r2rgen::sim::SensorModel::default(),
-                template_density: 40_000.0,
-            };
             eprintln!("recording the place_bottle source demonstration in the sim ...");
-            let b = record(&task, rig, &opts, |_| {})?;
+            let b = record_source(&task, "exterior", 3, args.seed)?;
             tmp = tempdir_path("r2rgen-source")?;
             b.write(&tmp)?;
             eprintln!("source bundle: {}", tmp.display());

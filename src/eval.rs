@@ -10,14 +10,17 @@ use serde::Serialize;
 use crate::augment::{AugmentedDemo, DeployCamera};
 use crate::camera::{CameraAwareProcessor, DepthImage};
 use crate::generate::{GenerateError, GeneratedDemo, Pipeline};
-use crate::geom::{PointCloud, chamfer};
+use crate::geom::{PointCloud, chamfer_against};
 use crate::parse::ParsedSource;
 use crate::sim::SensorModel;
 use crate::sim::episode::Episode;
 use crate::sim::raster::{RenderTarget, TriangleSoup};
 use crate::sim::task::{TablePose, TaskSpec, yaw_of};
 
-/// The outcome of one demo.
+/// The outcome of one demo. Distances compare the voxel-grid clouds of
+/// the generated and the rendered observation (the same processing on both
+/// sides), each voxel representative against the other side's dense
+/// pre-voxel cloud ([`crate::geom::chamfer_against`]).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DemoFidelity {
     /// The task's success predicate after the open-loop replay.
@@ -39,11 +42,19 @@ pub struct DemoFidelity {
     pub frames_checked: usize,
 }
 
-fn stats(a: &[glam::Vec3], b: &[glam::Vec3]) -> Option<(f64, f64, f64)> {
-    if a.is_empty() || b.is_empty() {
+/// Chamfer of generated voxels `a` (dense cloud `a_ref`) against true
+/// voxels `b` (dense `b_ref`): (mean mm, median mm, fraction of `a` within
+/// 5 mm of `b_ref`).
+fn stats(
+    a: &[glam::Vec3],
+    a_ref: &[glam::Vec3],
+    b: &[glam::Vec3],
+    b_ref: &[glam::Vec3],
+) -> Option<(f64, f64, f64)> {
+    if a.is_empty() || b.is_empty() || a_ref.is_empty() || b_ref.is_empty() {
         return None;
     }
-    let c = chamfer(a, b, 0.005).ok()?;
+    let c = chamfer_against(a, a_ref, b, b_ref, 0.005).ok()?;
     Some((
         c.mean * 1e3,
         0.5 * (c.median_ab + c.median_ba) * 1e3,
@@ -64,6 +75,35 @@ pub fn layout_of(demo: &AugmentedDemo) -> Vec<TablePose> {
             }
         })
         .collect()
+}
+
+/// Replays the generated actions of `demo` open loop in the sim, from its
+/// augmented layout and base pose, without rendering. Returns whether the
+/// task's success predicate holds at the end, and why the replay stopped
+/// early (an IK or joint-step error), if it did.
+pub fn replay_demo(
+    task: &TaskSpec,
+    src: &ParsedSource,
+    demo: &AugmentedDemo,
+) -> Result<(bool, Option<String>), GenerateError> {
+    let mut ep = Episode::with_base(
+        task.clone(),
+        src.rig.clone(),
+        &layout_of(demo),
+        demo.world_from_mobile_base,
+    )
+    .map_err(|e| GenerateError::Source(e.to_string()))?;
+    for t in 0..demo.len().saturating_sub(1) {
+        let cmds: Vec<(Isometry3<f64>, f64)> = demo
+            .arms
+            .iter()
+            .map(|a| (a.action_world_from_ee(t), a.action_width[t]))
+            .collect();
+        if let Err(e) = ep.step_all(t, &cmds) {
+            return Ok((false, Some(e.to_string())));
+        }
+    }
+    Ok((ep.succeeded(), None))
 }
 
 /// Replays `g` in the sim and compares every `stride`-th frame's
@@ -133,11 +173,16 @@ pub fn demo_fidelity(
                 g.demo.spec.seed ^ t as u64,
                 &mut truth,
             )?;
-            // the deterministic part of the preprocessing (voxel grid) on both sides
+            // the deterministic part of the preprocessing (voxel grid) on
+            // both sides, each voxel representative measured against the
+            // other side's dense cloud (after the same crops): the score is
+            // then the surfaces' disagreement, not the 5 mm voxel spacing
             let real = processor.last_voxels().xyz.clone();
+            let real_dense = processor.last_cropped().xyz.clone();
             observer.observe(src, demo, t, g.demo.spec.seed ^ t as u64, &mut scratch)?;
             let generated = observer.processor().last_voxels().xyz.clone();
-            if let Some((m, md, w)) = stats(&generated, &real) {
+            let generated_dense = observer.processor().last_cropped().xyz.clone();
+            if let Some((m, md, w)) = stats(&generated, &generated_dense, &real, &real_dense) {
                 mean += m;
                 median += md;
                 within += w;
@@ -156,7 +201,12 @@ pub fn demo_fidelity(
                         .filter(|p| nn.nearest(*p).1 < 0.03)
                         .collect()
                 };
-                if let Some((m, _, w)) = stats(&near(&generated), &near(&real)) {
+                if let Some((m, _, w)) = stats(
+                    &near(&generated),
+                    &near(&generated_dense),
+                    &near(&real),
+                    &near(&real_dense),
+                ) {
                     omean += m;
                     owithin += w;
                     ochecked += 1;
@@ -212,4 +262,6 @@ pub struct FidelityRow {
     pub object_chamfer_mean_mm: f64,
     /// Object-region fraction within 5 mm.
     pub object_within_5mm: f64,
+    /// Rejected samples by reason ([`crate::augment::Rejection::name`]).
+    pub rejected: std::collections::BTreeMap<String, usize>,
 }

@@ -54,7 +54,8 @@ pub struct GenerateOptions {
     pub parts: SceneParts,
     /// State/action rotation representation.
     pub rotation: Rotation,
-    /// Minimum points of every object visible in the first frame.
+    /// Minimum points of every object visible in the first frame (exterior
+    /// camera) or in some frame (wrist camera).
     pub min_visible_points: usize,
     /// Demos processed per parallel batch.
     pub batch: usize,
@@ -199,15 +200,18 @@ impl<'a> Pipeline<'a> {
         let mut state = Vec::with_capacity(frames * dims);
         let mut action = Vec::with_capacity(frames * dims);
         let mut cloud = PointCloud::with_capacity(n, true);
+        // an exterior camera must see every task object in the first frame;
+        // a wrist camera (which may start looking past an object) at some frame
+        let wrist = matches!(self.camera, DeployCamera::Wrist { .. });
+        let mut most_seen = vec![0usize; self.src.objects.len()];
         for t in 0..frames {
             let seed = spec.seed.wrapping_add(t as u64);
             observer.observe(self.src, &demo, t, seed, &mut cloud)?;
-            if t == 0
-                && observer
-                    .visible_object_points()
-                    .iter()
-                    .any(|v| *v < self.opts.min_visible_points)
-            {
+            for (m, v) in most_seen.iter_mut().zip(observer.visible_object_points()) {
+                *m = (*m).max(*v);
+            }
+            let judge = if wrist { t + 1 == frames } else { t == 0 };
+            if judge && most_seen.iter().any(|v| *v < self.opts.min_visible_points) {
                 return Ok(Err(Rejection::Unseen));
             }
             xyzrgb_rows(&cloud, &mut points);

@@ -1,10 +1,11 @@
 //! `r2rgen generate`: the CLI of the generation pipeline.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::{Context, anyhow};
 use clap::Args;
-use r2rgen::augment::{AugmentOptions, PlanarRange, Workspace};
+use r2rgen::augment::{AugmentOptions, Workspace};
 use r2rgen::dataset::Rotation;
 use r2rgen::generate::{GenerateOptions, Pipeline, run};
 use r2rgen::parse::{ParseOptions, ParsedSource};
@@ -56,32 +57,6 @@ pub fn load_task(name: &str) -> anyhow::Result<TaskSpec> {
         TaskSpec::from_toml_str(&text, &p).map_err(user)
     } else {
         TaskSpec::builtin(name).map_err(user)
-    }
-}
-
-/// The augmentation workspace of a task: object regions and the base range.
-pub fn workspace_of(task: &TaskSpec) -> Workspace {
-    let range = |r: &r2rgen::sim::task::Region| PlanarRange {
-        x: r.x,
-        y: r.y,
-        yaw: r.yaw,
-    };
-    Workspace {
-        regions: task
-            .objects
-            .iter()
-            .map(|o| (o.id, range(&o.region)))
-            .collect(),
-        base: task
-            .generation
-            .base
-            .as_ref()
-            .map(range)
-            .unwrap_or(PlanarRange {
-                x: [-0.05, 0.05],
-                y: [-0.10, 0.10],
-                yaw: [-0.15, 0.15],
-            }),
     }
 }
 
@@ -149,7 +124,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| bundle.setup.camera.name.clone());
     let mut parse_opts = ParseOptions::default();
     let mut gen_opts = GenerateOptions::new(
-        AugmentOptions::new(workspace_of(&task), args.layouts, args.seed),
+        AugmentOptions::new(Workspace::of_task(&task), args.layouts, args.seed),
         &camera,
     );
     gen_opts.rotation = rotation;
@@ -219,12 +194,12 @@ pub fn tempdir_path(prefix: &str) -> anyhow::Result<PathBuf> {
 /// `r2rgen eval fidelity` arguments.
 #[derive(Args)]
 pub struct FidelityArgs {
-    /// Task (built-in name or TOML).
+    /// Task (built-in name or TOML; `all`: every built-in task with the source camera).
     #[arg(long, default_value = "place_bottle")]
     pub task: String,
-    /// Source camera (exterior or wrist).
-    #[arg(long, default_value = "exterior")]
-    pub camera: String,
+    /// Source camera (exterior, wrist, head; default: the task's first camera).
+    #[arg(long)]
+    pub camera: Option<String>,
     /// Deployment camera (default: the source camera).
     #[arg(long)]
     pub deploy_camera: Option<String>,
@@ -270,25 +245,74 @@ pub fn record_source(
 
 /// Runs `r2rgen eval fidelity`.
 pub fn eval_fidelity(args: &FidelityArgs) -> anyhow::Result<()> {
+    let tasks: Vec<String> = if args.task == "all" {
+        r2rgen::sim::task::builtin_task_names()
+            .map(String::from)
+            .collect()
+    } else {
+        vec![args.task.clone()]
+    };
+    let mut rows = Vec::new();
+    let mut failed = Vec::new();
+    for name in &tasks {
+        let task = load_task(name)?;
+        if let Some(c) = &args.camera
+            && args.task == "all"
+            && !task.cameras.contains(c)
+        {
+            eprintln!("{}: no {c} camera, skipped", task.name);
+            continue;
+        }
+        match fidelity_rows(&task, args) {
+            Ok(r) => rows.extend(r),
+            // with `all`, one task's failure is reported and the rest still run
+            Err(e) if args.task == "all" => {
+                eprintln!("{}: {e:#}", task.name);
+                failed.push(task.name.clone());
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    print_fidelity(&rows);
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("fidelity_{}.json", args.task)));
+    let json = serde_json::to_vec_pretty(&rows)?;
+    r2rgen::write_atomic(&out, &json).map_err(|e| anyhow!("{}: {e}", out.display()))?;
+    eprintln!("wrote {}", out.display());
+    if failed.is_empty() {
+        Ok(())
+    } else {
+        Err(anyhow!("failed: {}", failed.join(", ")))
+    }
+}
+
+/// The fidelity rows (full method and each ablation) of one task.
+fn fidelity_rows(
+    task: &TaskSpec,
+    args: &FidelityArgs,
+) -> anyhow::Result<Vec<r2rgen::eval::FidelityRow>> {
     use r2rgen::eval::{FidelityRow, demo_fidelity};
-    let task = load_task(&args.task)?;
-    if !task.cameras.iter().any(|c| c == &args.camera) {
+    let camera = match &args.camera {
+        Some(c) => c.clone(),
+        None => task
+            .cameras
+            .first()
+            .cloned()
+            .ok_or_else(|| user(anyhow!("task {} lists no camera", task.name)))?,
+    };
+    if !task.cameras.contains(&camera) {
         return Err(user(anyhow!(
             "task {} supports cameras {:?}, not '{}'",
             task.name,
             task.cameras,
-            args.camera
+            camera
         )));
     }
-    eprintln!(
-        "recording the {} source ({} camera) ...",
-        task.name, args.camera
-    );
-    let bundle = record_source(&task, &args.camera, args.replays, args.seed)?;
-    let deploy = args
-        .deploy_camera
-        .clone()
-        .unwrap_or_else(|| args.camera.clone());
+    eprintln!("recording the {} source ({} camera) ...", task.name, camera);
+    let bundle = record_source(task, &camera, args.replays, args.seed)?;
+    let deploy = args.deploy_camera.clone().unwrap_or_else(|| camera.clone());
     let mut ablations: Vec<Option<String>> = vec![None];
     for a in args
         .ablations
@@ -302,7 +326,7 @@ pub fn eval_fidelity(args: &FidelityArgs) -> anyhow::Result<()> {
     for ablation in &ablations {
         let mut parse_opts = ParseOptions::default();
         let mut gen_opts = GenerateOptions::new(
-            AugmentOptions::new(workspace_of(&task), args.layouts, args.seed),
+            AugmentOptions::new(Workspace::of_task(task), args.layouts, args.seed),
             &deploy,
         );
         apply_ablation(ablation.as_deref(), &mut parse_opts, &mut gen_opts)?;
@@ -322,9 +346,11 @@ pub fn eval_fidelity(args: &FidelityArgs) -> anyhow::Result<()> {
             ablation.as_deref().unwrap_or("full")
         ));
         let mut results = Vec::new();
+        let mut rejected: BTreeMap<String, usize> = BTreeMap::new();
         for spec in &specs {
-            if let Ok(g) = pipe.synthesize(spec, &mut obs)? {
-                results.push(demo_fidelity(&task, &src, &pipe, &g, &sensor, args.stride)?);
+            match pipe.synthesize(spec, &mut obs)? {
+                Ok(g) => results.push(demo_fidelity(task, &src, &pipe, &g, &sensor, args.stride)?),
+                Err(r) => *rejected.entry(r.name().to_string()).or_default() += 1,
             }
             bar.inc(1);
         }
@@ -332,7 +358,7 @@ pub fn eval_fidelity(args: &FidelityArgs) -> anyhow::Result<()> {
         let n = results.len().max(1) as f64;
         rows.push(FidelityRow {
             task: task.name.clone(),
-            setup: format!("{} -> {}", args.camera, deploy),
+            setup: format!("{camera} -> {deploy}"),
             ablation: ablation.clone().unwrap_or_else(|| "none".into()),
             candidates: specs.len(),
             demos: results.len(),
@@ -346,10 +372,25 @@ pub fn eval_fidelity(args: &FidelityArgs) -> anyhow::Result<()> {
                 .sum::<f64>()
                 / n,
             object_within_5mm: results.iter().map(|r| r.object_within_5mm).sum::<f64>() / n,
+            rejected,
         });
     }
+    Ok(rows)
+}
+
+/// Prints the fidelity table (an empty row's figures print as `-`).
+fn print_fidelity(rows: &[r2rgen::eval::FidelityRow]) {
+    let fig = |demos: usize, v: f64, pct: bool| {
+        if demos == 0 {
+            "-".to_string()
+        } else if pct {
+            format!("{:.1}%", 100.0 * v)
+        } else {
+            format!("{v:.2}")
+        }
+    };
     eprintln!(
-        "{:<14} {:<22} {:<11} {:>6} {:>8} {:>10} {:>10} {:>8} {:>10} {:>8}",
+        "{:<14} {:<22} {:<11} {:>6} {:>8} {:>10} {:>10} {:>8} {:>10} {:>8}  rejected",
         "task",
         "setup",
         "ablation",
@@ -361,29 +402,29 @@ pub fn eval_fidelity(args: &FidelityArgs) -> anyhow::Result<()> {
         "obj mm",
         "obj<5mm"
     );
-    for r in &rows {
+    for r in rows {
+        let d = r.demos;
+        let rejected: Vec<String> = r
+            .rejected
+            .iter()
+            .filter(|(_, n)| **n > 0)
+            .map(|(k, n)| format!("{k} {n}"))
+            .collect();
         eprintln!(
-            "{:<14} {:<22} {:<11} {:>6} {:>7.1}% {:>10.2} {:>10.2} {:>7.1}% {:>10.2} {:>7.1}%",
+            "{:<14} {:<22} {:<11} {:>6} {:>8} {:>10} {:>10} {:>8} {:>10} {:>8}  {}",
             r.task,
             r.setup,
             r.ablation,
             format!("{}/{}", r.demos, r.candidates),
-            100.0 * r.success_rate,
-            r.chamfer_mean_mm,
-            r.chamfer_median_mm,
-            100.0 * r.within_5mm,
-            r.object_chamfer_mean_mm,
-            100.0 * r.object_within_5mm
+            fig(d, r.success_rate, true),
+            fig(d, r.chamfer_mean_mm, false),
+            fig(d, r.chamfer_median_mm, false),
+            fig(d, r.within_5mm, true),
+            fig(d, r.object_chamfer_mean_mm, false),
+            fig(d, r.object_within_5mm, true),
+            rejected.join(", ")
         );
     }
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("fidelity_{}.json", task.name)));
-    let json = serde_json::to_vec_pretty(&rows)?;
-    r2rgen::write_atomic(&out, &json).map_err(|e| anyhow!("{}: {e}", out.display()))?;
-    eprintln!("wrote {}", out.display());
-    Ok(())
 }
 
 fn pipe_range(pipe: &Pipeline<'_>) -> r2rgen::camera::DepthRange {

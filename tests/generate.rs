@@ -297,18 +297,25 @@ fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth()
     let (full, zb) = (rows[0], rows[1]);
     eprintln!("full {full:?} zbuffer ablation {zb:?}");
     assert!(full.0 >= 0.95, "replay success {}", full.0);
-    // bound: the voxel grid is 5 mm, sensor noise at 1-1.5 m is 2-3 mm;
-    // the scene-wide mean also pays for environment the one scan never saw
-    assert!(full.2 < 5.0, "object-region Chamfer {} mm", full.2);
-    assert!(full.1 < 10.0, "scene Chamfer {} mm", full.1);
+    // Bound (each voxel representative against the other side's dense
+    // cloud): the truth carries Femto Bolt-class noise, 1.5 mm at 1 m
+    // growing with z², about 2.2 mm at the table's 1.2 m, and the generated
+    // environment carries the source scan's own; two such surfaces sit
+    // ~2.5 mm apart (the measured median). Around the objects (templates,
+    // no scan noise) the mean stays under 4 mm; scene-wide the environment
+    // the one scan never saw (behind the moved objects and arm) adds a
+    // tail, under 6 mm. Measured: 3.9 mm scene, 2.6 mm objects.
+    assert!(full.2 < 4.0, "object-region Chamfer {} mm", full.2);
+    assert!(full.1 < 6.0, "scene Chamfer {} mm", full.1);
+    // without the z-buffer hidden points leak through: measured 2.9x / 2.7x
     assert!(
-        zb.1 > 2.0 * full.1,
+        zb.1 > 2.5 * full.1,
         "z-buffer ablation {} vs {}",
         zb.1,
         full.1
     );
     assert!(
-        zb.2 > 2.0 * full.2,
+        zb.2 > 2.5 * full.2,
         "z-buffer ablation (objects) {} vs {}",
         zb.2,
         full.2

@@ -320,7 +320,7 @@ fn rigs_place_arms_and_cameras_on_the_base() {
     assert!((left.translation.z - (1.1147 + 0.138 + lift)).abs() < 1e-12);
     assert!((left.translation.x - (0.22448 + 0.144)).abs() < 1e-12);
     assert!(dual.lift_position(Some(0.1)).is_err());
-    // the head camera looks forward and down, and rides the lift
+    // the head camera looks forward and down from its own mast (not the lift)
     let head = dual.cameras.iter().position(|c| c.name == "head").unwrap();
     let CameraMount::Exterior { base_from_cam } = dual.camera_mount(head, 0, lift) else {
         panic!("head is exterior")
@@ -328,7 +328,18 @@ fn rigs_place_arms_and_cameras_on_the_base() {
     let mb_from_cam = left * base_from_cam;
     let view = mb_from_cam.rotation * nalgebra::Vector3::z();
     assert!(view.x > 0.5 && view.z < -0.3, "view direction {view:?}");
-    assert!((mb_from_cam.translation.z - (1.1147 + 0.29838 + lift)).abs() < 1e-9);
+    assert!((mb_from_cam.translation.z - 1.30).abs() < 1e-9);
+    let CameraMount::Exterior {
+        base_from_cam: higher,
+    } = dual.camera_mount(head, 0, lift + 0.1)
+    else {
+        panic!("head is exterior")
+    };
+    let moved = dual.mobile_base_from_arm_base(0, lift + 0.1) * higher;
+    assert!(
+        (moved.translation.z - 1.30).abs() < 1e-9,
+        "the mast does not ride the lift"
+    );
     let ur = builtin_rig("ur5e").unwrap();
     assert_eq!(ur.arms[0].chain.tip_link, "tcp");
     let wrist = ur.cameras.iter().position(|c| c.name == "wrist").unwrap();
@@ -374,7 +385,10 @@ fn rig_file_errors_name_the_file_and_field() {
             "left",
         ),
         (
-            good.replace("home = [0.0, -1.2,", "home = [9.0, -1.2,"),
+            good.replace(
+                "home = [0.0, -1.5448675662468625,",
+                "home = [9.0, -1.5448675662468625,",
+            ),
             "home",
         ),
     ] {

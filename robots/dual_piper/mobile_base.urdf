@@ -5,7 +5,8 @@
   a lift column whose carriage (lift_link) sits at (0.22448, 0, 1.1147) m from the
   base at lift 0 and travels -0.6 .. 0 m (public split-ALOHA description), a
   cross bar carrying the two arm plates at (0.144, +-0.306, 0.138) m from the
-  carriage, and the head-camera bracket at (0.16194, 0, 0.29838) m from it.
+  carriage, and a head-camera arm fixed to the top of the column (camera at
+  (0.30, 0, 1.30) m from the base; see rig.toml for why not on the carriage).
   Root frame mobile_base: on the floor under the chassis centre, x forward.
 -->
 <robot name="dual_piper_base">
@@ -22,22 +23,22 @@
       <geometry><box size="0.08 0.08 1.12"/></geometry>
       <material name="column"/>
     </visual>
+    <visual>
+      <origin xyz="0.2472 0 1.34" rpy="0 0 0"/>
+      <geometry><box size="0.045 0.03 0.03"/></geometry>
+      <material name="column"/>
+    </visual>
+    <visual>
+      <origin xyz="0.2795 0 1.31" rpy="0 0 0"/>
+      <geometry><box size="0.04 0.12 0.04"/></geometry>
+      <material name="chassis"/>
+    </visual>
   </link>
   <link name="lift_link">
     <visual>
       <origin xyz="0.07 0 0.10" rpy="0 0 0"/>
       <geometry><box size="0.22 0.74 0.04"/></geometry>
       <material name="column"/>
-    </visual>
-    <visual>
-      <origin xyz="0.10 0 0.21" rpy="0 0 0"/>
-      <geometry><box size="0.03 0.03 0.26"/></geometry>
-      <material name="column"/>
-    </visual>
-    <visual>
-      <origin xyz="0.14 0 0.30" rpy="0 0 0"/>
-      <geometry><box size="0.05 0.12 0.04"/></geometry>
-      <material name="chassis"/>
     </visual>
   </link>
   <joint name="lift" type="prismatic">

@@ -44,14 +44,31 @@ pub struct PlanarRange {
 
 impl PlanarRange {
     fn draw(&self, rng: &mut ChaCha8Rng) -> [f64; 3] {
-        let pick = |rng: &mut ChaCha8Rng, a: [f64; 2]| {
-            if a[1] > a[0] {
-                rng.random_range(a[0]..=a[1])
+        self.draw_inset(rng, 0.0)
+    }
+
+    /// A draw with x and y kept `inset` metres inside the range (the middle
+    /// where the range is narrower than `2 * inset`), so a later
+    /// perturbation of up to `inset` stays inside.
+    fn draw_inset(&self, rng: &mut ChaCha8Rng, inset: f64) -> [f64; 3] {
+        let pick = |rng: &mut ChaCha8Rng, a: [f64; 2], inset: f64| {
+            let (lo, hi) = if a[1] - a[0] > 2.0 * inset {
+                (a[0] + inset, a[1] - inset)
             } else {
-                a[0]
+                let m = 0.5 * (a[0] + a[1]);
+                (m, m)
+            };
+            if hi > lo {
+                rng.random_range(lo..=hi)
+            } else {
+                lo
             }
         };
-        [pick(rng, self.x), pick(rng, self.y), pick(rng, self.yaw)]
+        [
+            pick(rng, self.x, inset),
+            pick(rng, self.y, inset),
+            pick(rng, self.yaw, 0.0),
+        ]
     }
 
     /// Whether `(x, y)` lies inside (yaw is not checked: it is a sampling range).
@@ -72,6 +89,36 @@ pub struct Workspace {
     pub regions: BTreeMap<u32, PlanarRange>,
     /// Base displacement range.
     pub base: PlanarRange,
+}
+
+impl Workspace {
+    /// The workspace of `task`: its objects' regions, and the base range of
+    /// its `[generation]` section (default ±5 cm in x, ±10 cm in y,
+    /// ±0.15 rad, the docking spread of a mobile base).
+    pub fn of_task(task: &crate::sim::task::TaskSpec) -> Self {
+        let range = |r: &crate::sim::task::Region| PlanarRange {
+            x: r.x,
+            y: r.y,
+            yaw: r.yaw,
+        };
+        Self {
+            regions: task
+                .objects
+                .iter()
+                .map(|o| (o.id, range(&o.region)))
+                .collect(),
+            base: task
+                .generation
+                .base
+                .as_ref()
+                .map(range)
+                .unwrap_or(PlanarRange {
+                    x: [-0.05, 0.05],
+                    y: [-0.10, 0.10],
+                    yaw: [-0.15, 0.15],
+                }),
+        }
+    }
 }
 
 /// Options of the augmentation.
@@ -130,7 +177,8 @@ pub enum Rejection {
     JointJump,
     /// No collision-free motion between two skills.
     Collision,
-    /// A task object is not seen by the deployment camera in the first frame.
+    /// A task object is not seen by the deployment camera: in the first
+    /// frame (exterior camera) or in any frame (wrist camera).
     Unseen,
 }
 
@@ -274,38 +322,135 @@ impl SkillPlan {
     }
 }
 
+impl SkillPlan {
+    /// The anchor of fresh skill `i`: the object (id) whose pose at the
+    /// returned source frame is drawn uniformly in its workspace region.
+    ///
+    /// Preferably an object whose *initial* resting pose (frame 0) carries
+    /// `X_i` — the regions are where objects start, so e.g. in stack_brick
+    /// the last skill's transform is anchored on the tower's bottom brick
+    /// at frame 0, not on the brick lying on it. When no object starts
+    /// under `X_i` (build_bridge's deck placement), the skill's first
+    /// target at the skill's start, else its first in-hand object at the
+    /// skill's end.
+    pub fn anchor_of(&self, src: &ParsedSource, i: usize) -> (u32, usize) {
+        let s = &self.skills[i];
+        let carries_at_start = |id: u32| {
+            rest_skill(&self.skills, &self.segment_of, id, 0)
+                .map(|r| self.backtrack.transform_of[r] == i)
+                .unwrap_or(false)
+        };
+        let group = s.target.iter().chain(&s.hand).copied();
+        let others = src.objects.iter().map(|o| o.id);
+        if let Some(id) = group.chain(others).find(|id| carries_at_start(*id)) {
+            return (id, 0);
+        }
+        let seg = &src.segments[self.segment_of[i]];
+        match s.target.first() {
+            Some(a) => (*a, seg.first),
+            None => (s.hand.first().copied().unwrap_or(0), seg.last),
+        }
+    }
+}
+
+/// Largest horizontal distance of each object's template points from its
+/// frame origin (metres), in `src.objects` order: the footprint radius.
+fn footprint_radius(src: &ParsedSource) -> Vec<f64> {
+    src.objects
+        .iter()
+        .map(|o| {
+            o.cloud
+                .xyz
+                .iter()
+                .map(|p| (p.x as f64).hypot(p.y as f64))
+                .fold(0.0, f64::max)
+        })
+        .collect()
+}
+
+/// Fresh transforms that must equal another one because of how the
+/// objects start: an object resting *on* another at frame 0 (footprints
+/// overlapping, frame origin — the bottom face — at least 5 mm higher)
+/// starts under its support's transform (pot_food: the lid that is lifted
+/// off first moves with the pot it lies on). Map: fresh skill → the fresh
+/// skill whose transform it takes.
+fn start_ties(src: &ParsedSource, plan: &SkillPlan, min_gap_m: f64) -> BTreeMap<usize, usize> {
+    let radius = footprint_radius(src);
+    let start_of = |k: usize| {
+        rest_skill(&plan.skills, &plan.segment_of, src.objects[k].id, 0)
+            .map(|r| plan.backtrack.transform_of[r])
+    };
+    let mut tie = BTreeMap::new();
+    let n = src.objects.len();
+    for up in 0..n {
+        for down in 0..n {
+            let (pu, pd) = (
+                src.objects[up].world_from_obj[0].translation.vector,
+                src.objects[down].world_from_obj[0].translation.vector,
+            );
+            let on_top = up != down
+                && pu.z > pd.z + 0.005
+                && (pu - pd).xy().norm() < radius[up] + radius[down] + min_gap_m;
+            if let (true, Some(a), Some(b)) = (on_top, start_of(up), start_of(down))
+                && a != b
+            {
+                tie.insert(a, b);
+            }
+        }
+    }
+    // follow chains (a brick on a brick on a brick) to their root
+    let keys: Vec<usize> = tie.keys().copied().collect();
+    for a in keys {
+        let mut root = a;
+        for _ in 0..n {
+            match tie.get(&root) {
+                Some(&b) if b != a => root = b,
+                _ => break,
+            }
+        }
+        if root != a {
+            tie.insert(a, root);
+        } else {
+            tie.remove(&a);
+        }
+    }
+    tie
+}
+
 /// Samples the `3 × N × 3` specs (layouts × perturbations × replays) of
-/// `src`, deterministic in `opts.seed`. Fresh transforms are drawn so the
-/// skill's anchor object (its first target, else its first in-hand object
-/// at the skill's end) lands uniformly in its region.
+/// `src`, deterministic in `opts.seed`. Each fresh transform is drawn so
+/// its anchor ([`SkillPlan::anchor_of`]) lands uniformly in its region.
 pub fn sample_specs(src: &ParsedSource, plan: &SkillPlan, opts: &AugmentOptions) -> Vec<DemoSpec> {
     let mut specs = Vec::new();
     let replays = src.replays.len().clamp(1, 3);
+    let tie = start_ties(src, plan, opts.min_gap_m);
     for l in 0..opts.layouts {
         let mut rng =
             ChaCha8Rng::seed_from_u64(opts.seed ^ (l as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         // fresh transforms per skill, with their anchor positions after the move
         let mut fresh: BTreeMap<usize, (Isometry3<f64>, [f64; 2])> = BTreeMap::new();
         for (i, origin) in plan.backtrack.origin.iter().enumerate() {
-            if *origin != TransformOrigin::Fresh {
+            if *origin != TransformOrigin::Fresh || tie.contains_key(&i) {
                 continue;
             }
-            let s = &plan.skills[i];
-            let seg = &src.segments[plan.segment_of[i]];
-            let (anchor, frame) = match s.target.first() {
-                Some(a) => (*a, seg.first),
-                None => (s.hand.first().copied().unwrap_or(0), seg.last),
-            };
+            let (anchor, frame) = plan.anchor_of(src, i);
             let x = match (
                 src.object_index(anchor),
                 opts.workspace.regions.get(&anchor),
             ) {
                 (Some(k), Some(region)) => {
+                    // the draw is the anchor's new *starting* pose; the
+                    // displacement from its source start moves its pose at
+                    // `frame` (the same pose when frame = 0), so a spot
+                    // that is not a start (a put-aside place, a finished
+                    // tower) moves like the start would
+                    let p0 = src.objects[k].world_from_obj[0];
                     let p = src.objects[k].world_from_obj[frame];
-                    let [nx, ny, nyaw] = region.draw(&mut rng);
+                    let [nx, ny, nyaw] = region.draw_inset(&mut rng, opts.perturb_radius_m);
                     let c = [p.translation.x, p.translation.y];
-                    let x = planar_about(c, [nx - c[0], ny - c[1]], wrap(nyaw - yaw_of(&p)));
-                    (x, [nx, ny])
+                    let t = [nx - p0.translation.x, ny - p0.translation.y];
+                    let x = planar_about(c, t, wrap(nyaw - yaw_of(&p0)));
+                    (x, [c[0] + t[0], c[1] + t[1]])
                 }
                 _ => (Isometry3::identity(), [0.0, 0.0]),
             };
@@ -329,7 +474,7 @@ pub fn sample_specs(src: &ParsedSource, plan: &SkillPlan, opts: &AugmentOptions)
                 .iter()
                 .map(|j| {
                     perturbed
-                        .get(j)
+                        .get(tie.get(j).unwrap_or(j))
                         .copied()
                         .unwrap_or_else(Isometry3::identity)
                 })
@@ -388,17 +533,7 @@ pub fn augment(
             return Err(Rejection::OutsideWorkspace);
         }
     }
-    let radius: Vec<f64> = src
-        .objects
-        .iter()
-        .map(|o| {
-            o.cloud
-                .xyz
-                .iter()
-                .map(|p| (p.x as f64).hypot(p.y as f64))
-                .fold(0.0, f64::max)
-        })
-        .collect();
+    let radius = footprint_radius(src);
     for a in 0..nobj {
         for b in a + 1..nobj {
             let d_src = (src.objects[a].world_from_obj[0].translation.vector

@@ -437,6 +437,12 @@ impl CameraAwareProcessor {
         &self.cropped_index
     }
 
+    /// Points that survived the CAP steps and the near/far crop in the last
+    /// call, before the voxel grid (camera frame): the dense cloud.
+    pub fn last_cropped(&self) -> &PointCloud {
+        &self.cropped
+    }
+
     /// The voxel-grid cloud of the last call (camera frame), before the
     /// random choice of N points: the deterministic part of the preprocessing.
     pub fn last_voxels(&self) -> &PointCloud {

@@ -43,10 +43,16 @@ pub struct CameraProfile {
 }
 
 /// Profiles compiled into the binary, by name: `(name, TOML text)`.
-const BUILTIN: &[(&str, &str)] = &[(
-    "femto_bolt_nfov",
-    include_str!("../../configs/cameras/femto_bolt_nfov.toml"),
-)];
+const BUILTIN: &[(&str, &str)] = &[
+    (
+        "femto_bolt_nfov",
+        include_str!("../../configs/cameras/femto_bolt_nfov.toml"),
+    ),
+    (
+        "femto_bolt_wfov_binned",
+        include_str!("../../configs/cameras/femto_bolt_wfov_binned.toml"),
+    ),
+];
 
 /// Names of the profiles compiled into the binary.
 pub fn builtin_profile_names() -> impl Iterator<Item = &'static str> {

@@ -15,7 +15,7 @@ mod sample;
 mod se3;
 
 pub use cloud::{PointCloud, Rgb};
-pub use nn::{ChamferStats, NearestNeighbors, chamfer};
+pub use nn::{ChamferStats, NearestNeighbors, ProximityGrid, chamfer, chamfer_against};
 pub use plane::{Plane, PlaneFit, RansacParams, fit_plane_ransac};
 pub use ply::{PlyFormat, read_ply, write_ply};
 pub use sample::{VoxelDownsampler, farthest_point_indices, uniform_sample_exact};

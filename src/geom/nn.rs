@@ -95,8 +95,32 @@ pub struct ChamferStats {
 /// Chamfer distance between `a` and `b` (both non-empty, finite, same
 /// frame, metres), with the fraction of points within `tolerance` metres.
 pub fn chamfer(a: &[Vec3], b: &[Vec3], tolerance: f64) -> Result<ChamferStats, GeomError> {
-    let tree_a = NearestNeighbors::build(a)?;
-    let tree_b = NearestNeighbors::build(b)?;
+    chamfer_against(a, a, b, b, tolerance)
+}
+
+/// Chamfer distance between two sampled clouds `a` and `b`, each measured
+/// against the *other side's* reference cloud: `a` → `b_ref`, `b` → `a_ref`
+/// (same frame, metres; every cloud non-empty and finite). With `a` the
+/// voxel representatives of `a_ref` (likewise `b`), two clouds of the same
+/// surface score the surface noise rather than the voxel size: a 5 mm
+/// voxel's representative lies on average ~2.5 mm from the other side's
+/// representative, but well under a millimetre from its dense cloud.
+pub fn chamfer_against(
+    a: &[Vec3],
+    a_ref: &[Vec3],
+    b: &[Vec3],
+    b_ref: &[Vec3],
+    tolerance: f64,
+) -> Result<ChamferStats, GeomError> {
+    if a.is_empty() || b.is_empty() {
+        return Err(GeomError::TooFewPoints {
+            what: "chamfer",
+            needed: 1,
+            got: 0,
+        });
+    }
+    let tree_a = NearestNeighbors::build(a_ref)?;
+    let tree_b = NearestNeighbors::build(b_ref)?;
     let side = |from: &[Vec3], to: &NearestNeighbors| -> (f64, f64, f64) {
         let mut d: Vec<f64> = from.iter().map(|p| to.nearest(*p).1 as f64).collect();
         let mean = d.iter().sum::<f64>() / d.len() as f64;
@@ -122,4 +146,64 @@ pub fn chamfer(a: &[Vec3], b: &[Vec3], tolerance: f64) -> Result<ChamferStats, G
         within_ba,
         tolerance,
     })
+}
+
+/// "Is any indexed point within `radius`?" for many queries: a hash grid
+/// of cell `radius` over the indexed points (same frame, metres). Much
+/// faster than a nearest-neighbour query when most queries are far from
+/// every indexed point (an environment scan tested against the robot).
+#[derive(Debug, Clone)]
+pub struct ProximityGrid {
+    radius: f32,
+    cells: std::collections::HashMap<(i32, i32, i32), Vec<Vec3>>,
+}
+
+impl ProximityGrid {
+    /// Indexes `points` (finite) for radius `radius` (> 0, metres).
+    pub fn new(points: &[Vec3], radius: f32) -> Result<Self, GeomError> {
+        if !(radius > 0.0 && radius.is_finite()) {
+            return Err(GeomError::InvalidArgument {
+                name: "radius",
+                why: format!("must be a positive distance, got {radius}"),
+            });
+        }
+        let mut cells: std::collections::HashMap<(i32, i32, i32), Vec<Vec3>> =
+            std::collections::HashMap::new();
+        for (i, p) in points.iter().enumerate() {
+            if !p.is_finite() {
+                return Err(GeomError::InvalidArgument {
+                    name: "points",
+                    why: format!("point {i} is not finite: {p:?}"),
+                });
+            }
+            cells.entry(Self::cell(*p, radius)).or_default().push(*p);
+        }
+        Ok(Self { radius, cells })
+    }
+
+    fn cell(p: Vec3, radius: f32) -> (i32, i32, i32) {
+        let c = (p / radius).floor();
+        (c.x as i32, c.y as i32, c.z as i32)
+    }
+
+    /// Whether an indexed point lies within the radius of `q` (inclusive).
+    pub fn is_near(&self, q: Vec3) -> bool {
+        if !q.is_finite() {
+            return false;
+        }
+        let (cx, cy, cz) = Self::cell(q, self.radius);
+        let r2 = self.radius * self.radius;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(v) = self.cells.get(&(cx + dx, cy + dy, cz + dz))
+                        && v.iter().any(|p| p.distance_squared(q) <= r2)
+                    {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
 }

@@ -18,7 +18,7 @@ use glam::Vec3;
 use nalgebra::Isometry3;
 
 use crate::camera::{CameraProfile, DepthImage, DepthUnprojector};
-use crate::geom::{NearestNeighbors, PointCloud, Rgb, VoxelDownsampler};
+use crate::geom::{PointCloud, Rgb, VoxelDownsampler};
 use crate::robot::{Rig, RigCloudSampler, RobotError};
 use crate::source::{Bundle, CameraSetup, Segment, SegmentKind, iso_from_rows};
 
@@ -267,14 +267,28 @@ impl ParsedSource {
                     n += 1;
                 }
             }
-            if n == 0 {
+            let rgb: Rgb = if n > 0 {
+                sum.map(|s| (s / n) as u8)
+            } else if opts.completion && !o.template.is_empty() {
+                // unseen in the first frame (a wrist camera at its start
+                // pose): the colour where the tracked template first agrees
+                // with a frame's depth
+                template_colour(&k, &o.template, &o.cam_from_obj, &rec0.frames).ok_or_else(
+                    || {
+                        field(
+                            format!("masks/{}.png", o.id),
+                            Some(0),
+                            "the mask selects no pixel and the tracked template is seen in no frame",
+                        )
+                    },
+                )?
+            } else {
                 return Err(field(
                     format!("masks/{}.png", o.id),
                     Some(0),
                     "the mask selects no pixel",
                 ));
-            }
-            let rgb: Rgb = sum.map(|s| (s / n) as u8);
+            };
             let mut cloud = if opts.completion {
                 if o.template.is_empty() {
                     return Err(field(
@@ -310,64 +324,76 @@ impl ParsedSource {
                 world_from_obj,
             });
         }
-        // environment: the empty scene without the robot
-        let depth = DepthImage::Millimetres {
-            width: k.width,
-            height: k.height,
-            data: bundle.empty_scene.depth_mm.clone(),
+        // environment: the empty scene without the robot; a wrist camera's
+        // scan covers only its start view, so its later frames are fused
+        // in too, without the robot and the (tracked) objects
+        let lift = setup.base.lift;
+        let mut sampler = RigCloudSampler::new(&rig, 40_000.0, 7)?;
+        let robot_at =
+            |t: usize, sampler: &mut RigCloudSampler| -> Result<PointCloud, ParseError> {
+                let q: Vec<Vec<f64>> = replays[0]
+                    .arms
+                    .iter()
+                    .map(|a| a.joints[t].clone())
+                    .collect();
+                let w: Vec<f64> = replays[0].arms.iter().map(|a| a.width[t]).collect();
+                let mut robot = PointCloud::new();
+                sampler.sample_into(
+                    &rig,
+                    &world_from_mobile_base,
+                    lift,
+                    &q,
+                    &w,
+                    true,
+                    &Isometry3::identity(),
+                    &mut robot,
+                )?;
+                Ok(robot)
+            };
+        let cam = coloured_cloud(
+            &unproject,
+            &k,
+            &bundle.empty_scene.depth_mm,
+            &bundle.empty_scene.colour,
+        )
+        .map_err(|e| field("empty_scene/depth.png", None, e))?;
+        // thinned per view first: the removals below then query ~10x fewer points
+        let mut voxel = VoxelDownsampler::new();
+        let mut thin = |cloud: &PointCloud, what: &str, t: Option<usize>| {
+            let mut out = PointCloud::new();
+            voxel
+                .downsample(cloud, opts.env_voxel_m, &mut out)
+                .map(|_| out)
+                .map_err(|e| field(what, t, e.to_string()))
         };
-        let mut cam = PointCloud::new();
-        unproject
-            .unproject(&depth, &mut cam)
-            .map_err(|e| field("empty_scene/depth.png", None, e.to_string()))?;
-        let w = k.width as usize;
-        let colours: Vec<Rgb> = cam
-            .xyz
-            .iter()
-            .map(|p| {
-                let (u, v) = pixel(&k, *p);
-                bundle
-                    .empty_scene
-                    .colour
-                    .get(v * w + u)
-                    .copied()
-                    .unwrap_or([128; 3])
-            })
-            .collect();
-        cam.rgb = Some(colours);
+        let mut cam = thin(&cam, "empty_scene/depth.png", None)?;
         cam.transform_in_place(&world_from_cam[0]);
+        let robot = robot_at(0, &mut sampler)?;
+        let mut raw = without_near(cam, &robot, opts.robot_clearance_m)
+            .map_err(|e| field("robot", Some(0), e))?;
+        if setup.camera.setup == CameraSetup::Wrist {
+            for t in (1..frames).step_by(3) {
+                let fr = &rec0.frames[t];
+                let cam = coloured_cloud(&unproject, &k, &fr.depth_mm, &fr.colour)
+                    .map_err(|e| field("/camera/depth", Some(t), e))?;
+                let mut cam = thin(&cam, "/camera/depth", Some(t))?;
+                cam.transform_in_place(&world_from_cam[t]);
+                let robot = robot_at(t, &mut sampler)?;
+                let cam = without_near(cam, &robot, opts.robot_clearance_m)
+                    .map_err(|e| field("robot", Some(t), e))?;
+                let mut objs = PointCloud::new();
+                for o in &objects {
+                    objs.extend_transformed(&o.cloud, &o.world_from_obj[t], [0; 3]);
+                }
+                let cam =
+                    without_near(cam, &objs, 0.015).map_err(|e| field("objects", Some(t), e))?;
+                raw.extend_from(&cam, [128; 3]);
+            }
+        }
         let mut env = PointCloud::new();
         VoxelDownsampler::new()
-            .downsample(&cam, opts.env_voxel_m, &mut env)
+            .downsample(&raw, opts.env_voxel_m, &mut env)
             .map_err(|e| field("empty_scene/depth.png", None, e.to_string()))?;
-        let lift = setup.base.lift;
-        let q0: Vec<Vec<f64>> = replays[0]
-            .arms
-            .iter()
-            .map(|a| a.joints[0].clone())
-            .collect();
-        let w0: Vec<f64> = replays[0].arms.iter().map(|a| a.width[0]).collect();
-        let mut robot = PointCloud::new();
-        RigCloudSampler::new(&rig, 40_000.0, 7)?.sample_into(
-            &rig,
-            &world_from_mobile_base,
-            lift,
-            &q0,
-            &w0,
-            true,
-            &Isometry3::identity(),
-            &mut robot,
-        )?;
-        if !robot.is_empty() {
-            let nn = NearestNeighbors::build(&robot.xyz)
-                .map_err(|e| field("robot", None, e.to_string()))?;
-            let keep: Vec<usize> = (0..env.len())
-                .filter(|&i| nn.nearest(env.xyz[i]).1 > opts.robot_clearance_m)
-                .collect();
-            let mut kept = PointCloud::new();
-            env.select_into(&keep, &mut kept);
-            env = kept;
-        }
         let segments = bundle
             .annotation
             .ranges()
@@ -401,6 +427,92 @@ impl ParsedSource {
     pub fn object_index(&self, id: u32) -> Option<usize> {
         self.objects.iter().position(|o| o.id == id)
     }
+}
+
+/// A depth image (millimetres) back-projected with its registered colour
+/// (grey where missing), camera frame.
+fn coloured_cloud(
+    unproject: &DepthUnprojector,
+    k: &crate::camera::PinholeIntrinsics,
+    depth_mm: &[u16],
+    colour: &[Rgb],
+) -> Result<PointCloud, String> {
+    let depth = DepthImage::Millimetres {
+        width: k.width,
+        height: k.height,
+        data: depth_mm.to_vec(),
+    };
+    let mut cam = PointCloud::new();
+    unproject
+        .unproject(&depth, &mut cam)
+        .map_err(|e| e.to_string())?;
+    let w = k.width as usize;
+    let colours: Vec<Rgb> = cam
+        .xyz
+        .iter()
+        .map(|p| {
+            let (u, v) = pixel(k, *p);
+            colour.get(v * w + u).copied().unwrap_or([128; 3])
+        })
+        .collect();
+    cam.rgb = Some(colours);
+    Ok(cam)
+}
+
+/// `cloud` without its points within `dist` metres of `near` (same frame).
+fn without_near(cloud: PointCloud, near: &PointCloud, dist: f32) -> Result<PointCloud, String> {
+    if near.is_empty() || cloud.is_empty() {
+        return Ok(cloud);
+    }
+    let grid = crate::geom::ProximityGrid::new(&near.xyz, dist).map_err(|e| e.to_string())?;
+    let keep: Vec<usize> = (0..cloud.len())
+        .filter(|&i| !grid.is_near(cloud.xyz[i]))
+        .collect();
+    let mut kept = PointCloud::new();
+    cloud.select_into(&keep, &mut kept);
+    Ok(kept)
+}
+
+/// Mean colour of the pixels where `template` (object frame), placed by
+/// `cam_from_obj[t]`, lies within 1 cm of frame `t`'s depth, for the first
+/// frame with at least 20 such pixels; `None` when no frame has them.
+fn template_colour(
+    k: &crate::camera::PinholeIntrinsics,
+    template: &PointCloud,
+    cam_from_obj: &[Isometry3<f64>],
+    frames: &[crate::source::Frame],
+) -> Option<Rgb> {
+    let (w, h) = (k.width as usize, k.height as usize);
+    for (pose, frame) in cam_from_obj.iter().zip(frames) {
+        let m = crate::geom::affine_f32(pose);
+        let mut sum = [0u64; 3];
+        let mut n = 0u64;
+        for p in &template.xyz {
+            let c = m.transform_point3(*p);
+            if c.z <= 0.05 {
+                continue;
+            }
+            let (u, v) = pixel(k, c);
+            if u >= w || v >= h {
+                continue;
+            }
+            let (Some(&d), Some(rgb)) =
+                (frame.depth_mm.get(v * w + u), frame.colour.get(v * w + u))
+            else {
+                continue;
+            };
+            if d > 0 && (d as f32 * 1e-3 - c.z).abs() < 0.01 {
+                for i in 0..3 {
+                    sum[i] += rgb[i] as u64;
+                }
+                n += 1;
+            }
+        }
+        if n >= 20 {
+            return Some(sum.map(|s| (s / n) as u8));
+        }
+    }
+    None
 }
 
 fn pixel(k: &crate::camera::PinholeIntrinsics, p: Vec3) -> (usize, usize) {

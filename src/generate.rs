@@ -59,6 +59,9 @@ pub struct GenerateOptions {
     pub min_visible_points: usize,
     /// Demos processed per parallel batch.
     pub batch: usize,
+    /// Also write each written demo as `DIR/demo_NNNN.mcap` (Foxglove
+    /// PointCloud + FrameTransforms; [`crate::dataset::mcap`]).
+    pub mcap_dir: Option<PathBuf>,
 }
 
 impl GenerateOptions {
@@ -71,6 +74,7 @@ impl GenerateOptions {
             rotation: Rotation::default(),
             min_visible_points: 30,
             batch: 8,
+            mcap_dir: None,
         }
     }
 }
@@ -88,6 +92,10 @@ pub struct GeneratedDemo {
     pub action: Vec<f32>,
     /// Seconds spent augmenting (planning, IK) and observing.
     pub seconds: (f64, f64),
+    /// Of the observing: CAP (projection, z-buffer, fill) and downsampling
+    /// (near/far crop, voxel grid, N points) seconds; the rest assembles
+    /// the scene (environment, objects, URDF arm cloud).
+    pub cap_seconds: (f64, f64),
 }
 
 impl GeneratedDemo {
@@ -204,9 +212,13 @@ impl<'a> Pipeline<'a> {
         // a wrist camera (which may start looking past an object) at some frame
         let wrist = matches!(self.camera, DeployCamera::Wrist { .. });
         let mut most_seen = vec![0usize; self.src.objects.len()];
+        let mut cap_seconds = (0.0, 0.0);
         for t in 0..frames {
             let seed = spec.seed.wrapping_add(t as u64);
             observer.observe(self.src, &demo, t, seed, &mut cloud)?;
+            let ct = observer.processor().timings();
+            cap_seconds.0 += ct.cap_s;
+            cap_seconds.1 += ct.downsample_s;
             for (m, v) in most_seen.iter_mut().zip(observer.visible_object_points()) {
                 *m = (*m).max(*v);
             }
@@ -241,8 +253,34 @@ impl<'a> Pipeline<'a> {
             state,
             action,
             seconds,
+            cap_seconds,
         }))
     }
+}
+
+/// Writes demo `index` of the dataset as `dir/demo_NNNN.mcap` (atomically).
+fn write_demo_mcap(
+    pipe: &Pipeline<'_>,
+    dir: &Path,
+    index: usize,
+    g: &GeneratedDemo,
+) -> Result<(), GenerateError> {
+    let arms: Vec<String> = pipe.src.rig.arms.iter().map(|a| a.name.clone()).collect();
+    let ids: Vec<u32> = pipe.src.objects.iter().map(|o| o.id).collect();
+    let bytes = crate::dataset::mcap::demo_mcap(
+        g,
+        &pipe.camera,
+        &arms,
+        &ids,
+        pipe.processing.points,
+        pipe.layout.dims(),
+        pipe.src.rate_hz,
+    )
+    .map_err(GenerateError::Source)?;
+    let path = dir.join(format!("demo_{index:04}.mcap"));
+    std::fs::create_dir_all(dir)
+        .and_then(|_| crate::write_atomic(&path, &bytes))
+        .map_err(|e| GenerateError::Source(format!("{}: {e}", path.display())))
 }
 
 /// The generation report (`report.json`).
@@ -306,6 +344,7 @@ pub fn run(
         .map(|r| (r.name().to_string(), 0))
         .collect();
     let (mut aug_s, mut obs_s, mut write_s) = (0.0, 0.0, 0.0);
+    let (mut cap_s, mut down_s) = (0.0, 0.0);
     let mut demos = Vec::new();
     let mut previews = Vec::new();
     let threads = rayon::current_num_threads().max(1);
@@ -327,8 +366,13 @@ pub fn run(
                 Ok(g) => {
                     aug_s += g.seconds.0;
                     obs_s += g.seconds.1;
+                    cap_s += g.cap_seconds.0;
+                    down_s += g.cap_seconds.1;
                     let tw = Instant::now();
                     writer.push_episode(g.frames(), &g.points, &g.state, &g.action)?;
+                    if let Some(dir) = &pipe.opts.mcap_dir {
+                        write_demo_mcap(pipe, dir, demos.len(), &g)?;
+                    }
                     write_s += tw.elapsed().as_secs_f64();
                     if previews.len() < 8 {
                         previews.push(g.points[..n * 6].to_vec());
@@ -352,6 +396,12 @@ pub fn run(
     timings.insert("wall_total_s".to_string(), total);
     timings.insert("cpu_augment_s".to_string(), aug_s);
     timings.insert("cpu_observe_s".to_string(), obs_s);
+    timings.insert("cpu_observe_cap_s".to_string(), cap_s);
+    timings.insert("cpu_observe_downsample_s".to_string(), down_s);
+    timings.insert(
+        "cpu_observe_scene_s".to_string(),
+        (obs_s - cap_s - down_s).max(0.0),
+    );
     timings.insert("write_s".to_string(), write_s);
     timings.insert("threads".to_string(), threads as f64);
     let mut report = Report {

@@ -45,6 +45,9 @@ pub struct GenerateArgs {
     /// Replace an existing output.
     #[arg(long)]
     pub force: bool,
+    /// Also write every written demo as DIR/demo_NNNN.mcap (Foxglove: /points PointCloud, /tf FrameTransforms, /row state+action).
+    #[arg(long, value_name = "DIR")]
+    pub mcap: Option<PathBuf>,
 }
 
 /// Loads a task by built-in name or TOML path.
@@ -128,6 +131,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
         &camera,
     );
     gen_opts.rotation = rotation;
+    gen_opts.mcap_dir = args.mcap.clone();
     apply_ablation(args.ablate.as_deref(), &mut parse_opts, &mut gen_opts)?;
     let tp = std::time::Instant::now();
     let src = ParsedSource::new(&bundle, rig, &parse_opts).map_err(user)?;
@@ -429,4 +433,110 @@ fn print_fidelity(rows: &[r2rgen::eval::FidelityRow]) {
 
 fn pipe_range(pipe: &Pipeline<'_>) -> r2rgen::camera::DepthRange {
     pipe.src.profile.depth_range
+}
+
+/// `r2rgen bench generate` arguments.
+#[derive(Args)]
+pub struct BenchGenerateArgs {
+    /// Layouts N (demos = 3 × N × replays before rejections).
+    #[arg(long, default_value_t = 3)]
+    pub layouts: usize,
+    /// Recordings of the source (1 to 3).
+    #[arg(long, default_value_t = 3)]
+    pub replays: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Peak resident memory of this process (bytes), from /proc (Linux).
+fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// Runs `r2rgen bench generate`.
+pub fn bench_generate(args: &BenchGenerateArgs) -> anyhow::Result<()> {
+    use r2rgen::dataset::blosc_reference;
+    let task = load_task("place_bottle")?;
+    eprintln!(
+        "recording place_bottle (exterior, {} replays) in the sim ...",
+        args.replays
+    );
+    let bundle = record_source(&task, "exterior", args.replays, args.seed)?;
+    let t0 = std::time::Instant::now();
+    let rig = builtin_rig(&task.robot).map_err(user)?;
+    let src = ParsedSource::new(&bundle, rig, &ParseOptions::default()).map_err(user)?;
+    let parse_s = t0.elapsed().as_secs_f64();
+    let t1 = std::time::Instant::now();
+    let pipe = Pipeline::new(
+        &src,
+        GenerateOptions::new(
+            AugmentOptions::new(Workspace::of_task(&task), args.layouts, args.seed),
+            "exterior",
+        ),
+    )
+    .map_err(user)?;
+    let setup_s = t1.elapsed().as_secs_f64();
+    let dir = tempdir_path("r2rgen-bench")?;
+    let out = dir.join("bench.zarr");
+    std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
+    let result = (|| -> anyhow::Result<()> {
+        let report = run(&pipe, &out, true, None, Some(task.name.clone()), |_, _| {})?;
+        let blosc = blosc_reference(&out)?;
+        let t = |k: &str| report.timings.get(k).copied().unwrap_or(0.0);
+        let wall = t("wall_total_s");
+        let k = pipe.intrinsics;
+        println!(
+            "generate place_bottle exterior -> exterior, {}x{} depth, {} points/frame, {} threads",
+            k.width,
+            k.height,
+            pipe.processing.points,
+            t("threads")
+        );
+        println!(
+            "  demos {} of {} candidates, {} frames",
+            report.written, report.candidates, report.frames
+        );
+        println!("  parse (SP)            {parse_s:>8.3} s wall");
+        println!("  planner setup         {setup_s:>8.3} s wall");
+        println!("  augmentation          {:>8.3} s CPU", t("cpu_augment_s"));
+        println!("  observation           {:>8.3} s CPU", t("cpu_observe_s"));
+        println!(
+            "    scene assembly      {:>8.3} s CPU (environment, objects, URDF arm cloud)",
+            t("cpu_observe_scene_s")
+        );
+        println!(
+            "    CAP                 {:>8.3} s CPU (project, crop, z-buffer, fill)",
+            t("cpu_observe_cap_s")
+        );
+        println!(
+            "    downsampling        {:>8.3} s CPU (near/far, voxel, N points)",
+            t("cpu_observe_downsample_s")
+        );
+        println!("  zarr writing          {:>8.3} s wall", t("write_s"));
+        println!(
+            "  end to end            {wall:>8.3} s wall = {:.1} frames/s (generation + writing)",
+            report.frames as f64 / wall.max(1e-9)
+        );
+        println!(
+            "  Blosc-zstd alone      {:>8.3} s wall on the same {:.1} MB ({:.1} MB compressed) = {:.1} frames/s",
+            blosc.seconds,
+            blosc.bytes as f64 / 1e6,
+            blosc.compressed_bytes as f64 / 1e6,
+            report.frames as f64 / blosc.seconds.max(1e-9)
+        );
+        println!(
+            "  total / Blosc alone   {:>8.1}x",
+            wall / blosc.seconds.max(1e-9)
+        );
+        if let Some(b) = peak_rss_bytes() {
+            println!("  peak memory (RSS)     {:>8.1} MB", b as f64 / 1e6);
+        }
+        Ok(())
+    })();
+    let _ = std::fs::remove_dir_all(&dir);
+    result
 }

@@ -41,6 +41,15 @@ enum Command {
     Eval(EvalCmd),
     /// Summarize a source bundle (and optionally write a PNG of a frame).
     Inspect(InspectArgs),
+    /// Benchmarks that print figures.
+    #[command(subcommand)]
+    Bench(BenchCmd),
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// End-to-end generation of place_bottle (exterior -> exterior): frames/s including writing, per-stage times, peak memory, and Blosc-zstd alone on the same bytes.
+    Generate(generate_cmd::BenchGenerateArgs),
 }
 
 #[derive(Subcommand)]
@@ -247,6 +256,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => inspect(&args),
         Command::Generate(args) => generate_cmd::generate(&args),
         Command::Eval(EvalCmd::Fidelity(args)) => generate_cmd::eval_fidelity(&args),
+        Command::Bench(BenchCmd::Generate(args)) => generate_cmd::bench_generate(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -321,3 +321,71 @@ fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth()
         full.2
     );
 }
+
+#[test]
+fn a_generated_demo_as_mcap_holds_its_clouds_and_frame_tree() {
+    use foxglove::Decode;
+    use foxglove::messages::{FrameTransforms, PointCloud as FoxCloud};
+    let (task, b) = place_bottle_source(1);
+    let src = ParsedSource::new(
+        &b,
+        builtin_rig(&task.robot).unwrap(),
+        &ParseOptions::default(),
+    )
+    .unwrap();
+    let pipe = Pipeline::new(
+        &src,
+        GenerateOptions::new(AugmentOptions::new(workspace(&task), 1, 0), "exterior"),
+    )
+    .unwrap();
+    let mut obs = pipe.observer().unwrap();
+    let spec = pipe.specs()[0].clone();
+    let g = pipe.synthesize(&spec, &mut obs).unwrap().unwrap();
+    let bytes = r2rgen::dataset::mcap::demo_mcap(
+        &g,
+        &pipe.camera,
+        &["arm".to_string()],
+        &[1, 2],
+        4096,
+        pipe.layout.dims(),
+        src.rate_hz,
+    )
+    .unwrap();
+    let (mut clouds, mut tfs) = (0, 0);
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let t = m.sequence as usize;
+        match m.channel.topic.as_str() {
+            "/points" => {
+                let c = FoxCloud::decode(&m.data[..]).unwrap();
+                assert_eq!(c.frame_id, "cam");
+                assert_eq!(c.point_stride, 16);
+                assert_eq!(c.data.len(), 4096 * 16);
+                // point 7 of frame t: the dataset row's xyz and colour
+                let row = &g.points[(t * 4096 + 7) * 6..(t * 4096 + 8) * 6];
+                let p = &c.data[7 * 16..8 * 16];
+                let x = f32::from_le_bytes([p[0], p[1], p[2], p[3]]);
+                let z = f32::from_le_bytes([p[8], p[9], p[10], p[11]]);
+                assert_eq!((x, z), (row[0], row[2]));
+                assert_eq!(p[12] as f32, row[3]);
+                clouds += 1;
+            }
+            "/tf" => {
+                let f = FrameTransforms::decode(&m.data[..]).unwrap();
+                let cam = f
+                    .transforms
+                    .iter()
+                    .find(|x| x.parent_frame_id == "world" && x.child_frame_id == "cam")
+                    .unwrap();
+                let want = pipe.camera.world_from_cam(&g.demo, t).translation.vector;
+                let got = cam.translation.as_ref().unwrap();
+                assert!((got.x - want.x).abs() < 1e-12 && (got.z - want.z).abs() < 1e-12);
+                assert!(f.transforms.iter().any(|x| x.child_frame_id == "object_2"));
+                assert!(f.transforms.iter().any(|x| x.child_frame_id == "ee"));
+                tfs += 1;
+            }
+            _ => {}
+        }
+    }
+    assert_eq!((clouds, tfs), (g.demo.len(), g.demo.len()));
+}

@@ -20,13 +20,14 @@
 //! The state is the measured TCP at frame `t`; the action is the commanded
 //! TCP (the next frame's) and the commanded gripper width.
 
+pub mod mcap;
 pub mod preview;
 pub mod zarr;
 
 use nalgebra::{Isometry3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
-pub use zarr::{ZarrError, ZarrWriter};
+pub use zarr::{BloscReference, ZarrError, ZarrWriter, blosc_reference};
 
 /// Rotation representation of state and action rows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

@@ -323,3 +323,83 @@ impl ZarrWriter {
         Ok(self.out)
     }
 }
+
+/// The Blosc-alone reference of a written dataset (the benchmark's
+/// denominator): the time to compress its float arrays' chunks, exactly as
+/// stored (100-frame chunks, edge chunks padded), with the same codec into
+/// an in-memory store: no synthesis, no files.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct BloscReference {
+    /// Uncompressed bytes encoded.
+    pub bytes: u64,
+    /// Compressed bytes produced.
+    pub compressed_bytes: u64,
+    /// Wall seconds of the encoding.
+    pub seconds: f64,
+}
+
+/// Reads every chunk of `data/point_cloud`, `data/state` and `data/action`
+/// of the dataset at `dataset` (untimed), then times their encoding into a
+/// memory store with the writer's metadata.
+pub fn blosc_reference(dataset: &Path) -> Result<BloscReference, ZarrError> {
+    use zarrs::storage::store::MemoryStore;
+    let disk = Arc::new(FilesystemStore::new(dataset).map_err(|e| zerr("store", e))?);
+    let mut chunks: Vec<(String, ArrayMetadataV2, Vec<u64>, Vec<f32>)> = Vec::new();
+    for name in ["/data/point_cloud", "/data/state", "/data/action"] {
+        let array = Array::open(disk.clone(), name).map_err(|e| zerr(name, e))?;
+        let shape = array.shape().to_vec();
+        let inner: Vec<u64> = shape.iter().skip(1).copied().collect();
+        let n = shape
+            .first()
+            .copied()
+            .unwrap_or(0)
+            .div_ceil(CHUNK_FRAMES as u64);
+        let mut cshape = vec![CHUNK_FRAMES as u64];
+        cshape.extend(&inner);
+        let meta = v2_meta(&shape, &cshape, "<f4", serde_json::json!(0.0))?;
+        for c in 0..n {
+            let mut idx = vec![c];
+            idx.extend(inner.iter().map(|_| 0u64));
+            let data: Vec<f32> = array.retrieve_chunk(&idx).map_err(|e| zerr(name, e))?;
+            chunks.push((name.to_string(), meta.clone(), idx, data));
+        }
+    }
+    let memory = Arc::new(MemoryStore::new());
+    let mut arrays = std::collections::BTreeMap::new();
+    for (name, meta, _, _) in &chunks {
+        if !arrays.contains_key(name) {
+            let a = Array::new_with_metadata(memory.clone(), name, ArrayMetadata::V2(meta.clone()))
+                .map_err(|e| zerr(name, e))?;
+            arrays.insert(name.clone(), a);
+        }
+    }
+    let bytes: u64 = chunks.iter().map(|c| c.3.len() as u64 * 4).sum();
+    let t0 = std::time::Instant::now();
+    for (name, _, idx, data) in &chunks {
+        if let Some(a) = arrays.get(name) {
+            a.store_chunk(idx, data.as_slice())
+                .map_err(|e| zerr(name, e))?;
+        }
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let mut compressed_bytes = 0u64;
+    for (name, a) in &arrays {
+        let _ = a;
+        let prefix = zarrs::storage::StorePrefix::new(format!("{}/", name.trim_start_matches('/')))
+            .map_err(|e| zerr(name, e))?;
+        use zarrs::storage::ListableStorageTraits;
+        for key in memory.list_prefix(&prefix).map_err(|e| zerr(name, e))? {
+            if let Some(size) =
+                zarrs::storage::ReadableStorageTraits::size_key(memory.as_ref(), &key)
+                    .map_err(|e| zerr(name, e))?
+            {
+                compressed_bytes += size;
+            }
+        }
+    }
+    Ok(BloscReference {
+        bytes,
+        compressed_bytes,
+        seconds,
+    })
+}

@@ -170,7 +170,7 @@ struct ArmsMessage {
     arms: Vec<ArmFrame>,
 }
 
-fn timestamp(k: usize, rate_hz: f64) -> (Timestamp, u64) {
+pub(crate) fn timestamp(k: usize, rate_hz: f64) -> (Timestamp, u64) {
     let ns = (k as f64 / rate_hz * 1e9).round() as u64;
     (
         Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32),
@@ -178,7 +178,7 @@ fn timestamp(k: usize, rate_hz: f64) -> (Timestamp, u64) {
     )
 }
 
-fn tf(
+pub(crate) fn tf(
     parent: &str,
     child: &str,
     parent_from_child: &Isometry3<f64>,
@@ -204,7 +204,7 @@ fn tf(
     }
 }
 
-fn base_frame_name(arm: &str, arms: usize) -> String {
+pub(crate) fn base_frame_name(arm: &str, arms: usize) -> String {
     if arms > 1 {
         format!("{arm}_base")
     } else {
@@ -212,7 +212,7 @@ fn base_frame_name(arm: &str, arms: usize) -> String {
     }
 }
 
-fn ee_frame_name(arm: &str, arms: usize) -> String {
+pub(crate) fn ee_frame_name(arm: &str, arms: usize) -> String {
     if arms > 1 {
         format!("{arm}_ee")
     } else {

@@ -14,6 +14,7 @@ use r2rgen::robot::{
 use serde::Serialize;
 
 mod generate_cmd;
+mod policy_cmd;
 
 #[derive(Parser)]
 #[command(
@@ -44,6 +45,9 @@ enum Command {
     /// Benchmarks that print figures.
     #[command(subcommand)]
     Bench(BenchCmd),
+    /// iDP3 policies exported by tools/idp3_export.py: describe, run on a bundle, benchmark.
+    #[command(subcommand)]
+    Policy(policy_cmd::PolicyCmd),
 }
 
 #[derive(Subcommand)]
@@ -257,6 +261,7 @@ fn main() -> ExitCode {
         Command::Generate(args) => generate_cmd::generate(&args),
         Command::Eval(EvalCmd::Fidelity(args)) => generate_cmd::eval_fidelity(&args),
         Command::Bench(BenchCmd::Generate(args)) => generate_cmd::bench_generate(&args),
+        Command::Policy(cmd) => policy_cmd::policy(&cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -662,20 +667,34 @@ fn cloud(args: &CloudArgs) -> anyhow::Result<()> {
     )
 }
 
-fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
+/// One rendered sim frame: what `sim render` and `policy bench` look at.
+pub(crate) struct RenderedFrame {
+    pub profile: r2rgen::camera::CameraProfile,
+    pub target: r2rgen::sim::RenderTarget,
+    pub depth: r2rgen::camera::DepthImage,
+    pub triangles: usize,
+    pub render_ms: f64,
+}
+
+/// Renders `task`'s layout (default, or sampled from `layout_seed`) on the
+/// docked `robot` through rig camera `camera` (default: the first).
+pub(crate) fn render_frame(
+    robot: Option<&str>,
+    task: Option<&str>,
+    layout_seed: Option<u64>,
+    camera: Option<&str>,
+    exact: bool,
+    seed: u64,
+) -> anyhow::Result<RenderedFrame> {
     use r2rgen::sim::{
-        RenderTarget, SensorModel, SimRobot, TableSpec, TriangleSoup, World, preview,
-        tabletop_environment,
+        RenderTarget, SensorModel, SimRobot, TableSpec, TriangleSoup, World, tabletop_environment,
     };
-    let task = args
-        .task
-        .as_deref()
+    let task = task
         .map(r2rgen::sim::task::TaskSpec::builtin)
         .transpose()
         .map_err(user)?;
-    let robot_name = args
-        .robot
-        .clone()
+    let robot_name = robot
+        .map(str::to_string)
         .or_else(|| task.as_ref().map(|t| t.robot.clone()))
         .unwrap_or_else(|| "ur5e".into());
     let rig = if robot_name.ends_with(".toml") {
@@ -683,11 +702,11 @@ fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
     } else {
         builtin_rig(&robot_name).map_err(user)?
     };
-    let cam = match &args.camera {
+    let cam = match camera {
         Some(name) => rig
             .cameras
             .iter()
-            .position(|c| &c.name == name)
+            .position(|c| c.name == name)
             .ok_or_else(|| {
                 user(anyhow!(
                     "rig {} has no camera '{name}' (has: {})",
@@ -709,7 +728,7 @@ fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
     let robot = SimRobot::docked(rig, &table).map_err(user)?;
     let mut bodies = tabletop_environment(&table);
     if let Some(t) = &task {
-        let layout = match args.layout_seed {
+        let layout = match layout_seed {
             Some(seed) => t.sample_layout(seed).map_err(user)?,
             None => t.default_layout(),
         };
@@ -727,7 +746,7 @@ fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
         &mut target,
     )?;
     let render_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let sensor = if args.exact {
+    let sensor = if exact {
         SensorModel::exact(profile.depth_range)
     } else {
         SensorModel {
@@ -735,7 +754,32 @@ fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
             ..Default::default()
         }
     };
-    let depth = sensor.capture(&target, args.seed);
+    let depth = sensor.capture(&target, seed);
+    Ok(RenderedFrame {
+        profile,
+        target,
+        depth,
+        triangles: soup.len(),
+        render_ms,
+    })
+}
+
+fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
+    use r2rgen::sim::preview;
+    let RenderedFrame {
+        profile,
+        target,
+        depth,
+        triangles,
+        render_ms,
+    } = render_frame(
+        args.robot.as_deref(),
+        args.task.as_deref(),
+        args.layout_seed,
+        args.camera.as_deref(),
+        args.exact,
+        args.seed,
+    )?;
     let (w, h) = (target.width, target.height);
     let pic = preview::Picture::side_by_side(&[
         preview::depth_picture(&depth, profile.depth_range.min_m, 2.5),
@@ -753,7 +797,7 @@ fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
         }
     };
     print_json(&serde_json::json!({
-        "out": args.out, "camera": profile.name, "triangles": soup.len(),
+        "out": args.out, "camera": profile.name, "triangles": triangles,
         "valid_pixels": valid, "render_ms": render_ms,
     }))
 }

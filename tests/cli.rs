@@ -370,3 +370,60 @@ fn sim_render_writes_a_picture() {
     assert_eq!(code, 2);
     assert!(err.contains("exterior"), "{err}");
 }
+
+#[test]
+fn policy_info_run_and_their_errors() {
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny_ur5e");
+    let dual = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny_dual_piper");
+    let (code, stdout, err) = r2rgen(&["policy", "info", model, "--threads", "1"]);
+    if code != 0
+        && err.contains("onnxruntime shared library was not found")
+        && std::env::var("R2RGEN_REQUIRE_ORT").as_deref() != Ok("1")
+    {
+        eprintln!("SKIPPED: no onnxruntime library: {err}");
+        return;
+    }
+    assert_eq!(code, 0, "{err}");
+    let info = json(&stdout);
+    assert_eq!(info["state_dim"], 7);
+    assert_eq!(info["global_cond_dim"], 384);
+    assert_eq!(info["reduced"]["int8"]["unet"], "unet_int8.onnx");
+    // a recorded UR5e bundle through the live path
+    let dir = tempfile::tempdir().unwrap();
+    let bundle = dir.path().join("bottle");
+    let b = bundle.to_str().unwrap();
+    let (code, _, err) = r2rgen(&[
+        "sim",
+        "record",
+        "--task",
+        "place_bottle",
+        "--seed",
+        "5",
+        "--replays",
+        "1",
+        "--out",
+        b,
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (code, stdout, err) = r2rgen(&["policy", "run", model, "--bundle", b, "--threads", "1"]);
+    assert_eq!(code, 0, "{err}");
+    let lines: Vec<&str> = stdout.lines().filter(|l| l.starts_with("frame ")).collect();
+    assert!(lines.len() >= 3, "{stdout}");
+    assert!(lines[0].starts_with("frame    0:"), "{}", lines[0]);
+    // 7 predicted and 7 recorded numbers per line
+    let numbers = lines[0].matches(['+', '-']).count();
+    assert!(numbers >= 14, "{}", lines[0]);
+    // the dual-arm model cannot run on a one-arm bundle: a user error naming both sides
+    let (code, _, err) = r2rgen(&["policy", "run", dual, "--bundle", b, "--threads", "1"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("state 14") && err.contains("7 columns"),
+        "{err}"
+    );
+    // a missing model directory
+    let (code, _, err) = r2rgen(&["policy", "info", "/nonexistent/model"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("policy.json"), "{err}");
+    let (code, _, err) = r2rgen(&["policy", "bench", model, "--runs", "3"]);
+    assert_eq!(code, 2, "{err}");
+}

@@ -145,7 +145,7 @@ fn a_sim_depth_frame_gives_the_same_points_through_the_live_and_the_generation_p
         assert_eq!(out_live.len(), 4096);
         assert_eq!(out_gen.len(), 4096);
         // the same visible points up to the float round trip of the two transforms
-        let (a, g) = (live.last_visible(), gen_p.last_visible());
+        let (a, g) = (live.last_cropped(), gen_p.last_cropped());
         let diff = (a.len() as f64 - g.len() as f64).abs() / a.len() as f64;
         assert!(
             diff < 0.005,
@@ -169,6 +169,79 @@ fn a_sim_depth_frame_gives_the_same_points_through_the_live_and_the_generation_p
             "r={radius}: {va} vs {vg} voxels"
         );
         assert!(n > 100_000);
+    }
+}
+
+#[test]
+fn the_live_path_on_the_image_equals_the_cloud_path_bit_for_bit() {
+    // process_depth works on the image; process_points on the back-projected
+    // pixels (coloured by pixel) must give the very same bytes
+    let (_, b) = place_bottle_source(1);
+    let profile = builtin_profile("femto_bolt_nfov").unwrap();
+    let k = profile.intrinsics;
+    for (f, radius, shrink) in [
+        (0usize, 2u32, true),
+        (20, 2, true),
+        (20, 0, true),
+        (35, 3, false),
+    ] {
+        let frame = &b.recordings[0].frames[f];
+        let depth = DepthImage::Millimetres {
+            width: k.width,
+            height: k.height,
+            data: frame.depth_mm.clone(),
+        };
+        let mut cfg = profile.processing();
+        cfg.zbuffer_radius_px = radius;
+        if !shrink {
+            cfg.shrink = None;
+        }
+        let mut live = CameraAwareProcessor::new(k, cfg.clone()).unwrap();
+        let mut out_live = PointCloud::new();
+        live.process_depth(&depth, Some(&frame.colour), 11, &mut out_live)
+            .unwrap();
+        let range = r2rgen::camera::DepthRange {
+            min_m: f32::MIN_POSITIVE,
+            max_m: f32::MAX,
+        };
+        let mut cloud = PointCloud::new();
+        r2rgen::camera::DepthUnprojector::new(k, range)
+            .unproject(&depth, &mut cloud)
+            .unwrap();
+        let w = k.width as usize;
+        let valid: Vec<usize> = (0..frame.depth_mm.len())
+            .filter(|i| frame.depth_mm[*i] > 0)
+            .collect();
+        assert_eq!(valid.len(), cloud.len());
+        cloud.rgb = Some(valid.iter().map(|i| frame.colour[*i]).collect());
+        let mut gen_p = CameraAwareProcessor::new(k, cfg).unwrap();
+        let mut out_gen = PointCloud::new();
+        gen_p
+            .process_points(&cloud, CapSteps::default(), 11, &mut out_gen)
+            .unwrap();
+        assert!(
+            live.last_cropped().len() > 50_000,
+            "frame {f}: too few points to mean anything"
+        );
+        assert_eq!(
+            live.last_cropped(),
+            gen_p.last_cropped(),
+            "frame {f} r={radius}"
+        );
+        assert_eq!(
+            live.last_voxels(),
+            gen_p.last_voxels(),
+            "frame {f} r={radius}"
+        );
+        assert_eq!(out_live, out_gen, "frame {f} r={radius} shrink={shrink}");
+        // the live path's kept indices are pixels, the cloud path's are cloud indices
+        let px: Vec<u32> = gen_p
+            .last_kept_indices()
+            .iter()
+            .map(|j| valid[*j as usize] as u32)
+            .collect();
+        assert_eq!(live.last_kept_indices(), &px[..]);
+        assert!(px.iter().all(|p| (*p as usize) < w * k.height as usize));
     }
 }
 

@@ -39,7 +39,7 @@ impl DepthImage {
         }
     }
 
-    fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         match self {
             Self::Millimetres { data, .. } => data.len(),
             Self::Metres { data, .. } => data.len(),
@@ -112,6 +112,12 @@ impl DepthUnprojector {
     /// The intrinsics this unprojector was built for.
     pub fn intrinsics(&self) -> &PinholeIntrinsics {
         &self.intrinsics
+    }
+
+    /// Per column `(u − cx) / fx` and per row `(v − cy) / fy`: a pixel
+    /// `(u, v)` at depth `z` is the point `(ray_x[u] · z, ray_y[v] · z, z)`.
+    pub(crate) fn rays(&self) -> (&[f32], &[f32]) {
+        (&self.ray_x, &self.ray_y)
     }
 
     /// Converts `depth` into `out` (cleared first, left uncoloured), points

@@ -218,8 +218,19 @@ pub struct CameraAwareProcessor {
     voxels: PointCloud,
     voxel: VoxelDownsampler,
     scratch: Vec<usize>,
-    live: PointCloud,
     timings: CapTimings,
+}
+
+/// The image window and depth tests of a live frame.
+#[derive(Debug, Clone, Copy)]
+struct Window {
+    u0: usize,
+    u1: usize,
+    v0: usize,
+    v1: usize,
+    near: f32,
+    far: f32,
+    margin: f32,
 }
 
 impl CameraAwareProcessor {
@@ -254,7 +265,6 @@ impl CameraAwareProcessor {
             voxels: PointCloud::with_capacity(0, true),
             voxel: VoxelDownsampler::new(),
             scratch: Vec::new(),
-            live: PointCloud::with_capacity(0, true),
             timings: CapTimings::default(),
         })
     }
@@ -275,8 +285,16 @@ impl CameraAwareProcessor {
     }
 
     /// The live path: a depth frame of this camera (and its registered
-    /// colour, or grey) back-projected, then the same processing as
-    /// generated clouds. `out` receives `config.points` points, camera frame.
+    /// colour, or grey) through the same processing as generated clouds,
+    /// into `out` (`config.points` points, camera frame).
+    ///
+    /// It gives exactly what [`Self::process_points`] gives on the frame's
+    /// back-projected cloud (every valid pixel, row-major, coloured by its
+    /// pixel) but works on the image: a back-projected pixel projects onto
+    /// itself, so the z-buffer image is the depth image, and only pixels
+    /// inside the shrink rectangle, the near/far range and the z-buffer
+    /// test are back-projected at all. [`Self::last_kept_indices`] then
+    /// holds pixel indices and [`Self::last_visible`] is left empty.
     pub fn process_depth(
         &mut self,
         depth: &DepthImage,
@@ -284,25 +302,98 @@ impl CameraAwareProcessor {
         seed: u64,
         out: &mut PointCloud,
     ) -> Result<(), CameraError> {
-        let mut live = std::mem::take(&mut self.live);
-        self.unprojector.unproject(depth, &mut live)?;
-        // colours follow the pixels the unprojector kept (row-major, valid depth)
-        let mut rgb = live.rgb.take().unwrap_or_default();
-        rgb.clear();
-        let w = self.intrinsics.width as usize;
-        let k = &self.intrinsics;
-        for p in &live.xyz {
-            let c = colour.and_then(|c| {
-                let u = (p.x / p.z * k.fx as f32 + k.cx as f32).round() as usize;
-                let v = (p.y / p.z * k.fy as f32 + k.cy as f32).round() as usize;
-                c.get(v * w + u).copied()
+        let t0 = std::time::Instant::now();
+        let k = self.intrinsics;
+        let (w, h) = (k.width as usize, k.height as usize);
+        let (dw, dh) = depth.size();
+        if dw != k.width || dh != k.height || depth.len() != w * h {
+            return Err(CameraError::ImageSize {
+                got_w: dw,
+                got_h: dh,
+                got_len: depth.len(),
+                want_w: k.width,
+                want_h: k.height,
             });
-            rgb.push(c.unwrap_or([128, 128, 128]));
         }
-        live.rgb = Some(rgb);
-        let r = self.process_points(&live, CapSteps::default(), seed, out);
-        self.live = live;
-        r
+        // the per-pixel z-buffer is the depth itself (no return: infinitely far)
+        match depth {
+            DepthImage::Millimetres { data, .. } => {
+                for (z, d) in self.zmin.iter_mut().zip(data) {
+                    *z = if *d > 0 {
+                        *d as f32 * 1e-3
+                    } else {
+                        f32::INFINITY
+                    };
+                }
+            }
+            DepthImage::Metres { data, .. } => {
+                for (z, d) in self.zmin.iter_mut().zip(data) {
+                    *z = if *d > 0.0 && *d <= f32::MAX {
+                        *d
+                    } else {
+                        f32::INFINITY
+                    };
+                }
+            }
+        }
+        let r = self.config.zbuffer_radius_px as usize;
+        patch_min(&self.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
+        let rect = self.config.shrink.unwrap_or(PixelRect {
+            u0: 0,
+            v0: 0,
+            u1: k.width,
+            v1: k.height,
+        });
+        let (u0, u1) = (rect.u0 as usize, (rect.u1 as usize).min(w));
+        let (v0, v1) = (rect.v0 as usize, (rect.v1 as usize).min(h));
+        let (near, far, margin) = (
+            self.config.near_m,
+            self.config.far_m,
+            self.config.zbuffer_margin_m,
+        );
+        let window = Window {
+            u0,
+            u1,
+            v0,
+            v1,
+            near,
+            far,
+            margin,
+        };
+        self.kept.clear();
+        self.cropped.clear();
+        self.cropped_index.clear();
+        self.gather_dense(colour, window);
+        let t1 = std::time::Instant::now();
+        self.voxel_and_sample(seed, out)?;
+        self.timings = CapTimings {
+            cap_s: (t1 - t0).as_secs_f64(),
+            downsample_s: t1.elapsed().as_secs_f64(),
+        };
+        Ok(())
+    }
+
+    /// Live path: every pixel passing the tests, back-projected, into
+    /// `self.cropped` (row-major, pixel indices in `cropped_index`).
+    fn gather_dense(&mut self, colour: Option<&[Rgb]>, g: Window) {
+        let w = self.intrinsics.width as usize;
+        let (ray_x, ray_y) = self.unprojector.rays();
+        let rgb = self.cropped.rgb.get_or_insert_with(Vec::new);
+        let grey = [128u8; 3];
+        for (v, ry) in ray_y.iter().enumerate().take(g.v1).skip(g.v0) {
+            let row = v * w;
+            let zr = &self.zmin[row + g.u0..row + g.u1];
+            let zp = &self.zpatch[row + g.u0..row + g.u1];
+            for (j, ((&z, &zmin), rx)) in zr.iter().zip(zp).zip(&ray_x[g.u0..g.u1]).enumerate() {
+                // the same tests, in the same order of points, as process_points
+                if z >= g.near && z <= g.far && z <= zmin + g.margin {
+                    let i = row + g.u0 + j;
+                    self.cropped.xyz.push(glam::Vec3::new(rx * z, ry * z, z));
+                    self.cropped_index.push(i as u32);
+                    rgb.push(colour.and_then(|c| c.get(i)).copied().unwrap_or(grey));
+                }
+            }
+        }
     }
 
     /// The generation path: `points` (optical frame of the deployment
@@ -405,6 +496,11 @@ impl CameraAwareProcessor {
                 }
             }
         }
+        self.voxel_and_sample(seed, out)
+    }
+
+    /// Voxel grid over `self.cropped`, then exactly N points into `out`.
+    fn voxel_and_sample(&mut self, seed: u64, out: &mut PointCloud) -> Result<(), CameraError> {
         self.voxel
             .downsample(&self.cropped, self.config.voxel_m, &mut self.voxels)
             .map_err(|e| CameraError::Profile {

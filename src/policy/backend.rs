@@ -1,0 +1,169 @@
+//! The network backends behind one small trait: the encoder (one frame)
+//! and the UNet (one denoising evaluation).
+
+use std::path::Path;
+
+use super::{PolicyError, PolicySpec};
+
+/// Which backend runs the graphs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BackendKind {
+    /// ONNX Runtime, loaded at run time (`ort` crate, `load-dynamic`).
+    #[default]
+    Ort,
+    /// tract, pure Rust (cargo feature `tract`).
+    Tract,
+}
+
+impl BackendKind {
+    /// Parses `ort` or `tract`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "ort" => Some(Self::Ort),
+            "tract" => Some(Self::Tract),
+            _ => None,
+        }
+    }
+
+    /// `ort` or `tract`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Ort => "ort",
+            Self::Tract => "tract",
+        }
+    }
+}
+
+/// Which UNet weights run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// The exact float32 graph (`unet` in policy.json).
+    #[default]
+    Float32,
+    /// The int8-weight graph (`reduced.int8.unet`), when exported.
+    Int8,
+}
+
+impl Precision {
+    /// Parses `f32` / `float32` or `int8`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "f32" | "float32" => Some(Self::Float32),
+            "int8" => Some(Self::Int8),
+            _ => None,
+        }
+    }
+
+    /// `float32` or `int8`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Float32 => "float32",
+            Self::Int8 => "int8",
+        }
+    }
+}
+
+/// The two graphs of a policy, run one frame / one step at a time. All
+/// buffers are flat row-major f32 (timestep i64), batch 1.
+pub trait Backend: Send {
+    /// The backend's name and the runtime it loaded (e.g. `ort (onnxruntime 1.32.0)`).
+    fn describe(&self) -> String;
+    /// Intra-op threads it was configured with.
+    fn threads(&self) -> usize;
+    /// Encoder: normalized `points` (N × 3, camera frame) and normalized
+    /// `state` (D_state) of ONE frame into `features` (F).
+    fn encode(
+        &mut self,
+        points: &[f32],
+        state: &[f32],
+        features: &mut [f32],
+    ) -> Result<(), PolicyError>;
+    /// UNet: `sample` (Tp × D_action) at diffusion `timestep` with
+    /// `global_cond` (To × F) into `out` (the prediction, Tp × D_action).
+    fn denoise(
+        &mut self,
+        sample: &[f32],
+        timestep: i64,
+        global_cond: &[f32],
+        out: &mut [f32],
+    ) -> Result<(), PolicyError>;
+}
+
+/// The I/O a graph must have: (name, shape) per input, then the output.
+pub(crate) struct GraphIo {
+    pub inputs: Vec<(&'static str, Vec<i64>)>,
+    pub output: (&'static str, Vec<i64>),
+}
+
+/// What `encoder.onnx` must look like for `spec`.
+pub(crate) fn encoder_io(spec: &PolicySpec) -> GraphIo {
+    GraphIo {
+        inputs: vec![
+            (
+                "point_cloud",
+                vec![1, spec.num_points as i64, spec.point_dim as i64],
+            ),
+            ("agent_pos", vec![1, spec.state_dim as i64]),
+        ],
+        output: ("features", vec![1, spec.feature_dim as i64]),
+    }
+}
+
+/// What `unet.onnx` must look like for `spec`.
+pub(crate) fn unet_io(spec: &PolicySpec) -> GraphIo {
+    GraphIo {
+        inputs: vec![
+            (
+                "sample",
+                vec![1, spec.horizon as i64, spec.action_dim as i64],
+            ),
+            ("timestep", vec![1]),
+            (
+                "global_cond",
+                vec![1, (spec.n_obs_steps * spec.feature_dim) as i64],
+            ),
+        ],
+        output: ("x0", vec![1, spec.horizon as i64, spec.action_dim as i64]),
+    }
+}
+
+/// Compares a graph's declared `(name, shape)` list with what the spec
+/// implies; a dynamic dimension (negative) matches anything.
+pub(crate) fn check_io(
+    path: &Path,
+    kind: &str,
+    declared: &[(String, Vec<i64>)],
+    wanted: &[(&'static str, Vec<i64>)],
+) -> Result<(), PolicyError> {
+    for (name, shape) in wanted {
+        let Some((_, got)) = declared.iter().find(|(n, _)| n == name) else {
+            return Err(PolicyError::Graph {
+                path: path.to_path_buf(),
+                why: format!(
+                    "no {kind} named {name:?} (it has {:?})",
+                    declared.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>()
+                ),
+            });
+        };
+        let fits = got.len() == shape.len() && got.iter().zip(shape).all(|(g, w)| *g < 0 || g == w);
+        if !fits {
+            return Err(PolicyError::Graph {
+                path: path.to_path_buf(),
+                why: format!("{kind} {name:?} has shape {got:?}, policy.json implies {shape:?}"),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Checks a buffer's length before it reaches a backend.
+pub(crate) fn check_len(what: &'static str, got: usize, want: usize) -> Result<(), PolicyError> {
+    if got != want {
+        return Err(PolicyError::Dims {
+            what,
+            expected: want,
+            found: got,
+        });
+    }
+    Ok(())
+}

@@ -1,0 +1,353 @@
+//! The ONNX Runtime backend: the `ort` crate with `load-dynamic`, so the
+//! shared library is found at run time, not linked or downloaded at build
+//! time. Inputs and outputs are tensors allocated once and bound with an
+//! `IoBinding`; a step writes into them in place and runs the binding.
+
+use std::path::{Path, PathBuf};
+
+use ort::memory::Allocator;
+use ort::session::{IoBinding, Session, builder::GraphOptimizationLevel};
+use ort::value::Tensor;
+
+use super::backend::{Backend, GraphIo, check_io, check_len, encoder_io, unet_io};
+use super::{PolicyError, PolicySpec};
+
+/// Where [`locate_onnxruntime`] looks, made explicit so it can be tested.
+#[derive(Debug, Clone)]
+pub struct OrtSearch {
+    /// `ORT_DYLIB_PATH` (a file, or a folder holding `libonnxruntime.so*`).
+    pub env_path: Option<PathBuf>,
+    /// The Python interpreter asked for its `onnxruntime` package (`capi/`).
+    pub python: Option<String>,
+    /// Standard library folders searched last.
+    pub dirs: Vec<PathBuf>,
+}
+
+impl OrtSearch {
+    /// The search of this process: `ORT_DYLIB_PATH`, then `python3`'s
+    /// `onnxruntime` package, then `LD_LIBRARY_PATH` and the usual library folders.
+    pub fn from_env() -> Self {
+        let mut dirs: Vec<PathBuf> = std::env::var_os("LD_LIBRARY_PATH")
+            .map(|v| std::env::split_paths(&v).collect())
+            .unwrap_or_default();
+        for d in [
+            "/usr/local/lib",
+            "/usr/lib",
+            "/usr/lib/x86_64-linux-gnu",
+            "/usr/lib/aarch64-linux-gnu",
+            "/opt/onnxruntime/lib",
+        ] {
+            dirs.push(PathBuf::from(d));
+        }
+        Self {
+            env_path: std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from),
+            python: Some("python3".into()),
+            dirs,
+        }
+    }
+}
+
+fn library_in(dir: &Path) -> Option<PathBuf> {
+    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+                n == "libonnxruntime.so"
+                    || n.starts_with("libonnxruntime.so.")
+                    || n == "libonnxruntime.dylib"
+            })
+        })
+        .collect();
+    found.sort();
+    found.into_iter().next()
+}
+
+/// Finds the onnxruntime shared library, or one error listing where it
+/// looked and how to get it.
+pub fn locate_onnxruntime(search: &OrtSearch) -> Result<PathBuf, PolicyError> {
+    let mut looked = Vec::new();
+    if let Some(p) = &search.env_path {
+        if p.is_file() {
+            return Ok(p.clone());
+        }
+        if p.is_dir()
+            && let Some(f) = library_in(p)
+        {
+            return Ok(f);
+        }
+        // an explicit path that is wrong is an error, not a reason to guess
+        return Err(PolicyError::OrtLibrary {
+            looked: vec![format!("ORT_DYLIB_PATH={} (no such library)", p.display())],
+        });
+    }
+    looked.push("ORT_DYLIB_PATH (unset)".to_string());
+    if let Some(py) = &search.python {
+        let out = std::process::Command::new(py)
+            .args([
+                "-c",
+                "import onnxruntime, os; print(os.path.join(os.path.dirname(onnxruntime.__file__), 'capi'))",
+            ])
+            .stderr(std::process::Stdio::null())
+            .output();
+        match out {
+            Ok(o) if o.status.success() => {
+                let dir = PathBuf::from(String::from_utf8_lossy(&o.stdout).trim());
+                if let Some(f) = library_in(&dir) {
+                    return Ok(f);
+                }
+                looked.push(format!("{py}'s onnxruntime package ({})", dir.display()));
+            }
+            _ => looked.push(format!("{py}'s onnxruntime package (not installed)")),
+        }
+    }
+    for d in &search.dirs {
+        if let Some(f) = library_in(d) {
+            return Ok(f);
+        }
+        looked.push(d.display().to_string());
+    }
+    Err(PolicyError::OrtLibrary { looked })
+}
+
+fn ort_err(path: &Path, e: impl std::fmt::Display) -> PolicyError {
+    PolicyError::Graph {
+        path: path.to_path_buf(),
+        why: e.to_string(),
+    }
+}
+
+fn run_err(e: impl std::fmt::Display) -> PolicyError {
+    PolicyError::Runtime {
+        backend: "ort",
+        why: e.to_string(),
+    }
+}
+
+/// The process-wide ONNX Runtime state: the environment with its one
+/// intra-op thread pool (shared by every session, so the encoder's and the
+/// UNet's threads never compete for the cores), the library path and version.
+struct OrtEnv {
+    env: ort::environment::Environment,
+    lib: PathBuf,
+    version: String,
+    threads: usize,
+}
+
+static ENV: std::sync::OnceLock<Result<OrtEnv, String>> = std::sync::OnceLock::new();
+
+/// The environment; the library loads and the pool is made once per
+/// process, with the `threads` of the first caller.
+fn environment(threads: usize) -> Result<&'static OrtEnv, PolicyError> {
+    let r = ENV.get_or_init(|| {
+        let lib = locate_onnxruntime(&OrtSearch::from_env()).map_err(|e| e.to_string())?;
+        let name = lib.display().to_string();
+        let builder = ort::init_from(&lib).map_err(|e| {
+            format!("{name}: {e} (install onnxruntime >= 1.22: pip install onnxruntime)")
+        })?;
+        let pool = ort::environment::GlobalThreadPoolOptions::default()
+            .with_intra_threads(threads)
+            .and_then(|p| p.with_inter_threads(1))
+            .and_then(|p| p.with_spin_control(true))
+            .map_err(|e| format!("{name}: thread pool: {e}"))?;
+        let env = builder
+            .with_name("r2rgen")
+            .with_global_thread_pool(pool)
+            .build()
+            .map_err(|e| format!("{name}: {e}"))?;
+        let version = lib
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.strip_prefix("libonnxruntime.so."))
+            .map(|v| format!("onnxruntime {v}"))
+            .unwrap_or_else(|| "onnxruntime".into());
+        Ok(OrtEnv {
+            env,
+            lib,
+            version,
+            threads,
+        })
+    });
+    let env = r.as_ref().map_err(|why| PolicyError::Runtime {
+        backend: "ort",
+        why: why.clone(),
+    })?;
+    if env.threads != threads {
+        tracing::warn!(
+            "ort: the process-wide pool has {} threads; {threads} requested",
+            env.threads
+        );
+    }
+    Ok(env)
+}
+
+fn session(path: &Path, threads: usize) -> Result<Session, PolicyError> {
+    let env = environment(threads)?;
+    if !path.is_file() {
+        return Err(PolicyError::Missing {
+            path: path.to_path_buf(),
+        });
+    }
+    Session::builder(&env.env)
+        .map_err(|e| ort_err(path, e))?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(|e| ort_err(path, e))?
+        .commit_from_file(path)
+        .map_err(|e| ort_err(path, e))
+}
+
+fn declared(s: &Session, outputs: bool) -> Vec<(String, Vec<i64>)> {
+    let list = if outputs { s.outputs() } else { s.inputs() };
+    list.iter()
+        .map(|o| {
+            (
+                o.name().to_string(),
+                o.dtype()
+                    .tensor_shape()
+                    .map(|s| s.to_vec())
+                    .unwrap_or_default(),
+            )
+        })
+        .collect()
+}
+
+fn check(path: &Path, s: &Session, io: &GraphIo) -> Result<(), PolicyError> {
+    check_io(path, "input", &declared(s, false), &io.inputs)?;
+    check_io(
+        path,
+        "output",
+        &declared(s, true),
+        std::slice::from_ref(&io.output),
+    )
+}
+
+/// The ONNX Runtime backend (see the module docs).
+pub struct OrtBackend {
+    encoder: Session,
+    unet: Session,
+    enc_bind: IoBinding,
+    unet_bind: IoBinding,
+    points: Tensor<f32>,
+    state: Tensor<f32>,
+    features: Tensor<f32>,
+    sample: Tensor<f32>,
+    timestep: Tensor<i64>,
+    cond: Tensor<f32>,
+    x0: Tensor<f32>,
+    threads: usize,
+    library: String,
+}
+
+// SAFETY-free: every field is owned by the backend and only used through &mut self.
+// (ort's Session and tensors are Send.)
+
+impl OrtBackend {
+    /// Loads `dir`'s graphs with `threads` intra-op threads and checks
+    /// their inputs and outputs against `spec`.
+    pub fn load(dir: &Path, spec: &PolicySpec, threads: usize) -> Result<Self, PolicyError> {
+        let enc_path = dir.join(&spec.encoder);
+        let unet_path = dir.join(&spec.unet);
+        let encoder = session(&enc_path, threads)?;
+        let unet = session(&unet_path, threads)?;
+        let (eio, uio) = (encoder_io(spec), unet_io(spec));
+        check(&enc_path, &encoder, &eio)?;
+        check(&unet_path, &unet, &uio)?;
+        let alloc = Allocator::default();
+        let f32t = |shape: &[i64]| Tensor::<f32>::new(&alloc, shape.to_vec()).map_err(run_err);
+        let points = f32t(&eio.inputs[0].1)?;
+        let state = f32t(&eio.inputs[1].1)?;
+        let features = f32t(&eio.output.1)?;
+        let sample = f32t(&uio.inputs[0].1)?;
+        let timestep = Tensor::<i64>::new(&alloc, vec![1_i64]).map_err(run_err)?;
+        let cond = f32t(&uio.inputs[2].1)?;
+        let x0 = f32t(&uio.output.1)?;
+        let mut enc_bind = encoder.create_binding().map_err(run_err)?;
+        enc_bind
+            .bind_input("point_cloud", &points)
+            .map_err(run_err)?;
+        enc_bind.bind_input("agent_pos", &state).map_err(run_err)?;
+        let mut unet_bind = unet.create_binding().map_err(run_err)?;
+        unet_bind.bind_input("sample", &sample).map_err(run_err)?;
+        unet_bind
+            .bind_input("timestep", &timestep)
+            .map_err(run_err)?;
+        unet_bind
+            .bind_input("global_cond", &cond)
+            .map_err(run_err)?;
+        let mut me = Self {
+            encoder,
+            unet,
+            enc_bind,
+            unet_bind,
+            points,
+            state,
+            features,
+            sample,
+            timestep,
+            cond,
+            x0,
+            threads,
+            library: String::new(),
+        };
+        me.enc_bind
+            .bind_output("features", &mut me.features)
+            .map_err(run_err)?;
+        me.unet_bind
+            .bind_output("x0", &mut me.x0)
+            .map_err(run_err)?;
+        let env = environment(threads)?;
+        me.library = format!("{} from {}", env.version, env.lib.display());
+        me.threads = env.threads;
+        Ok(me)
+    }
+}
+
+impl Backend for OrtBackend {
+    fn describe(&self) -> String {
+        format!("ort ({})", self.library)
+    }
+
+    fn threads(&self) -> usize {
+        self.threads
+    }
+
+    fn encode(
+        &mut self,
+        points: &[f32],
+        state: &[f32],
+        features: &mut [f32],
+    ) -> Result<(), PolicyError> {
+        let (_, p) = self.points.extract_tensor_mut();
+        check_len("encoder points", points.len(), p.len())?;
+        p.copy_from_slice(points);
+        let (_, s) = self.state.extract_tensor_mut();
+        check_len("encoder state", state.len(), s.len())?;
+        s.copy_from_slice(state);
+        self.encoder.run_binding(&self.enc_bind).map_err(run_err)?;
+        let (_, f) = self.features.extract_tensor();
+        check_len("encoder features", features.len(), f.len())?;
+        features.copy_from_slice(f);
+        Ok(())
+    }
+
+    fn denoise(
+        &mut self,
+        sample: &[f32],
+        timestep: i64,
+        global_cond: &[f32],
+        out: &mut [f32],
+    ) -> Result<(), PolicyError> {
+        let (_, x) = self.sample.extract_tensor_mut();
+        check_len("unet sample", sample.len(), x.len())?;
+        x.copy_from_slice(sample);
+        self.timestep.extract_tensor_mut().1[0] = timestep;
+        let (_, c) = self.cond.extract_tensor_mut();
+        check_len("unet global_cond", global_cond.len(), c.len())?;
+        c.copy_from_slice(global_cond);
+        self.unet.run_binding(&self.unet_bind).map_err(run_err)?;
+        let (_, y) = self.x0.extract_tensor();
+        check_len("unet output", out.len(), y.len())?;
+        out.copy_from_slice(y);
+        Ok(())
+    }
+}

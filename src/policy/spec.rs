@@ -1,0 +1,328 @@
+//! `policy.json`: what `tools/idp3_export.py` writes beside the two graphs.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::{DdimScheduler, Normalizer, PolicyError, PredictionType};
+
+/// The `format` field of every model directory r2rgen reads.
+pub const FORMAT: &str = "r2rgen-idp3";
+/// The `version` this build reads.
+pub const VERSION: u32 = 1;
+
+/// The DDIM schedule as exported: training `alphas_cumprod` and the
+/// inference timesteps (descending).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SchedulerSpec {
+    /// Training timesteps (iDP3: 50).
+    pub num_train_timesteps: usize,
+    /// Inference steps (iDP3: 10).
+    pub num_inference_steps: usize,
+    /// `sample` (the net predicts x0) or `epsilon`.
+    pub prediction_type: PredictionType,
+    /// Whether x0 is clipped to `[-clip_sample_range, clip_sample_range]`.
+    pub clip_sample: bool,
+    /// The clipping bound.
+    pub clip_sample_range: f64,
+    /// The beta schedule the alphas came from (informational).
+    pub beta_schedule: String,
+    /// Cumulative product of `1 - beta`, one per training timestep.
+    pub alphas_cumprod: Vec<f64>,
+    /// Inference timesteps, descending (45, 40, …, 0).
+    pub timesteps: Vec<usize>,
+    /// `alphas_cumprod` before timestep 0 (`set_alpha_to_one`: 1).
+    pub final_alpha_cumprod: f64,
+    /// DDIM eta (only 0 is supported).
+    pub eta: f64,
+}
+
+/// One input's or the action's affine normalizer, `n = x * scale + offset`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AffineSpec {
+    /// Scale per dimension.
+    pub scale: Vec<f32>,
+    /// Offset per dimension.
+    pub offset: Vec<f32>,
+}
+
+/// The three normalizers of an iDP3 policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NormalizerSpec {
+    /// Action rows (unnormalized on the way out).
+    pub action: AffineSpec,
+    /// State rows (`agent_pos`).
+    pub agent_pos: AffineSpec,
+    /// Point xyz (camera frame, metres).
+    pub point_cloud: AffineSpec,
+}
+
+/// The live-frame preprocessing the policy was trained with; must agree
+/// with the deployment camera profile's `[processing]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PreprocessSpec {
+    /// Nearest optical-axis depth kept (metres).
+    pub near_m: f32,
+    /// Farthest optical-axis depth kept (metres).
+    pub far_m: f32,
+    /// Voxel edge (metres).
+    pub voxel_m: f32,
+    /// Points per observation.
+    pub num_points: usize,
+}
+
+/// A reduced-precision UNet offered beside the float32 one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReducedSpec {
+    /// Graph file, relative to the directory (same inputs and outputs as `unet`).
+    pub unet: String,
+    /// How it was made (free text).
+    #[serde(default)]
+    pub method: String,
+    /// Max |error| of the full prediction (unnormalized action units)
+    /// against PyTorch's reference, measured by the export tool.
+    #[serde(default)]
+    pub max_abs_error: Option<f64>,
+    /// The same for the float32 graph, for comparison.
+    #[serde(default)]
+    pub max_abs_error_float32: Option<f64>,
+}
+
+/// `policy.json`: horizons, dims, graphs, schedule, normalizers, preprocessing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicySpec {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Always [`VERSION`].
+    pub version: u32,
+    /// Where the weights came from (free text).
+    #[serde(default)]
+    pub source: String,
+    /// Parameter count of encoder + UNet.
+    #[serde(default)]
+    pub parameters: u64,
+    /// Observation horizon To.
+    pub n_obs_steps: usize,
+    /// Prediction horizon Tp.
+    pub horizon: usize,
+    /// Actions returned per prediction Ta (from index To − 1).
+    pub n_action_steps: usize,
+    /// State row width.
+    pub state_dim: usize,
+    /// Action row width.
+    pub action_dim: usize,
+    /// Points per frame N.
+    pub num_points: usize,
+    /// Channels per point fed to the encoder (3: xyz).
+    pub point_dim: usize,
+    /// Encoder features per frame F (the global condition is To × F).
+    pub feature_dim: usize,
+    /// Encoder graph file, relative to the directory.
+    pub encoder: String,
+    /// UNet graph file, relative to the directory.
+    pub unet: String,
+    /// The DDIM schedule.
+    pub scheduler: SchedulerSpec,
+    /// The normalizers.
+    pub normalizer: NormalizerSpec,
+    /// Live preprocessing.
+    pub preprocess: PreprocessSpec,
+    /// Reduced-precision UNets by name (`int8`), optional.
+    #[serde(default)]
+    pub reduced: std::collections::BTreeMap<String, ReducedSpec>,
+}
+
+fn bad(path: &Path, field: &str, why: impl Into<String>) -> PolicyError {
+    PolicyError::Spec {
+        path: path.to_path_buf(),
+        field: field.to_string(),
+        why: why.into(),
+    }
+}
+
+impl PolicySpec {
+    /// Reads and validates `dir/policy.json`.
+    pub fn load(dir: &Path) -> Result<Self, PolicyError> {
+        let path = dir.join("policy.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| PolicyError::Io {
+            path: path.clone(),
+            why: e.to_string(),
+        })?;
+        let spec: Self = serde_json::from_str(&text).map_err(|e| bad(&path, "-", e.to_string()))?;
+        spec.validate(&path)?;
+        Ok(spec)
+    }
+
+    /// Checks dims, horizons, schedule and normalizers against each other;
+    /// errors name `path` and the field.
+    pub fn validate(&self, path: &Path) -> Result<(), PolicyError> {
+        if self.format != FORMAT {
+            return Err(bad(
+                path,
+                "format",
+                format!("{:?}, expected {FORMAT:?}", self.format),
+            ));
+        }
+        if self.version != VERSION {
+            return Err(bad(
+                path,
+                "version",
+                format!("{}, this build reads {VERSION}", self.version),
+            ));
+        }
+        for (field, v) in [
+            ("n_obs_steps", self.n_obs_steps),
+            ("horizon", self.horizon),
+            ("n_action_steps", self.n_action_steps),
+            ("state_dim", self.state_dim),
+            ("action_dim", self.action_dim),
+            ("num_points", self.num_points),
+            ("feature_dim", self.feature_dim),
+        ] {
+            if v == 0 {
+                return Err(bad(path, field, "must be positive"));
+            }
+        }
+        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon {
+            return Err(bad(
+                path,
+                "n_action_steps",
+                format!(
+                    "To - 1 + Ta = {} exceeds the horizon {}",
+                    self.n_obs_steps - 1 + self.n_action_steps,
+                    self.horizon
+                ),
+            ));
+        }
+        if self.point_dim != 3 {
+            return Err(bad(
+                path,
+                "point_dim",
+                format!("{}: only xyz (3) is supported", self.point_dim),
+            ));
+        }
+        if self.preprocess.num_points != self.num_points {
+            return Err(bad(
+                path,
+                "preprocess.num_points",
+                format!(
+                    "{} but num_points is {}",
+                    self.preprocess.num_points, self.num_points
+                ),
+            ));
+        }
+        let n = &self.normalizer;
+        for (field, a, dim) in [
+            ("normalizer.action", &n.action, self.action_dim),
+            ("normalizer.agent_pos", &n.agent_pos, self.state_dim),
+            ("normalizer.point_cloud", &n.point_cloud, self.point_dim),
+        ] {
+            if a.scale.len() != dim || a.offset.len() != dim {
+                return Err(bad(
+                    path,
+                    field,
+                    format!(
+                        "{} scales / {} offsets for dimension {dim}",
+                        a.scale.len(),
+                        a.offset.len()
+                    ),
+                ));
+            }
+            if a.scale.iter().chain(&a.offset).any(|v| !v.is_finite()) || a.scale.contains(&0.0) {
+                return Err(bad(path, field, "non-finite value or zero scale"));
+            }
+        }
+        let s = &self.scheduler;
+        if s.alphas_cumprod.len() != s.num_train_timesteps {
+            return Err(bad(
+                path,
+                "scheduler.alphas_cumprod",
+                format!(
+                    "{} values for {} training timesteps",
+                    s.alphas_cumprod.len(),
+                    s.num_train_timesteps
+                ),
+            ));
+        }
+        if s.alphas_cumprod
+            .iter()
+            .any(|a| a.is_nan() || *a <= 0.0 || *a > 1.0)
+        {
+            return Err(bad(
+                path,
+                "scheduler.alphas_cumprod",
+                "values must lie in (0, 1]",
+            ));
+        }
+        if s.num_inference_steps == 0 || s.num_inference_steps > s.num_train_timesteps {
+            return Err(bad(
+                path,
+                "scheduler.num_inference_steps",
+                "must be in 1..=num_train_timesteps",
+            ));
+        }
+        let ratio = s.num_train_timesteps / s.num_inference_steps;
+        let expected: Vec<usize> = (0..s.num_inference_steps)
+            .rev()
+            .map(|k| k * ratio)
+            .collect();
+        if s.timesteps != expected {
+            return Err(bad(
+                path,
+                "scheduler.timesteps",
+                format!(
+                    "{:?}, expected the evenly spaced {:?}",
+                    s.timesteps, expected
+                ),
+            ));
+        }
+        if s.final_alpha_cumprod != 1.0 {
+            return Err(bad(
+                path,
+                "scheduler.final_alpha_cumprod",
+                "only set_alpha_to_one (1.0) is supported",
+            ));
+        }
+        if s.eta != 0.0 {
+            return Err(bad(
+                path,
+                "scheduler.eta",
+                "only deterministic DDIM (eta 0) is supported",
+            ));
+        }
+        if s.clip_sample && (s.clip_sample_range.is_nan() || s.clip_sample_range <= 0.0) {
+            return Err(bad(path, "scheduler.clip_sample_range", "must be positive"));
+        }
+        Ok(())
+    }
+
+    /// The sampler of this schedule.
+    pub fn scheduler(&self) -> DdimScheduler {
+        let s = &self.scheduler;
+        DdimScheduler {
+            alphas_cumprod: s.alphas_cumprod.clone(),
+            timesteps: s.timesteps.clone(),
+            step_ratio: s.num_train_timesteps / s.num_inference_steps,
+            prediction: s.prediction_type,
+            clip: s.clip_sample.then_some(s.clip_sample_range),
+        }
+    }
+
+    /// The action, state and point normalizers.
+    pub fn normalizers(&self) -> (Normalizer, Normalizer, Normalizer) {
+        let f = |a: &AffineSpec| Normalizer {
+            scale: a.scale.clone(),
+            offset: a.offset.clone(),
+        };
+        (
+            f(&self.normalizer.action),
+            f(&self.normalizer.agent_pos),
+            f(&self.normalizer.point_cloud),
+        )
+    }
+
+    /// Path of a graph named in the spec, inside `dir`.
+    pub fn graph_path(dir: &Path, file: &str) -> PathBuf {
+        dir.join(file)
+    }
+}

@@ -1,0 +1,518 @@
+//! iDP3 inference against the committed fixtures (`models/tiny_*`, written
+//! by `tools/idp3_export.py --tiny RIG`): PyTorch's full prediction for
+//! stored inputs and noise, the cached-encoder history, and the errors.
+//!
+//! The ort tests need the onnxruntime shared library (`pip install
+//! onnxruntime`); without it they skip and say so, unless
+//! `R2RGEN_REQUIRE_ORT=1` (CI sets it) turns the skip into a failure.
+
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use r2rgen::policy::{
+    Backend, BackendKind, LoadOptions, OrtSearch, Policy, PolicyError, PolicySpec, Precision,
+    locate_onnxruntime,
+};
+
+#[derive(serde::Deserialize)]
+struct Reference {
+    sampler: String,
+    points: Vec<f32>,
+    state: Vec<f32>,
+    noise: Vec<f32>,
+    features: Vec<f32>,
+    after_each_step: Vec<Vec<f32>>,
+    action_pred: Vec<f32>,
+    action: Vec<f32>,
+}
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join(name)
+}
+
+fn reference(dir: &Path) -> Reference {
+    let text = std::fs::read_to_string(dir.join("reference.json")).expect("reference.json");
+    serde_json::from_str(&text).expect("reference parses")
+}
+
+fn frames(r: &Reference, spec: &PolicySpec) -> (Vec<Vec<Vec3>>, Vec<Vec<f32>>) {
+    let n = spec.num_points;
+    let pts = r
+        .points
+        .chunks(n * 3)
+        .map(|f| f.chunks(3).map(|p| Vec3::new(p[0], p[1], p[2])).collect())
+        .collect();
+    let st = r.state.chunks(spec.state_dim).map(|s| s.to_vec()).collect();
+    (pts, st)
+}
+
+/// Loads a fixture with `backend`, or `None` (after saying why) when the
+/// runtime is unavailable and CI did not require it.
+fn load(name: &str, backend: BackendKind) -> Option<Policy> {
+    load_with(name, backend, Precision::Float32)
+}
+
+fn load_with(name: &str, backend: BackendKind, precision: Precision) -> Option<Policy> {
+    let opts = LoadOptions {
+        backend,
+        threads: 2,
+        precision,
+    };
+    match Policy::load(&fixture(name), opts) {
+        Ok(p) => Some(p),
+        Err(e @ (PolicyError::OrtLibrary { .. } | PolicyError::Runtime { .. }))
+            if std::env::var("R2RGEN_REQUIRE_ORT").as_deref() != Ok("1") =>
+        {
+            eprintln!("SKIPPED: {} backend unavailable: {e}", backend.name());
+            None
+        }
+        Err(e) => panic!("{name}: {e}"),
+    }
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "lengths differ");
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(
+            0.0,
+            |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) },
+        )
+}
+
+fn golden(name: &str, backend: BackendKind) {
+    let Some(mut policy) = load(name, backend) else {
+        return;
+    };
+    let dir = fixture(name);
+    let r = reference(&dir);
+    let spec = policy.spec().clone();
+    let (pts, st) = frames(&r, &spec);
+    let p: Vec<&[Vec3]> = pts.iter().map(|v| v.as_slice()).collect();
+    let s: Vec<&[f32]> = st.iter().map(|v| v.as_slice()).collect();
+    let mut chunk = vec![0.0; spec.n_action_steps * spec.action_dim];
+    policy.predict_window(&p, &s, &r.noise, &mut chunk).unwrap();
+    let df = max_abs_diff(policy.global_cond(), &r.features);
+    let dp = max_abs_diff(policy.action_pred(), &r.action_pred);
+    let da = max_abs_diff(&chunk, &r.action);
+    eprintln!(
+        "{name} ({}; reference sampler: {}): features {df:.2e}, prediction {dp:.2e}, chunk {da:.2e}",
+        policy.backend().describe(),
+        r.sampler
+    );
+    assert!(df < 1e-4, "{name}: encoder features differ by {df}");
+    assert!(
+        dp < 1e-4,
+        "{name}: full prediction differs from PyTorch by {dp}"
+    );
+    assert!(
+        da < 1e-4,
+        "{name}: action chunk differs from PyTorch by {da}"
+    );
+    assert_eq!(r.after_each_step.len(), spec.scheduler.num_inference_steps);
+    // the chunk is the unnormalized prediction from To - 1
+    let start = (spec.n_obs_steps - 1) * spec.action_dim;
+    assert_eq!(
+        &policy.action_pred()[start..start + chunk.len()],
+        &chunk[..]
+    );
+}
+
+#[test]
+fn ort_full_prediction_matches_pytorch_on_the_ur5e_fixture() {
+    golden("tiny_ur5e", BackendKind::Ort);
+}
+
+#[test]
+fn ort_full_prediction_matches_pytorch_on_the_dual_piper_fixture() {
+    golden("tiny_dual_piper", BackendKind::Ort);
+}
+
+#[test]
+fn the_int8_unet_stays_within_the_error_the_export_measured() {
+    for name in ["tiny_ur5e", "tiny_dual_piper"] {
+        let Some(mut policy) = load_with(name, BackendKind::Ort, Precision::Int8) else {
+            return;
+        };
+        let r = reference(&fixture(name));
+        let spec = policy.spec().clone();
+        assert_eq!(spec.unet, "unet_int8.onnx");
+        let measured = PolicySpec::load(&fixture(name)).unwrap().reduced["int8"]
+            .max_abs_error
+            .expect("the export tool measured the int8 error");
+        let (pts, st) = frames(&r, &spec);
+        let p: Vec<&[Vec3]> = pts.iter().map(|v| v.as_slice()).collect();
+        let s: Vec<&[f32]> = st.iter().map(|v| v.as_slice()).collect();
+        let mut chunk = vec![0.0; spec.n_action_steps * spec.action_dim];
+        policy.predict_window(&p, &s, &r.noise, &mut chunk).unwrap();
+        let d = max_abs_diff(policy.action_pred(), &r.action_pred);
+        eprintln!(
+            "{name} int8: full prediction {d:.3e} from PyTorch (export tool measured {measured:.3e})"
+        );
+        // the same graph through the same runtime: the tool's figure, up to thread-order rounding
+        assert!(
+            d as f64 <= measured * 1.2 + 1e-4,
+            "{name}: int8 error {d} vs measured {measured}"
+        );
+        // and it is a quantized graph, not the float one under another name
+        assert!(d > 1e-4, "{name}: int8 prediction suspiciously exact ({d})");
+    }
+    // a model without an int8 UNet says so
+    let d = copy_fixture("tiny_ur5e");
+    edit_spec(d.path(), |v| {
+        v.as_object_mut().unwrap().remove("reduced");
+    });
+    let e = Policy::load(
+        d.path(),
+        LoadOptions {
+            backend: BackendKind::Ort,
+            threads: 1,
+            precision: Precision::Int8,
+        },
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("reduced.int8"), "{e}");
+}
+
+#[cfg(feature = "tract")]
+#[test]
+fn tract_full_prediction_matches_pytorch_on_both_fixtures() {
+    golden("tiny_ur5e", BackendKind::Tract);
+    golden("tiny_dual_piper", BackendKind::Tract);
+}
+
+#[test]
+fn the_cached_history_gives_the_chunk_of_recomputing_both_frames() {
+    let Some(mut policy) = load("tiny_ur5e", BackendKind::Ort) else {
+        return;
+    };
+    let r = reference(&fixture("tiny_ur5e"));
+    let spec = policy.spec().clone();
+    assert_eq!(spec.n_obs_steps, 2, "the fixture is To = 2");
+    let (pts, st) = frames(&r, &spec);
+    let n = spec.n_action_steps * spec.action_dim;
+    let (mut window, mut cached, mut third) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    policy
+        .predict_window(
+            &[&pts[0], &pts[1]],
+            &[&st[0], &st[1]],
+            &r.noise,
+            &mut window,
+        )
+        .unwrap();
+    // a fresh episode: frame 1 alone fills the history with itself
+    policy.reset();
+    policy.push_points(&pts[1], &st[1]).unwrap();
+    assert_eq!(policy.history_len(), 1);
+    let f = spec.feature_dim;
+    assert_eq!(policy.global_cond()[..f], policy.global_cond()[f..]);
+    // then frames 0 and 1 pushed one by one: each encoded once
+    policy.reset();
+    policy.push_points(&pts[0], &st[0]).unwrap();
+    policy.push_points(&pts[1], &st[1]).unwrap();
+    policy.predict(&r.noise, &mut cached).unwrap();
+    assert_eq!(
+        window, cached,
+        "cached features must give the recomputed chunk"
+    );
+    assert!(max_abs_diff(&cached, &r.action) < 1e-4);
+    // a third frame shifts the oldest out: the window is now (1, 0)
+    policy.push_points(&pts[0], &st[0]).unwrap();
+    policy.predict(&r.noise, &mut third).unwrap();
+    let mut swapped = vec![0.0; n];
+    policy
+        .predict_window(
+            &[&pts[1], &pts[0]],
+            &[&st[1], &st[0]],
+            &r.noise,
+            &mut swapped,
+        )
+        .unwrap();
+    assert_eq!(third, swapped);
+    assert_ne!(third, cached, "the order of the history matters");
+}
+
+/// A stand-in network: features and x0 are fixed functions of the inputs.
+struct Stub {
+    spec: PolicySpec,
+}
+
+impl Backend for Stub {
+    fn describe(&self) -> String {
+        "stub".into()
+    }
+    fn threads(&self) -> usize {
+        1
+    }
+    fn encode(
+        &mut self,
+        points: &[f32],
+        state: &[f32],
+        out: &mut [f32],
+    ) -> Result<(), PolicyError> {
+        let s: f32 = points.iter().sum::<f32>() / points.len() as f32 + state.iter().sum::<f32>();
+        out.iter_mut()
+            .enumerate()
+            .for_each(|(i, v)| *v = s + i as f32 * 1e-3);
+        Ok(())
+    }
+    fn denoise(
+        &mut self,
+        x: &[f32],
+        t: i64,
+        c: &[f32],
+        out: &mut [f32],
+    ) -> Result<(), PolicyError> {
+        assert_eq!(c.len(), self.spec.n_obs_steps * self.spec.feature_dim);
+        for (o, v) in out.iter_mut().zip(x) {
+            *o = 1.5 * (t as f32 / 50.0 + 0.2) * v.tanh() + 0.01 * c[0];
+        }
+        Ok(())
+    }
+}
+
+fn stub_policy() -> Policy {
+    let dir = fixture("tiny_ur5e");
+    let spec = PolicySpec::load(&dir).unwrap();
+    Policy::with_backend(spec.clone(), &dir, Box::new(Stub { spec }))
+}
+
+#[test]
+fn non_finite_inputs_are_refused_not_propagated() {
+    let mut p = stub_policy();
+    let spec = p.spec().clone();
+    let mut pts = vec![Vec3::new(0.1, 0.0, 0.8); spec.num_points];
+    let state = vec![0.3; spec.state_dim];
+    pts[17].y = f32::NAN;
+    let e = p.push_points(&pts, &state).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            PolicyError::NonFinite {
+                what: "points",
+                index: 52
+            }
+        ),
+        "{e}"
+    );
+    assert_eq!(
+        p.history_len(),
+        0,
+        "a refused frame must not enter the history"
+    );
+    pts[17].y = 0.0;
+    let mut bad_state = state.clone();
+    bad_state[2] = f32::INFINITY;
+    assert!(matches!(
+        p.push_points(&pts, &bad_state).unwrap_err(),
+        PolicyError::NonFinite {
+            what: "state",
+            index: 2
+        }
+    ));
+    p.push_points(&pts, &state).unwrap();
+    let mut noise = Vec::new();
+    p.noise(7, &mut noise);
+    noise[3] = f32::NAN;
+    let mut chunk = vec![0.0; spec.n_action_steps * spec.action_dim];
+    assert!(matches!(
+        p.predict(&noise, &mut chunk).unwrap_err(),
+        PolicyError::NonFinite {
+            what: "noise",
+            index: 3
+        }
+    ));
+    // wrong sizes are named, not truncated
+    let e = p.push_points(&pts[1..], &state).unwrap_err();
+    assert!(
+        e.to_string().contains("points: 4095 values, expected 4096"),
+        "{e}"
+    );
+}
+
+#[test]
+fn the_sampler_inside_the_policy_is_the_reference_ddim() {
+    // x0 = stub(x, t) (saturating early, not at the end); the policy's sample after all steps, unnormalized, must
+    // equal an independent f64 evaluation of DDIM with eps from the
+    // unclipped x0 (clipping first gives a different answer).
+    let mut p = stub_policy();
+    let spec = p.spec().clone();
+    let pts = vec![Vec3::new(0.0, 0.1, 0.9); spec.num_points];
+    p.push_points(&pts, &vec![0.4; spec.state_dim]).unwrap();
+    let c0 = p.global_cond()[0] as f64;
+    let mut noise = Vec::new();
+    p.noise(3, &mut noise);
+    let mut chunk = vec![0.0; spec.n_action_steps * spec.action_dim];
+    p.predict(&noise, &mut chunk).unwrap();
+    let acp = &spec.scheduler.alphas_cumprod;
+    let ratio = spec.scheduler.num_train_timesteps / spec.scheduler.num_inference_steps;
+    let run = |clip_first: bool| -> Vec<f64> {
+        let mut x: Vec<f64> = noise.iter().map(|v| *v as f64).collect();
+        for &t in &spec.scheduler.timesteps {
+            let a = acp[t];
+            let ap = if t >= ratio { acp[t - ratio] } else { 1.0 };
+            for v in x.iter_mut() {
+                let xf = *v as f32;
+                let x0 = (1.5 * (t as f32 / 50.0 + 0.2) * xf.tanh() + 0.01 * c0 as f32) as f64;
+                let x0c = x0.clamp(-1.0, 1.0);
+                let eps =
+                    (xf as f64 - a.sqrt() * if clip_first { x0c } else { x0 }) / (1.0 - a).sqrt();
+                *v = ((ap.sqrt() * x0c + (1.0 - ap).sqrt() * eps) as f32) as f64;
+            }
+        }
+        let n = &spec.normalizer.action;
+        x.iter()
+            .enumerate()
+            .map(|(i, v)| {
+                let d = i % spec.action_dim;
+                ((*v as f32 - n.offset[d]) / n.scale[d]) as f64
+            })
+            .collect()
+    };
+    let right = run(false);
+    let wrong = run(true);
+    let got: Vec<f64> = p.action_pred().iter().map(|v| *v as f64).collect();
+    let err = |r: &[f64]| {
+        r.iter()
+            .zip(&got)
+            .map(|(a, b)| (a - b).abs())
+            .fold(
+                0.0,
+                |m, d| if d.is_nan() { f64::INFINITY } else { m.max(d) },
+            )
+    };
+    assert!(
+        err(&right) < 1e-5,
+        "policy DDIM differs from the reference by {}",
+        err(&right)
+    );
+    assert!(
+        err(&wrong) > 1e-3,
+        "clip-first must be distinguishable ({})",
+        err(&wrong)
+    );
+}
+
+fn copy_fixture(name: &str) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    for f in ["policy.json", "encoder.onnx", "unet.onnx"] {
+        std::fs::copy(fixture(name).join(f), dir.path().join(f)).unwrap();
+    }
+    dir
+}
+
+fn edit_spec(dir: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+    let p = dir.join("policy.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    edit(&mut v);
+    std::fs::write(&p, serde_json::to_string(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn broken_model_directories_are_named_errors() {
+    let opts = LoadOptions {
+        backend: BackendKind::Ort,
+        threads: 1,
+        precision: Precision::Float32,
+    };
+    // a missing graph
+    let d = copy_fixture("tiny_ur5e");
+    std::fs::remove_file(d.path().join("unet.onnx")).unwrap();
+    let e = Policy::load(d.path(), opts).err().unwrap();
+    assert!(matches!(e, PolicyError::Missing { .. }), "{e}");
+    assert!(e.to_string().contains("unet.onnx"), "{e}");
+    // no policy.json
+    let e = Policy::load(&d.path().join("nowhere"), opts).err().unwrap();
+    assert!(e.to_string().contains("policy.json"), "{e}");
+    // a normalizer that does not fit the state
+    let d = copy_fixture("tiny_ur5e");
+    edit_spec(d.path(), |v| {
+        v["normalizer"]["agent_pos"]["scale"]
+            .as_array_mut()
+            .unwrap()
+            .pop();
+    });
+    let e = Policy::load(d.path(), opts).err().unwrap();
+    assert!(e.to_string().contains("field normalizer.agent_pos"), "{e}");
+    // timesteps that are not DDIM's
+    let d = copy_fixture("tiny_ur5e");
+    edit_spec(d.path(), |v| v["scheduler"]["timesteps"][0] = 44.into());
+    let e = Policy::load(d.path(), opts).err().unwrap();
+    assert!(e.to_string().contains("field scheduler.timesteps"), "{e}");
+    // unknown format
+    let d = copy_fixture("tiny_ur5e");
+    edit_spec(d.path(), |v| v["format"] = "something-else".into());
+    assert!(
+        Policy::load(d.path(), opts)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("field format")
+    );
+}
+
+#[test]
+fn dims_in_policy_json_that_disagree_with_the_graphs_are_refused() {
+    let d = copy_fixture("tiny_ur5e");
+    edit_spec(d.path(), |v| v["feature_dim"] = 100.into());
+    let opts = LoadOptions {
+        backend: BackendKind::Ort,
+        threads: 1,
+        precision: Precision::Float32,
+    };
+    match Policy::load(d.path(), opts) {
+        Err(PolicyError::Graph { path, why }) => {
+            assert!(path.ends_with("encoder.onnx"), "{}", path.display());
+            assert!(
+                why.contains("features") && why.contains("[1, 100]"),
+                "{why}"
+            );
+        }
+        Err(e @ (PolicyError::OrtLibrary { .. } | PolicyError::Runtime { .. }))
+            if std::env::var("R2RGEN_REQUIRE_ORT").as_deref() != Ok("1") =>
+        {
+            eprintln!("SKIPPED: ort unavailable: {e}");
+        }
+        other => panic!("expected a graph mismatch, got {:?}", other.err()),
+    }
+}
+
+#[test]
+fn a_missing_onnxruntime_library_is_one_clear_error() {
+    let empty = tempfile::tempdir().unwrap();
+    let e = locate_onnxruntime(&OrtSearch {
+        env_path: None,
+        python: Some("r2rgen-no-such-python".into()),
+        dirs: vec![empty.path().to_path_buf()],
+    })
+    .unwrap_err();
+    let msg = e.to_string();
+    assert!(matches!(e, PolicyError::OrtLibrary { .. }));
+    assert!(
+        msg.contains("pip install onnxruntime") && msg.contains("ORT_DYLIB_PATH"),
+        "{msg}"
+    );
+    assert!(msg.contains(&empty.path().display().to_string()), "{msg}");
+    // an explicit ORT_DYLIB_PATH that is wrong is reported as such
+    let e = locate_onnxruntime(&OrtSearch {
+        env_path: Some(empty.path().join("libonnxruntime.so.1.99")),
+        python: None,
+        dirs: vec![],
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("ORT_DYLIB_PATH="), "{e}");
+    // a folder holding the library is accepted
+    std::fs::write(empty.path().join("libonnxruntime.so.1.22.0"), b"").unwrap();
+    let found = locate_onnxruntime(&OrtSearch {
+        env_path: None,
+        python: None,
+        dirs: vec![empty.path().to_path_buf()],
+    })
+    .unwrap();
+    assert!(found.ends_with("libonnxruntime.so.1.22.0"));
+}

@@ -390,3 +390,38 @@ proptest! {
         prop_assert!(back.rotation.angle_to(&iso.rotation) < 1e-9);
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+    #[test]
+    fn the_two_thread_voxel_grid_equals_the_serial_one(
+        seed in 0u64..1000,
+        n in 20_000usize..60_000,
+        spread in 0.05f32..3.0,
+        size in 0.002f32..0.02,
+        repeat in 0usize..3,
+    ) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut xyz: Vec<Vec3> = (0..n)
+            .map(|_| Vec3::new(rng.random_range(-spread..spread), rng.random_range(-spread..spread), rng.random_range(0.3..0.3 + spread)))
+            .collect();
+        // the second half revisits voxels of the first (the case the merge must drop)
+        for k in 0..repeat * n / 4 {
+            let i = k % (n / 2);
+            let j = n / 2 + (k * 7919) % (n / 2);
+            xyz[j] = xyz[i] + Vec3::splat(size * 0.1);
+        }
+        xyz[n / 3] = Vec3::new(f32::NAN, 0.0, 1.0);
+        let rgb = (0..n).map(|i| [(i % 251) as u8, (i % 13) as u8, 7]).collect();
+        let cloud = PointCloud { xyz, rgb: Some(rgb) };
+        let (mut a, mut b) = (PointCloud::new(), PointCloud::new());
+        let mut d = VoxelDownsampler::new();
+        d.downsample(&cloud, size, &mut a).unwrap();
+        d.downsample_par(&cloud, size, &mut b).unwrap();
+        prop_assert_eq!(&a, &b);
+        // and again on the same downsampler (its bitsets were cleared)
+        d.downsample_par(&cloud, size, &mut b).unwrap();
+        prop_assert_eq!(&a, &b);
+        prop_assert!(a.len() < n);
+    }
+}

@@ -219,6 +219,63 @@ pub struct CameraAwareProcessor {
     voxel: VoxelDownsampler,
     scratch: Vec<usize>,
     timings: CapTimings,
+    /// Live path: the second half of the rows.
+    band: Band,
+}
+
+/// The second half of a live frame's rows, gathered on its own thread.
+#[derive(Debug, Default)]
+struct Band {
+    cloud: PointCloud,
+    index: Vec<u32>,
+}
+
+impl Band {
+    fn clear(&mut self) {
+        self.cloud.clear();
+        self.index.clear();
+    }
+}
+
+/// What the live gather reads.
+struct Rows<'a> {
+    zmin: &'a [f32],
+    zpatch: &'a [f32],
+    ray_x: &'a [f32],
+    ray_y: &'a [f32],
+    colour: Option<&'a [Rgb]>,
+    w: usize,
+    g: Window,
+}
+
+impl Rows<'_> {
+    /// Back-projects the pixels of `rows` that pass the tests, row-major.
+    fn gather(
+        &self,
+        rows: std::ops::Range<usize>,
+        xyz: &mut Vec<glam::Vec3>,
+        idx: &mut Vec<u32>,
+        rgb: &mut Vec<Rgb>,
+    ) {
+        let (g, w) = (self.g, self.w);
+        let grey = [128u8; 3];
+        for v in rows {
+            let ry = self.ray_y[v];
+            let row = v * w;
+            let zr = &self.zmin[row + g.u0..row + g.u1];
+            let zp = &self.zpatch[row + g.u0..row + g.u1];
+            for (j, ((&z, &zmin), rx)) in zr.iter().zip(zp).zip(&self.ray_x[g.u0..g.u1]).enumerate()
+            {
+                // the same tests, in the same order of points, as process_points
+                if z >= g.near && z <= g.far && z <= zmin + g.margin {
+                    let i = row + g.u0 + j;
+                    xyz.push(glam::Vec3::new(rx * z, ry * z, z));
+                    idx.push(i as u32);
+                    rgb.push(self.colour.and_then(|c| c.get(i)).copied().unwrap_or(grey));
+                }
+            }
+        }
+    }
 }
 
 /// The image window and depth tests of a live frame.
@@ -266,6 +323,7 @@ impl CameraAwareProcessor {
             voxel: VoxelDownsampler::new(),
             scratch: Vec::new(),
             timings: CapTimings::default(),
+            band: Band::default(),
         })
     }
 
@@ -374,26 +432,38 @@ impl CameraAwareProcessor {
     }
 
     /// Live path: every pixel passing the tests, back-projected, into
-    /// `self.cropped` (row-major, pixel indices in `cropped_index`).
+    /// `self.cropped` (row-major, pixel indices in `cropped_index`); the two
+    /// halves of the rows on two threads, then joined in order.
     fn gather_dense(&mut self, colour: Option<&[Rgb]>, g: Window) {
         let w = self.intrinsics.width as usize;
         let (ray_x, ray_y) = self.unprojector.rays();
+        let rows = Rows {
+            zmin: &self.zmin,
+            zpatch: &self.zpatch,
+            ray_x,
+            ray_y,
+            colour,
+            w,
+            g,
+        };
+        let mid = g.v0 + (g.v1.saturating_sub(g.v0)) / 2;
+        let mut second = std::mem::take(&mut self.band);
         let rgb = self.cropped.rgb.get_or_insert_with(Vec::new);
-        let grey = [128u8; 3];
-        for (v, ry) in ray_y.iter().enumerate().take(g.v1).skip(g.v0) {
-            let row = v * w;
-            let zr = &self.zmin[row + g.u0..row + g.u1];
-            let zp = &self.zpatch[row + g.u0..row + g.u1];
-            for (j, ((&z, &zmin), rx)) in zr.iter().zip(zp).zip(&ray_x[g.u0..g.u1]).enumerate() {
-                // the same tests, in the same order of points, as process_points
-                if z >= g.near && z <= g.far && z <= zmin + g.margin {
-                    let i = row + g.u0 + j;
-                    self.cropped.xyz.push(glam::Vec3::new(rx * z, ry * z, z));
-                    self.cropped_index.push(i as u32);
-                    rgb.push(colour.and_then(|c| c.get(i)).copied().unwrap_or(grey));
-                }
-            }
+        let (first_xyz, first_idx) = (&mut self.cropped.xyz, &mut self.cropped_index);
+        rayon::join(
+            || rows.gather(g.v0..mid, first_xyz, first_idx, rgb),
+            || {
+                second.clear();
+                let c = second.cloud.rgb.get_or_insert_with(Vec::new);
+                rows.gather(mid..g.v1, &mut second.cloud.xyz, &mut second.index, c)
+            },
+        );
+        self.cropped.xyz.extend_from_slice(&second.cloud.xyz);
+        self.cropped_index.extend_from_slice(&second.index);
+        if let (Some(dst), Some(src)) = (self.cropped.rgb.as_mut(), second.cloud.rgb.as_ref()) {
+            dst.extend_from_slice(src);
         }
+        self.band = second;
     }
 
     /// The generation path: `points` (optical frame of the deployment
@@ -502,7 +572,7 @@ impl CameraAwareProcessor {
     /// Voxel grid over `self.cropped`, then exactly N points into `out`.
     fn voxel_and_sample(&mut self, seed: u64, out: &mut PointCloud) -> Result<(), CameraError> {
         self.voxel
-            .downsample(&self.cropped, self.config.voxel_m, &mut self.voxels)
+            .downsample_par(&self.cropped, self.config.voxel_m, &mut self.voxels)
             .map_err(|e| CameraError::Profile {
                 path: "processing".into(),
                 what: e.to_string(),
@@ -553,35 +623,47 @@ impl CameraAwareProcessor {
 }
 
 /// Square-window minimum filter of half-width `r` over a `w × h` image:
-/// rows first into `row`, then columns into `out` (both vectorise).
+/// rows first into `row`, then columns into `out` (both vectorise; each
+/// pass on two threads, by halves of the image).
 fn patch_min(src: &[f32], row: &mut [f32], out: &mut [f32], w: usize, h: usize, r: usize) {
     if r == 0 {
         out.copy_from_slice(src);
         return;
     }
-    for (s, d) in src.chunks_exact(w).zip(row.chunks_exact_mut(w)) {
-        d.copy_from_slice(s);
-        for k in 1..=r.min(w - 1) {
-            // d[u] = min(d[u], s[u-k], s[u+k])
-            for (a, b) in d[k..].iter_mut().zip(&s[..w - k]) {
-                *a = a.min(*b);
-            }
-            for (a, b) in d[..w - k].iter_mut().zip(&s[k..]) {
-                *a = a.min(*b);
-            }
-        }
-    }
-    for v in 0..h {
-        let lo = v.saturating_sub(r);
-        let hi = (v + r).min(h - 1);
-        let (dst, _) = out[v * w..].split_at_mut(w);
-        dst.copy_from_slice(&row[lo * w..lo * w + w]);
-        for rr in lo + 1..=hi {
-            for (a, b) in dst.iter_mut().zip(&row[rr * w..rr * w + w]) {
-                *a = a.min(*b);
+    let half = h.div_ceil(2) * w;
+    let rows_pass = |s: &[f32], d: &mut [f32]| {
+        for (s, d) in s.chunks_exact(w).zip(d.chunks_exact_mut(w)) {
+            d.copy_from_slice(s);
+            for k in 1..=r.min(w - 1) {
+                // d[u] = min(d[u], s[u-k], s[u+k])
+                for (a, b) in d[k..].iter_mut().zip(&s[..w - k]) {
+                    *a = a.min(*b);
+                }
+                for (a, b) in d[..w - k].iter_mut().zip(&s[k..]) {
+                    *a = a.min(*b);
+                }
             }
         }
-    }
+    };
+    let (s0, s1) = src.split_at(half);
+    let (r0, r1) = row.split_at_mut(half);
+    rayon::join(|| rows_pass(s0, r0), || rows_pass(s1, r1));
+    let row: &[f32] = row;
+    let cols_pass = |first_row: usize, dst: &mut [f32]| {
+        for (k, d) in dst.chunks_exact_mut(w).enumerate() {
+            let v = first_row + k;
+            let lo = v.saturating_sub(r);
+            let hi = (v + r).min(h - 1);
+            d.copy_from_slice(&row[lo * w..lo * w + w]);
+            for rr in lo + 1..=hi {
+                for (a, b) in d.iter_mut().zip(&row[rr * w..rr * w + w]) {
+                    *a = a.min(*b);
+                }
+            }
+        }
+    };
+    let (o0, o1) = out.split_at_mut(half);
+    rayon::join(|| cols_pass(0, o0), || cols_pass(half / w, o1));
 }
 
 /// Converts processed points to the dataset's per-point record

@@ -26,6 +26,106 @@ pub struct VoxelDownsampler {
     set_words: Vec<usize>,
     cells: Vec<u32>,
     keys: HashSet<(i32, i32, i32)>,
+    halves: [Occupancy; 2],
+}
+
+/// Inputs at least this large are split in two for [`VoxelDownsampler::downsample_par`].
+const PAR_MIN_POINTS: usize = 20_000;
+
+/// The first-per-voxel survivors of one slice of points, with the
+/// occupancy bitset of its bounding box kept until [`Occupancy::clear`].
+#[derive(Debug, Default)]
+struct Occupancy {
+    bits: Vec<u64>,
+    set_words: Vec<usize>,
+    /// Indices (into the slice) of the first point of each voxel, in order.
+    keep: Vec<u32>,
+    /// Linear cell per point (u32::MAX: non-finite).
+    cells: Vec<u32>,
+    origin: (i32, i32, i32),
+    n: (u32, u32, u32),
+}
+
+impl Occupancy {
+    /// Linear cell of `p` in this box, or `None` outside it (or non-finite).
+    #[inline(always)]
+    fn cell(&self, p: Vec3, inv: f32) -> Option<u32> {
+        let cx = floor_i32(p.x * inv).wrapping_sub(self.origin.0) as u32;
+        let cy = floor_i32(p.y * inv).wrapping_sub(self.origin.1) as u32;
+        let cz = floor_i32(p.z * inv).wrapping_sub(self.origin.2) as u32;
+        (p.is_finite() && cx < self.n.0 && cy < self.n.1 && cz < self.n.2)
+            .then(|| (cz * self.n.1 + cy) * self.n.0 + cx)
+    }
+
+    /// Marks the voxels of `pts` and keeps the first point of each;
+    /// `false` when the bounding box is too large for a bitset.
+    fn first(&mut self, pts: &[Vec3], inv: f32) -> bool {
+        self.keep.clear();
+        let mut it = pts.iter().filter(|p| p.is_finite());
+        let Some(first) = it.next() else {
+            self.n = (0, 0, 0);
+            return true;
+        };
+        let (lo, hi) = it.fold((*first, *first), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+        let c = |v: f32| floor_i32(v * inv) as i64;
+        let (x0, y0, z0) = (c(lo.x), c(lo.y), c(lo.z));
+        let (nx, ny, nz) = (c(hi.x) - x0 + 1, c(hi.y) - y0 + 1, c(hi.z) - z0 + 1);
+        let cells = (nx as u64)
+            .saturating_mul(ny as u64)
+            .saturating_mul(nz as u64);
+        if cells > MAX_BITSET_CELLS {
+            return false;
+        }
+        self.origin = (x0 as i32, y0 as i32, z0 as i32);
+        self.n = (nx as u32, ny as u32, nz as u32);
+        let words = cells.div_ceil(64) as usize;
+        if self.bits.len() < words {
+            self.bits.resize(words, 0);
+        }
+        // pass 1 (vectorisable), then the bitset pass, as in `downsample`
+        let (ox, oy, oz) = self.origin;
+        let (nx, ny) = (self.n.0, self.n.1);
+        self.cells.clear();
+        self.cells.extend(pts.iter().map(|p| {
+            let cx = floor_i32(p.x * inv).wrapping_sub(ox) as u32;
+            let cy = floor_i32(p.y * inv).wrapping_sub(oy) as u32;
+            let cz = floor_i32(p.z * inv).wrapping_sub(oz) as u32;
+            let idx = cz
+                .wrapping_mul(ny)
+                .wrapping_add(cy)
+                .wrapping_mul(nx)
+                .wrapping_add(cx);
+            if p.is_finite() { idx } else { u32::MAX }
+        }));
+        for (i, &cell) in self.cells.iter().enumerate() {
+            if cell == u32::MAX {
+                continue;
+            }
+            let (w, b) = ((cell >> 6) as usize, 1u64 << (cell & 63));
+            let word = &mut self.bits[w];
+            if *word & b == 0 {
+                if *word == 0 {
+                    self.set_words.push(w);
+                }
+                *word |= b;
+                self.keep.push(i as u32);
+            }
+        }
+        true
+    }
+
+    /// Whether `p`'s voxel is marked.
+    fn contains(&self, p: Vec3, inv: f32) -> bool {
+        self.cell(p, inv)
+            .is_some_and(|c| self.bits[(c >> 6) as usize] & (1u64 << (c & 63)) != 0)
+    }
+
+    fn clear(&mut self) {
+        for &w in &self.set_words {
+            self.bits[w] = 0;
+        }
+        self.set_words.clear();
+    }
 }
 
 impl VoxelDownsampler {
@@ -124,6 +224,50 @@ impl VoxelDownsampler {
                 }
             }
         }
+        Ok(())
+    }
+}
+
+impl VoxelDownsampler {
+    /// [`Self::downsample`] on two threads (rayon): the first half and the
+    /// second half of `input` find their first point per voxel at once, then
+    /// the second half's survivors whose voxel the first half already holds
+    /// are dropped. The result is the same, bit for bit, as the serial one.
+    pub fn downsample_par(
+        &mut self,
+        input: &PointCloud,
+        size: f32,
+        out: &mut PointCloud,
+    ) -> Result<(), GeomError> {
+        if input.len() < PAR_MIN_POINTS || !(size.is_finite() && size > 0.0) {
+            return self.downsample(input, size, out);
+        }
+        let inv = 1.0 / size;
+        let half = input.len() / 2;
+        let (a, b) = input.xyz.split_at(half);
+        let [oa, ob] = &mut self.halves;
+        let (ra, rb) = rayon::join(|| oa.first(a, inv), || ob.first(b, inv));
+        if !(ra && rb) {
+            oa.clear();
+            ob.clear();
+            return self.downsample(input, size, out);
+        }
+        let oa_ref = &*oa;
+        ob.keep.retain(|&j| !oa_ref.contains(b[j as usize], inv));
+        out.clear();
+        match (&input.rgb, &out.rgb) {
+            (Some(_), None) => out.rgb = Some(Vec::with_capacity(oa.keep.len() + ob.keep.len())),
+            (None, Some(_)) => out.rgb = None,
+            _ => {}
+        }
+        out.xyz.extend(oa.keep.iter().map(|&i| a[i as usize]));
+        out.xyz.extend(ob.keep.iter().map(|&j| b[j as usize]));
+        if let (Some(oc), Some(ic)) = (out.rgb.as_mut(), input.rgb.as_ref()) {
+            oc.extend(oa.keep.iter().map(|&i| ic[i as usize]));
+            oc.extend(ob.keep.iter().map(|&j| ic[half + j as usize]));
+        }
+        oa.clear();
+        ob.clear();
         Ok(())
     }
 }

@@ -350,17 +350,11 @@ pub fn run(
     let threads = rayon::current_num_threads().max(1);
     let batch = pipe.opts.batch.max(threads);
     let mut done = 0;
-    for chunk in specs.chunks(batch) {
-        let results: Vec<Result<Result<GeneratedDemo, Rejection>, GenerateError>> = chunk
-            .par_iter()
-            .map_init(
-                || pipe.observer(),
-                |obs, spec| match obs {
-                    Ok(o) => pipe.synthesize(spec, o),
-                    Err(e) => Err(GenerateError::Source(e.to_string())),
-                },
-            )
-            .collect();
+    // writing batch k overlaps the synthesis of batch k + 1 (rayon::join: the
+    // writer runs on this thread, the next batch on the pool); the written
+    // order is the specs' order either way
+    type Batch = Vec<Result<Result<GeneratedDemo, Rejection>, GenerateError>>;
+    let mut write_batch = |results: Batch| -> Result<(), GenerateError> {
         for r in results {
             match r? {
                 Ok(g) => {
@@ -386,8 +380,34 @@ pub fn run(
                 Err(reason) => *rejected.entry(reason.name().to_string()).or_default() += 1,
             }
         }
+        Ok(())
+    };
+    let synthesize = |chunk: &[DemoSpec]| -> Batch {
+        chunk
+            .par_iter()
+            .map_init(
+                || pipe.observer(),
+                |obs, spec| match obs {
+                    Ok(o) => pipe.synthesize(spec, o),
+                    Err(e) => Err(GenerateError::Source(e.to_string())),
+                },
+            )
+            .collect()
+    };
+    let mut pending: Option<Batch> = None;
+    for chunk in specs.chunks(batch) {
+        let previous = pending.take();
+        let (written, results) = rayon::join(
+            || previous.map_or(Ok(()), &mut write_batch),
+            || synthesize(chunk),
+        );
+        written?;
+        pending = Some(results);
         done += chunk.len();
         progress(done, specs.len());
+    }
+    if let Some(last) = pending.take() {
+        write_batch(last)?;
     }
     let frames = writer.frames();
     let written = writer.episodes();

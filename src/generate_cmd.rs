@@ -21,6 +21,9 @@ pub struct GenerateArgs {
     /// Source bundle directory (default: record place_bottle in the sim into a temporary bundle).
     #[arg(long)]
     pub source: Option<PathBuf>,
+    /// Without --source: keep the recorded temporary bundle (deleted at the end otherwise).
+    #[arg(long)]
+    pub keep_source: bool,
     /// Task: a built-in name or a task TOML (workspace regions); default: the bundle's task.
     #[arg(long)]
     pub task: Option<String>,
@@ -91,6 +94,8 @@ pub fn apply_ablation(
 pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     let tmp;
+    // the recorded default source goes when generation ends (or fails), unless kept
+    let mut _cleanup = RemoveOnDrop(None);
     let (bundle, source_dir) = match &args.source {
         Some(dir) => (Bundle::read(dir).map_err(user)?, dir.clone()),
         None => {
@@ -99,7 +104,15 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
             let b = record_source(&task, "exterior", 3, args.seed)?;
             tmp = tempdir_path("r2rgen-source")?;
             b.write(&tmp)?;
-            eprintln!("source bundle: {}", tmp.display());
+            if args.keep_source {
+                eprintln!("source bundle: {} (kept)", tmp.display());
+            } else {
+                eprintln!(
+                    "source bundle: {} (deleted at the end; --keep-source keeps it)",
+                    tmp.display()
+                );
+                _cleanup = RemoveOnDrop(Some(tmp.clone()));
+            }
             (b, tmp.clone())
         }
     };
@@ -178,6 +191,19 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
         t0.elapsed().as_secs_f64()
     );
     print_json(&report)
+}
+
+/// Removes a directory when dropped (the default run's temporary source).
+struct RemoveOnDrop(Option<PathBuf>);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        if let Some(p) = &self.0
+            && let Err(e) = std::fs::remove_dir_all(p)
+        {
+            tracing::warn!("could not remove {}: {e}", p.display());
+        }
+    }
 }
 
 /// A fresh directory path under the system temp dir (not created).

@@ -226,7 +226,7 @@ fn run(a: &RunArgs) -> anyhow::Result<()> {
     let (da, ta) = (spec.action_dim, spec.n_action_steps);
     let mut noise = Vec::new();
     let mut chunk = vec![0.0; ta * da];
-    let mut rows = Vec::new();
+    let mut predictions = 0usize;
     println!(
         "{} on {} recording {} ({} frames; predicting every {every}): per chunk the mean |xyz| gap (mm) to the recorded actions and the first action of each",
         policy.backend().describe(),
@@ -289,11 +289,9 @@ fn run(a: &RunArgs) -> anyhow::Result<()> {
             recorded.first().map(|r| fmt(r)).unwrap_or_default(),
             1e3 * (policy.timings().encode_s + policy.timings().denoise_s)
         );
-        rows.push(serde_json::json!({
-            "frame": t, "gap_mm": gap_mm, "chunk": chunk, "recorded": recorded,
-        }));
+        predictions += 1;
     }
-    println!("{} predictions", rows.len());
+    println!("{predictions} predictions");
     Ok(())
 }
 

@@ -22,9 +22,6 @@ const MAX_BITSET_CELLS: u64 = 1 << 27;
 /// allocate once warmed up.
 #[derive(Debug, Default)]
 pub struct VoxelDownsampler {
-    bits: Vec<u64>,
-    set_words: Vec<usize>,
-    cells: Vec<u32>,
     keys: HashSet<(i32, i32, i32)>,
     halves: [Occupancy; 2],
 }
@@ -82,7 +79,8 @@ impl Occupancy {
         if self.bits.len() < words {
             self.bits.resize(words, 0);
         }
-        // pass 1 (vectorisable), then the bitset pass, as in `downsample`
+        // pass 1 (vectorisable): linear cell per point, u32::MAX for non-finite
+        // points; x fastest, so neighbouring pixels along a row share words
         let (ox, oy, oz) = self.origin;
         let (nx, ny) = (self.n.0, self.n.1);
         self.cells.clear();
@@ -154,9 +152,6 @@ impl VoxelDownsampler {
             (None, Some(_)) => out.rgb = None,
             _ => {}
         }
-        let Some((lo, hi)) = input.bounds() else {
-            return Ok(());
-        };
         let inv = 1.0 / size;
         let cell = |p: Vec3| {
             (
@@ -165,54 +160,14 @@ impl VoxelDownsampler {
                 floor_i32(p.z * inv),
             )
         };
-        let (x0, y0, z0) = cell(lo);
-        let (x1, y1, z1) = cell(hi);
-        let nx = (x1 as i64 - x0 as i64 + 1) as u64;
-        let ny = (y1 as i64 - y0 as i64 + 1) as u64;
-        let nz = (z1 as i64 - z0 as i64 + 1) as u64;
-        let cells = nx.saturating_mul(ny).saturating_mul(nz);
-        if cells <= MAX_BITSET_CELLS {
-            let words = cells.div_ceil(64) as usize;
-            if self.bits.len() < words {
-                self.bits.resize(words, 0);
+        let occ = &mut self.halves[0];
+        if occ.first(&input.xyz, inv) {
+            out.xyz
+                .extend(occ.keep.iter().map(|&i| input.xyz[i as usize]));
+            if let (Some(oc), Some(ic)) = (out.rgb.as_mut(), input.rgb.as_ref()) {
+                oc.extend(occ.keep.iter().map(|&i| ic[i as usize]));
             }
-            self.set_words.clear();
-            // pass 1 (vectorisable): linear cell index per point, u32::MAX for non-finite
-            // points; x fastest, so neighbouring pixels along an image row share words
-            let (nx, ny) = (nx as u32, ny as u32);
-            self.cells.clear();
-            self.cells.extend(input.xyz.iter().map(|p| {
-                let cx = floor_i32(p.x * inv).wrapping_sub(x0) as u32;
-                let cy = floor_i32(p.y * inv).wrapping_sub(y0) as u32;
-                let cz = floor_i32(p.z * inv).wrapping_sub(z0) as u32;
-                let idx = cz
-                    .wrapping_mul(ny)
-                    .wrapping_add(cy)
-                    .wrapping_mul(nx)
-                    .wrapping_add(cx);
-                if p.is_finite() { idx } else { u32::MAX }
-            }));
-            // pass 2: first point per cell
-            for (i, &idx) in self.cells.iter().enumerate() {
-                if idx == u32::MAX {
-                    continue;
-                }
-                let (w, b) = ((idx >> 6) as usize, 1u64 << (idx & 63));
-                let word = &mut self.bits[w];
-                if *word & b == 0 {
-                    if *word == 0 {
-                        self.set_words.push(w);
-                    }
-                    *word |= b;
-                    out.xyz.push(input.xyz[i]);
-                    if let (Some(oc), Some(ic)) = (out.rgb.as_mut(), input.rgb.as_ref()) {
-                        oc.push(ic[i]);
-                    }
-                }
-            }
-            for &w in &self.set_words {
-                self.bits[w] = 0;
-            }
+            occ.clear();
         } else {
             self.keys.clear();
             for (i, p) in input.xyz.iter().enumerate() {

@@ -189,3 +189,70 @@ fn depth_to_cloud_equals_a_per_pixel_reference_on_mixed_images() {
         .fold(0.0f32, f32::max);
     assert!(worst < 1e-6, "worst {worst}");
 }
+
+#[test]
+fn a_declared_static_prefix_changes_nothing_but_the_work() {
+    use r2rgen::camera::{CameraAwareProcessor, CapSteps, StaticPrefix};
+    use rand::{Rng, SeedableRng};
+    let profile = builtin_profile("femto_bolt_nfov").unwrap();
+    let k = profile.intrinsics;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut cloud = |n: usize, z: std::ops::Range<f32>| -> PointCloud {
+        let xyz = (0..n)
+            .map(|_| {
+                let z = rng.random_range(z.clone());
+                glam::Vec3::new(
+                    rng.random_range(-0.6..0.6) * z,
+                    rng.random_range(-0.5..0.5) * z,
+                    z,
+                )
+            })
+            .collect();
+        let rgb = Some((0..n).map(|i| [(i % 200) as u8, 9, 9]).collect());
+        PointCloud { xyz, rgb }
+    };
+    let env_a = cloud(60_000, 0.9..1.9);
+    // the same length: only the version tells the processor the points changed
+    let env_b = cloud(60_000, 0.8..1.7);
+    let frames: Vec<PointCloud> = (0..4).map(|_| cloud(8_000, 0.6..1.2)).collect();
+    let mut plain = CameraAwareProcessor::new(k, profile.processing()).unwrap();
+    let mut cached = CameraAwareProcessor::new(k, profile.processing()).unwrap();
+    // two frames on environment A, then the camera moves (B, a new version), then back to A
+    for (step, (env, version)) in [
+        (&env_a, 1u64),
+        (&env_a, 1),
+        (&env_b, 2),
+        (&env_b, 2),
+        (&env_a, 3),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let mut scene = env.clone();
+        scene.extend_from(&frames[step % frames.len()], [128; 3]);
+        cached.set_static_prefix(Some(StaticPrefix {
+            version,
+            len: env.len(),
+        }));
+        for steps in [
+            CapSteps::default(),
+            CapSteps {
+                zbuffer: false,
+                ..CapSteps::default()
+            },
+        ] {
+            let (mut a, mut b) = (PointCloud::new(), PointCloud::new());
+            plain.process_points(&scene, steps, 3, &mut a).unwrap();
+            cached.process_points(&scene, steps, 3, &mut b).unwrap();
+            assert_eq!(a, b, "step {step}");
+            assert_eq!(
+                plain.last_kept_indices(),
+                cached.last_kept_indices(),
+                "step {step}"
+            );
+            assert_eq!(plain.last_visible(), cached.last_visible(), "step {step}");
+        }
+        // the z-buffer hides some environment behind the frame's points
+        assert!(cached.last_visible().len() < scene.len());
+    }
+}

@@ -6,7 +6,7 @@
 use nalgebra::Isometry3;
 
 use super::AugmentedDemo;
-use crate::camera::{CameraAwareProcessor, CameraError, CapSteps, ProcessingConfig};
+use crate::camera::{CameraAwareProcessor, CameraError, CapSteps, ProcessingConfig, StaticPrefix};
 use crate::geom::PointCloud;
 use crate::parse::ParsedSource;
 use crate::robot::{CameraAttach, RigCloudSampler, RobotError};
@@ -118,6 +118,8 @@ pub struct Observer {
     robot: RigCloudSampler,
     env_cam: PointCloud,
     env_for: Option<Isometry3<f64>>,
+    /// Bumped whenever `env_cam` changes: the processor caches its projection.
+    env_version: u64,
     scene: PointCloud,
     /// `(first, end)` index range of each object in the last scene.
     object_ranges: Vec<(usize, usize)>,
@@ -145,6 +147,7 @@ impl Observer {
             robot,
             env_cam: PointCloud::with_capacity(0, true),
             env_for: None,
+            env_version: 0,
             scene: PointCloud::with_capacity(0, true),
             object_ranges: Vec::new(),
             visible: Vec::new(),
@@ -179,9 +182,17 @@ impl Observer {
                 self.env_cam
                     .extend_transformed(&src.env, &cam_from_world, [128; 3]);
                 self.env_for = Some(world_from_cam);
+                self.env_version += 1;
             }
             self.scene.extend_from(&self.env_cam, [128; 3]);
         }
+        // the environment leads the scene: its projection and z-buffer are
+        // computed once per camera pose
+        self.processor
+            .set_static_prefix(self.parts.env.then_some(StaticPrefix {
+                version: self.env_version,
+                len: self.env_cam.len(),
+            }));
         self.object_ranges.clear();
         for (k, o) in src.objects.iter().enumerate() {
             let begin = self.scene.len();

@@ -13,7 +13,8 @@ pub use depth::{DepthImage, DepthUnprojector};
 pub use intrinsics::{DepthRange, PinholeIntrinsics};
 pub use mount::CameraMount;
 pub use process::{
-    CameraAwareProcessor, CapSteps, CapTimings, PixelRect, ProcessingConfig, xyzrgb_rows,
+    CameraAwareProcessor, CapSteps, CapTimings, PixelRect, ProcessingConfig, StaticPrefix,
+    xyzrgb_rows,
 };
 pub use profile::{CameraProfile, builtin_profile, builtin_profile_names};
 

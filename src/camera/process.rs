@@ -221,6 +221,28 @@ pub struct CameraAwareProcessor {
     timings: CapTimings,
     /// Live path: the second half of the rows.
     band: Band,
+    /// The static prefix the caller declared for the next calls.
+    prefix: Option<StaticPrefix>,
+    prefix_cache: PrefixCache,
+}
+
+/// The first `len` input points are the same as in the previous call with
+/// the same `version` (e.g. the environment in a camera that has not moved).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StaticPrefix {
+    /// Caller's version of the prefix: change it whenever those points change.
+    pub version: u64,
+    /// Number of leading points.
+    pub len: usize,
+}
+
+/// Pixels and z-buffer image of the static prefix.
+#[derive(Debug, Default)]
+struct PrefixCache {
+    valid_for: Option<StaticPrefix>,
+    pixel: Vec<u32>,
+    /// Empty until a call with the z-buffer needs it.
+    zmin: Vec<f32>,
 }
 
 /// The second half of a live frame's rows, gathered on its own thread.
@@ -324,6 +346,8 @@ impl CameraAwareProcessor {
             scratch: Vec::new(),
             timings: CapTimings::default(),
             band: Band::default(),
+            prefix: None,
+            prefix_cache: PrefixCache::default(),
         })
     }
 
@@ -335,6 +359,15 @@ impl CameraAwareProcessor {
     /// The processing parameters.
     pub fn config(&self) -> &ProcessingConfig {
         &self.config
+    }
+
+    /// Declares that the first `prefix.len` points given to
+    /// [`Self::process_points`] stay the same while `prefix.version` does,
+    /// so their projection and z-buffer are computed once (`None`: no
+    /// prefix). The output is the same as without the declaration; a wrong
+    /// declaration (other points under the same version) gives a wrong one.
+    pub fn set_static_prefix(&mut self, prefix: Option<StaticPrefix>) {
+        self.prefix = prefix;
     }
 
     /// Timings of the last call.
@@ -492,10 +525,14 @@ impl CameraAwareProcessor {
         let k = self.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
         let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
-        self.pixel.clear();
-        self.pixel.reserve(points.len());
-        for p in &points.xyz {
-            let idx = if p.z > 0.0 && p.is_finite() {
+        // a static prefix declared by the caller (the environment while the
+        // camera holds still) keeps its pixels and its z-buffer image
+        let prefix = match self.prefix {
+            Some(sp) if sp.len <= points.len() => sp.len,
+            _ => 0,
+        };
+        let project = |p: &glam::Vec3| -> u32 {
+            if p.z > 0.0 && p.is_finite() {
                 // pixel centres sit at integer coordinates (the unprojector's
                 // convention), so a point belongs to the nearest one
                 let u = (p.x / p.z).mul_add(fx, cx) + 0.5;
@@ -507,13 +544,39 @@ impl CameraAwareProcessor {
                 }
             } else {
                 u32::MAX
-            };
-            self.pixel.push(idx);
+            }
+        };
+        let cached = prefix > 0 && self.prefix_cache.valid_for == self.prefix;
+        if !cached {
+            self.prefix_cache.pixel.clear();
+            self.prefix_cache
+                .pixel
+                .extend(points.xyz[..prefix].iter().map(project));
+            self.prefix_cache.zmin.clear();
+            self.prefix_cache.valid_for = self.prefix.filter(|_| prefix > 0);
         }
+        self.pixel.clear();
+        self.pixel.reserve(points.len());
+        self.pixel
+            .extend_from_slice(&self.prefix_cache.pixel[..prefix]);
+        self.pixel.extend(points.xyz[prefix..].iter().map(project));
         let zb = steps.zbuffer;
         if zb {
-            self.zmin.fill(f32::INFINITY);
-            for (p, &i) in points.xyz.iter().zip(&self.pixel) {
+            if prefix > 0 {
+                if self.prefix_cache.zmin.is_empty() {
+                    self.prefix_cache.zmin.resize(w * h, f32::INFINITY);
+                    for (p, &i) in points.xyz[..prefix].iter().zip(&self.prefix_cache.pixel) {
+                        if i != u32::MAX {
+                            let z = &mut self.prefix_cache.zmin[i as usize];
+                            *z = z.min(p.z);
+                        }
+                    }
+                }
+                self.zmin.copy_from_slice(&self.prefix_cache.zmin);
+            } else {
+                self.zmin.fill(f32::INFINITY);
+            }
+            for (p, &i) in points.xyz[prefix..].iter().zip(&self.pixel[prefix..]) {
                 if i != u32::MAX {
                     let z = &mut self.zmin[i as usize];
                     *z = z.min(p.z);

@@ -156,6 +156,17 @@ pub(crate) fn check_io(
     Ok(())
 }
 
+/// Copies `src` into `dst` when their lengths agree, else names `what`.
+pub(crate) fn copy_checked(
+    what: &'static str,
+    src: &[f32],
+    dst: &mut [f32],
+) -> Result<(), PolicyError> {
+    check_len(what, src.len(), dst.len())?;
+    dst.copy_from_slice(src);
+    Ok(())
+}
+
 /// Checks a buffer's length before it reaches a backend.
 pub(crate) fn check_len(what: &'static str, got: usize, want: usize) -> Result<(), PolicyError> {
     if got != want {

@@ -372,10 +372,7 @@ impl Policy {
                 why: "no observation pushed yet".into(),
             });
         }
-        let encode_s = self.timings.encode_s;
-        self.denoise_history(noise, chunk)?;
-        self.timings.encode_s = encode_s;
-        Ok(())
+        self.denoise_history(noise, chunk)
     }
 
     /// Predicts from a full window of To frames given at once (every frame
@@ -397,10 +394,8 @@ impl Policy {
             self.history[k * f..(k + 1) * f].copy_from_slice(&self.features);
         }
         self.filled = to;
-        let encode_s = t0.elapsed().as_secs_f64();
-        self.denoise_history(noise, chunk)?;
-        self.timings.encode_s = encode_s;
-        Ok(())
+        self.timings.encode_s = t0.elapsed().as_secs_f64();
+        self.denoise_history(noise, chunk)
     }
 
     /// The global condition of the current history (To × F), oldest first.
@@ -446,11 +441,9 @@ impl Policy {
             .unnormalize("action", &mut self.action_pred)?;
         let start = (self.spec.n_obs_steps - 1) * da;
         chunk.copy_from_slice(&self.action_pred[start..start + ta * da]);
-        self.timings = PredictTimings {
-            encode_s: 0.0,
-            denoise_s: t0.elapsed().as_secs_f64(),
-            unet_steps: self.scheduler.timesteps.len(),
-        };
+        // encode_s stays what the last encoding set
+        self.timings.denoise_s = t0.elapsed().as_secs_f64();
+        self.timings.unet_steps = self.scheduler.timesteps.len();
         Ok(())
     }
 

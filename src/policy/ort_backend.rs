@@ -9,7 +9,7 @@ use ort::memory::Allocator;
 use ort::session::{IoBinding, Session, builder::GraphOptimizationLevel};
 use ort::value::Tensor;
 
-use super::backend::{Backend, GraphIo, check_io, check_len, encoder_io, unet_io};
+use super::backend::{Backend, GraphIo, check_io, copy_checked, encoder_io, unet_io};
 use super::{PolicyError, PolicySpec};
 
 /// Where [`locate_onnxruntime`] looks, made explicit so it can be tested.
@@ -238,9 +238,6 @@ pub struct OrtBackend {
     library: String,
 }
 
-// SAFETY-free: every field is owned by the backend and only used through &mut self.
-// (ort's Session and tensors are Send.)
-
 impl OrtBackend {
     /// Loads `dir`'s graphs with `threads` intra-op threads and checks
     /// their inputs and outputs against `spec`.
@@ -317,17 +314,14 @@ impl Backend for OrtBackend {
         state: &[f32],
         features: &mut [f32],
     ) -> Result<(), PolicyError> {
-        let (_, p) = self.points.extract_tensor_mut();
-        check_len("encoder points", points.len(), p.len())?;
-        p.copy_from_slice(points);
-        let (_, s) = self.state.extract_tensor_mut();
-        check_len("encoder state", state.len(), s.len())?;
-        s.copy_from_slice(state);
+        copy_checked("encoder points", points, self.points.extract_tensor_mut().1)?;
+        copy_checked("encoder state", state, self.state.extract_tensor_mut().1)?;
         self.encoder.run_binding(&self.enc_bind).map_err(run_err)?;
-        let (_, f) = self.features.extract_tensor();
-        check_len("encoder features", features.len(), f.len())?;
-        features.copy_from_slice(f);
-        Ok(())
+        copy_checked(
+            "encoder features",
+            self.features.extract_tensor().1,
+            features,
+        )
     }
 
     fn denoise(
@@ -337,17 +331,14 @@ impl Backend for OrtBackend {
         global_cond: &[f32],
         out: &mut [f32],
     ) -> Result<(), PolicyError> {
-        let (_, x) = self.sample.extract_tensor_mut();
-        check_len("unet sample", sample.len(), x.len())?;
-        x.copy_from_slice(sample);
+        copy_checked("unet sample", sample, self.sample.extract_tensor_mut().1)?;
         self.timestep.extract_tensor_mut().1[0] = timestep;
-        let (_, c) = self.cond.extract_tensor_mut();
-        check_len("unet global_cond", global_cond.len(), c.len())?;
-        c.copy_from_slice(global_cond);
+        copy_checked(
+            "unet global_cond",
+            global_cond,
+            self.cond.extract_tensor_mut().1,
+        )?;
         self.unet.run_binding(&self.unet_bind).map_err(run_err)?;
-        let (_, y) = self.x0.extract_tensor();
-        check_len("unet output", out.len(), y.len())?;
-        out.copy_from_slice(y);
-        Ok(())
+        copy_checked("unet output", self.x0.extract_tensor().1, out)
     }
 }

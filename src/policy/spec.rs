@@ -1,6 +1,6 @@
 //! `policy.json`: what `tools/idp3_export.py` writes beside the two graphs.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -319,10 +319,5 @@ impl PolicySpec {
             f(&self.normalizer.agent_pos),
             f(&self.normalizer.point_cloud),
         )
-    }
-
-    /// Path of a graph named in the spec, inside `dir`.
-    pub fn graph_path(dir: &Path, file: &str) -> PathBuf {
-        dir.join(file)
     }
 }

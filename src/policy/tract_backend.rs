@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use tract_onnx::prelude::*;
 
-use super::backend::{Backend, GraphIo, check_io, check_len, encoder_io, unet_io};
+use super::backend::{Backend, GraphIo, check_io, check_len, copy_checked, encoder_io, unet_io};
 use super::{PolicyError, PolicySpec};
 
 fn graph_err(path: &Path, e: impl std::fmt::Display) -> PolicyError {
@@ -114,10 +114,7 @@ fn run(
     let result = graph.plan.run(inputs).map_err(run_err)?;
     let first = result.first().ok_or_else(|| run_err("no output"))?;
     let plain = first.try_as_plain_ram().map_err(run_err)?;
-    let view = plain.as_slice::<f32>().map_err(run_err)?;
-    check_len(what, out.len(), view.len())?;
-    out.copy_from_slice(view);
-    Ok(())
+    copy_checked(what, plain.as_slice::<f32>().map_err(run_err)?, out)
 }
 
 impl Backend for TractBackend {

@@ -244,6 +244,8 @@ pub struct FidelityRow {
     pub task: String,
     /// Source camera → deployment camera.
     pub setup: String,
+    /// Fill mode (`shrink` or `expand`).
+    pub fill: String,
     /// Ablation (`none` for the full method).
     pub ablation: String,
     /// Samples tried.

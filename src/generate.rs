@@ -7,6 +7,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -16,7 +17,10 @@ use crate::augment::{
     AugmentOptions, AugmentedDemo, DemoSpec, DeployCamera, MotionPlanner, Observer, Rejection,
     SceneParts, SkillPlan, augment, sample_specs,
 };
-use crate::camera::{CameraError, PinholeIntrinsics, ProcessingConfig, xyzrgb_rows};
+use crate::camera::{
+    CameraError, EnvExpander, ExpandParams, FillMode, PinholeIntrinsics, ProcessingConfig,
+    xyzrgb_rows,
+};
 use crate::dataset::{Rotation, StateLayout, ZarrError, ZarrWriter};
 use crate::geom::PointCloud;
 use crate::parse::ParsedSource;
@@ -59,6 +63,9 @@ pub struct GenerateOptions {
     pub min_visible_points: usize,
     /// Demos processed per parallel batch.
     pub batch: usize,
+    /// The fill mode, overriding the deployment camera profile's
+    /// `processing.fill` (`None`: the profile's).
+    pub fill: Option<FillMode>,
     /// Also write each written demo as `DIR/demo_NNNN.mcap` (Foxglove
     /// PointCloud + FrameTransforms; [`crate::dataset::mcap`]).
     pub mcap_dir: Option<PathBuf>,
@@ -74,6 +81,7 @@ impl GenerateOptions {
             rotation: Rotation::default(),
             min_visible_points: 30,
             batch: 8,
+            fill: None,
             mcap_dir: None,
         }
     }
@@ -119,6 +127,9 @@ pub struct Pipeline<'a> {
     pub intrinsics: PinholeIntrinsics,
     /// Its processing parameters.
     pub processing: ProcessingConfig,
+    /// The expand fill of the source environment (`processing.fill =
+    /// expand` with the environment and the fill step on).
+    pub expander: Option<Arc<EnvExpander>>,
     /// State layout.
     pub layout: StateLayout,
     /// Options.
@@ -152,13 +163,30 @@ impl<'a> Pipeline<'a> {
             .map(|a| a.chain.fk(&a.home).map(|p| p.rotation))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| GenerateError::Source(e.to_string()))?;
+        let mut processing = profile.processing();
+        if let Some(f) = opts.fill {
+            processing.fill = f;
+        }
+        let expander =
+            if processing.fill == FillMode::Expand && opts.parts.env && opts.parts.steps.fill {
+                let e = EnvExpander::fit(&src.env, src.env_view.clone(), ExpandParams::default())
+                    .map_err(GenerateError::Source)?;
+                tracing::info!(
+                    planes = e.planes().len(),
+                    "expand fill: environment planes fitted"
+                );
+                Some(Arc::new(e))
+            } else {
+                None
+            };
         Ok(Self {
             src,
             plan,
             planner,
             camera,
             intrinsics: profile.intrinsics,
-            processing: profile.processing(),
+            processing,
+            expander,
             layout: StateLayout {
                 rotation: opts.rotation,
                 home,
@@ -175,6 +203,7 @@ impl<'a> Pipeline<'a> {
             self.intrinsics,
             self.processing.clone(),
             self.opts.parts,
+            self.expander.clone(),
         )?)
     }
 

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, anyhow};
 use clap::Args;
 use r2rgen::augment::{AugmentOptions, Workspace};
+use r2rgen::camera::FillMode;
 use r2rgen::dataset::Rotation;
 use r2rgen::generate::{GenerateOptions, Pipeline, run};
 use r2rgen::parse::{ParseOptions, ParsedSource};
@@ -45,6 +46,11 @@ pub struct GenerateArgs {
     /// State/action rotation: rotvec_home (default), rot6d, quat.
     #[arg(long, default_value = "rotvec_home")]
     pub rotation: String,
+    /// Fill mode: shrink (crop every image to the profile's rectangle) or
+    /// expand (whole image; pixels the source never saw are filled from the
+    /// environment's planes); default: the camera profile's.
+    #[arg(long)]
+    pub fill: Option<String>,
     /// Replace an existing output.
     #[arg(long)]
     pub force: bool,
@@ -88,6 +94,12 @@ pub fn apply_ablation(
         }
     }
     Ok(())
+}
+
+/// `--fill`: `shrink`, `expand` or absent (the profile's).
+fn parse_fill(s: Option<&str>) -> anyhow::Result<Option<FillMode>> {
+    s.map(|s| FillMode::parse(s).map_err(|e| user(anyhow!("--{e}"))))
+        .transpose()
 }
 
 /// Runs `r2rgen generate`.
@@ -145,6 +157,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     );
     gen_opts.rotation = rotation;
     gen_opts.mcap_dir = args.mcap.clone();
+    gen_opts.fill = parse_fill(args.fill.as_deref())?;
     apply_ablation(args.ablate.as_deref(), &mut parse_opts, &mut gen_opts)?;
     let tp = std::time::Instant::now();
     let src = ParsedSource::new(&bundle, rig, &parse_opts).map_err(user)?;
@@ -248,6 +261,9 @@ pub struct FidelityArgs {
     /// Compare every k-th frame.
     #[arg(long, default_value_t = 5)]
     pub stride: usize,
+    /// Fill mode: shrink or expand (default: the camera profile's).
+    #[arg(long)]
+    pub fill: Option<String>,
     /// Output JSON (default fidelity_TASK.json).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -323,7 +339,7 @@ fn fidelity_rows(
     task: &TaskSpec,
     args: &FidelityArgs,
 ) -> anyhow::Result<Vec<r2rgen::eval::FidelityRow>> {
-    use r2rgen::eval::{FidelityRow, demo_fidelity};
+    use r2rgen::eval::{DemoFidelity, FidelityRow, demo_fidelity};
     let camera = match &args.camera {
         Some(c) => c.clone(),
         None => task
@@ -359,11 +375,11 @@ fn fidelity_rows(
             AugmentOptions::new(Workspace::of_task(task), args.layouts, args.seed),
             &deploy,
         );
+        gen_opts.fill = parse_fill(args.fill.as_deref())?;
         apply_ablation(ablation.as_deref(), &mut parse_opts, &mut gen_opts)?;
         let rig = builtin_rig(&task.robot).map_err(user)?;
         let src = ParsedSource::new(&bundle, rig, &parse_opts).map_err(user)?;
         let pipe = Pipeline::new(&src, gen_opts).map_err(user)?;
-        let mut obs = pipe.observer()?;
         let specs = pipe.specs();
         let sensor = r2rgen::sim::SensorModel {
             range: pipe_range(&pipe),
@@ -375,20 +391,38 @@ fn fidelity_rows(
             task.name,
             ablation.as_deref().unwrap_or("full")
         ));
+        // demos are independent: one observer per worker thread, results
+        // in spec order
+        use rayon::prelude::*;
+        let outcomes: Vec<anyhow::Result<Result<DemoFidelity, &'static str>>> = specs
+            .par_iter()
+            .map_init(
+                || pipe.observer(),
+                |obs, spec| {
+                    let obs = obs.as_mut().map_err(|e| anyhow!("{e}"))?;
+                    let r = match pipe.synthesize(spec, obs)? {
+                        Ok(g) => Ok(demo_fidelity(task, &src, &pipe, &g, &sensor, args.stride)?),
+                        Err(r) => Err(r.name()),
+                    };
+                    bar.inc(1);
+                    Ok(r)
+                },
+            )
+            .collect();
+        bar.finish_and_clear();
         let mut results = Vec::new();
         let mut rejected: BTreeMap<String, usize> = BTreeMap::new();
-        for spec in &specs {
-            match pipe.synthesize(spec, &mut obs)? {
-                Ok(g) => results.push(demo_fidelity(task, &src, &pipe, &g, &sensor, args.stride)?),
-                Err(r) => *rejected.entry(r.name().to_string()).or_default() += 1,
+        for o in outcomes {
+            match o? {
+                Ok(f) => results.push(f),
+                Err(reason) => *rejected.entry(reason.to_string()).or_default() += 1,
             }
-            bar.inc(1);
         }
-        bar.finish_and_clear();
         let n = results.len().max(1) as f64;
         rows.push(FidelityRow {
             task: task.name.clone(),
             setup: format!("{camera} -> {deploy}"),
+            fill: pipe.processing.fill.name().into(),
             ablation: ablation.clone().unwrap_or_else(|| "none".into()),
             candidates: specs.len(),
             demos: results.len(),

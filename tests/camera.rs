@@ -256,3 +256,123 @@ fn a_declared_static_prefix_changes_nothing_but_the_work() {
         assert!(cached.last_visible().len() < scene.len());
     }
 }
+
+/// A camera at `(x, 0, 1)` looking straight down at the table plane z = 0.
+fn looking_down(x: f64) -> nalgebra::Isometry3<f64> {
+    // optical x = world x, optical y = -world y, optical z = -world z
+    iso_from_xyz_rpy([x, 0.0, 1.0], [std::f64::consts::PI, 0.0, 0.0])
+}
+
+#[test]
+fn expand_fill_grows_the_table_only_where_the_source_did_not_look() {
+    use r2rgen::camera::{EnvExpander, ExpandParams, ExpandScratch, PinholeIntrinsics, SourceView};
+    let k = PinholeIntrinsics {
+        width: 160,
+        height: 120,
+        fx: 100.0,
+        fy: 100.0,
+        cx: 79.5,
+        cy: 59.5,
+    };
+    // the table x in [-0.5, 3], |y| <= 0.4; the source (x = 0) sees x up to
+    // 0.8 (its image border cuts the +x side), a robot hides x in [-0.2, 0],
+    // |y| <= 0.1, and a real hole at x in [0.3, 0.4] shows the floor far below
+    let table = |x: f64, y: f64| (-0.5..=3.0).contains(&x) && y.abs() <= 0.4;
+    let hole = |x: f64, y: f64| (0.3..=0.4).contains(&x) && y.abs() <= 0.1;
+    let robot = |x: f64, y: f64| (-0.2..=0.0).contains(&x) && y.abs() <= 0.1;
+    let world_from_src = looking_down(0.0);
+    let mut depth = vec![0f32; 160 * 120];
+    let mut env = PointCloud::with_capacity(0, true);
+    for v in 0..120 {
+        for u in 0..160 {
+            let (dx, dy) = ((u as f64 - k.cx) / k.fx, (v as f64 - k.cy) / k.fy);
+            let p = world_from_src * nalgebra::Point3::new(dx, dy, 1.0);
+            let (x, y) = (p.x, p.y);
+            let i = v * 160 + u;
+            if robot(x, y) {
+                depth[i] = 0.4;
+            } else if hole(x, y) {
+                depth[i] = 1.75;
+            } else if table(x, y) {
+                depth[i] = 1.0;
+                env.push(Vec3::new(x as f32, y as f32, 0.0), Some([200, 150, 100]));
+            }
+        }
+    }
+    let view = SourceView {
+        world_from_cam: world_from_src,
+        intrinsics: k,
+        depth_m: depth,
+    };
+    let e = EnvExpander::fit(
+        &env,
+        view,
+        ExpandParams {
+            env_voxel_m: 0.01,
+            ..ExpandParams::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(e.planes().len(), 1, "{:?}", e.planes());
+    // seen: x from -0.5 to 0.8 (the image border), |y| <= 0.4; the open
+    // +x side grows by 10 cm, the others stay
+    let ext = e.planes()[0].extent;
+    let sides = [ext[1] - ext[0], ext[3] - ext[2]];
+    assert!(
+        sides.iter().any(|s| (s - 1.39).abs() < 0.03)
+            && sides.iter().any(|s| (s - 0.8).abs() < 0.03),
+        "rectangle 1.3 m + 10 cm by 0.8 m: {ext:?}"
+    );
+    // the deployment camera moved 0.6 m along +x
+    let world_from_cam = looking_down(0.6);
+    let mut cam = env.clone();
+    cam.transform_in_place(&world_from_cam.inverse());
+    let before = cam.len();
+    let added = e.fill(
+        &mut cam,
+        &world_from_cam,
+        &k,
+        2.0,
+        &mut ExpandScratch::default(),
+    );
+    assert_eq!(cam.len(), before + added);
+    let filled: Vec<nalgebra::Point3<f64>> = cam.xyz[before..]
+        .iter()
+        .map(|p| world_from_cam * nalgebra::Point3::new(p.x as f64, p.y as f64, p.z as f64))
+        .collect();
+    assert!(
+        cam.rgb.as_ref().unwrap()[before..]
+            .iter()
+            .all(|c| *c == [200, 150, 100])
+    );
+    let count = |f: &dyn Fn(f64, f64) -> bool| filled.iter().filter(|p| f(p.x, p.y)).count();
+    for p in &filled {
+        assert!(p.z.abs() < 1e-6, "off the plane: {p}");
+        // the sides the source saw whole do not grow (1 cm margin, 1 px)
+        assert!(p.y.abs() <= 0.42 && p.x >= -0.52, "past a seen edge: {p}");
+    }
+    assert_eq!(
+        count(&|x, y| hole(x, y) && (0.32..0.38).contains(&x) && y.abs() < 0.08),
+        0,
+        "the seen hole was filled"
+    );
+    // the robot's shadow and the part beyond the source's image are filled
+    let shadow = count(&|x, y| (-0.17..-0.03).contains(&x) && y.abs() < 0.07);
+    assert!(shadow >= 80, "robot shadow: {shadow} points");
+    let beyond = count(&|x, y| (0.81..0.88).contains(&x) && y.abs() < 0.35);
+    assert!(beyond >= 300, "beyond the source image: {beyond} points");
+    assert!(filled.iter().all(|p| p.x <= 0.92), "grew past 10 cm");
+    // a second camera pose seeing only what the scan covers gets nothing
+    let mut cam0 = env.clone();
+    // (close up: the 1 cm scan is 5 px sparse here and must still count as covering)
+    let world_from_0 = iso_from_xyz_rpy([0.6, 0.0, 0.2], [std::f64::consts::PI, 0.0, 0.0]);
+    cam0.transform_in_place(&world_from_0.inverse());
+    let n0 = e.fill(
+        &mut cam0,
+        &world_from_0,
+        &k,
+        2.0,
+        &mut ExpandScratch::default(),
+    );
+    assert_eq!(n0, 0, "a covered view needs no fill");
+}

@@ -377,12 +377,14 @@ fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth()
     // ~2.5 mm apart (the measured median). Around the objects (templates,
     // no scan noise) the mean stays under 4 mm; scene-wide the environment
     // the one scan never saw (behind the moved objects and arm) adds a
-    // tail, under 6 mm. Measured: 3.9 mm scene, 2.6 mm objects.
+    // tail, under 6 mm. Measured: 3.5 mm scene, 2.6 mm objects.
     assert!(full.2 < 4.0, "object-region Chamfer {} mm", full.2);
     assert!(full.1 < 6.0, "scene Chamfer {} mm", full.1);
-    // without the z-buffer hidden points leak through: measured 2.9x / 2.7x
+    // without the z-buffer hidden points leak through: measured 3.7x scene
+    // wide; around the objects 2.7x, where both sides sit on the truth's
+    // sensor-noise floor (~2.5 mm), so that bound is 2.5x
     assert!(
-        zb.1 > 2.5 * full.1,
+        zb.1 > 3.0 * full.1,
         "z-buffer ablation {} vs {}",
         zb.1,
         full.1

@@ -3,13 +3,18 @@
 //! moved into the deployment camera and run through the one camera-aware
 //! processing function ([`crate::camera::CameraAwareProcessor`]).
 
+use std::sync::Arc;
+
 use nalgebra::Isometry3;
 
 use super::AugmentedDemo;
-use crate::camera::{CameraAwareProcessor, CameraError, CapSteps, ProcessingConfig, StaticPrefix};
+use crate::camera::{
+    CameraAwareProcessor, CameraError, CapSteps, EnvExpander, ExpandScratch, PinholeIntrinsics,
+    ProcessingConfig, StaticPrefix,
+};
 use crate::geom::PointCloud;
 use crate::parse::ParsedSource;
-use crate::robot::{CameraAttach, RigCloudSampler, RobotError};
+use crate::robot::{CameraAttach, DensityFalloff, RigCloudSampler, RobotError};
 use crate::source::CameraSetup;
 
 /// Where the deployment camera sits.
@@ -118,6 +123,12 @@ pub struct Observer {
     robot: RigCloudSampler,
     env_cam: PointCloud,
     env_for: Option<Isometry3<f64>>,
+    /// Expand fill of the environment (per camera pose, with `env_cam`).
+    expander: Option<Arc<EnvExpander>>,
+    expand_scratch: ExpandScratch,
+    intrinsics: PinholeIntrinsics,
+    /// Points the expand fill added for the current camera pose.
+    filled: usize,
     /// Bumped whenever `env_cam` changes: the processor caches its projection.
     env_version: u64,
     scene: PointCloud,
@@ -127,19 +138,30 @@ pub struct Observer {
 }
 
 impl Observer {
-    /// An observer for `src` with the deployment `camera` and `config`.
+    /// An observer for `src` with the deployment `camera` and `config`;
+    /// `expander` (the expand fill, when the configuration selects it)
+    /// extends the environment per camera pose.
     pub fn new(
         src: &ParsedSource,
         camera: DeployCamera,
-        intrinsics: crate::camera::PinholeIntrinsics,
+        intrinsics: PinholeIntrinsics,
         config: ProcessingConfig,
         parts: SceneParts,
+        expander: Option<Arc<EnvExpander>>,
     ) -> Result<Self, CameraError> {
-        let robot =
-            RigCloudSampler::new(&src.rig, 40_000.0, 11).map_err(|e| CameraError::Profile {
+        // the regenerated robot about as dense as the pixels it covers:
+        // 40k points/m² (5 mm apart, 2.5 px) at 1 m, growing with 1/d² up
+        // to the 160k drawn (0.5 m, the near end of the workspace crop);
+        // sparser, the patch z-buffer lets what is behind a near link through
+        let mut robot =
+            RigCloudSampler::new(&src.rig, 160_000.0, 11).map_err(|e| CameraError::Profile {
                 path: "rig".into(),
                 what: e.to_string(),
             })?;
+        robot.set_falloff(Some(DensityFalloff {
+            base_per_m2: 40_000.0,
+            at_m: 1.0,
+        }));
         Ok(Self {
             processor: CameraAwareProcessor::new(intrinsics, config)?,
             camera,
@@ -147,6 +169,10 @@ impl Observer {
             robot,
             env_cam: PointCloud::with_capacity(0, true),
             env_for: None,
+            expander,
+            expand_scratch: ExpandScratch::default(),
+            intrinsics,
+            filled: 0,
             env_version: 0,
             scene: PointCloud::with_capacity(0, true),
             object_ranges: Vec::new(),
@@ -181,6 +207,16 @@ impl Observer {
                 self.env_cam.clear();
                 self.env_cam
                     .extend_transformed(&src.env, &cam_from_world, [128; 3]);
+                self.filled = match &self.expander {
+                    Some(e) => e.fill(
+                        &mut self.env_cam,
+                        &world_from_cam,
+                        &self.intrinsics,
+                        self.processor.config().far_m,
+                        &mut self.expand_scratch,
+                    ),
+                    None => 0,
+                };
                 self.env_for = Some(world_from_cam);
                 self.env_version += 1;
             }
@@ -232,6 +268,12 @@ impl Observer {
             self.visible.push(hi - lo);
         }
         Ok(())
+    }
+
+    /// Points the expand fill added to the environment for the last
+    /// frame's camera pose (0 without expand fill).
+    pub fn expand_filled_points(&self) -> usize {
+        self.filled
     }
 
     /// Per object, points of its cloud that survived the CAP steps in the

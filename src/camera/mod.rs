@@ -4,17 +4,19 @@
 //! forward, metres) and camera mounts (exterior on the base, or wrist).
 
 mod depth;
+mod expand;
 mod intrinsics;
 mod mount;
 mod process;
 mod profile;
 
 pub use depth::{DepthImage, DepthUnprojector};
+pub use expand::{EnvExpander, ExpandParams, ExpandScratch, SourceView, SupportPlane};
 pub use intrinsics::{DepthRange, PinholeIntrinsics};
 pub use mount::CameraMount;
 pub use process::{
-    CameraAwareProcessor, CapSteps, CapTimings, PixelRect, ProcessingConfig, StaticPrefix,
-    xyzrgb_rows,
+    CameraAwareProcessor, CapSteps, CapTimings, FillMode, PixelRect, ProcessingConfig,
+    StaticPrefix, xyzrgb_rows,
 };
 pub use profile::{CameraProfile, builtin_profile, builtin_profile_names};
 

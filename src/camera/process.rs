@@ -63,8 +63,15 @@ pub struct ProcessingConfig {
     /// Depth margin (metres) within which points of one surface do not hide each other.
     #[serde(default = "default_margin")]
     pub zbuffer_margin_m: f32,
+    /// Fill mode: `shrink` (default) crops generated and live images alike
+    /// to `shrink`; `expand` keeps the whole image and fills what the
+    /// source never saw from the environment's planes (generation only,
+    /// [`crate::camera::EnvExpander`]).
+    #[serde(default)]
+    pub fill: FillMode,
     /// Shrink fill: only points projecting inside this rectangle are kept,
     /// in generation and on live frames alike. `None` keeps the whole image.
+    /// Unused with `fill = "expand"`.
     #[serde(default)]
     pub shrink: Option<PixelRect>,
     /// Workspace crop: nearest optical-axis depth kept (metres).
@@ -77,6 +84,37 @@ pub struct ProcessingConfig {
     /// Points per observation (iDP3: 4096): uniform choice or zero padding.
     #[serde(default = "default_points")]
     pub points: usize,
+}
+
+/// How the image is filled after the z-buffer (R2RGen's fill step).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FillMode {
+    /// Crop every image, generated and live, to the profile's `shrink` rectangle.
+    #[default]
+    Shrink,
+    /// Keep the whole image; generation fills the pixels the source never
+    /// saw by extending the environment's planes.
+    Expand,
+}
+
+impl FillMode {
+    /// `shrink` or `expand`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Shrink => "shrink",
+            Self::Expand => "expand",
+        }
+    }
+
+    /// Parses `shrink` or `expand`; the error names the accepted values.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        match s {
+            "shrink" => Ok(Self::Shrink),
+            "expand" => Ok(Self::Expand),
+            other => Err(format!("fill: expected shrink or expand, got {other:?}")),
+        }
+    }
 }
 
 fn default_radius() -> u32 {
@@ -103,6 +141,7 @@ impl ProcessingConfig {
             zbuffer_radius_px: default_radius(),
             zbuffer_radius_range: default_radius_range(),
             zbuffer_margin_m: default_margin(),
+            fill: FillMode::Shrink,
             shrink: None,
             near_m,
             far_m,
@@ -166,7 +205,8 @@ pub struct CapSteps {
     pub crop: bool,
     /// Patch z-buffer (occlusion).
     pub zbuffer: bool,
-    /// Shrink fill (the profile's rectangle).
+    /// Fill: the shrink rectangle, or the expand fill of the environment
+    /// (whichever the configuration's `fill` selects).
     pub fill: bool,
 }
 
@@ -429,7 +469,11 @@ impl CameraAwareProcessor {
         }
         let r = self.config.zbuffer_radius_px as usize;
         patch_min(&self.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
-        let rect = self.config.shrink.unwrap_or(PixelRect {
+        let shrink = match self.config.fill {
+            FillMode::Shrink => self.config.shrink,
+            FillMode::Expand => None,
+        };
+        let rect = shrink.unwrap_or(PixelRect {
             u0: 0,
             v0: 0,
             u1: k.width,
@@ -586,7 +630,10 @@ impl CameraAwareProcessor {
             patch_min(&self.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
         }
         let margin = self.config.zbuffer_margin_m;
-        let rect = if steps.fill { self.config.shrink } else { None };
+        let rect = match (steps.fill, self.config.fill) {
+            (true, FillMode::Shrink) => self.config.shrink,
+            _ => None,
+        };
         self.kept.clear();
         self.kept_index.clear();
         let (kx, kc) = (

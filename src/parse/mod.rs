@@ -145,6 +145,10 @@ pub struct ParsedSource {
     pub objects: Vec<SourceObject>,
     /// Environment cloud, world frame, coloured, without the robot.
     pub env: PointCloud,
+    /// The view the environment was scanned from (the source camera at
+    /// frame 0 and the empty scene's depth, metres): what the source saw,
+    /// for the expand fill.
+    pub env_view: crate::camera::SourceView,
     /// Recordings of the trajectory (1 to 3).
     pub replays: Vec<Replay>,
     /// Segments with their frame ranges.
@@ -405,6 +409,16 @@ impl ParsedSource {
                 segment: s.clone(),
             })
             .collect();
+        let env_view = crate::camera::SourceView {
+            world_from_cam: world_from_cam[0],
+            intrinsics: k,
+            depth_m: bundle
+                .empty_scene
+                .depth_mm
+                .iter()
+                .map(|d| *d as f32 * 1e-3)
+                .collect(),
+        };
         Ok(Self {
             rig,
             camera_setup: setup.camera.setup,
@@ -416,6 +430,7 @@ impl ParsedSource {
             world_from_cam,
             objects,
             env,
+            env_view,
             replays,
             segments,
             frames,

@@ -20,6 +20,24 @@ pub struct LinkSamples {
     pub points: Vec<Vec3>,
     /// Colour of each sample (the visual's material colour).
     pub rgb: Vec<Rgb>,
+    /// Centre of the samples' bounding sphere (link frame, metres).
+    pub centre: Vec3,
+    /// Radius of that sphere (metres).
+    pub radius: f32,
+}
+
+/// Camera-distance-dependent density: a link at distance `d` from the
+/// camera needs `base_per_m2 × (at_m / d)²` points per m² to look as dense
+/// as the pixels it covers (its pixel footprint shrinks with `d²`).
+/// [`ArmCloudSampler::sample_into`] then takes that prefix of the link's
+/// samples (drawn in random order, so any prefix is uniform), up to all of
+/// them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DensityFalloff {
+    /// Density at `at_m` (points per m²).
+    pub base_per_m2: f64,
+    /// Reference distance (metres).
+    pub at_m: f64,
 }
 
 /// Samples the visual surfaces of a robot model: for each link,
@@ -34,6 +52,7 @@ pub struct ArmCloudSampler {
     links: Vec<LinkSamples>,
     density: f64,
     total: usize,
+    falloff: Option<DensityFalloff>,
 }
 
 impl ArmCloudSampler {
@@ -65,11 +84,31 @@ impl ArmCloudSampler {
                 rgb.resize(points.len().max(before), *colour);
             }
             if !points.is_empty() {
+                // one random order over all of the link's parts: any prefix
+                // is a uniform subsample (the density falloff takes prefixes)
+                for i in (1..points.len()).rev() {
+                    let j = rng.random_range(0..=i);
+                    points.swap(i, j);
+                    rgb.swap(i, j);
+                }
+                let lo = points
+                    .iter()
+                    .fold(Vec3::splat(f32::INFINITY), |a, p| a.min(*p));
+                let hi = points
+                    .iter()
+                    .fold(Vec3::splat(f32::NEG_INFINITY), |a, p| a.max(*p));
+                let centre = 0.5 * (lo + hi);
+                let radius = points
+                    .iter()
+                    .map(|p| p.distance(centre))
+                    .fold(0.0f32, f32::max);
                 total += points.len();
                 links.push(LinkSamples {
                     link: li,
                     points,
                     rgb,
+                    centre,
+                    radius,
                 });
             }
         }
@@ -77,6 +116,7 @@ impl ArmCloudSampler {
             links,
             density: density_per_m2,
             total,
+            falloff: None,
         })
     }
 
@@ -90,7 +130,13 @@ impl ArmCloudSampler {
         self.density
     }
 
-    /// Number of points of one arm cloud.
+    /// Draws fewer points for links far from the camera: with a falloff,
+    /// [`Self::sample_into`]'s `frame` must be a camera's optical frame.
+    pub fn set_falloff(&mut self, falloff: Option<DensityFalloff>) {
+        self.falloff = falloff;
+    }
+
+    /// Number of points of one arm cloud (all samples).
     pub fn len(&self) -> usize {
         self.total
     }
@@ -103,7 +149,9 @@ impl ArmCloudSampler {
     /// Appends the cloud at link poses `root_from_link` (from
     /// [`RobotModel::link_poses_into`]) to `out`, in frame `frame` given
     /// `frame_from_root` (identity for the model's root frame). `out` keeps
-    /// its colour choice; coloured clouds get the material colours.
+    /// its colour choice; coloured clouds get the material colours. With a
+    /// [`DensityFalloff`], each link contributes the prefix of its samples
+    /// its distance from the frame's origin (the camera) calls for.
     pub fn sample_into(
         &self,
         root_from_link: &[Isometry3<f64>],
@@ -116,10 +164,18 @@ impl ArmCloudSampler {
                 continue;
             };
             let m = affine_f32(&(frame_from_root * pose));
+            let n = match self.falloff {
+                Some(f) => {
+                    let d = (m.transform_point3(ls.centre).length() - ls.radius).max(0.05) as f64;
+                    let want = f.base_per_m2 * (f.at_m / d).powi(2) / self.density;
+                    ((want.min(1.0) * ls.points.len() as f64).ceil() as usize).min(ls.points.len())
+                }
+                None => ls.points.len(),
+            };
             out.xyz
-                .extend(ls.points.iter().map(|p| m.transform_point3(*p)));
+                .extend(ls.points[..n].iter().map(|p| m.transform_point3(*p)));
             if let Some(c) = out.rgb.as_mut() {
-                c.extend_from_slice(&ls.rgb);
+                c.extend_from_slice(&ls.rgb[..n]);
             }
         }
     }

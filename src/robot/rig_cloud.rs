@@ -43,6 +43,14 @@ impl RigCloudSampler {
         })
     }
 
+    /// Camera-distance-dependent density for every arm and the base
+    /// ([`super::DensityFalloff`]; `sample_into`'s frame is then a camera's).
+    pub fn set_falloff(&mut self, falloff: Option<super::DensityFalloff>) {
+        for a in self.arms.iter_mut().chain(self.base.as_mut()) {
+            a.set_falloff(falloff);
+        }
+    }
+
     /// Points of one full rig cloud.
     pub fn len(&self) -> usize {
         self.arms.iter().map(|a| a.len()).sum::<usize>() + self.base.as_ref().map_or(0, |b| b.len())

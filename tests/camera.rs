@@ -376,3 +376,39 @@ fn expand_fill_grows_the_table_only_where_the_source_did_not_look() {
     );
     assert_eq!(n0, 0, "a covered view needs no fill");
 }
+
+#[test]
+fn live_frames_keep_the_whole_image_with_expand_fill_and_the_rectangle_with_shrink() {
+    use r2rgen::camera::{CameraAwareProcessor, FillMode};
+    let p = builtin_profile("femto_bolt_nfov").unwrap();
+    let k = p.intrinsics;
+    let rect = p.processing().shrink.unwrap();
+    let depth = DepthImage::Millimetres {
+        width: k.width,
+        height: k.height,
+        data: vec![1000; (k.width * k.height) as usize],
+    };
+    let kept = |fill: FillMode| {
+        let mut cfg = p.processing();
+        cfg.fill = fill;
+        let mut proc_ = CameraAwareProcessor::new(k, cfg).unwrap();
+        let mut out = PointCloud::new();
+        proc_.process_depth(&depth, None, 0, &mut out).unwrap();
+        assert_eq!(out.len(), 4096);
+        proc_.last_kept_indices().to_vec()
+    };
+    let inside = |i: &u32| rect.contains(i % k.width, i / k.width);
+    let shrink = kept(FillMode::Shrink);
+    assert!(!shrink.is_empty() && shrink.iter().all(inside));
+    let expand = kept(FillMode::Expand);
+    assert_eq!(
+        expand.len(),
+        (k.width * k.height) as usize,
+        "every pixel of a flat 1 m frame"
+    );
+    assert!(
+        FillMode::parse("grow")
+            .unwrap_err()
+            .contains("shrink or expand")
+    );
+}

@@ -86,6 +86,16 @@ fn place_bottle_source(replays: usize) -> (TaskSpec, Bundle) {
     (task, b)
 }
 
+/// `b` pre-processed with the default options on its task's rig.
+fn parsed(task: &TaskSpec, b: &Bundle) -> ParsedSource {
+    ParsedSource::new(
+        b,
+        builtin_rig(&task.robot).unwrap(),
+        &ParseOptions::default(),
+    )
+    .unwrap()
+}
+
 fn workspace(task: &TaskSpec) -> Workspace {
     Workspace {
         regions: task
@@ -327,12 +337,7 @@ fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth()
     let (task, b) = place_bottle_source(1);
     let mut rows = Vec::new();
     for ablate in [None, Some("zbuffer")] {
-        let src = ParsedSource::new(
-            &b,
-            builtin_rig(&task.robot).unwrap(),
-            &ParseOptions::default(),
-        )
-        .unwrap();
+        let src = parsed(&task, &b);
         let mut opts =
             GenerateOptions::new(AugmentOptions::new(workspace(&task), 1, 1), "exterior");
         if ablate.is_some() {
@@ -402,12 +407,7 @@ fn a_generated_demo_as_mcap_holds_its_clouds_and_frame_tree() {
     use foxglove::Decode;
     use foxglove::messages::{FrameTransforms, PointCloud as FoxCloud};
     let (task, b) = place_bottle_source(1);
-    let src = ParsedSource::new(
-        &b,
-        builtin_rig(&task.robot).unwrap(),
-        &ParseOptions::default(),
-    )
-    .unwrap();
+    let src = parsed(&task, &b);
     let pipe = Pipeline::new(
         &src,
         GenerateOptions::new(AugmentOptions::new(workspace(&task), 1, 0), "exterior"),
@@ -463,4 +463,41 @@ fn a_generated_demo_as_mcap_holds_its_clouds_and_frame_tree() {
         }
     }
     assert_eq!((clouds, tfs), (g.demo.len(), g.demo.len()));
+}
+
+#[test]
+fn expand_fill_fits_the_tabletop_and_fills_the_generated_frames() {
+    use r2rgen::camera::FillMode;
+    let (task, b) = place_bottle_source(1);
+    let src = parsed(&task, &b);
+    let filled = |fill: FillMode| {
+        let mut opts =
+            GenerateOptions::new(AugmentOptions::new(workspace(&task), 1, 0), "exterior");
+        opts.fill = Some(fill);
+        let pipe = Pipeline::new(&src, opts).unwrap();
+        if let Some(e) = &pipe.expander {
+            // the tabletop is the world's z = 0 plane
+            assert!(
+                e.planes()
+                    .iter()
+                    .any(|p| p.plane.normal.z.abs() > 0.999 && p.plane.offset.abs() < 0.003),
+                "{:?}",
+                e.planes()
+            );
+        }
+        let mut obs = pipe.observer().unwrap();
+        let g = pipe
+            .specs()
+            .iter()
+            .find_map(|s| pipe.synthesize(s, &mut obs).unwrap().ok())
+            .unwrap();
+        let mut out = PointCloud::new();
+        obs.observe(&src, &g.demo, 0, 1, &mut out).unwrap();
+        assert_eq!(out.len(), pipe.processing.points);
+        (pipe.expander.is_some(), obs.expand_filled_points())
+    };
+    assert_eq!(filled(FillMode::Shrink), (false, 0));
+    // the moved base sees table and floor the one scan never covered
+    let (fitted, n) = filled(FillMode::Expand);
+    assert!(fitted && n > 1000, "{n} points filled");
 }

@@ -400,3 +400,39 @@ fn rig_file_errors_name_the_file_and_field() {
         );
     }
 }
+
+#[test]
+fn density_falloff_takes_more_of_a_link_the_nearer_the_camera() {
+    use r2rgen::robot::DensityFalloff;
+    let rig = builtin_rig("ur5e").unwrap();
+    let arm = &rig.arms[0];
+    let mut s = ArmCloudSampler::new(&arm.model, &[], 160_000.0, 7).unwrap();
+    let poses = arm
+        .model
+        .link_poses(&arm.model_q(&arm.home, 0.06).unwrap())
+        .unwrap();
+    // the camera d metres along +x of the arm's base, as the frame's origin
+    let at = |s: &ArmCloudSampler, d: f64| {
+        let mut out = PointCloud::with_capacity(0, true);
+        let cam_from_root = Isometry3::translation(-d, 0.0, 0.0);
+        s.sample_into(&poses, &cam_from_root, &mut out);
+        out
+    };
+    let all = at(&s, 3.0).len();
+    assert_eq!(all, s.len(), "without a falloff every sample is drawn");
+    s.set_falloff(Some(DensityFalloff {
+        base_per_m2: 40_000.0,
+        at_m: 1.0,
+    }));
+    let (near, mid, far) = (at(&s, 1.0).len(), at(&s, 2.0).len(), at(&s, 4.0).len());
+    assert!(
+        near <= all && mid < near && far < mid,
+        "{near} {mid} {far} of {all}"
+    );
+    // about (2/4)² = 1/4 at twice the distance, once every link is far
+    let ratio = far as f64 / mid as f64;
+    assert!((0.2..0.4).contains(&ratio), "4 m / 2 m: {ratio}");
+    // a drawn prefix keeps its colours aligned with its points
+    let c = at(&s, 2.0);
+    assert_eq!(c.rgb.as_ref().unwrap().len(), c.len());
+}

@@ -126,7 +126,6 @@ pub struct Observer {
     /// Expand fill of the environment (per camera pose, with `env_cam`).
     expander: Option<Arc<EnvExpander>>,
     expand_scratch: ExpandScratch,
-    intrinsics: PinholeIntrinsics,
     /// Points the expand fill added for the current camera pose.
     filled: usize,
     /// Bumped whenever `env_cam` changes: the processor caches its projection.
@@ -171,7 +170,6 @@ impl Observer {
             env_for: None,
             expander,
             expand_scratch: ExpandScratch::default(),
-            intrinsics,
             filled: 0,
             env_version: 0,
             scene: PointCloud::with_capacity(0, true),
@@ -211,7 +209,7 @@ impl Observer {
                     Some(e) => e.fill(
                         &mut self.env_cam,
                         &world_from_cam,
-                        &self.intrinsics,
+                        self.processor.intrinsics(),
                         self.processor.config().far_m,
                         &mut self.expand_scratch,
                     ),

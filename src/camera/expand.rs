@@ -245,17 +245,14 @@ impl EnvExpander {
     /// margin.
     fn seen_free(&self, p: &Point3<f64>) -> bool {
         let q = self.view.world_from_cam.inverse_transform_point(p);
-        if q.z <= 0.0 {
-            return false;
-        }
         let k = &self.view.intrinsics;
-        let u = (q.x / q.z * k.fx + k.cx + 0.5).floor();
-        let v = (q.y / q.z * k.fy + k.cy + 0.5).floor();
-        if u < 0.0 || v < 0.0 || u >= k.width as f64 || v >= k.height as f64 {
-            return false;
+        match k.project_to_pixel(Vec3::new(q.x as f32, q.y as f32, q.z as f32)) {
+            Some((u, v, _)) => {
+                let d = self.view.depth_m[v as usize * k.width as usize + u as usize] as f64;
+                d > 0.0 && q.z < d - self.params.free_margin_m
+            }
+            None => false,
         }
-        let d = self.view.depth_m[v as usize * k.width as usize + u as usize] as f64;
-        d > 0.0 && q.z < d - self.params.free_margin_m
     }
 
     /// Appends to `env_cam` (the environment in the optical frame of a
@@ -375,12 +372,10 @@ fn rectangle(
     let k = &view.intrinsics;
     let at_border = |p: &Point3<f64>| {
         let q = view.world_from_cam.inverse_transform_point(p);
-        if q.z <= 0.0 {
+        let Some((u, v, _)) = k.project(Vec3::new(q.x as f32, q.y as f32, q.z as f32)) else {
             return true;
-        }
-        let u = q.x / q.z * k.fx + k.cx;
-        let v = q.y / q.z * k.fy + k.cy;
-        let b = params.border_px;
+        };
+        let (u, v, b) = (u as f64, v as f64, params.border_px);
         u < b || v < b || u > k.width as f64 - 1.0 - b || v > k.height as f64 - 1.0 - b
     };
     let band = 0.03;
@@ -416,20 +411,15 @@ fn coverage(
     scratch: &mut ExpandScratch,
 ) {
     let (w, h) = (k.width as usize, k.height as usize);
-    let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
+    let fx = k.fx as f32;
     scratch.marks.clear();
     scratch.marks.resize(w * h, 0);
     for (i, p) in cloud.xyz.iter().enumerate() {
-        if !(p.z > 0.0 && p.is_finite()) {
+        let Some((u, v, z)) = k.project_to_pixel(*p) else {
             continue;
-        }
-        let u = (p.x / p.z).mul_add(fx, cx) + 0.5;
-        let v = (p.y / p.z).mul_add(fy, cy) + 0.5;
-        if !(u >= 0.0 && v >= 0.0 && (u as usize) < w && (v as usize) < h) {
-            continue;
-        }
+        };
         let r = spacing.get(i).map_or(r_min, |s| {
-            ((0.5 * s * fx / p.z).ceil() as u32 + 1).clamp(r_min, 16)
+            ((0.5 * s * fx / z).ceil() as u32 + 1).clamp(r_min, 16)
         }) as usize;
         let (u, v) = (u as usize, v as usize);
         let (u0, u1) = (u.saturating_sub(r), (u + r + 1).min(w));

@@ -17,27 +17,89 @@ use crate::sim::episode::Episode;
 use crate::sim::raster::{RenderTarget, TriangleSoup};
 use crate::sim::task::{TablePose, TaskSpec, yaw_of};
 
-/// The outcome of one demo. Distances compare the voxel-grid clouds of
-/// the generated and the rendered observation (the same processing on both
-/// sides), each voxel representative against the other side's dense
-/// pre-voxel cloud ([`crate::geom::chamfer_against`]).
+/// Chamfer figures of generated against true observations. Distances
+/// compare the voxel-grid clouds of the generated and the rendered
+/// observation (the same processing on both sides), each voxel
+/// representative against the other side's dense pre-voxel cloud
+/// ([`crate::geom::chamfer_against`]); means over the checked frames (of
+/// one demo, or of a row's demos).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct FidelityStats {
+    /// Symmetric mean Chamfer distance (mm).
+    pub chamfer_mean_mm: f64,
+    /// Symmetric median Chamfer distance (mm).
+    pub chamfer_median_mm: f64,
+    /// Fraction of generated points within 5 mm of the truth.
+    pub within_5mm: f64,
+    /// Mean Chamfer (mm) restricted to points within 3 cm of a task object
+    /// (the part of the scene augmentation moves).
+    pub object_chamfer_mean_mm: f64,
+    /// Object-region fraction of generated points within 5 mm of the truth.
+    pub object_within_5mm: f64,
+}
+
+impl FidelityStats {
+    /// The field-wise mean of `all` (zeros when empty).
+    pub fn mean<'a>(all: impl IntoIterator<Item = &'a FidelityStats>) -> Self {
+        let (mut m, mut n) = (Self::default(), 0usize);
+        for s in all {
+            m.chamfer_mean_mm += s.chamfer_mean_mm;
+            m.chamfer_median_mm += s.chamfer_median_mm;
+            m.within_5mm += s.within_5mm;
+            m.object_chamfer_mean_mm += s.object_chamfer_mean_mm;
+            m.object_within_5mm += s.object_within_5mm;
+            n += 1;
+        }
+        let k = n.max(1) as f64;
+        Self {
+            chamfer_mean_mm: m.chamfer_mean_mm / k,
+            chamfer_median_mm: m.chamfer_median_mm / k,
+            within_5mm: m.within_5mm / k,
+            object_chamfer_mean_mm: m.object_chamfer_mean_mm / k,
+            object_within_5mm: m.object_within_5mm / k,
+        }
+    }
+}
+
+/// Per-frame sums behind a [`FidelityStats`].
+#[derive(Debug, Default)]
+struct StatsSum {
+    scene: FidelityStats,
+    scene_frames: usize,
+    object_frames: usize,
+}
+
+impl StatsSum {
+    fn finish(&self) -> FidelityStats {
+        let (c, o) = (
+            self.scene_frames.max(1) as f64,
+            self.object_frames.max(1) as f64,
+        );
+        FidelityStats {
+            chamfer_mean_mm: self.scene.chamfer_mean_mm / c,
+            chamfer_median_mm: self.scene.chamfer_median_mm / c,
+            within_5mm: self.scene.within_5mm / c,
+            object_chamfer_mean_mm: self.scene.object_chamfer_mean_mm / o,
+            object_within_5mm: self.scene.object_within_5mm / o,
+        }
+    }
+}
+
+/// The outcome of one demo.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DemoFidelity {
     /// The task's success predicate after the open-loop replay.
     pub success: bool,
     /// Why the replay stopped early (IK or joint-step error), if it did.
     pub replay_error: Option<String>,
-    /// Mean over checked frames of the symmetric mean Chamfer distance (mm).
-    pub chamfer_mean_mm: f64,
-    /// Mean over checked frames of the symmetric median Chamfer distance (mm).
-    pub chamfer_median_mm: f64,
-    /// Mean over checked frames of the fraction of generated points within 5 mm of the truth.
-    pub within_5mm: f64,
-    /// The same three numbers restricted to points within 3 cm of a task
-    /// object (the part of the scene augmentation moves): mean Chamfer (mm).
-    pub object_chamfer_mean_mm: f64,
-    /// Object-region fraction of generated points within 5 mm of the truth.
-    pub object_within_5mm: f64,
+    /// Against the truth as the sensor model captures it (noise, edge
+    /// dropouts): how realistic the generated cloud is.
+    pub sensor: FidelityStats,
+    /// Against the exact rendered depth (no sensor noise): the generation's
+    /// geometric error alone. The sensor's noise (about 2.2 mm at the
+    /// table) is a floor under every variant in `sensor`, which hides the
+    /// differences between them; here it is absent on the truth side.
+    pub exact: FidelityStats,
     /// Frames compared.
     pub frames_checked: usize,
 }
@@ -134,8 +196,9 @@ pub fn demo_fidelity(
     let mut truth = PointCloud::with_capacity(n, true);
     let mut observer = pipe.observer()?;
     let mut scratch = PointCloud::with_capacity(n, true);
-    let (mut mean, mut median, mut within, mut checked) = (0.0, 0.0, 0.0, 0usize);
-    let (mut omean, mut owithin, mut ochecked) = (0.0, 0.0, 0usize);
+    let exact_sensor = SensorModel::exact(sensor.range);
+    let mut sums = [StatsSum::default(), StatsSum::default()];
+    let mut checked = 0usize;
     let templates: Vec<PointCloud> = task
         .objects
         .iter()
@@ -166,50 +229,52 @@ pub fn demo_fidelity(
             ep.world()
                 .render(&world_from_cam.inverse(), &k, &mut soup, &mut target)
                 .map_err(|e| err(e.to_string()))?;
-            let depth: DepthImage = sensor.capture(&target, g.demo.spec.seed ^ t as u64);
-            processor.process_depth(
-                &depth,
-                Some(&target.rgb),
-                g.demo.spec.seed ^ t as u64,
-                &mut truth,
-            )?;
-            // the deterministic part of the preprocessing (voxel grid) on
-            // both sides, each voxel representative measured against the
-            // other side's dense cloud (after the same crops): the score is
-            // then the surfaces' disagreement, not the 5 mm voxel spacing
-            let real = processor.last_voxels().xyz.clone();
-            let real_dense = processor.last_cropped().xyz.clone();
             observer.observe(src, demo, t, g.demo.spec.seed ^ t as u64, &mut scratch)?;
             let generated = observer.processor().last_voxels().xyz.clone();
             let generated_dense = observer.processor().last_cropped().xyz.clone();
-            if let Some((m, md, w)) = stats(&generated, &generated_dense, &real, &real_dense) {
-                mean += m;
-                median += md;
-                within += w;
-                checked += 1;
-            }
             // around the task objects (true poses, camera frame)
             let cam_from_world = world_from_cam.inverse();
             let mut objs = PointCloud::new();
             for (tmpl, p) in templates.iter().zip(ep.object_poses()) {
                 objs.extend_transformed(tmpl, &(cam_from_world * p), [0; 3]);
             }
-            if let Ok(nn) = crate::geom::NearestNeighbors::build(&objs.xyz) {
-                let near = |v: &[glam::Vec3]| -> Vec<glam::Vec3> {
+            let nn = crate::geom::NearestNeighbors::build(&objs.xyz).ok();
+            let near = |v: &[glam::Vec3]| -> Vec<glam::Vec3> {
+                nn.as_ref().map_or_else(Vec::new, |nn| {
                     v.iter()
                         .copied()
                         .filter(|p| nn.nearest(*p).1 < 0.03)
                         .collect()
-                };
-                if let Some((m, _, w)) = stats(
-                    &near(&generated),
-                    &near(&generated_dense),
-                    &near(&real),
-                    &near(&real_dense),
-                ) {
-                    omean += m;
-                    owithin += w;
-                    ochecked += 1;
+                })
+            };
+            let (gen_near, gen_dense_near) = (near(&generated), near(&generated_dense));
+            checked += 1;
+            for (model, sum) in [sensor, &exact_sensor].into_iter().zip(&mut sums) {
+                let depth: DepthImage = model.capture(&target, g.demo.spec.seed ^ t as u64);
+                processor.process_depth(
+                    &depth,
+                    Some(&target.rgb),
+                    g.demo.spec.seed ^ t as u64,
+                    &mut truth,
+                )?;
+                // the deterministic part of the preprocessing (voxel grid) on
+                // both sides, each voxel representative measured against the
+                // other side's dense cloud (after the same crops): the score
+                // is then the surfaces' disagreement, not the 5 mm voxel spacing
+                let real = &processor.last_voxels().xyz;
+                let real_dense = &processor.last_cropped().xyz;
+                if let Some((m, md, w)) = stats(&generated, &generated_dense, real, real_dense) {
+                    sum.scene.chamfer_mean_mm += m;
+                    sum.scene.chamfer_median_mm += md;
+                    sum.scene.within_5mm += w;
+                    sum.scene_frames += 1;
+                }
+                if let Some((m, _, w)) =
+                    stats(&gen_near, &gen_dense_near, &near(real), &near(real_dense))
+                {
+                    sum.scene.object_chamfer_mean_mm += m;
+                    sum.scene.object_within_5mm += w;
+                    sum.object_frames += 1;
                 }
             }
         }
@@ -224,15 +289,11 @@ pub fn demo_fidelity(
             }
         }
     }
-    let c = checked.max(1) as f64;
     Ok(DemoFidelity {
         success: replay_error.is_none() && ep.succeeded(),
         replay_error,
-        chamfer_mean_mm: mean / c,
-        chamfer_median_mm: median / c,
-        within_5mm: within / c,
-        object_chamfer_mean_mm: omean / ochecked.max(1) as f64,
-        object_within_5mm: owithin / ochecked.max(1) as f64,
+        sensor: sums[0].finish(),
+        exact: sums[1].finish(),
         frames_checked: checked,
     })
 }
@@ -254,16 +315,10 @@ pub struct FidelityRow {
     pub demos: usize,
     /// Fraction of generated demos whose open-loop replay succeeds.
     pub success_rate: f64,
-    /// Mean Chamfer (mm), averaged over demos.
-    pub chamfer_mean_mm: f64,
-    /// Median Chamfer (mm), averaged over demos.
-    pub chamfer_median_mm: f64,
-    /// Fraction of generated points within 5 mm of the truth.
-    pub within_5mm: f64,
-    /// Object-region mean Chamfer (mm).
-    pub object_chamfer_mean_mm: f64,
-    /// Object-region fraction within 5 mm.
-    pub object_within_5mm: f64,
+    /// Against the sensor model's truth, averaged over demos.
+    pub sensor: FidelityStats,
+    /// Against the exact rendered depth, averaged over demos.
+    pub exact: FidelityStats,
     /// Rejected samples by reason ([`crate::augment::Rejection::name`]).
     pub rejected: std::collections::BTreeMap<String, usize>,
 }

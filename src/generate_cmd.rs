@@ -284,7 +284,7 @@ pub fn record_source(
         seed,
         layout: Some(task.default_layout()),
         sensor: r2rgen::sim::SensorModel::default(),
-        template_density: 40_000.0,
+        template_density: r2rgen::sim::record::TEMPLATE_DENSITY,
     };
     record(task, rig, &opts, |_| {}).map_err(user)
 }
@@ -339,7 +339,7 @@ fn fidelity_rows(
     task: &TaskSpec,
     args: &FidelityArgs,
 ) -> anyhow::Result<Vec<r2rgen::eval::FidelityRow>> {
-    use r2rgen::eval::{DemoFidelity, FidelityRow, demo_fidelity};
+    use r2rgen::eval::{DemoFidelity, FidelityRow, FidelityStats, demo_fidelity};
     let camera = match &args.camera {
         Some(c) => c.clone(),
         None => task
@@ -427,15 +427,8 @@ fn fidelity_rows(
             candidates: specs.len(),
             demos: results.len(),
             success_rate: results.iter().filter(|r| r.success).count() as f64 / n,
-            chamfer_mean_mm: results.iter().map(|r| r.chamfer_mean_mm).sum::<f64>() / n,
-            chamfer_median_mm: results.iter().map(|r| r.chamfer_median_mm).sum::<f64>() / n,
-            within_5mm: results.iter().map(|r| r.within_5mm).sum::<f64>() / n,
-            object_chamfer_mean_mm: results
-                .iter()
-                .map(|r| r.object_chamfer_mean_mm)
-                .sum::<f64>()
-                / n,
-            object_within_5mm: results.iter().map(|r| r.object_within_5mm).sum::<f64>() / n,
+            sensor: FidelityStats::mean(results.iter().map(|r| &r.sensor)),
+            exact: FidelityStats::mean(results.iter().map(|r| &r.exact)),
             rejected,
         });
     }
@@ -454,7 +447,7 @@ fn print_fidelity(rows: &[r2rgen::eval::FidelityRow]) {
         }
     };
     eprintln!(
-        "{:<14} {:<22} {:<11} {:>6} {:>8} {:>10} {:>10} {:>8} {:>10} {:>8}  rejected",
+        "{:<14} {:<22} {:<11} {:>6} {:>8} {:>10} {:>10} {:>8} {:>10} {:>8} {:>10} {:>10}  rejected",
         "task",
         "setup",
         "ablation",
@@ -464,7 +457,9 @@ fn print_fidelity(rows: &[r2rgen::eval::FidelityRow]) {
         "median mm",
         "<5 mm",
         "obj mm",
-        "obj<5mm"
+        "obj<5mm",
+        "exact mm",
+        "exact obj"
     );
     for r in rows {
         let d = r.demos;
@@ -475,17 +470,19 @@ fn print_fidelity(rows: &[r2rgen::eval::FidelityRow]) {
             .map(|(k, n)| format!("{k} {n}"))
             .collect();
         eprintln!(
-            "{:<14} {:<22} {:<11} {:>6} {:>8} {:>10} {:>10} {:>8} {:>10} {:>8}  {}",
+            "{:<14} {:<22} {:<11} {:>6} {:>8} {:>10} {:>10} {:>8} {:>10} {:>8} {:>10} {:>10}  {}",
             r.task,
             r.setup,
             r.ablation,
             format!("{}/{}", r.demos, r.candidates),
             fig(d, r.success_rate, true),
-            fig(d, r.chamfer_mean_mm, false),
-            fig(d, r.chamfer_median_mm, false),
-            fig(d, r.within_5mm, true),
-            fig(d, r.object_chamfer_mean_mm, false),
-            fig(d, r.object_within_5mm, true),
+            fig(d, r.sensor.chamfer_mean_mm, false),
+            fig(d, r.sensor.chamfer_median_mm, false),
+            fig(d, r.sensor.within_5mm, true),
+            fig(d, r.sensor.object_chamfer_mean_mm, false),
+            fig(d, r.sensor.object_within_5mm, true),
+            fig(d, r.exact.chamfer_mean_mm, false),
+            fig(d, r.exact.object_chamfer_mean_mm, false),
             rejected.join(", ")
         );
     }

@@ -831,7 +831,7 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
         seed: args.seed,
         layout: args.default_layout.then(|| task.default_layout()),
         sensor: r2rgen::sim::SensorModel::default(),
-        template_density: 40_000.0,
+        template_density: r2rgen::sim::record::TEMPLATE_DENSITY,
     };
     let bar = indicatif::ProgressBar::new_spinner();
     bar.set_message(format!("recording {} ({} camera)", task.name, args.camera));

@@ -80,7 +80,7 @@ fn place_bottle_source(replays: usize) -> (TaskSpec, Bundle) {
         seed: 0,
         layout: Some(task.default_layout()),
         sensor: SensorModel::default(),
-        template_density: 40_000.0,
+        template_density: r2rgen::sim::record::TEMPLATE_DENSITY,
     };
     let b = record(&task, rig, &opts, |_| {}).unwrap();
     (task, b)
@@ -333,23 +333,29 @@ fn same_seed_gives_identical_bytes_and_counts_add_up() {
 
 #[test]
 fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth() {
-    use r2rgen::eval::demo_fidelity;
+    use r2rgen::eval::{FidelityStats, demo_fidelity};
     let (task, b) = place_bottle_source(1);
     let mut rows = Vec::new();
-    for ablate in [None, Some("zbuffer")] {
-        let src = parsed(&task, &b);
+    for ablate in [None, Some("zbuffer"), Some("completion")] {
+        let src = ParsedSource::new(
+            &b,
+            builtin_rig(&task.robot).unwrap(),
+            &ParseOptions {
+                completion: ablate != Some("completion"),
+                ..ParseOptions::default()
+            },
+        )
+        .unwrap();
         let mut opts =
-            GenerateOptions::new(AugmentOptions::new(workspace(&task), 1, 1), "exterior");
-        if ablate.is_some() {
-            opts.parts.steps.zbuffer = false;
-        }
+            GenerateOptions::new(AugmentOptions::new(workspace(&task), 2, 0), "exterior");
+        opts.parts.steps.zbuffer = ablate != Some("zbuffer");
         let pipe = Pipeline::new(&src, opts).unwrap();
         let mut obs = pipe.observer().unwrap();
         let sensor = SensorModel {
             range: src.profile.depth_range,
             ..SensorModel::default()
         };
-        let (mut ok, mut n, mut mean, mut obj) = (0, 0, 0.0, 0.0);
+        let (mut ok, mut all) = (0, Vec::new());
         for spec in pipe.specs() {
             let Ok(g) = pipe.synthesize(&spec, &mut obs).unwrap() else {
                 continue;
@@ -363,17 +369,23 @@ fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth()
                 let (dt, dr) = r2rgen::geom::pose_error(&now, &ee_from_obj);
                 assert!(dt < 1e-9 && dr < 1e-9, "frame {t}: bottle left the gripper");
             }
-            let f = demo_fidelity(&task, &src, &pipe, &g, &sensor, 10).unwrap();
-            n += 1;
+            let f = demo_fidelity(&task, &src, &pipe, &g, &sensor, 15).unwrap();
             ok += f.success as usize;
-            mean += f.chamfer_mean_mm;
-            obj += f.object_chamfer_mean_mm;
+            all.push(f);
         }
+        let n = all.len();
         assert!(n >= 2, "{ablate:?}: only {n} demos generated");
-        rows.push((ok as f64 / n as f64, mean / n as f64, obj / n as f64));
+        let sensor = FidelityStats::mean(all.iter().map(|f| &f.sensor));
+        let exact = FidelityStats::mean(all.iter().map(|f| &f.exact));
+        rows.push((
+            ok as f64 / n as f64,
+            sensor.chamfer_mean_mm,
+            sensor.object_chamfer_mean_mm,
+            exact.object_chamfer_mean_mm,
+        ));
     }
-    let (full, zb) = (rows[0], rows[1]);
-    eprintln!("full {full:?} zbuffer ablation {zb:?}");
+    let (full, zb, nc) = (rows[0], rows[1], rows[2]);
+    eprintln!("full {full:?} zbuffer ablation {zb:?} no completion {nc:?}");
     assert!(full.0 >= 0.95, "replay success {}", full.0);
     // Bound (each voxel representative against the other side's dense
     // cloud): the truth carries Femto Bolt-class noise, 1.5 mm at 1 m
@@ -382,12 +394,25 @@ fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth()
     // ~2.5 mm apart (the measured median). Around the objects (templates,
     // no scan noise) the mean stays under 4 mm; scene-wide the environment
     // the one scan never saw (behind the moved objects and arm) adds a
-    // tail, under 6 mm. Measured: 3.5 mm scene, 2.6 mm objects.
+    // tail, under 6 mm. Against the exact rendered depth the objects' floor
+    // is the template's own 2.5 mm spacing: under 2.5 mm. Measured: 4.0 mm
+    // scene, 2.2 mm objects, 1.7 mm objects against the exact depth; the
+    // ablations 14.4 mm scene (z-buffer), 6.7 and 6.8 mm exact objects
+    // (z-buffer, completion).
     assert!(full.2 < 4.0, "object-region Chamfer {} mm", full.2);
+    assert!(
+        full.3 < 2.5,
+        "object-region Chamfer, exact truth {} mm",
+        full.3
+    );
     assert!(full.1 < 6.0, "scene Chamfer {} mm", full.1);
-    // without the z-buffer hidden points leak through: measured 3.7x scene
-    // wide; around the objects 2.7x, where both sides sit on the truth's
-    // sensor-noise floor (~2.5 mm), so that bound is 2.5x
+    // without the z-buffer hidden points leak through; without completion
+    // the objects show only the first frame's partial view: at least 3x,
+    // scene-wide against the sensor's truth, around the objects against the
+    // exact depth (the sensor's noise is a floor under every variant there).
+    // Two layouts, as `r2rgen eval fidelity` runs it: how much of an object
+    // the first frame missed depends on how far its layout turns it from
+    // the source's view (one layout of seed 1: only 1.5x)
     assert!(
         zb.1 > 3.0 * full.1,
         "z-buffer ablation {} vs {}",
@@ -395,10 +420,16 @@ fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth()
         full.1
     );
     assert!(
-        zb.2 > 2.5 * full.2,
-        "z-buffer ablation (objects) {} vs {}",
-        zb.2,
-        full.2
+        zb.3 > 3.0 * full.3,
+        "z-buffer ablation (objects, exact) {} vs {}",
+        zb.3,
+        full.3
+    );
+    assert!(
+        nc.3 > 3.0 * full.3,
+        "completion ablation (objects, exact) {} vs {}",
+        nc.3,
+        full.3
     );
 }
 

@@ -32,7 +32,7 @@ fn generate_and_replay(
         seed: 0,
         layout: Some(task.default_layout()),
         sensor: SensorModel::default(),
-        template_density: 40_000.0,
+        template_density: r2rgen::sim::record::TEMPLATE_DENSITY,
     };
     let t0 = std::time::Instant::now();
     let bundle = record(&task, rig.clone(), &opts, |_| {}).unwrap();

@@ -32,9 +32,16 @@ pub struct RecordOptions {
     pub layout: Option<Vec<TablePose>>,
     /// Sensor model (its range is replaced by the camera profile's).
     pub sensor: SensorModel,
-    /// Object template density, points per m².
+    /// Object template density, points per m² ([`TEMPLATE_DENSITY`] by default).
     pub template_density: f64,
 }
+
+/// The object template density the sim records by default (points per m²):
+/// 2.5 mm between samples, as a meshed scan sampled for the template would
+/// give. The generated object clouds are exactly this dense, so it sets
+/// their fidelity floor: at 40k (5 mm) the object-region Chamfer against
+/// the exact rendered truth was 2.24 mm on place_bottle, at 160k 1.70 mm.
+pub const TEMPLATE_DENSITY: f64 = 160_000.0;
 
 /// The result of running the expert without rendering.
 #[derive(Debug)]

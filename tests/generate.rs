@@ -532,3 +532,111 @@ fn expand_fill_fits_the_tabletop_and_fills_the_generated_frames() {
     let (fitted, n) = filled(FillMode::Expand);
     assert!(fitted && n > 1000, "{n} points filled");
 }
+
+/// A planning request for arm 0 alone, nothing in hand or resting.
+struct OneArm {
+    world_from_base: nalgebra::Isometry3<f64>,
+    begin: nalgebra::Isometry3<f64>,
+    goal: nalgebra::Isometry3<f64>,
+    path: Vec<nalgebra::Isometry3<f64>>,
+    seed: Vec<f64>,
+    width: f64,
+}
+
+impl OneArm {
+    fn request<'a>(&self, src: &'a ParsedSource) -> r2rgen::augment::plan::MotionRequest<'a> {
+        r2rgen::augment::plan::MotionRequest {
+            rig: &src.rig,
+            world_from_base: vec![self.world_from_base],
+            begin: vec![self.begin],
+            goal: vec![self.goal],
+            include_begin: true,
+            source_path: vec![self.path.clone()],
+            seeds: vec![self.seed.clone()],
+            widths: vec![self.width],
+            in_hand: vec![],
+            resting: vec![],
+            objects: src,
+            max_joint_step: 0.35,
+        }
+    }
+}
+
+#[test]
+fn a_wall_too_high_to_lift_over_is_passed_by_the_joint_space_planner() {
+    use r2rgen::augment::plan::MotionPlanner;
+    let (task, b) = place_bottle_source(1);
+    let mut src = parsed(&task, &b);
+    let arm = &src.replays[0].arms[0];
+    // the first motion segment: from the start toward the bottle
+    let seg = src.segments.iter().find(|s| !s.is_skill()).unwrap();
+    let (begin, goal) = (arm.world_from_ee[seg.first], arm.world_from_ee[seg.last]);
+    let seed = arm.joints[seg.first].clone();
+    let path: Vec<_> = arm.world_from_ee[seg.first..=seg.last].to_vec();
+    let world_from_base =
+        src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
+    let one = OneArm {
+        world_from_base,
+        begin,
+        goal,
+        path,
+        seed,
+        width: arm.width[seg.first],
+    };
+    let open = MotionPlanner::new(&src, 0.01).unwrap();
+    assert_eq!(
+        open.plan(one.request(&src)).unwrap().candidate,
+        0,
+        "free space: lift-transfer-descend"
+    );
+    // a 1 m tall, 12 cm wide, 2 cm thin wall across the middle of the way
+    let (a, g) = (begin.translation.vector, goal.translation.vector);
+    let mid = 0.5 * (a + g);
+    let along = nalgebra::Vector3::new(g.x - a.x, g.y - a.y, 0.0).normalize();
+    let across = nalgebra::Vector3::new(-along.y, along.x, 0.0);
+    let inside = |p: &nalgebra::Vector3<f64>, grow: f64| {
+        let d = p - mid;
+        d.dot(&along).abs() <= 0.01 + grow && d.dot(&across).abs() <= 0.06 + grow && p.z <= 1.0
+    };
+    for i in 0..=60 {
+        for j in 0..=250 {
+            for l in 0..=2 {
+                let p = mid
+                    + across * (-0.06 + 0.002 * i as f64)
+                    + along * (-0.01 + 0.01 * l as f64)
+                    + nalgebra::Vector3::new(0.0, 0.0, 0.004 * j as f64 - mid.z);
+                src.env.push(
+                    glam::Vec3::new(p.x as f32, p.y as f32, p.z as f32),
+                    Some([90; 3]),
+                );
+            }
+        }
+    }
+    let walled = MotionPlanner::new(&src, 0.01).unwrap();
+    let m = walled.plan(one.request(&src)).unwrap();
+    assert_eq!(m.candidate, 3, "every Cartesian candidate crosses the wall");
+    let (dt, dr) = r2rgen::geom::pose_error(&m.world_from_ee[0][0], &begin);
+    assert!(dt < 1e-6 && dr < 1e-6, "starts at the begin pose");
+    let last = m.world_from_ee.last().unwrap()[0];
+    assert!(
+        (last.translation.vector - g).norm() < 0.05,
+        "ends next to the goal"
+    );
+    for (t, (x, q)) in m.world_from_ee.iter().zip(&m.q).enumerate() {
+        let p = x[0].translation.vector;
+        assert!(
+            !inside(&p, 0.02),
+            "frame {t}: the gripper is in the wall at {p}"
+        );
+        if t > 0 {
+            let step = q[0]
+                .iter()
+                .zip(&m.q[t - 1][0])
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(step <= 0.35, "frame {t}: joint step {step}");
+        }
+    }
+    // the same request plans the same motion
+    assert_eq!(walled.plan(one.request(&src)).unwrap(), m);
+}

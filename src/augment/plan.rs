@@ -3,9 +3,13 @@
 //! re-timed at the source segment's speed, each frame solved by IK with
 //! continuity and checked for collisions (arm links, gripper and the
 //! in-hand object against the environment and the resting objects). The
-//! first candidate that passes wins; the gripper is held.
+//! first candidate that passes wins; when none does, a sampling planner in
+//! joint space (RRT-Connect, shortcuts, re-timed at the source's speed)
+//! tries once more. The gripper is held.
 
 use nalgebra::{Isometry3, Point3, Translation3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use super::collide::{LinkShapes, ObstacleGrid, hull_of, pose3};
 use crate::geom::PointCloud;
@@ -58,7 +62,8 @@ pub struct Motion {
     pub world_from_ee: Vec<Vec<Isometry3<f64>>>,
     /// Joints per frame per arm.
     pub q: Vec<Vec<Vec<f64>>>,
-    /// Which candidate was used (0 lift-transfer-descend, 1 straight, 2 high lift).
+    /// Which candidate was used (0 lift-transfer-descend, 1 straight, 2 high
+    /// lift, 3 the joint-space sampling fallback).
     pub candidate: usize,
 }
 
@@ -185,7 +190,17 @@ impl MotionPlanner {
                 Err(f) => last = f,
             }
         }
-        Err(last)
+        // every Cartesian candidate failed: a sampling planner in joint space
+        match self.plan_joint_space(&req, &follower, &v, &w, &objects) {
+            Ok((poses, q)) => Ok(Motion {
+                world_from_ee: poses,
+                q,
+                candidate: 3,
+            }),
+            // the Cartesian failure says more when it was not a collision
+            Err(_) if last != PlanFailure::Collision => Err(last),
+            Err(f) => Err(f),
+        }
     }
 
     #[allow(clippy::type_complexity)]
@@ -223,34 +238,153 @@ impl MotionPlanner {
                 {
                     return Err(PlanFailure::JointJump);
                 }
-                if self.check_collisions {
-                    let arm = &req.rig.arms[k];
-                    let full = arm
-                        .model_q(&q, req.widths[k])
-                        .map_err(|_| PlanFailure::Unreachable)?;
-                    arm.model
-                        .link_poses_into(&full, &mut link_poses)
-                        .map_err(|_| PlanFailure::Unreachable)?;
-                    for (li, hull) in &self.links[k].shapes {
-                        let pose = pose3(&(req.world_from_base[k] * link_poses[*li]));
-                        if self.env.hits(hull, &pose) || objects.hits(hull, &pose) {
-                            return Err(PlanFailure::Collision);
-                        }
-                    }
+                if self.collides(req, k, &q, &poses[k], objects, &mut link_poses)? {
+                    return Err(PlanFailure::Collision);
                 }
                 qs.push(q);
             }
-            if self.check_collisions {
-                for (arm, k, ee_from_obj) in &req.in_hand {
-                    if let Some(h) = &self.hulls[*k] {
-                        let pose = pose3(&(poses[*arm] * ee_from_obj));
-                        if self.env.hits(h, &pose) || objects.hits(h, &pose) {
-                            return Err(PlanFailure::Collision);
-                        }
-                    }
+            prev = qs.clone();
+            all_poses.push(poses);
+            all_q.push(qs);
+        }
+        Ok((all_poses, all_q))
+    }
+
+    /// Whether arm `k` at joints `q` (its TCP at `world_from_ee`), or an
+    /// object it holds, touches the environment or the resting `objects`.
+    fn collides(
+        &self,
+        req: &MotionRequest<'_>,
+        k: usize,
+        q: &[f64],
+        world_from_ee: &Isometry3<f64>,
+        objects: &ObstacleGrid,
+        link_poses: &mut Vec<Isometry3<f64>>,
+    ) -> Result<bool, PlanFailure> {
+        if !self.check_collisions {
+            return Ok(false);
+        }
+        let arm = &req.rig.arms[k];
+        let full = arm
+            .model_q(q, req.widths[k])
+            .map_err(|_| PlanFailure::Unreachable)?;
+        arm.model
+            .link_poses_into(&full, link_poses)
+            .map_err(|_| PlanFailure::Unreachable)?;
+        for (li, hull) in &self.links[k].shapes {
+            let pose = pose3(&(req.world_from_base[k] * link_poses[*li]));
+            if self.env.hits(hull, &pose) || objects.hits(hull, &pose) {
+                return Ok(true);
+            }
+        }
+        for (_, j, ee_from_obj) in req.in_hand.iter().filter(|(a, _, _)| *a == k) {
+            if let Some(h) = &self.hulls[*j] {
+                let pose = pose3(&(world_from_ee * ee_from_obj));
+                if self.env.hits(h, &pose) || objects.hits(h, &pose) {
+                    return Ok(true);
                 }
             }
-            prev = qs.clone();
+        }
+        Ok(false)
+    }
+
+    /// The fallback when every Cartesian candidate fails: per arm, a
+    /// bidirectional RRT (RRT-Connect) in joint space from the start joints
+    /// to an IK solution of the goal, inside the joint limits and a box 1
+    /// rad around both, every edge checked each `EDGE_STEP` rad; then
+    /// random shortcuts; then re-timed so the TCP keeps the source's speed
+    /// (`speed` m and `turn` rad per frame) and no joint steps more than
+    /// 70% of the limit. An object held by both hands (a `follower`) keeps
+    /// the Cartesian plan only: this returns `Collision`.
+    #[allow(clippy::type_complexity, clippy::too_many_arguments)]
+    fn plan_joint_space(
+        &self,
+        req: &MotionRequest<'_>,
+        follower: &[Option<(usize, Isometry3<f64>)>],
+        speed: &[f64],
+        turn: &[f64],
+        objects: &ObstacleGrid,
+    ) -> Result<(Vec<Vec<Isometry3<f64>>>, Vec<Vec<Vec<f64>>>), PlanFailure> {
+        if follower.iter().any(Option::is_some) {
+            return Err(PlanFailure::Collision);
+        }
+        let narms = req.begin.len();
+        // one seed per request, from its poses: same request, same motion
+        let seed = req.begin.iter().chain(&req.goal).fold(0x5eed_u64, |h, p| {
+            let t = p.translation.vector;
+            h.rotate_left(17)
+                ^ t.x.to_bits()
+                ^ t.y.to_bits().rotate_left(21)
+                ^ t.z.to_bits().rotate_left(42)
+        });
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut link_poses = Vec::new();
+        let mut paths = Vec::with_capacity(narms);
+        let mut frames = 1usize;
+        for k in 0..narms {
+            let arm = &req.rig.arms[k];
+            let fk = |q: &[f64]| -> Result<Isometry3<f64>, PlanFailure> {
+                arm.chain
+                    .fk(q)
+                    .map(|base_from_ee| req.world_from_base[k] * base_from_ee)
+                    .map_err(|_| PlanFailure::Unreachable)
+            };
+            let start = req.seeds[k].clone();
+            let goal = self.solvers[k]
+                .solve(&(req.world_from_base[k].inverse() * req.goal[k]), &start)
+                .map_err(|_| PlanFailure::Unreachable)?;
+            let mut free = |q: &[f64]| -> Result<bool, PlanFailure> {
+                let x = fk(q)?;
+                Ok(!self.collides(req, k, q, &x, objects, &mut link_poses)?)
+            };
+            if !free(&goal)? {
+                return Err(PlanFailure::Collision);
+            }
+            let (lo, hi) = arm.chain.limits();
+            let bounds: Vec<(f64, f64)> = (0..start.len())
+                .map(|i| {
+                    (
+                        (start[i].min(goal[i]) - 1.0).max(lo[i]),
+                        (start[i].max(goal[i]) + 1.0).min(hi[i]),
+                    )
+                })
+                .collect();
+            let path = rrt_connect(&start, &goal, &bounds, &mut rng, &mut free)?;
+            let path = shortcut(path, &mut rng, &mut free)?;
+            // frames: the TCP at the source's speed, joints within the step limit
+            let (mut len, mut ang, mut joint) = (0.0, 0.0, 0.0);
+            let mut prev = fk(&path[0])?;
+            for w in path.windows(2) {
+                let x = fk(&w[1])?;
+                let (dt, dr) = crate::geom::pose_error(&prev, &x);
+                len += dt;
+                ang += dr;
+                joint += max_norm(&w[0], &w[1]);
+                prev = x;
+            }
+            let n = ((len / speed[k]).ceil() as usize)
+                .max((ang / turn[k]).ceil() as usize)
+                .max((joint / (0.7 * req.max_joint_step)).ceil() as usize)
+                .max(1);
+            frames = frames.max(n);
+            paths.push(path);
+        }
+        let first = if req.include_begin { 0 } else { 1 };
+        let mut all_poses = Vec::with_capacity(frames);
+        let mut all_q = Vec::with_capacity(frames);
+        for j in first..frames {
+            let s = j as f64 / frames as f64;
+            let mut poses = Vec::with_capacity(narms);
+            let mut qs = Vec::with_capacity(narms);
+            for (k, path) in paths.iter().enumerate() {
+                let q = along(path, s);
+                let x = req.rig.arms[k]
+                    .chain
+                    .fk(&q)
+                    .map_err(|_| PlanFailure::Unreachable)?;
+                poses.push(req.world_from_base[k] * x);
+                qs.push(q);
+            }
             all_poses.push(poses);
             all_q.push(qs);
         }
@@ -337,4 +471,180 @@ impl CartesianPath {
             });
         Isometry3::from_parts(Translation3::from(Point3::from(p).coords), rot)
     }
+}
+
+/// Collision checks along a joint-space edge: at most this many radians apart.
+const EDGE_STEP: f64 = 0.04;
+/// Largest RRT extension (radians, max-norm).
+const RRT_STEP: f64 = 0.2;
+/// RRT iterations before giving up.
+const RRT_ITERATIONS: usize = 4000;
+
+/// Largest per-joint difference (radians).
+fn max_norm(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+/// `a + (b - a) f`.
+fn lerp(a: &[f64], b: &[f64], f: f64) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| x + (y - x) * f).collect()
+}
+
+/// Whether the straight joint-space edge `a → b` is free (its interior and
+/// `b`, every [`EDGE_STEP`] rad).
+fn edge_free(
+    a: &[f64],
+    b: &[f64],
+    free: &mut impl FnMut(&[f64]) -> Result<bool, PlanFailure>,
+) -> Result<bool, PlanFailure> {
+    let n = (max_norm(a, b) / EDGE_STEP).ceil().max(1.0) as usize;
+    for i in 1..=n {
+        if !free(&lerp(a, b, i as f64 / n as f64))? {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// A tree of joint configurations (node, parent).
+struct Tree(Vec<(Vec<f64>, usize)>);
+
+impl Tree {
+    fn nearest(&self, q: &[f64]) -> usize {
+        let mut best = (f64::INFINITY, 0);
+        for (i, (n, _)) in self.0.iter().enumerate() {
+            let d: f64 = n.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum();
+            if d < best.0 {
+                best = (d, i);
+            }
+        }
+        best.1
+    }
+
+    /// Steps from the nearest node toward `q` by at most [`RRT_STEP`];
+    /// the new node's index, or `None` when the step collides.
+    fn extend(
+        &mut self,
+        q: &[f64],
+        free: &mut impl FnMut(&[f64]) -> Result<bool, PlanFailure>,
+    ) -> Result<Option<usize>, PlanFailure> {
+        let i = self.nearest(q);
+        let from = self.0[i].0.clone();
+        let d = max_norm(&from, q);
+        let to = if d > RRT_STEP {
+            lerp(&from, q, RRT_STEP / d)
+        } else {
+            q.to_vec()
+        };
+        if !edge_free(&from, &to, free)? {
+            return Ok(None);
+        }
+        self.0.push((to, i));
+        Ok(Some(self.0.len() - 1))
+    }
+
+    /// Root-to-node path.
+    fn path_to(&self, mut i: usize) -> Vec<Vec<f64>> {
+        let mut out = vec![self.0[i].0.clone()];
+        while i != 0 {
+            i = self.0[i].1;
+            out.push(self.0[i].0.clone());
+        }
+        out.reverse();
+        out
+    }
+}
+
+/// RRT-Connect from `start` to `goal` with samples inside `bounds`; the
+/// joint path, both ends included.
+fn rrt_connect(
+    start: &[f64],
+    goal: &[f64],
+    bounds: &[(f64, f64)],
+    rng: &mut ChaCha8Rng,
+    free: &mut impl FnMut(&[f64]) -> Result<bool, PlanFailure>,
+) -> Result<Vec<Vec<f64>>, PlanFailure> {
+    if edge_free(start, goal, free)? {
+        return Ok(vec![start.to_vec(), goal.to_vec()]);
+    }
+    let mut a = Tree(vec![(start.to_vec(), 0)]);
+    let mut b = Tree(vec![(goal.to_vec(), 0)]);
+    let mut a_is_start = true;
+    for _ in 0..RRT_ITERATIONS {
+        let sample: Vec<f64> = bounds
+            .iter()
+            .map(|(lo, hi)| {
+                if hi > lo {
+                    rng.random_range(*lo..*hi)
+                } else {
+                    *lo
+                }
+            })
+            .collect();
+        if let Some(new) = a.extend(&sample, free)? {
+            let target = a.0[new].0.clone();
+            // connect: b grows toward the new node until it reaches or hits
+            loop {
+                match b.extend(&target, free)? {
+                    Some(j) if max_norm(&b.0[j].0, &target) < 1e-12 => {
+                        let (pa, mut pb) = (a.path_to(new), b.path_to(j));
+                        pb.reverse();
+                        let mut path = pa;
+                        path.extend(pb.into_iter().skip(1));
+                        if !a_is_start {
+                            path.reverse();
+                        }
+                        return Ok(path);
+                    }
+                    Some(_) => continue,
+                    None => break,
+                }
+            }
+        }
+        std::mem::swap(&mut a, &mut b);
+        a_is_start = !a_is_start;
+    }
+    Err(PlanFailure::Collision)
+}
+
+/// Random shortcuts: a straight free edge between two path nodes replaces
+/// the nodes between them.
+fn shortcut(
+    mut path: Vec<Vec<f64>>,
+    rng: &mut ChaCha8Rng,
+    free: &mut impl FnMut(&[f64]) -> Result<bool, PlanFailure>,
+) -> Result<Vec<Vec<f64>>, PlanFailure> {
+    for _ in 0..60 {
+        if path.len() < 3 {
+            break;
+        }
+        let i = rng.random_range(0..path.len() - 2);
+        let j = rng.random_range(i + 2..path.len());
+        if edge_free(&path[i], &path[j], free)? {
+            path.drain(i + 1..j);
+        }
+    }
+    Ok(path)
+}
+
+/// The configuration at fraction `s` of the joint path's length.
+fn along(path: &[Vec<f64>], s: f64) -> Vec<f64> {
+    let lens: Vec<f64> = path.windows(2).map(|w| max_norm(&w[0], &w[1])).collect();
+    let total: f64 = lens.iter().sum();
+    let mut d = s.clamp(0.0, 1.0) * total;
+    for (i, l) in lens.iter().enumerate() {
+        if d <= *l || i + 1 == lens.len() {
+            let f = if *l > 0.0 {
+                (d / l).clamp(0.0, 1.0)
+            } else {
+                1.0
+            };
+            return lerp(&path[i], &path[i + 1], f);
+        }
+        d -= l;
+    }
+    path[0].clone()
 }

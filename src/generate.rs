@@ -24,6 +24,7 @@ use crate::camera::{
 use crate::dataset::{Rotation, StateLayout, ZarrError, ZarrWriter};
 use crate::geom::PointCloud;
 use crate::parse::ParsedSource;
+use crate::robot::RigCloudSampler;
 
 /// Errors of the pipeline (not rejections: those are counted).
 #[derive(Debug, thiserror::Error)]
@@ -130,6 +131,8 @@ pub struct Pipeline<'a> {
     /// The expand fill of the source environment (`processing.fill =
     /// expand` with the environment and the fill step on).
     pub expander: Option<Arc<EnvExpander>>,
+    /// The regenerated robot's samples, drawn once and shared by the observers.
+    pub robot: RigCloudSampler,
     /// State layout.
     pub layout: StateLayout,
     /// Options.
@@ -179,6 +182,7 @@ impl<'a> Pipeline<'a> {
             } else {
                 None
             };
+        let robot = Observer::robot_sampler(&src.rig)?;
         Ok(Self {
             src,
             plan,
@@ -187,6 +191,7 @@ impl<'a> Pipeline<'a> {
             intrinsics: profile.intrinsics,
             processing,
             expander,
+            robot,
             layout: StateLayout {
                 rotation: opts.rotation,
                 home,
@@ -198,7 +203,7 @@ impl<'a> Pipeline<'a> {
     /// A fresh observer (one per thread).
     pub fn observer(&self) -> Result<Observer, GenerateError> {
         Ok(Observer::new(
-            self.src,
+            &self.robot,
             self.camera,
             self.intrinsics,
             self.processing.clone(),
@@ -345,6 +350,8 @@ pub struct Report {
     pub rotation: Rotation,
     /// Ablation applied, if any.
     pub ablation: Option<String>,
+    /// Fill mode of the camera-aware processing (`shrink` or `expand`).
+    pub fill: FillMode,
     /// Per-stage seconds: wall-clock of the run, and CPU seconds summed over threads.
     pub timings: BTreeMap<String, f64>,
     /// Output frames per wall-clock second (whole run including writing).
@@ -469,6 +476,7 @@ pub fn run(
         state_dims: pipe.layout.dims(),
         rotation: pipe.layout.rotation,
         ablation,
+        fill: pipe.processing.fill,
         timings,
         frames_per_s: frames as f64 / total.max(1e-9),
         demos,

@@ -177,8 +177,8 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("{}: cannot create", parent.display()))?;
     }
-    let total = pipe.specs().len() as u64;
-    let bar = indicatif::ProgressBar::new(total);
+    // the length arrives with the first progress call (run samples the specs)
+    let bar = indicatif::ProgressBar::new(0);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} demos ({eta})")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
@@ -190,7 +190,10 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
         args.force || default_out,
         args.ablate.clone(),
         Some(task.name.clone()),
-        |done, _| bar.set_position(done as u64),
+        |done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64)
+        },
     )?;
     bar.finish_and_clear();
     report.timings.insert("parse_s".into(), parse_s);

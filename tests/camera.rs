@@ -240,6 +240,14 @@ fn a_declared_static_prefix_changes_nothing_but_the_work() {
                 zbuffer: false,
                 ..CapSteps::default()
             },
+            CapSteps {
+                crop: false,
+                ..CapSteps::default()
+            },
+            CapSteps {
+                fill: false,
+                ..CapSteps::default()
+            },
         ] {
             let (mut a, mut b) = (PointCloud::new(), PointCloud::new());
             plain.process_points(&scene, steps, 3, &mut a).unwrap();
@@ -411,4 +419,77 @@ fn live_frames_keep_the_whole_image_with_expand_fill_and_the_rectangle_with_shri
             .unwrap_err()
             .contains("shrink or expand")
     );
+}
+
+#[test]
+fn the_view_frustum_holds_every_point_the_crop_keeps() {
+    use r2rgen::camera::{CameraAwareProcessor, CapSteps};
+    use rand::{Rng, SeedableRng};
+    let profile = builtin_profile("femto_bolt_nfov").unwrap();
+    let k = profile.intrinsics;
+    let config = profile.processing();
+    let rect = config.shrink.expect("the profile has a shrink rectangle");
+    let far = config.far_m;
+    let processor = CameraAwareProcessor::new(k, config.clone()).unwrap();
+    let f = processor
+        .view_frustum(CapSteps::default())
+        .expect("the crop is on");
+    assert!(
+        processor
+            .view_frustum(CapSteps {
+                crop: false,
+                ..CapSteps::default()
+            })
+            .is_none(),
+        "without the crop nothing may be culled"
+    );
+    let whole = processor
+        .view_frustum(CapSteps {
+            fill: false,
+            ..CapSteps::default()
+        })
+        .unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    let (mut inside, mut outside) = (0, 0);
+    for _ in 0..200_000 {
+        let z = rng.random_range(-0.2f32..2.0 * far);
+        let p = Vec3::new(
+            rng.random_range(-1.0f32..1.0) * z.abs().max(0.1),
+            rng.random_range(-1.0f32..1.0) * z.abs().max(0.1),
+            z,
+        );
+        let px = k.project_to_pixel(p);
+        let kept = px.is_some_and(|(u, v, z)| rect.contains(u, v) && z <= far);
+        if kept {
+            inside += 1;
+            assert!(
+                f.contains(p),
+                "{p} is kept by the crop but outside the frustum"
+            );
+            // a sphere around a kept point is never culled
+            assert!(!f.sphere_outside(p, 0.01), "{p}");
+        }
+        // two pixels outside the rectangle, behind the camera or past the far crop: outside
+        let far_off = match k.project(p) {
+            None => true,
+            Some((u, v, z)) => {
+                u < rect.u0 as f32 - 2.5
+                    || u > rect.u1 as f32 + 1.5
+                    || v < rect.v0 as f32 - 2.5
+                    || v > rect.v1 as f32 + 1.5
+                    || z > far * 1.001
+            }
+        };
+        if far_off && p.z != 0.0 {
+            outside += 1;
+            assert!(!f.contains(p), "{p} is far outside but in the frustum");
+        }
+        if px.is_some_and(|(_, _, z)| z <= far) {
+            assert!(
+                whole.contains(p),
+                "{p}: in the image, outside the whole-image frustum"
+            );
+        }
+    }
+    assert!(inside > 10_000 && outside > 10_000, "{inside} {outside}");
 }

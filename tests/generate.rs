@@ -323,6 +323,13 @@ fn same_seed_gives_identical_bytes_and_counts_add_up() {
     )
     .unwrap();
     assert_eq!(pc["shape"][0].as_u64(), Some(r1.frames));
+    // the report inside the dataset says how the clouds were made
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(tmp.path().join("a.zarr/report.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(report["fill"], "shrink");
+    assert_eq!(report["written"].as_u64(), Some(r1.written as u64));
     // CI keeps a copy for tools/check_zarr.py (Python zarr 2.x and 3.x)
     if let Ok(keep) = std::env::var("R2RGEN_DATASET_OUT") {
         let keep = std::path::PathBuf::from(keep);
@@ -395,10 +402,11 @@ fn generated_place_bottle_demos_replay_in_the_sim_and_match_the_rendered_truth()
     // no scan noise) the mean stays under 4 mm; scene-wide the environment
     // the one scan never saw (behind the moved objects and arm) adds a
     // tail, under 6 mm. Against the exact rendered depth the objects' floor
-    // is the template's own 2.5 mm spacing: under 2.5 mm. Measured: 4.0 mm
+    // is the template's own 2.5 mm spacing: under 2.5 mm. Measured: 4.1 mm
     // scene, 2.2 mm objects, 1.7 mm objects against the exact depth; the
-    // ablations 14.4 mm scene (z-buffer), 6.7 and 6.8 mm exact objects
-    // (z-buffer, completion).
+    // ablations 12.4 mm scene (z-buffer; 14.4 mm while each robot link was
+    // drawn at the density of its nearest point, so more of it leaked
+    // through), 6.7 and 6.8 mm exact objects (z-buffer, completion).
     assert!(full.2 < 4.0, "object-region Chamfer {} mm", full.2);
     assert!(
         full.3 < 2.5,

@@ -436,3 +436,87 @@ fn density_falloff_takes_more_of_a_link_the_nearer_the_camera() {
     let c = at(&s, 2.0);
     assert_eq!(c.rgb.as_ref().unwrap().len(), c.len());
 }
+
+#[test]
+fn link_samples_are_stored_in_small_clusters_that_hold_them() {
+    use r2rgen::robot::CLUSTER_M;
+    let rig = builtin_rig("ur5e").unwrap();
+    let arm = &rig.arms[0];
+    let s = ArmCloudSampler::new(&arm.model, &[], 40_000.0, 3).unwrap();
+    let mut total = 0;
+    for ls in s.links() {
+        // the clusters tile the link's samples in order, without gaps
+        let mut next = 0;
+        for c in &ls.clusters {
+            assert_eq!(c.begin, next, "link {}", ls.link);
+            assert!(c.end > c.begin);
+            next = c.end;
+            assert!(c.radius <= CLUSTER_M * 3f32.sqrt() * 0.5 + 1e-5, "{c:?}");
+            for p in &ls.points[c.begin as usize..c.end as usize] {
+                assert!(p.distance(c.centre) <= c.radius + 1e-5, "{p} outside {c:?}");
+            }
+        }
+        assert_eq!(next as usize, ls.points.len());
+        assert_eq!(ls.rgb.len(), ls.points.len());
+        total += ls.points.len();
+    }
+    assert_eq!(total, s.len());
+    assert!(s.links().iter().map(|l| l.clusters.len()).sum::<usize>() > 20);
+}
+
+#[test]
+fn culling_the_robot_to_the_view_changes_nothing_the_camera_keeps() {
+    use r2rgen::camera::{CameraAwareProcessor, CapSteps};
+    use r2rgen::robot::{DensityFalloff, RigCloudSampler};
+    let rig = builtin_rig("ur5e").unwrap();
+    let cam = rig
+        .cameras
+        .iter()
+        .position(|c| c.name == "exterior")
+        .unwrap();
+    let world_from_cam = rig.mobile_base_from_cam(cam, 0.0).unwrap();
+    let profile = &rig.cameras[cam].profile;
+    let mut processor =
+        CameraAwareProcessor::new(profile.intrinsics, profile.processing()).unwrap();
+    let mut sampler = RigCloudSampler::new(&rig, 160_000.0, 3).unwrap();
+    sampler.set_falloff(Some(DensityFalloff {
+        base_per_m2: 40_000.0,
+        at_m: 1.0,
+    }));
+    let q = vec![rig.arms[0].home.clone()];
+    let draw = |s: &mut RigCloudSampler| {
+        let mut out = PointCloud::with_capacity(0, true);
+        s.sample_into(
+            &rig,
+            &Isometry3::identity(),
+            0.0,
+            &q,
+            &[0.05],
+            true,
+            &world_from_cam.inverse(),
+            &mut out,
+        )
+        .unwrap();
+        out
+    };
+    let full = draw(&mut sampler);
+    sampler.set_cull(processor.view_frustum(CapSteps::default()));
+    let culled = draw(&mut sampler);
+    assert!(
+        culled.len() * 10 < full.len() * 9,
+        "the mast camera sees most of the rig? {} of {}",
+        culled.len(),
+        full.len()
+    );
+    let (mut a, mut b) = (PointCloud::new(), PointCloud::new());
+    processor
+        .process_points(&full, CapSteps::default(), 1, &mut a)
+        .unwrap();
+    let dense = processor.last_cropped().clone();
+    processor
+        .process_points(&culled, CapSteps::default(), 1, &mut b)
+        .unwrap();
+    assert!(dense.len() > 1_000, "the camera sees the arm");
+    assert_eq!(&dense, processor.last_cropped());
+    assert_eq!(a, b);
+}

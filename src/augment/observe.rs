@@ -134,26 +134,20 @@ pub struct Observer {
     /// `(first, end)` index range of each object in the last scene.
     object_ranges: Vec<(usize, usize)>,
     visible: Vec<usize>,
+    /// Joints and gripper width per arm of the current frame (reused).
+    q: Vec<Vec<f64>>,
+    width: Vec<f64>,
 }
 
 impl Observer {
-    /// An observer for `src` with the deployment `camera` and `config`;
-    /// `expander` (the expand fill, when the configuration selects it)
-    /// extends the environment per camera pose.
-    pub fn new(
-        src: &ParsedSource,
-        camera: DeployCamera,
-        intrinsics: PinholeIntrinsics,
-        config: ProcessingConfig,
-        parts: SceneParts,
-        expander: Option<Arc<EnvExpander>>,
-    ) -> Result<Self, CameraError> {
-        // the regenerated robot about as dense as the pixels it covers:
-        // 40k points/m² (5 mm apart, 2.5 px) at 1 m, growing with 1/d² up
-        // to the 160k drawn (0.5 m, the near end of the workspace crop);
-        // sparser, the patch z-buffer lets what is behind a near link through
+    /// The regenerated robot's samples for observers of `rig` (drawn once,
+    /// shared by every observer): about as dense as the pixels it covers,
+    /// 40k points/m² (5 mm apart, 2.5 px) at 1 m, growing with 1/d² up to
+    /// the 160k drawn (0.5 m, the near end of the workspace crop). Sparser,
+    /// the patch z-buffer lets what is behind a near link through.
+    pub fn robot_sampler(rig: &crate::robot::Rig) -> Result<RigCloudSampler, CameraError> {
         let mut robot =
-            RigCloudSampler::new(&src.rig, 160_000.0, 11).map_err(|e| CameraError::Profile {
+            RigCloudSampler::new(rig, 160_000.0, 11).map_err(|e| CameraError::Profile {
                 path: "rig".into(),
                 what: e.to_string(),
             })?;
@@ -161,8 +155,27 @@ impl Observer {
             base_per_m2: 40_000.0,
             at_m: 1.0,
         }));
+        Ok(robot)
+    }
+
+    /// An observer for the deployment `camera` and `config` drawing the
+    /// robot from `robot` ([`Self::robot_sampler`]; shared, not copied);
+    /// `expander` (the expand fill, when the configuration selects it)
+    /// extends the environment per camera pose.
+    pub fn new(
+        robot: &RigCloudSampler,
+        camera: DeployCamera,
+        intrinsics: PinholeIntrinsics,
+        config: ProcessingConfig,
+        parts: SceneParts,
+        expander: Option<Arc<EnvExpander>>,
+    ) -> Result<Self, CameraError> {
+        let processor = CameraAwareProcessor::new(intrinsics, config)?;
+        let mut robot = robot.clone();
+        // clusters of the robot that the crop would drop are never drawn
+        robot.set_cull(processor.view_frustum(parts.steps));
         Ok(Self {
-            processor: CameraAwareProcessor::new(intrinsics, config)?,
+            processor,
             camera,
             parts,
             robot,
@@ -175,6 +188,8 @@ impl Observer {
             scene: PointCloud::with_capacity(0, true),
             object_ranges: Vec::new(),
             visible: Vec::new(),
+            q: Vec::new(),
+            width: Vec::new(),
         })
     }
 
@@ -195,10 +210,16 @@ impl Observer {
     ) -> Result<(), CameraError> {
         let world_from_cam = self.camera.world_from_cam(demo, t);
         let cam_from_world = world_from_cam.inverse();
-        self.scene.clear();
         if self.scene.rgb.is_none() {
             self.scene.rgb = Some(Vec::new());
         }
+        // the environment leads the scene and stays there while the camera
+        // holds still: only the objects and the robot are redrawn
+        self.scene.truncate(if self.parts.env {
+            self.env_cam.len()
+        } else {
+            0
+        });
         if self.parts.env {
             // the environment in the camera frame only changes with the camera
             if self.env_for != Some(world_from_cam) {
@@ -217,8 +238,9 @@ impl Observer {
                 };
                 self.env_for = Some(world_from_cam);
                 self.env_version += 1;
+                self.scene.clear();
+                self.scene.extend_from(&self.env_cam, [128; 3]);
             }
-            self.scene.extend_from(&self.env_cam, [128; 3]);
         }
         // the environment leads the scene: its projection and z-buffer are
         // computed once per camera pose
@@ -238,15 +260,20 @@ impl Observer {
             self.object_ranges.push((begin, self.scene.len()));
         }
         if self.parts.arm {
-            let q: Vec<Vec<f64>> = demo.arms.iter().map(|a| a.q[t].clone()).collect();
-            let w: Vec<f64> = demo.arms.iter().map(|a| a.width[t]).collect();
+            // the joints of frame t, into buffers kept between frames
+            self.q.resize_with(demo.arms.len(), Vec::new);
+            for (q, a) in self.q.iter_mut().zip(&demo.arms) {
+                q.clone_from(&a.q[t]);
+            }
+            self.width.clear();
+            self.width.extend(demo.arms.iter().map(|a| a.width[t]));
             self.robot
                 .sample_into(
                     &src.rig,
                     &demo.world_from_mobile_base,
                     src.lift,
-                    &q,
-                    &w,
+                    &self.q,
+                    &self.width,
                     true,
                     &cam_from_world,
                     &mut self.scene,

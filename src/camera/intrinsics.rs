@@ -65,6 +65,30 @@ impl PinholeIntrinsics {
         )
     }
 
+    /// The view volume of the pixel rectangle `rect` (the whole image when
+    /// `None`) out to depth `far_m`, in the optical frame, one pixel wider
+    /// on every side: a point projecting into `rect` (to its nearest pixel
+    /// centre) at a depth in `(0, far_m]` is inside. For culling.
+    pub fn frustum(&self, rect: Option<super::PixelRect>, far_m: f32) -> crate::geom::ViewFrustum {
+        let (u0, u1, v0, v1) = match rect {
+            Some(r) => (r.u0 as f64, r.u1 as f64, r.v0 as f64, r.v1 as f64),
+            None => (0.0, self.width as f64, 0.0, self.height as f64),
+        };
+        // pixel u holds the continuous coordinates [u - 0.5, u + 0.5)
+        let (ul, ur) = (u0 - 1.5, u1 + 0.5);
+        let (vt, vb) = (v0 - 1.5, v1 + 0.5);
+        let f = |x: f64, y: f64, z: f64| Vec3::new(x as f32, y as f32, z as f32);
+        crate::geom::ViewFrustum::from_planes([
+            // x fx + (cx - ul) z >= 0: right of the left edge
+            (f(self.fx, 0.0, self.cx - ul), 0.0),
+            (f(-self.fx, 0.0, ur - self.cx), 0.0),
+            (f(0.0, self.fy, self.cy - vt), 0.0),
+            (f(0.0, -self.fy, vb - self.cy), 0.0),
+            (Vec3::Z, 0.0),
+            (-Vec3::Z, far_m),
+        ])
+    }
+
     /// Horizontal and vertical field of view, radians.
     pub fn fov(&self) -> (f64, f64) {
         (

@@ -249,7 +249,8 @@ pub struct CameraAwareProcessor {
     zrow: Vec<f32>,
     /// Patch minimum of `zmin`.
     zpatch: Vec<f32>,
-    /// Pixel index per input point (u32::MAX: dropped by the crop).
+    /// Pixel index per input point after the static prefix (u32::MAX:
+    /// outside the image or behind the camera).
     pixel: Vec<u32>,
     kept: PointCloud,
     kept_index: Vec<u32>,
@@ -276,13 +277,18 @@ pub struct StaticPrefix {
     pub len: usize,
 }
 
-/// Pixels and z-buffer image of the static prefix.
+/// Pixels, z-buffer image and candidates of the static prefix, valid for
+/// one prefix version under one set of CAP steps.
 #[derive(Debug, Default)]
 struct PrefixCache {
-    valid_for: Option<StaticPrefix>,
+    valid_for: Option<(StaticPrefix, CapSteps)>,
+    /// Pixel index per prefix point (u32::MAX: outside the image).
     pixel: Vec<u32>,
-    /// Empty until a call with the z-buffer needs it.
+    /// The prefix's own z-buffer image (empty without the z-buffer step).
     zmin: Vec<f32>,
+    /// Prefix points (ascending) that pass the crop, the fill and the
+    /// z-buffer against the prefix alone.
+    candidates: Vec<u32>,
 }
 
 /// The second half of a live frame's rows, gathered on its own thread.
@@ -408,6 +414,22 @@ impl CameraAwareProcessor {
     /// declaration (other points under the same version) gives a wrong one.
     pub fn set_static_prefix(&mut self, prefix: Option<StaticPrefix>) {
         self.prefix = prefix;
+    }
+
+    /// The view volume (optical frame) outside which
+    /// [`Self::process_points`] under `steps` drops every point, whatever
+    /// else is in the scene: off the crop image or the shrink rectangle,
+    /// behind the camera, or beyond `far_m` (a point beyond the far crop
+    /// can only hide points that the far crop removes too). `None` when
+    /// the crop step is off.
+    pub fn view_frustum(&self, steps: CapSteps) -> Option<crate::geom::ViewFrustum> {
+        let rect = match (steps.fill, self.config.fill) {
+            (true, FillMode::Shrink) => self.config.shrink,
+            _ => None,
+        };
+        steps
+            .crop
+            .then(|| self.intrinsics.frustum(rect, self.config.far_m))
     }
 
     /// Timings of the last call.
@@ -565,99 +587,107 @@ impl CameraAwareProcessor {
     }
 
     /// Projection, crop, patch z-buffer and shrink fill into `self.kept`.
+    ///
+    /// A declared static prefix (the environment while the camera holds
+    /// still) is projected, z-buffered and tested once: its points that
+    /// pass the crop, the fill and the z-buffer against the prefix alone
+    /// are its candidates. Adding the other points can only lower the
+    /// z-buffer, so per frame only those candidates are tested again; the
+    /// result is the same as testing every point.
     fn cap(&mut self, points: &PointCloud, steps: CapSteps) {
         let k = self.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
-        let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
-        // a static prefix declared by the caller (the environment while the
-        // camera holds still) keeps its pixels and its z-buffer image
         let prefix = match self.prefix {
             Some(sp) if sp.len <= points.len() => sp.len,
             _ => 0,
         };
-        let project = |p: &glam::Vec3| -> u32 {
-            if p.z > 0.0 && p.is_finite() {
-                // pixel centres sit at integer coordinates (the unprojector's
-                // convention), so a point belongs to the nearest one
-                let u = (p.x / p.z).mul_add(fx, cx) + 0.5;
-                let v = (p.y / p.z).mul_add(fy, cy) + 0.5;
-                if u >= 0.0 && v >= 0.0 && (u as usize) < w && (v as usize) < h {
-                    (v as usize * w + u as usize) as u32
-                } else {
-                    u32::MAX
-                }
-            } else {
-                u32::MAX
-            }
-        };
-        let cached = prefix > 0 && self.prefix_cache.valid_for == self.prefix;
-        if !cached {
-            self.prefix_cache.pixel.clear();
-            self.prefix_cache
-                .pixel
-                .extend(points.xyz[..prefix].iter().map(project));
-            self.prefix_cache.zmin.clear();
-            self.prefix_cache.valid_for = self.prefix.filter(|_| prefix > 0);
-        }
-        self.pixel.clear();
-        self.pixel.reserve(points.len());
-        self.pixel
-            .extend_from_slice(&self.prefix_cache.pixel[..prefix]);
-        self.pixel.extend(points.xyz[prefix..].iter().map(project));
         let zb = steps.zbuffer;
-        if zb {
-            if prefix > 0 {
-                if self.prefix_cache.zmin.is_empty() {
-                    self.prefix_cache.zmin.resize(w * h, f32::INFINITY);
-                    for (p, &i) in points.xyz[..prefix].iter().zip(&self.prefix_cache.pixel) {
-                        if i != u32::MAX {
-                            let z = &mut self.prefix_cache.zmin[i as usize];
-                            *z = z.min(p.z);
-                        }
+        let margin = self.config.zbuffer_margin_m;
+        let r = self.config.zbuffer_radius_px as usize;
+        let rect = match (steps.fill, self.config.fill) {
+            (true, FillMode::Shrink) => self.config.shrink,
+            _ => None,
+        };
+        // the tests of one point at pixel `i` against the patch minimum `zpatch`
+        let passes = |p: &glam::Vec3, i: u32, zpatch: &[f32]| -> bool {
+            if i == u32::MAX {
+                return !steps.crop;
+            }
+            if zb && p.z > zpatch[i as usize] + margin {
+                return false;
+            }
+            rect.is_none_or(|r| r.contains(i % w as u32, i / w as u32))
+        };
+        let key = self.prefix.filter(|_| prefix > 0).map(|sp| (sp, steps));
+        if self.prefix_cache.valid_for != key {
+            let c = &mut self.prefix_cache;
+            c.valid_for = key;
+            c.pixel.clear();
+            c.pixel
+                .extend(points.xyz[..prefix].iter().map(|p| pixel_of(&k, p)));
+            c.zmin.clear();
+            c.candidates.clear();
+            if zb {
+                c.zmin.resize(w * h, f32::INFINITY);
+                for (p, &i) in points.xyz[..prefix].iter().zip(&c.pixel) {
+                    if i != u32::MAX {
+                        let z = &mut c.zmin[i as usize];
+                        *z = z.min(p.z);
                     }
                 }
+                patch_min(&c.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
+            }
+            c.candidates.extend(
+                points.xyz[..prefix]
+                    .iter()
+                    .zip(&c.pixel)
+                    .enumerate()
+                    .filter(|(_, (p, i))| passes(p, **i, &self.zpatch))
+                    .map(|(j, _)| j as u32),
+            );
+        }
+        let dynamic = &points.xyz[prefix..];
+        self.pixel.clear();
+        self.pixel.extend(dynamic.iter().map(|p| pixel_of(&k, p)));
+        if zb {
+            if prefix > 0 {
                 self.zmin.copy_from_slice(&self.prefix_cache.zmin);
             } else {
                 self.zmin.fill(f32::INFINITY);
             }
-            for (p, &i) in points.xyz[prefix..].iter().zip(&self.pixel[prefix..]) {
+            for (p, &i) in dynamic.iter().zip(&self.pixel) {
                 if i != u32::MAX {
                     let z = &mut self.zmin[i as usize];
                     *z = z.min(p.z);
                 }
             }
-            let r = self.config.zbuffer_radius_px as usize;
             patch_min(&self.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
         }
-        let margin = self.config.zbuffer_margin_m;
-        let rect = match (steps.fill, self.config.fill) {
-            (true, FillMode::Shrink) => self.config.shrink,
-            _ => None,
-        };
         self.kept.clear();
         self.kept_index.clear();
         let (kx, kc) = (
             &mut self.kept.xyz,
             self.kept.rgb.get_or_insert_with(Vec::new),
         );
-        for (j, (p, &i)) in points.xyz.iter().zip(&self.pixel).enumerate() {
-            if i == u32::MAX {
-                if steps.crop {
-                    continue;
-                }
-            } else {
-                if zb && p.z > self.zpatch[i as usize] + margin {
-                    continue;
-                }
-                if let Some(r) = rect
-                    && !r.contains(i % w as u32, i / w as u32)
-                {
-                    continue;
-                }
+        let grey = [128, 128, 128];
+        let c = &self.prefix_cache;
+        for &j in &c.candidates {
+            let p = &points.xyz[j as usize];
+            let i = c.pixel[j as usize];
+            // a candidate passed crop and fill already; only the z-buffer can change
+            if !zb || i == u32::MAX || p.z <= self.zpatch[i as usize] + margin {
+                kx.push(*p);
+                self.kept_index.push(j);
+                kc.push(points.rgb.as_ref().map_or(grey, |c| c[j as usize]));
             }
-            kx.push(*p);
-            self.kept_index.push(j as u32);
-            kc.push(points.rgb.as_ref().map_or([128, 128, 128], |c| c[j]));
+        }
+        for (d, (p, &i)) in dynamic.iter().zip(&self.pixel).enumerate() {
+            if passes(p, i, &self.zpatch) {
+                let j = prefix + d;
+                kx.push(*p);
+                self.kept_index.push(j as u32);
+                kc.push(points.rgb.as_ref().map_or(grey, |c| c[j]));
+            }
         }
     }
 
@@ -730,6 +760,25 @@ impl CameraAwareProcessor {
     pub fn last_voxel_count(&self) -> usize {
         self.voxels.len()
     }
+}
+
+/// The pixel (row-major index) a point of the optical frame falls in, or
+/// `u32::MAX` behind the camera or outside the image. Pixel centres sit at
+/// integer coordinates (the unprojector's convention), so a point belongs
+/// to the nearest one. Plain multiply-add: `f32::mul_add` is a libm call
+/// on CPUs built without FMA.
+#[inline(always)]
+fn pixel_of(k: &PinholeIntrinsics, p: &glam::Vec3) -> u32 {
+    let (w, h) = (k.width as usize, k.height as usize);
+    if p.z > 0.0 && p.is_finite() {
+        let iz = 1.0 / p.z;
+        let u = p.x * iz * k.fx as f32 + k.cx as f32 + 0.5;
+        let v = p.y * iz * k.fy as f32 + k.cy as f32 + 0.5;
+        if u >= 0.0 && v >= 0.0 && (u as usize) < w && (v as usize) < h {
+            return (v as usize * w + u as usize) as u32;
+        }
+    }
+    u32::MAX
 }
 
 /// Square-window minimum filter of half-width `r` over a `w × h` image:

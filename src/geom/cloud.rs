@@ -67,6 +67,14 @@ impl PointCloud {
         }
     }
 
+    /// Keeps the first `n` points (all of them when there are fewer).
+    pub fn truncate(&mut self, n: usize) {
+        self.xyz.truncate(n);
+        if let Some(c) = self.rgb.as_mut() {
+            c.truncate(n);
+        }
+    }
+
     /// Appends one point; `rgb` is stored when the cloud is coloured and
     /// ignored otherwise (an uncoloured point in a coloured cloud is black).
     pub fn push(&mut self, p: Vec3, rgb: Option<Rgb>) {

@@ -1,5 +1,5 @@
 //! Geometry core: SE(3) helpers on nalgebra, the [`PointCloud`] type, plane
-//! fitting, downsampling (voxel, uniform, farthest-point), nearest-neighbour
+//! fitting, view-frustum culling, downsampling (voxel, uniform, farthest-point), nearest-neighbour
 //! search, Chamfer distance and PLY input/output.
 //!
 //! Conventions: poses are `Isometry3<f64>` named `a_from_b` (maps coordinates
@@ -8,6 +8,7 @@
 //! (`cloud_cam`, `cloud_world`).
 
 mod cloud;
+mod frustum;
 mod nn;
 mod plane;
 mod ply;
@@ -15,6 +16,7 @@ mod sample;
 mod se3;
 
 pub use cloud::{PointCloud, Rgb};
+pub use frustum::ViewFrustum;
 pub use nn::{ChamferStats, NearestNeighbors, ProximityGrid, chamfer, chamfer_against};
 pub use plane::{Plane, PlaneFit, RansacParams, fit_plane_ransac};
 pub use ply::{PlyFormat, read_ply, write_ply};

@@ -9,22 +9,44 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::{RobotError, RobotModel};
-use crate::geom::{PointCloud, Rgb, affine_f32};
+use crate::geom::{PointCloud, Rgb, ViewFrustum, affine_f32};
 
-/// Surface samples of one link, in the link frame (metres).
+/// Surface samples of one link, in the link frame (metres), stored
+/// cluster by cluster.
 #[derive(Debug, Clone)]
 pub struct LinkSamples {
     /// Link index in the model.
     pub link: usize,
-    /// Sample positions in the link frame.
+    /// Sample positions in the link frame, one cluster after another, in a
+    /// random order within each cluster (any prefix of a cluster is a
+    /// uniform subsample of it).
     pub points: Vec<Vec3>,
     /// Colour of each sample (the visual's material colour).
     pub rgb: Vec<Rgb>,
-    /// Centre of the samples' bounding sphere (link frame, metres).
+    /// The spatial clusters of `points` (cells of [`CLUSTER_M`]).
+    pub clusters: Vec<SampleCluster>,
+}
+
+/// A spatial cluster of one link's samples: the range of
+/// [`LinkSamples::points`] it holds and its bounding sphere, so a cluster
+/// outside the camera's view is skipped and its density follows its own
+/// distance from the camera.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleCluster {
+    /// First sample.
+    pub begin: u32,
+    /// One past the last sample.
+    pub end: u32,
+    /// Bounding-sphere centre (link frame, metres).
     pub centre: Vec3,
-    /// Radius of that sphere (metres).
+    /// Bounding-sphere radius (metres).
     pub radius: f32,
 }
+
+/// Edge of the link-frame cells that group samples into clusters (metres):
+/// 10 cm is 50 px at 1 m for a 500 px focal length, coarse enough that
+/// the per-cluster tests cost nothing next to the points.
+pub const CLUSTER_M: f32 = 0.10;
 
 /// Camera-distance-dependent density: a link at distance `d` from the
 /// camera needs `base_per_m2 × (at_m / d)²` points per m² to look as dense
@@ -53,6 +75,7 @@ pub struct ArmCloudSampler {
     density: f64,
     total: usize,
     falloff: Option<DensityFalloff>,
+    cull: Option<ViewFrustum>,
 }
 
 impl ArmCloudSampler {
@@ -84,31 +107,21 @@ impl ArmCloudSampler {
                 rgb.resize(points.len().max(before), *colour);
             }
             if !points.is_empty() {
-                // one random order over all of the link's parts: any prefix
-                // is a uniform subsample (the density falloff takes prefixes)
+                // one random order over all of the link's parts, then a
+                // stable grouping by cell: any prefix of a cluster is a
+                // uniform subsample of it (the density falloff takes prefixes)
                 for i in (1..points.len()).rev() {
                     let j = rng.random_range(0..=i);
                     points.swap(i, j);
                     rgb.swap(i, j);
                 }
-                let lo = points
-                    .iter()
-                    .fold(Vec3::splat(f32::INFINITY), |a, p| a.min(*p));
-                let hi = points
-                    .iter()
-                    .fold(Vec3::splat(f32::NEG_INFINITY), |a, p| a.max(*p));
-                let centre = 0.5 * (lo + hi);
-                let radius = points
-                    .iter()
-                    .map(|p| p.distance(centre))
-                    .fold(0.0f32, f32::max);
+                let (points, rgb, clusters) = cluster(points, rgb);
                 total += points.len();
                 links.push(LinkSamples {
                     link: li,
                     points,
                     rgb,
-                    centre,
-                    radius,
+                    clusters,
                 });
             }
         }
@@ -117,6 +130,7 @@ impl ArmCloudSampler {
             density: density_per_m2,
             total,
             falloff: None,
+            cull: None,
         })
     }
 
@@ -136,6 +150,13 @@ impl ArmCloudSampler {
         self.falloff = falloff;
     }
 
+    /// Skips the clusters wholly outside `frustum` (in the frame that
+    /// [`Self::sample_into`] writes, a camera's optical frame): points a
+    /// crop to that view would drop anyway. `None` draws everything.
+    pub fn set_cull(&mut self, frustum: Option<ViewFrustum>) {
+        self.cull = frustum;
+    }
+
     /// Number of points of one arm cloud (all samples).
     pub fn len(&self) -> usize {
         self.total
@@ -150,35 +171,120 @@ impl ArmCloudSampler {
     /// [`RobotModel::link_poses_into`]) to `out`, in frame `frame` given
     /// `frame_from_root` (identity for the model's root frame). `out` keeps
     /// its colour choice; coloured clouds get the material colours. With a
-    /// [`DensityFalloff`], each link contributes the prefix of its samples
-    /// its distance from the frame's origin (the camera) calls for.
+    /// [`DensityFalloff`], each cluster of a link contributes the prefix of
+    /// its samples its distance from the frame's origin (the camera) calls
+    /// for; with a cull frustum ([`Self::set_cull`]) clusters wholly outside
+    /// it contribute nothing.
     pub fn sample_into(
         &self,
         root_from_link: &[Isometry3<f64>],
         frame_from_root: &Isometry3<f64>,
         out: &mut PointCloud,
     ) {
-        out.xyz.reserve(self.total);
+        self.sample_into_with(
+            root_from_link,
+            frame_from_root,
+            self.falloff,
+            self.cull.as_ref(),
+            out,
+        );
+    }
+
+    /// [`Self::sample_into`] with the falloff and the cull frustum given
+    /// here instead of this sampler's own (for samples shared between
+    /// cameras).
+    pub fn sample_into_with(
+        &self,
+        root_from_link: &[Isometry3<f64>],
+        frame_from_root: &Isometry3<f64>,
+        falloff: Option<DensityFalloff>,
+        cull: Option<&ViewFrustum>,
+        out: &mut PointCloud,
+    ) {
+        // the falloff's fractional counts carried from cluster to cluster,
+        // so many small clusters round to the right total
+        let mut carry = 0.0f64;
         for ls in &self.links {
             let Some(pose) = root_from_link.get(ls.link) else {
                 continue;
             };
             let m = affine_f32(&(frame_from_root * pose));
-            let n = match self.falloff {
-                Some(f) => {
-                    let d = (m.transform_point3(ls.centre).length() - ls.radius).max(0.05) as f64;
-                    let want = f.base_per_m2 * (f.at_m / d).powi(2) / self.density;
-                    ((want.min(1.0) * ls.points.len() as f64).ceil() as usize).min(ls.points.len())
+            for c in &ls.clusters {
+                let centre = m.transform_point3(c.centre);
+                let len = (c.end - c.begin) as usize;
+                let n = match falloff {
+                    Some(f) => {
+                        let d = (centre.length() - c.radius).max(0.05) as f64;
+                        let want = (f.base_per_m2 * (f.at_m / d).powi(2) / self.density).min(1.0);
+                        let exact = want * len as f64 + carry;
+                        let n = (exact.floor().max(0.0) as usize).min(len);
+                        carry = exact - n as f64;
+                        n
+                    }
+                    None => len,
+                };
+                // culled after the count, so the carry (and every other
+                // cluster's points) is the same as without the cull
+                if cull.is_some_and(|f| f.sphere_outside(centre, c.radius)) {
+                    continue;
                 }
-                None => ls.points.len(),
-            };
-            out.xyz
-                .extend(ls.points[..n].iter().map(|p| m.transform_point3(*p)));
-            if let Some(c) = out.rgb.as_mut() {
-                c.extend_from_slice(&ls.rgb[..n]);
+                let range = c.begin as usize..c.begin as usize + n;
+                out.xyz.extend(
+                    ls.points[range.clone()]
+                        .iter()
+                        .map(|p| m.transform_point3(*p)),
+                );
+                if let Some(rgb) = out.rgb.as_mut() {
+                    rgb.extend_from_slice(&ls.rgb[range]);
+                }
             }
         }
     }
+}
+
+/// Groups `points` (and their colours) by [`CLUSTER_M`] cell, keeping
+/// their order within each cell; returns them cluster by cluster with the
+/// clusters' bounding spheres.
+fn cluster(points: Vec<Vec3>, rgb: Vec<Rgb>) -> (Vec<Vec3>, Vec<Rgb>, Vec<SampleCluster>) {
+    let cell = |p: &Vec3| {
+        let c = (*p / CLUSTER_M).floor();
+        (c.x as i32, c.y as i32, c.z as i32)
+    };
+    let keys: Vec<(i32, i32, i32)> = points.iter().map(cell).collect();
+    let mut order: Vec<u32> = (0..points.len() as u32).collect();
+    // stable: the random order survives inside each cell
+    order.sort_by_key(|&i| keys[i as usize]);
+    let mut xyz = Vec::with_capacity(points.len());
+    let mut col = Vec::with_capacity(points.len());
+    let mut clusters: Vec<SampleCluster> = Vec::new();
+    let mut begin = 0usize;
+    while begin < order.len() {
+        let key = keys[order[begin] as usize];
+        let end = order[begin..]
+            .iter()
+            .position(|&i| keys[i as usize] != key)
+            .map_or(order.len(), |k| begin + k);
+        let members = &order[begin..end];
+        let (lo, hi) = members.iter().fold(
+            (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+            |(lo, hi), &i| (lo.min(points[i as usize]), hi.max(points[i as usize])),
+        );
+        let centre = 0.5 * (lo + hi);
+        let radius = members
+            .iter()
+            .map(|&i| points[i as usize].distance(centre))
+            .fold(0.0f32, f32::max);
+        xyz.extend(members.iter().map(|&i| points[i as usize]));
+        col.extend(members.iter().map(|&i| rgb[i as usize]));
+        clusters.push(SampleCluster {
+            begin: begin as u32,
+            end: end as u32,
+            centre,
+            radius,
+        });
+        begin = end;
+    }
+    (xyz, col, clusters)
 }
 
 /// Appends `round(density × area)` points drawn uniformly by area on the

@@ -17,7 +17,9 @@ mod rig;
 mod rig_cloud;
 
 pub use chain::{Chain, ChainJoint, JointKind};
-pub use cloud::{ArmCloudSampler, DensityFalloff, LinkSamples, sample_surface};
+pub use cloud::{
+    ArmCloudSampler, CLUSTER_M, DensityFalloff, LinkSamples, SampleCluster, sample_surface,
+};
 pub use geometry::{TriMesh, VisualShape, resolve_mesh_path};
 pub use ik::{
     DlsIk, DlsParams, IkError, IkSolver, UrAnalyticIk, UrDhParams, solve_trajectory, wrap_to_pi,

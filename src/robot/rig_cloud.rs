@@ -2,16 +2,21 @@
 //! mobile base's fixtures, sampled once from the URDF visuals and posed per
 //! frame by FK.
 
+use std::sync::Arc;
+
 use nalgebra::Isometry3;
 
-use super::{ArmCloudSampler, Rig, RobotError};
-use crate::geom::PointCloud;
+use super::{ArmCloudSampler, DensityFalloff, Rig, RobotError};
+use crate::geom::{PointCloud, ViewFrustum};
 
-/// Surface samples of a rig's arms and base model, drawn once.
+/// Surface samples of a rig's arms and base model, drawn once and shared:
+/// a clone (one per thread) copies the settings and shares the samples.
 #[derive(Debug, Clone)]
 pub struct RigCloudSampler {
-    arms: Vec<ArmCloudSampler>,
-    base: Option<ArmCloudSampler>,
+    arms: Arc<Vec<ArmCloudSampler>>,
+    base: Option<Arc<ArmCloudSampler>>,
+    falloff: Option<DensityFalloff>,
+    cull: Option<ViewFrustum>,
     poses: Vec<Isometry3<f64>>,
 }
 
@@ -37,18 +42,24 @@ impl RigCloudSampler {
             None => None,
         };
         Ok(Self {
-            arms,
-            base,
+            arms: Arc::new(arms),
+            base: base.map(Arc::new),
+            falloff: None,
+            cull: None,
             poses: Vec::new(),
         })
     }
 
     /// Camera-distance-dependent density for every arm and the base
     /// ([`super::DensityFalloff`]; `sample_into`'s frame is then a camera's).
-    pub fn set_falloff(&mut self, falloff: Option<super::DensityFalloff>) {
-        for a in self.arms.iter_mut().chain(self.base.as_mut()) {
-            a.set_falloff(falloff);
-        }
+    pub fn set_falloff(&mut self, falloff: Option<DensityFalloff>) {
+        self.falloff = falloff;
+    }
+
+    /// Skips the sample clusters of every arm and the base that lie wholly
+    /// outside `frustum` (in `sample_into`'s frame, a camera's optical frame).
+    pub fn set_cull(&mut self, frustum: Option<ViewFrustum>) {
+        self.cull = frustum;
     }
 
     /// Points of one full rig cloud.
@@ -88,13 +99,21 @@ impl RigCloudSampler {
             arm.model.link_poses_into(&full, &mut self.poses)?;
             let frame_from_root =
                 frame_from_world * world_from_mobile_base * rig.mobile_base_from_arm_base(k, lift);
-            self.arms[k].sample_into(&self.poses, &frame_from_root, out);
+            self.arms[k].sample_into_with(
+                &self.poses,
+                &frame_from_root,
+                self.falloff,
+                self.cull.as_ref(),
+                out,
+            );
         }
         if with_base && let (Some(model), Some(s)) = (&rig.base_model, &self.base) {
             model.link_poses_into(&rig.base_joints(lift), &mut self.poses)?;
-            s.sample_into(
+            s.sample_into_with(
                 &self.poses,
                 &(frame_from_world * world_from_mobile_base),
+                self.falloff,
+                self.cull.as_ref(),
                 out,
             );
         }

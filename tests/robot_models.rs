@@ -369,6 +369,37 @@ fn rig_file_errors_name_the_file_and_field() {
     std::fs::write(&path, &good).unwrap();
     let rig = Rig::load(&path, &[]).unwrap();
     assert_eq!(rig.name, "ur5e");
+    // a mount's shrink rectangle replaces its profile's (generation and live frames read it)
+    let tight = good.replace(
+        "attach = \"wrist:arm\"",
+        "attach = \"wrist:arm\"\nshrink = { u0 = 40, v0 = 30, u1 = 400, v1 = 300 }",
+    );
+    std::fs::write(&path, &tight).unwrap();
+    let t = Rig::load(&path, &[]).unwrap();
+    let wrist = |r: &Rig| {
+        r.cameras
+            .iter()
+            .find(|c| c.name == "wrist")
+            .unwrap()
+            .profile
+            .processing()
+    };
+    assert_eq!(
+        wrist(&t).shrink,
+        Some(r2rgen::camera::PixelRect {
+            u0: 40,
+            v0: 30,
+            u1: 400,
+            v1: 300
+        })
+    );
+    assert_ne!(wrist(&rig).shrink, wrist(&t).shrink);
+    let (a, b) = (wrist(&rig), wrist(&t));
+    assert_eq!(
+        (a.near_m, a.far_m, a.voxel_m),
+        (b.near_m, b.far_m, b.voxel_m)
+    );
+    std::fs::write(&path, &good).unwrap();
     for (bad, needle) in [
         (
             good.replace("tip_link = \"tcp\"", "tip_link = \"tcpx\""),
@@ -383,6 +414,13 @@ fn rig_file_errors_name_the_file_and_field() {
         (
             good.replace("attach = \"wrist:arm\"", "attach = \"wrist:left\""),
             "left",
+        ),
+        (
+            good.replace(
+                "attach = \"wrist:arm\"",
+                "attach = \"wrist:arm\"\nshrink = { u0 = 10, v0 = 10, u1 = 900, v1 = 300 }",
+            ),
+            "shrink",
         ),
         (
             good.replace(

@@ -297,6 +297,8 @@ struct CameraFile {
     #[serde(default)]
     on_lift: bool,
     pose: PoseFile,
+    /// This mount's shrink rectangle, replacing the profile's.
+    shrink: Option<crate::camera::PixelRect>,
 }
 
 impl PoseFile {
@@ -425,9 +427,19 @@ impl Rig {
         let mut cameras = Vec::new();
         for c in &f.cameras {
             let cerr = |what: String| err(format!("camera {}: {what}", c.name));
-            let profile = crate::camera::builtin_profile(&c.profile)
+            let mut profile = crate::camera::builtin_profile(&c.profile)
                 .or_else(|_| CameraProfile::load(&dir.join(&c.profile)))
                 .map_err(|e| cerr(format!("profile: {e}")))?;
+            if let Some(rect) = c.shrink {
+                // the mount's crop replaces the profile's, for generation
+                // and live frames alike (both read the mounted profile)
+                let mut processing = profile.processing();
+                processing.shrink = Some(rect);
+                processing
+                    .validate(&profile.intrinsics)
+                    .map_err(|e| cerr(format!("shrink: {e}")))?;
+                profile.processing = Some(processing);
+            }
             let pose = c.pose.iso("pose").map_err(&cerr)?;
             let attach = if c.attach == "base" {
                 CameraAttach::Base {

@@ -133,6 +133,10 @@ pub struct Pipeline<'a> {
     pub expander: Option<Arc<EnvExpander>>,
     /// The regenerated robot's samples, drawn once and shared by the observers.
     pub robot: RigCloudSampler,
+    /// Sample spacing of the synthetic scene's clouds (metres): the
+    /// largest of the environment's, the robot's and the sparsest object
+    /// template's.
+    pub spacing_m: f32,
     /// State layout.
     pub layout: StateLayout,
     /// Options.
@@ -183,6 +187,11 @@ impl<'a> Pipeline<'a> {
                 None
             };
         let robot = Observer::robot_sampler(&src.rig)?;
+        let spacing_m = src
+            .objects
+            .iter()
+            .map(|o| sample_spacing(&o.cloud.xyz))
+            .fold(Observer::ROBOT_SPACING_M.max(src.env_spacing_m), f32::max);
         Ok(Self {
             src,
             plan,
@@ -192,6 +201,7 @@ impl<'a> Pipeline<'a> {
             processing,
             expander,
             robot,
+            spacing_m,
             layout: StateLayout {
                 rotation: opts.rotation,
                 home,
@@ -202,14 +212,16 @@ impl<'a> Pipeline<'a> {
 
     /// A fresh observer (one per thread).
     pub fn observer(&self) -> Result<Observer, GenerateError> {
-        Ok(Observer::new(
+        let mut o = Observer::new(
             &self.robot,
             self.camera,
             self.intrinsics,
             self.processing.clone(),
             self.opts.parts,
             self.expander.clone(),
-        )?)
+        )?;
+        o.set_point_spacing(Some(self.spacing_m));
+        Ok(o)
     }
 
     /// The specs of this run.
@@ -290,6 +302,27 @@ impl<'a> Pipeline<'a> {
             cap_seconds,
         }))
     }
+}
+
+/// Sample spacing `1/sqrt(density)` of a surface sample `xyz` (metres),
+/// estimated from nearest neighbours between its even and odd points (two
+/// samples of half the density): for uniform random samples the median
+/// such distance is 0.665 / sqrt(density). Up to 2,000 queries; 0 for fewer
+/// than 2 points.
+fn sample_spacing(xyz: &[glam::Vec3]) -> f32 {
+    let even: Vec<glam::Vec3> = xyz.iter().step_by(2).copied().collect();
+    let Ok(nn) = crate::geom::NearestNeighbors::build(&even) else {
+        return 0.0;
+    };
+    let odd = xyz.iter().skip(1).step_by(2);
+    let step = (xyz.len() / 2 / 2000).max(1);
+    let mut d: Vec<f32> = odd.step_by(step).map(|p| nn.nearest(*p).1).collect();
+    if d.is_empty() {
+        return 0.0;
+    }
+    let mid = d.len() / 2;
+    d.select_nth_unstable_by(mid, f32::total_cmp);
+    d[mid] / 0.665
 }
 
 /// Writes demo `index` of the dataset as `dir/demo_NNNN.mcap` (atomically).

@@ -493,3 +493,77 @@ fn the_view_frustum_holds_every_point_the_crop_keeps() {
     }
     assert!(inside > 10_000 && outside > 10_000, "{inside} {outside}");
 }
+
+#[test]
+fn a_declared_sample_spacing_lets_a_sparse_near_surface_hide_what_is_behind_it() {
+    use r2rgen::camera::{CameraAwareProcessor, CapSteps};
+    let profile = builtin_profile("femto_bolt_nfov").unwrap();
+    let k = profile.intrinsics;
+    let mut config = profile.processing();
+    config.near_m = 0.2;
+    // a wall 1 m away, one point per pixel, and a 10 cm square card 0.3 m
+    // from the lens sampled every 5 mm (8 px apart at this distance)
+    let mut scene = PointCloud::with_capacity(0, true);
+    for v in 0..k.height {
+        for u in 0..k.width {
+            scene.push(k.unproject(u as f64, v as f64, 1.0), Some([1, 1, 1]));
+        }
+    }
+    let wall = scene.len();
+    for i in 0..=20 {
+        for j in 0..=20 {
+            let p = Vec3::new(-0.05 + 0.005 * i as f32, -0.05 + 0.005 * j as f32, 0.3);
+            scene.push(p, Some([2, 2, 2]));
+        }
+    }
+    let behind_card =
+        |p: &Vec3| p.z > 0.9 && (p.x / p.z).abs() < 0.05 / 0.3 && (p.y / p.z).abs() < 0.05 / 0.3;
+    let far_from_card =
+        |p: &Vec3| p.z > 0.9 && ((p.x / p.z).abs() > 0.07 / 0.3 || (p.y / p.z).abs() > 0.07 / 0.3);
+    let mut proc_ = CameraAwareProcessor::new(k, config).unwrap();
+    let mut out = PointCloud::new();
+    let count = |proc_: &CameraAwareProcessor, f: &dyn Fn(&Vec3) -> bool| {
+        proc_.last_cropped().xyz.iter().filter(|p| f(p)).count()
+    };
+    // the wall alone, for what must stay around the card
+    let only_wall = PointCloud {
+        xyz: scene.xyz[..wall].to_vec(),
+        rgb: scene.rgb.as_ref().map(|c| c[..wall].to_vec()),
+    };
+    proc_
+        .process_points(&only_wall, CapSteps::default(), 0, &mut out)
+        .unwrap();
+    let around = count(&proc_, &far_from_card);
+    assert!(around > 100_000);
+    // the patch alone (r = 2 px) leaves the wall visible between the card's samples
+    proc_
+        .process_points(&scene, CapSteps::default(), 0, &mut out)
+        .unwrap();
+    let leaked = count(&proc_, &behind_card);
+    assert!(leaked > 1_000, "{leaked} wall points seen through the card");
+    // with footprints nothing behind the card is seen, and the rest of the wall stays
+    proc_.set_point_spacing(Some(0.005));
+    proc_
+        .process_points(&scene, CapSteps::default(), 0, &mut out)
+        .unwrap();
+    assert_eq!(count(&proc_, &behind_card), 0);
+    assert_eq!(count(&proc_, &far_from_card), around);
+    assert_eq!(
+        count(&proc_, &|p: &Vec3| p.z < 0.5),
+        21 * 21,
+        "the card itself"
+    );
+    // the declaration does not reach the z-buffer ablation
+    proc_
+        .process_points(
+            &scene,
+            CapSteps {
+                zbuffer: false,
+                ..CapSteps::default()
+            },
+            0,
+            &mut out,
+        )
+        .unwrap();
+    assert!(count(&proc_, &behind_card) > 10_000);
+}

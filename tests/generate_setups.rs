@@ -168,3 +168,66 @@ fn dual_piper_tasks_replay_and_keep_the_grippers_relative_pose() {
         }
     }
 }
+
+#[test]
+fn wrist_clouds_match_the_truth_once_near_surfaces_hide_their_footprint() {
+    use r2rgen::eval::{FidelityStats, demo_fidelity};
+    let task = TaskSpec::builtin("place_bottle").unwrap();
+    let rig = builtin_rig(&task.robot).unwrap();
+    let opts = RecordOptions {
+        camera: "wrist".into(),
+        replays: 1,
+        seed: 0,
+        layout: Some(task.default_layout()),
+        sensor: SensorModel::default(),
+        template_density: r2rgen::sim::record::TEMPLATE_DENSITY,
+    };
+    let bundle = record(&task, rig.clone(), &opts, |_| {}).unwrap();
+    let src = ParsedSource::new(&bundle, rig, &ParseOptions::default()).unwrap();
+    let mut pipe = Pipeline::new(
+        &src,
+        GenerateOptions::new(
+            AugmentOptions::new(Workspace::of_task(&task), 1, 0),
+            "wrist",
+        ),
+    )
+    .unwrap();
+    // the environment's 3 mm voxels are the sparsest of the scene's samples
+    assert!(
+        (pipe.spacing_m - 0.003).abs() < 1e-6,
+        "spacing {}",
+        pipe.spacing_m
+    );
+    let mut obs = pipe.observer().unwrap();
+    let demos: Vec<GeneratedDemo> = pipe
+        .specs()
+        .iter()
+        .filter_map(|s| pipe.synthesize(s, &mut obs).unwrap().ok())
+        .take(3)
+        .collect();
+    assert!(demos.len() >= 2);
+    let sensor = SensorModel {
+        range: src.profile.depth_range,
+        ..SensorModel::default()
+    };
+    let scene_mm = |pipe: &Pipeline| {
+        let f: Vec<FidelityStats> = demos
+            .iter()
+            .map(|g| {
+                demo_fidelity(&task, &src, pipe, g, &sensor, 10)
+                    .unwrap()
+                    .sensor
+            })
+            .collect();
+        FidelityStats::mean(f.iter()).chamfer_mean_mm
+    };
+    let full = scene_mm(&pipe);
+    // without footprints: samples of the table and the gripper a few cm to
+    // dm from the lens land pixels apart and the floor shows through them
+    pipe.spacing_m = 0.0;
+    let sparse = scene_mm(&pipe);
+    eprintln!("wrist -> wrist scene Chamfer {full:.2} mm, without footprints {sparse:.2} mm");
+    // the bound of the exterior test (noise floor plus the unseen tail)
+    assert!(full < 6.0, "wrist scene Chamfer {full} mm");
+    assert!(sparse > 2.0 * full, "{sparse} vs {full}");
+}

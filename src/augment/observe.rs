@@ -140,6 +140,18 @@ pub struct Observer {
 }
 
 impl Observer {
+    /// Mean spacing of the robot's samples where they are densest (metres):
+    /// `1/sqrt(160k points/m²)`, the density [`Self::robot_sampler`] draws.
+    pub const ROBOT_SPACING_M: f32 = 0.0025;
+
+    /// Declares the sample spacing of the objects' and the robot's clouds
+    /// (metres) to the processor
+    /// ([`CameraAwareProcessor::set_point_spacing`]), so near surfaces hide
+    /// what lies behind them across their whole footprint.
+    pub fn set_point_spacing(&mut self, spacing_m: Option<f32>) {
+        self.processor.set_point_spacing(spacing_m);
+    }
+
     /// The regenerated robot's samples for observers of `rig` (drawn once,
     /// shared by every observer): about as dense as the pixels it covers,
     /// 40k points/m² (5 mm apart, 2.5 px) at 1 m, growing with 1/d² up to

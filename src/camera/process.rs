@@ -264,6 +264,8 @@ pub struct CameraAwareProcessor {
     band: Band,
     /// The static prefix the caller declared for the next calls.
     prefix: Option<StaticPrefix>,
+    /// Sample spacing of the points after the prefix (metres), if declared.
+    spacing: Option<f32>,
     prefix_cache: PrefixCache,
 }
 
@@ -281,7 +283,7 @@ pub struct StaticPrefix {
 /// one prefix version under one set of CAP steps.
 #[derive(Debug, Default)]
 struct PrefixCache {
-    valid_for: Option<(StaticPrefix, CapSteps)>,
+    valid_for: Option<(StaticPrefix, CapSteps, Option<u32>)>,
     /// Pixel index per prefix point (u32::MAX: outside the image).
     pixel: Vec<u32>,
     /// The prefix's own z-buffer image (empty without the z-buffer step).
@@ -393,6 +395,7 @@ impl CameraAwareProcessor {
             timings: CapTimings::default(),
             band: Band::default(),
             prefix: None,
+            spacing: None,
             prefix_cache: PrefixCache::default(),
         })
     }
@@ -430,6 +433,18 @@ impl CameraAwareProcessor {
         steps
             .crop
             .then(|| self.intrinsics.frustum(rect, self.config.far_m))
+    }
+
+    /// Declares that the points given to [`Self::process_points`] are
+    /// surface samples about `spacing` metres apart (generation: object templates and the robot's samples). Each
+    /// such point then also hides deeper points within its own footprint,
+    /// `ceil(FOOTPRINT × spacing × f / z)` pixels around it where that is
+    /// wider than the patch: near the camera (a wrist camera's gripper and
+    /// held object) samples land several pixels apart, and the patch alone
+    /// would let what is behind them through. `None` (live frames, one
+    /// point per pixel): the patch only.
+    pub fn set_point_spacing(&mut self, spacing: Option<f32>) {
+        self.spacing = spacing.filter(|s| s.is_finite() && *s > 0.0);
     }
 
     /// Timings of the last call.
@@ -618,7 +633,12 @@ impl CameraAwareProcessor {
             }
             rect.is_none_or(|r| r.contains(i % w as u32, i / w as u32))
         };
-        let key = self.prefix.filter(|_| prefix > 0).map(|sp| (sp, steps));
+        // a declared sample spacing widens a near point's reach to its footprint
+        let reach = self.spacing.map(|s| FOOTPRINT * s * k.fx.max(k.fy) as f32);
+        let key = self
+            .prefix
+            .filter(|_| prefix > 0)
+            .map(|sp| (sp, steps, self.spacing.map(f32::to_bits)));
         if self.prefix_cache.valid_for != key {
             let c = &mut self.prefix_cache;
             c.valid_for = key;
@@ -630,10 +650,7 @@ impl CameraAwareProcessor {
             if zb {
                 c.zmin.resize(w * h, f32::INFINITY);
                 for (p, &i) in points.xyz[..prefix].iter().zip(&c.pixel) {
-                    if i != u32::MAX {
-                        let z = &mut c.zmin[i as usize];
-                        *z = z.min(p.z);
-                    }
+                    splat(&mut c.zmin, w, h, r, reach, p.z, i);
                 }
                 patch_min(&c.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
             }
@@ -656,10 +673,7 @@ impl CameraAwareProcessor {
                 self.zmin.fill(f32::INFINITY);
             }
             for (p, &i) in dynamic.iter().zip(&self.pixel) {
-                if i != u32::MAX {
-                    let z = &mut self.zmin[i as usize];
-                    *z = z.min(p.z);
-                }
+                splat(&mut self.zmin, w, h, r, reach, p.z, i);
             }
             patch_min(&self.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
         }
@@ -759,6 +773,39 @@ impl CameraAwareProcessor {
     /// sampling or padding to N).
     pub fn last_voxel_count(&self) -> usize {
         self.voxels.len()
+    }
+}
+
+/// Largest footprint half-width beyond the patch (pixels).
+const MAX_FOOTPRINT_PX: usize = 12;
+
+/// A sample's footprint radius as a fraction of the sample spacing: half
+/// the distance to its neighbours.
+const FOOTPRINT: f32 = 0.5;
+
+/// Enters a point at depth `z` and pixel `i` (u32::MAX: none) into the
+/// z-buffer image `zmin` (`w × h`): its pixel, and with a `reach`
+/// (footprint × focal length, metres × pixels) the square of its
+/// footprint's half-width `ceil(reach / z)` less the patch radius `r`
+/// the patch minimum adds anyway.
+#[inline(always)]
+fn splat(zmin: &mut [f32], w: usize, h: usize, r: usize, reach: Option<f32>, z: f32, i: u32) {
+    if i == u32::MAX {
+        return;
+    }
+    let cell = &mut zmin[i as usize];
+    *cell = cell.min(z);
+    let Some(a) = reach else { return };
+    let fp = (a / z).ceil() as usize;
+    if fp > r {
+        let e = (fp - r).min(MAX_FOOTPRINT_PX);
+        let (u, v) = ((i as usize) % w, (i as usize) / w);
+        let (u0, u1) = (u.saturating_sub(e), (u + e + 1).min(w));
+        for row in v.saturating_sub(e)..(v + e + 1).min(h) {
+            for c in &mut zmin[row * w + u0..row * w + u1] {
+                *c = c.min(z);
+            }
+        }
     }
 }
 

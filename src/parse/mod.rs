@@ -145,6 +145,9 @@ pub struct ParsedSource {
     pub objects: Vec<SourceObject>,
     /// Environment cloud, world frame, coloured, without the robot.
     pub env: PointCloud,
+    /// Sample spacing of `env` (metres): its voxel edge
+    /// ([`ParseOptions::env_voxel_m`]), coarser than the scan's pixels.
+    pub env_spacing_m: f32,
     /// The view the environment was scanned from (the source camera at
     /// frame 0 and the empty scene's depth, metres): what the source saw,
     /// for the expand fill.
@@ -430,6 +433,7 @@ impl ParsedSource {
             world_from_cam,
             objects,
             env,
+            env_spacing_m: opts.env_voxel_m,
             env_view,
             replays,
             segments,

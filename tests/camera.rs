@@ -430,6 +430,8 @@ fn the_view_frustum_holds_every_point_the_crop_keeps() {
     let config = profile.processing();
     let rect = config.shrink.expect("the profile has a shrink rectangle");
     let far = config.far_m;
+    // a point hides others up to r pixels away: the frustum keeps that band
+    let reach = config.zbuffer_radius_px as f32;
     let processor = CameraAwareProcessor::new(k, config.clone()).unwrap();
     let f = processor
         .view_frustum(CapSteps::default())
@@ -469,14 +471,16 @@ fn the_view_frustum_holds_every_point_the_crop_keeps() {
             // a sphere around a kept point is never culled
             assert!(!f.sphere_outside(p, 0.01), "{p}");
         }
-        // two pixels outside the rectangle, behind the camera or past the far crop: outside
+        // beyond the patch's reach of the rectangle (r px, and one of
+        // slack), behind the camera or past the far crop: outside
+        let g = reach + 2.5;
         let far_off = match k.project(p) {
             None => true,
             Some((u, v, z)) => {
-                u < rect.u0 as f32 - 2.5
-                    || u > rect.u1 as f32 + 1.5
-                    || v < rect.v0 as f32 - 2.5
-                    || v > rect.v1 as f32 + 1.5
+                u < rect.u0 as f32 - g
+                    || u > rect.u1 as f32 + g - 1.0
+                    || v < rect.v0 as f32 - g
+                    || v > rect.v1 as f32 + g - 1.0
                     || z > far * 1.001
             }
         };

@@ -538,6 +538,8 @@ fn culling_the_robot_to_the_view_changes_nothing_the_camera_keeps() {
         out
     };
     let full = draw(&mut sampler);
+    // with footprints (as generation runs it) points beside the rectangle hide points in it
+    processor.set_point_spacing(Some(0.003));
     sampler.set_cull(processor.view_frustum(CapSteps::default()));
     let culled = draw(&mut sampler);
     assert!(

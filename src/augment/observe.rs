@@ -150,6 +150,9 @@ impl Observer {
     /// what lies behind them across their whole footprint.
     pub fn set_point_spacing(&mut self, spacing_m: Option<f32>) {
         self.processor.set_point_spacing(spacing_m);
+        // footprints reach farther: so does what the robot's cull must keep
+        self.robot
+            .set_cull(self.processor.view_frustum(self.parts.steps));
     }
 
     /// The regenerated robot's samples for observers of `rig` (drawn once,

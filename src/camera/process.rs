@@ -264,7 +264,7 @@ pub struct CameraAwareProcessor {
     band: Band,
     /// The static prefix the caller declared for the next calls.
     prefix: Option<StaticPrefix>,
-    /// Sample spacing of the points after the prefix (metres), if declared.
+    /// Sample spacing of the input points (metres), if declared.
     spacing: Option<f32>,
     prefix_cache: PrefixCache,
 }
@@ -419,24 +419,35 @@ impl CameraAwareProcessor {
         self.prefix = prefix;
     }
 
-    /// The view volume (optical frame) outside which
-    /// [`Self::process_points`] under `steps` drops every point, whatever
-    /// else is in the scene: off the crop image or the shrink rectangle,
-    /// behind the camera, or beyond `far_m` (a point beyond the far crop
-    /// can only hide points that the far crop removes too). `None` when
-    /// the crop step is off.
+    /// The view volume (optical frame) outside which a point changes
+    /// nothing [`Self::process_points`] gives under `steps`, whatever else
+    /// is in the scene: off the image, behind the camera, beyond `far_m` (a
+    /// point beyond the far crop can only hide points that the far crop
+    /// removes too), or farther from the shrink rectangle than its
+    /// z-buffer reach (the patch radius, plus the largest footprint when a
+    /// sample spacing is declared). `None` when the crop step is off.
     pub fn view_frustum(&self, steps: CapSteps) -> Option<crate::geom::ViewFrustum> {
+        let k = &self.intrinsics;
+        let reach = match (steps.zbuffer, self.spacing) {
+            (false, _) => 0,
+            (true, None) => self.config.zbuffer_radius_px,
+            (true, Some(_)) => self.config.zbuffer_radius_px + MAX_FOOTPRINT_PX as u32,
+        };
         let rect = match (steps.fill, self.config.fill) {
-            (true, FillMode::Shrink) => self.config.shrink,
+            (true, FillMode::Shrink) => self.config.shrink.map(|r| PixelRect {
+                u0: r.u0.saturating_sub(reach),
+                v0: r.v0.saturating_sub(reach),
+                u1: (r.u1 + reach).min(k.width),
+                v1: (r.v1 + reach).min(k.height),
+            }),
             _ => None,
         };
-        steps
-            .crop
-            .then(|| self.intrinsics.frustum(rect, self.config.far_m))
+        steps.crop.then(|| k.frustum(rect, self.config.far_m))
     }
 
     /// Declares that the points given to [`Self::process_points`] are
-    /// surface samples about `spacing` metres apart (generation: object templates and the robot's samples). Each
+    /// surface samples about `spacing` metres apart (generation: the
+    /// environment's voxels, object templates, the robot's samples). Each
     /// such point then also hides deeper points within its own footprint,
     /// `ceil(FOOTPRINT × spacing × f / z)` pixels around it where that is
     /// wider than the patch: near the camera (a wrist camera's gripper and
@@ -795,7 +806,10 @@ fn splat(zmin: &mut [f32], w: usize, h: usize, r: usize, reach: Option<f32>, z: 
     }
     let cell = &mut zmin[i as usize];
     *cell = cell.min(z);
-    let Some(a) = reach else { return };
+    // the footprint is wider than the patch only nearer than a / r
+    let Some(a) = reach.filter(|a| z * (r as f32) < *a) else {
+        return;
+    };
     let fp = (a / z).ceil() as usize;
     if fp > r {
         let e = (fp - r).min(MAX_FOOTPRINT_PX);

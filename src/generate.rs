@@ -191,7 +191,7 @@ impl<'a> Pipeline<'a> {
             .objects
             .iter()
             .map(|o| sample_spacing(&o.cloud.xyz))
-            .fold(Observer::ROBOT_SPACING_M.max(src.env_spacing_m), f32::max);
+            .fold(Observer::robot_spacing_m().max(src.env_spacing_m), f32::max);
         Ok(Self {
             src,
             plan,

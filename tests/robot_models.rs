@@ -512,7 +512,7 @@ fn culling_the_robot_to_the_view_changes_nothing_the_camera_keeps() {
         .iter()
         .position(|c| c.name == "exterior")
         .unwrap();
-    let world_from_cam = rig.mobile_base_from_cam(cam, 0.0).unwrap();
+    let mobile_base_from_cam = rig.mobile_base_from_cam(cam, 0.0).unwrap();
     let profile = &rig.cameras[cam].profile;
     let mut processor =
         CameraAwareProcessor::new(profile.intrinsics, profile.processing()).unwrap();
@@ -524,6 +524,7 @@ fn culling_the_robot_to_the_view_changes_nothing_the_camera_keeps() {
     let q = vec![rig.arms[0].home.clone()];
     let draw = |s: &mut RigCloudSampler| {
         let mut out = PointCloud::with_capacity(0, true);
+        // the world is the mobile base here (world_from_mobile_base = identity)
         s.sample_into(
             &rig,
             &Isometry3::identity(),
@@ -531,7 +532,7 @@ fn culling_the_robot_to_the_view_changes_nothing_the_camera_keeps() {
             &q,
             &[0.05],
             true,
-            &world_from_cam.inverse(),
+            &mobile_base_from_cam.inverse(),
             &mut out,
         )
         .unwrap();

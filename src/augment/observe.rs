@@ -140,12 +140,18 @@ pub struct Observer {
 }
 
 impl Observer {
-    /// Mean spacing of the robot's samples where they are densest (metres):
-    /// `1/sqrt(160k points/m²)`, the density [`Self::robot_sampler`] draws.
-    pub const ROBOT_SPACING_M: f32 = 0.0025;
+    /// Density the robot's samples are drawn at, where they are densest
+    /// (points per m²; [`Self::robot_sampler`]).
+    pub const ROBOT_DENSITY_PER_M2: f64 = 160_000.0;
 
-    /// Declares the sample spacing of the objects' and the robot's clouds
-    /// (metres) to the processor
+    /// Mean spacing of the robot's samples where they are densest (metres):
+    /// `1/sqrt(ROBOT_DENSITY_PER_M2)`.
+    pub fn robot_spacing_m() -> f32 {
+        (1.0 / Self::ROBOT_DENSITY_PER_M2.sqrt()) as f32
+    }
+
+    /// Declares the sample spacing of the synthetic scene's clouds
+    /// (environment, objects, robot; metres) to the processor
     /// ([`CameraAwareProcessor::set_point_spacing`]), so near surfaces hide
     /// what lies behind them across their whole footprint.
     pub fn set_point_spacing(&mut self, spacing_m: Option<f32>) {
@@ -161,11 +167,12 @@ impl Observer {
     /// the 160k drawn (0.5 m, the near end of the workspace crop). Sparser,
     /// the patch z-buffer lets what is behind a near link through.
     pub fn robot_sampler(rig: &crate::robot::Rig) -> Result<RigCloudSampler, CameraError> {
-        let mut robot =
-            RigCloudSampler::new(rig, 160_000.0, 11).map_err(|e| CameraError::Profile {
+        let mut robot = RigCloudSampler::new(rig, Self::ROBOT_DENSITY_PER_M2, 11).map_err(|e| {
+            CameraError::Profile {
                 path: "rig".into(),
                 what: e.to_string(),
-            })?;
+            }
+        })?;
         robot.set_falloff(Some(DensityFalloff {
             base_per_m2: 40_000.0,
             at_m: 1.0,

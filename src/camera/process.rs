@@ -433,16 +433,22 @@ impl CameraAwareProcessor {
             (true, None) => self.config.zbuffer_radius_px,
             (true, Some(_)) => self.config.zbuffer_radius_px + MAX_FOOTPRINT_PX as u32,
         };
-        let rect = match (steps.fill, self.config.fill) {
-            (true, FillMode::Shrink) => self.config.shrink.map(|r| PixelRect {
-                u0: r.u0.saturating_sub(reach),
-                v0: r.v0.saturating_sub(reach),
-                u1: (r.u1 + reach).min(k.width),
-                v1: (r.v1 + reach).min(k.height),
-            }),
-            _ => None,
-        };
+        let rect = self.shrink_rect(steps).map(|r| PixelRect {
+            u0: r.u0.saturating_sub(reach),
+            v0: r.v0.saturating_sub(reach),
+            u1: (r.u1 + reach).min(k.width),
+            v1: (r.v1 + reach).min(k.height),
+        });
         steps.crop.then(|| k.frustum(rect, self.config.far_m))
+    }
+
+    /// The shrink rectangle the fill step applies under `steps` (none with
+    /// the fill step off or with expand fill).
+    fn shrink_rect(&self, steps: CapSteps) -> Option<PixelRect> {
+        match (steps.fill, self.config.fill) {
+            (true, FillMode::Shrink) => self.config.shrink,
+            _ => None,
+        }
     }
 
     /// Declares that the points given to [`Self::process_points`] are
@@ -517,11 +523,8 @@ impl CameraAwareProcessor {
         }
         let r = self.config.zbuffer_radius_px as usize;
         patch_min(&self.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
-        let shrink = match self.config.fill {
-            FillMode::Shrink => self.config.shrink,
-            FillMode::Expand => None,
-        };
-        let rect = shrink.unwrap_or(PixelRect {
+        // live frames run every step
+        let rect = self.shrink_rect(CapSteps::default()).unwrap_or(PixelRect {
             u0: 0,
             v0: 0,
             u1: k.width,
@@ -630,10 +633,7 @@ impl CameraAwareProcessor {
         let zb = steps.zbuffer;
         let margin = self.config.zbuffer_margin_m;
         let r = self.config.zbuffer_radius_px as usize;
-        let rect = match (steps.fill, self.config.fill) {
-            (true, FillMode::Shrink) => self.config.shrink,
-            _ => None,
-        };
+        let rect = self.shrink_rect(steps);
         // the tests of one point at pixel `i` against the patch minimum `zpatch`
         let passes = |p: &glam::Vec3, i: u32, zpatch: &[f32]| -> bool {
             if i == u32::MAX {

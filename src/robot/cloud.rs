@@ -75,7 +75,6 @@ pub struct ArmCloudSampler {
     density: f64,
     total: usize,
     falloff: Option<DensityFalloff>,
-    cull: Option<ViewFrustum>,
 }
 
 impl ArmCloudSampler {
@@ -130,7 +129,6 @@ impl ArmCloudSampler {
             density: density_per_m2,
             total,
             falloff: None,
-            cull: None,
         })
     }
 
@@ -150,13 +148,6 @@ impl ArmCloudSampler {
         self.falloff = falloff;
     }
 
-    /// Skips the clusters wholly outside `frustum` (in the frame that
-    /// [`Self::sample_into`] writes, a camera's optical frame): points a
-    /// crop to that view would drop anyway. `None` draws everything.
-    pub fn set_cull(&mut self, frustum: Option<ViewFrustum>) {
-        self.cull = frustum;
-    }
-
     /// Number of points of one arm cloud (all samples).
     pub fn len(&self) -> usize {
         self.total
@@ -173,26 +164,20 @@ impl ArmCloudSampler {
     /// its colour choice; coloured clouds get the material colours. With a
     /// [`DensityFalloff`], each cluster of a link contributes the prefix of
     /// its samples its distance from the frame's origin (the camera) calls
-    /// for; with a cull frustum ([`Self::set_cull`]) clusters wholly outside
-    /// it contribute nothing.
+    /// for.
     pub fn sample_into(
         &self,
         root_from_link: &[Isometry3<f64>],
         frame_from_root: &Isometry3<f64>,
         out: &mut PointCloud,
     ) {
-        self.sample_into_with(
-            root_from_link,
-            frame_from_root,
-            self.falloff,
-            self.cull.as_ref(),
-            out,
-        );
+        self.sample_into_with(root_from_link, frame_from_root, self.falloff, None, out);
     }
 
-    /// [`Self::sample_into`] with the falloff and the cull frustum given
-    /// here instead of this sampler's own (for samples shared between
-    /// cameras).
+    /// [`Self::sample_into`] with the falloff given here instead of this
+    /// sampler's own (for samples shared between cameras), skipping the
+    /// clusters wholly outside `cull` (in `frame`, a camera's optical
+    /// frame: points a crop to that view would drop anyway).
     pub fn sample_into_with(
         &self,
         root_from_link: &[Isometry3<f64>],

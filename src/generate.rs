@@ -133,10 +133,13 @@ pub struct Pipeline<'a> {
     pub expander: Option<Arc<EnvExpander>>,
     /// The regenerated robot's samples, drawn once and shared by the observers.
     pub robot: RigCloudSampler,
-    /// Sample spacing of the synthetic scene's clouds (metres): the
-    /// largest of the environment's, the robot's and the sparsest object
-    /// template's.
+    /// Sample spacing of the synthetic scene's objects and robot (metres):
+    /// the larger of the robot's and the sparsest object template's mean
+    /// spacing, times [`RANDOM_SAMPLE_REACH`].
     pub spacing_m: f32,
+    /// Sample spacing of each environment point (metres;
+    /// [`ParsedSource::env_spacing_m`]); `None`: `spacing_m` there too.
+    pub env_spacing_m: Option<Arc<[f32]>>,
     /// State layout.
     pub layout: StateLayout,
     /// Options.
@@ -191,7 +194,9 @@ impl<'a> Pipeline<'a> {
             .objects
             .iter()
             .map(|o| sample_spacing(&o.cloud.xyz))
-            .fold(Observer::robot_spacing_m().max(src.env_spacing_m), f32::max);
+            .fold(Observer::robot_spacing_m(), f32::max)
+            * RANDOM_SAMPLE_REACH;
+        let env_spacing_m = Some(Arc::from(src.env_spacing_m.as_slice()));
         Ok(Self {
             src,
             plan,
@@ -202,6 +207,7 @@ impl<'a> Pipeline<'a> {
             expander,
             robot,
             spacing_m,
+            env_spacing_m,
             layout: StateLayout {
                 rotation: opts.rotation,
                 home,
@@ -220,7 +226,8 @@ impl<'a> Pipeline<'a> {
             self.opts.parts,
             self.expander.clone(),
         )?;
-        o.set_point_spacing(Some(self.spacing_m));
+        o.set_point_spacing((self.spacing_m > 0.0).then_some(self.spacing_m));
+        o.set_env_spacing(self.env_spacing_m.clone());
         Ok(o)
     }
 
@@ -303,6 +310,14 @@ impl<'a> Pipeline<'a> {
         }))
     }
 }
+
+/// Uniformly random surface samples leave holes wider than their mean
+/// spacing `1/sqrt(density)`; the spacing declared for the robot's and the
+/// templates' samples is this multiple of it. Of 1.0, 1.2 and 1.6, 1.2 is
+/// the smallest that closed them in `r2rgen eval fidelity --task
+/// stack_brick --camera wrist` (object-region Chamfer 2.01 mm at 1.0,
+/// 1.49 mm at 1.2 and at 1.6).
+pub const RANDOM_SAMPLE_REACH: f32 = 1.2;
 
 /// Sample spacing `1/sqrt(density)` of a surface sample `xyz` (metres),
 /// estimated from nearest neighbours between its even and odd points (two

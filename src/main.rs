@@ -931,7 +931,7 @@ fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
         "dir": args.dir, "robot": b.setup.robot, "task": b.setup.task, "camera": b.setup.camera.name,
         "setup": b.setup.camera.setup, "rate_hz": b.setup.rate_hz, "frames": n, "replays": b.recordings.len(),
         "resolution": [k.width, k.height], "objects": b.objects.iter().map(|o| serde_json::json!({"id": o.id, "template_points": o.template.len(), "mask_pixels": o.mask.iter().filter(|m| **m > 0).count()})).collect::<Vec<_>>(),
-        "segments": segments,
+        "segments": segments, "scan_views": b.empty_scene.views.len(),
         "valid_depth_fraction": {"min": valid.iter().cloned().fold(1.0, f64::min), "max": valid.iter().cloned().fold(0.0, f64::max)},
     }))
 }

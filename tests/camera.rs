@@ -570,4 +570,33 @@ fn a_declared_sample_spacing_lets_a_sparse_near_surface_hide_what_is_behind_it()
         )
         .unwrap();
     assert!(count(&proc_, &behind_card) > 10_000);
+    // the card as a static prefix with its own per-point spacing, the wall
+    // after it and no spacing declared for the rest: the same hiding
+    use r2rgen::camera::StaticPrefix;
+    let mut card_first = PointCloud::with_capacity(0, true);
+    for (p, c) in scene.xyz[wall..].iter().chain(&scene.xyz[..wall]).zip(
+        scene.rgb.as_ref().unwrap()[wall..]
+            .iter()
+            .chain(&scene.rgb.as_ref().unwrap()[..wall]),
+    ) {
+        card_first.push(*p, Some(*c));
+    }
+    let card = scene.len() - wall;
+    proc_.set_point_spacing(None);
+    proc_.set_static_prefix(Some(StaticPrefix {
+        version: 1,
+        len: card,
+    }));
+    let run = |proc_: &mut CameraAwareProcessor, spacing: Vec<f32>| {
+        proc_.set_prefix_spacing(Some(spacing.into()));
+        proc_
+            .process_points(&card_first, CapSteps::default(), 0, &mut PointCloud::new())
+            .unwrap();
+        count(proc_, &behind_card)
+    };
+    assert_eq!(run(&mut proc_, vec![0.005; card]), 0);
+    assert_eq!(count(&proc_, &far_from_card), around);
+    // a new declaration under the same prefix version is not served from the cache
+    assert!(run(&mut proc_, vec![0.0; card]) > 1_000);
+    assert_eq!(run(&mut proc_, vec![0.005; card]), 0);
 }

@@ -121,6 +121,27 @@ fn workspace(task: &TaskSpec) -> Workspace {
 }
 
 #[test]
+fn environment_points_declare_the_spacing_of_their_voxels_and_scan_pixels() {
+    let (task, b) = place_bottle_source(1);
+    let src = parsed(&task, &b);
+    let v = ParseOptions::default().env_voxel_m;
+    let k = src.profile.intrinsics;
+    let f = k.fx.min(k.fy) as f32;
+    let cam_from_world = src.world_from_cam[0].inverse();
+    assert_eq!(src.env_spacing_m.len(), src.env.len());
+    let mut widest = 0.0f32;
+    for (p, s) in src.env.xyz.iter().zip(&src.env_spacing_m) {
+        // one view (the exterior camera's): its range there over the focal length
+        let q = cam_from_world * nalgebra::Point3::new(p.x as f64, p.y as f64, p.z as f64);
+        let want = v + (q.z as f32 / f).max(v);
+        assert!((s - want).abs() < 2e-5, "{s} vs {want} at range {}", q.z);
+        widest = widest.max(*s);
+    }
+    // the floor beyond 1.5 m is scanned sparser than the voxels
+    assert!(widest > 2.0 * v + 5e-4, "{widest}");
+}
+
+#[test]
 fn a_sim_depth_frame_gives_the_same_points_through_the_live_and_the_generation_path() {
     let (_, b) = place_bottle_source(1);
     let profile = builtin_profile("femto_bolt_nfov").unwrap();

@@ -169,10 +169,50 @@ fn dual_piper_tasks_replay_and_keep_the_grippers_relative_pose() {
     }
 }
 
-#[test]
-fn wrist_clouds_match_the_truth_once_near_surfaces_hide_their_footprint() {
+/// Wrist -> wrist Chamfer (scene mean, mm, sensor truth) of up to
+/// `demos` generated demos of `task`, with the source parsed from `bundle`
+/// and `tweak` applied to the pipeline.
+fn wrist_scene_mm(
+    task: &TaskSpec,
+    bundle: &r2rgen::source::Bundle,
+    demos: usize,
+    tweak: impl Fn(&mut Pipeline),
+) -> f64 {
     use r2rgen::eval::{FidelityStats, demo_fidelity};
-    let task = TaskSpec::builtin("place_bottle").unwrap();
+    let rig = builtin_rig(&task.robot).unwrap();
+    let src = ParsedSource::new(bundle, rig, &ParseOptions::default()).unwrap();
+    let mut pipe = Pipeline::new(
+        &src,
+        GenerateOptions::new(AugmentOptions::new(Workspace::of_task(task), 1, 0), "wrist"),
+    )
+    .unwrap();
+    tweak(&mut pipe);
+    let mut obs = pipe.observer().unwrap();
+    let generated: Vec<GeneratedDemo> = pipe
+        .specs()
+        .iter()
+        .filter_map(|s| pipe.synthesize(s, &mut obs).unwrap().ok())
+        .take(demos)
+        .collect();
+    assert!(generated.len() >= 2);
+    let sensor = SensorModel {
+        range: src.profile.depth_range,
+        ..SensorModel::default()
+    };
+    let f: Vec<FidelityStats> = generated
+        .iter()
+        .map(|g| {
+            demo_fidelity(task, &src, &pipe, g, &sensor, 10)
+                .unwrap()
+                .sensor
+        })
+        .collect();
+    FidelityStats::mean(f.iter()).chamfer_mean_mm
+}
+
+#[test]
+fn wrist_clouds_match_the_truth_with_footprints_and_a_scan_sweep() {
+    let task = TaskSpec::builtin("stack_brick").unwrap();
     let rig = builtin_rig(&task.robot).unwrap();
     let opts = RecordOptions {
         camera: "wrist".into(),
@@ -183,51 +223,66 @@ fn wrist_clouds_match_the_truth_once_near_surfaces_hide_their_footprint() {
         template_density: r2rgen::sim::record::TEMPLATE_DENSITY,
     };
     let bundle = record(&task, rig.clone(), &opts, |_| {}).unwrap();
-    let src = ParsedSource::new(&bundle, rig, &ParseOptions::default()).unwrap();
-    let mut pipe = Pipeline::new(
-        &src,
-        GenerateOptions::new(
-            AugmentOptions::new(Workspace::of_task(&task), 1, 0),
-            "wrist",
-        ),
-    )
-    .unwrap();
-    // the environment's 3 mm voxels are the sparsest of the scene's samples
-    assert!(
-        (pipe.spacing_m - 0.003).abs() < 1e-6,
-        "spacing {}",
-        pipe.spacing_m
-    );
-    let mut obs = pipe.observer().unwrap();
-    let demos: Vec<GeneratedDemo> = pipe
-        .specs()
-        .iter()
-        .filter_map(|s| pipe.synthesize(s, &mut obs).unwrap().ok())
-        .take(3)
-        .collect();
-    assert!(demos.len() >= 2);
-    let sensor = SensorModel {
-        range: src.profile.depth_range,
-        ..SensorModel::default()
-    };
-    let scene_mm = |pipe: &Pipeline| {
-        let f: Vec<FidelityStats> = demos
+    // the sweep: the eight other points of the 3 x 3 grid around frame 0
+    assert_eq!(bundle.empty_scene.views.len(), 8, "unreachable sweep poses");
+    // the robot the views saw (the gripper in front of the lens) is not
+    // fused into the environment
+    let src = ParsedSource::new(&bundle, rig.clone(), &ParseOptions::default()).unwrap();
+    let env = r2rgen::geom::NearestNeighbors::build(&src.env.xyz).unwrap();
+    let mut sampler = r2rgen::robot::RigCloudSampler::new(&rig, 40_000.0, 3).unwrap();
+    for v in &bundle.empty_scene.views {
+        let q: Vec<Vec<f64>> = v.arms.iter().map(|a| a.joints.clone()).collect();
+        let w: Vec<f64> = v.arms.iter().map(|a| a.gripper_width).collect();
+        let mut robot = r2rgen::geom::PointCloud::new();
+        sampler
+            .sample_into(
+                &rig,
+                &src.world_from_mobile_base,
+                src.lift,
+                &q,
+                &w,
+                true,
+                &nalgebra::Isometry3::identity(),
+                &mut robot,
+            )
+            .unwrap();
+        let near = robot
+            .xyz
             .iter()
-            .map(|g| {
-                demo_fidelity(&task, &src, pipe, g, &sensor, 10)
-                    .unwrap()
-                    .sensor
-            })
-            .collect();
-        FidelityStats::mean(f.iter()).chamfer_mean_mm
-    };
-    let full = scene_mm(&pipe);
-    // without footprints: samples of the table and the gripper a few cm to
-    // dm from the lens land pixels apart and the floor shows through them
-    pipe.spacing_m = 0.0;
-    let sparse = scene_mm(&pipe);
-    eprintln!("wrist -> wrist scene Chamfer {full:.2} mm, without footprints {sparse:.2} mm");
+            .filter(|p| env.nearest(**p).1 < 0.01)
+            .count();
+        assert!(
+            near < robot.len() / 200,
+            "{near} of {} robot samples",
+            robot.len()
+        );
+    }
+    drop(src);
+    let full = wrist_scene_mm(&task, &bundle, 2, |pipe| {
+        // objects and robot: 1.2 x the 2.5 mm mean spacing of their samples;
+        // the environment: per point, from its voxels and its views' pixels
+        assert!((pipe.spacing_m - 0.003).abs() < 1e-4, "{}", pipe.spacing_m);
+        let env = pipe.env_spacing_m.as_ref().unwrap();
+        assert_eq!(env.len(), pipe.src.env.len());
+        assert!(env.iter().all(|s| (0.006..0.02).contains(s)), "env spacing");
+    });
+    // without footprints: near samples of the table and the gripper land
+    // pixels apart and the floor shows through them
+    let sparse = wrist_scene_mm(&task, &bundle, 2, |pipe| {
+        pipe.spacing_m = 0.0;
+        pipe.env_spacing_m = None;
+    });
+    // without the sweep: the augmented paths look at table the source only
+    // saw behind the bricks or never, and the floor shows there
+    let mut unswept = bundle.clone();
+    unswept.empty_scene.views.clear();
+    let unscanned = wrist_scene_mm(&task, &unswept, 2, |_| {});
+    eprintln!(
+        "stack_brick wrist -> wrist scene Chamfer {full:.2} mm, without footprints \
+         {sparse:.2} mm, without the sweep {unscanned:.2} mm"
+    );
     // the bound of the exterior test (noise floor plus the unseen tail)
     assert!(full < 6.0, "wrist scene Chamfer {full} mm");
     assert!(sparse > 2.0 * full, "{sparse} vs {full}");
+    assert!(unscanned > 3.0 * full, "{unscanned} vs {full}");
 }

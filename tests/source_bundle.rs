@@ -10,7 +10,7 @@ use r2rgen::sim::{
 };
 use r2rgen::source::{
     Annotation, ArmFrame, BaseSection, Bundle, CameraSection, CameraSetup, EmptyScene, Frame,
-    ObjectTrack, Recording, Segment, SegmentKind, Setup, rows_from_iso,
+    ObjectTrack, Recording, ScanArm, ScanView, Segment, SegmentKind, Setup, rows_from_iso,
 };
 
 const FRAMES: usize = 6;
@@ -147,6 +147,16 @@ fn sim_bundle(replays: usize) -> Bundle {
             cam_from_obj: poses,
         }],
         empty_scene: EmptyScene {
+            views: vec![ScanView {
+                world_from_cam: nalgebra::Translation3::new(0.1, 0.0, 0.0) * world_from_cam,
+                arms: vec![ScanArm {
+                    name: "arm".into(),
+                    joints: robot.q[0].clone(),
+                    gripper_width: robot.width[0],
+                }],
+                depth_mm: empty_depth.iter().map(|d| d.saturating_add(3)).collect(),
+                colour: t.rgb.clone(),
+            }],
             depth_mm: empty_depth,
             colour: t.rgb.clone(),
         },
@@ -211,6 +221,8 @@ fn bundle_round_trips_and_is_deterministic() {
         "masks/1.png",
         "poses/1/000003.txt",
         "empty_scene/depth.png",
+        "empty_scene/views/00/depth.png",
+        "empty_scene/views/00/view.json",
     ] {
         assert_eq!(
             std::fs::read(out.join(f)).unwrap(),
@@ -346,6 +358,27 @@ fn reader_errors_name_file_field_and_frame() {
     let d = fresh(r, "extra_pose", 1);
     std::fs::copy(d.join("poses/1/000000.txt"), d.join("poses/1/000006.txt")).unwrap();
     expect_error(&d, &["poses/1", "more pose files"]);
+    // scan views: a gap in their numbering, an arm the annotation lacks, a wrong size
+    let d = fresh(r, "view_gap", 1);
+    std::fs::rename(
+        d.join("empty_scene/views/00"),
+        d.join("empty_scene/views/01"),
+    )
+    .unwrap();
+    expect_error(&d, &["empty_scene/views", "without a gap"]);
+    let d = fresh(r, "view_arm", 1);
+    let v = std::fs::read_to_string(d.join("empty_scene/views/00/view.json"))
+        .unwrap()
+        .replace("\"arm\"", "\"left\"");
+    std::fs::write(d.join("empty_scene/views/00/view.json"), v).unwrap();
+    expect_error(&d, &["empty_scene/views/00/view.json", "arms", "left"]);
+    let d = fresh(r, "view_size", 1);
+    std::fs::write(
+        d.join("empty_scene/views/00/depth.png"),
+        r2rgen::source::image::encode_depth_png(320, 288, &vec![0; 320 * 288]).unwrap(),
+    )
+    .unwrap();
+    expect_error(&d, &["empty_scene/views/00/depth.png", "320x288"]);
     // a corrupt MCAP
     let d = fresh(r, "corrupt", 1);
     std::fs::write(d.join("recording.mcap"), b"not an mcap").unwrap();

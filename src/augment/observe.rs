@@ -156,6 +156,17 @@ impl Observer {
     /// what lies behind them across their whole footprint.
     pub fn set_point_spacing(&mut self, spacing_m: Option<f32>) {
         self.processor.set_point_spacing(spacing_m);
+        self.robot
+            .set_cull(self.processor.view_frustum(self.parts.steps));
+    }
+
+    /// Declares the sample spacing of each environment point (metres, in
+    /// [`ParsedSource::env`]'s order; [`ParsedSource::env_spacing_m`]) in
+    /// place of [`Self::set_point_spacing`]'s for the environment
+    /// ([`CameraAwareProcessor::set_prefix_spacing`]); points the expand
+    /// fill adds take the declared one. `None`: the declared one for all.
+    pub fn set_env_spacing(&mut self, spacing_m: Option<Arc<[f32]>>) {
+        self.processor.set_prefix_spacing(spacing_m);
         // footprints reach farther: so does what the robot's cull must keep
         self.robot
             .set_cull(self.processor.view_frustum(self.parts.steps));

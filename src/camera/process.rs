@@ -15,6 +15,8 @@
 //! so a point the policy sees at deployment went through exactly what the
 //! training clouds went through.
 
+use std::sync::Arc;
+
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -266,6 +268,10 @@ pub struct CameraAwareProcessor {
     prefix: Option<StaticPrefix>,
     /// Sample spacing of the input points (metres), if declared.
     spacing: Option<f32>,
+    /// Sample spacing of each static-prefix point (metres), if declared.
+    prefix_spacing: Option<Arc<[f32]>>,
+    /// Bumped by every [`Self::set_prefix_spacing`].
+    prefix_spacing_version: u64,
     prefix_cache: PrefixCache,
 }
 
@@ -279,11 +285,15 @@ pub struct StaticPrefix {
     pub len: usize,
 }
 
+/// What a [`PrefixCache`] was computed for: the prefix, the CAP steps, the
+/// declared spacing (bits) and the version of the prefix's own spacing.
+type PrefixKey = (StaticPrefix, CapSteps, Option<u32>, u64);
+
 /// Pixels, z-buffer image and candidates of the static prefix, valid for
 /// one prefix version under one set of CAP steps.
 #[derive(Debug, Default)]
 struct PrefixCache {
-    valid_for: Option<(StaticPrefix, CapSteps, Option<u32>)>,
+    valid_for: Option<PrefixKey>,
     /// Pixel index per prefix point (u32::MAX: outside the image).
     pixel: Vec<u32>,
     /// The prefix's own z-buffer image (empty without the z-buffer step).
@@ -396,6 +406,8 @@ impl CameraAwareProcessor {
             band: Band::default(),
             prefix: None,
             spacing: None,
+            prefix_spacing: None,
+            prefix_spacing_version: 0,
             prefix_cache: PrefixCache::default(),
         })
     }
@@ -428,10 +440,11 @@ impl CameraAwareProcessor {
     /// sample spacing is declared). `None` when the crop step is off.
     pub fn view_frustum(&self, steps: CapSteps) -> Option<crate::geom::ViewFrustum> {
         let k = &self.intrinsics;
-        let reach = match (steps.zbuffer, self.spacing) {
+        let footprints = self.spacing.is_some() || self.prefix_spacing.is_some();
+        let reach = match (steps.zbuffer, footprints) {
             (false, _) => 0,
-            (true, None) => self.config.zbuffer_radius_px,
-            (true, Some(_)) => self.config.zbuffer_radius_px + MAX_FOOTPRINT_PX as u32,
+            (true, false) => self.config.zbuffer_radius_px,
+            (true, true) => self.config.zbuffer_radius_px + MAX_FOOTPRINT_PX as u32,
         };
         let rect = self.shrink_rect(steps).map(|r| PixelRect {
             u0: r.u0.saturating_sub(reach),
@@ -462,6 +475,18 @@ impl CameraAwareProcessor {
     /// point per pixel): the patch only.
     pub fn set_point_spacing(&mut self, spacing: Option<f32>) {
         self.spacing = spacing.filter(|s| s.is_finite() && *s > 0.0);
+    }
+
+    /// Declares the sample spacing of each point of the static prefix
+    /// ([`Self::set_static_prefix`]; metres, in the prefix's order), in
+    /// place of [`Self::set_point_spacing`]'s for those points: a scanned
+    /// environment is denser where its views were near. Prefix points past
+    /// the end of `spacing` take the declared spacing; an entry that is not
+    /// a positive number gives its point the patch alone. `None`: the
+    /// declared spacing for all.
+    pub fn set_prefix_spacing(&mut self, spacing: Option<Arc<[f32]>>) {
+        self.prefix_spacing = spacing;
+        self.prefix_spacing_version += 1;
     }
 
     /// Timings of the last call.
@@ -645,11 +670,17 @@ impl CameraAwareProcessor {
             rect.is_none_or(|r| r.contains(i % w as u32, i / w as u32))
         };
         // a declared sample spacing widens a near point's reach to its footprint
-        let reach = self.spacing.map(|s| FOOTPRINT * s * k.fx.max(k.fy) as f32);
-        let key = self
-            .prefix
-            .filter(|_| prefix > 0)
-            .map(|sp| (sp, steps, self.spacing.map(f32::to_bits)));
+        let f = k.fx.max(k.fy) as f32;
+        let reach = self.spacing.map(|s| FOOTPRINT * s * f);
+        let prefix_spacing = self.prefix_spacing.as_deref();
+        let key = self.prefix.filter(|_| prefix > 0).map(|sp| {
+            (
+                sp,
+                steps,
+                self.spacing.map(f32::to_bits),
+                self.prefix_spacing_version,
+            )
+        });
         if self.prefix_cache.valid_for != key {
             let c = &mut self.prefix_cache;
             c.valid_for = key;
@@ -660,7 +691,12 @@ impl CameraAwareProcessor {
             c.candidates.clear();
             if zb {
                 c.zmin.resize(w * h, f32::INFINITY);
-                for (p, &i) in points.xyz[..prefix].iter().zip(&c.pixel) {
+                for (j, (p, &i)) in points.xyz[..prefix].iter().zip(&c.pixel).enumerate() {
+                    // the point's own spacing where the prefix declares one
+                    let reach = match prefix_spacing.and_then(|s| s.get(j)) {
+                        Some(&s) => (s > 0.0).then_some(FOOTPRINT * s * f),
+                        None => reach,
+                    };
                     splat(&mut c.zmin, w, h, r, reach, p.z, i);
                 }
                 patch_min(&c.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);

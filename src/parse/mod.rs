@@ -145,9 +145,17 @@ pub struct ParsedSource {
     pub objects: Vec<SourceObject>,
     /// Environment cloud, world frame, coloured, without the robot.
     pub env: PointCloud,
-    /// Sample spacing of `env` (metres): its voxel edge
-    /// ([`ParseOptions::env_voxel_m`]), coarser than the scan's pixels.
-    pub env_spacing_m: f32,
+    /// Sample spacing of each `env` point (metres, same order): the
+    /// distance within which its neighbours lie, `v + max(v, p)` for the
+    /// voxel edge `v` ([`ParseOptions::env_voxel_m`]) and the pixel spacing
+    /// `p = z / f` (range over focal length) of the densest view that saw
+    /// it. Thinning to a grid a little finer than the pixels leaves rows of
+    /// empty voxels, so gaps reach `v + p`; a grid coarser than them leaves
+    /// neighbours up to `2v` apart. (The slant is left out: measured along
+    /// the surface, the spacing of a table seen obliquely over-hid what
+    /// stands on it from a camera looking at a similar angle; place_bottle
+    /// exterior scene Chamfer 4.09 → 4.33 mm.)
+    pub env_spacing_m: Vec<f32>,
     /// The view the environment was scanned from (the source camera at
     /// frame 0 and the empty scene's depth, metres): what the source saw,
     /// for the expand fill.
@@ -336,6 +344,23 @@ impl ParsedSource {
         // in too, without the robot and the (tracked) objects
         let lift = setup.base.lift;
         let mut sampler = RigCloudSampler::new(&rig, 40_000.0, 7)?;
+        let robot_with = |q: &[Vec<f64>],
+                          w: &[f64],
+                          sampler: &mut RigCloudSampler|
+         -> Result<PointCloud, ParseError> {
+            let mut robot = PointCloud::new();
+            sampler.sample_into(
+                &rig,
+                &world_from_mobile_base,
+                lift,
+                q,
+                w,
+                true,
+                &Isometry3::identity(),
+                &mut robot,
+            )?;
+            Ok(robot)
+        };
         let robot_at =
             |t: usize, sampler: &mut RigCloudSampler| -> Result<PointCloud, ParseError> {
                 let q: Vec<Vec<f64>> = replays[0]
@@ -344,18 +369,7 @@ impl ParsedSource {
                     .map(|a| a.joints[t].clone())
                     .collect();
                 let w: Vec<f64> = replays[0].arms.iter().map(|a| a.width[t]).collect();
-                let mut robot = PointCloud::new();
-                sampler.sample_into(
-                    &rig,
-                    &world_from_mobile_base,
-                    lift,
-                    &q,
-                    &w,
-                    true,
-                    &Isometry3::identity(),
-                    &mut robot,
-                )?;
-                Ok(robot)
+                robot_with(&q, &w, sampler)
             };
         let cam = coloured_cloud(
             &unproject,
@@ -397,10 +411,53 @@ impl ParsedSource {
                 raw.extend_from(&cam, [128; 3]);
             }
         }
+        // further views of the empty scene (a wrist camera's sweep)
+        for (i, v) in bundle.empty_scene.views.iter().enumerate() {
+            let file = format!("{}/depth.png", crate::source::scan_view_dir(i));
+            let mut q = Vec::with_capacity(rig.arms.len());
+            let mut w = Vec::with_capacity(rig.arms.len());
+            for a in &rig.arms {
+                let s = v.arms.iter().find(|s| s.name == a.name).ok_or_else(|| {
+                    field(
+                        format!("{}/view.json", crate::source::scan_view_dir(i)),
+                        None,
+                        format!("arms: no joints for arm '{}'", a.name),
+                    )
+                })?;
+                q.push(s.joints.clone());
+                w.push(s.gripper_width);
+            }
+            let cam = coloured_cloud(&unproject, &k, &v.depth_mm, &v.colour)
+                .map_err(|e| field(&file, None, e))?;
+            let mut cam = thin(&cam, &file, None)?;
+            cam.transform_in_place(&v.world_from_cam);
+            let robot = robot_with(&q, &w, &mut sampler)?;
+            let cam = without_near(cam, &robot, opts.robot_clearance_m)
+                .map_err(|e| field(&file, None, e))?;
+            raw.extend_from(&cam, [128; 3]);
+        }
         let mut env = PointCloud::new();
         VoxelDownsampler::new()
             .downsample(&raw, opts.env_voxel_m, &mut env)
             .map_err(|e| field("empty_scene/depth.png", None, e.to_string()))?;
+        // the views the environment was fused from, for its points' spacing
+        let mut views: Vec<(&Isometry3<f64>, &[u16])> =
+            vec![(&world_from_cam[0], &bundle.empty_scene.depth_mm)];
+        if setup.camera.setup == CameraSetup::Wrist {
+            views.extend(
+                (1..frames)
+                    .step_by(3)
+                    .map(|t| (&world_from_cam[t], rec0.frames[t].depth_mm.as_slice())),
+            );
+        }
+        views.extend(
+            bundle
+                .empty_scene
+                .views
+                .iter()
+                .map(|v| (&v.world_from_cam, v.depth_mm.as_slice())),
+        );
+        let env_spacing_m = env_point_spacing(&env, &views, &k, opts.env_voxel_m);
         let segments = bundle
             .annotation
             .ranges()
@@ -433,7 +490,7 @@ impl ParsedSource {
             world_from_cam,
             objects,
             env,
-            env_spacing_m: opts.env_voxel_m,
+            env_spacing_m,
             env_view,
             replays,
             segments,
@@ -446,6 +503,47 @@ impl ParsedSource {
     pub fn object_index(&self, id: u32) -> Option<usize> {
         self.objects.iter().position(|o| o.id == id)
     }
+}
+
+/// [`ParsedSource::env_spacing_m`] of each point of `env` (world frame)
+/// fused from `views` (`world_from_cam`, depth in millimetres, intrinsics
+/// `k`) on a grid of edge `voxel_m`: a point takes the pixel spacing (range
+/// over focal length) of the densest view whose depth at its pixel agrees
+/// with it (within 5 mm; the view it came from is among them); one that no
+/// view holds takes the voxel edge for it.
+fn env_point_spacing(
+    env: &PointCloud,
+    views: &[(&Isometry3<f64>, &[u16])],
+    k: &crate::camera::PinholeIntrinsics,
+    voxel_m: f32,
+) -> Vec<f32> {
+    let w = k.width as usize;
+    let f = k.fx.min(k.fy) as f32;
+    let mut best = vec![f32::INFINITY; env.len()];
+    for (world_from_cam, depth_mm) in views {
+        let cam_from_world = crate::geom::affine_f32(&world_from_cam.inverse());
+        for (p, b) in env.xyz.iter().zip(&mut best) {
+            let q = cam_from_world.transform_point3(*p);
+            let Some((u, v, z)) = k.project_to_pixel(q) else {
+                continue;
+            };
+            let i = v as usize * w + u as usize;
+            let d = depth_mm.get(i).map_or(0.0, |d| *d as f32 * 1e-3);
+            if d > 0.0 && (d - z).abs() < 0.005 {
+                *b = b.min(d / f);
+            }
+        }
+    }
+    best.into_iter()
+        .map(|p| {
+            voxel_m
+                + if p.is_finite() {
+                    p.max(voxel_m)
+                } else {
+                    voxel_m
+                }
+        })
+        .collect()
 }
 
 /// A depth image (millimetres) back-projected with its registered colour

@@ -16,7 +16,7 @@ use crate::geom::PointCloud;
 use crate::robot::{Rig, sample_surface};
 use crate::source::{
     Annotation, ArmFrame, BaseSection, Bundle, CameraSection, CameraSetup, EmptyScene, Frame,
-    ObjectTrack, Recording, Setup, rows_from_iso,
+    ObjectTrack, Recording, ScanArm, ScanView, Setup, rows_from_iso,
 };
 
 /// What to record.
@@ -230,6 +230,23 @@ pub fn record(
         .render(&world_from_cam0.inverse(), &k, &mut soup, &mut target)
         .map_err(EpisodeError::from)?;
     let empty_depth = sensor.capture_mm(&target, opts.seed ^ 0xE3E3);
+    let empty_colour = target.rgb.clone();
+    // a wrist camera also sweeps the empty workspace: its augmented paths
+    // look at table the demonstration never saw, or saw only behind objects
+    let views = match &rig.cameras[cam].attach {
+        crate::robot::CameraAttach::Wrist { arm, ee_from_cam } => scan_sweep(
+            &empty,
+            cam,
+            *arm,
+            ee_from_cam,
+            &k,
+            &sensor,
+            opts.seed,
+            &mut soup,
+            &mut target,
+        )?,
+        crate::robot::CameraAttach::Base { .. } => Vec::new(),
+    };
     let mut objects = Vec::new();
     for (j, o) in task.objects.iter().enumerate() {
         let mut rng = ChaCha8Rng::seed_from_u64(o.id as u64);
@@ -286,7 +303,83 @@ pub fn record(
         objects,
         empty_scene: EmptyScene {
             depth_mm: empty_depth,
-            colour: target.rgb.clone(),
+            colour: empty_colour,
+            views,
         },
     })
+}
+
+/// Offsets of the wrist camera's scan sweep from its frame-0 pose (world
+/// x and y, metres): a 3 × 3 grid 15 cm apart, about the workspace
+/// regions' size, so the sweep covers where augmented objects and bases
+/// take the camera.
+pub const SCAN_SWEEP_STEP_M: f64 = 0.15;
+
+/// The wrist camera `cam` (on arm `arm`, `ee_from_cam`) of `empty`'s robot
+/// moved, at its frame-0 height and orientation, to the eight other points
+/// of a [`SCAN_SWEEP_STEP_M`] grid around its frame-0 position and the
+/// empty scene captured there; poses the arm cannot reach are left out.
+#[allow(clippy::too_many_arguments)]
+fn scan_sweep(
+    empty: &World,
+    cam: usize,
+    arm: usize,
+    ee_from_cam: &Isometry3<f64>,
+    k: &crate::camera::PinholeIntrinsics,
+    sensor: &SensorModel,
+    seed: u64,
+    soup: &mut TriangleSoup,
+    target: &mut RenderTarget,
+) -> Result<Vec<ScanView>, RecordError> {
+    let solver = empty.robot.rig.arms[arm]
+        .ik_solver()
+        .map_err(EpisodeError::from)?;
+    let world_from_cam0 = empty
+        .robot
+        .world_from_cam(cam)
+        .map_err(EpisodeError::from)?;
+    let q0 = empty.robot.q[arm].clone();
+    let mut views = Vec::new();
+    let g = SCAN_SWEEP_STEP_M;
+    for (i, (dx, dy)) in [-g, 0.0, g]
+        .into_iter()
+        .flat_map(|x| [-g, 0.0, g].map(|y| (x, y)))
+        .filter(|(x, y)| *x != 0.0 || *y != 0.0)
+        .enumerate()
+    {
+        let world_from_cam = nalgebra::Translation3::new(dx, dy, 0.0) * world_from_cam0;
+        let base_from_ee =
+            empty.robot.world_from_arm_base(arm).inverse() * world_from_cam * ee_from_cam.inverse();
+        let Ok(q) = solver.solve(&base_from_ee, &q0) else {
+            tracing::debug!(dx, dy, "scan sweep: pose out of reach, left out");
+            continue;
+        };
+        let mut world = empty.clone();
+        world.robot.q[arm] = q;
+        let world_from_cam = world
+            .robot
+            .world_from_cam(cam)
+            .map_err(EpisodeError::from)?;
+        world
+            .render(&world_from_cam.inverse(), k, soup, target)
+            .map_err(EpisodeError::from)?;
+        views.push(ScanView {
+            world_from_cam,
+            arms: world
+                .robot
+                .rig
+                .arms
+                .iter()
+                .zip(world.robot.q.iter().zip(&world.robot.width))
+                .map(|(a, (q, w))| ScanArm {
+                    name: a.name.clone(),
+                    joints: q.clone(),
+                    gripper_width: *w,
+                })
+                .collect(),
+            depth_mm: sensor.capture_mm(target, seed ^ (0x5CA0 + i as u64)),
+            colour: target.rgb.clone(),
+        });
+    }
+    Ok(views)
 }

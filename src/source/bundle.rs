@@ -12,6 +12,10 @@
 //!   poses/<id>/<frame>.txt   4x4 cam_from_obj per frame (FoundationPose layout, %06d)
 //!   empty_scene/depth.png    the scene without objects: 16-bit depth, millimetres
 //!   empty_scene/colour.png   and its colour
+//!   empty_scene/views/NN/    optional further views of the empty scene (a wrist
+//!                            camera's scan sweep), NN = 00, 01, …: depth.png,
+//!                            colour.png as above, view.json (`world_from_cam`
+//!                            and each arm's joints and gripper width)
 //! ```
 //!
 //! MCAP topics (Foxglove well-known schemas, protobuf; state and action JSON):
@@ -93,13 +97,49 @@ pub struct ObjectTrack {
     pub cam_from_obj: Vec<Isometry3<f64>>,
 }
 
-/// The empty-scene scan.
+/// The empty-scene scan: the source camera's view at frame 0, and any
+/// further views of the same empty scene.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EmptyScene {
     /// Depth, millimetres.
     pub depth_mm: Vec<u16>,
     /// Colour.
     pub colour: Vec<Rgb>,
+    /// Further views (a wrist camera swept over the workspace; none for an
+    /// exterior camera, which cannot move on its own).
+    pub views: Vec<ScanView>,
+}
+
+/// One arm's joints while a [`ScanView`] was taken.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScanArm {
+    /// Arm name (`arm`, `left`, `right`).
+    pub name: String,
+    /// Joint positions, chain order (radians).
+    pub joints: Vec<f64>,
+    /// Gripper opening (metres).
+    pub gripper_width: f64,
+}
+
+/// A further view of the empty scene.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScanView {
+    /// The camera's pose: `world_from_cam` (optical frame).
+    #[serde(with = "pose_json")]
+    pub world_from_cam: Isometry3<f64>,
+    /// Every arm's joints and gripper width (to remove the robot from the view).
+    pub arms: Vec<ScanArm>,
+    /// Depth, millimetres (`depth.png`).
+    #[serde(skip)]
+    pub depth_mm: Vec<u16>,
+    /// Colour (`colour.png`).
+    #[serde(skip)]
+    pub colour: Vec<Rgb>,
+}
+
+/// Directory of further empty-scene view `k`, relative to the bundle.
+pub fn scan_view_dir(k: usize) -> String {
+    format!("empty_scene/views/{k:02}")
 }
 
 /// A source demonstration.
@@ -585,6 +625,31 @@ impl Bundle {
                 ));
             }
         }
+        for (i, v) in self.empty_scene.views.iter().enumerate() {
+            let d = scan_view_dir(i);
+            if v.depth_mm.len() != pixels || v.colour.len() != pixels {
+                return Err(field(
+                    &d,
+                    "size",
+                    None,
+                    format!(
+                        "{} depth and {} colour pixels, camera has {pixels}",
+                        v.depth_mm.len(),
+                        v.colour.len()
+                    ),
+                ));
+            }
+            let names: Vec<&str> = v.arms.iter().map(|a| a.name.as_str()).collect();
+            let want: Vec<&str> = self.annotation.arms.iter().map(String::as_str).collect();
+            if names != want {
+                return Err(field(
+                    &format!("{d}/view.json"),
+                    "arms",
+                    None,
+                    format!("arms {names:?}, annotation.json has {want:?}"),
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -684,6 +749,21 @@ impl Bundle {
             &encode_rgb_png(k.width, k.height, &self.empty_scene.colour)
                 .map_err(enc(&tmp.join("empty_scene")))?,
         )?;
+        for (i, v) in self.empty_scene.views.iter().enumerate() {
+            let d = scan_view_dir(i);
+            std::fs::create_dir_all(tmp.join(&d)).map_err(io_err(&tmp.join(&d)))?;
+            put(
+                &format!("{d}/depth.png"),
+                &encode_depth_png(k.width, k.height, &v.depth_mm).map_err(enc(&tmp.join(&d)))?,
+            )?;
+            put(
+                &format!("{d}/colour.png"),
+                &encode_rgb_png(k.width, k.height, &v.colour).map_err(enc(&tmp.join(&d)))?,
+            )?;
+            let json =
+                serde_json::to_string_pretty(v).map_err(|e| enc(&tmp.join(&d))(e.to_string()))?;
+            put(&format!("{d}/view.json"), json.as_bytes())?;
+        }
         Ok(())
     }
 
@@ -800,20 +880,55 @@ impl Bundle {
             }
             Ok(png.bytes)
         };
-        let depth_mm = read_img("empty_scene/depth.png", PngKind::Grey16)?
-            .chunks_exact(2)
-            .map(|b| u16::from_be_bytes([b[0], b[1]]))
-            .collect();
-        let colour = read_img("empty_scene/colour.png", PngKind::Rgb8)?
-            .chunks_exact(3)
-            .map(|b| [b[0], b[1], b[2]])
-            .collect();
+        let depth = |rel: &str| -> Result<Vec<u16>, SourceError> {
+            Ok(read_img(rel, PngKind::Grey16)?
+                .chunks_exact(2)
+                .map(|b| u16::from_be_bytes([b[0], b[1]]))
+                .collect())
+        };
+        let colour = |rel: &str| -> Result<Vec<Rgb>, SourceError> {
+            Ok(read_img(rel, PngKind::Rgb8)?
+                .chunks_exact(3)
+                .map(|b| [b[0], b[1], b[2]])
+                .collect())
+        };
+        // further views: 00, 01, … with no gap
+        let mut views = Vec::new();
+        while dir.join(scan_view_dir(views.len())).is_dir() {
+            let d = scan_view_dir(views.len());
+            let jp = dir.join(format!("{d}/view.json"));
+            let mut v: ScanView = serde_json::from_str(&text(&format!("{d}/view.json"))?)
+                .map_err(|e| field(jp, "json", None, e.to_string()))?;
+            v.depth_mm = depth(&format!("{d}/depth.png"))?;
+            v.colour = colour(&format!("{d}/colour.png"))?;
+            views.push(v);
+        }
+        let vdir = dir.join("empty_scene/views");
+        if vdir.is_dir() {
+            let entries = std::fs::read_dir(&vdir).map_err(io_err(&vdir))?.count();
+            if entries != views.len() {
+                return Err(field(
+                    vdir,
+                    "views",
+                    None,
+                    format!(
+                        "{entries} entries, but only 00..{:02} read: views are numbered 00, 01, … without a gap",
+                        views.len().saturating_sub(1)
+                    ),
+                ));
+            }
+        }
+        let empty_scene = EmptyScene {
+            depth_mm: depth("empty_scene/depth.png")?,
+            colour: colour("empty_scene/colour.png")?,
+            views,
+        };
         let bundle = Bundle {
             setup,
             annotation,
             recordings,
             objects,
-            empty_scene: EmptyScene { depth_mm, colour },
+            empty_scene,
         };
         bundle.validate(dir)?;
         Ok(bundle)

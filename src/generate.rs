@@ -126,6 +126,8 @@ pub struct Pipeline<'a> {
     pub camera: DeployCamera,
     /// Its intrinsics.
     pub intrinsics: PinholeIntrinsics,
+    /// Its depth range (what its sensor returns, metres).
+    pub depth_range: crate::camera::DepthRange,
     /// Its processing parameters.
     pub processing: ProcessingConfig,
     /// The expand fill of the source environment (`processing.fill =
@@ -203,6 +205,7 @@ impl<'a> Pipeline<'a> {
             planner,
             camera,
             intrinsics: profile.intrinsics,
+            depth_range: profile.depth_range,
             processing,
             expander,
             robot,

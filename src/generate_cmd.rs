@@ -492,7 +492,9 @@ fn print_fidelity(rows: &[r2rgen::eval::FidelityRow]) {
 }
 
 fn pipe_range(pipe: &Pipeline<'_>) -> r2rgen::camera::DepthRange {
-    pipe.src.profile.depth_range
+    // the deployment camera's sensor sees the truth (exterior -> wrist:
+    // the wrist camera returns depth from 0.25 m, the exterior from 0.5 m)
+    pipe.depth_range
 }
 
 /// `r2rgen bench generate` arguments.

@@ -122,8 +122,18 @@ fn workspace(task: &TaskSpec) -> Workspace {
 
 #[test]
 fn environment_points_declare_the_spacing_of_their_voxels_and_scan_pixels() {
-    let (task, b) = place_bottle_source(1);
+    let (task, mut b) = place_bottle_source(1);
+    // the wrist camera's sweep of the empty scene: 9 views, fused in
+    assert_eq!(b.empty_scene.views.len(), 9);
+    assert!(b.empty_scene.views.iter().all(|v| v.camera.is_some()));
+    let swept = parsed(&task, &b).env.len();
+    b.empty_scene.views.clear();
     let src = parsed(&task, &b);
+    assert!(
+        swept > src.env.len() + 10_000,
+        "{swept} vs {}",
+        src.env.len()
+    );
     let v = ParseOptions::default().env_voxel_m;
     let k = src.profile.intrinsics;
     let f = k.fx.min(k.fy) as f32;

@@ -10,7 +10,8 @@ use r2rgen::sim::{
 };
 use r2rgen::source::{
     Annotation, ArmFrame, BaseSection, Bundle, CameraSection, CameraSetup, EmptyScene, Frame,
-    ObjectTrack, Recording, ScanArm, ScanView, Segment, SegmentKind, Setup, rows_from_iso,
+    ObjectTrack, Recording, ScanArm, ScanCamera, ScanView, Segment, SegmentKind, Setup,
+    rows_from_iso,
 };
 
 const FRAMES: usize = 6;
@@ -147,16 +148,38 @@ fn sim_bundle(replays: usize) -> Bundle {
             cam_from_obj: poses,
         }],
         empty_scene: EmptyScene {
-            views: vec![ScanView {
-                world_from_cam: nalgebra::Translation3::new(0.1, 0.0, 0.0) * world_from_cam,
-                arms: vec![ScanArm {
-                    name: "arm".into(),
-                    joints: robot.q[0].clone(),
-                    gripper_width: robot.width[0],
-                }],
-                depth_mm: empty_depth.iter().map(|d| d.saturating_add(3)).collect(),
-                colour: t.rgb.clone(),
-            }],
+            views: vec![
+                ScanView {
+                    world_from_cam: nalgebra::Translation3::new(0.1, 0.0, 0.0) * world_from_cam,
+                    arms: vec![ScanArm {
+                        name: "arm".into(),
+                        joints: robot.q[0].clone(),
+                        gripper_width: robot.width[0],
+                    }],
+                    camera: None,
+                    depth_mm: empty_depth.iter().map(|d| d.saturating_add(3)).collect(),
+                    colour: t.rgb.clone(),
+                },
+                {
+                    // another camera's view (an exterior source's wrist sweep)
+                    let wrist = r2rgen::camera::builtin_profile("femto_bolt_wfov_binned").unwrap();
+                    let n = (wrist.intrinsics.width * wrist.intrinsics.height) as usize;
+                    ScanView {
+                        world_from_cam,
+                        arms: vec![ScanArm {
+                            name: "arm".into(),
+                            joints: robot.q[0].clone(),
+                            gripper_width: robot.width[0],
+                        }],
+                        camera: Some(ScanCamera {
+                            intrinsics: wrist.intrinsics,
+                            depth_range: wrist.depth_range,
+                        }),
+                        depth_mm: (0..n).map(|i| (400 + i % 700) as u16).collect(),
+                        colour: vec![[9, 8, 7]; n],
+                    }
+                },
+            ],
             depth_mm: empty_depth,
             colour: t.rgb.clone(),
         },
@@ -223,6 +246,7 @@ fn bundle_round_trips_and_is_deterministic() {
         "empty_scene/depth.png",
         "empty_scene/views/00/depth.png",
         "empty_scene/views/00/view.json",
+        "empty_scene/views/01/depth.png",
     ] {
         assert_eq!(
             std::fs::read(out.join(f)).unwrap(),
@@ -361,8 +385,8 @@ fn reader_errors_name_file_field_and_frame() {
     // scan views: a gap in their numbering, an arm the annotation lacks, a wrong size
     let d = fresh(r, "view_gap", 1);
     std::fs::rename(
-        d.join("empty_scene/views/00"),
         d.join("empty_scene/views/01"),
+        d.join("empty_scene/views/02"),
     )
     .unwrap();
     expect_error(&d, &["empty_scene/views", "without a gap"]);
@@ -379,6 +403,14 @@ fn reader_errors_name_file_field_and_frame() {
     )
     .unwrap();
     expect_error(&d, &["empty_scene/views/00/depth.png", "320x288"]);
+    // a view of another camera is read at that camera's size
+    let d = fresh(r, "view_camera_size", 1);
+    std::fs::copy(
+        d.join("empty_scene/views/00/depth.png"),
+        d.join("empty_scene/views/01/depth.png"),
+    )
+    .unwrap();
+    expect_error(&d, &["empty_scene/views/01/depth.png", "camera is 512x512"]);
     // a corrupt MCAP
     let d = fresh(r, "corrupt", 1);
     std::fs::write(d.join("recording.mcap"), b"not an mcap").unwrap();

@@ -427,7 +427,13 @@ impl ParsedSource {
                 q.push(s.joints.clone());
                 w.push(s.gripper_width);
             }
-            let cam = coloured_cloud(&unproject, &k, &v.depth_mm, &v.colour)
+            // a view may come from another camera (an exterior source's wrist)
+            let vk = v.intrinsics(&k);
+            let vunproject = match &v.camera {
+                Some(c) => DepthUnprojector::new(vk, c.depth_range),
+                None => unproject.clone(),
+            };
+            let cam = coloured_cloud(&vunproject, &vk, &v.depth_mm, &v.colour)
                 .map_err(|e| field(&file, None, e))?;
             let mut cam = thin(&cam, &file, None)?;
             cam.transform_in_place(&v.world_from_cam);
@@ -441,13 +447,13 @@ impl ParsedSource {
             .downsample(&raw, opts.env_voxel_m, &mut env)
             .map_err(|e| field("empty_scene/depth.png", None, e.to_string()))?;
         // the views the environment was fused from, for its points' spacing
-        let mut views: Vec<(&Isometry3<f64>, &[u16])> =
-            vec![(&world_from_cam[0], &bundle.empty_scene.depth_mm)];
+        let mut views: Vec<ScanDepth<'_>> =
+            vec![(&world_from_cam[0], &bundle.empty_scene.depth_mm, k)];
         if setup.camera.setup == CameraSetup::Wrist {
             views.extend(
                 (1..frames)
                     .step_by(3)
-                    .map(|t| (&world_from_cam[t], rec0.frames[t].depth_mm.as_slice())),
+                    .map(|t| (&world_from_cam[t], rec0.frames[t].depth_mm.as_slice(), k)),
             );
         }
         views.extend(
@@ -455,9 +461,9 @@ impl ParsedSource {
                 .empty_scene
                 .views
                 .iter()
-                .map(|v| (&v.world_from_cam, v.depth_mm.as_slice())),
+                .map(|v| (&v.world_from_cam, v.depth_mm.as_slice(), v.intrinsics(&k))),
         );
-        let env_spacing_m = env_point_spacing(&env, &views, &k, opts.env_voxel_m);
+        let env_spacing_m = env_point_spacing(&env, &views, opts.env_voxel_m);
         let segments = bundle
             .annotation
             .ranges()
@@ -505,22 +511,24 @@ impl ParsedSource {
     }
 }
 
+/// A view the environment was fused from: `world_from_cam`, its depth
+/// (millimetres, row-major) and its intrinsics.
+type ScanDepth<'a> = (
+    &'a Isometry3<f64>,
+    &'a [u16],
+    crate::camera::PinholeIntrinsics,
+);
+
 /// [`ParsedSource::env_spacing_m`] of each point of `env` (world frame)
-/// fused from `views` (`world_from_cam`, depth in millimetres, intrinsics
-/// `k`) on a grid of edge `voxel_m`: a point takes the pixel spacing (range
+/// fused from `views` on a grid of edge `voxel_m`: a point takes the pixel spacing (range
 /// over focal length) of the densest view whose depth at its pixel agrees
 /// with it (within 5 mm; the view it came from is among them); one that no
 /// view holds takes the voxel edge for it.
-fn env_point_spacing(
-    env: &PointCloud,
-    views: &[(&Isometry3<f64>, &[u16])],
-    k: &crate::camera::PinholeIntrinsics,
-    voxel_m: f32,
-) -> Vec<f32> {
-    let w = k.width as usize;
-    let f = k.fx.min(k.fy) as f32;
+fn env_point_spacing(env: &PointCloud, views: &[ScanDepth<'_>], voxel_m: f32) -> Vec<f32> {
     let mut best = vec![f32::INFINITY; env.len()];
-    for (world_from_cam, depth_mm) in views {
+    for (world_from_cam, depth_mm, k) in views {
+        let w = k.width as usize;
+        let f = k.fx.min(k.fy) as f32;
         let cam_from_world = crate::geom::affine_f32(&world_from_cam.inverse());
         for (p, b) in env.xyz.iter().zip(&mut best) {
             let q = cam_from_world.transform_point3(*p);

@@ -16,7 +16,7 @@ use crate::geom::PointCloud;
 use crate::robot::{Rig, sample_surface};
 use crate::source::{
     Annotation, ArmFrame, BaseSection, Bundle, CameraSection, CameraSetup, EmptyScene, Frame,
-    ObjectTrack, Recording, ScanArm, ScanView, Setup, rows_from_iso,
+    ObjectTrack, Recording, ScanArm, ScanCamera, ScanView, Setup, rows_from_iso,
 };
 
 /// What to record.
@@ -233,19 +233,19 @@ pub fn record(
     let empty_colour = target.rgb.clone();
     // a wrist camera also sweeps the empty workspace: its augmented paths
     // look at table the demonstration never saw, or saw only behind objects
-    let views = match &rig.cameras[cam].attach {
-        crate::robot::CameraAttach::Wrist { arm, ee_from_cam } => scan_sweep(
-            &empty,
-            cam,
-            *arm,
-            ee_from_cam,
-            &k,
-            &sensor,
-            opts.seed,
-            &mut soup,
-            &mut target,
-        )?,
-        crate::robot::CameraAttach::Base { .. } => Vec::new(),
+    // the sweep camera: the source camera if it is a wrist camera, else the
+    // rig's first wrist camera (an exterior source deployed on the wrist)
+    let is_wrist = |c: &crate::robot::MountedCamera| {
+        matches!(c.attach, crate::robot::CameraAttach::Wrist { .. })
+    };
+    let sweep_cam = if is_wrist(&rig.cameras[cam]) {
+        Some(cam)
+    } else {
+        rig.cameras.iter().position(is_wrist)
+    };
+    let views = match sweep_cam {
+        Some(c) => scan_sweep(&empty, c, c != cam, &opts.sensor, opts.seed)?,
+        None => Vec::new(),
     };
     let mut objects = Vec::new();
     for (j, o) in task.objects.iter().enumerate() {
@@ -315,22 +315,35 @@ pub fn record(
 /// take the camera.
 pub const SCAN_SWEEP_STEP_M: f64 = 0.15;
 
-/// The wrist camera `cam` (on arm `arm`, `ee_from_cam`) of `empty`'s robot
-/// moved, at its frame-0 height and orientation, to the eight other points
-/// of a [`SCAN_SWEEP_STEP_M`] grid around its frame-0 position and the
-/// empty scene captured there; poses the arm cannot reach are left out.
-#[allow(clippy::too_many_arguments)]
+/// The wrist camera `cam` of `empty`'s robot moved, at its frame-0 height
+/// and orientation, to the points of a [`SCAN_SWEEP_STEP_M`] 3 × 3 grid
+/// around its frame-0 position, and the empty scene captured there by
+/// `sensor` (its range replaced by the camera's). `foreign`: `cam` is not
+/// the source camera, so its frame-0 pose is a view too, and the views carry
+/// the camera's intrinsics and range. Poses the arm cannot reach are left out.
 fn scan_sweep(
     empty: &World,
     cam: usize,
-    arm: usize,
-    ee_from_cam: &Isometry3<f64>,
-    k: &crate::camera::PinholeIntrinsics,
+    foreign: bool,
     sensor: &SensorModel,
     seed: u64,
-    soup: &mut TriangleSoup,
-    target: &mut RenderTarget,
 ) -> Result<Vec<ScanView>, RecordError> {
+    let rig_cam = &empty.robot.rig.cameras[cam];
+    let crate::robot::CameraAttach::Wrist { arm, ee_from_cam } = rig_cam.attach else {
+        return Ok(Vec::new());
+    };
+    let profile = &rig_cam.profile;
+    let k = profile.intrinsics;
+    let sensor = SensorModel {
+        range: profile.depth_range,
+        ..*sensor
+    };
+    let camera = foreign.then_some(ScanCamera {
+        intrinsics: k,
+        depth_range: profile.depth_range,
+    });
+    let mut soup = TriangleSoup::default();
+    let mut target = RenderTarget::new(k.width, k.height);
     let solver = empty.robot.rig.arms[arm]
         .ik_solver()
         .map_err(EpisodeError::from)?;
@@ -344,7 +357,7 @@ fn scan_sweep(
     for (i, (dx, dy)) in [-g, 0.0, g]
         .into_iter()
         .flat_map(|x| [-g, 0.0, g].map(|y| (x, y)))
-        .filter(|(x, y)| *x != 0.0 || *y != 0.0)
+        .filter(|(x, y)| foreign || *x != 0.0 || *y != 0.0)
         .enumerate()
     {
         let world_from_cam = nalgebra::Translation3::new(dx, dy, 0.0) * world_from_cam0;
@@ -361,7 +374,7 @@ fn scan_sweep(
             .world_from_cam(cam)
             .map_err(EpisodeError::from)?;
         world
-            .render(&world_from_cam.inverse(), k, soup, target)
+            .render(&world_from_cam.inverse(), &k, &mut soup, &mut target)
             .map_err(EpisodeError::from)?;
         views.push(ScanView {
             world_from_cam,
@@ -377,7 +390,8 @@ fn scan_sweep(
                     gripper_width: *w,
                 })
                 .collect(),
-            depth_mm: sensor.capture_mm(target, seed ^ (0x5CA0 + i as u64)),
+            camera,
+            depth_mm: sensor.capture_mm(&target, seed ^ (0x5CA0 + i as u64)),
             colour: target.rgb.clone(),
         });
     }

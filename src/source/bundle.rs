@@ -129,12 +129,37 @@ pub struct ScanView {
     pub world_from_cam: Isometry3<f64>,
     /// Every arm's joints and gripper width (to remove the robot from the view).
     pub arms: Vec<ScanArm>,
+    /// The camera that took the view, when it is not the source camera
+    /// (an exterior source's wrist camera): its intrinsics (the images'
+    /// size) and the depth range it returns. `None`: the source camera's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<ScanCamera>,
     /// Depth, millimetres (`depth.png`).
     #[serde(skip)]
     pub depth_mm: Vec<u16>,
     /// Colour (`colour.png`).
     #[serde(skip)]
     pub colour: Vec<Rgb>,
+}
+
+/// The camera of a [`ScanView`] taken by another camera than the source's.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScanCamera {
+    /// Pinhole intrinsics of the view's images.
+    pub intrinsics: crate::camera::PinholeIntrinsics,
+    /// The depth it returns, metres.
+    pub depth_range: crate::camera::DepthRange,
+}
+
+impl ScanView {
+    /// Intrinsics of the view's images: its own camera's, else `source`.
+    pub fn intrinsics(
+        &self,
+        source: &crate::camera::PinholeIntrinsics,
+    ) -> crate::camera::PinholeIntrinsics {
+        self.camera.map_or(*source, |c| c.intrinsics)
+    }
 }
 
 /// Directory of further empty-scene view `k`, relative to the bundle.
@@ -627,6 +652,8 @@ impl Bundle {
         }
         for (i, v) in self.empty_scene.views.iter().enumerate() {
             let d = scan_view_dir(i);
+            let vk = v.intrinsics(&self.setup.camera.profile.intrinsics);
+            let pixels = (vk.width * vk.height) as usize;
             if v.depth_mm.len() != pixels || v.colour.len() != pixels {
                 return Err(field(
                     &d,
@@ -752,13 +779,14 @@ impl Bundle {
         for (i, v) in self.empty_scene.views.iter().enumerate() {
             let d = scan_view_dir(i);
             std::fs::create_dir_all(tmp.join(&d)).map_err(io_err(&tmp.join(&d)))?;
+            let vk = v.intrinsics(k);
             put(
                 &format!("{d}/depth.png"),
-                &encode_depth_png(k.width, k.height, &v.depth_mm).map_err(enc(&tmp.join(&d)))?,
+                &encode_depth_png(vk.width, vk.height, &v.depth_mm).map_err(enc(&tmp.join(&d)))?,
             )?;
             put(
                 &format!("{d}/colour.png"),
-                &encode_rgb_png(k.width, k.height, &v.colour).map_err(enc(&tmp.join(&d)))?,
+                &encode_rgb_png(vk.width, vk.height, &v.colour).map_err(enc(&tmp.join(&d)))?,
             )?;
             let json =
                 serde_json::to_string_pretty(v).map_err(|e| enc(&tmp.join(&d))(e.to_string()))?;
@@ -864,7 +892,10 @@ impl Bundle {
                 cam_from_obj,
             });
         }
-        let read_img = |rel: &str, kind: PngKind| -> Result<Vec<u8>, SourceError> {
+        let read_img_of = |k: &crate::camera::PinholeIntrinsics,
+                           rel: &str,
+                           kind: PngKind|
+         -> Result<Vec<u8>, SourceError> {
             let p = dir.join(rel);
             let png = read_png(&p).map_err(|w| field(p.clone(), "image", None, w))?;
             if png.width != k.width || png.height != k.height || png.kind != kind {
@@ -880,27 +911,38 @@ impl Bundle {
             }
             Ok(png.bytes)
         };
-        let depth = |rel: &str| -> Result<Vec<u16>, SourceError> {
-            Ok(read_img(rel, PngKind::Grey16)?
-                .chunks_exact(2)
-                .map(|b| u16::from_be_bytes([b[0], b[1]]))
-                .collect())
-        };
-        let colour = |rel: &str| -> Result<Vec<Rgb>, SourceError> {
-            Ok(read_img(rel, PngKind::Rgb8)?
-                .chunks_exact(3)
-                .map(|b| [b[0], b[1], b[2]])
-                .collect())
-        };
+        let depth =
+            |k: &crate::camera::PinholeIntrinsics, rel: &str| -> Result<Vec<u16>, SourceError> {
+                Ok(read_img_of(k, rel, PngKind::Grey16)?
+                    .chunks_exact(2)
+                    .map(|b| u16::from_be_bytes([b[0], b[1]]))
+                    .collect())
+            };
+        let colour =
+            |k: &crate::camera::PinholeIntrinsics, rel: &str| -> Result<Vec<Rgb>, SourceError> {
+                Ok(read_img_of(k, rel, PngKind::Rgb8)?
+                    .chunks_exact(3)
+                    .map(|b| [b[0], b[1], b[2]])
+                    .collect())
+            };
         // further views: 00, 01, … with no gap
         let mut views = Vec::new();
         while dir.join(scan_view_dir(views.len())).is_dir() {
             let d = scan_view_dir(views.len());
             let jp = dir.join(format!("{d}/view.json"));
             let mut v: ScanView = serde_json::from_str(&text(&format!("{d}/view.json"))?)
-                .map_err(|e| field(jp, "json", None, e.to_string()))?;
-            v.depth_mm = depth(&format!("{d}/depth.png"))?;
-            v.colour = colour(&format!("{d}/colour.png"))?;
+                .map_err(|e| field(jp.clone(), "json", None, e.to_string()))?;
+            if let Some(c) = &v.camera {
+                c.intrinsics
+                    .validate()
+                    .map_err(|w| field(jp.clone(), "camera.intrinsics", None, w))?;
+                c.depth_range
+                    .validate()
+                    .map_err(|w| field(jp.clone(), "camera.depth_range", None, w))?;
+            }
+            let vk = v.intrinsics(k);
+            v.depth_mm = depth(&vk, &format!("{d}/depth.png"))?;
+            v.colour = colour(&vk, &format!("{d}/colour.png"))?;
             views.push(v);
         }
         let vdir = dir.join("empty_scene/views");
@@ -919,8 +961,8 @@ impl Bundle {
             }
         }
         let empty_scene = EmptyScene {
-            depth_mm: depth("empty_scene/depth.png")?,
-            colour: colour("empty_scene/colour.png")?,
+            depth_mm: depth(k, "empty_scene/depth.png")?,
+            colour: colour(k, "empty_scene/colour.png")?,
             views,
         };
         let bundle = Bundle {

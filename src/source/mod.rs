@@ -9,8 +9,8 @@ pub mod setup;
 
 pub use annotation::{Annotation, Segment, SegmentKind};
 pub use bundle::{
-    ArmFrame, Bundle, EmptyScene, Frame, ObjectTrack, Recording, ScanArm, ScanView, recording_name,
-    scan_view_dir,
+    ArmFrame, Bundle, EmptyScene, Frame, ObjectTrack, Recording, ScanArm, ScanCamera, ScanView,
+    recording_name, scan_view_dir,
 };
 pub use setup::{BaseSection, CameraSection, CameraSetup, Setup, iso_from_rows, rows_from_iso};
 

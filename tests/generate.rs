@@ -127,6 +127,20 @@ fn environment_points_declare_the_spacing_of_their_voxels_and_scan_pixels() {
     assert_eq!(b.empty_scene.views.len(), 9);
     assert!(b.empty_scene.views.iter().all(|v| v.camera.is_some()));
     let swept = parsed(&task, &b).env.len();
+    // a view whose joints do not fit the arm is refused, naming the view
+    let mut bad = b.clone();
+    bad.empty_scene.views[4].arms[0].joints.truncate(3);
+    let e = ParsedSource::new(
+        &bad,
+        builtin_rig(&task.robot).unwrap(),
+        &ParseOptions::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("empty_scene/views/04/view.json") && e.contains("arms"),
+        "{e}"
+    );
     b.empty_scene.views.clear();
     let src = parsed(&task, &b);
     assert!(

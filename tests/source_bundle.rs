@@ -396,6 +396,12 @@ fn reader_errors_name_file_field_and_frame() {
         .replace("\"arm\"", "\"left\"");
     std::fs::write(d.join("empty_scene/views/00/view.json"), v).unwrap();
     expect_error(&d, &["empty_scene/views/00/view.json", "arms", "left"]);
+    let d = fresh(r, "view_typo", 1);
+    let v = std::fs::read_to_string(d.join("empty_scene/views/00/view.json"))
+        .unwrap()
+        .replace("gripper_width", "gripper_widht");
+    std::fs::write(d.join("empty_scene/views/00/view.json"), v).unwrap();
+    expect_error(&d, &["empty_scene/views/00/view.json", "unknown field"]);
     let d = fresh(r, "view_size", 1);
     std::fs::write(
         d.join("empty_scene/views/00/depth.png"),

@@ -437,7 +437,9 @@ impl ParsedSource {
                 .map_err(|e| field(&file, None, e))?;
             let mut cam = thin(&cam, &file, None)?;
             cam.transform_in_place(&v.world_from_cam);
-            let robot = robot_with(&q, &w, &mut sampler)?;
+            let json = format!("{}/view.json", crate::source::scan_view_dir(i));
+            let robot = robot_with(&q, &w, &mut sampler)
+                .map_err(|e| field(&json, None, format!("arms: {e}")))?;
             let cam = without_near(cam, &robot, opts.robot_clearance_m)
                 .map_err(|e| field(&file, None, e))?;
             raw.extend_from(&cam, [128; 3]);

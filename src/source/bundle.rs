@@ -112,6 +112,7 @@ pub struct EmptyScene {
 
 /// One arm's joints while a [`ScanView`] was taken.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ScanArm {
     /// Arm name (`arm`, `left`, `right`).
     pub name: String,
@@ -123,6 +124,7 @@ pub struct ScanArm {
 
 /// A further view of the empty scene.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ScanView {
     /// The camera's pose: `world_from_cam` (optical frame).
     #[serde(with = "pose_json")]

@@ -390,18 +390,26 @@ fn reader_errors_name_file_field_and_frame() {
     )
     .unwrap();
     expect_error(&d, &["empty_scene/views", "without a gap"]);
-    let d = fresh(r, "view_arm", 1);
-    let v = std::fs::read_to_string(d.join("empty_scene/views/00/view.json"))
-        .unwrap()
-        .replace("\"arm\"", "\"left\"");
-    std::fs::write(d.join("empty_scene/views/00/view.json"), v).unwrap();
-    expect_error(&d, &["empty_scene/views/00/view.json", "arms", "left"]);
-    let d = fresh(r, "view_typo", 1);
-    let v = std::fs::read_to_string(d.join("empty_scene/views/00/view.json"))
-        .unwrap()
-        .replace("gripper_width", "gripper_widht");
-    std::fs::write(d.join("empty_scene/views/00/view.json"), v).unwrap();
-    expect_error(&d, &["empty_scene/views/00/view.json", "unknown field"]);
+    // view 00's view.json with `from` replaced by `to`, and what the reader must say
+    let edited_view = |name: &str, from: &str, to: &str, needles: &[&str]| {
+        let d = fresh(r, name, 1);
+        let json = d.join("empty_scene/views/00/view.json");
+        let v = std::fs::read_to_string(&json).unwrap().replace(from, to);
+        std::fs::write(&json, v).unwrap();
+        expect_error(&d, needles);
+    };
+    edited_view(
+        "view_arm",
+        "\"arm\"",
+        "\"left\"",
+        &["empty_scene/views/00/view.json", "arms", "left"],
+    );
+    edited_view(
+        "view_typo",
+        "gripper_width",
+        "gripper_widht",
+        &["empty_scene/views/00/view.json", "unknown field"],
+    );
     let d = fresh(r, "view_size", 1);
     std::fs::write(
         d.join("empty_scene/views/00/depth.png"),

@@ -10,7 +10,11 @@
 //!   frame, carried rigidly by the tracked poses.
 //! - Environment: the empty-scene scan in `world`, minus the robot (points
 //!   within [`ParseOptions::robot_clearance_m`] of the URDF surface at
-//!   frame 0): the arm is always regenerated, never taken from images.
+//!   frame 0): the arm is always regenerated, never taken from images. The
+//!   scan's further views (a wrist camera's sweep, each with its own pose,
+//!   joints and camera) and a wrist source's later frames (without the
+//!   tracked objects) are fused in the same way; every point keeps its
+//!   sample spacing ([`ParsedSource::env_spacing_m`]).
 //! - Trajectory: per recording and arm, `world_from_ee(t)`, gripper widths,
 //!   joints and the commanded actions; skills and motions from the annotation.
 

@@ -231,10 +231,11 @@ pub fn record(
         .map_err(EpisodeError::from)?;
     let empty_depth = sensor.capture_mm(&target, opts.seed ^ 0xE3E3);
     let empty_colour = target.rgb.clone();
-    // a wrist camera also sweeps the empty workspace: its augmented paths
-    // look at table the demonstration never saw, or saw only behind objects
-    // the sweep camera: the source camera if it is a wrist camera, else the
-    // rig's first wrist camera (an exterior source deployed on the wrist)
+    // a wrist camera also sweeps the empty workspace: augmented wrist paths
+    // look at table the demonstration never saw, or saw only behind
+    // objects. The sweep camera is the source camera if it is a wrist
+    // camera, else the rig's first wrist camera (an exterior source
+    // deployed on the wrist).
     let is_wrist = |c: &crate::robot::MountedCamera| {
         matches!(c.attach, crate::robot::CameraAttach::Wrist { .. })
     };

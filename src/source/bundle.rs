@@ -14,8 +14,9 @@
 //!   empty_scene/colour.png   and its colour
 //!   empty_scene/views/NN/    optional further views of the empty scene (a wrist
 //!                            camera's scan sweep), NN = 00, 01, …: depth.png,
-//!                            colour.png as above, view.json (`world_from_cam`
-//!                            and each arm's joints and gripper width)
+//!                            colour.png as above, view.json (`world_from_cam`,
+//!                            each arm's joints and gripper width, and the
+//!                            camera's intrinsics and range if not the source's)
 //! ```
 //!
 //! MCAP topics (Foxglove well-known schemas, protobuf; state and action JSON):
@@ -105,8 +106,8 @@ pub struct EmptyScene {
     pub depth_mm: Vec<u16>,
     /// Colour.
     pub colour: Vec<Rgb>,
-    /// Further views (a wrist camera swept over the workspace; none for an
-    /// exterior camera, which cannot move on its own).
+    /// Further views: a wrist camera swept over the workspace (the source
+    /// camera, or for an exterior source the rig's wrist camera; may be empty).
     pub views: Vec<ScanView>,
 }
 

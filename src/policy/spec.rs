@@ -91,9 +91,9 @@ pub struct ReducedSpec {
 /// `policy.json`: horizons, dims, graphs, schedule, normalizers, preprocessing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicySpec {
-    /// Always [`FORMAT`].
+    /// Always `"r2rgen-idp3"`.
     pub format: String,
-    /// Always [`VERSION`].
+    /// Always 1.
     pub version: u32,
     /// Where the weights came from (free text).
     #[serde(default)]

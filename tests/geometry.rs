@@ -338,6 +338,38 @@ fn matrix4_import_refuses_non_rigid_matrices() {
 }
 
 #[test]
+fn matrix4_import_keeps_half_turns() {
+    // a wrist camera looking down at an object: cam_from_obj turns by π
+    // about an axis in the image plane; an iterative polar decomposition
+    // started at the identity returns the identity there
+    for axis in [
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, 1.0],
+        [0.6, -0.8, 0.0],
+        [0.3, 0.4, 0.866],
+    ] {
+        let a = nalgebra::Unit::new_normalize(nalgebra::Vector3::from(axis));
+        for angle in [std::f64::consts::PI, std::f64::consts::PI - 1e-7, 3.0] {
+            let iso = nalgebra::Isometry3::from_parts(
+                nalgebra::Translation3::new(0.1, 0.2, 0.3),
+                nalgebra::UnitQuaternion::from_axis_angle(&a, angle),
+            );
+            // through 9-decimal text, as poses/<id>/<frame>.txt stores it
+            let m = iso
+                .to_homogeneous()
+                .map(|v| format!("{v:.9}").parse::<f64>().unwrap());
+            let back = iso_from_matrix4(&m).unwrap();
+            let (dt, dr) = r2rgen::geom::pose_error(&iso, &back);
+            assert!(
+                dt < 1e-8 && dr < 1e-7,
+                "axis {axis:?} angle {angle}: {dt} {dr}"
+            );
+        }
+    }
+}
+
+#[test]
 fn cloud_transforms_move_points_between_frames() {
     let cam_from_obj = iso_from_xyz_rpy([0.0, 0.0, 1.0], [0.0, 0.0, std::f64::consts::FRAC_PI_2]);
     let mut c = PointCloud::from_xyz(vec![Vec3::X]);
@@ -423,5 +455,33 @@ proptest! {
         d.downsample_par(&cloud, size, &mut b).unwrap();
         prop_assert_eq!(&a, &b);
         prop_assert!(a.len() < n);
+    }
+}
+
+#[test]
+fn state_rows_decode_half_turns_in_every_rotation_layout() {
+    use r2rgen::dataset::{Rotation, StateLayout};
+    // the tool pointing down is a half turn about x from the base frame
+    let tool_down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+    for rotation in [Rotation::RotvecHome, Rotation::Rot6d, Rotation::Quat] {
+        let layout = StateLayout {
+            rotation,
+            home: vec![UnitQuaternion::identity()],
+        };
+        for r in [
+            tool_down,
+            UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f64::consts::PI),
+            tool_down * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.7),
+        ] {
+            let pose = Isometry3::from_parts(Translation3::new(0.3, -0.1, 0.2), r);
+            let mut row = Vec::new();
+            layout.push_arm(0, &pose, 0.04, &mut row);
+            let (back, w) = layout.decode_arm(0, &row).unwrap();
+            let (dt, dr) = r2rgen::geom::pose_error(&pose, &back);
+            assert!(
+                dt < 1e-6 && dr < 1e-5 && (w - 0.04).abs() < 1e-6,
+                "{rotation:?}: {dt} {dr}"
+            );
+        }
     }
 }

@@ -137,7 +137,9 @@ impl StateLayout {
                 let b = nalgebra::Vector3::new(c[6] as f64, c[7] as f64, c[8] as f64);
                 let b = (b - a * a.dot(&b)).normalize();
                 let m = nalgebra::Matrix3::from_columns(&[a, b, a.cross(&b)]);
-                UnitQuaternion::from_matrix(&m)
+                // orthonormal by construction; `from_matrix` would iterate
+                // from the identity and stay there for a half turn
+                UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m))
             }
             Rotation::Quat => UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
                 c[6] as f64,

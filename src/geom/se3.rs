@@ -47,7 +47,11 @@ pub fn iso_from_matrix4(m: &Matrix4<f64>) -> Result<Isometry3<f64>, GeomError> {
             "rotation block is a reflection (det < 0)".into(),
         ));
     }
-    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r));
+    // not `Rotation3::from_matrix`: that iterates from the identity and
+    // stays there for a half turn (a wrist camera looking down at an
+    // object), whose gradient from the identity is zero
+    let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let rot = UnitQuaternion::new_normalize(q.into_inner());
     Ok(Isometry3::from_parts(
         Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
         rot,

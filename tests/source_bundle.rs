@@ -86,6 +86,14 @@ fn sim_bundle(replays: usize) -> Bundle {
             });
         }
     }
+    // a half turn (a camera looking straight down at the box) survives the 4x4 text
+    poses[3] = nalgebra::Isometry3::from_parts(
+        poses[3].translation,
+        nalgebra::UnitQuaternion::from_axis_angle(
+            &nalgebra::Vector3::y_axis(),
+            std::f64::consts::PI,
+        ),
+    );
     world.bodies.pop();
     world
         .render(&cam_from_world, &k, &mut soup, &mut t)

@@ -150,12 +150,19 @@ impl Observer {
         (1.0 / Self::ROBOT_DENSITY_PER_M2.sqrt()) as f32
     }
 
-    /// Declares the sample spacing of the synthetic scene's clouds
-    /// (environment, objects, robot; metres) to the processor
+    /// Declares the sample spacing of the synthetic scene's clouds (objects
+    /// and robot, and the environment unless [`Self::set_env_spacing`]
+    /// declares its own; metres) to the processor
     /// ([`CameraAwareProcessor::set_point_spacing`]), so near surfaces hide
     /// what lies behind them across their whole footprint.
     pub fn set_point_spacing(&mut self, spacing_m: Option<f32>) {
         self.processor.set_point_spacing(spacing_m);
+        self.refresh_cull();
+    }
+
+    /// Footprints reach farther than the patch: so does what the robot's
+    /// cull must keep ([`CameraAwareProcessor::view_frustum`]).
+    fn refresh_cull(&mut self) {
         self.robot
             .set_cull(self.processor.view_frustum(self.parts.steps));
     }
@@ -167,9 +174,7 @@ impl Observer {
     /// fill adds take the declared one. `None`: the declared one for all.
     pub fn set_env_spacing(&mut self, spacing_m: Option<Arc<[f32]>>) {
         self.processor.set_prefix_spacing(spacing_m);
-        // footprints reach farther: so does what the robot's cull must keep
-        self.robot
-            .set_cull(self.processor.view_frustum(self.parts.steps));
+        self.refresh_cull();
     }
 
     /// The regenerated robot's samples for observers of `rig` (drawn once,

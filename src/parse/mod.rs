@@ -348,128 +348,135 @@ impl ParsedSource {
         // in too, without the robot and the (tracked) objects
         let lift = setup.base.lift;
         let mut sampler = RigCloudSampler::new(&rig, 40_000.0, 7)?;
-        let robot_with = |q: &[Vec<f64>],
-                          w: &[f64],
-                          sampler: &mut RigCloudSampler|
-         -> Result<PointCloud, ParseError> {
-            let mut robot = PointCloud::new();
-            sampler.sample_into(
-                &rig,
-                &world_from_mobile_base,
-                lift,
-                q,
-                w,
-                true,
-                &Isometry3::identity(),
-                &mut robot,
-            )?;
-            Ok(robot)
-        };
-        let robot_at =
-            |t: usize, sampler: &mut RigCloudSampler| -> Result<PointCloud, ParseError> {
-                let q: Vec<Vec<f64>> = replays[0]
+        // the views the environment is fused from, in order: the empty
+        // scene, a wrist source's later frames, the scan's further views
+        let joints_at = |t: usize| -> (Vec<Vec<f64>>, Vec<f64>) {
+            (
+                replays[0]
                     .arms
                     .iter()
                     .map(|a| a.joints[t].clone())
-                    .collect();
-                let w: Vec<f64> = replays[0].arms.iter().map(|a| a.width[t]).collect();
-                robot_with(&q, &w, sampler)
-            };
-        let cam = coloured_cloud(
-            &unproject,
-            &k,
-            &bundle.empty_scene.depth_mm,
-            &bundle.empty_scene.colour,
-        )
-        .map_err(|e| field("empty_scene/depth.png", None, e))?;
-        // thinned per view first: the removals below then query ~10x fewer points
-        let mut voxel = VoxelDownsampler::new();
-        let mut thin = |cloud: &PointCloud, what: &str, t: Option<usize>| {
-            let mut out = PointCloud::new();
-            voxel
-                .downsample(cloud, opts.env_voxel_m, &mut out)
-                .map(|_| out)
-                .map_err(|e| field(what, t, e.to_string()))
+                    .collect(),
+                replays[0].arms.iter().map(|a| a.width[t]).collect(),
+            )
         };
-        let mut cam = thin(&cam, "empty_scene/depth.png", None)?;
-        cam.transform_in_place(&world_from_cam[0]);
-        let robot = robot_at(0, &mut sampler)?;
-        let mut raw = without_near(cam, &robot, opts.robot_clearance_m)
-            .map_err(|e| field("robot", Some(0), e))?;
+        let (q0, w0) = joints_at(0);
+        let mut views = vec![EnvView {
+            world_from_cam: &world_from_cam[0],
+            depth_mm: &bundle.empty_scene.depth_mm,
+            colour: &bundle.empty_scene.colour,
+            camera: None,
+            q: q0,
+            width: w0,
+            objects_at: None,
+            file: "empty_scene/depth.png".into(),
+            frame: None,
+            robot_field: ("robot".into(), Some(0)),
+            joints_field: None,
+        }];
         if setup.camera.setup == CameraSetup::Wrist {
             for t in (1..frames).step_by(3) {
                 let fr = &rec0.frames[t];
-                let cam = coloured_cloud(&unproject, &k, &fr.depth_mm, &fr.colour)
-                    .map_err(|e| field("/camera/depth", Some(t), e))?;
-                let mut cam = thin(&cam, "/camera/depth", Some(t))?;
-                cam.transform_in_place(&world_from_cam[t]);
-                let robot = robot_at(t, &mut sampler)?;
-                let cam = without_near(cam, &robot, opts.robot_clearance_m)
-                    .map_err(|e| field("robot", Some(t), e))?;
+                let (q, width) = joints_at(t);
+                views.push(EnvView {
+                    world_from_cam: &world_from_cam[t],
+                    depth_mm: &fr.depth_mm,
+                    colour: &fr.colour,
+                    camera: None,
+                    q,
+                    width,
+                    objects_at: Some(t),
+                    file: "/camera/depth".into(),
+                    frame: Some(t),
+                    robot_field: ("robot".into(), Some(t)),
+                    joints_field: None,
+                });
+            }
+        }
+        for (i, v) in bundle.empty_scene.views.iter().enumerate() {
+            let json = format!("{}/view.json", crate::source::scan_view_dir(i));
+            let mut q = Vec::with_capacity(rig.arms.len());
+            let mut width = Vec::with_capacity(rig.arms.len());
+            for a in &rig.arms {
+                let s = v.arms.iter().find(|s| s.name == a.name).ok_or_else(|| {
+                    field(&json, None, format!("arms: no joints for arm '{}'", a.name))
+                })?;
+                q.push(s.joints.clone());
+                width.push(s.gripper_width);
+            }
+            let file = format!("{}/depth.png", crate::source::scan_view_dir(i));
+            views.push(EnvView {
+                world_from_cam: &v.world_from_cam,
+                depth_mm: &v.depth_mm,
+                colour: &v.colour,
+                // a view may come from another camera (an exterior source's wrist)
+                camera: v.camera.map(|c| (c.intrinsics, c.depth_range)),
+                q,
+                width,
+                objects_at: None,
+                file: file.clone(),
+                frame: None,
+                robot_field: (file, None),
+                joints_field: Some(json),
+            });
+        }
+        // thinned per view first: the removals below then query ~10x fewer points
+        let mut voxel = VoxelDownsampler::new();
+        let mut raw = PointCloud::new();
+        for v in &views {
+            let (vk, own) = match v.camera {
+                Some((vk, range)) => (vk, Some(DepthUnprojector::new(vk, range))),
+                None => (k, None),
+            };
+            let cam = coloured_cloud(
+                own.as_ref().unwrap_or(&unproject),
+                &vk,
+                v.depth_mm,
+                v.colour,
+            )
+            .map_err(|e| field(&v.file, v.frame, e))?;
+            let mut thinned = PointCloud::new();
+            voxel
+                .downsample(&cam, opts.env_voxel_m, &mut thinned)
+                .map_err(|e| field(&v.file, v.frame, e.to_string()))?;
+            thinned.transform_in_place(v.world_from_cam);
+            let mut robot = PointCloud::new();
+            let sampled = sampler.sample_into(
+                &rig,
+                &world_from_mobile_base,
+                lift,
+                &v.q,
+                &v.width,
+                true,
+                &Isometry3::identity(),
+                &mut robot,
+            );
+            match (&v.joints_field, sampled) {
+                (Some(json), Err(e)) => return Err(field(json, None, format!("arms: {e}"))),
+                (None, Err(e)) => return Err(e.into()),
+                (_, Ok(())) => {}
+            }
+            let (what, t) = &v.robot_field;
+            let mut cam = without_near(thinned, &robot, opts.robot_clearance_m)
+                .map_err(|e| field(what, *t, e))?;
+            if let Some(t) = v.objects_at {
                 let mut objs = PointCloud::new();
                 for o in &objects {
                     objs.extend_transformed(&o.cloud, &o.world_from_obj[t], [0; 3]);
                 }
-                let cam =
-                    without_near(cam, &objs, 0.015).map_err(|e| field("objects", Some(t), e))?;
+                cam = without_near(cam, &objs, 0.015).map_err(|e| field("objects", Some(t), e))?;
+            }
+            if raw.is_empty() {
+                raw = cam;
+            } else {
                 raw.extend_from(&cam, [128; 3]);
             }
-        }
-        // further views of the empty scene (a wrist camera's sweep)
-        for (i, v) in bundle.empty_scene.views.iter().enumerate() {
-            let file = format!("{}/depth.png", crate::source::scan_view_dir(i));
-            let mut q = Vec::with_capacity(rig.arms.len());
-            let mut w = Vec::with_capacity(rig.arms.len());
-            for a in &rig.arms {
-                let s = v.arms.iter().find(|s| s.name == a.name).ok_or_else(|| {
-                    field(
-                        format!("{}/view.json", crate::source::scan_view_dir(i)),
-                        None,
-                        format!("arms: no joints for arm '{}'", a.name),
-                    )
-                })?;
-                q.push(s.joints.clone());
-                w.push(s.gripper_width);
-            }
-            // a view may come from another camera (an exterior source's wrist)
-            let vk = v.intrinsics(&k);
-            let vunproject = match &v.camera {
-                Some(c) => DepthUnprojector::new(vk, c.depth_range),
-                None => unproject.clone(),
-            };
-            let cam = coloured_cloud(&vunproject, &vk, &v.depth_mm, &v.colour)
-                .map_err(|e| field(&file, None, e))?;
-            let mut cam = thin(&cam, &file, None)?;
-            cam.transform_in_place(&v.world_from_cam);
-            let json = format!("{}/view.json", crate::source::scan_view_dir(i));
-            let robot = robot_with(&q, &w, &mut sampler)
-                .map_err(|e| field(&json, None, format!("arms: {e}")))?;
-            let cam = without_near(cam, &robot, opts.robot_clearance_m)
-                .map_err(|e| field(&file, None, e))?;
-            raw.extend_from(&cam, [128; 3]);
         }
         let mut env = PointCloud::new();
         VoxelDownsampler::new()
             .downsample(&raw, opts.env_voxel_m, &mut env)
             .map_err(|e| field("empty_scene/depth.png", None, e.to_string()))?;
-        // the views the environment was fused from, for its points' spacing
-        let mut views: Vec<ScanDepth<'_>> =
-            vec![(&world_from_cam[0], &bundle.empty_scene.depth_mm, k)];
-        if setup.camera.setup == CameraSetup::Wrist {
-            views.extend(
-                (1..frames)
-                    .step_by(3)
-                    .map(|t| (&world_from_cam[t], rec0.frames[t].depth_mm.as_slice(), k)),
-            );
-        }
-        views.extend(
-            bundle
-                .empty_scene
-                .views
-                .iter()
-                .map(|v| (&v.world_from_cam, v.depth_mm.as_slice(), v.intrinsics(&k))),
-        );
-        let env_spacing_m = env_point_spacing(&env, &views, opts.env_voxel_m);
+        let env_spacing_m = env_point_spacing(&env, &views, &k, opts.env_voxel_m);
         let segments = bundle
             .annotation
             .ranges()
@@ -517,22 +524,46 @@ impl ParsedSource {
     }
 }
 
-/// A view the environment was fused from: `world_from_cam`, its depth
-/// (millimetres, row-major) and its intrinsics.
-type ScanDepth<'a> = (
-    &'a Isometry3<f64>,
-    &'a [u16],
-    crate::camera::PinholeIntrinsics,
-);
+/// A view the environment is fused from ([`ParsedSource::new`]), with
+/// what its errors name.
+struct EnvView<'a> {
+    /// Where the camera was.
+    world_from_cam: &'a Isometry3<f64>,
+    /// Depth (millimetres) and registered colour.
+    depth_mm: &'a [u16],
+    colour: &'a [Rgb],
+    /// Another camera's intrinsics and range than the source's, if any.
+    camera: Option<(crate::camera::PinholeIntrinsics, crate::camera::DepthRange)>,
+    /// Every arm's joints and gripper width then (the robot is removed).
+    q: Vec<Vec<f64>>,
+    width: Vec<f64>,
+    /// The frame whose tracked objects are removed too.
+    objects_at: Option<usize>,
+    /// File and frame its image errors name.
+    file: String,
+    frame: Option<usize>,
+    /// What the robot removal's errors name.
+    robot_field: (String, Option<usize>),
+    /// The file its joints came from, when not the recording.
+    joints_field: Option<String>,
+}
 
 /// [`ParsedSource::env_spacing_m`] of each point of `env` (world frame)
-/// fused from `views` on a grid of edge `voxel_m`: a point takes the pixel spacing (range
-/// over focal length) of the densest view whose depth at its pixel agrees
-/// with it (within 5 mm; the view it came from is among them); one that no
-/// view holds takes the voxel edge for it.
-fn env_point_spacing(env: &PointCloud, views: &[ScanDepth<'_>], voxel_m: f32) -> Vec<f32> {
+/// fused from `views` (intrinsics `source` unless a view has its own) on a
+/// grid of edge `voxel_m`: a point takes the pixel spacing (range over focal
+/// length) of the densest view whose depth at its pixel agrees with it
+/// (within 5 mm; the view it came from is among them); one that no view
+/// holds takes the voxel edge for it.
+fn env_point_spacing(
+    env: &PointCloud,
+    views: &[EnvView<'_>],
+    source: &crate::camera::PinholeIntrinsics,
+    voxel_m: f32,
+) -> Vec<f32> {
     let mut best = vec![f32::INFINITY; env.len()];
-    for (world_from_cam, depth_mm, k) in views {
+    for v in views {
+        let (world_from_cam, depth_mm) = (v.world_from_cam, v.depth_mm);
+        let k = v.camera.map_or(*source, |c| c.0);
         let w = k.width as usize;
         let f = k.fx.min(k.fy) as f32;
         let cam_from_world = crate::geom::affine_f32(&world_from_cam.inverse());

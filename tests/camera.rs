@@ -258,11 +258,151 @@ fn a_declared_static_prefix_changes_nothing_but_the_work() {
                 cached.last_kept_indices(),
                 "step {step}"
             );
-            assert_eq!(plain.last_visible(), cached.last_visible(), "step {step}");
+            assert_eq!(plain.last_cropped(), cached.last_cropped(), "step {step}");
+            assert_eq!(plain.last_voxels(), cached.last_voxels(), "step {step}");
         }
         // the z-buffer hides some environment behind the frame's points
-        assert!(cached.last_visible().len() < scene.len());
+        assert!(cached.last_cropped().len() < scene.len());
     }
+}
+
+/// Frames of one static environment through the processor with the
+/// environment declared (its fast path from the second frame on) and
+/// without: every output the same, bit for bit, while occluders come and
+/// go, hide the first sample of a voxel (which passes to a later one) or
+/// all of them (the voxel is vacated), and lie on the table in its voxels.
+#[test]
+fn the_static_environment_path_equals_the_full_path_frame_after_frame() {
+    use r2rgen::camera::{CameraAwareProcessor, CapSteps, StaticPrefix};
+    use rand::seq::SliceRandom;
+    use rand::{Rng, SeedableRng};
+    use std::sync::Arc;
+    let profile = builtin_profile("femto_bolt_nfov").unwrap();
+    let k = profile.intrinsics;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    // a tilted table sampled every 3 mm (several samples per 5 mm voxel),
+    // and a sparse wall behind it, in a shuffled order: a voxel's first
+    // sample is anywhere in it
+    let table = |x: f32, y: f32| Vec3::new(x, y, 1.2 + 0.3 * y);
+    let mut env: Vec<Vec3> = Vec::new();
+    for i in 0..300 {
+        for j in 0..240 {
+            let (x, y) = (-0.45 + 0.003 * i as f32, -0.36 + 0.003 * j as f32);
+            env.push(table(x, y) + Vec3::new(0.0, 0.0, rng.random_range(-0.0005..0.0005)));
+        }
+    }
+    for _ in 0..20_000 {
+        env.push(Vec3::new(
+            rng.random_range(-1.2..1.2),
+            rng.random_range(-1.0..1.0),
+            1.9,
+        ));
+    }
+    env.shuffle(&mut rng);
+    let env_len = env.len();
+    let rgb: Vec<[u8; 3]> = (0..env_len).map(|i| [(i % 251) as u8, 1, 2]).collect();
+    let env = PointCloud {
+        xyz: env,
+        rgb: Some(rgb),
+    };
+    // per frame: a box in front of the table, a thin card 2 cm above it,
+    // and a patch lying on it (inside the table's voxels)
+    let frame = |rng: &mut rand_chacha::ChaCha8Rng, t: usize| -> PointCloud {
+        let mut c = PointCloud::with_capacity(0, true);
+        let dx = 0.07 * t as f32;
+        for _ in 0..6_000 {
+            let p = Vec3::new(
+                rng.random_range(-0.3..-0.15) + dx,
+                rng.random_range(-0.1..0.05),
+                rng.random_range(0.7..0.75),
+            );
+            c.push(p, Some([200, 0, 0]));
+        }
+        for _ in 0..4_000 {
+            let (x, y) = (
+                rng.random_range(0.05..0.2) - dx,
+                rng.random_range(0.0..0.12),
+            );
+            c.push(table(x, y) - Vec3::new(0.0, 0.0, 0.02), Some([0, 200, 0]));
+        }
+        for _ in 0..3_000 {
+            let (x, y) = (
+                rng.random_range(-0.1..0.0),
+                rng.random_range(-0.3..-0.2) + 0.02 * t as f32,
+            );
+            c.push(table(x, y) + Vec3::new(0.0, 0.0, -0.001), Some([0, 0, 200]));
+        }
+        c
+    };
+    let mut plain = CameraAwareProcessor::new(k, profile.processing()).unwrap();
+    let mut cached = CameraAwareProcessor::new(k, profile.processing()).unwrap();
+    // footprints: a declared spacing, and per-point ones for part of the table
+    let spacing: Arc<[f32]> = (0..env_len / 2)
+        .map(|i| 0.003 + 0.001 * (i % 3) as f32)
+        .collect();
+    for p in [&mut plain, &mut cached] {
+        p.set_point_spacing(Some(0.004));
+    }
+    let (mut hidden, mut passed_on, mut vacated) = (0, 0, 0);
+    // frames 0-3 move the occluders, frame 4 has none, frame 5 brings them back
+    let dynamic: Vec<PointCloud> = (0..6)
+        .map(|t| match t {
+            4 => PointCloud::with_capacity(0, true),
+            _ => frame(&mut rng, t),
+        })
+        .collect();
+    for with_spacing in [false, true] {
+        let prefix_spacing = with_spacing.then(|| spacing.clone());
+        plain.set_prefix_spacing(None);
+        cached.set_prefix_spacing(prefix_spacing.clone());
+        for (t, d) in dynamic.iter().enumerate() {
+            let mut scene = env.clone();
+            scene.extend_from(d, [128; 3]);
+            // the full path takes the per-point spacing as plain points cannot:
+            // the same environment as a prefix that changes every frame
+            plain.set_static_prefix(with_spacing.then_some(StaticPrefix {
+                version: 1000 + t as u64,
+                len: env_len,
+            }));
+            plain.set_prefix_spacing(prefix_spacing.clone());
+            cached.set_static_prefix(Some(StaticPrefix {
+                version: 1,
+                len: env_len,
+            }));
+            let (mut a, mut b) = (PointCloud::new(), PointCloud::new());
+            plain
+                .process_points(&scene, CapSteps::default(), 7 + t as u64, &mut a)
+                .unwrap();
+            cached
+                .process_points(&scene, CapSteps::default(), 7 + t as u64, &mut b)
+                .unwrap();
+            let what = format!("frame {t}, per-point spacing {with_spacing}");
+            assert_eq!(
+                plain.last_kept_indices(),
+                cached.last_kept_indices(),
+                "{what}"
+            );
+            assert_eq!(plain.last_cropped(), cached.last_cropped(), "{what}");
+            assert_eq!(plain.last_voxels(), cached.last_voxels(), "{what}");
+            assert_eq!(a, b, "{what}");
+            assert_eq!(plain.last_static_env(), None, "{what}");
+            let fast = cached.last_static_env();
+            // the first frame under a prefix builds it the full way
+            assert_eq!(fast.is_some(), t > 0, "{what}");
+            if let Some(f) = fast {
+                assert_eq!(f.hidden == 0, d.is_empty(), "{what}: {f:?}");
+                hidden += f.hidden;
+                passed_on += f.passed_on;
+                vacated += f.vacated;
+            }
+        }
+        // a new spacing declaration is a new prefix: the next run starts over
+        cached.set_prefix_spacing(None);
+    }
+    // the cases the fast path handles apart all happened
+    assert!(hidden > 10_000, "hidden {hidden}");
+    assert!(passed_on > 50, "passed on {passed_on}");
+    assert!(vacated > 500, "vacated {vacated}");
 }
 
 /// A camera at `(x, 0, 1)` looking straight down at the table plane z = 0.

@@ -9,6 +9,7 @@ mod intrinsics;
 mod mount;
 mod process;
 mod profile;
+mod static_env;
 
 pub use depth::{DepthImage, DepthUnprojector};
 pub use expand::{EnvExpander, ExpandParams, ExpandScratch, SourceView, SupportPlane};
@@ -16,7 +17,7 @@ pub use intrinsics::{DepthRange, PinholeIntrinsics};
 pub use mount::CameraMount;
 pub use process::{
     CameraAwareProcessor, CapSteps, CapTimings, FillMode, PixelRect, ProcessingConfig,
-    StaticPrefix, xyzrgb_rows,
+    StaticEnvFrame, StaticPrefix, xyzrgb_rows,
 };
 pub use profile::{CameraProfile, builtin_profile, builtin_profile_names};
 

@@ -14,6 +14,13 @@
 //! deployment camera's optical frame. Both end in the same private function,
 //! so a point the policy sees at deployment went through exactly what the
 //! training clouds went through.
+//!
+//! Generation declares the environment at the head of the scene as a
+//! static prefix while the camera holds still. Its projection, z-buffer
+//! and tests are then done once per camera pose, and from the second frame
+//! on its voxels too (`static_env`): per frame only the pixels the objects
+//! and the robot write into are filtered again. The output is the same,
+//! bit for bit, as processing every point (tests compare the two).
 
 use std::sync::Arc;
 
@@ -21,6 +28,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::static_env::{Geometry, MAX_KEY_CELL, PrefixView, StaticEnv};
 use super::{CameraError, DepthImage, DepthUnprojector, PinholeIntrinsics};
 use crate::geom::{PointCloud, Rgb, VoxelDownsampler, uniform_sample_exact};
 
@@ -254,8 +262,14 @@ pub struct CameraAwareProcessor {
     /// Pixel index per input point after the static prefix (u32::MAX:
     /// outside the image or behind the camera).
     pixel: Vec<u32>,
-    kept: PointCloud,
-    kept_index: Vec<u32>,
+    /// The static environment's path: the visible dynamic points of the
+    /// frame and their input indices.
+    visible_dynamic: PointCloud,
+    visible_dynamic_index: Vec<u32>,
+    /// Seconds of the voxel grid inside the last fast-path [`Self::cap`].
+    fast_voxel_s: f64,
+    /// What the static environment's path did in the last call.
+    static_env_frame: Option<StaticEnvFrame>,
     cropped: PointCloud,
     cropped_index: Vec<u32>,
     voxels: PointCloud,
@@ -301,6 +315,13 @@ struct PrefixCache {
     /// Prefix points (ascending) that pass the crop, the fill and the
     /// z-buffer against the prefix alone.
     candidates: Vec<u32>,
+    /// Frames computed under `valid_for` so far.
+    uses: u32,
+    /// The prefix made ready for many frames ([`StaticEnv`]), built on the
+    /// second frame under one key (a camera that moves every frame, a
+    /// wrist camera's, never pays for it).
+    env: StaticEnv,
+    env_ready: bool,
 }
 
 /// The second half of a live frame's rows, gathered on its own thread.
@@ -395,8 +416,10 @@ impl CameraAwareProcessor {
             zrow: vec![f32::INFINITY; n],
             zpatch: vec![f32::INFINITY; n],
             pixel: Vec::new(),
-            kept: PointCloud::with_capacity(0, true),
-            kept_index: Vec::new(),
+            visible_dynamic: PointCloud::with_capacity(0, true),
+            visible_dynamic_index: Vec::new(),
+            fast_voxel_s: 0.0,
+            static_env_frame: None,
             cropped: PointCloud::with_capacity(0, true),
             cropped_index: Vec::new(),
             voxels: PointCloud::with_capacity(0, true),
@@ -424,8 +447,9 @@ impl CameraAwareProcessor {
 
     /// Declares that the first `prefix.len` points given to
     /// [`Self::process_points`] stay the same while `prefix.version` does,
-    /// so their projection and z-buffer are computed once (`None`: no
-    /// prefix). The output is the same as without the declaration; a wrong
+    /// so their projection and z-buffer are computed once, and from the
+    /// second call under one version their voxels too (`None`: no prefix).
+    /// The output is the same as without the declaration; a wrong
     /// declaration (other points under the same version) gives a wrong one.
     pub fn set_static_prefix(&mut self, prefix: Option<StaticPrefix>) {
         self.prefix = prefix;
@@ -504,7 +528,7 @@ impl CameraAwareProcessor {
     /// itself, so the z-buffer image is the depth image, and only pixels
     /// inside the shrink rectangle, the near/far range and the z-buffer
     /// test are back-projected at all. [`Self::last_kept_indices`] then
-    /// holds pixel indices and [`Self::last_visible`] is left empty.
+    /// holds pixel indices.
     pub fn process_depth(
         &mut self,
         depth: &DepthImage,
@@ -571,12 +595,12 @@ impl CameraAwareProcessor {
             far,
             margin,
         };
-        self.kept.clear();
         self.cropped.clear();
         self.cropped_index.clear();
         self.gather_dense(colour, window);
         let t1 = std::time::Instant::now();
-        self.voxel_and_sample(seed, out)?;
+        self.voxel_grid()?;
+        self.sample(seed, out);
         self.timings = CapTimings {
             cap_s: (t1 - t0).as_secs_f64(),
             downsample_s: t1.elapsed().as_secs_f64(),
@@ -630,25 +654,36 @@ impl CameraAwareProcessor {
         out: &mut PointCloud,
     ) -> Result<(), CameraError> {
         let t0 = std::time::Instant::now();
-        self.cap(points, steps);
+        let fast = self.cap(points, steps);
         let t1 = std::time::Instant::now();
-        self.downsample(seed, out)?;
+        // the fast path's voxel grid counts as downsampling
+        let moved = if fast { self.fast_voxel_s } else { 0.0 };
+        if !fast {
+            self.voxel_grid()?;
+        }
+        self.sample(seed, out);
         self.timings = CapTimings {
-            cap_s: (t1 - t0).as_secs_f64(),
-            downsample_s: t1.elapsed().as_secs_f64(),
+            cap_s: (t1 - t0).as_secs_f64() - moved,
+            downsample_s: t1.elapsed().as_secs_f64() + moved,
         };
         Ok(())
     }
 
-    /// Projection, crop, patch z-buffer and shrink fill into `self.kept`.
+    /// Projection, crop, patch z-buffer, shrink fill and near/far crop
+    /// into `self.cropped` (input order, input indices in
+    /// `self.cropped_index`). Returns `true` when the static environment's
+    /// path ([`StaticEnv`]) built the voxel grid as well.
     ///
     /// A declared static prefix (the environment while the camera holds
     /// still) is projected, z-buffered and tested once: its points that
     /// pass the crop, the fill and the z-buffer against the prefix alone
     /// are its candidates. Adding the other points can only lower the
     /// z-buffer, so per frame only those candidates are tested again; the
-    /// result is the same as testing every point.
-    fn cap(&mut self, points: &PointCloud, steps: CapSteps) {
+    /// result is the same as testing every point. From the second frame
+    /// under one prefix on, only the candidates near the pixels the other
+    /// points touched are tested again, and the candidates' voxels are
+    /// reused.
+    fn cap(&mut self, points: &PointCloud, steps: CapSteps) -> bool {
         let k = self.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
         let prefix = match self.prefix {
@@ -657,7 +692,9 @@ impl CameraAwareProcessor {
         };
         let zb = steps.zbuffer;
         let margin = self.config.zbuffer_margin_m;
+        let (near, far) = (self.config.near_m, self.config.far_m);
         let r = self.config.zbuffer_radius_px as usize;
+        let raster = Raster::new(w, h, r);
         let rect = self.shrink_rect(steps);
         // the tests of one point at pixel `i` against the patch minimum `zpatch`
         let passes = |p: &glam::Vec3, i: u32, zpatch: &[f32]| -> bool {
@@ -667,8 +704,13 @@ impl CameraAwareProcessor {
             if zb && p.z > zpatch[i as usize] + margin {
                 return false;
             }
-            rect.is_none_or(|r| r.contains(i % w as u32, i / w as u32))
+            rect.is_none_or(|r| {
+                let (u, v) = raster.uv(i);
+                r.contains(u as u32, v as u32)
+            })
         };
+        // NaN fails both
+        let in_range = |p: &glam::Vec3| p.z >= near && p.z <= far;
         // a declared sample spacing widens a near point's reach to its footprint
         let f = k.fx.max(k.fy) as f32;
         let reach = self.spacing.map(|s| FOOTPRINT * s * f);
@@ -684,9 +726,9 @@ impl CameraAwareProcessor {
         if self.prefix_cache.valid_for != key {
             let c = &mut self.prefix_cache;
             c.valid_for = key;
-            c.pixel.clear();
-            c.pixel
-                .extend(points.xyz[..prefix].iter().map(|p| pixel_of(&k, p)));
+            c.uses = 0;
+            c.env_ready = false;
+            project_into(&k, &points.xyz[..prefix], &mut c.pixel);
             c.zmin.clear();
             c.candidates.clear();
             if zb {
@@ -697,7 +739,7 @@ impl CameraAwareProcessor {
                         Some(&s) => (s > 0.0).then_some(FOOTPRINT * s * f),
                         None => reach,
                     };
-                    splat(&mut c.zmin, w, h, r, reach, p.z, i);
+                    splat(&mut c.zmin, &raster, reach, p.z, i, &mut |_, _, _, _| {});
                 }
                 patch_min(&c.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
             }
@@ -711,73 +753,132 @@ impl CameraAwareProcessor {
             );
         }
         let dynamic = &points.xyz[prefix..];
-        self.pixel.clear();
-        self.pixel.extend(dynamic.iter().map(|p| pixel_of(&k, p)));
+        project_into(&k, dynamic, &mut self.pixel);
+        let grey = [128, 128, 128];
+        let rgb_of = |j: usize| points.rgb.as_ref().map_or(grey, |c| c[j]);
+        self.cropped.clear();
+        self.cropped_index.clear();
+        let keys_exact = self.keys_exact();
+        self.static_env_frame = None;
+        let c = &mut self.prefix_cache;
+        c.uses = c.uses.saturating_add(1);
+        if key.is_some() && zb && steps.crop && c.uses >= 2 && keys_exact {
+            if !c.env_ready {
+                let view = PrefixView {
+                    xyz: &points.xyz,
+                    rgb: points.rgb.as_deref(),
+                    candidates: &c.candidates,
+                    pixel: &c.pixel,
+                    zmin: &c.zmin,
+                };
+                let geometry = Geometry {
+                    w,
+                    h,
+                    r,
+                    margin,
+                    near,
+                    far,
+                    voxel_m: self.config.voxel_m,
+                };
+                c.env.build(&view, &geometry);
+                c.env_ready = true;
+            }
+            let env = &mut c.env;
+            let (zmin, tiles) = env.begin_frame();
+            let mut mark = |u0, u1, v0, v1| tiles.mark(u0, u1, v0, v1);
+            for (p, &i) in dynamic.iter().zip(&self.pixel) {
+                splat(zmin, &raster, reach, p.z, i, &mut mark);
+            }
+            let zpatch = env.update(&mut self.zrow);
+            let vis = &mut self.visible_dynamic;
+            vis.clear();
+            let vis_rgb = vis.rgb.get_or_insert_with(Vec::new);
+            for (d, (p, &i)) in dynamic.iter().zip(&self.pixel).enumerate() {
+                if in_range(p) && passes(p, i, zpatch) {
+                    let j = prefix + d;
+                    vis.xyz.push(*p);
+                    vis_rgb.push(rgb_of(j));
+                    self.visible_dynamic_index.push(j as u32);
+                }
+            }
+            let t1 = std::time::Instant::now();
+            self.voxels.clear();
+            env.emit_voxels(&mut self.voxels);
+            env.emit_dynamic_voxels(&vis.xyz, vis_rgb, &mut self.voxels);
+            // the dense cloud: the visible candidates, then the dynamic points
+            env.emit_dense(&mut self.cropped, &mut self.cropped_index);
+            self.cropped.extend_from(vis, grey);
+            self.cropped_index
+                .extend_from_slice(&self.visible_dynamic_index);
+            self.visible_dynamic_index.clear();
+            let (hidden, passed_on, vacated) = env.frame_counts();
+            self.static_env_frame = Some(StaticEnvFrame {
+                hidden,
+                passed_on,
+                vacated,
+            });
+            env.end_frame();
+            self.fast_voxel_s = t1.elapsed().as_secs_f64();
+            return true;
+        }
         if zb {
             if prefix > 0 {
-                self.zmin.copy_from_slice(&self.prefix_cache.zmin);
+                self.zmin.copy_from_slice(&c.zmin);
             } else {
                 self.zmin.fill(f32::INFINITY);
             }
             for (p, &i) in dynamic.iter().zip(&self.pixel) {
-                splat(&mut self.zmin, w, h, r, reach, p.z, i);
+                splat(&mut self.zmin, &raster, reach, p.z, i, &mut |_, _, _, _| {});
             }
             patch_min(&self.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
         }
-        self.kept.clear();
-        self.kept_index.clear();
         let (kx, kc) = (
-            &mut self.kept.xyz,
-            self.kept.rgb.get_or_insert_with(Vec::new),
+            &mut self.cropped.xyz,
+            self.cropped.rgb.get_or_insert_with(Vec::new),
         );
-        let grey = [128, 128, 128];
-        let c = &self.prefix_cache;
         for &j in &c.candidates {
             let p = &points.xyz[j as usize];
             let i = c.pixel[j as usize];
             // a candidate passed crop and fill already; only the z-buffer can change
-            if !zb || i == u32::MAX || p.z <= self.zpatch[i as usize] + margin {
+            if in_range(p) && (!zb || i == u32::MAX || p.z <= self.zpatch[i as usize] + margin) {
                 kx.push(*p);
-                self.kept_index.push(j);
-                kc.push(points.rgb.as_ref().map_or(grey, |c| c[j as usize]));
+                self.cropped_index.push(j);
+                kc.push(rgb_of(j as usize));
             }
         }
         for (d, (p, &i)) in dynamic.iter().zip(&self.pixel).enumerate() {
-            if passes(p, i, &self.zpatch) {
+            if in_range(p) && passes(p, i, &self.zpatch) {
                 let j = prefix + d;
                 kx.push(*p);
-                self.kept_index.push(j as u32);
-                kc.push(points.rgb.as_ref().map_or(grey, |c| c[j]));
+                self.cropped_index.push(j as u32);
+                kc.push(rgb_of(j));
             }
         }
+        false
     }
 
-    /// Near/far crop, voxel grid, exactly N points.
-    fn downsample(&mut self, seed: u64, out: &mut PointCloud) -> Result<(), CameraError> {
-        let (near, far) = (self.config.near_m, self.config.far_m);
-        self.cropped.clear();
-        self.cropped_index.clear();
-        let dst = self.cropped.rgb.get_or_insert_with(Vec::new);
-        if let Some(src) = &self.kept.rgb {
-            for ((p, c), j) in self.kept.xyz.iter().zip(src).zip(&self.kept_index) {
-                if p.z >= near && p.z <= far {
-                    self.cropped.xyz.push(*p);
-                    self.cropped_index.push(*j);
-                    dst.push(*c);
-                }
-            }
-        }
-        self.voxel_and_sample(seed, out)
+    /// Whether the voxel keys of [`StaticEnv`] are exact for every point
+    /// the crop keeps: cells within its key range at the far plane's corners.
+    fn keys_exact(&self) -> bool {
+        let k = &self.intrinsics;
+        let far = self.config.far_m as f64 / self.config.voxel_m as f64;
+        let sx = (k.width as f64 + k.cx.abs() + 1.0) / k.fx;
+        let sy = (k.height as f64 + k.cy.abs() + 1.0) / k.fy;
+        far.is_finite() && far * sx.max(sy).max(1.0) <= MAX_KEY_CELL
     }
 
-    /// Voxel grid over `self.cropped`, then exactly N points into `out`.
-    fn voxel_and_sample(&mut self, seed: u64, out: &mut PointCloud) -> Result<(), CameraError> {
+    /// The voxel grid over `self.cropped` into `self.voxels`.
+    fn voxel_grid(&mut self) -> Result<(), CameraError> {
         self.voxel
             .downsample_par(&self.cropped, self.config.voxel_m, &mut self.voxels)
             .map_err(|e| CameraError::Profile {
                 path: "processing".into(),
                 what: e.to_string(),
-            })?;
+            })
+    }
+
+    /// Exactly N points of `self.voxels` into `out`.
+    fn sample(&mut self, seed: u64, out: &mut PointCloud) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         if out.rgb.is_none() {
             out.rgb = Some(Vec::new());
@@ -789,13 +890,6 @@ impl CameraAwareProcessor {
             &mut self.scratch,
             out,
         );
-        Ok(())
-    }
-
-    /// Points that survived the CAP steps of the last call, before the
-    /// near/far crop and downsampling (camera frame).
-    pub fn last_visible(&self) -> &PointCloud {
-        &self.kept
     }
 
     /// Input indices (ascending) of the points that survived the CAP steps
@@ -821,6 +915,28 @@ impl CameraAwareProcessor {
     pub fn last_voxel_count(&self) -> usize {
         self.voxels.len()
     }
+
+    /// What the static environment's path did in the last
+    /// [`Self::process_points`] call; `None` when the call took the full
+    /// path (no static prefix, the first frame under one, the z-buffer or
+    /// the crop step off).
+    pub fn last_static_env(&self) -> Option<StaticEnvFrame> {
+        self.static_env_frame
+    }
+}
+
+/// What the static environment's path of [`CameraAwareProcessor`] did in
+/// one frame (diagnostics: its output is the full path's either way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StaticEnvFrame {
+    /// Environment candidates (points that pass every step against the
+    /// environment alone, near/far included) the frame's other points hid.
+    pub hidden: usize,
+    /// Voxels whose first candidate was hidden and that a later visible
+    /// candidate holds instead.
+    pub passed_on: usize,
+    /// Voxels all of whose candidates were hidden.
+    pub vacated: usize,
 }
 
 /// Largest footprint half-width beyond the patch (pixels).
@@ -830,52 +946,98 @@ const MAX_FOOTPRINT_PX: usize = 12;
 /// the distance to its neighbours.
 const FOOTPRINT: f32 = 0.5;
 
+/// The image a z-buffer is drawn in: `w × h` pixels, patch radius `r`.
+#[derive(Debug, Clone, Copy)]
+struct Raster {
+    w: usize,
+    h: usize,
+    r: usize,
+    /// `1 / w`: a multiply in place of the division per point.
+    inv_w: f64,
+}
+
+impl Raster {
+    fn new(w: usize, h: usize, r: usize) -> Self {
+        Self {
+            w,
+            h,
+            r,
+            inv_w: 1.0 / w.max(1) as f64,
+        }
+    }
+
+    /// Column and row of pixel `i` (exact: `i / w` rounded down is at least
+    /// `1 / (2w)` from the next integer, far above f64's rounding).
+    #[inline(always)]
+    fn uv(&self, i: u32) -> (usize, usize) {
+        let v = ((i as f64 + 0.5) * self.inv_w) as i32 as usize;
+        (i as usize - v * self.w, v)
+    }
+}
+
 /// Enters a point at depth `z` and pixel `i` (u32::MAX: none) into the
-/// z-buffer image `zmin` (`w × h`): its pixel, and with a `reach`
+/// z-buffer image `zmin` of `raster`: its pixel, and with a `reach`
 /// (footprint × focal length, metres × pixels) the square of its
 /// footprint's half-width `ceil(reach / z)` less the patch radius `r`
-/// the patch minimum adds anyway.
+/// the patch minimum adds anyway. `touched` hears every rectangle
+/// `[u0, u1) × [v0, v1)` written.
 #[inline(always)]
-fn splat(zmin: &mut [f32], w: usize, h: usize, r: usize, reach: Option<f32>, z: f32, i: u32) {
+fn splat(
+    zmin: &mut [f32],
+    raster: &Raster,
+    reach: Option<f32>,
+    z: f32,
+    i: u32,
+    touched: &mut impl FnMut(usize, usize, usize, usize),
+) {
     if i == u32::MAX {
         return;
     }
     let cell = &mut zmin[i as usize];
     *cell = cell.min(z);
+    let (w, h, r) = (raster.w, raster.h, raster.r);
+    let (u, v) = raster.uv(i);
     // the footprint is wider than the patch only nearer than a / r
-    let Some(a) = reach.filter(|a| z * (r as f32) < *a) else {
-        return;
+    let e = match reach.filter(|a| z * (r as f32) < *a) {
+        Some(a) => ((a / z).ceil() as usize)
+            .saturating_sub(r)
+            .min(MAX_FOOTPRINT_PX),
+        None => 0,
     };
-    let fp = (a / z).ceil() as usize;
-    if fp > r {
-        let e = (fp - r).min(MAX_FOOTPRINT_PX);
-        let (u, v) = ((i as usize) % w, (i as usize) / w);
-        let (u0, u1) = (u.saturating_sub(e), (u + e + 1).min(w));
-        for row in v.saturating_sub(e)..(v + e + 1).min(h) {
-            for c in &mut zmin[row * w + u0..row * w + u1] {
-                *c = c.min(z);
-            }
+    if e == 0 {
+        touched(u, u + 1, v, v + 1);
+        return;
+    }
+    let (u0, u1) = (u.saturating_sub(e), (u + e + 1).min(w));
+    let (v0, v1) = (v.saturating_sub(e), (v + e + 1).min(h));
+    touched(u0, u1, v0, v1);
+    for row in v0..v1 {
+        for c in &mut zmin[row * w + u0..row * w + u1] {
+            *c = c.min(z);
         }
     }
 }
 
-/// The pixel (row-major index) a point of the optical frame falls in, or
-/// `u32::MAX` behind the camera or outside the image. Pixel centres sit at
-/// integer coordinates (the unprojector's convention), so a point belongs
-/// to the nearest one. Plain multiply-add: `f32::mul_add` is a libm call
-/// on CPUs built without FMA.
-#[inline(always)]
-fn pixel_of(k: &PinholeIntrinsics, p: &glam::Vec3) -> u32 {
-    let (w, h) = (k.width as usize, k.height as usize);
-    if p.z > 0.0 && p.is_finite() {
+/// The pixel (row-major index) each point of the optical frame `pts`
+/// falls in, or `u32::MAX` behind the camera, outside the image or not
+/// finite, into `out` (cleared first). Pixel centres sit at integer
+/// coordinates (the unprojector's convention), so a point belongs to the
+/// nearest one. Plain multiply-add (`f32::mul_add` is a libm call on CPUs
+/// built without FMA) and no branches: the loop vectorises.
+fn project_into(k: &PinholeIntrinsics, pts: &[glam::Vec3], out: &mut Vec<u32>) {
+    let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
+    let (wf, hf, w) = (k.width as f32, k.height as f32, k.width as i32);
+    out.clear();
+    out.extend(pts.iter().map(|p| {
         let iz = 1.0 / p.z;
-        let u = p.x * iz * k.fx as f32 + k.cx as f32 + 0.5;
-        let v = p.y * iz * k.fy as f32 + k.cy as f32 + 0.5;
-        if u >= 0.0 && v >= 0.0 && (u as usize) < w && (v as usize) < h {
-            return (v as usize * w + u as usize) as u32;
-        }
-    }
-    u32::MAX
+        let u = p.x * iz * fx + cx + 0.5;
+        let v = p.y * iz * fy + cy + 0.5;
+        // every comparison is false for NaN; an infinite x or y gives an
+        // infinite or NaN u or v, an infinite z is tested apart
+        let ok = (p.z > 0.0) & (p.z <= f32::MAX) & (u >= 0.0) & (v >= 0.0) & (u < wf) & (v < hf);
+        let i = (v as i32).wrapping_mul(w).wrapping_add(u as i32) as u32;
+        if ok { i } else { u32::MAX }
+    }));
 }
 
 /// Square-window minimum filter of half-width `r` over a `w × h` image:
@@ -929,5 +1091,83 @@ pub fn xyzrgb_rows(cloud: &PointCloud, out: &mut Vec<f32>) {
     for (i, p) in cloud.xyz.iter().enumerate() {
         let c = cloud.rgb.as_ref().and_then(|c| c.get(i)).unwrap_or(&grey);
         out.extend_from_slice(&[p.x, p.y, p.z, c[0] as f32, c[1] as f32, c[2] as f32]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The branchy per-point projection the vectorised one replaced.
+    fn reference(k: &PinholeIntrinsics, p: &glam::Vec3) -> u32 {
+        let (w, h) = (k.width as usize, k.height as usize);
+        if p.z > 0.0 && p.is_finite() {
+            let iz = 1.0 / p.z;
+            let u = p.x * iz * k.fx as f32 + k.cx as f32 + 0.5;
+            let v = p.y * iz * k.fy as f32 + k.cy as f32 + 0.5;
+            if u >= 0.0 && v >= 0.0 && (u as usize) < w && (v as usize) < h {
+                return (v as usize * w + u as usize) as u32;
+            }
+        }
+        u32::MAX
+    }
+
+    #[test]
+    fn projection_keeps_the_pixels_and_refuses_what_is_not_in_the_image() {
+        let k = PinholeIntrinsics {
+            width: 640,
+            height: 576,
+            fx: 505.3,
+            fy: 505.2,
+            cx: 338.7,
+            cy: 325.5,
+        };
+        let (inf, nan) = (f32::INFINITY, f32::NAN);
+        // the image's edges at 1 m, just inside and just outside
+        let edge_u = |u: f32| (u - 0.5 - 338.7) / 505.3;
+        let edge_v = |v: f32| (v - 0.5 - 325.5) / 505.2;
+        let mut pts = vec![
+            glam::Vec3::new(0.0, 0.0, 1.0),
+            glam::Vec3::new(edge_u(0.0), 0.0, 1.0),
+            glam::Vec3::new(edge_u(-0.001), 0.0, 1.0),
+            glam::Vec3::new(edge_u(639.999), 0.0, 1.0),
+            glam::Vec3::new(edge_u(640.0), 0.0, 1.0),
+            glam::Vec3::new(0.0, edge_v(575.999), 1.0),
+            glam::Vec3::new(0.0, edge_v(576.0), 1.0),
+            glam::Vec3::new(0.0, 0.0, 0.0),
+            glam::Vec3::new(0.0, 0.0, -1.0),
+            glam::Vec3::new(0.0, 0.0, inf),
+            glam::Vec3::new(0.0, 0.0, nan),
+            glam::Vec3::new(inf, 0.0, 1.0),
+            glam::Vec3::new(0.0, -inf, 1.0),
+            glam::Vec3::new(nan, 0.0, 1.0),
+            glam::Vec3::new(0.0, 0.0, 1e-30),
+            glam::Vec3::new(1.0, 0.0, 1e-30),
+            glam::Vec3::new(3e38, 3e38, 1.0),
+        ];
+        // and a spread of ordinary points around the image
+        for i in 0..2000 {
+            let t = i as f32;
+            pts.push(glam::Vec3::new(
+                (t * 0.37).sin() * 0.9,
+                (t * 0.53).cos() * 0.8,
+                0.2 + (t * 0.11).sin().abs() * 2.0,
+            ));
+        }
+        let mut got = Vec::new();
+        project_into(&k, &pts, &mut got);
+        let want: Vec<u32> = pts.iter().map(|p| reference(&k, p)).collect();
+        assert_eq!(got, want);
+        // the cases are there: inside, on the edges, refused
+        assert_eq!(got[0], 326 * 640 + 339);
+        assert_eq!(got[1] % 640, 0);
+        assert_eq!(got[3] % 640, 639);
+        assert_eq!(got[5] / 640, 575);
+        assert!(got[2] == u32::MAX && got[4] == u32::MAX && got[6] == u32::MAX);
+        assert!(got[7..14].iter().all(|&i| i == u32::MAX));
+        // a point on the axis is in the image however near; off it, not
+        assert!(got[14] != u32::MAX && got[15] == u32::MAX && got[16] == u32::MAX);
+        let inside = got.iter().filter(|&&i| i != u32::MAX).count();
+        assert!(inside > 500 && inside < 1990, "{inside}");
     }
 }

@@ -153,13 +153,7 @@ impl VoxelDownsampler {
             _ => {}
         }
         let inv = 1.0 / size;
-        let cell = |p: Vec3| {
-            (
-                floor_i32(p.x * inv),
-                floor_i32(p.y * inv),
-                floor_i32(p.z * inv),
-            )
-        };
+        let cell = |p: Vec3| voxel_cell(p, inv);
         let occ = &mut self.halves[0];
         if occ.first(&input.xyz, inv) {
             out.xyz
@@ -225,6 +219,18 @@ impl VoxelDownsampler {
         ob.clear();
         Ok(())
     }
+}
+
+/// The voxel cell `floor(p · inv)` of `p` (`inv`: 1 / voxel edge, as
+/// [`VoxelDownsampler`] computes it; saturating), so other code can key
+/// points by exactly the voxels the downsampler uses.
+#[inline(always)]
+pub(crate) fn voxel_cell(p: Vec3, inv: f32) -> (i32, i32, i32) {
+    (
+        floor_i32(p.x * inv),
+        floor_i32(p.y * inv),
+        floor_i32(p.z * inv),
+    )
 }
 
 /// `floor(x)` as `i32` (saturating), without the libm call that `f32::floor`

@@ -323,6 +323,12 @@ pub(super) struct StaticEnv {
     dyn_cells: CellMap,
 }
 
+/// `dst` becomes `src` at `idx`.
+fn gather<T: Copy>(dst: &mut Vec<T>, src: &[T], idx: &[u32]) {
+    dst.clear();
+    dst.extend(idx.iter().map(|&i| src[i as usize]));
+}
+
 #[inline(always)]
 fn bit(bits: &[u64], i: u32) -> bool {
     bits[(i >> 6) as usize] & (1 << (i & 63)) != 0
@@ -360,12 +366,8 @@ impl StaticEnv {
                 let z = view.xyz[j as usize].z;
                 z >= g.near && z <= g.far
             }));
-        self.px.clear();
-        self.px
-            .extend(self.idx.iter().map(|&j| view.pixel[j as usize]));
-        self.xyz.clear();
-        self.xyz
-            .extend(self.idx.iter().map(|&j| view.xyz[j as usize]));
+        gather(&mut self.px, view.pixel, &self.idx);
+        gather(&mut self.xyz, view.xyz, &self.idx);
         self.rgb.clear();
         let grey = [128, 128, 128];
         self.rgb.extend(
@@ -379,9 +381,7 @@ impl StaticEnv {
         self.by_px.extend(0..n as u32);
         let px = &self.px;
         self.by_px.sort_unstable_by_key(|&p| (px[p as usize], p));
-        self.by_px_px.clear();
-        self.by_px_px
-            .extend(self.by_px.iter().map(|&p| px[p as usize]));
+        gather(&mut self.by_px_px, px, &self.by_px);
         self.by_px_z.clear();
         self.by_px_z
             .extend(self.by_px.iter().map(|&p| self.xyz[p as usize].z));
@@ -410,12 +410,8 @@ impl StaticEnv {
             }
         }
         let groups = self.leaders.len();
-        self.leader_xyz.clear();
-        self.leader_xyz
-            .extend(self.leaders.iter().map(|&p| self.xyz[p as usize]));
-        self.leader_rgb.clear();
-        self.leader_rgb
-            .extend(self.leaders.iter().map(|&p| self.rgb[p as usize]));
+        gather(&mut self.leader_xyz, &self.xyz, &self.leaders);
+        gather(&mut self.leader_rgb, &self.rgb, &self.leaders);
         self.group_start.clear();
         self.group_start.resize(groups + 1, 0);
         for &g in &self.group_of {

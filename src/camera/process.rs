@@ -784,7 +784,7 @@ impl CameraAwareProcessor {
                 c.env_ready = true;
             }
             let env = &mut c.env;
-            let (zmin, tiles) = env.begin_frame();
+            let (zmin, tiles) = env.begin_frame(&c.zmin);
             let mut mark = |u0, u1, v0, v1| tiles.mark(u0, u1, v0, v1);
             for (p, &i) in dynamic.iter().zip(&self.pixel) {
                 splat(zmin, &raster, reach, p.z, i, &mut mark);

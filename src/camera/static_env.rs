@@ -10,13 +10,15 @@
 //! - the candidates that also pass the near/far crop, with their pixels,
 //!   points and colours (their *positions* are their ranks, ascending input
 //!   order), and the same list ordered by pixel;
-//! - the environment's own z-buffer image and patch minimum;
+//! - a working copy of the environment's own z-buffer image (the prefix
+//!   cache keeps the pristine one);
 //! - the candidates' voxel cells (the downsampler's `floor(p / edge)` in the
 //!   optical frame): one group per cell, its members in order, the first one
 //!   (the *leader*) being what the voxel grid keeps when nothing is hidden.
 //!
-//! Per frame, only the rectangle of pixels the dynamic points touched is
-//! re-filtered and only the candidates in it are re-tested. A hidden
+//! Per frame, only the 16-pixel tiles the dynamic points wrote into (grown
+//! by the patch radius) are re-filtered, and only the candidates in them
+//! are re-tested. A hidden
 //! leader's voxel passes to the next visible member of its group, or is
 //! vacated; a dynamic point keeps its voxel only when no visible candidate
 //! holds it. The result equals the full computation over every point, bit
@@ -39,31 +41,9 @@ pub(super) struct Span {
     pub v1: usize,
 }
 
-impl Default for Span {
-    fn default() -> Self {
-        Self::EMPTY
-    }
-}
-
 impl Span {
-    /// No pixel.
-    pub const EMPTY: Span = Span {
-        u0: usize::MAX,
-        u1: 0,
-        v0: usize::MAX,
-        v1: 0,
-    };
-
-    /// Whether it holds no pixel.
-    pub fn is_empty(&self) -> bool {
-        self.u0 >= self.u1 || self.v0 >= self.v1
-    }
-
     /// Grown by `r` pixels on every side, within a `w × h` image.
     fn dilate(self, r: usize, w: usize, h: usize) -> Span {
-        if self.is_empty() {
-            return self;
-        }
         Span {
             u0: self.u0.saturating_sub(r),
             u1: (self.u1 + r).min(w),
@@ -282,9 +262,7 @@ pub(super) struct StaticEnv {
     by_px: Vec<u32>,
     by_px_px: Vec<u32>,
     by_px_z: Vec<f32>,
-    /// The environment's own z-buffer image.
-    zmin0: Vec<f32>,
-    /// The frame's z-buffer image (equal to `zmin0` outside `dirty`) and
+    /// The frame's z-buffer image (equal to the prefix's own outside `dirty`) and
     /// patch minimum (the frame's inside `dirty`; outside, whatever an
     /// earlier frame left: nothing reads it there, since every dynamic
     /// point's pixel and every candidate re-tested lies inside).
@@ -386,9 +364,8 @@ impl StaticEnv {
         self.by_px_z
             .extend(self.by_px.iter().map(|&p| self.xyz[p as usize].z));
         // images
-        self.zmin0.clear();
-        self.zmin0.extend_from_slice(view.zmin);
-        self.zmin.clone_from(&self.zmin0);
+        self.zmin.clear();
+        self.zmin.extend_from_slice(view.zmin);
         // only ever read where a frame computed it
         self.zpatch.clear();
         self.zpatch.resize(w * h, f32::INFINITY);
@@ -436,15 +413,16 @@ impl StaticEnv {
         self.vacated_bits.resize(groups.div_ceil(64), 0);
     }
 
-    /// Starts a frame: the z-buffer image back to the environment's own;
-    /// returns the z-buffer image for the frame's dynamic points to be
-    /// splatted into, and the tiles to mark where they write.
-    pub fn begin_frame(&mut self) -> (&mut [f32], &mut TileMarks) {
+    /// Starts a frame: the z-buffer image back to the environment's own
+    /// (`zmin0`, the image [`Self::build`] was given); returns the z-buffer
+    /// image for the frame's dynamic points to be splatted into, and the
+    /// tiles to mark where they write.
+    pub fn begin_frame(&mut self, zmin0: &[f32]) -> (&mut [f32], &mut TileMarks) {
         for d in self.dirty.drain(..) {
             for v in d.v0..d.v1 {
                 let row = v * self.w;
                 let (a, b) = (row + d.u0, row + d.u1);
-                self.zmin[a..b].copy_from_slice(&self.zmin0[a..b]);
+                self.zmin[a..b].copy_from_slice(&zmin0[a..b]);
             }
         }
         (&mut self.zmin, &mut self.tiles)

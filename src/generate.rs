@@ -21,6 +21,7 @@ use crate::camera::{
     CameraError, EnvExpander, ExpandParams, FillMode, PinholeIntrinsics, ProcessingConfig,
     xyzrgb_rows,
 };
+use crate::dataset::zarr::OutputClaim;
 use crate::dataset::{Rotation, StateLayout, ZarrError, ZarrWriter};
 use crate::geom::PointCloud;
 use crate::parse::ParsedSource;
@@ -46,6 +47,10 @@ pub enum GenerateError {
         /// What failed.
         what: String,
     },
+    /// [`crate::interrupt::request`] was called (Ctrl-C, SIGTERM): the run
+    /// stopped and removed its partial output.
+    #[error("interrupted: nothing was written")]
+    Interrupted,
 }
 
 /// Options of a generation run.
@@ -239,6 +244,58 @@ impl<'a> Pipeline<'a> {
         sample_specs(self.src, &self.plan, &self.opts.augment)
     }
 
+    /// Augments one spec (no observation): the trajectory, joints and
+    /// object poses, or the counted reason it is rejected.
+    pub fn augment(&self, spec: &DemoSpec) -> Result<AugmentedDemo, Rejection> {
+        augment(
+            self.src,
+            &self.plan,
+            &self.planner,
+            spec,
+            &self.opts.augment,
+        )
+    }
+
+    /// Points per frame of the written clouds.
+    pub fn points_per_frame(&self) -> usize {
+        self.processing.points
+    }
+
+    /// The layout of the dataset's state and action rows.
+    pub fn layout(&self) -> &StateLayout {
+        &self.layout
+    }
+
+    /// Appends frame `t`'s state row (the measured TCP and gripper width of
+    /// every arm, in its augmented base frame) and action row (the
+    /// commanded ones) of `demo`, exactly as the dataset stores them.
+    pub fn push_rows(
+        &self,
+        demo: &AugmentedDemo,
+        t: usize,
+        state: &mut Vec<f32>,
+        action: &mut Vec<f32>,
+    ) {
+        for (k, a) in demo.arms.iter().enumerate() {
+            let base_from_world = a.world_from_base.inverse();
+            self.layout.push_arm(
+                k,
+                &(base_from_world * a.world_from_ee[t]),
+                a.width[t],
+                state,
+            );
+        }
+        for (k, a) in demo.arms.iter().enumerate() {
+            let base_from_world = a.world_from_base.inverse();
+            self.layout.push_arm(
+                k,
+                &(base_from_world * a.action_world_from_ee(t)),
+                a.action_width[t],
+                action,
+            );
+        }
+    }
+
     /// Augments and observes one spec.
     pub fn synthesize(
         &self,
@@ -246,13 +303,7 @@ impl<'a> Pipeline<'a> {
         observer: &mut Observer,
     ) -> Result<Result<GeneratedDemo, Rejection>, GenerateError> {
         let t0 = Instant::now();
-        let demo = match augment(
-            self.src,
-            &self.plan,
-            &self.planner,
-            spec,
-            &self.opts.augment,
-        ) {
+        let demo = match self.augment(spec) {
             Ok(d) => d,
             Err(r) => return Ok(Err(r)),
         };
@@ -283,24 +334,7 @@ impl<'a> Pipeline<'a> {
                 return Ok(Err(Rejection::Unseen));
             }
             xyzrgb_rows(&cloud, &mut points);
-            for (k, a) in demo.arms.iter().enumerate() {
-                let base_from_world = a.world_from_base.inverse();
-                self.layout.push_arm(
-                    k,
-                    &(base_from_world * a.world_from_ee[t]),
-                    a.width[t],
-                    &mut state,
-                );
-            }
-            for (k, a) in demo.arms.iter().enumerate() {
-                let base_from_world = a.world_from_base.inverse();
-                self.layout.push_arm(
-                    k,
-                    &(base_from_world * a.action_world_from_ee(t)),
-                    a.action_width[t],
-                    &mut action,
-                );
-            }
+            self.push_rows(&demo, t, &mut state, &mut action);
         }
         let seconds = ((t1 - t0).as_secs_f64(), t1.elapsed().as_secs_f64());
         Ok(Ok(GeneratedDemo {
@@ -371,6 +405,9 @@ fn write_demo_mcap(
 /// The generation report (`report.json`).
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
+    /// Always `"r2rgen-dataset"`: marks a directory this program wrote
+    /// (`--force` replaces nothing else).
+    pub format: String,
     /// Output dataset.
     pub dataset: PathBuf,
     /// Task name, when known.
@@ -411,13 +448,29 @@ pub struct Report {
     pub demos: Vec<[usize; 3]>,
 }
 
-/// Runs the pipeline into `out` (a `.zarr` directory that must not exist);
-/// `progress(done, total)` is called after each batch. Returns the report
-/// and the first clouds of up to 8 written demos (for the preview).
+/// Runs the pipeline into `out` (a `.zarr` directory that must not exist,
+/// or, with `replace`, a dataset this program wrote: see
+/// [`OutputClaim`]); `progress(done, total)` is called after each batch.
+/// Returns the report.
 pub fn run(
     pipe: &Pipeline<'_>,
     out: &Path,
     replace: bool,
+    ablation: Option<String>,
+    task: Option<String>,
+    progress: impl FnMut(usize, usize),
+) -> Result<Report, GenerateError> {
+    let claim = OutputClaim::new(out, replace)?;
+    run_claimed(pipe, claim, ablation, task, progress)
+}
+
+/// [`run`] into an output claimed before the long work started. On any
+/// error, and on [`crate::interrupt::request`] (checked before every
+/// demo), the partial dataset is removed and nothing is left at the
+/// output but what was there before.
+pub fn run_claimed(
+    pipe: &Pipeline<'_>,
+    claim: OutputClaim,
     ablation: Option<String>,
     task: Option<String>,
     mut progress: impl FnMut(usize, usize),
@@ -425,7 +478,9 @@ pub fn run(
     let t_start = Instant::now();
     let specs = pipe.specs();
     let n = pipe.processing.points;
-    let mut writer = ZarrWriter::create(out, n, pipe.layout.dims(), replace)?;
+    let out = claim.path().to_path_buf();
+    let out = out.as_path();
+    let mut writer = ZarrWriter::create_claimed(claim, n, pipe.layout.dims())?;
     let mut rejected: BTreeMap<String, usize> = Rejection::ALL
         .iter()
         .map(|r| (r.name().to_string(), 0))
@@ -475,6 +530,7 @@ pub fn run(
             .map_init(
                 || pipe.observer(),
                 |obs, spec| match obs {
+                    _ if crate::interrupt::requested() => Err(GenerateError::Interrupted),
                     Ok(o) => pipe.synthesize(spec, o),
                     Err(e) => Err(GenerateError::Source(e.to_string())),
                 },
@@ -483,6 +539,9 @@ pub fn run(
     };
     let mut pending: Option<Batch> = None;
     for chunk in specs.chunks(batch) {
+        if crate::interrupt::requested() {
+            return Err(GenerateError::Interrupted);
+        }
         let previous = pending.take();
         let (written, results) = rayon::join(
             || previous.map_or(Ok(()), &mut write_batch),
@@ -512,6 +571,7 @@ pub fn run(
     timings.insert("write_s".to_string(), write_s);
     timings.insert("threads".to_string(), threads as f64);
     let mut report = Report {
+        format: crate::dataset::zarr::DATASET_FORMAT.to_string(),
         dataset: out.to_path_buf(),
         task,
         camera: pipe.opts.camera.clone(),
@@ -542,7 +602,10 @@ pub fn run(
     let tw = Instant::now();
     let json = |r: &Report| serde_json::to_vec_pretty(r).unwrap_or_default();
     let extras = [("report.json", json(&report)), ("preview.png", preview)];
-    writer.finish(&extras, replace)?;
+    if crate::interrupt::requested() {
+        return Err(GenerateError::Interrupted);
+    }
+    writer.finish(&extras)?;
     // the report inside the dataset has the timings up to the rename; the
     // returned one adds the rename
     report

@@ -8,7 +8,8 @@ use clap::Args;
 use r2rgen::augment::{AugmentOptions, Workspace};
 use r2rgen::camera::FillMode;
 use r2rgen::dataset::Rotation;
-use r2rgen::generate::{GenerateOptions, Pipeline, run};
+use r2rgen::dataset::zarr::OutputClaim;
+use r2rgen::generate::{GenerateOptions, Pipeline, run, run_claimed};
 use r2rgen::parse::{ParseOptions, ParsedSource};
 use r2rgen::robot::builtin_rig;
 use r2rgen::sim::task::TaskSpec;
@@ -28,7 +29,8 @@ pub struct GenerateArgs {
     /// Task: a built-in name or a task TOML (workspace regions); default: the bundle's task.
     #[arg(long)]
     pub task: Option<String>,
-    /// Output dataset directory (.zarr); default generated/TASK_seedS.zarr (replaced if it exists).
+    /// Output dataset directory (.zarr); default generated/place_bottle_seedS.zarr for the
+    /// embedded default (replaced), generated/SOURCE_seedS.zarr for --source (refused if it exists).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Layouts N (demos = 3 × N × 3 before rejections).
@@ -97,14 +99,128 @@ pub fn apply_ablation(
 }
 
 /// `--fill`: `shrink`, `expand` or absent (the profile's).
+/// Most layouts one run may ask for: 1,000 layouts are 9,000 candidates
+/// with three replays, some 50 GB of point clouds before compression.
+const MAX_LAYOUTS: usize = 1000;
+
+/// Says before a run how much it will write: candidates × source frames ×
+/// (points × 6 + 2 × columns) float32, uncompressed (Blosc roughly halves it).
+fn print_expected_size(pipe: &Pipeline<'_>, src: &ParsedSource) {
+    let frames = src
+        .replays
+        .first()
+        .and_then(|r| r.arms.first())
+        .map_or(0, |a| a.width.len());
+    let candidates = pipe.specs().len();
+    let row = pipe.points_per_frame() * 6 + 2 * pipe.layout().dims();
+    let bytes = (candidates * frames * row * 4) as f64;
+    eprintln!(
+        "{candidates} candidates of about {frames} frames: at most {:.2} GB of arrays before compression",
+        bytes / 1e9
+    );
+}
+
+/// Refuses `--layouts` of 0 (an empty dataset) or above [`MAX_LAYOUTS`].
+fn check_layouts(n: usize) -> anyhow::Result<()> {
+    if n == 0 || n > MAX_LAYOUTS {
+        return Err(user(anyhow!(
+            "--layouts {n}: need 1 to {MAX_LAYOUTS} (each layout is 3 perturbations x the source's replays)"
+        )));
+    }
+    Ok(())
+}
+
 fn parse_fill(s: Option<&str>) -> anyhow::Result<Option<FillMode>> {
     s.map(|s| FillMode::parse(s).map_err(|e| user(anyhow!("--{e}"))))
         .transpose()
 }
 
+/// The output of `generate` and whether an existing dataset there may be
+/// replaced: `--out` (with `--force`); without it
+/// `generated/place_bottle_seedS.zarr` for the embedded default (replaced:
+/// it is the default job's own), `generated/NAME_seedS.zarr` after the
+/// source directory's name for `--source` (refused when it exists unless
+/// `--force`, so two sources never overwrite each other).
+fn output_of(args: &GenerateArgs) -> anyhow::Result<(PathBuf, bool)> {
+    let out = match (&args.out, &args.source) {
+        (Some(o), _) => return Ok((o.clone(), args.force)),
+        (None, None) => {
+            return Ok((
+                PathBuf::from(format!("generated/place_bottle_seed{}.zarr", args.seed)),
+                true,
+            ));
+        }
+        (None, Some(src)) => {
+            let abs =
+                std::fs::canonicalize(src).map_err(|e| user(anyhow!("{}: {e}", src.display())))?;
+            let name: String = abs
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "source".into())
+                .chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                        c
+                    } else {
+                        '_'
+                    }
+                })
+                .collect();
+            PathBuf::from(format!("generated/{name}_seed{}.zarr", args.seed))
+        }
+    };
+    Ok((out, args.force))
+}
+
+/// Refuses an output that is, holds or lies inside the source bundle.
+fn check_apart(out: &std::path::Path, source: &std::path::Path) -> anyhow::Result<()> {
+    let Ok(src) = std::fs::canonicalize(source) else {
+        return Ok(());
+    };
+    // the output may not exist yet: resolve its parent
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    let Some(name) = out.file_name() else {
+        return Ok(());
+    };
+    let Ok(dir) = std::fs::canonicalize(parent) else {
+        return Ok(());
+    };
+    let out_abs = dir.join(name);
+    if out_abs.starts_with(&src) || src.starts_with(&out_abs) {
+        return Err(user(anyhow!(
+            "{}: the output would replace or write into the source bundle {}; choose another --out",
+            out.display(),
+            source.display()
+        )));
+    }
+    Ok(())
+}
+
+/// A generation or dataset error as the CLI reports it: the user's (exit 2)
+/// when they can fix it, interruption (exit 130), or a failure (exit 1).
+fn cli_error(e: r2rgen::generate::GenerateError) -> anyhow::Error {
+    use r2rgen::generate::GenerateError;
+    match e {
+        GenerateError::Zarr(z) if z.is_user_error() => user(z),
+        GenerateError::Interrupted => crate::interrupted(),
+        e => e.into(),
+    }
+}
+
 /// Runs `r2rgen generate`.
 pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
+    check_layouts(args.layouts)?;
+    // the output is checked and locked before any work
+    let (out, replace) = output_of(args)?;
+    if let Some(src) = &args.source {
+        check_apart(&out, src)?;
+    }
+    let claim = OutputClaim::new(&out, replace)
+        .map_err(|e| if e.is_user_error() { user(e) } else { e.into() })?;
     let tmp;
     // the recorded default source goes when generation ends (or fails), unless kept
     let mut _cleanup = RemoveOnDrop(None);
@@ -163,20 +279,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     let src = ParsedSource::new(&bundle, rig, &parse_opts).map_err(user)?;
     let parse_s = tp.elapsed().as_secs_f64();
     let pipe = Pipeline::new(&src, gen_opts).map_err(user)?;
-    let default_out = args.out.is_none();
-    let out = args.out.clone().unwrap_or_else(|| {
-        PathBuf::from(format!("generated/{}_seed{}.zarr", task.name, args.seed))
-    });
-    if out.exists() && !(args.force || default_out) {
-        return Err(user(anyhow!(
-            "{}: already exists; choose another --out or pass --force",
-            out.display()
-        )));
-    }
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("{}: cannot create", parent.display()))?;
-    }
+    print_expected_size(&pipe, &src);
     // the length arrives with the first progress call (run samples the specs)
     let bar = indicatif::ProgressBar::new(0);
     bar.set_style(
@@ -184,17 +287,17 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_message(format!("generating {}", task.name));
-    let mut report = run(
+    let mut report = run_claimed(
         &pipe,
-        &out,
-        args.force || default_out,
+        claim,
         args.ablate.clone(),
         Some(task.name.clone()),
         |done, total| {
             bar.set_length(total as u64);
             bar.set_position(done as u64)
         },
-    )?;
+    )
+    .map_err(cli_error)?;
     bar.finish_and_clear();
     report.timings.insert("parse_s".into(), parse_s);
     tracing::info!(written = report.written, "generated");
@@ -294,6 +397,7 @@ pub fn record_source(
 
 /// Runs `r2rgen eval fidelity`.
 pub fn eval_fidelity(args: &FidelityArgs) -> anyhow::Result<()> {
+    check_layouts(args.layouts)?;
     let tasks: Vec<String> = if args.task == "all" {
         r2rgen::sim::task::builtin_task_names()
             .map(String::from)
@@ -521,6 +625,7 @@ fn peak_rss_bytes() -> Option<u64> {
 
 /// Runs `r2rgen bench generate`.
 pub fn bench_generate(args: &BenchGenerateArgs) -> anyhow::Result<()> {
+    check_layouts(args.layouts)?;
     use r2rgen::dataset::blosc_reference;
     let task = load_task("place_bottle")?;
     eprintln!(

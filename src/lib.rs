@@ -43,6 +43,7 @@ pub mod eval;
 mod fsutil;
 pub mod generate;
 pub mod geom;
+pub mod interrupt;
 pub mod parse;
 pub mod policy;
 pub mod robot;

@@ -79,9 +79,10 @@ struct RecordArgs {
     /// Task (built-in name: place_bottle).
     #[arg(long, default_value = "place_bottle")]
     task: String,
-    /// Rig camera: exterior or wrist.
-    #[arg(long, default_value = "exterior")]
-    camera: String,
+    /// Rig camera the source is recorded with (one the task lists, e.g.
+    /// exterior, wrist or head; default: the task's first).
+    #[arg(long)]
+    camera: Option<String>,
     /// Seed of the layout and the sensor noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -243,6 +244,37 @@ fn user<E: Into<anyhow::Error>>(e: E) -> anyhow::Error {
     anyhow::Error::new(UserError(e.into()))
 }
 
+/// Work stopped by Ctrl-C or SIGTERM: exit code 130.
+#[derive(Debug)]
+struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "interrupted; the partial output was removed")
+    }
+}
+impl std::error::Error for Interrupted {}
+
+fn interrupted() -> anyhow::Error {
+    anyhow::Error::new(Interrupted)
+}
+
+/// Ctrl-C / SIGTERM: the first asks running work to stop (it removes what
+/// it half-wrote and exits 130); a second one exits at once.
+fn install_interrupt_handler() {
+    let result = ctrlc::set_handler(|| {
+        if r2rgen::interrupt::requested() {
+            eprintln!("interrupted again: exiting now");
+            std::process::exit(130);
+        }
+        eprintln!("interrupt: stopping after the current demos (again to exit at once) ...");
+        r2rgen::interrupt::request();
+    });
+    if let Err(e) = result {
+        tracing::warn!("no Ctrl-C handler: {e}");
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -252,6 +284,7 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    install_interrupt_handler();
     let result = match cli.command {
         Command::Robot(cmd) => robot_cmd(cmd),
         Command::Sim(SimCmd::Render(args)) => sim_render(&args),
@@ -269,6 +302,8 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             if e.downcast_ref::<UserError>().is_some() {
                 ExitCode::from(2)
+            } else if e.downcast_ref::<Interrupted>().is_some() {
+                ExitCode::from(130)
             } else {
                 ExitCode::from(1)
             }
@@ -806,12 +841,16 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
     use r2rgen::sim::record::{RecordOptions, record};
     use r2rgen::sim::task::TaskSpec;
     let task = TaskSpec::builtin(&args.task).map_err(user)?;
-    if !task.cameras.iter().any(|c| c == &args.camera) {
+    let camera = match &args.camera {
+        Some(c) => c.clone(),
+        None => task.cameras.first().cloned().unwrap_or_default(),
+    };
+    if !task.cameras.iter().any(|c| c == &camera) {
         return Err(user(anyhow!(
             "task {} supports cameras {:?}, not '{}'",
             task.name,
             task.cameras,
-            args.camera
+            camera
         )));
     }
     let out = args
@@ -826,7 +865,7 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
     }
     let rig = builtin_rig(&task.robot).map_err(user)?;
     let opts = RecordOptions {
-        camera: args.camera.clone(),
+        camera: camera.clone(),
         replays: args.replays,
         seed: args.seed,
         layout: args.default_layout.then(|| task.default_layout()),
@@ -834,7 +873,7 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
         template_density: r2rgen::sim::record::TEMPLATE_DENSITY,
     };
     let bar = indicatif::ProgressBar::new_spinner();
-    bar.set_message(format!("recording {} ({} camera)", task.name, args.camera));
+    bar.set_message(format!("recording {} ({} camera)", task.name, camera));
     let t0 = std::time::Instant::now();
     let bundle = record(&task, rig, &opts, |done| {
         bar.set_message(format!("recording {}: frame {done}", task.name));
@@ -854,7 +893,7 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
     if valid < 0.2 {
         tracing::warn!(
             "camera {} returns depth for only {:.0}% of the pixels (depth range {:.2}-{:.2} m): the scene is mostly out of range",
-            args.camera,
+            camera,
             100.0 * valid,
             bundle.setup.camera.profile.depth_range.min_m,
             bundle.setup.camera.profile.depth_range.max_m

@@ -30,7 +30,7 @@ pub struct Backend {
     /// Intra-op threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// UNet weights: f32 (exact, the default) or int8 (when the model was exported with --int8).
+    /// UNet weights: f32 (exact, the default), int8 or int4 (weight-only graphs made by tools/weight_quantize.py).
     #[arg(long, default_value = "f32")]
     precision: String,
 }
@@ -41,7 +41,7 @@ impl Backend {
             .ok_or_else(|| user(anyhow!("--backend {}: expected ort or tract", self.backend)))?;
         let precision = Precision::parse(&self.precision).ok_or_else(|| {
             user(anyhow!(
-                "--precision {}: expected f32 or int8",
+                "--precision {}: expected f32, int8 or int4",
                 self.precision
             ))
         })?;

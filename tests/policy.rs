@@ -131,51 +131,103 @@ fn ort_full_prediction_matches_pytorch_on_the_dual_piper_fixture() {
     golden("tiny_dual_piper", BackendKind::Ort);
 }
 
+/// The weight-only int8 UNet (float32 activations, `MatMulNBits`): its
+/// error against PyTorch is the one `tools/weight_quantize.py` measured, on
+/// every CPU. The bound does not depend on the CPU the tool ran on, because
+/// nothing is quantized per run: the only CPU-dependent part is float32
+/// rounding (the float graph's own error, ~1e-6). The graph it replaced
+/// (onnxruntime's dynamic quantization) failed this test on AVX2 CPUs without
+/// VNNI (0.455 against the 0.024 measured where it was made).
 #[test]
 fn the_int8_unet_stays_within_the_error_the_export_measured() {
     for name in ["tiny_ur5e", "tiny_dual_piper"] {
         let Some(mut policy) = load_with(name, BackendKind::Ort, Precision::Int8) else {
             return;
         };
+        let Some(mut exact) = load(name, BackendKind::Ort) else {
+            return;
+        };
         let r = reference(&fixture(name));
         let spec = policy.spec().clone();
         assert_eq!(spec.unet, "unet_int8.onnx");
-        let measured = PolicySpec::load(&fixture(name)).unwrap().reduced["int8"]
+        let reduced = PolicySpec::load(&fixture(name)).unwrap().reduced["int8"].clone();
+        assert_eq!(reduced.bits, Some(8), "{name}: a weight-only 8-bit graph");
+        let measured = reduced
             .max_abs_error
-            .expect("the export tool measured the int8 error");
+            .expect("the quantization tool measured the int8 error");
         let (pts, st) = frames(&r, &spec);
         let p: Vec<&[Vec3]> = pts.iter().map(|v| v.as_slice()).collect();
         let s: Vec<&[f32]> = st.iter().map(|v| v.as_slice()).collect();
         let mut chunk = vec![0.0; spec.n_action_steps * spec.action_dim];
         policy.predict_window(&p, &s, &r.noise, &mut chunk).unwrap();
         let d = max_abs_diff(policy.action_pred(), &r.action_pred);
+        exact.predict_window(&p, &s, &r.noise, &mut chunk).unwrap();
+        let d32 = max_abs_diff(exact.action_pred(), &r.action_pred);
         eprintln!(
-            "{name} int8: full prediction {d:.3e} from PyTorch (export tool measured {measured:.3e})"
+            "{name} int8: full prediction {d:.3e} from PyTorch (tool measured {measured:.3e}; float32 {d32:.2e})"
         );
-        // the same graph through the same runtime: the tool's figure, up to thread-order rounding
+        // the same graph through the same runtime: the tool's figure, up to
+        // the float32 graph's own rounding
         assert!(
-            d as f64 <= measured * 1.2 + 1e-4,
+            (d as f64 - measured).abs() <= 0.05 * measured + 10.0 * d32 as f64 + 1e-5,
             "{name}: int8 error {d} vs measured {measured}"
         );
         // and it is a quantized graph, not the float one under another name
-        assert!(d > 1e-4, "{name}: int8 prediction suspiciously exact ({d})");
+        assert!(
+            d > 100.0 * d32.max(1e-6),
+            "{name}: int8 prediction suspiciously exact ({d})"
+        );
     }
-    // a model without an int8 UNet says so
+}
+
+#[test]
+fn reduced_precision_needs_its_graph_and_refuses_quantized_activations() {
+    let opts = |precision| LoadOptions {
+        backend: BackendKind::Ort,
+        threads: 1,
+        precision,
+    };
+    // a model without reduced graphs says which key and how to make it
     let d = copy_fixture("tiny_ur5e");
     edit_spec(d.path(), |v| {
         v.as_object_mut().unwrap().remove("reduced");
     });
-    let e = Policy::load(
-        d.path(),
-        LoadOptions {
-            backend: BackendKind::Ort,
-            threads: 1,
-            precision: Precision::Int8,
-        },
-    )
-    .err()
-    .unwrap();
-    assert!(e.to_string().contains("reduced.int8"), "{e}");
+    for (p, key, bits) in [
+        (Precision::Int8, "reduced.int8", "--bits 8"),
+        (Precision::Int4, "reduced.int4", "--bits 4"),
+    ] {
+        let e = Policy::load(d.path(), opts(p)).err().unwrap().to_string();
+        assert!(e.contains(key) && e.contains(bits), "{e}");
+    }
+    // a graph that quantizes activations per run (onnxruntime's
+    // quantize_dynamic: DynamicQuantizeLinear + MatMulInteger) is refused
+    // before it is loaded, naming the file and the fix
+    for op in ["DynamicQuantizeLinear", "MatMulInteger", "ConvInteger"] {
+        let d = copy_fixture("tiny_ur5e");
+        let mut g = std::fs::read(fixture("tiny_ur5e").join("unet.onnx")).unwrap();
+        g.extend_from_slice(op.as_bytes());
+        std::fs::write(d.path().join("unet_dyn.onnx"), g).unwrap();
+        edit_spec(d.path(), |v| {
+            v["reduced"] = serde_json::json!({"int8": {"unet": "unet_dyn.onnx"}});
+        });
+        let e = Policy::load(d.path(), opts(Precision::Int8))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("unet_dyn.onnx") && e.contains(op) && e.contains("weight_quantize.py"),
+            "{e}"
+        );
+        // the float32 graph of the same directory still loads (or skips without the runtime)
+        match Policy::load(d.path(), opts(Precision::Float32)) {
+            Ok(_) | Err(PolicyError::OrtLibrary { .. } | PolicyError::Runtime { .. }) => {}
+            Err(e) => panic!("float32 refused: {e}"),
+        }
+    }
+    assert_eq!(Precision::parse("int4"), Some(Precision::Int4));
+    assert_eq!(Precision::parse("int8"), Some(Precision::Int8));
+    assert_eq!(Precision::parse("f32"), Some(Precision::Float32));
+    assert_eq!(Precision::parse("fp16"), None);
 }
 
 #[cfg(feature = "tract")]
@@ -515,4 +567,59 @@ fn a_missing_onnxruntime_library_is_one_clear_error() {
     })
     .unwrap();
     assert!(found.ends_with("libonnxruntime.so.1.22.0"));
+}
+
+/// The official iDP3 workspace stores identity normalizers with shape (1,):
+/// one scale and one offset, broadcast over the input as PyTorch does.
+#[test]
+fn a_length_one_normalizer_is_broadcast_over_its_input() {
+    let d = copy_fixture("tiny_ur5e");
+    edit_spec(d.path(), |v| {
+        v["normalizer"]["point_cloud"] = serde_json::json!({"scale": [1.0], "offset": [0.0]});
+        v["normalizer"]["agent_pos"] = serde_json::json!({"scale": [2.0], "offset": [-0.5]});
+    });
+    let spec = PolicySpec::load(d.path()).unwrap();
+    assert_eq!(spec.normalizer.point_cloud.scale, vec![1.0; 3]);
+    assert_eq!(spec.normalizer.point_cloud.offset, vec![0.0; 3]);
+    assert_eq!(spec.normalizer.agent_pos.scale, vec![2.0; 7]);
+    assert_eq!(spec.normalizer.agent_pos.offset, vec![-0.5; 7]);
+    let (_, state, _) = spec.normalizers();
+    let mut x = vec![1.0f32; 7];
+    state.normalize("agent_pos", &mut x).unwrap();
+    assert_eq!(x, vec![1.5; 7], "n = x * 2 - 0.5 on every dimension");
+    // two values for a 7-D input are still refused
+    edit_spec(d.path(), |v| {
+        v["normalizer"]["agent_pos"] =
+            serde_json::json!({"scale": [2.0, 1.0], "offset": [0.0, 0.0]});
+    });
+    let e = PolicySpec::load(d.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("field normalizer.agent_pos") && e.contains("2 scales"),
+        "{e}"
+    );
+}
+
+/// `scheduler.sample_direction` in policy.json picks the DDIM variant a
+/// checkpoint was validated with (diffusers 0.11.1 or >= 0.12).
+#[test]
+fn the_sample_direction_of_policy_json_reaches_the_sampler() {
+    use r2rgen::policy::SampleDirection;
+    let d = copy_fixture("tiny_ur5e");
+    assert_eq!(
+        PolicySpec::load(d.path()).unwrap().scheduler().direction,
+        SampleDirection::Epsilon,
+        "absent: diffusers >= 0.12"
+    );
+    edit_spec(d.path(), |v| {
+        v["scheduler"]["sample_direction"] = "model_output".into()
+    });
+    assert_eq!(
+        PolicySpec::load(d.path()).unwrap().scheduler().direction,
+        SampleDirection::ModelOutput
+    );
+    edit_spec(d.path(), |v| {
+        v["scheduler"]["sample_direction"] = "x0".into()
+    });
+    let e = PolicySpec::load(d.path()).unwrap_err().to_string();
+    assert!(e.contains("policy.json") && e.contains("x0"), "{e}");
 }

@@ -1,7 +1,7 @@
 //! DDIM sampler and normalizer against values computed in Python (numpy,
 //! tools/ddim_reference.py, stored in tests/fixtures/ddim_stub.json).
 
-use r2rgen::policy::{DdimScheduler, Normalizer, PolicyError, PredictionType};
+use r2rgen::policy::{DdimScheduler, Normalizer, PolicyError, PredictionType, SampleDirection};
 
 #[derive(serde::Deserialize)]
 struct Fixture {
@@ -13,6 +13,8 @@ struct Fixture {
     timesteps: Vec<usize>,
     initial: Vec<f64>,
     after_each_step: Vec<Vec<f64>>,
+    after_each_step_model_output_direction: Vec<Vec<f64>>,
+    after_each_step_epsilon_prediction: Vec<Vec<f64>>,
 }
 
 fn fixture() -> Fixture {
@@ -32,16 +34,37 @@ fn stub(x: &[f32], t: usize, out: &mut [f32]) {
     }
 }
 
-fn run(s: &DdimScheduler, f: &Fixture) -> Vec<Vec<f32>> {
+/// The fixture's noise-predicting stub: eps_hat = 0.6 tanh(1.3 x) - 0.03 t/50.
+fn eps_stub(x: &[f32], t: usize, out: &mut [f32]) {
+    for (o, v) in out.iter_mut().zip(x) {
+        *o = (0.6 * (1.3 * *v as f64).tanh() - 0.03 * (t as f64 / 50.0)) as f32;
+    }
+}
+
+fn run_with(s: &DdimScheduler, f: &Fixture, net: fn(&[f32], usize, &mut [f32])) -> Vec<Vec<f32>> {
     let mut x: Vec<f32> = f.initial.iter().map(|v| *v as f32).collect();
     let mut out = vec![0.0f32; x.len()];
     let mut trace = Vec::new();
     for &t in &s.timesteps {
-        stub(&x, t, &mut out);
+        net(&x, t, &mut out);
         s.step(&out, t, &mut x);
         trace.push(x.clone());
     }
     trace
+}
+
+fn run(s: &DdimScheduler, f: &Fixture) -> Vec<Vec<f32>> {
+    run_with(s, f, stub)
+}
+
+/// Largest |difference| over all steps.
+fn worst_of(trace: &[Vec<f32>], want: &[Vec<f64>]) -> f64 {
+    assert_eq!(trace.len(), want.len());
+    trace
+        .iter()
+        .zip(want)
+        .flat_map(|(g, w)| g.iter().zip(w).map(|(a, b)| (*a as f64 - b).abs()))
+        .fold(0.0, f64::max)
 }
 
 #[test]
@@ -75,6 +98,62 @@ fn ten_ddim_steps_with_a_stub_network_match_the_python_reference() {
             .fold(0.0, f64::max);
         assert!(worst < 1e-5, "step {k}: worst difference {worst}");
     }
+}
+
+/// diffusers 0.11.1 (pinned by the official iDP3 README) takes the model
+/// output itself as the noise direction of a `sample` step; a checkpoint
+/// validated there must be deployed with the same sampler. Both variants
+/// against their numpy references, and each against the other's.
+#[test]
+fn both_diffusers_sample_directions_match_their_references() {
+    let f = fixture();
+    let mut s =
+        DdimScheduler::squaredcos_cap_v2(50, 10, PredictionType::Sample, Some(1.0)).unwrap();
+    assert_eq!(
+        s.direction,
+        SampleDirection::Epsilon,
+        "the default is diffusers >= 0.12"
+    );
+    let new = run(&s, &f);
+    s.direction = SampleDirection::ModelOutput;
+    let old = run(&s, &f);
+    let d_old = worst_of(&old, &f.after_each_step_model_output_direction);
+    assert!(d_old < 1e-5, "diffusers 0.11.1 variant differs by {d_old}");
+    assert!(worst_of(&new, &f.after_each_step) < 1e-5);
+    // the two really differ (by far more than rounding)
+    let apart = worst_of(&old, &f.after_each_step);
+    assert!(apart > 1e-2, "the variants differ by only {apart}");
+}
+
+/// prediction_type `epsilon`: x0 from eps, clipped, eps the model output;
+/// the direction setting does not apply to it.
+#[test]
+fn epsilon_prediction_matches_its_reference() {
+    let f = fixture();
+    for direction in [SampleDirection::Epsilon, SampleDirection::ModelOutput] {
+        let mut s =
+            DdimScheduler::squaredcos_cap_v2(50, 10, PredictionType::Epsilon, Some(1.0)).unwrap();
+        s.direction = direction;
+        let trace = run_with(&s, &f, eps_stub);
+        let d = worst_of(&trace, &f.after_each_step_epsilon_prediction);
+        assert!(d < 1e-5, "{direction:?}: epsilon prediction differs by {d}");
+    }
+    // and it is not the sample path under another name
+    let s = DdimScheduler::squaredcos_cap_v2(50, 10, PredictionType::Sample, Some(1.0)).unwrap();
+    let wrong = run_with(&s, &f, eps_stub);
+    assert!(worst_of(&wrong, &f.after_each_step_epsilon_prediction) > 1e-2);
+}
+
+#[test]
+fn the_schedule_refuses_impossible_step_counts() {
+    for (train, inference) in [(0, 0), (50, 0), (0, 10), (10, 50)] {
+        let e = DdimScheduler::squaredcos_cap_v2(train, inference, PredictionType::Sample, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("steps"), "{train}/{inference}: {e}");
+    }
+    assert!(DdimScheduler::squaredcos_cap_v2(10, 10, PredictionType::Sample, None).is_ok());
+    assert!(DdimScheduler::squaredcos_cap_v2(50, 1, PredictionType::Sample, None).is_ok());
 }
 
 #[test]

@@ -220,48 +220,6 @@ class EncoderGraph(nn.Module):
         return torch.cat([self.enc.extractor.forward_split(point_cloud), self.enc.state_mlp(agent_pos)], dim=-1)
 
 
-class ConvAsMatMul(nn.Module):
-    """A Conv1d as shifted slices + MatMul (the same function): the form in
-    which onnxruntime's dynamic int8 quantization uses its fast integer GEMM
-    (its ConvInteger is slower than float convolution)."""
-
-    def __init__(self, conv):
-        super().__init__()
-        self.k, self.p, self.s = conv.kernel_size[0], conv.padding[0], conv.stride[0]
-        w = conv.weight.detach()
-        # w[o, c, j] -> W[j * cin + c, o]
-        self.weight = nn.Parameter(w.permute(2, 1, 0).reshape(self.k * w.shape[1], w.shape[0]).contiguous())
-        self.bias = nn.Parameter(conv.bias.detach().clone())
-
-    def forward(self, x):
-        t = x.shape[-1]
-        if self.p:
-            x = F.pad(x, (self.p, self.p))
-        tout = (t + 2 * self.p - self.k) // self.s + 1
-        if self.k == 1 and self.s == 1:
-            cols = x
-        else:
-            cols = torch.cat([x[:, :, j : j + self.s * (tout - 1) + 1 : self.s] for j in range(self.k)], dim=1)
-        return (torch.matmul(cols.transpose(1, 2), self.weight) + self.bias).transpose(1, 2)
-
-
-def matmul_form(module):
-    """A copy of `module` with every Conv1d replaced by ConvAsMatMul."""
-    import copy
-
-    m = copy.deepcopy(module)
-
-    def walk(parent):
-        for name, child in parent.named_children():
-            if isinstance(child, nn.Conv1d):
-                setattr(parent, name, ConvAsMatMul(child))
-            else:
-                walk(child)
-
-    walk(m)
-    return m
-
-
 class Policy(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -287,9 +245,24 @@ def squaredcos_cap_v2(n):
     return np.cumprod(1.0 - betas)
 
 
-def ddim_reference(unet, noise, cond, sch):
-    """The sampling loop, with diffusers' DDIMScheduler when installed."""
+def installed_diffusers_direction():
+    """The `sample` step's noise direction of the installed diffusers:
+    `model_output` up to 0.11.x (it used the model output itself), `epsilon`
+    from 0.12 (eps derived from the unclipped x0); None when not installed."""
     try:
+        import diffusers
+    except ImportError:
+        return None
+    major, minor = (int(v) for v in diffusers.__version__.split(".")[:2])
+    return "model_output" if (major, minor) < (0, 12) else "epsilon"
+
+
+def ddim_reference(unet, noise, cond, sch):
+    """The sampling loop, with diffusers' DDIMScheduler when installed and of
+    the recorded direction (`sch["sample_direction"]`), else by hand."""
+    try:
+        if installed_diffusers_direction() != sch["sample_direction"]:
+            raise ImportError
         from diffusers import DDIMScheduler
 
         s = DDIMScheduler(
@@ -321,12 +294,17 @@ def ddim_reference(unet, noise, cond, sch):
         out = unet(x.float(), torch.tensor([t], dtype=torch.int64), cond).double()
         a, ap = acp[t], (acp[t - ratio] if t - ratio >= 0 else 1.0)
         x0 = out if sch["prediction_type"] == "sample" else (x - math.sqrt(1 - a) * out) / math.sqrt(a)
-        eps = (x - math.sqrt(a) * x0) / math.sqrt(1 - a) if sch["prediction_type"] == "sample" else out
+        if sch["prediction_type"] != "sample":
+            eps = out
+        elif sch["sample_direction"] == "model_output":
+            eps = out  # diffusers <= 0.11.1
+        else:
+            eps = (x - math.sqrt(a) * x0) / math.sqrt(1 - a)
         if sch["clip_sample"]:
             x0 = x0.clamp(-1, 1)
         x = (math.sqrt(ap) * x0 + math.sqrt(1 - ap) * eps).float()
         trace.append(x.reshape(-1).tolist())
-    return x, trace, "tools/idp3_export.py DDIM (diffusers not installed)", sch["timesteps"]
+    return x, trace, f"tools/idp3_export.py DDIM ({sch['sample_direction']} direction)", sch["timesteps"]
 
 
 # ---------------------------------------------------------------- checkpoints
@@ -414,7 +392,12 @@ def normalizer_of(sd, key, dim):
     o = sd.get(f"normalizer.params_dict.{key}.offset")
     if s is None or o is None:
         return {"scale": [1.0] * dim, "offset": [0.0] * dim}
-    s, o = s.reshape(-1)[:dim], o.reshape(-1)[:dim]
+    s, o = s.reshape(-1), o.reshape(-1)
+    # the official workspace's identity normalizers have shape (1,): broadcast as PyTorch does
+    if s.numel() == 1 and o.numel() == 1:
+        s, o = s.expand(dim), o.expand(dim)
+    if s.numel() != dim or o.numel() != dim:
+        sys.exit(f"normalizer {key}: {s.numel()} scales / {o.numel()} offsets for dimension {dim}")
     return {"scale": [float(v) for v in s], "offset": [float(v) for v in o]}
 
 
@@ -493,6 +476,10 @@ def export(sd, c, out, args, label):
     sch["final_alpha_cumprod"] = 1.0
     sch["clip_sample_range"] = 1.0
     sch["eta"] = 0.0
+    if args.sample_direction == "auto":
+        sch["sample_direction"] = installed_diffusers_direction() or "epsilon"
+    else:
+        sch["sample_direction"] = args.sample_direction
     norm = {
         "action": normalizer_of(sd, "action", d_a),
         "agent_pos": normalizer_of(sd, "agent_pos", d_s),
@@ -513,21 +500,6 @@ def export(sd, c, out, args, label):
             policy.model, (sample, step, cond), str(out / "unet.onnx"), opset_version=17,
             input_names=["sample", "timestep", "global_cond"], output_names=["x0"], dynamo=False,
         )
-        if args.int8:
-            mm = matmul_form(policy.model).eval()
-            d = (mm(sample + 0.3, step + 45, cond + 0.1) - policy.model(sample + 0.3, step + 45, cond + 0.1)).abs().max()
-            if d > 1e-4:
-                sys.exit(f"matmul form differs from the UNet by {d}")
-            with tempfile.TemporaryDirectory() as tmp:
-                f32 = pathlib.Path(tmp) / "unet_matmul.onnx"
-                torch.onnx.export(
-                    mm, (sample, step, cond), str(f32), opset_version=17,
-                    input_names=["sample", "timestep", "global_cond"], output_names=["x0"], dynamo=False,
-                )
-                from onnxruntime.quantization import QuantType, quantize_dynamic
-
-                quantize_dynamic(str(f32), str(out / "unet_int8.onnx"), weight_type=QuantType.QInt8,
-                                 op_types_to_quantize=["MatMul", "Gemm"], per_channel=args.per_channel)
     params = sum(p.numel() for p in policy.parameters())
     spec = {
         "format": FORMAT,
@@ -548,15 +520,6 @@ def export(sd, c, out, args, label):
         "normalizer": norm,
         "preprocess": {"near_m": args.near, "far_m": args.far, "voxel_m": 0.005, "num_points": n},
     }
-    if args.int8:
-        spec["reduced"] = {
-            "int8": {
-                "unet": "unet_int8.onnx",
-                "method": "onnxruntime quantize_dynamic: int8 weights per tensor, activations quantized per run; "
-                "convolutions as MatMul",
-            }
-        }
-
     # reference: raw inputs through PyTorch eager (unsplit encoder), DDIM, unnormalize
     g = torch.Generator().manual_seed(args.seed + 1)
     lo = np.array(norm["agent_pos"]["offset"])
@@ -593,12 +556,17 @@ def export(sd, c, out, args, label):
     print(f"{label}: {params / 1e6:.3f} M parameters; split vs unsplit encoder max |diff| "
           f"{(split - feats).abs().max().item():.2e}; sampler: {sampler}")
     err = check_with_onnxruntime(out, spec, ref, feats, spec["unet"])
-    if args.int8:
-        e8 = check_with_onnxruntime(out, spec, ref, feats, "unet_int8.onnx")
-        if e8 is not None:
-            spec["reduced"]["int8"]["max_abs_error"] = e8
-            spec["reduced"]["int8"]["max_abs_error_float32"] = err
     (out / "policy.json").write_text(json.dumps(spec, indent=1) + "\n")
+    if err is not None and err > 1e-3:
+        sys.exit(f"the exported graphs differ from PyTorch by {err:.2e} (more than 1e-3): the export is not usable")
+    if args.int8:
+        # weight-only 8-bit blocks (float32 activations: the same answer on every CPU)
+        import subprocess
+
+        tool = pathlib.Path(__file__).with_name("weight_quantize.py")
+        r = subprocess.run([sys.executable, str(tool), str(out), "--bits", "8"])
+        if r.returncode != 0:
+            sys.exit("weight_quantize.py failed: no int8 UNet")
 
 
 def check_with_onnxruntime(out, spec, ref, feats, unet_file):
@@ -626,7 +594,7 @@ def check_with_onnxruntime(out, spec, ref, feats, unet_file):
     for t in sch["timesteps"]:
         o = unet.run(None, {"sample": x, "timestep": np.array([t], np.int64), "global_cond": cond})[0].astype(np.float64)
         a, ap = acp[t], (acp[t - ratio] if t >= ratio else 1.0)
-        eps = (x - math.sqrt(a) * o) / math.sqrt(1 - a)
+        eps = o if sch.get("sample_direction") == "model_output" else (x - math.sqrt(a) * o) / math.sqrt(1 - a)
         x = (math.sqrt(ap) * np.clip(o, -1, 1) + math.sqrt(1 - ap) * eps).astype(np.float32)
     pred = (x[0] - np.array(nm["action"]["offset"])) / np.array(nm["action"]["scale"])
     d_f = np.abs(cond.reshape(-1) - feats.numpy().reshape(-1)).max()
@@ -645,8 +613,12 @@ def main():
     ap.add_argument("--out", type=pathlib.Path, required=True, help="model directory to write")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--int8", action="store_true",
-                    help="also write unet_int8.onnx (int8 weights; r2rgen policy --precision int8)")
-    ap.add_argument("--per-channel", action="store_true", help="int8 scales per output channel instead of per tensor")
+                    help="also write unet_int8.onnx (weight-only 8-bit blocks, tools/weight_quantize.py; "
+                    "r2rgen policy --precision int8)")
+    ap.add_argument("--sample-direction", choices=["auto", "epsilon", "model_output"], default="auto",
+                    help="DDIM noise direction for prediction_type sample: epsilon (diffusers >= 0.12) or "
+                    "model_output (diffusers <= 0.11.1, as the official iDP3 README pins); auto: the installed "
+                    "diffusers' (epsilon without diffusers)")
     ap.add_argument("--horizon", type=int, default=16, help="prediction horizon Tp when the checkpoint has no cfg")
     ap.add_argument("--n-action-steps", type=int, default=8, help="Ta when the checkpoint has no cfg")
     ap.add_argument("--num-points", type=int, default=4096)

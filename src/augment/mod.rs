@@ -180,11 +180,24 @@ pub enum Rejection {
     /// A task object is not seen by the deployment camera: in the first
     /// frame (exterior camera) or in any frame (wrist camera).
     Unseen,
+    /// Some TCP orientation is turned more than [`ROTATION_SHELL_RAD`] from
+    /// the arm's home orientation (even with the gripper's half-turn
+    /// symmetry used): near the rotation vector's wrap at π, where one
+    /// orientation has two values and a step can jump by 2π.
+    RotationShell,
 }
+
+/// Largest angle (radians) a written TCP orientation may be turned from its
+/// arm's home orientation: 0.9 π. Inside it the `rotvec_home` columns (and
+/// the home-hemisphere quaternion) are a continuous, one-to-one function of
+/// the orientation, changing by at most 1.5× the angle the TCP turned
+/// between two frames (the log map's Jacobian norm θ / (2 sin(θ/2)) is 1.43
+/// at 0.9 π).
+pub const ROTATION_SHELL_RAD: f64 = 0.9 * PI;
 
 impl Rejection {
     /// All reasons, in report order.
-    pub const ALL: [Rejection; 7] = [
+    pub const ALL: [Rejection; 8] = [
         Rejection::OutsideWorkspace,
         Rejection::ObjectsOverlap,
         Rejection::InconsistentGroups,
@@ -192,6 +205,7 @@ impl Rejection {
         Rejection::JointJump,
         Rejection::Collision,
         Rejection::Unseen,
+        Rejection::RotationShell,
     ];
 
     /// snake_case name as in the report.
@@ -204,6 +218,7 @@ impl Rejection {
             Rejection::JointJump => "joint_jump",
             Rejection::Collision => "collision",
             Rejection::Unseen => "unseen",
+            Rejection::RotationShell => "rotation_shell",
         }
     }
 }
@@ -564,6 +579,14 @@ pub fn augment(
             action_width: Vec::new(),
         })
         .collect();
+    let home: Vec<UnitQuaternion<f64>> = src
+        .rig
+        .arms
+        .iter()
+        .map(|a| a.home_base_from_ee().rotation)
+        .collect();
+    let world_from_base: Vec<Isometry3<f64>> = arms.iter().map(|a| a.world_from_base).collect();
+    let turns = half_turns(src, plan, spec, replay, &world_from_base, &home);
     let mut objs: Vec<Vec<Isometry3<f64>>> = vec![Vec::new(); nobj];
     let mut segments = Vec::new();
     let mut skill_idx = 0usize;
@@ -572,10 +595,12 @@ pub fn augment(
         if seg.is_skill() {
             let x = spec.skill_x[skill_idx];
             let hand: Vec<u32> = seg.segment.in_hand().collect();
+            let turn = &turns[skill_idx];
             for t in seg.first..=seg.last {
                 for (k, a) in arms.iter_mut().enumerate() {
                     let tr = &replay.arms[k];
-                    solve_push(planner, k, a, x * tr.world_from_ee[t], &tr.joints[0], opts)?;
+                    let target = x * tr.world_from_ee[t] * turn[k];
+                    solve_push(planner, k, a, target, &tr.joints[0], opts)?;
                     a.width.push(tr.width[t]);
                     a.action_width.push(tr.action_width[t]);
                 }
@@ -603,22 +628,17 @@ pub fn augment(
             match next_skill {
                 Some(ns) => {
                     let x = spec.skill_x[skill_idx];
+                    let turn = &turns[skill_idx];
                     let first = src.segments[ns].first;
                     let goal: Vec<Isometry3<f64>> = (0..narms)
-                        .map(|k| x * replay.arms[k].world_from_ee[first])
+                        .map(|k| x * replay.arms[k].world_from_ee[first] * turn[k])
                         .collect();
                     // objects held during the motion: those in hand in the next skill
                     let held: Vec<(usize, u32)> = (0..narms)
                         .flat_map(|k| {
-                            let s = &src.segments[ns].segment;
-                            let ids: Vec<u32> = if narms == 1 {
-                                s.in_hand().collect()
-                            } else if src.rig.arms[k].name == "left" {
-                                s.left_hand.clone()
-                            } else {
-                                s.right_hand.iter().chain(&s.hand).copied().collect()
-                            };
-                            ids.into_iter().map(move |id| (k, id))
+                            hand_of_arm(src, &src.segments[ns].segment, k)
+                                .into_iter()
+                                .map(move |id| (k, id))
                         })
                         .collect();
                     let resting: Vec<(usize, Isometry3<f64>)> = (0..nobj)
@@ -629,8 +649,10 @@ pub fn augment(
                         .iter()
                         .filter_map(|(arm, id)| {
                             let k = src.object_index(*id)?;
-                            // grip as in the source at the start of the next skill
-                            let ee_from_obj = replay.arms[*arm].world_from_ee[first].inverse()
+                            // grip as in the source at the start of the next skill,
+                            // seen from the (possibly half-turned) gripper
+                            let ee_from_obj = turn[*arm].inverse()
+                                * replay.arms[*arm].world_from_ee[first].inverse()
                                 * src.objects[k].world_from_obj[first];
                             Some((*arm, k, ee_from_obj))
                         })
@@ -704,17 +726,14 @@ pub fn augment(
                         .last()
                         .copied()
                         .unwrap_or_else(Isometry3::identity);
+                    // the copy after the last skill keeps that skill's grasp turn
+                    let no_turn = vec![Isometry3::identity(); narms];
+                    let turn = turns.last().unwrap_or(&no_turn);
                     for t in seg.first..=seg.last {
                         for (k, a) in arms.iter_mut().enumerate() {
                             let tr = &replay.arms[k];
-                            solve_push(
-                                planner,
-                                k,
-                                a,
-                                x * tr.world_from_ee[t],
-                                &tr.joints[0],
-                                opts,
-                            )?;
+                            let target = x * tr.world_from_ee[t] * turn[k];
+                            solve_push(planner, k, a, target, &tr.joints[0], opts)?;
                             a.width.push(tr.width[t]);
                             a.action_width.push(tr.action_width[t]);
                         }
@@ -730,6 +749,16 @@ pub fn augment(
             segments.push((seg.segment.kind, start, end - 1));
         }
     }
+    // every written orientation stays inside the representation's shell
+    for (a, h) in arms.iter().zip(&home) {
+        let base_from_world = a.world_from_base.inverse();
+        if a.world_from_ee
+            .iter()
+            .any(|p| home_angle(h, &(base_from_world * p)) > ROTATION_SHELL_RAD)
+        {
+            return Err(Rejection::RotationShell);
+        }
+    }
     Ok(AugmentedDemo {
         spec: spec.clone(),
         world_from_mobile_base,
@@ -737,6 +766,98 @@ pub fn augment(
         world_from_obj: objs,
         segments,
     })
+}
+
+/// The objects (ids) arm `k` holds in `segment`: all in-hand objects on a
+/// one-arm rig, `left_hand` for the left arm, `right_hand` and `hand` for
+/// the right.
+fn hand_of_arm(src: &ParsedSource, segment: &crate::source::Segment, k: usize) -> Vec<u32> {
+    if src.rig.arms.len() == 1 {
+        segment.in_hand().collect()
+    } else if src.rig.arms[k].name == "left" {
+        segment.left_hand.clone()
+    } else {
+        segment
+            .right_hand
+            .iter()
+            .chain(&segment.hand)
+            .copied()
+            .collect()
+    }
+}
+
+/// Angle (radians, 0..=π) between `base_from_ee`'s orientation and `home`
+/// (both in the arm's base frame): the length of the `rotvec_home` columns.
+fn home_angle(home: &UnitQuaternion<f64>, base_from_ee: &Isometry3<f64>) -> f64 {
+    home.angle_to(&base_from_ee.rotation)
+}
+
+/// The half turn about the TCP's z axis (the approach axis), `ee_from_ee'`.
+fn half_turn() -> Isometry3<f64> {
+    Isometry3::rotation(Vector3::z() * PI)
+}
+
+/// Per skill (time order) and arm, the TCP turn `ee_from_ee'` the skill's
+/// frames are executed with: the identity, or, for a gripper declared
+/// `half_turn_symmetric`, a half turn about the approach axis when that
+/// keeps the wrist nearer its home orientation: the largest angle from home
+/// over the skill's frames is smaller. A turn cannot change while the arm
+/// holds an object (the object would turn with it), so the skills an arm
+/// carries an object between (skill `i` with objects in this arm's hand
+/// joins skill `i - 1`) share one choice, made over all their frames.
+fn half_turns(
+    src: &ParsedSource,
+    plan: &SkillPlan,
+    spec: &DemoSpec,
+    replay: &crate::parse::Replay,
+    world_from_base: &[Isometry3<f64>],
+    home: &[UnitQuaternion<f64>],
+) -> Vec<Vec<Isometry3<f64>>> {
+    let n = plan.segment_of.len();
+    let narms = world_from_base.len();
+    let mut out = vec![vec![Isometry3::identity(); narms]; n];
+    let turn = half_turn();
+    for k in 0..narms {
+        let symmetric = src.rig.arms[k]
+            .gripper
+            .as_ref()
+            .is_some_and(|g| g.half_turn_symmetric);
+        if !symmetric {
+            continue;
+        }
+        let base_from_world = world_from_base[k].inverse();
+        let worst = |skills: std::ops::RangeInclusive<usize>, ee_from_tcp: &Isometry3<f64>| {
+            skills
+                .flat_map(|i| {
+                    let seg = &src.segments[plan.segment_of[i]];
+                    (seg.first..=seg.last).map(move |t| (i, t))
+                })
+                .map(|(i, t)| {
+                    let p = base_from_world
+                        * spec.skill_x[i]
+                        * replay.arms[k].world_from_ee[t]
+                        * ee_from_tcp;
+                    home_angle(&home[k], &p)
+                })
+                .fold(0.0, f64::max)
+        };
+        let mut i = 0;
+        while i < n {
+            let mut j = i;
+            while j + 1 < n
+                && !hand_of_arm(src, &src.segments[plan.segment_of[j + 1]].segment, k).is_empty()
+            {
+                j += 1;
+            }
+            if worst(i..=j, &turn) < worst(i..=j, &Isometry3::identity()) {
+                for row in &mut out[i..=j] {
+                    row[k] = turn;
+                }
+            }
+            i = j + 1;
+        }
+    }
+    out
 }
 
 /// Solves IK for `world_from_ee` on arm `k` seeded by the previous frame

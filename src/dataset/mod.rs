@@ -12,11 +12,16 @@
 //!
 //! `rotvec_home` is the rotation vector (axis × angle, radians) of
 //! `R_home⁻¹ · R`, with `R_home` the TCP orientation at the arm's home
-//! joints: continuous around the working orientations (a top-down gripper
-//! is near zero), where a plain rotation vector flips sign at 180°.
+//! joints (a top-down gripper is near zero). It is one-to-one and
+//! continuous for turns from home below π; generation keeps every written
+//! orientation within [`crate::augment::ROTATION_SHELL_RAD`] (0.9 π) of
+//! home, using a symmetric gripper's half turn where that turns the wrist
+//! less, and rejects the rest (`rotation_shell`).
 //! `rot6d` is the first two columns of the rotation matrix (Zhou et al.
-//! 2019), `quat` is `x, y, z, w` with `w ≥ 0`. So one UR5e arm gives 7
-//! columns and the dual PiPER 14 with the default.
+//! 2019; continuous everywhere), `quat` is `x, y, z, w` of `R` with the
+//! sign that puts it in the hemisphere of the home orientation
+//! (`q · q_home ≥ 0`; it flips only where `rotvec_home` wraps). So one UR5e
+//! arm gives 7 columns and the dual PiPER 14 with the default.
 //! The state is the measured TCP at frame `t`; the action is the commanded
 //! TCP (the next frame's) and the commanded gripper width.
 
@@ -38,7 +43,7 @@ pub enum Rotation {
     RotvecHome,
     /// First two rotation-matrix columns (6 numbers).
     Rot6d,
-    /// Quaternion x, y, z, w with w ≥ 0 (4 numbers).
+    /// Quaternion x, y, z, w in the hemisphere of the home orientation (4 numbers).
     Quat,
 }
 
@@ -105,8 +110,15 @@ impl StateLayout {
                 }
             }
             Rotation::Quat => {
+                // the sign of the hemisphere around home: `q` and `-q` are one
+                // orientation, and this choice flips only 180° from home
+                // (where `w ≥ 0` flipped at every top-down grasp)
                 let q = r.quaternion();
-                let s = if q.w < 0.0 { -1.0 } else { 1.0 };
+                let s = if q.dot(self.home[k].quaternion()) < 0.0 {
+                    -1.0
+                } else {
+                    1.0
+                };
                 out.extend_from_slice(&[
                     (s * q.i) as f32,
                     (s * q.j) as f32,

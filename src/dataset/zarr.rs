@@ -55,6 +55,199 @@ pub enum ZarrError {
         /// Values expected.
         expected: usize,
     },
+    /// The output exists and may not be replaced: it is not a dataset this
+    /// program wrote, or replacing was not asked for.
+    #[error("{path}: {why}")]
+    Refused {
+        /// The output path.
+        path: PathBuf,
+        /// Why.
+        why: String,
+    },
+    /// Another run holds the output's lock file.
+    #[error(
+        "{lock}: another run is writing {out} (its lock is held); wait for it or choose another output"
+    )]
+    Locked {
+        /// The output path.
+        out: PathBuf,
+        /// The lock file.
+        lock: PathBuf,
+    },
+}
+
+impl ZarrError {
+    /// True for errors the user caused and can fix (an output that may not
+    /// be replaced, a held lock, a path that cannot be created): exit code 2.
+    pub fn is_user_error(&self) -> bool {
+        match self {
+            Self::Refused { .. } | Self::Locked { .. } => true,
+            Self::Io { error, .. } => matches!(
+                error.kind(),
+                std::io::ErrorKind::PermissionDenied
+                    | std::io::ErrorKind::AlreadyExists
+                    | std::io::ErrorKind::NotADirectory
+                    | std::io::ErrorKind::IsADirectory
+                    | std::io::ErrorKind::ReadOnlyFilesystem
+                    | std::io::ErrorKind::InvalidFilename
+                    | std::io::ErrorKind::NotFound
+                    | std::io::ErrorKind::StorageFull
+            ),
+            _ => false,
+        }
+    }
+}
+
+/// The value of `format` in the `report.json` of every dataset this program
+/// writes: what `--force` looks for before it replaces a directory.
+pub const DATASET_FORMAT: &str = "r2rgen-dataset";
+
+/// `path` with `suffix` appended to its last component (`out.zarr` →
+/// `out.zarr.lock`).
+fn sibling(path: &Path, suffix: &str) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(suffix);
+    PathBuf::from(s)
+}
+
+/// True when `dir` is a dataset this program wrote: a directory whose
+/// `report.json` says `"format": "r2rgen-dataset"` (or, from before the
+/// marker, holds the report's `candidates`, `written` and `demos`) beside
+/// a zarr group.
+fn is_our_dataset(dir: &Path) -> bool {
+    if !dir.join(".zgroup").is_file() {
+        return false;
+    }
+    let Ok(text) = std::fs::read_to_string(dir.join("report.json")) else {
+        return false;
+    };
+    let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else {
+        return false;
+    };
+    v.get("format").and_then(|f| f.as_str()) == Some(DATASET_FORMAT)
+        || (v.get("format").is_none()
+            && ["candidates", "written", "demos"]
+                .iter()
+                .all(|k| v.get(k).is_some()))
+}
+
+/// An output path claimed by this process: checked (it does not exist, or
+/// it is a dataset this program wrote and replacing it was asked for; its
+/// parent can be created) and locked exclusively (`OUT.lock` beside it,
+/// an advisory `flock` held until the claim is dropped). Claim before any long work, so a second run to the same
+/// output, or an output that cannot be written, stops at once. The lock
+/// file is removed when the claim is dropped.
+#[derive(Debug)]
+pub struct OutputClaim {
+    out: PathBuf,
+    replace: bool,
+    lock_path: PathBuf,
+    _lock: std::fs::File,
+}
+
+impl OutputClaim {
+    /// Claims `out`; `replace` allows replacing an existing dataset this
+    /// program wrote (never anything else: a source bundle, a directory
+    /// of other files, a regular file).
+    pub fn new(out: &Path, replace: bool) -> Result<Self, ZarrError> {
+        let io = |path: &Path, error| ZarrError::Io {
+            path: path.into(),
+            error,
+        };
+        if out.as_os_str().is_empty() || out.file_name().is_none() {
+            return Err(ZarrError::Refused {
+                path: out.into(),
+                why: "not a path a dataset can be written to (give a directory name such as out.zarr)".into(),
+            });
+        }
+        if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
+        }
+        let lock_path = sibling(out, ".lock");
+        let lock = lock_exclusive(out, &lock_path)?;
+        // from here on, dropping the claim (also on a refusal below) removes the lock file
+        let claim = Self {
+            out: out.into(),
+            replace,
+            lock_path,
+            _lock: lock,
+        };
+        // checked under the lock: nobody else is writing it now
+        if let Ok(meta) = std::fs::symlink_metadata(out) {
+            if !replace {
+                return Err(ZarrError::Refused {
+                    path: out.into(),
+                    why: "already exists; choose another output or pass --force (which replaces only a dataset r2rgen wrote)".into(),
+                });
+            }
+            if !meta.is_dir() || !is_our_dataset(out) {
+                return Err(ZarrError::Refused {
+                    path: out.into(),
+                    why: format!(
+                        "exists and is not a dataset r2rgen wrote (no report.json with \"format\": \"{DATASET_FORMAT}\"); --force replaces only those, so it is left alone"
+                    ),
+                });
+            }
+        }
+        Ok(claim)
+    }
+
+    /// The claimed output path.
+    pub fn path(&self) -> &Path {
+        &self.out
+    }
+
+    /// The lock file beside it.
+    pub fn lock_path(&self) -> &Path {
+        &self.lock_path
+    }
+}
+
+impl Drop for OutputClaim {
+    fn drop(&mut self) {
+        // removed while still locked; a run that opened it meanwhile finds
+        // its inode unlinked and retries on a fresh file (lock_exclusive)
+        let _ = std::fs::remove_file(&self.lock_path);
+    }
+}
+
+/// Opens `lock_path` and takes its exclusive advisory lock without
+/// waiting. The lock file is removed by its holder when done, so after
+/// locking, the path must still name the locked inode; else another run
+/// removed it in between and this one retries on the new file.
+fn lock_exclusive(out: &Path, lock_path: &Path) -> Result<std::fs::File, ZarrError> {
+    use std::os::unix::fs::MetadataExt;
+    let io = |error| ZarrError::Io {
+        path: lock_path.into(),
+        error,
+    };
+    for _ in 0..16 {
+        let lock = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(lock_path)
+            .map_err(io)?;
+        match lock.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(ZarrError::Locked {
+                    out: out.into(),
+                    lock: lock_path.into(),
+                });
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+        }
+        let held = lock.metadata().map_err(io)?;
+        match std::fs::metadata(lock_path) {
+            Ok(now) if now.ino() == held.ino() && now.dev() == held.dev() => return Ok(lock),
+            _ => continue,
+        }
+    }
+    Err(ZarrError::Locked {
+        out: out.into(),
+        lock: lock_path.into(),
+    })
 }
 
 struct Stream {
@@ -175,8 +368,12 @@ impl Stream {
 
 /// Streams episodes into an iDP3 zarr.
 pub struct ZarrWriter {
+    claim: OutputClaim,
     out: PathBuf,
     partial: PathBuf,
+    /// Set when the dataset was renamed into place; until then dropping
+    /// the writer removes the partial directory.
+    finished: bool,
     store: Arc<FilesystemStore>,
     points: Stream,
     state: Stream,
@@ -194,30 +391,39 @@ impl std::fmt::Debug for ZarrWriter {
 }
 
 impl ZarrWriter {
-    /// Starts `out` (which must not exist unless `replace`) with `points` points per frame
-    /// and `dims` state/action columns; writes into `out.partial` until
-    /// [`Self::finish`].
+    /// Starts `out` (which must not exist, or be a dataset this program
+    /// wrote when `replace`: see [`OutputClaim`]) with `points` points per
+    /// frame and `dims` state/action columns; writes into `out.partial`
+    /// until [`Self::finish`].
     pub fn create(
         out: &Path,
         points: usize,
         dims: usize,
         replace: bool,
     ) -> Result<Self, ZarrError> {
+        Self::create_claimed(OutputClaim::new(out, replace)?, points, dims)
+    }
+
+    /// [`Self::create`] on an output claimed earlier. The partial
+    /// directory is removed again when the writer is dropped unfinished
+    /// (an error, an interruption).
+    pub fn create_claimed(
+        claim: OutputClaim,
+        points: usize,
+        dims: usize,
+    ) -> Result<Self, ZarrError> {
         let io = |path: &Path, error| ZarrError::Io {
             path: path.into(),
             error,
         };
-        if out.exists() && !replace {
-            return Err(io(
-                out,
-                std::io::Error::new(std::io::ErrorKind::AlreadyExists, "output already exists"),
-            ));
-        }
-        let mut partial = out.as_os_str().to_owned();
-        partial.push(".partial");
-        let partial = PathBuf::from(partial);
-        if partial.exists() {
-            std::fs::remove_dir_all(&partial).map_err(|e| io(&partial, e))?;
+        let out = claim.out.clone();
+        let out = out.as_path();
+        let partial = sibling(out, ".partial");
+        // a stale one of an earlier killed run (we hold the lock)
+        if std::fs::symlink_metadata(&partial).is_ok() {
+            std::fs::remove_dir_all(&partial)
+                .or_else(|_| std::fs::remove_file(&partial))
+                .map_err(|e| io(&partial, e))?;
         }
         for d in ["", "data", "meta"] {
             let dir = partial.join(d);
@@ -233,6 +439,8 @@ impl ZarrWriter {
             store,
             out: out.into(),
             partial,
+            finished: false,
+            claim,
             episode_ends: Vec::new(),
         })
     }
@@ -280,13 +488,12 @@ impl ZarrWriter {
     }
 
     /// Writes the shapes, `meta/episode_ends` and the `extras` files
-    /// (name, bytes: the report, the preview), then renames the dataset
-    /// into place (replacing `out` only when `replace` is set).
-    pub fn finish(
-        mut self,
-        extras: &[(&str, Vec<u8>)],
-        replace: bool,
-    ) -> Result<PathBuf, ZarrError> {
+    /// (name, bytes: the report, the preview), then moves the dataset into
+    /// place. An old dataset at `out` (allowed by the claim) is first
+    /// renamed aside, then the new one renamed in, then the old one
+    /// deleted: a run killed at any point leaves the old or the new
+    /// dataset whole at `out` (and at worst a stale `OUT.old-*` beside it).
+    pub fn finish(mut self, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf, ZarrError> {
         self.points.finish()?;
         self.state.finish()?;
         self.action.finish()?;
@@ -310,17 +517,38 @@ impl ZarrWriter {
             let path = self.partial.join(file);
             std::fs::write(&path, bytes).map_err(|error| ZarrError::Io { path, error })?;
         }
-        if replace && self.out.exists() {
-            std::fs::remove_dir_all(&self.out).map_err(|error| ZarrError::Io {
-                path: self.out.clone(),
-                error,
-            })?;
-        }
-        std::fs::rename(&self.partial, &self.out).map_err(|error| ZarrError::Io {
-            path: self.out.clone(),
+        let io = |path: &Path, error| ZarrError::Io {
+            path: path.into(),
             error,
-        })?;
-        Ok(self.out)
+        };
+        let old = sibling(&self.out, &format!(".old-{}", std::process::id()));
+        let had_old = self.claim.replace && std::fs::symlink_metadata(&self.out).is_ok();
+        if had_old {
+            std::fs::rename(&self.out, &old).map_err(|e| io(&self.out, e))?;
+        }
+        if let Err(e) = std::fs::rename(&self.partial, &self.out) {
+            if had_old {
+                // put the old one back
+                let _ = std::fs::rename(&old, &self.out);
+            }
+            return Err(io(&self.out, e));
+        }
+        self.finished = true;
+        if had_old {
+            std::fs::remove_dir_all(&old).map_err(|e| io(&old, e))?;
+        }
+        Ok(self.out.clone())
+    }
+}
+
+impl Drop for ZarrWriter {
+    fn drop(&mut self) {
+        if !self.finished
+            && let Err(e) = std::fs::remove_dir_all(&self.partial)
+            && e.kind() != std::io::ErrorKind::NotFound
+        {
+            tracing::warn!("could not remove {}: {e}", self.partial.display());
+        }
     }
 }
 

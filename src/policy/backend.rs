@@ -40,25 +40,32 @@ pub enum Precision {
     /// The exact float32 graph (`unet` in policy.json).
     #[default]
     Float32,
-    /// The int8-weight graph (`reduced.int8.unet`), when exported.
+    /// The 8-bit weight-only graph (`reduced.int8.unet`, made by
+    /// `tools/weight_quantize.py`): float32 activations, weights dequantized
+    /// per block.
     Int8,
+    /// The 4-bit weight-only graph (`reduced.int4.unet`, `--bits 4`).
+    Int4,
 }
 
 impl Precision {
-    /// Parses `f32` / `float32` or `int8`.
+    /// Parses `f32` / `float32`, `int8` or `int4`.
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "f32" | "float32" => Some(Self::Float32),
             "int8" => Some(Self::Int8),
+            "int4" => Some(Self::Int4),
             _ => None,
         }
     }
 
-    /// `float32` or `int8`.
+    /// `float32`, `int8` or `int4`; for a reduced precision also its key in
+    /// policy.json's `reduced`.
     pub fn name(&self) -> &'static str {
         match self {
             Self::Float32 => "float32",
             Self::Int8 => "int8",
+            Self::Int4 => "int4",
         }
     }
 }

@@ -2,7 +2,12 @@
 //! `squaredcos_cap_v2`, `set_alpha_to_one`, `steps_offset` 0, eta 0.
 //! With prediction type `sample` the network predicts x0; eps is computed
 //! from the UNCLIPPED x0, then x0 is clipped, then
-//! `x_prev = sqrt(a_prev) * x0_clipped + sqrt(1 - a_prev) * eps`.
+//! `x_prev = sqrt(a_prev) * x0_clipped + sqrt(1 - a_prev) * eps`
+//! (diffusers ≥ 0.12). diffusers 0.11.1, the version the official iDP3
+//! README pins, used the model output itself as the noise direction for
+//! `sample` prediction: `x_prev = sqrt(a_prev) * x0_clipped + sqrt(1 -
+//! a_prev) * x0` ([`SampleDirection::ModelOutput`]); a checkpoint validated
+//! in that environment is deployed with it.
 
 use super::PolicyError;
 
@@ -14,6 +19,18 @@ pub enum PredictionType {
     Sample,
     /// The noise eps.
     Epsilon,
+}
+
+/// The noise direction of a DDIM step for prediction type `sample` (for
+/// `epsilon` both are the model output).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SampleDirection {
+    /// eps derived from the unclipped x0: diffusers ≥ 0.12.
+    #[default]
+    Epsilon,
+    /// The model output (the unclipped x0) itself: diffusers ≤ 0.11.1.
+    ModelOutput,
 }
 
 /// A DDIM scheduler: the cumulative alphas of the training schedule and the
@@ -30,6 +47,8 @@ pub struct DdimScheduler {
     pub prediction: PredictionType,
     /// Clip x0 to `[-clip, clip]` (`None`: no clipping).
     pub clip: Option<f64>,
+    /// The noise direction for `sample` prediction.
+    pub direction: SampleDirection,
 }
 
 impl DdimScheduler {
@@ -72,6 +91,7 @@ impl DdimScheduler {
             step_ratio,
             prediction,
             clip,
+            direction: SampleDirection::Epsilon,
         })
     }
 
@@ -88,9 +108,10 @@ impl DdimScheduler {
         let (spa, spb) = (a_prev.sqrt(), (1.0 - a_prev).sqrt());
         for (x, m) in sample.iter_mut().zip(model_output) {
             let (xf, mf) = (*x as f64, *m as f64);
-            let (x0, eps) = match self.prediction {
-                PredictionType::Sample => (mf, (xf - sa * mf) / sb),
-                PredictionType::Epsilon => ((xf - sb * mf) / sa, mf),
+            let (x0, eps) = match (self.prediction, self.direction) {
+                (PredictionType::Sample, SampleDirection::Epsilon) => (mf, (xf - sa * mf) / sb),
+                (PredictionType::Sample, SampleDirection::ModelOutput) => (mf, mf),
+                (PredictionType::Epsilon, _) => ((xf - sb * mf) / sa, mf),
             };
             // eps comes from the unclipped x0; only x0 is clipped
             let x0 = match self.clip {

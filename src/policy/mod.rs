@@ -20,7 +20,7 @@ mod tract_backend;
 use std::path::{Path, PathBuf};
 
 pub use backend::{Backend, BackendKind, Precision};
-pub use ddim::{DdimScheduler, PredictionType};
+pub use ddim::{DdimScheduler, PredictionType, SampleDirection};
 pub use normalizer::Normalizer;
 #[cfg(feature = "ort")]
 pub use ort_backend::{OrtBackend, OrtSearch, locate_onnxruntime};
@@ -150,6 +150,45 @@ pub struct PredictTimings {
     pub unet_steps: usize,
 }
 
+/// Most intra-op threads per available core a policy may be loaded with:
+/// more only contend (and a typo such as 100000 would spawn threads for
+/// minutes).
+pub const MAX_THREADS_PER_CORE: usize = 4;
+
+/// Op types of per-run activation quantization (onnxruntime's
+/// `quantize_dynamic`): their u8·s8 integer GEMM saturates on x86-64 CPUs
+/// with AVX2 but without VNNI (AMD EPYC before Zen 4, Intel before Cascade
+/// Lake), so such a graph gives a different, wrong answer on those robots.
+const ACTIVATION_QUANT_OPS: [&[u8]; 3] =
+    [b"DynamicQuantizeLinear", b"MatMulInteger", b"ConvInteger"];
+
+/// Refuses a reduced-precision graph that quantizes activations (see
+/// [`ACTIVATION_QUANT_OPS`]); weight-only graphs (`MatMulNBits`, made by
+/// `tools/weight_quantize.py`) keep float32 activations and pass.
+///
+/// An ONNX file stores each node's op type as a plain protobuf string, so a
+/// byte search finds them without parsing the graph.
+fn refuse_activation_quantization(path: &Path) -> Result<(), PolicyError> {
+    let bytes = std::fs::read(path).map_err(|e| PolicyError::Io {
+        path: path.to_path_buf(),
+        why: e.to_string(),
+    })?;
+    for op in ACTIVATION_QUANT_OPS {
+        if bytes.windows(op.len()).any(|w| w == op) {
+            return Err(PolicyError::Graph {
+                path: path.to_path_buf(),
+                why: format!(
+                    "quantizes activations per run ({} nodes): onnxruntime's u8*s8 integer GEMM \
+                     saturates on CPUs without VNNI, so the answer depends on the robot's CPU; \
+                     re-quantize the float32 UNet weight-only with tools/weight_quantize.py",
+                    String::from_utf8_lossy(op)
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
 /// A loaded iDP3 policy with its observation history.
 ///
 /// Push one observation per control tick ([`Self::push_points`] or
@@ -183,11 +222,15 @@ impl Policy {
     /// graphs' inputs and outputs are checked against policy.json.
     pub fn load(dir: &Path, options: LoadOptions) -> Result<Self, PolicyError> {
         let mut spec = PolicySpec::load(dir)?;
-        if options.precision == Precision::Int8 {
-            let r = spec.reduced.get("int8").ok_or_else(|| PolicyError::Spec {
+        if options.precision != Precision::Float32 {
+            let key = options.precision.name();
+            let r = spec.reduced.get(key).ok_or_else(|| PolicyError::Spec {
                 path: dir.join("policy.json"),
-                field: "reduced.int8".into(),
-                why: "no int8 UNet was exported (tools/idp3_export.py --int8)".into(),
+                field: format!("reduced.{key}"),
+                why: format!(
+                    "no {key} UNet was made (tools/weight_quantize.py MODEL_DIR --bits {})",
+                    if key == "int4" { 4 } else { 8 }
+                ),
             })?;
             spec.unet = r.unet.clone();
         }
@@ -197,10 +240,18 @@ impl Policy {
                 return Err(PolicyError::Missing { path: p });
             }
         }
-        if options.threads == 0 {
+        if options.precision != Precision::Float32 {
+            refuse_activation_quantization(&dir.join(&spec.unet))?;
+        }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if options.threads == 0 || options.threads > MAX_THREADS_PER_CORE * cores {
             return Err(PolicyError::Invalid {
                 name: "threads",
-                why: "need at least one".into(),
+                why: format!(
+                    "{}: need 1 to {} ({MAX_THREADS_PER_CORE} per core on this machine's {cores})",
+                    options.threads,
+                    MAX_THREADS_PER_CORE * cores
+                ),
             });
         }
         let backend: Box<dyn Backend> = match options.backend {

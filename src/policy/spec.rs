@@ -4,7 +4,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::{DdimScheduler, Normalizer, PolicyError, PredictionType};
+use super::{DdimScheduler, Normalizer, PolicyError, PredictionType, SampleDirection};
 
 /// The `format` field of every model directory r2rgen reads.
 pub const FORMAT: &str = "r2rgen-idp3";
@@ -35,6 +35,11 @@ pub struct SchedulerSpec {
     pub final_alpha_cumprod: f64,
     /// DDIM eta (only 0 is supported).
     pub eta: f64,
+    /// The noise direction of a `sample` step: `epsilon` (diffusers ≥ 0.12,
+    /// the default) or `model_output` (diffusers ≤ 0.11.1, as pinned by the
+    /// official iDP3 README; `tools/idp3_export.py` records which).
+    #[serde(default)]
+    pub sample_direction: SampleDirection,
 }
 
 /// One input's or the action's affine normalizer, `n = x * scale + offset`.
@@ -86,6 +91,20 @@ pub struct ReducedSpec {
     /// The same for the float32 graph, for comparison.
     #[serde(default)]
     pub max_abs_error_float32: Option<f64>,
+    /// Weight bits (8 or 4) of a weight-only graph.
+    #[serde(default)]
+    pub bits: Option<u32>,
+    /// Weights per quantization block (along a MatMul's input dimension).
+    #[serde(default)]
+    pub block_size: Option<u32>,
+    /// Max |error| of the full prediction against the float32 graph, per
+    /// action dimension (unnormalized action units: metres, radians, metres
+    /// of gripper width), over `draws` random inputs.
+    #[serde(default)]
+    pub max_abs_error_vs_float32: Vec<f64>,
+    /// How many random inputs `max_abs_error_vs_float32` was measured over.
+    #[serde(default)]
+    pub draws: Option<u32>,
 }
 
 /// `policy.json`: horizons, dims, graphs, schedule, normalizers, preprocessing.
@@ -148,9 +167,29 @@ impl PolicySpec {
             path: path.clone(),
             why: e.to_string(),
         })?;
-        let spec: Self = serde_json::from_str(&text).map_err(|e| bad(&path, "-", e.to_string()))?;
+        let mut spec: Self =
+            serde_json::from_str(&text).map_err(|e| bad(&path, "-", e.to_string()))?;
+        spec.broadcast_normalizers();
         spec.validate(&path)?;
         Ok(spec)
+    }
+
+    /// Expands a normalizer given with ONE scale and ONE offset to its
+    /// input's dimension, as PyTorch broadcasts it: the official iDP3
+    /// workspace stores its identity normalizers (`agent_pos`,
+    /// `point_cloud`) with shape (1,).
+    pub fn broadcast_normalizers(&mut self) {
+        let dims = [self.action_dim, self.state_dim, self.point_dim];
+        let n = &mut self.normalizer;
+        for (a, dim) in [&mut n.action, &mut n.agent_pos, &mut n.point_cloud]
+            .into_iter()
+            .zip(dims)
+        {
+            if a.scale.len() == 1 && a.offset.len() == 1 && dim > 1 {
+                a.scale = vec![a.scale[0]; dim];
+                a.offset = vec![a.offset[0]; dim];
+            }
+        }
     }
 
     /// Checks dims, horizons, schedule and normalizers against each other;
@@ -305,6 +344,7 @@ impl PolicySpec {
             step_ratio: s.num_train_timesteps / s.num_inference_steps,
             prediction: s.prediction_type,
             clip: s.clip_sample.then_some(s.clip_sample_range),
+            direction: s.sample_direction,
         }
     }
 

@@ -111,6 +111,12 @@ pub struct Gripper {
     pub joint_per_width: f64,
     /// Widest opening (metres).
     pub max_width: f64,
+    /// True when the gripper is the same under a half turn about its
+    /// approach axis (the TCP's z axis), as a parallel-jaw gripper with
+    /// mirror-image fingers is: a grasp and its half-turned twin are then
+    /// the same grasp, and augmentation may pick the one that turns the
+    /// wrist less (rig.toml `half_turn_symmetric`, default false).
+    pub half_turn_symmetric: bool,
 }
 
 /// One arm of a rig.
@@ -135,6 +141,11 @@ pub struct Arm {
 }
 
 impl Arm {
+    /// `base_from_ee` at the home joints (the rig validated their count).
+    pub fn home_base_from_ee(&self) -> Isometry3<f64> {
+        self.chain.fk_unchecked(&self.home)
+    }
+
     /// A solver for this arm's chain.
     pub fn ik_solver(&self) -> Result<Box<dyn IkSolver + Send + Sync>, RobotError> {
         Ok(match &self.ik {
@@ -285,6 +296,8 @@ struct GripperFile {
     joint: String,
     joint_per_width: f64,
     max_width: f64,
+    #[serde(default)]
+    half_turn_symmetric: bool,
 }
 
 #[derive(Deserialize)]
@@ -392,6 +405,7 @@ impl Rig {
                         variable,
                         joint_per_width: g.joint_per_width,
                         max_width: g.max_width,
+                        half_turn_symmetric: g.half_turn_symmetric,
                     })
                 }
                 None => None,

@@ -1,0 +1,182 @@
+//! `r2rgen generate`'s outputs: nothing destroyed, nothing mixed, nothing
+//! half-written. `--force` replaces only a dataset r2rgen wrote; two runs
+//! to one output cannot both write; an interrupted or failed run leaves no
+//! `.partial`; a bad output path is refused before any work (exit 2).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_r2rgen"));
+    c.env_remove("ROS_PACKAGE_PATH");
+    c
+}
+
+fn r2rgen_in(dir: &Path, args: &[&str]) -> (i32, String) {
+    let out = bin().current_dir(dir).args(args).output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+/// Names in `dir` (sorted), to assert that nothing was added or removed.
+fn listing(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+/// A small sim bundle (place_bottle, exterior, one replay) in `dir/name`.
+fn bundle(dir: &Path, name: &str) -> PathBuf {
+    let b = dir.join(name);
+    let (code, err) = r2rgen_in(
+        dir,
+        &[
+            "sim",
+            "record",
+            "--task",
+            "place_bottle",
+            "--replays",
+            "1",
+            "--out",
+            b.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    b
+}
+
+fn leftovers(dir: &Path) -> Vec<String> {
+    listing(dir)
+        .into_iter()
+        .filter(|n| n.contains(".partial") || n.contains(".lock") || n.contains(".old-"))
+        .collect()
+}
+
+#[test]
+fn force_replaces_only_a_dataset_r2rgen_wrote() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    // a directory of someone's files
+    let thesis = d.join("thesis");
+    std::fs::create_dir(&thesis).unwrap();
+    std::fs::write(thesis.join("thesis.txt"), "four years").unwrap();
+    let (code, err) = r2rgen_in(d, &["generate", "--out", "thesis", "--force"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("not a dataset r2rgen wrote"), "{err}");
+    assert_eq!(listing(&thesis), ["thesis.txt"]);
+    // a regular file, refused before any work (no recording, nothing beside it)
+    std::fs::write(d.join("notes.zarr"), "x").unwrap();
+    let (code, err) = r2rgen_in(d, &["generate", "--out", "notes.zarr", "--force"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        !err.contains("recording"),
+        "refused after work began: {err}"
+    );
+    assert_eq!(std::fs::read_to_string(d.join("notes.zarr")).unwrap(), "x");
+    // a path under a regular file cannot be created: exit 2, not 1
+    let (code, err) = r2rgen_in(d, &["generate", "--out", "notes.zarr/out.zarr"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(leftovers(d).is_empty(), "{:?}", leftovers(d));
+    // the source bundle itself, and a path inside it
+    let src = bundle(d, "src");
+    let before = listing(&src);
+    for out in ["src", "src/out.zarr"] {
+        let (code, err) = r2rgen_in(d, &["generate", "--source", "src", "--out", out, "--force"]);
+        assert_eq!(code, 2, "{out}: {err}");
+        assert!(err.contains("source bundle"), "{err}");
+        assert_eq!(listing(&src), before, "{out}: the bundle changed");
+    }
+    // without --out the dataset is named after the source; a second run is
+    // refused, --force replaces it (it is r2rgen's own)
+    let args = ["generate", "--source", "src", "--layouts", "1"];
+    let (code, err) = r2rgen_in(d, &args);
+    assert_eq!(code, 0, "{err}");
+    let out = d.join("generated/src_seed0.zarr");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["format"], "r2rgen-dataset");
+    let (code, err) = r2rgen_in(d, &args);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("already exists"), "{err}");
+    std::fs::write(out.join("marker"), "old").unwrap();
+    let (code, err) = r2rgen_in(d, &[&args[..], &["--force"]].concat());
+    assert_eq!(code, 0, "{err}");
+    assert!(!out.join("marker").exists(), "the old dataset was replaced");
+    assert!(out.join("report.json").is_file());
+    assert!(
+        leftovers(&d.join("generated")).is_empty(),
+        "{:?}",
+        leftovers(&d.join("generated"))
+    );
+}
+
+fn wait_for(path: &Path, child: &mut Child) {
+    let t0 = Instant::now();
+    while !path.exists() {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!(
+                "the run ended ({status}) before {} appeared",
+                path.display()
+            );
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(300),
+            "{} never appeared",
+            path.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn a_second_run_is_locked_out_and_signals_leave_nothing_half_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    bundle(d, "src");
+    for signal in ["-INT", "-TERM"] {
+        let mut a = bin()
+            .current_dir(d)
+            .args([
+                "generate",
+                "--source",
+                "src",
+                "--out",
+                "x.zarr",
+                "--layouts",
+                "6",
+            ])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // the lock is taken first, the partial dataset once generation starts
+        wait_for(&d.join("x.zarr.lock"), &mut a);
+        let (code, err) = r2rgen_in(
+            d,
+            &["generate", "--source", "src", "--out", "x.zarr", "--force"],
+        );
+        assert_eq!(code, 2, "{err}");
+        assert!(err.contains("another run is writing"), "{err}");
+        wait_for(&d.join("x.zarr.partial"), &mut a);
+        let k = Command::new("kill")
+            .args([signal, &a.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(k.success());
+        let out = a.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(130), "{signal}: {err}");
+        assert!(err.contains("interrupted"), "{err}");
+        assert!(
+            !d.join("x.zarr").exists(),
+            "{signal}: a dataset was written"
+        );
+        assert!(leftovers(d).is_empty(), "{signal}: {:?}", leftovers(d));
+    }
+}

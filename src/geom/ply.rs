@@ -102,10 +102,13 @@ struct Element {
 
 /// Reads a PLY file into a cloud (coloured when the vertices have `red green blue`).
 pub fn read_ply(path: &Path) -> Result<PointCloud, GeomError> {
-    let bytes = std::fs::read(path).map_err(|source| GeomError::Io {
-        path: path.into(),
-        error: source,
-    })?;
+    let bytes =
+        crate::fsutil::read_regular(path, crate::fsutil::MAX_FILE_BYTES).map_err(|source| {
+            GeomError::Io {
+                path: path.into(),
+                error: source,
+            }
+        })?;
     parse_ply(&bytes).map_err(|what| GeomError::Ply {
         path: path.into(),
         what,
@@ -198,9 +201,30 @@ fn parse_ply(bytes: &[u8]) -> Result<PointCloud, String> {
         _ => None,
     };
     let nv = vertex.count;
-    let mut cloud = PointCloud::with_capacity(nv.min(1 << 26), colour.is_some());
-    let mut vals = vec![0f64; vertex.props.len()];
     let body = &bytes[pos..];
+    // the header's count against what the body can hold, before allocating
+    let least_per_vertex = match format {
+        // a value and a separator
+        PlyFormat::Ascii => 2 * vertex.props.len(),
+        _ => vertex
+            .props
+            .iter()
+            .map(|p| match p {
+                Property::Scalar { ty, .. } => ty.size(),
+                Property::List { count, .. } => count.size(),
+            })
+            .sum(),
+    }
+    .max(1);
+    if nv > body.len() / least_per_vertex {
+        return Err(format!(
+            "element vertex: the header says {nv} vertices, the {}-byte body holds at most {}",
+            body.len(),
+            body.len() / least_per_vertex
+        ));
+    }
+    let mut cloud = PointCloud::with_capacity(nv, colour.is_some());
+    let mut vals = vec![0f64; vertex.props.len()];
     match format {
         PlyFormat::Ascii => {
             let text =

@@ -163,9 +163,11 @@ impl PolicySpec {
     /// Reads and validates `dir/policy.json`.
     pub fn load(dir: &Path) -> Result<Self, PolicyError> {
         let path = dir.join("policy.json");
-        let text = std::fs::read_to_string(&path).map_err(|e| PolicyError::Io {
-            path: path.clone(),
-            why: e.to_string(),
+        let text = crate::fsutil::read_regular_to_string(&path, 64 << 20).map_err(|e| {
+            PolicyError::Io {
+                path: path.clone(),
+                why: e.to_string(),
+            }
         })?;
         let mut spec: Self =
             serde_json::from_str(&text).map_err(|e| bad(&path, "-", e.to_string()))?;
@@ -232,6 +234,26 @@ impl PolicySpec {
                     self.horizon
                 ),
             ));
+        }
+        // graph names come from the file: they must name files inside the model directory
+        let graphs = [("encoder", &self.encoder), ("unet", &self.unet)]
+            .into_iter()
+            .map(|(f, g)| (f.to_string(), g))
+            .chain(
+                self.reduced
+                    .iter()
+                    .map(|(k, r)| (format!("reduced.{k}.unet"), &r.unet)),
+            );
+        for (field, g) in graphs {
+            if !crate::fsutil::stays_inside(g) {
+                return Err(bad(
+                    path,
+                    &field,
+                    format!(
+                        "{g:?}: a graph must be a file inside the model directory (relative, no ..)"
+                    ),
+                ));
+            }
         }
         if self.point_dim != 3 {
             return Err(bad(

@@ -413,6 +413,85 @@ fn write_mcap(rec: &Recording, setup: &Setup) -> Result<Vec<u8>, String> {
     Ok(cursor.into_inner())
 }
 
+/// Largest text file of a bundle (setup, annotation, poses, view files): 64 MiB.
+const TEXT_FILE_BYTES: u64 = 64 << 20;
+
+/// [`read_mcap`] with its chunk CRCs checked, and a panic inside the mcap
+/// crate on a corrupt file turned into an error naming the file (a
+/// corrupt file is the user's to fix, never a crash).
+fn read_mcap_guarded(bytes: &[u8], setup: &Setup, path: &Path) -> Result<Recording, SourceError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        read_mcap(bytes, setup, path)
+    }))
+    .unwrap_or_else(|panic| {
+        let why = panic
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| panic.downcast_ref::<&str>().copied())
+            .unwrap_or("unknown");
+        Err(SourceError::Field {
+            path: path.into(),
+            field: "mcap".into(),
+            frame: None,
+            what: format!("corrupt MCAP file (the reader failed: {why})"),
+        })
+    })
+}
+
+/// Checks an MCAP file's whole-file CRCs (MCAP specification, "Footer"
+/// and "Data End"): the data section's CRC32 (file start up to the Data
+/// End record) and the summary's (summary start through the footer's
+/// `summary_offset_start`), where the writer stored them (non-zero). The
+/// mcap crate's reader checks only chunk CRCs, and a flipped byte in the
+/// summary or outside chunks would pass it.
+fn verify_mcap_crcs(bytes: &[u8]) -> Result<(), String> {
+    const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+    // footer: opcode 0x02, length 20, summary_start, summary_offset_start, summary_crc
+    const FOOTER: usize = 1 + 8 + 8 + 8 + 4;
+    // data end: opcode 0x0F, length 4, data_section_crc
+    const DATA_END: usize = 1 + 8 + 4;
+    let n = bytes.len();
+    if n < 2 * MAGIC.len() + FOOTER + DATA_END || &bytes[n - MAGIC.len()..] != MAGIC {
+        return Err("no MCAP end magic (truncated file?)".into());
+    }
+    let f = n - MAGIC.len() - FOOTER;
+    let u64_at = |i: usize| {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(&bytes[i..i + 8]);
+        u64::from_le_bytes(b)
+    };
+    let u32_at = |i: usize| {
+        let mut b = [0u8; 4];
+        b.copy_from_slice(&bytes[i..i + 4]);
+        u32::from_le_bytes(b)
+    };
+    if bytes[f] != 0x02 || u64_at(f + 1) != 20 {
+        return Err("no MCAP footer record before the end magic".into());
+    }
+    let summary_start = u64_at(f + 9);
+    let summary_crc = u32_at(f + 25);
+    let data_end_at = if summary_start == 0 {
+        f
+    } else {
+        let s = usize::try_from(summary_start)
+            .ok()
+            .filter(|s| *s >= MAGIC.len() + DATA_END && *s <= f)
+            .ok_or_else(|| format!("footer: summary start {summary_start} outside the file"))?;
+        if summary_crc != 0 && crc32fast::hash(&bytes[s..f + 25]) != summary_crc {
+            return Err("summary CRC mismatch (the file is corrupt)".into());
+        }
+        s
+    } - DATA_END;
+    if bytes[data_end_at] != 0x0F || u64_at(data_end_at + 1) != 4 {
+        return Err("no Data End record before the summary".into());
+    }
+    let data_crc = u32_at(data_end_at + 9);
+    if data_crc != 0 && crc32fast::hash(&bytes[..data_end_at]) != data_crc {
+        return Err("data section CRC mismatch (the file is corrupt)".into());
+    }
+    Ok(())
+}
+
 /// Decodes one recording from MCAP bytes, checking every frame against the
 /// setup; `path` names the file in errors.
 fn read_mcap(bytes: &[u8], setup: &Setup, path: &Path) -> Result<Recording, SourceError> {
@@ -428,7 +507,11 @@ fn read_mcap(bytes: &[u8], setup: &Setup, path: &Path) -> Result<Recording, Sour
     let mut colour: Vec<Vec<Rgb>> = Vec::new();
     let mut cams: Vec<Isometry3<f64>> = Vec::new();
     let mut arms: Vec<Vec<ArmFrame>> = Vec::new();
-    let stream = mcap::MessageStream::new(bytes).map_err(|e| bad("mcap", None, e.to_string()))?;
+    verify_mcap_crcs(bytes).map_err(|w| bad("mcap", None, w))?;
+    // chunk CRCs checked: a flipped byte inside a chunk is an error, not corrupt depth
+    let stream =
+        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::ValidateChunkCrcs.into())
+            .map_err(|e| bad("mcap", None, e.to_string()))?;
     for msg in stream {
         let msg = msg.map_err(|e| bad("mcap", None, e.to_string()))?;
         let topic = msg.channel.topic.as_str();
@@ -808,8 +891,10 @@ impl Bundle {
                 frame,
                 what,
             };
-        let text =
-            |rel: &str| std::fs::read_to_string(dir.join(rel)).map_err(io_err(&dir.join(rel)));
+        let text = |rel: &str| {
+            crate::fsutil::read_regular_to_string(&dir.join(rel), TEXT_FILE_BYTES)
+                .map_err(io_err(&dir.join(rel)))
+        };
         let setup: Setup = toml::from_str(&text("setup.toml")?)
             .map_err(|e| field(dir.join("setup.toml"), "toml", None, e.to_string()))?;
         iso_from_rows(&setup.camera.calibration)
@@ -827,13 +912,24 @@ impl Bundle {
         let mut recordings = Vec::new();
         for r in 0..setup.replays.clamp(1, 3) {
             let p = dir.join(recording_name(r));
-            let bytes = std::fs::read(&p).map_err(io_err(&p))?;
-            recordings.push(read_mcap(&bytes, &setup, &p)?);
+            let bytes = crate::fsutil::read_regular(&p, crate::fsutil::MAX_FILE_BYTES)
+                .map_err(io_err(&p))?;
+            recordings.push(read_mcap_guarded(&bytes, &setup, &p)?);
         }
         let n = recordings.first().map_or(0, |r| r.frames.len());
         let k = &setup.camera.profile.intrinsics;
         let mut objects = Vec::new();
         for (&id, mask_rel) in &annotation.masks {
+            if !crate::fsutil::stays_inside(mask_rel) {
+                return Err(field(
+                    dir.join("annotation.json"),
+                    &format!("masks.{id}"),
+                    None,
+                    format!(
+                        "{mask_rel:?}: a mask path must stay inside the bundle (relative, no ..)"
+                    ),
+                ));
+            }
             let mp = dir.join(mask_rel);
             let png = read_png(&mp).map_err(|w| field(mp.clone(), "mask", None, w))?;
             if png.width != k.width || png.height != k.height || png.kind != PngKind::Grey8 {
@@ -853,14 +949,15 @@ impl Bundle {
             let mut cam_from_obj = Vec::with_capacity(n);
             for f in 0..n {
                 let pp = dir.join(format!("poses/{id}/{f:06}.txt"));
-                let t = std::fs::read_to_string(&pp).map_err(|e| {
-                    field(
-                        pp.clone(),
-                        "pose",
-                        Some(f),
-                        format!("missing or unreadable: {e}"),
-                    )
-                })?;
+                let t =
+                    crate::fsutil::read_regular_to_string(&pp, TEXT_FILE_BYTES).map_err(|e| {
+                        field(
+                            pp.clone(),
+                            "pose",
+                            Some(f),
+                            format!("missing or unreadable: {e}"),
+                        )
+                    })?;
                 let vals: Vec<f64> = t
                     .split_whitespace()
                     .map(|s| s.parse::<f64>())

@@ -59,7 +59,9 @@ pub struct DecodedPng {
 
 /// Reads a PNG (grey 8/16 or RGB 8); the error names the file.
 pub fn read_png(path: &Path) -> Result<DecodedPng, String> {
-    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    // a FIFO or device is refused before it can block or never end
+    let (file, _) = crate::fsutil::open_regular(path, crate::fsutil::MAX_FILE_BYTES)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
     let dec = png::Decoder::new(std::io::BufReader::new(file));
     let mut reader = dec
         .read_info()

@@ -47,6 +47,15 @@ pub enum GenerateError {
         /// What failed.
         what: String,
     },
+    /// Every candidate was rejected: nothing is written (the partial
+    /// output is removed).
+    #[error("no demo written: all {candidates} candidates were rejected ({reasons})")]
+    NoDemo {
+        /// Candidates tried.
+        candidates: usize,
+        /// The rejection reasons, most frequent first (`name count`).
+        reasons: String,
+    },
     /// [`crate::interrupt::request`] was called (Ctrl-C, SIGTERM): the run
     /// stopped and removed its partial output.
     #[error("interrupted: nothing was written")]
@@ -67,6 +76,11 @@ pub struct GenerateOptions {
     /// Minimum points of every object visible in the first frame (exterior
     /// camera) or in some frame (wrist camera).
     pub min_visible_points: usize,
+    /// A written frame whose cloud has fewer real points than this (the
+    /// rest of the N rows is zero padding) is counted as sparse in the
+    /// report (`sparse_frames`): a wrist camera closer to the scene than its
+    /// minimum range sees almost nothing, as it will at deployment.
+    pub min_frame_points: usize,
     /// Demos processed per parallel batch.
     pub batch: usize,
     /// The fill mode, overriding the deployment camera profile's
@@ -86,6 +100,7 @@ impl GenerateOptions {
             parts: SceneParts::default(),
             rotation: Rotation::default(),
             min_visible_points: 30,
+            min_frame_points: 256,
             batch: 8,
             fill: None,
             mcap_dir: None,
@@ -110,6 +125,8 @@ pub struct GeneratedDemo {
     /// (near/far crop, voxel grid, N points) seconds; the rest assembles
     /// the scene (environment, objects, URDF arm cloud).
     pub cap_seconds: (f64, f64),
+    /// Frames with fewer than `min_frame_points` real points.
+    pub sparse_frames: usize,
 }
 
 impl GeneratedDemo {
@@ -173,6 +190,18 @@ impl<'a> Pipeline<'a> {
             .find(|c| c.name == opts.camera)
             .map(|c| c.profile.clone())
             .unwrap_or_else(|| src.profile.clone());
+        // generation (and deployment) process with the rig camera's profile:
+        // a different [processing] in the bundle's setup.toml would be ignored
+        if let (Some(given), Some(rc)) = (
+            &src.profile.processing,
+            src.rig.cameras.iter().find(|c| c.name == src.camera_name),
+        ) && *given != rc.profile.processing()
+        {
+            return Err(GenerateError::Source(format!(
+                "setup.toml: field camera.profile.processing differs from the [processing] of the rig camera {:?} (profile {:?}), which generation and deployment both use; remove it from setup.toml or make it equal",
+                rc.name, rc.profile.name
+            )));
+        }
         let home = src
             .rig
             .arms
@@ -320,6 +349,7 @@ impl<'a> Pipeline<'a> {
         let wrist = matches!(self.camera, DeployCamera::Wrist { .. });
         let mut most_seen = vec![0usize; self.src.objects.len()];
         let mut cap_seconds = (0.0, 0.0);
+        let mut sparse_frames = 0;
         for t in 0..frames {
             let seed = spec.seed.wrapping_add(t as u64);
             observer.observe(self.src, &demo, t, seed, &mut cloud)?;
@@ -333,6 +363,9 @@ impl<'a> Pipeline<'a> {
             if judge && most_seen.iter().any(|v| *v < self.opts.min_visible_points) {
                 return Ok(Err(Rejection::Unseen));
             }
+            if cloud.len() < self.opts.min_frame_points {
+                sparse_frames += 1;
+            }
             xyzrgb_rows(&cloud, &mut points);
             self.push_rows(&demo, t, &mut state, &mut action);
         }
@@ -344,6 +377,7 @@ impl<'a> Pipeline<'a> {
             action,
             seconds,
             cap_seconds,
+            sparse_frames,
         }))
     }
 }
@@ -446,6 +480,11 @@ pub struct Report {
     pub frames_per_s: f64,
     /// Layout, perturbation and replay of every written demo, in order.
     pub demos: Vec<[usize; 3]>,
+    /// Written frames whose cloud has fewer than `min_frame_points` real
+    /// points (zero padding fills the rest), and that threshold.
+    pub sparse_frames: u64,
+    /// The threshold of `sparse_frames`.
+    pub min_frame_points: usize,
 }
 
 /// Runs the pipeline into `out` (a `.zarr` directory that must not exist,
@@ -488,6 +527,7 @@ pub fn run_claimed(
     let (mut aug_s, mut obs_s, mut write_s) = (0.0, 0.0, 0.0);
     let (mut cap_s, mut down_s) = (0.0, 0.0);
     let mut demos = Vec::new();
+    let mut sparse_frames = 0u64;
     let mut previews = Vec::new();
     let threads = rayon::current_num_threads().max(1);
     let batch = pipe.opts.batch.max(threads);
@@ -513,6 +553,7 @@ pub fn run_claimed(
                     if previews.len() < 8 {
                         previews.push(g.points[..n * 6].to_vec());
                     }
+                    sparse_frames += g.sparse_frames as u64;
                     demos.push([
                         g.demo.spec.layout,
                         g.demo.spec.perturbation,
@@ -557,6 +598,18 @@ pub fn run_claimed(
     }
     let frames = writer.frames();
     let written = writer.episodes();
+    if written == 0 {
+        let mut top: Vec<(&String, &usize)> = rejected.iter().filter(|(_, n)| **n > 0).collect();
+        top.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
+        return Err(GenerateError::NoDemo {
+            candidates: specs.len(),
+            reasons: top
+                .iter()
+                .map(|(r, n)| format!("{r} {n}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+        });
+    }
     let total = t_start.elapsed().as_secs_f64();
     let mut timings = BTreeMap::new();
     timings.insert("wall_total_s".to_string(), total);
@@ -591,6 +644,8 @@ pub fn run_claimed(
         timings,
         frames_per_s: frames as f64 / total.max(1e-9),
         demos,
+        sparse_frames,
+        min_frame_points: pipe.opts.min_frame_points,
     };
     let preview =
         crate::dataset::preview::preview_png(&previews, n, &pipe.intrinsics).map_err(|what| {

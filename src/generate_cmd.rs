@@ -210,6 +210,56 @@ fn cli_error(e: r2rgen::generate::GenerateError) -> anyhow::Error {
     }
 }
 
+/// The task (`--task`, else the bundle's) and the rig of a bundle, checked
+/// against each other: the first half of the validation `generate` and
+/// `inspect` share ([`validate_bundle`]).
+fn source_task_and_rig(
+    bundle: &Bundle,
+    source_dir: &std::path::Path,
+    task_arg: Option<&str>,
+) -> anyhow::Result<(TaskSpec, r2rgen::robot::Rig)> {
+    let task_name = match (task_arg, &bundle.setup.task) {
+        (Some(t), _) => t.to_string(),
+        (None, Some(t)) => t.clone(),
+        (None, None) => {
+            return Err(user(anyhow!(
+                "{}: setup.toml names no task; pass --task",
+                source_dir.display()
+            )));
+        }
+    };
+    let task = load_task(&task_name)?;
+    if task.robot != bundle.setup.robot {
+        return Err(user(anyhow!(
+            "--task {}: a task of the {} rig, and {} was recorded on {} (setup.toml robot)",
+            task.name,
+            task.robot,
+            source_dir.display(),
+            bundle.setup.robot
+        )));
+    }
+    let rig = builtin_rig(&bundle.setup.robot).map_err(user)?;
+    Ok((task, rig))
+}
+
+/// What `generate` checks of a bundle before it generates, with its default
+/// options: the task and rig, the pre-processing (SP) and the pipeline's
+/// set-up. `inspect` runs this, so a bundle that inspects clean generates.
+pub fn validate_bundle(
+    bundle: &Bundle,
+    source_dir: &std::path::Path,
+    task_arg: Option<&str>,
+) -> anyhow::Result<()> {
+    let (task, rig) = source_task_and_rig(bundle, source_dir, task_arg)?;
+    let src = ParsedSource::new(bundle, rig, &ParseOptions::default()).map_err(user)?;
+    let opts = GenerateOptions::new(
+        AugmentOptions::new(Workspace::of_task(&task), 1, 0),
+        &bundle.setup.camera.name,
+    );
+    Pipeline::new(&src, opts).map_err(user)?;
+    Ok(())
+}
+
 /// Runs `r2rgen generate`.
 pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
@@ -244,18 +294,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
             (b, tmp.clone())
         }
     };
-    let task_name = match (&args.task, &bundle.setup.task) {
-        (Some(t), _) => t.clone(),
-        (None, Some(t)) => t.clone(),
-        (None, None) => {
-            return Err(user(anyhow!(
-                "{}: setup.toml names no task; pass --task",
-                source_dir.display()
-            )));
-        }
-    };
-    let task = load_task(&task_name)?;
-    let rig = builtin_rig(&bundle.setup.robot).map_err(user)?;
+    let (task, rig) = source_task_and_rig(&bundle, &source_dir, args.task.as_deref())?;
     let rotation = Rotation::parse(&args.rotation).ok_or_else(|| {
         user(anyhow!(
             "--rotation {}: expected rotvec_home, rot6d or quat",
@@ -300,6 +339,12 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     .map_err(cli_error)?;
     bar.finish_and_clear();
     report.timings.insert("parse_s".into(), parse_s);
+    if report.sparse_frames > 0 {
+        eprintln!(
+            "note: {} of {} frames have fewer than {} real points (the rest of each cloud is zero padding; report.json sparse_frames)",
+            report.sparse_frames, report.frames, report.min_frame_points
+        );
+    }
     tracing::info!(written = report.written, "generated");
     eprintln!(
         "wrote {} demos ({} frames) of {} candidates to {} (report.json, preview.png inside) in {:.1} s",

@@ -914,6 +914,8 @@ fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
     use r2rgen::sim::preview;
     use r2rgen::source::Bundle;
     let b = Bundle::read(&args.dir).map_err(user)?;
+    // exactly what generate checks before it starts
+    generate_cmd::validate_bundle(&b, &args.dir, None)?;
     let k = b.setup.camera.profile.intrinsics;
     let n = b.frame_count();
     let ranges = b.annotation.ranges();

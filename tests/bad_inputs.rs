@@ -161,3 +161,208 @@ fn paths_read_from_files_stay_inside_their_directory() {
         );
     }
 }
+
+fn edit_toml(path: &Path, edit: impl FnOnce(&mut toml::Table)) {
+    let mut t: toml::Table = std::fs::read_to_string(path).unwrap().parse().unwrap();
+    edit(&mut t);
+    std::fs::write(path, toml::to_string(&t).unwrap()).unwrap();
+}
+
+/// Values that parse but mean nothing: each is refused, naming the file
+/// and the field (before, each gave a quiet dataset or none).
+#[test]
+fn semantically_invalid_bundles_are_refused_naming_file_and_field() {
+    let t = bundle();
+    let b = t.path().join("b");
+    let setup = b.join("setup.toml");
+    let good_setup = std::fs::read_to_string(&setup).unwrap();
+    type Edit = Box<dyn Fn(&mut toml::Table)>;
+    let cases: Vec<(&str, Edit)> = vec![
+        (
+            "camera.profile.intrinsics",
+            Box::new(|t| t["camera"]["profile"]["intrinsics"]["fx"] = 0.0.into()),
+        ),
+        ("rate_hz", Box::new(|t| t["rate_hz"] = 0.0.into())),
+        ("rate_hz", Box::new(|t| t["rate_hz"] = (-5.0).into())),
+        ("replays", Box::new(|t| t["replays"] = 0.into())),
+        ("replays", Box::new(|t| t["replays"] = 7.into())),
+        (
+            "camera.profile.depth_range",
+            Box::new(|t| t["camera"]["profile"]["depth_range"]["max_m"] = 0.1.into()),
+        ),
+    ];
+    for (field, edit) in cases {
+        std::fs::write(&setup, &good_setup).unwrap();
+        edit_toml(&setup, |t| edit(t));
+        let e = read_err(&b);
+        assert!(
+            e.contains("setup.toml") && e.contains(field),
+            "{field}: {e}"
+        );
+    }
+    std::fs::write(&setup, &good_setup).unwrap();
+    // masks: empty, the whole image, another object's
+    let ann: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(b.join("annotation.json")).unwrap()).unwrap();
+    let ids: Vec<String> = ann["masks"].as_object().unwrap().keys().cloned().collect();
+    assert!(ids.len() >= 2, "place_bottle has two objects");
+    let mask = |id: &str| b.join(ann["masks"][id].as_str().unwrap());
+    let good_mask = std::fs::read(mask(&ids[0])).unwrap();
+    let img = |v: u8| {
+        let p = mask(&ids[0]);
+        let d = r2rgen::source::image::read_png(&p).unwrap();
+        r2rgen::source::image::encode_png(
+            d.width,
+            d.height,
+            r2rgen::source::image::PngKind::Grey8,
+            &vec![v; d.bytes.len()],
+        )
+        .unwrap()
+    };
+    for (bytes, what) in [(img(0), "nothing"), (img(255), "the whole image")] {
+        std::fs::write(mask(&ids[0]), bytes).unwrap();
+        let e = read_err(&b);
+        assert!(e.contains("mask") && e.contains(what), "{e}");
+    }
+    std::fs::write(mask(&ids[0]), &good_mask).unwrap();
+    let other = std::fs::read(mask(&ids[1])).unwrap();
+    std::fs::write(mask(&ids[1]), &good_mask).unwrap();
+    let e = read_err(&b);
+    assert!(e.contains("annotation.json") && e.contains("share"), "{e}");
+    std::fs::write(mask(&ids[1]), &other).unwrap();
+    // poses for an object that does not exist
+    std::fs::create_dir_all(b.join("poses/9")).unwrap();
+    let e = read_err(&b);
+    assert!(e.contains("poses/9") && e.contains("do not name"), "{e}");
+    std::fs::remove_dir(b.join("poses/9")).unwrap();
+    // a template of NaN
+    let ply = b.join(format!("objects/{}.ply", ids[0]));
+    let good_ply = std::fs::read(&ply).unwrap();
+    let mut cloud = r2rgen::geom::read_ply(&ply).unwrap();
+    for p in cloud.xyz.iter_mut() {
+        *p = glam::Vec3::NAN;
+    }
+    r2rgen::geom::write_ply(&ply, &cloud, r2rgen::geom::PlyFormat::BinaryLittleEndian).unwrap();
+    let e = read_err(&b);
+    assert!(e.contains(".ply") && e.contains("NaN"), "{e}");
+    std::fs::write(&ply, good_ply).unwrap();
+    assert!(Bundle::read(&b).is_ok(), "the repaired bundle reads again");
+}
+
+fn cli(args: &[&str]) -> (i32, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_r2rgen"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+/// Mistakes only the rig or the task reveals: `inspect` refuses what
+/// `generate` would (one validation), with exit 2.
+#[test]
+fn inspect_and_generate_refuse_a_bundle_the_rig_or_task_contradicts() {
+    let t = bundle();
+    let b = t.path().join("b");
+    let bs = b.to_str().unwrap();
+    let (code, err) = cli(&["inspect", bs]);
+    assert_eq!(code, 0, "{err}");
+    // a task of the other rig
+    let (code, err) = cli(&[
+        "generate",
+        "--source",
+        bs,
+        "--task",
+        "grasp_box",
+        "--out",
+        t.path().join("o.zarr").to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("grasp_box") && err.contains("dual_piper"),
+        "{err}"
+    );
+    let setup = b.join("setup.toml");
+    let good = std::fs::read_to_string(&setup).unwrap();
+    // an exterior recording declared as a wrist camera's
+    edit_toml(&setup, |t| t["camera"]["setup"] = "wrist".into());
+    for args in [
+        vec!["inspect", bs],
+        vec!["generate", "--source", bs, "--out", "/tmp/never.zarr"],
+    ] {
+        let (code, err) = cli(&args);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains("camera.setup"), "{err}");
+    }
+    std::fs::write(&setup, &good).unwrap();
+    // processing values generation would ignore
+    edit_toml(&setup, |t| {
+        t["camera"]["profile"]["processing"]["points"] = 1024.into()
+    });
+    let (code, err) = cli(&["inspect", bs]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("camera.profile.processing"), "{err}");
+    std::fs::write(&setup, &good).unwrap();
+    assert!(!Path::new("/tmp/never.zarr").exists());
+}
+
+/// A run in which every candidate is rejected writes nothing and says why
+/// (exit 1: a valid request without a solution), instead of an empty dataset.
+#[test]
+fn a_run_that_writes_no_demo_fails_naming_the_reasons() {
+    let t = bundle();
+    let b = t.path().join("b");
+    let task = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tasks/place_bottle.toml"),
+    )
+    .unwrap();
+    // both objects' regions 3 m away: nothing is reachable
+    let far = task
+        .replace("x = [-0.30, -0.10]", "x = [2.9, 3.0]")
+        .replace("x = -0.20,", "x = 2.95,")
+        .replace("x = [-0.28, -0.08]", "x = [3.2, 3.3]")
+        .replace("x = -0.18,", "x = 3.25,");
+    assert_ne!(far, task);
+    let tp = t.path().join("far.toml");
+    std::fs::write(&tp, far).unwrap();
+    let out = t.path().join("o.zarr");
+    let (code, err) = cli(&[
+        "generate",
+        "--source",
+        b.to_str().unwrap(),
+        "--task",
+        tp.to_str().unwrap(),
+        "--layouts",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("no demo written") && err.contains("unreachable"),
+        "{err}"
+    );
+    let left: Vec<_> = std::fs::read_dir(t.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("o.zarr"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
+fn an_unknown_field_in_policy_json_is_refused() {
+    let m = tempfile::tempdir().unwrap();
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/tiny_ur5e");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("policy.json")).unwrap()).unwrap();
+    v["scheduler"]["clip_sampel"] = true.into();
+    std::fs::write(m.path().join("policy.json"), v.to_string()).unwrap();
+    let e = PolicySpec::load(m.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("policy.json") && e.contains("clip_sampel"),
+        "{e}"
+    );
+}

@@ -240,6 +240,29 @@ impl ParsedSource {
             }
             replays.push(Replay { arms });
         }
+        // the setup's camera kind is the rig camera's of that name
+        if let Some(rc) = rig.cameras.iter().find(|c| c.name == setup.camera.name) {
+            let rig_kind = match &rc.attach {
+                crate::robot::CameraAttach::Base { .. } => CameraSetup::Exterior,
+                _ => CameraSetup::Wrist,
+            };
+            if rig_kind != setup.camera.setup {
+                return Err(field(
+                    "setup.toml camera.setup",
+                    None,
+                    format!(
+                        "{:?}, but the rig's camera {:?} is mounted {}",
+                        setup.camera.setup,
+                        rc.name,
+                        if rig_kind == CameraSetup::Exterior {
+                            "on the base (exterior)"
+                        } else {
+                            "on a wrist"
+                        }
+                    ),
+                ));
+            }
+        }
         // the source camera per frame
         let world_from_base = rec0.frames[0]
             .arms

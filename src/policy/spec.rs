@@ -14,6 +14,7 @@ pub const VERSION: u32 = 1;
 /// The DDIM schedule as exported: training `alphas_cumprod` and the
 /// inference timesteps (descending).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SchedulerSpec {
     /// Training timesteps (iDP3: 50).
     pub num_train_timesteps: usize,
@@ -44,6 +45,7 @@ pub struct SchedulerSpec {
 
 /// One input's or the action's affine normalizer, `n = x * scale + offset`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct AffineSpec {
     /// Scale per dimension.
     pub scale: Vec<f32>,
@@ -53,6 +55,7 @@ pub struct AffineSpec {
 
 /// The three normalizers of an iDP3 policy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct NormalizerSpec {
     /// Action rows (unnormalized on the way out).
     pub action: AffineSpec,
@@ -65,6 +68,7 @@ pub struct NormalizerSpec {
 /// The live-frame preprocessing the policy was trained with; must agree
 /// with the deployment camera profile's `[processing]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PreprocessSpec {
     /// Nearest optical-axis depth kept (metres).
     pub near_m: f32,
@@ -78,6 +82,7 @@ pub struct PreprocessSpec {
 
 /// A reduced-precision UNet offered beside the float32 one.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ReducedSpec {
     /// Graph file, relative to the directory (same inputs and outputs as `unet`).
     pub unet: String,
@@ -109,6 +114,7 @@ pub struct ReducedSpec {
 
 /// `policy.json`: horizons, dims, graphs, schedule, normalizers, preprocessing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PolicySpec {
     /// Always `"r2rgen-idp3"`.
     pub format: String,

@@ -413,6 +413,38 @@ fn write_mcap(rec: &Recording, setup: &Setup) -> Result<Vec<u8>, String> {
     Ok(cursor.into_inner())
 }
 
+/// The setup's values that the TOML types cannot check: the rate, the
+/// replay count and the camera profile (intrinsics, depth range,
+/// processing, exactly as a profile file is checked). `Err((field, why))`.
+fn check_setup(setup: &Setup) -> Result<(), (&'static str, String)> {
+    if !(setup.rate_hz.is_finite() && setup.rate_hz > 0.0) {
+        return Err((
+            "rate_hz",
+            format!(
+                "{}: must be a positive number of frames per second",
+                setup.rate_hz
+            ),
+        ));
+    }
+    if !(1..=3).contains(&setup.replays) {
+        return Err((
+            "replays",
+            format!("{}: a bundle holds 1 to 3 recordings", setup.replays),
+        ));
+    }
+    let p = &setup.camera.profile;
+    p.intrinsics
+        .validate()
+        .map_err(|w| ("camera.profile.intrinsics", w))?;
+    p.depth_range
+        .validate()
+        .map_err(|w| ("camera.profile.depth_range", w))?;
+    p.processing()
+        .validate(&p.intrinsics)
+        .map_err(|w| ("camera.profile.processing", w))?;
+    Ok(())
+}
+
 /// Largest text file of a bundle (setup, annotation, poses, view files): 64 MiB.
 const TEXT_FILE_BYTES: u64 = 64 << 20;
 
@@ -907,10 +939,11 @@ impl Bundle {
                 w,
             )
         })?;
+        check_setup(&setup).map_err(|(f, w)| field(dir.join("setup.toml"), f, None, w))?;
         let annotation: Annotation = serde_json::from_str(&text("annotation.json")?)
             .map_err(|e| field(dir.join("annotation.json"), "json", None, e.to_string()))?;
         let mut recordings = Vec::new();
-        for r in 0..setup.replays.clamp(1, 3) {
+        for r in 0..setup.replays {
             let p = dir.join(recording_name(r));
             let bytes = crate::fsutil::read_regular(&p, crate::fsutil::MAX_FILE_BYTES)
                 .map_err(io_err(&p))?;
@@ -943,9 +976,38 @@ impl Bundle {
                     ),
                 ));
             }
+            let on = png.bytes.iter().filter(|v| **v > 0).count();
+            if on == 0 || on * 10 > png.bytes.len() * 9 {
+                return Err(field(
+                    mp,
+                    "mask",
+                    Some(0),
+                    format!(
+                        "{on} of {} pixels set: a first-frame object mask must mark the object, not {}",
+                        png.bytes.len(),
+                        if on == 0 {
+                            "nothing"
+                        } else {
+                            "the whole image"
+                        }
+                    ),
+                ));
+            }
             let tp = dir.join(format!("objects/{id}.ply"));
             let template =
                 read_ply(&tp).map_err(|e| field(tp.clone(), "template", None, e.to_string()))?;
+            let bad_points = template.xyz.iter().filter(|p| !p.is_finite()).count();
+            if template.is_empty() || bad_points > 0 {
+                return Err(field(
+                    tp,
+                    "template",
+                    None,
+                    format!(
+                        "{} points, {bad_points} of them NaN or infinite: a template needs finite points",
+                        template.len()
+                    ),
+                ));
+            }
             let mut cam_from_obj = Vec::with_capacity(n);
             for f in 0..n {
                 let pp = dir.join(format!("poses/{id}/{f:06}.txt"));
@@ -991,6 +1053,55 @@ impl Bundle {
                 mask: png.bytes,
                 cam_from_obj,
             });
+        }
+        // one object's mask is not another's
+        for (i, a) in objects.iter().enumerate() {
+            for b in &objects[i + 1..] {
+                let both = a
+                    .mask
+                    .iter()
+                    .zip(&b.mask)
+                    .filter(|(x, y)| **x > 0 && **y > 0)
+                    .count();
+                let smaller = [&a.mask, &b.mask]
+                    .map(|m| m.iter().filter(|v| **v > 0).count())
+                    .into_iter()
+                    .min()
+                    .unwrap_or(0);
+                if both * 2 > smaller {
+                    return Err(field(
+                        dir.join("annotation.json"),
+                        &format!("masks.{}", b.id),
+                        Some(0),
+                        format!(
+                            "the masks of objects {} and {} share {both} of the smaller's {smaller} pixels: \
+                             each mask must mark its own object",
+                            a.id, b.id
+                        ),
+                    ));
+                }
+            }
+        }
+        // pose tracks only for annotated objects
+        let pdir = dir.join("poses");
+        if pdir.is_dir() {
+            for e in std::fs::read_dir(&pdir).map_err(io_err(&pdir))? {
+                let e = e.map_err(io_err(&pdir))?;
+                let name = e.file_name().to_string_lossy().into_owned();
+                let known = name
+                    .parse::<u32>()
+                    .is_ok_and(|id| annotation.masks.contains_key(&id));
+                if !known {
+                    return Err(field(
+                        pdir.join(&name),
+                        "poses",
+                        None,
+                        format!(
+                            "poses for object {name:?}, which annotation.json's masks do not name"
+                        ),
+                    ));
+                }
+            }
         }
         let read_img_of = |k: &crate::camera::PinholeIntrinsics,
                            rel: &str,

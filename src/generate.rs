@@ -529,6 +529,7 @@ pub fn run_claimed(
     let mut demos = Vec::new();
     let mut sparse_frames = 0u64;
     let mut previews = Vec::new();
+    let mut preview_layouts: Vec<usize> = Vec::new();
     let threads = rayon::current_num_threads().max(1);
     let batch = pipe.opts.batch.max(threads);
     let mut done = 0;
@@ -550,7 +551,10 @@ pub fn run_claimed(
                         write_demo_mcap(pipe, dir, demos.len(), &g)?;
                     }
                     write_s += tw.elapsed().as_secs_f64();
-                    if previews.len() < 8 {
+                    // the first demo of each of the first 8 layouts written
+                    let layout = g.demo.spec.layout;
+                    if previews.len() < 8 && !preview_layouts.contains(&layout) {
+                        preview_layouts.push(layout);
                         previews.push(g.points[..n * 6].to_vec());
                     }
                     sparse_frames += g.sparse_frames as u64;

@@ -326,6 +326,8 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_message(format!("generating {}", task.name));
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut last_tenth = 0;
     let mut report = run_claimed(
         &pipe,
         claim,
@@ -333,7 +335,12 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
         Some(task.name.clone()),
         |done, total| {
             bar.set_length(total as u64);
-            bar.set_position(done as u64)
+            bar.set_position(done as u64);
+            // the bar draws only on a terminal: a log gets a line per tenth
+            if !terminal && (done * 10 / total.max(1) > last_tenth || done == total) {
+                last_tenth = done * 10 / total.max(1);
+                eprintln!("generating {}: {done}/{total} demos", task.name);
+            }
         },
     )
     .map_err(cli_error)?;

@@ -27,8 +27,10 @@
 //! bundles), [`parse`] (source pre-processing), [`augment`] (backtracking,
 //! sampling, motion planning, observation synthesis), [`dataset`] (iDP3
 //! zarr, state layout, preview), [`generate`] (the pipeline), [`eval`]
-//! (fidelity against the sim) and [`policy`] (so far the DDIM sampler and
-//! the normalizer).
+//! (fidelity against the sim), [`policy`] (iDP3 inference: the model
+//! directory, the ONNX Runtime and tract backends, full- and weight-only
+//! reduced-precision UNets, the DDIM sampler, the normalizers and the
+//! observation history) and [`interrupt`] (cooperative Ctrl-C).
 //!
 //! Frame naming: a transform is `a_from_b: Isometry3<f64>` mapping
 //! coordinates in frame `b` to frame `a`, so `a_from_c = a_from_b * b_from_c`.

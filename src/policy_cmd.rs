@@ -6,7 +6,7 @@ use anyhow::{Context, anyhow};
 use clap::{Args, Subcommand};
 use r2rgen::camera::{CameraAwareProcessor, DepthImage};
 use r2rgen::dataset::{Rotation, StateLayout};
-use r2rgen::policy::{BackendKind, LoadOptions, Policy, PolicyError, Precision};
+use r2rgen::policy::{BackendKind, LoadOptions, Policy, PolicyError, PolicySpec, Precision};
 use r2rgen::robot::builtin_rig;
 use r2rgen::source::Bundle;
 
@@ -122,8 +122,26 @@ fn range(v: &[f32]) -> [f32; 2] {
 }
 
 fn info(a: &InfoArgs) -> anyhow::Result<()> {
-    let p = load(&a.model, &a.backend)?;
-    let s = p.spec();
+    // the description comes from policy.json; the graphs are loaded and
+    // checked against it when the runtime is there, and when it is not
+    // (e.g. on a training machine) the model is still described
+    let (spec, backend, threads) = match Policy::load(&a.model, a.backend.options()?) {
+        Ok(p) => (
+            p.spec().clone(),
+            serde_json::Value::from(p.backend().describe()),
+            serde_json::Value::from(p.backend().threads()),
+        ),
+        Err(e @ (PolicyError::OrtLibrary { .. } | PolicyError::Runtime { .. })) => {
+            eprintln!("note: {e}; the model is described from policy.json, its graphs unchecked");
+            (
+                PolicySpec::load(&a.model).map_err(user)?,
+                serde_json::Value::Null,
+                serde_json::Value::Null,
+            )
+        }
+        Err(e) => return Err(user(e)),
+    };
+    let s = &spec;
     // the raw range that maps to [-1, 1]: x = (n - offset) / scale
     let raw = |n: &r2rgen::policy::AffineSpec| -> Vec<[f32; 2]> {
         n.scale
@@ -139,8 +157,8 @@ fn info(a: &InfoArgs) -> anyhow::Result<()> {
         "model": a.model,
         "source": s.source,
         "parameters": s.parameters,
-        "backend": p.backend().describe(),
-        "threads": p.backend().threads(),
+        "backend": backend,
+        "threads": threads,
         "n_obs_steps": s.n_obs_steps,
         "horizon": s.horizon,
         "n_action_steps": s.n_action_steps,

@@ -427,3 +427,21 @@ fn policy_info_run_and_their_errors() {
     let (code, _, err) = r2rgen(&["policy", "bench", model, "--runs", "3"]);
     assert_eq!(code, 2, "{err}");
 }
+
+#[test]
+fn policy_info_describes_a_model_without_the_onnx_runtime() {
+    let out = Command::new(env!("CARGO_BIN_EXE_r2rgen"))
+        .args(["policy", "info"])
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny_ur5e"))
+        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("graphs unchecked"), "{err}");
+    let v = json(&String::from_utf8_lossy(&out.stdout));
+    assert_eq!(v["backend"], serde_json::Value::Null);
+    assert_eq!(v["horizon"], 16);
+    assert_eq!(v["state_dim"], 7);
+    assert_eq!(v["reduced"]["int8"]["bits"], 8);
+}

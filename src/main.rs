@@ -910,9 +910,33 @@ fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
     }))
 }
 
+/// `inspect` on a generated dataset: shapes, episodes, per-column ranges,
+/// and the iDP3 / DP3 task-config `shape_meta` that trains on it.
+fn inspect_dataset(dir: &std::path::Path) -> anyhow::Result<()> {
+    let s = r2rgen::dataset::zarr::summarize(dir).map_err(user)?;
+    let yaml = format!(
+        "shape_meta:\n  obs:\n    point_cloud:\n      shape: [{}, {}]\n      type: point_cloud\n    agent_pos:\n      shape: [{}]\n      type: low_dim\n  action:\n    shape: [{}]\n",
+        s.point_cloud[0], s.point_cloud[1], s.dims, s.dims
+    );
+    eprintln!(
+        "{}: {} episodes, {} frames; for the official iDP3 / DP3 training code, the task yaml's\n{yaml}",
+        dir.display(),
+        s.episodes,
+        s.frames
+    );
+    print_json(&serde_json::json!({
+        "dataset": dir,
+        "summary": s,
+        "idp3_shape_meta": yaml,
+    }))
+}
+
 fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
     use r2rgen::sim::preview;
     use r2rgen::source::Bundle;
+    if args.dir.join("data/state/.zarray").is_file() {
+        return inspect_dataset(&args.dir);
+    }
     let b = Bundle::read(&args.dir).map_err(user)?;
     // exactly what generate checks before it starts
     generate_cmd::validate_bundle(&b, &args.dir, None)?;

@@ -101,6 +101,40 @@ fn force_replaces_only_a_dataset_r2rgen_wrote() {
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["format"], "r2rgen-dataset");
+    // inspect reads it as a training script would: shapes, ranges, shape_meta
+    let o = bin()
+        .current_dir(d)
+        .args(["inspect", "generated/src_seed0.zarr"])
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["summary"]["frames"], report["frames"]);
+    assert_eq!(v["summary"]["episodes"], report["written"]);
+    assert_eq!(v["summary"]["dims"], 7);
+    assert_eq!(v["summary"]["point_cloud"], serde_json::json!([4096, 6]));
+    let shape_meta = v["idp3_shape_meta"].as_str().unwrap();
+    assert!(
+        shape_meta.contains("agent_pos:\n      shape: [7]"),
+        "{shape_meta}"
+    );
+    assert!(
+        shape_meta.contains("action:\n    shape: [7]"),
+        "{shape_meta}"
+    );
+    for col in 3..6 {
+        let r = &v["summary"]["state_range"][col];
+        let (lo, hi) = (r[0].as_f64().unwrap(), r[1].as_f64().unwrap());
+        assert!(
+            lo <= hi && lo > -2.9 && hi < 2.9,
+            "rotvec column {col}: {lo}..{hi}"
+        );
+    }
     let (code, err) = r2rgen_in(d, &args);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("already exists"), "{err}");

@@ -631,3 +631,76 @@ pub fn blosc_reference(dataset: &Path) -> Result<BloscReference, ZarrError> {
         seconds,
     })
 }
+
+/// What a training script needs to know of a written dataset: its shapes,
+/// episodes and the per-column range of the state and action rows (the
+/// limits normalizer's input).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct DatasetSummary {
+    /// Frames (rows of every array).
+    pub frames: u64,
+    /// Episodes (`meta/episode_ends`).
+    pub episodes: usize,
+    /// `data/point_cloud` per frame: points × 6 (x, y, z, r, g, b).
+    pub point_cloud: [u64; 2],
+    /// State and action columns.
+    pub dims: u64,
+    /// Per state column `[min, max]`.
+    pub state_range: Vec<[f32; 2]>,
+    /// Per action column `[min, max]`.
+    pub action_range: Vec<[f32; 2]>,
+}
+
+/// Reads the shapes, the episode ends and the state/action columns of the
+/// iDP3 zarr at `dataset` (the point clouds are not read).
+pub fn summarize(dataset: &Path) -> Result<DatasetSummary, ZarrError> {
+    let disk = Arc::new(FilesystemStore::new(dataset).map_err(|e| zerr("store", e))?);
+    let cols = |name: &str| -> Result<(Vec<u64>, Vec<[f32; 2]>), ZarrError> {
+        let array = Array::open(disk.clone(), name).map_err(|e| zerr(name, e))?;
+        let shape = array.shape().to_vec();
+        let d = shape.get(1).copied().unwrap_or(0) as usize;
+        let mut range = vec![[f32::INFINITY, f32::NEG_INFINITY]; d];
+        let frames = shape.first().copied().unwrap_or(0);
+        for c in 0..frames.div_ceil(CHUNK_FRAMES as u64) {
+            let data: Vec<f32> = array.retrieve_chunk(&[c, 0]).map_err(|e| zerr(name, e))?;
+            // the last chunk is padded past the frame count
+            let rows = (frames - c * CHUNK_FRAMES as u64).min(CHUNK_FRAMES as u64) as usize;
+            for row in data.chunks(d.max(1)).take(rows) {
+                for (r, v) in range.iter_mut().zip(row) {
+                    r[0] = r[0].min(*v);
+                    r[1] = r[1].max(*v);
+                }
+            }
+        }
+        Ok((shape, range))
+    };
+    let (state_shape, state_range) = cols("/data/state")?;
+    let (action_shape, action_range) = cols("/data/action")?;
+    let points = Array::open(disk.clone(), "/data/point_cloud")
+        .map_err(|e| zerr("/data/point_cloud", e))?
+        .shape()
+        .to_vec();
+    let ends = Array::open(disk.clone(), "/meta/episode_ends")
+        .map_err(|e| zerr("/meta/episode_ends", e))?
+        .shape()
+        .to_vec();
+    if state_shape != action_shape || points.first() != state_shape.first() {
+        return Err(ZarrError::Zarr {
+            path: "/data".into(),
+            what: format!(
+                "arrays disagree on the frame count: point_cloud {points:?}, state {state_shape:?}, action {action_shape:?}"
+            ),
+        });
+    }
+    Ok(DatasetSummary {
+        frames: state_shape.first().copied().unwrap_or(0),
+        episodes: ends.first().copied().unwrap_or(0) as usize,
+        point_cloud: [
+            points.get(1).copied().unwrap_or(0),
+            points.get(2).copied().unwrap_or(0),
+        ],
+        dims: state_shape.get(1).copied().unwrap_or(0),
+        state_range,
+        action_range,
+    })
+}

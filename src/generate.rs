@@ -86,6 +86,9 @@ pub struct GenerateOptions {
     /// The fill mode, overriding the deployment camera profile's
     /// `processing.fill` (`None`: the profile's).
     pub fill: Option<FillMode>,
+    /// Seconds the caller spent pre-processing the source (SP), recorded in
+    /// the report's timings as `parse_s`.
+    pub parse_s: Option<f64>,
     /// Also write each written demo as `DIR/demo_NNNN.mcap` (Foxglove
     /// PointCloud + FrameTransforms; [`crate::dataset::mcap`]).
     pub mcap_dir: Option<PathBuf>,
@@ -103,6 +106,7 @@ impl GenerateOptions {
             min_frame_points: 256,
             batch: 8,
             fill: None,
+            parse_s: None,
             mcap_dir: None,
         }
     }
@@ -436,6 +440,25 @@ fn write_demo_mcap(
         .map_err(|e| GenerateError::Source(format!("{}: {e}", path.display())))
 }
 
+/// One written demo's sampled transforms (see [`Report::demo_transforms`]).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DemoTransforms {
+    /// Per skill (time order) `X_i` as `[x, y, yaw]`.
+    pub skills: Vec<[f64; 3]>,
+    /// The base's `X_b` as `[x, y, yaw]`.
+    pub base: [f64; 3],
+}
+
+/// `[x, y, yaw]` of a planar transform (translation in metres, rotation
+/// about the world z axis in radians).
+fn planar(x: &nalgebra::Isometry3<f64>) -> [f64; 3] {
+    [
+        x.translation.x,
+        x.translation.y,
+        x.rotation.euler_angles().2,
+    ]
+}
+
 /// The generation report (`report.json`).
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
@@ -474,12 +497,20 @@ pub struct Report {
     pub ablation: Option<String>,
     /// Fill mode of the camera-aware processing (`shrink` or `expand`).
     pub fill: FillMode,
-    /// Per-stage seconds: wall-clock of the run, and CPU seconds summed over threads.
+    /// Per-stage seconds: `wall_*` and `write_s` are wall-clock; `thread_sum_*`
+    /// are the wall seconds each worker thread spent in the stage, summed
+    /// over threads (so they can exceed the run's wall time); `parse_s` the
+    /// pre-processing (SP) before the run, when the caller timed it.
     pub timings: BTreeMap<String, f64>,
     /// Output frames per wall-clock second (whole run including writing).
     pub frames_per_s: f64,
     /// Layout, perturbation and replay of every written demo, in order.
     pub demos: Vec<[usize; 3]>,
+    /// The sampled transforms of every written demo, in order: per skill
+    /// `X_i` and the base's `X_b`, each as `[x m, y m, yaw rad]` of a planar
+    /// transform acting on the world (table) frame from the left
+    /// (`world_from_ee_hat = X_i * world_from_ee`).
+    pub demo_transforms: Vec<DemoTransforms>,
     /// Written frames whose cloud has fewer than `min_frame_points` real
     /// points (zero padding fills the rest), and that threshold.
     pub sparse_frames: u64,
@@ -528,6 +559,7 @@ pub fn run_claimed(
     let (mut cap_s, mut down_s) = (0.0, 0.0);
     let mut demos = Vec::new();
     let mut sparse_frames = 0u64;
+    let mut demo_transforms = Vec::new();
     let mut previews = Vec::new();
     let mut preview_layouts: Vec<usize> = Vec::new();
     let threads = rayon::current_num_threads().max(1);
@@ -558,6 +590,10 @@ pub fn run_claimed(
                         previews.push(g.points[..n * 6].to_vec());
                     }
                     sparse_frames += g.sparse_frames as u64;
+                    demo_transforms.push(DemoTransforms {
+                        skills: g.demo.spec.skill_x.iter().map(planar).collect(),
+                        base: planar(&g.demo.spec.base_x),
+                    });
                     demos.push([
                         g.demo.spec.layout,
                         g.demo.spec.perturbation,
@@ -617,16 +653,19 @@ pub fn run_claimed(
     let total = t_start.elapsed().as_secs_f64();
     let mut timings = BTreeMap::new();
     timings.insert("wall_total_s".to_string(), total);
-    timings.insert("cpu_augment_s".to_string(), aug_s);
-    timings.insert("cpu_observe_s".to_string(), obs_s);
-    timings.insert("cpu_observe_cap_s".to_string(), cap_s);
-    timings.insert("cpu_observe_downsample_s".to_string(), down_s);
+    timings.insert("thread_sum_augment_s".to_string(), aug_s);
+    timings.insert("thread_sum_observe_s".to_string(), obs_s);
+    timings.insert("thread_sum_observe_cap_s".to_string(), cap_s);
+    timings.insert("thread_sum_observe_downsample_s".to_string(), down_s);
     timings.insert(
-        "cpu_observe_scene_s".to_string(),
+        "thread_sum_observe_scene_s".to_string(),
         (obs_s - cap_s - down_s).max(0.0),
     );
     timings.insert("write_s".to_string(), write_s);
     timings.insert("threads".to_string(), threads as f64);
+    if let Some(p) = pipe.opts.parse_s {
+        timings.insert("parse_s".to_string(), p);
+    }
     let mut report = Report {
         format: crate::dataset::zarr::DATASET_FORMAT.to_string(),
         dataset: out.to_path_buf(),
@@ -648,6 +687,7 @@ pub fn run_claimed(
         timings,
         frames_per_s: frames as f64 / total.max(1e-9),
         demos,
+        demo_transforms,
         sparse_frames,
         min_frame_points: pipe.opts.min_frame_points,
     };

@@ -317,6 +317,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     let tp = std::time::Instant::now();
     let src = ParsedSource::new(&bundle, rig, &parse_opts).map_err(user)?;
     let parse_s = tp.elapsed().as_secs_f64();
+    gen_opts.parse_s = Some(parse_s);
     let pipe = Pipeline::new(&src, gen_opts).map_err(user)?;
     print_expected_size(&pipe, &src);
     // the length arrives with the first progress call (run samples the specs)
@@ -328,7 +329,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     bar.set_message(format!("generating {}", task.name));
     let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut last_tenth = 0;
-    let mut report = run_claimed(
+    let report = run_claimed(
         &pipe,
         claim,
         args.ablate.clone(),
@@ -345,7 +346,6 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     )
     .map_err(cli_error)?;
     bar.finish_and_clear();
-    report.timings.insert("parse_s".into(), parse_s);
     if report.sparse_frames > 0 {
         eprintln!(
             "note: {} of {} frames have fewer than {} real points (the rest of each cloud is zero padding; report.json sparse_frames)",
@@ -721,19 +721,25 @@ pub fn bench_generate(args: &BenchGenerateArgs) -> anyhow::Result<()> {
         );
         println!("  parse (SP)            {parse_s:>8.3} s wall");
         println!("  planner setup         {setup_s:>8.3} s wall");
-        println!("  augmentation          {:>8.3} s CPU", t("cpu_augment_s"));
-        println!("  observation           {:>8.3} s CPU", t("cpu_observe_s"));
         println!(
-            "    scene assembly      {:>8.3} s CPU (environment, objects, URDF arm cloud)",
-            t("cpu_observe_scene_s")
+            "  augmentation          {:>8.3} s summed over threads",
+            t("thread_sum_augment_s")
         );
         println!(
-            "    CAP                 {:>8.3} s CPU (project, crop, z-buffer, fill)",
-            t("cpu_observe_cap_s")
+            "  observation           {:>8.3} s summed over threads",
+            t("thread_sum_observe_s")
         );
         println!(
-            "    downsampling        {:>8.3} s CPU (near/far, voxel, N points)",
-            t("cpu_observe_downsample_s")
+            "    scene assembly      {:>8.3} s summed over threads (environment, objects, URDF arm cloud)",
+            t("thread_sum_observe_scene_s")
+        );
+        println!(
+            "    CAP                 {:>8.3} s summed over threads (project, crop, z-buffer, fill)",
+            t("thread_sum_observe_cap_s")
+        );
+        println!(
+            "    downsampling        {:>8.3} s summed over threads (near/far, voxel, N points)",
+            t("thread_sum_observe_downsample_s")
         );
         println!("  zarr writing          {:>8.3} s wall", t("write_s"));
         println!(

@@ -101,6 +101,11 @@ fn force_replaces_only_a_dataset_r2rgen_wrote() {
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["format"], "r2rgen-dataset");
+    let written = report["written"].as_u64().unwrap() as usize;
+    assert_eq!(report["demo_transforms"].as_array().unwrap().len(), written);
+    assert_eq!(report["demos"].as_array().unwrap().len(), written);
+    assert!(report["timings"]["parse_s"].as_f64().unwrap() > 0.0);
+    assert!(report["timings"]["thread_sum_observe_s"].as_f64().is_some());
     // inspect reads it as a training script would: shapes, ranges, shape_meta
     let o = bin()
         .current_dir(d)

@@ -692,12 +692,11 @@ pub fn run_claimed(
         min_frame_points: pipe.opts.min_frame_points,
     };
     let preview =
-        crate::dataset::preview::preview_png(&previews, n, &pipe.intrinsics).map_err(|what| {
-            GenerateError::Output {
+        crate::dataset::preview::preview_png(&previews, &preview_layouts, n, &pipe.intrinsics)
+            .map_err(|what| GenerateError::Output {
                 path: out.join("preview.png"),
                 what,
-            }
-        })?;
+            })?;
     let tw = Instant::now();
     let json = |r: &Report| serde_json::to_vec_pretty(r).unwrap_or_default();
     let extras = [("report.json", json(&report)), ("preview.png", preview)];

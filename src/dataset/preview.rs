@@ -10,6 +10,7 @@ use crate::source::image::{PngKind, encode_png};
 /// camera frame, rgb 0–255).
 pub fn preview_png(
     clouds: &[Vec<f32>],
+    labels: &[usize],
     n: usize,
     k: &PinholeIntrinsics,
 ) -> Result<Vec<u8>, String> {
@@ -48,5 +49,77 @@ pub fn preview_png(
             }
         }
     }
+    for (i, label) in labels.iter().enumerate().take(clouds.len()) {
+        let (ox, oy) = ((i % 4) * tw, (i / 4) * th);
+        draw_label(&mut img, w, ox + 6, oy + 6, &format!("L{label}"));
+    }
     encode_png(w as u32, h as u32, PngKind::Rgb8, &img)
+}
+
+/// 3×5 pixel glyphs, rows top to bottom, 3 bits a row (MSB left): `0`–`9`, then `L`.
+const GLYPHS: [[u8; 5]; 11] = [
+    [0b111, 0b101, 0b101, 0b101, 0b111],
+    [0b010, 0b110, 0b010, 0b010, 0b111],
+    [0b111, 0b001, 0b111, 0b100, 0b111],
+    [0b111, 0b001, 0b111, 0b001, 0b111],
+    [0b101, 0b101, 0b111, 0b001, 0b001],
+    [0b111, 0b100, 0b111, 0b001, 0b111],
+    [0b111, 0b100, 0b111, 0b101, 0b111],
+    [0b111, 0b001, 0b010, 0b010, 0b010],
+    [0b111, 0b101, 0b111, 0b101, 0b111],
+    [0b111, 0b101, 0b111, 0b001, 0b111],
+    [0b100, 0b100, 0b100, 0b100, 0b111],
+];
+
+/// Draws `text` (digits and `L`) in white at 3× scale with its top-left at
+/// (`x`, `y`) of an RGB image `w` pixels wide; what falls outside is skipped.
+fn draw_label(img: &mut [u8], w: usize, x: usize, y: usize, text: &str) {
+    const S: usize = 3;
+    let h = img.len() / 3 / w.max(1);
+    for (k, c) in text.chars().enumerate() {
+        let g = match c {
+            '0'..='9' => GLYPHS[c as usize - '0' as usize],
+            'L' => GLYPHS[10],
+            _ => continue,
+        };
+        let gx = x + k * 4 * S;
+        for (r, bits) in g.iter().enumerate() {
+            for col in 0..3 {
+                if bits >> (2 - col) & 1 == 0 {
+                    continue;
+                }
+                for dy in 0..S {
+                    for dx in 0..S {
+                        let (px, py) = (gx + col * S + dx, y + r * S + dy);
+                        if px < w && py < h {
+                            let j = (py * w + px) * 3;
+                            img[j..j + 3].copy_from_slice(&[255, 255, 255]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_label_draws_its_glyphs_at_three_times_scale_and_clips_at_the_edge() {
+        let (w, h) = (40, 20);
+        let mut img = vec![0u8; w * h * 3];
+        draw_label(&mut img, w, 1, 1, "L1");
+        let white = img.chunks(3).filter(|p| p == &[255, 255, 255]).count();
+        // L: 7 set bits, 1: 8 set bits, each 3 × 3 pixels
+        assert_eq!(white, (7 + 8) * 9);
+        // the L's bottom bar spans x = 1..10 at y = 13..16
+        let at = |x: usize, y: usize| img[(y * w + x) * 3] == 255;
+        assert!(at(1, 13) && at(9, 15) && !at(10, 13) && !at(4, 1));
+        // near the right edge nothing is written out of bounds
+        let mut img = vec![0u8; w * h * 3];
+        draw_label(&mut img, w, 35, 15, "L88");
+        assert!(img.chunks(3).any(|p| p == [255, 255, 255]));
+    }
 }

@@ -550,6 +550,10 @@ fn fidelity_rows(
             task.name,
             ablation.as_deref().unwrap_or("full")
         ));
+        let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+        let finished = std::sync::atomic::AtomicUsize::new(0);
+        let total = specs.len().max(1);
+        let label = format!("{} {}", task.name, ablation.as_deref().unwrap_or("full"));
         // demos are independent: one observer per worker thread, results
         // in spec order
         use rayon::prelude::*;
@@ -564,6 +568,11 @@ fn fidelity_rows(
                         Err(r) => Err(r.name()),
                     };
                     bar.inc(1);
+                    // the bar draws only on a terminal: a log gets a line per tenth
+                    let done = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                    if !terminal && (done * 10 / total) > ((done - 1) * 10 / total) {
+                        eprintln!("{label}: {done}/{total} demos");
+                    }
                     Ok(r)
                 },
             )

@@ -30,11 +30,21 @@ fn bundle() -> tempfile::TempDir {
     dir
 }
 
+/// The reader's error for a broken bundle, after checking that the CLI
+/// refuses it the same way: exit 2 and that one line on stderr.
 fn read_err(dir: &Path) -> String {
-    match Bundle::read(dir) {
+    let e = match Bundle::read(dir) {
         Ok(_) => panic!("{}: a broken bundle was accepted", dir.display()),
         Err(e) => e.to_string(),
-    }
+    };
+    let (code, err) = cli(&["inspect", dir.to_str().unwrap()]);
+    assert_eq!(code, 2, "inspect: {err}");
+    assert_eq!(
+        err.trim_end(),
+        format!("error: {e}"),
+        "one line naming file and field"
+    );
+    e
 }
 
 #[test]

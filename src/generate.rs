@@ -210,9 +210,8 @@ impl<'a> Pipeline<'a> {
             .rig
             .arms
             .iter()
-            .map(|a| a.chain.fk(&a.home).map(|p| p.rotation))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| GenerateError::Source(e.to_string()))?;
+            .map(|a| a.home_base_from_ee().rotation)
+            .collect();
         let mut processing = profile.processing();
         if let Some(f) = opts.fill {
             processing.fill = f;

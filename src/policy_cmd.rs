@@ -204,9 +204,8 @@ fn run(a: &RunArgs) -> anyhow::Result<()> {
     let home = rig
         .arms
         .iter()
-        .map(|arm| arm.chain.fk(&arm.home).map(|p| p.rotation))
-        .collect::<Result<Vec<_>, _>>()
-        .context("home pose")?;
+        .map(|arm| arm.home_base_from_ee().rotation)
+        .collect();
     let layout = StateLayout { rotation, home };
     if layout.dims() != spec.state_dim || layout.dims() != spec.action_dim {
         return Err(user(anyhow!(

@@ -144,10 +144,36 @@ fn force_replaces_only_a_dataset_r2rgen_wrote() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("already exists"), "{err}");
     std::fs::write(out.join("marker"), "old").unwrap();
-    let (code, err) = r2rgen_in(d, &[&args[..], &["--force"]].concat());
+    // the replacement is written in another rotation layout: --rotation
+    // reaches the rows (3 + 6 + 1 columns) and the shape_meta
+    let (code, err) = r2rgen_in(
+        d,
+        &[&args[..], &["--force", "--rotation", "rot6d"]].concat(),
+    );
     assert_eq!(code, 0, "{err}");
     assert!(!out.join("marker").exists(), "the old dataset was replaced");
     assert!(out.join("report.json").is_file());
+    let o = bin()
+        .current_dir(d)
+        .args(["inspect", "generated/src_seed0.zarr"])
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["summary"]["dims"], 10, "{v}");
+    for col in 3..9 {
+        let r = &v["summary"]["state_range"][col];
+        let (lo, hi) = (r[0].as_f64().unwrap(), r[1].as_f64().unwrap());
+        assert!(
+            lo >= -1.0001 && hi <= 1.0001,
+            "rot6d column {col}: {lo}..{hi}"
+        );
+    }
+    let (code, err) = r2rgen_in(
+        d,
+        &[&args[..], &["--force", "--rotation", "euler"]].concat(),
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("euler"), "{err}");
     assert!(
         leftovers(&d.join("generated")).is_empty(),
         "{:?}",

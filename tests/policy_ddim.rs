@@ -205,4 +205,36 @@ fn limits_normalizer_maps_to_unit_range_and_back_and_refuses_nan() {
         "length not a multiple of the dimension"
     );
     assert!(Normalizer::from_limits(&[1.0], &[0.0]).is_err());
+    // a non-finite limit on either side, in any one dimension, is refused
+    for (lo, hi) in [
+        ([0.0f32, f32::NAN], [1.0f32, 1.0]),
+        ([0.0, 0.0], [1.0, f32::NAN]),
+        ([f32::NEG_INFINITY, 0.0], [1.0, 1.0]),
+        ([0.0, 0.0], [f32::INFINITY, 1.0]),
+    ] {
+        assert!(
+            Normalizer::from_limits(&lo, &hi).is_err(),
+            "{lo:?} {hi:?} accepted"
+        );
+    }
+    assert!(Normalizer::from_limits(&[0.0, 0.0], &[1.0]).is_err());
+}
+
+/// diffusers-style `LinearNormalizer` (range_eps 1e-4, iDP3's fit): a
+/// dimension whose data never varies (min == max, e.g. a gripper that never
+/// moved) is shifted, not scaled, so its value maps to 0 and back; a range
+/// just above the epsilon is still scaled to [-1, 1].
+#[test]
+fn constant_dimensions_are_centred_and_narrow_ones_still_scaled() {
+    let n = Normalizer::from_limits(&[0.04, -1.0, 5.0], &[0.04, -0.9998, 5.00005]).unwrap();
+    let mut x = vec![0.04f32, -1.0, 5.0, 0.05, -0.9998, 5.00005];
+    n.normalize("state", &mut x).unwrap();
+    let want = [0.0f32, -1.0, 0.0, 0.01, 1.0, 0.00005];
+    for (k, (a, b)) in x.iter().zip(want).enumerate() {
+        assert!((a - b).abs() < 2e-3, "column {k}: {x:?}");
+    }
+    n.unnormalize("state", &mut x).unwrap();
+    for (a, b) in x.iter().zip([0.04f32, -1.0, 5.0, 0.05, -0.9998, 5.00005]) {
+        assert!((a - b).abs() < 1e-5, "{x:?}");
+    }
 }

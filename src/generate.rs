@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::augment::{
     AugmentOptions, AugmentedDemo, DemoSpec, DeployCamera, MotionPlanner, Observer, Rejection,
@@ -92,6 +92,80 @@ pub struct GenerateOptions {
     /// Also write each written demo as `DIR/demo_NNNN.mcap` (Foxglove
     /// PointCloud + FrameTransforms; [`crate::dataset::mcap`]).
     pub mcap_dir: Option<PathBuf>,
+    /// Generate only this part of the sample set (`--shard K/N`); the parts
+    /// are joined by [`crate::dataset::merge`].
+    pub shard: Option<Shard>,
+}
+
+/// One of `count` disjoint parts of a run's sample set: part `index`
+/// (0-based) holds the candidates `index·C/count .. (index+1)·C/count` of
+/// the `C` candidates in spec order, so the parts in index order are the
+/// unsharded run's candidates in its order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shard {
+    /// This part, `0..count`.
+    pub index: usize,
+    /// Number of parts, at least 1.
+    pub count: usize,
+}
+
+impl Shard {
+    /// Parses `K/N` (`0 ≤ K < N`, `1 ≤ N ≤ 100000`): the form of a Slurm
+    /// array task id or a Kubernetes completion index over a count.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let (k, n) = s
+            .split_once('/')
+            .ok_or_else(|| format!("{s:?}: expected K/N, e.g. 0/4"))?;
+        let num = |v: &str, what: &str| {
+            v.trim()
+                .parse::<usize>()
+                .map_err(|e| format!("{s:?}: {what} {v:?}: {e}"))
+        };
+        let (index, count) = (num(k, "K")?, num(n, "N")?);
+        if count == 0 || count > 100_000 {
+            return Err(format!("{s:?}: N must be 1..=100000"));
+        }
+        if index >= count {
+            return Err(format!(
+                "{s:?}: K must be below N (parts are numbered 0..N-1)"
+            ));
+        }
+        Ok(Self { index, count })
+    }
+
+    /// The candidate indices of this part among `candidates` in spec order.
+    pub fn range(&self, candidates: usize) -> std::ops::Range<usize> {
+        let at = |k: usize| k * candidates / self.count;
+        at(self.index)..at(self.index + 1)
+    }
+}
+
+/// FNV-1a 64 (a stable, dependency-free fingerprint; not a security hash).
+struct Fnv(u64);
+
+impl Fnv {
+    fn new() -> Self {
+        Self(0xcbf2_9ce4_8422_2325)
+    }
+    fn bytes(&mut self, b: &[u8]) {
+        for x in b {
+            self.0 ^= *x as u64;
+            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    fn f64s(&mut self, v: &[f64]) {
+        for x in v {
+            self.bytes(&x.to_le_bytes());
+        }
+    }
+    fn u64(&mut self, v: u64) {
+        self.bytes(&v.to_le_bytes());
+    }
+    fn iso(&mut self, x: &nalgebra::Isometry3<f64>) {
+        let (t, q) = (x.translation.vector, x.rotation.quaternion());
+        self.f64s(&[t.x, t.y, t.z, q.i, q.j, q.k, q.w]);
+    }
 }
 
 impl GenerateOptions {
@@ -108,6 +182,7 @@ impl GenerateOptions {
             fill: None,
             parse_s: None,
             mcap_dir: None,
+            shard: None,
         }
     }
 }
@@ -181,6 +256,11 @@ impl<'a> Pipeline<'a> {
         if plan.skills.is_empty() {
             return Err(GenerateError::Source(
                 "annotation.json: the demonstration has no skill segment".into(),
+            ));
+        }
+        if opts.shard.is_some() && opts.mcap_dir.is_some() {
+            return Err(GenerateError::Source(
+                "--mcap cannot be combined with --shard: MCAP files are numbered by the demo's place in the whole dataset, which a part does not know; write them from an unsharded run".into(),
             ));
         }
         let planner =
@@ -274,6 +354,44 @@ impl<'a> Pipeline<'a> {
     /// The specs of this run.
     pub fn specs(&self) -> Vec<DemoSpec> {
         sample_specs(self.src, &self.plan, &self.opts.augment)
+    }
+
+    /// A fingerprint (16 hex digits) of everything that makes the rows of
+    /// a candidate: every spec of the whole sample set (indices, sampled
+    /// transforms, observation seeds), the row layout, the points per
+    /// frame, the camera and its processing, the scene parts. The parts of
+    /// one sharded run share it; [`crate::dataset::merge`] refuses parts
+    /// that do not.
+    pub fn sample_digest(&self, specs: &[DemoSpec]) -> String {
+        let mut h = Fnv::new();
+        h.u64(specs.len() as u64);
+        for s in specs {
+            for v in [s.layout, s.perturbation, s.replay, s.skill_x.len()] {
+                h.u64(v as u64);
+            }
+            for x in &s.skill_x {
+                h.iso(x);
+            }
+            h.iso(&s.base_x);
+            h.u64(s.seed);
+        }
+        for home in &self.layout.home {
+            let q = home.quaternion();
+            h.f64s(&[q.i, q.j, q.k, q.w]);
+        }
+        h.bytes(format!("{:?}", self.layout.rotation).as_bytes());
+        h.u64(self.processing.points as u64);
+        h.bytes(self.opts.camera.as_bytes());
+        h.bytes(
+            format!(
+                "{:?}|{:?}|{:?}",
+                self.processing, self.opts.parts, self.intrinsics
+            )
+            .as_bytes(),
+        );
+        h.u64(self.opts.min_frame_points as u64);
+        h.u64(self.src.replays.len() as u64);
+        format!("{:016x}", h.0)
     }
 
     /// Augments one spec (no observation): the trajectory, joints and
@@ -440,7 +558,7 @@ fn write_demo_mcap(
 }
 
 /// One written demo's sampled transforms (see [`Report::demo_transforms`]).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DemoTransforms {
     /// Per skill (time order) `X_i` as `[x, y, yaw]`.
     pub skills: Vec<[f64; 3]>,
@@ -459,7 +577,7 @@ fn planar(x: &nalgebra::Isometry3<f64>) -> [f64; 3] {
 }
 
 /// The generation report (`report.json`).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Report {
     /// Always `"r2rgen-dataset"`: marks a directory this program wrote
     /// (`--force` replaces nothing else).
@@ -515,6 +633,15 @@ pub struct Report {
     pub sparse_frames: u64,
     /// The threshold of `sparse_frames`.
     pub min_frame_points: usize,
+    /// The deployment camera's pinhole intrinsics (pixels), the model of
+    /// the image the clouds were cut from; the clouds are in its optical
+    /// frame (`cam`).
+    pub intrinsics: PinholeIntrinsics,
+    /// The part of a sharded run (`--shard K/N`), `null` for a whole run
+    /// (and for a merged one, which equals it).
+    pub shard: Option<Shard>,
+    /// [`Pipeline::sample_digest`] of the run's whole sample set.
+    pub sample_digest: String,
 }
 
 /// Runs the pipeline into `out` (a `.zarr` directory that must not exist,
@@ -545,7 +672,12 @@ pub fn run_claimed(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Report, GenerateError> {
     let t_start = Instant::now();
-    let specs = pipe.specs();
+    let all_specs = pipe.specs();
+    let sample_digest = pipe.sample_digest(&all_specs);
+    let specs = match pipe.opts.shard {
+        Some(shard) => &all_specs[shard.range(all_specs.len())],
+        None => &all_specs[..],
+    };
     let n = pipe.processing.points;
     let out = claim.path().to_path_buf();
     let out = out.as_path();
@@ -637,7 +769,9 @@ pub fn run_claimed(
     }
     let frames = writer.frames();
     let written = writer.episodes();
-    if written == 0 {
+    // a part may hold no demo (every candidate of it rejected, or none at
+    // all); the merge of all parts is where "no demo" is an error
+    if written == 0 && pipe.opts.shard.is_none() {
         let mut top: Vec<(&String, &usize)> = rejected.iter().filter(|(_, n)| **n > 0).collect();
         top.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
         return Err(GenerateError::NoDemo {
@@ -689,6 +823,9 @@ pub fn run_claimed(
         demo_transforms,
         sparse_frames,
         min_frame_points: pipe.opts.min_frame_points,
+        intrinsics: pipe.intrinsics,
+        shard: pipe.opts.shard,
+        sample_digest,
     };
     let preview =
         crate::dataset::preview::preview_png(&previews, &preview_layouts, n, &pipe.intrinsics)

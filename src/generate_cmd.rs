@@ -9,7 +9,7 @@ use r2rgen::augment::{AugmentOptions, Workspace};
 use r2rgen::camera::FillMode;
 use r2rgen::dataset::Rotation;
 use r2rgen::dataset::zarr::OutputClaim;
-use r2rgen::generate::{GenerateOptions, Pipeline, run, run_claimed};
+use r2rgen::generate::{GenerateOptions, Pipeline, Shard, run, run_claimed};
 use r2rgen::parse::{ParseOptions, ParsedSource};
 use r2rgen::robot::builtin_rig;
 use r2rgen::sim::task::TaskSpec;
@@ -59,6 +59,64 @@ pub struct GenerateArgs {
     /// Also write every written demo as DIR/demo_NNNN.mcap (Foxglove: /points PointCloud, /tf FrameTransforms, /row state+action).
     #[arg(long, value_name = "DIR")]
     pub mcap: Option<PathBuf>,
+    /// Write only part K (0-based) of N disjoint parts of the sample set
+    /// (a Slurm array task id or a Kubernetes completion index); join the
+    /// parts with `r2rgen dataset merge`. Default output: ..._shardKofN.zarr.
+    #[arg(long, value_name = "K/N")]
+    pub shard: Option<String>,
+}
+
+/// `r2rgen dataset merge` arguments.
+#[derive(Args)]
+pub struct MergeArgs {
+    /// Output dataset directory (.zarr); refused if it exists, unless --force
+    /// and it is a dataset r2rgen wrote.
+    pub out: PathBuf,
+    /// The parts (`generate --shard K/N` outputs), in any order: every K of 0..N once.
+    #[arg(required = true)]
+    pub parts: Vec<PathBuf>,
+    /// Replace an existing output.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// `r2rgen dataset merge`: joins the parts of a sharded run.
+pub fn merge(args: &MergeArgs) -> anyhow::Result<()> {
+    use r2rgen::dataset::merge::MergeError;
+    let t0 = std::time::Instant::now();
+    let claim = OutputClaim::new(&args.out, args.force)
+        .map_err(|e| if e.is_user_error() { user(e) } else { e.into() })?;
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("merging [{bar:30}] {pos}/{len} demos ({eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut last_tenth = 0;
+    let report = r2rgen::dataset::merge::merge(&args.parts, claim, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+        if !terminal && (done * 10 / total.max(1) > last_tenth || done == total) {
+            last_tenth = done * 10 / total.max(1);
+            eprintln!("merging: {done}/{total} demos");
+        }
+    })
+    .map_err(|e| match e {
+        MergeError::Interrupted => crate::interrupted(),
+        e if e.is_user_error() => user(e),
+        e => e.into(),
+    })?;
+    bar.finish_and_clear();
+    eprintln!(
+        "merged {} parts: {} demos ({} frames) of {} candidates into {} in {:.1} s",
+        args.parts.len(),
+        report.written,
+        report.frames,
+        report.candidates,
+        args.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    print_json(&report)
 }
 
 /// Loads a task by built-in name or TOML path.
@@ -141,12 +199,16 @@ fn parse_fill(s: Option<&str>) -> anyhow::Result<Option<FillMode>> {
 /// it is the default job's own), `generated/NAME_seedS.zarr` after the
 /// source directory's name for `--source` (refused when it exists unless
 /// `--force`, so two sources never overwrite each other).
-fn output_of(args: &GenerateArgs) -> anyhow::Result<(PathBuf, bool)> {
+fn output_of(args: &GenerateArgs, shard: Option<Shard>) -> anyhow::Result<(PathBuf, bool)> {
+    let part = shard.map_or(String::new(), |s| format!("_shard{}of{}", s.index, s.count));
     let out = match (&args.out, &args.source) {
         (Some(o), _) => return Ok((o.clone(), args.force)),
         (None, None) => {
             return Ok((
-                PathBuf::from(format!("generated/place_bottle_seed{}.zarr", args.seed)),
+                PathBuf::from(format!(
+                    "generated/place_bottle_seed{}{part}.zarr",
+                    args.seed
+                )),
                 true,
             ));
         }
@@ -166,7 +228,7 @@ fn output_of(args: &GenerateArgs) -> anyhow::Result<(PathBuf, bool)> {
                     }
                 })
                 .collect();
-            PathBuf::from(format!("generated/{name}_seed{}.zarr", args.seed))
+            PathBuf::from(format!("generated/{name}_seed{}{part}.zarr", args.seed))
         }
     };
     Ok((out, args.force))
@@ -264,8 +326,19 @@ pub fn validate_bundle(
 pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     check_layouts(args.layouts)?;
+    let shard = args
+        .shard
+        .as_deref()
+        .map(Shard::parse)
+        .transpose()
+        .map_err(|e| user(anyhow!("--shard {e}")))?;
+    if shard.is_some() && args.mcap.is_some() {
+        return Err(user(anyhow!(
+            "--mcap cannot be combined with --shard: MCAP files are numbered by the demo's place in the whole dataset, which a part does not know"
+        )));
+    }
     // the output is checked and locked before any work
-    let (out, replace) = output_of(args)?;
+    let (out, replace) = output_of(args, shard)?;
     if let Some(src) = &args.source {
         check_apart(&out, src)?;
     }
@@ -312,6 +385,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     );
     gen_opts.rotation = rotation;
     gen_opts.mcap_dir = args.mcap.clone();
+    gen_opts.shard = shard;
     gen_opts.fill = parse_fill(args.fill.as_deref())?;
     apply_ablation(args.ablate.as_deref(), &mut parse_opts, &mut gen_opts)?;
     let tp = std::time::Instant::now();

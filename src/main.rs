@@ -42,12 +42,21 @@ enum Command {
     Eval(EvalCmd),
     /// Summarize a source bundle (and optionally write a PNG of a frame).
     Inspect(InspectArgs),
+    /// Generated datasets: join the parts of a sharded run.
+    #[command(subcommand)]
+    Dataset(DatasetCmd),
     /// Benchmarks that print figures.
     #[command(subcommand)]
     Bench(BenchCmd),
     /// iDP3 policies exported by tools/idp3_export.py: describe, run on a bundle, benchmark.
     #[command(subcommand)]
     Policy(policy_cmd::PolicyCmd),
+}
+
+#[derive(Subcommand)]
+enum DatasetCmd {
+    /// Join the parts of `generate --shard K/N` (every K once, any order) into the dataset the unsharded run writes.
+    Merge(generate_cmd::MergeArgs),
 }
 
 #[derive(Subcommand)]
@@ -292,6 +301,7 @@ fn main() -> ExitCode {
         Command::Sim(SimCmd::Replay(args)) => sim_replay(&args),
         Command::Inspect(args) => inspect(&args),
         Command::Generate(args) => generate_cmd::generate(&args),
+        Command::Dataset(DatasetCmd::Merge(args)) => generate_cmd::merge(&args),
         Command::Eval(EvalCmd::Fidelity(args)) => generate_cmd::eval_fidelity(&args),
         Command::Bench(BenchCmd::Generate(args)) => generate_cmd::bench_generate(&args),
         Command::Policy(cmd) => policy_cmd::policy(&cmd),

@@ -26,6 +26,7 @@
 //! TCP (the next frame's) and the commanded gripper width.
 
 pub mod mcap;
+pub mod merge;
 pub mod preview;
 pub mod zarr;
 

@@ -704,3 +704,176 @@ pub fn summarize(dataset: &Path) -> Result<DatasetSummary, ZarrError> {
         action_range,
     })
 }
+
+/// One episode's rows read back from a dataset (see [`DatasetReader`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRows {
+    /// Frames of the episode.
+    pub frames: usize,
+    /// `frames × N × 6` point rows (x, y, z metres in the camera frame, r, g, b 0-255).
+    pub points: Vec<f32>,
+    /// `frames × D` state rows.
+    pub state: Vec<f32>,
+    /// `frames × D` action rows.
+    pub action: Vec<f32>,
+}
+
+/// An iDP3 zarr opened for reading episode by episode, its shapes and
+/// episode ends checked against each other.
+pub struct DatasetReader {
+    dir: PathBuf,
+    points: Array<FilesystemStore>,
+    state: Array<FilesystemStore>,
+    action: Array<FilesystemStore>,
+    /// `meta/episode_ends`: the exclusive end frame of each episode.
+    pub episode_ends: Vec<i64>,
+    /// Points per frame (`N` of `data/point_cloud`).
+    pub points_per_frame: u64,
+    /// State/action columns (`D`).
+    pub dims: u64,
+    /// Frames (`T`).
+    pub frames: u64,
+}
+
+impl std::fmt::Debug for DatasetReader {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DatasetReader")
+            .field("dir", &self.dir)
+            .field("frames", &self.frames)
+            .field("episodes", &self.episode_ends.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl DatasetReader {
+    /// Opens the dataset at `dir`: `data/point_cloud` (T, N, 6),
+    /// `data/state` and `data/action` (T, D), `meta/episode_ends` (E,)
+    /// strictly increasing from above 0 to T. Errors name the array.
+    pub fn open(dir: &Path) -> Result<Self, ZarrError> {
+        let err = |name: &str, what: String| ZarrError::Zarr {
+            path: format!("{}/{}", dir.display(), name.trim_start_matches('/')),
+            what,
+        };
+        let disk = Arc::new(FilesystemStore::new(dir).map_err(|e| err("", e.to_string()))?);
+        let open =
+            |name: &str| Array::open(disk.clone(), name).map_err(|e| err(name, e.to_string()));
+        let (points, state, action, ends) = (
+            open("/data/point_cloud")?,
+            open("/data/state")?,
+            open("/data/action")?,
+            open("/meta/episode_ends")?,
+        );
+        let (ps, ss, as_) = (
+            points.shape().to_vec(),
+            state.shape().to_vec(),
+            action.shape().to_vec(),
+        );
+        if ps.len() != 3 || ps[2] != 6 {
+            return Err(err(
+                "/data/point_cloud",
+                format!("shape {ps:?}, expected (T, N, 6)"),
+            ));
+        }
+        if ss.len() != 2 || as_ != ss || ss[0] != ps[0] {
+            return Err(err(
+                "/data",
+                format!("shapes disagree: point_cloud {ps:?}, state {ss:?}, action {as_:?}"),
+            ));
+        }
+        let e = ends.shape().first().copied().unwrap_or(0);
+        let episode_ends: Vec<i64> = if e == 0 {
+            Vec::new()
+        } else {
+            ends.retrieve_array_subset::<Vec<i64>>(&zarrs::array::ArraySubset::new_with_shape(
+                vec![e],
+            ))
+            .map_err(|x| err("/meta/episode_ends", x.to_string()))?
+        };
+        let mut prev = 0i64;
+        for (k, end) in episode_ends.iter().enumerate() {
+            if *end <= prev {
+                return Err(err(
+                    "/meta/episode_ends",
+                    format!("episode {k} ends at frame {end}, not after {prev}"),
+                ));
+            }
+            prev = *end;
+        }
+        if prev as u64 != ps[0] {
+            return Err(err(
+                "/meta/episode_ends",
+                format!(
+                    "the last episode ends at frame {prev}, the arrays have {} frames",
+                    ps[0]
+                ),
+            ));
+        }
+        // zarr reads a missing chunk as the fill value (zeros): a part
+        // copied incompletely must fail here, not merge as empty clouds
+        for (name, inner) in [
+            ("data/point_cloud", ".0.0"),
+            ("data/state", ".0"),
+            ("data/action", ".0"),
+        ] {
+            for c in 0..ps[0].div_ceil(CHUNK_FRAMES as u64) {
+                let file = dir.join(name).join(format!("{c}{inner}"));
+                if !std::fs::metadata(&file).is_ok_and(|m| m.is_file()) {
+                    return Err(err(
+                        name,
+                        format!(
+                            "chunk {c}{inner} (frames {}..) is missing",
+                            c * CHUNK_FRAMES as u64
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            points,
+            state,
+            action,
+            episode_ends,
+            points_per_frame: ps[1],
+            dims: ss[1],
+            frames: ps[0],
+        })
+    }
+
+    /// The rows of episode `e` (`0..episode_ends.len()`).
+    pub fn episode(&self, e: usize) -> Result<EpisodeRows, ZarrError> {
+        let err = |name: &str, what: String| ZarrError::Zarr {
+            path: format!("{}/{}", self.dir.display(), name),
+            what,
+        };
+        let end = *self
+            .episode_ends
+            .get(e)
+            .ok_or_else(|| err("meta/episode_ends", format!("no episode {e}")))?
+            as u64;
+        let start = if e == 0 {
+            0
+        } else {
+            self.episode_ends[e - 1] as u64
+        };
+        let (n, d) = (self.points_per_frame, self.dims);
+        let points = self
+            .points
+            .retrieve_array_subset::<Vec<f32>>(&vec![start..end, 0..n, 0..6])
+            .map_err(|x| err("data/point_cloud", format!("episode {e}: {x}")))?;
+        let state = self
+            .state
+            .retrieve_array_subset::<Vec<f32>>(&vec![start..end, 0..d])
+            .map_err(|x| err("data/state", format!("episode {e}: {x}")))?;
+        let action = self
+            .action
+            .retrieve_array_subset::<Vec<f32>>(&vec![start..end, 0..d])
+            .map_err(|x| err("data/action", format!("episode {e}: {x}")))?;
+        Ok(EpisodeRows {
+            frames: (end - start) as usize,
+            points,
+            state,
+            action,
+        })
+    }
+}

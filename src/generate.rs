@@ -21,7 +21,7 @@ use crate::camera::{
     CameraError, EnvExpander, ExpandParams, FillMode, PinholeIntrinsics, ProcessingConfig,
     xyzrgb_rows,
 };
-use crate::dataset::zarr::OutputClaim;
+use crate::dataset::zarr::{Codec, OutputClaim};
 use crate::dataset::{Rotation, StateLayout, ZarrError, ZarrWriter};
 use crate::geom::PointCloud;
 use crate::parse::ParsedSource;
@@ -92,6 +92,8 @@ pub struct GenerateOptions {
     /// Also write each written demo as `DIR/demo_NNNN.mcap` (Foxglove
     /// PointCloud + FrameTransforms; [`crate::dataset::mcap`]).
     pub mcap_dir: Option<PathBuf>,
+    /// The Blosc codec of the dataset's arrays (`--codec`).
+    pub codec: Codec,
     /// Generate only this part of the sample set (`--shard K/N`); the parts
     /// are joined by [`crate::dataset::merge`].
     pub shard: Option<Shard>,
@@ -182,6 +184,7 @@ impl GenerateOptions {
             fill: None,
             parse_s: None,
             mcap_dir: None,
+            codec: Codec::default(),
             shard: None,
         }
     }
@@ -614,6 +617,8 @@ pub struct Report {
     pub ablation: Option<String>,
     /// Fill mode of the camera-aware processing (`shrink` or `expand`).
     pub fill: FillMode,
+    /// The Blosc codec of the arrays, `NAME:LEVEL` (e.g. `zstd:3`, `lz4:1`).
+    pub codec: String,
     /// Per-stage seconds: `wall_*` and `write_s` are wall-clock; `thread_sum_*`
     /// are the wall seconds each worker thread spent in the stage, summed
     /// over threads (so they can exceed the run's wall time); `parse_s` the
@@ -681,7 +686,7 @@ pub fn run_claimed(
     let n = pipe.processing.points;
     let out = claim.path().to_path_buf();
     let out = out.as_path();
-    let mut writer = ZarrWriter::create_claimed(claim, n, pipe.layout.dims())?;
+    let mut writer = ZarrWriter::create_claimed(claim, n, pipe.layout.dims(), pipe.opts.codec)?;
     let mut rejected: BTreeMap<String, usize> = Rejection::ALL
         .iter()
         .map(|r| (r.name().to_string(), 0))
@@ -817,6 +822,7 @@ pub fn run_claimed(
         rotation: pipe.layout.rotation,
         ablation,
         fill: pipe.processing.fill,
+        codec: pipe.opts.codec.to_string(),
         timings,
         frames_per_s: frames as f64 / total.max(1e-9),
         demos,

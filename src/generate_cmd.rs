@@ -59,6 +59,9 @@ pub struct GenerateArgs {
     /// Also write every written demo as DIR/demo_NNNN.mcap (Foxglove: /points PointCloud, /tf FrameTransforms, /row state+action).
     #[arg(long, value_name = "DIR")]
     pub mcap: Option<PathBuf>,
+    /// Blosc codec of the dataset's arrays, NAME:LEVEL (zstd, lz4, lz4hc, zlib, blosclz; level 1-9).
+    #[arg(long, default_value_t = r2rgen::dataset::zarr::DEFAULT_CODEC.to_string())]
+    pub codec: String,
     /// Write only part K (0-based) of N disjoint parts of the sample set
     /// (a Slurm array task id or a Kubernetes completion index); join the
     /// parts with `r2rgen dataset merge`. Default output: ..._shardKofN.zarr.
@@ -176,6 +179,11 @@ fn print_expected_size(pipe: &Pipeline<'_>, src: &ParsedSource) {
         "{candidates} candidates of about {frames} frames: at most {:.2} GB of arrays before compression",
         bytes / 1e9
     );
+}
+
+/// `--codec NAME:LEVEL`.
+fn parse_codec(s: &str) -> anyhow::Result<r2rgen::dataset::zarr::Codec> {
+    r2rgen::dataset::zarr::Codec::parse(s).map_err(|e| user(anyhow!("--codec {e}")))
 }
 
 /// Refuses `--layouts` of 0 (an empty dataset) or above [`MAX_LAYOUTS`].
@@ -386,6 +394,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
     gen_opts.rotation = rotation;
     gen_opts.mcap_dir = args.mcap.clone();
     gen_opts.shard = shard;
+    gen_opts.codec = parse_codec(&args.codec)?;
     gen_opts.fill = parse_fill(args.fill.as_deref())?;
     apply_ablation(args.ablate.as_deref(), &mut parse_opts, &mut gen_opts)?;
     let tp = std::time::Instant::now();
@@ -748,6 +757,9 @@ pub struct BenchGenerateArgs {
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Blosc codec of the dataset, NAME:LEVEL (as generate's).
+    #[arg(long, default_value_t = r2rgen::dataset::zarr::DEFAULT_CODEC.to_string())]
+    pub codec: String,
 }
 
 /// Peak resident memory of this process (bytes), from /proc (Linux).
@@ -761,6 +773,7 @@ fn peak_rss_bytes() -> Option<u64> {
 /// Runs `r2rgen bench generate`.
 pub fn bench_generate(args: &BenchGenerateArgs) -> anyhow::Result<()> {
     check_layouts(args.layouts)?;
+    let codec = parse_codec(&args.codec)?;
     use r2rgen::dataset::blosc_reference;
     let task = load_task("place_bottle")?;
     eprintln!(
@@ -773,14 +786,12 @@ pub fn bench_generate(args: &BenchGenerateArgs) -> anyhow::Result<()> {
     let src = ParsedSource::new(&bundle, rig, &ParseOptions::default()).map_err(user)?;
     let parse_s = t0.elapsed().as_secs_f64();
     let t1 = std::time::Instant::now();
-    let pipe = Pipeline::new(
-        &src,
-        GenerateOptions::new(
-            AugmentOptions::new(Workspace::of_task(&task), args.layouts, args.seed),
-            "exterior",
-        ),
-    )
-    .map_err(user)?;
+    let mut opts = GenerateOptions::new(
+        AugmentOptions::new(Workspace::of_task(&task), args.layouts, args.seed),
+        "exterior",
+    );
+    opts.codec = codec;
+    let pipe = Pipeline::new(&src, opts).map_err(user)?;
     let setup_s = t1.elapsed().as_secs_f64();
     let dir = tempdir_path("r2rgen-bench")?;
     let out = dir.join("bench.zarr");
@@ -830,7 +841,7 @@ pub fn bench_generate(args: &BenchGenerateArgs) -> anyhow::Result<()> {
             report.frames as f64 / wall.max(1e-9)
         );
         println!(
-            "  Blosc-zstd alone      {:>8.3} s wall on the same {:.1} MB ({:.1} MB compressed) = {:.1} frames/s",
+            "  Blosc {codec:<8} alone {:>8.3} s wall on the same {:.1} MB ({:.1} MB compressed) = {:.1} frames/s",
             blosc.seconds,
             blosc.bytes as f64 / 1e6,
             blosc.compressed_bytes as f64 / 1e6,

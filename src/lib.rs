@@ -41,6 +41,7 @@
 pub mod augment;
 pub mod camera;
 pub mod dataset;
+pub mod drivers;
 pub mod eval;
 mod fsutil;
 pub mod generate;
@@ -49,6 +50,7 @@ pub mod interrupt;
 pub mod parse;
 pub mod policy;
 pub mod robot;
+pub mod runtime;
 pub mod sim;
 pub mod source;
 

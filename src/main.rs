@@ -13,6 +13,7 @@ use r2rgen::robot::{
 };
 use serde::Serialize;
 
+mod deploy_cmd;
 mod generate_cmd;
 mod policy_cmd;
 
@@ -42,6 +43,8 @@ enum Command {
     Eval(EvalCmd),
     /// Summarize a source bundle (and optionally write a PNG of a frame).
     Inspect(InspectArgs),
+    /// Run the deploy loop: a backend, a policy, episodes (for now: the sim with the scripted expert).
+    Deploy(deploy_cmd::DeployArgs),
     /// Generated datasets: join the parts of a sharded run.
     #[command(subcommand)]
     Dataset(DatasetCmd),
@@ -302,6 +305,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => inspect(&args),
         Command::Generate(args) => generate_cmd::generate(&args),
         Command::Dataset(DatasetCmd::Merge(args)) => generate_cmd::merge(&args),
+        Command::Deploy(args) => deploy_cmd::deploy(&args),
         Command::Eval(EvalCmd::Fidelity(args)) => generate_cmd::eval_fidelity(&args),
         Command::Bench(BenchCmd::Generate(args)) => generate_cmd::bench_generate(&args),
         Command::Policy(cmd) => policy_cmd::policy(&cmd),

@@ -145,6 +145,19 @@ fn epsilon_prediction_matches_its_reference() {
 }
 
 #[test]
+fn a_timestep_past_the_schedule_steps_as_its_last_one() {
+    let s = DdimScheduler::squaredcos_cap_v2(50, 10, PredictionType::Sample, Some(1.0)).unwrap();
+    let out = [0.3f32, -0.2, 0.9];
+    let (mut a, mut b) = ([0.5f32, 0.1, -0.4], [0.5f32, 0.1, -0.4]);
+    s.step(&out, 49, &mut a);
+    s.step(&out, 50, &mut b);
+    assert_eq!(a, b);
+    s.step(&out, 10_000, &mut b);
+    s.step(&out, 49, &mut a);
+    assert_eq!(a, b);
+}
+
+#[test]
 fn the_schedule_refuses_impossible_step_counts() {
     for (train, inference) in [(0, 0), (50, 0), (0, 10), (10, 50)] {
         let e = DdimScheduler::squaredcos_cap_v2(train, inference, PredictionType::Sample, None)
@@ -237,4 +250,9 @@ fn constant_dimensions_are_centred_and_narrow_ones_still_scaled() {
     for (a, b) in x.iter().zip([0.04f32, -1.0, 5.0, 0.05, -0.9998, 5.00005]) {
         assert!((a - b).abs() < 1e-5, "{x:?}");
     }
+    // exactly the epsilon is a range (iDP3: `input_range < range_eps` is constant)
+    let n = Normalizer::from_limits(&[0.0], &[1e-4]).unwrap();
+    let mut x = vec![1e-4f32];
+    n.normalize("state", &mut x).unwrap();
+    assert!((x[0] - 1.0).abs() < 1e-3, "{x:?}");
 }

@@ -338,3 +338,109 @@ fn an_empty_part_merges_and_a_wrong_set_of_parts_is_refused_by_name() {
         "{err}"
     );
 }
+
+/// Decoded rows of every episode of a dataset.
+fn rows(dir: &Path) -> Vec<r2rgen::dataset::zarr::EpisodeRows> {
+    let r = r2rgen::dataset::zarr::DatasetReader::open(dir).unwrap();
+    (0..r.episode_ends.len())
+        .map(|e| r.episode(e).unwrap())
+        .collect()
+}
+
+fn compressor(dir: &Path, array: &str) -> serde_json::Value {
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join(array).join(".zarray")).unwrap())
+            .unwrap();
+    meta["compressor"].clone()
+}
+
+#[test]
+fn the_codec_changes_the_bytes_on_disk_not_the_rows_and_merges_keep_it() {
+    use r2rgen::dataset::zarr::{Codec, DEFAULT_CODEC};
+    assert_eq!(
+        Codec::parse("lz4:1"),
+        Ok(Codec {
+            cname: "lz4",
+            clevel: 1
+        })
+    );
+    assert_eq!(
+        Codec::parse("zstd"),
+        Ok(Codec {
+            cname: "zstd",
+            clevel: 5
+        })
+    );
+    assert_eq!(Codec::parse(&DEFAULT_CODEC.to_string()), Ok(DEFAULT_CODEC));
+    for bad in [
+        "lz5:1", "zstd:0", "zstd:10", "zstd:", "ZSTD:3", "", "lz4:1:2",
+    ] {
+        assert!(Codec::parse(bad).is_err(), "{bad:?} accepted");
+    }
+    let (task, src) = source();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let gen_with = |codec: Codec, shard: Option<Shard>, out: &Path| {
+        let mut opts = GenerateOptions::new(
+            AugmentOptions::new(Workspace::of_task(&task), 1, 0),
+            "exterior",
+        );
+        opts.codec = codec;
+        opts.shard = shard;
+        let pipe = Pipeline::new(&src, opts).unwrap();
+        run(&pipe, out, false, None, Some(task.name.clone()), |_, _| {}).unwrap()
+    };
+    let lz4 = Codec::parse("lz4:1").unwrap();
+    let zstd = Codec::parse("zstd:3").unwrap();
+    let (a, b) = (d.join("zstd.zarr"), d.join("lz4.zarr"));
+    gen_with(zstd, None, &a);
+    let report = gen_with(lz4, None, &b);
+    assert_eq!(report.codec, "lz4:1");
+    for array in [
+        "data/point_cloud",
+        "data/state",
+        "data/action",
+        "meta/episode_ends",
+    ] {
+        let c = compressor(&b, array);
+        assert_eq!(
+            (&c["id"], &c["cname"], &c["clevel"], &c["shuffle"]),
+            (
+                &serde_json::json!("blosc"),
+                &serde_json::json!("lz4"),
+                &serde_json::json!(1),
+                &serde_json::json!(1)
+            ),
+            "{array}: {c}"
+        );
+        assert_eq!(compressor(&a, array)["cname"], "zstd", "{array}");
+    }
+    let (ra, rb) = (rows(&a), rows(&b));
+    assert!(!ra.is_empty());
+    assert_eq!(ra, rb, "the codec changed the rows");
+    assert_ne!(
+        std::fs::read(a.join("data/point_cloud/0.0.0")).unwrap(),
+        std::fs::read(b.join("data/point_cloud/0.0.0")).unwrap()
+    );
+    // lz4 parts merge into the lz4 dataset
+    let parts: Vec<PathBuf> = (0..2)
+        .map(|index| {
+            let p = d.join(format!("lz4_{index}.zarr"));
+            gen_with(lz4, Some(Shard { index, count: 2 }), &p);
+            p
+        })
+        .collect();
+    merged(&parts, &d.join("lz4_merged.zarr")).unwrap();
+    assert_eq!(files(&d.join("lz4_merged.zarr")), files(&b));
+    // a zstd part among lz4 ones is another run
+    let z1 = d.join("zstd_1.zarr");
+    gen_with(zstd, Some(Shard { index: 1, count: 2 }), &z1);
+    let e = merged(&[parts[0].clone(), z1], &d.join("mixed.zarr")).unwrap_err();
+    assert!(e.to_string().contains("field codec"), "{e}");
+    // CI reads this one with Python zarr 2 and 3 (tools/check_zarr.py)
+    if let Ok(keep) = std::env::var("R2RGEN_DATASET_LZ4_OUT") {
+        let keep = PathBuf::from(keep);
+        let _ = std::fs::remove_dir_all(&keep);
+        std::fs::rename(&b, &keep).unwrap();
+    }
+}

@@ -34,10 +34,20 @@ def main(path):
         fail(f"chunks {pc.chunks} {state.chunks}, expected 100 frames")
     if len(ends) == 0 or ends[-1] != t or np.any(np.diff(ends) <= 0):
         fail(f"episode_ends {ends} not increasing to T = {t}")
-    meta = json.load(open(os.path.join(path, "data", "point_cloud", ".zarray")))
-    c = meta["compressor"]
-    if c["id"] != "blosc" or c["cname"] != "zstd" or c["clevel"] != 3 or c["shuffle"] != 1:
-        fail(f"compressor {c}, expected blosc zstd clevel 3 shuffle 1")
+    # the codec report.json names (generate --codec NAME:LEVEL), on every array
+    report = json.load(open(os.path.join(path, "report.json")))
+    cname, clevel = report.get("codec", "zstd:3").split(":")
+    for name in ["data/point_cloud", "data/state", "data/action", "meta/episode_ends"]:
+        meta = json.load(open(os.path.join(path, *name.split("/"), ".zarray")))
+        c = meta["compressor"]
+        if c["id"] != "blosc" or c["cname"] != cname or c["clevel"] != int(clevel) or c["shuffle"] != 1:
+            fail(f"{name}: compressor {c}, expected blosc {cname} clevel {clevel} shuffle 1")
+    for name, a in [("data/state", state), ("data/action", action)]:
+        rows = a[:]
+        if not np.all(np.isfinite(rows)):
+            fail(f"{name}: non-finite values")
+    if report["frames"] != t or report["written"] != len(ends):
+        fail(f"report.json frames {report['frames']} / written {report['written']} vs arrays {t} / {len(ends)}")
     first = pc[0]
     if not np.all(np.isfinite(first)):
         fail("non-finite values in the first frame")
@@ -49,6 +59,7 @@ def main(path):
     print(json.dumps({
         "zarr": zarr.__version__, "frames": int(t), "points": int(pc.shape[1]),
         "state_dims": int(state.shape[1]), "episodes": int(len(ends)),
+        "codec": f"{cname}:{clevel}",
     }))
 
 

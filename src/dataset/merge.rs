@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::dataset::zarr::{DATASET_FORMAT, DatasetReader, OutputClaim};
+use crate::dataset::zarr::{Codec, DATASET_FORMAT, DatasetReader, OutputClaim};
 use crate::dataset::{ZarrError, ZarrWriter};
 use crate::generate::Report;
 
@@ -129,6 +129,7 @@ fn shared_fields(r: &Report) -> Vec<(&'static str, serde_json::Value)> {
         ("rotation", json!(r.rotation)),
         ("ablation", json!(r.ablation)),
         ("fill", json!(r.fill)),
+        ("codec", json!(r.codec)),
         ("min_frame_points", json!(r.min_frame_points)),
         ("intrinsics", json!(r.intrinsics)),
     ]
@@ -237,7 +238,9 @@ pub fn merge(
     }
     let (n, dims) = (first.points_per_frame, first.state_dims);
     let out = claim.path().to_path_buf();
-    let mut writer = ZarrWriter::create_claimed(claim, n, dims)?;
+    let codec = Codec::parse(&first.codec)
+        .map_err(|e| part_err(&first_path.join("report.json"), format!("field codec: {e}")))?;
+    let mut writer = ZarrWriter::create_claimed(claim, n, dims, codec)?;
     let mut previews: Vec<Vec<f32>> = Vec::new();
     let mut preview_layouts: Vec<usize> = Vec::new();
     let mut done = 0;

@@ -9,8 +9,9 @@
 //!   meta/episode_ends            int64 (E,): exclusive end frame of each episode
 //! ```
 //!
-//! Chunks of 100 frames along T, Blosc(zstd, clevel 3, byte shuffle) — the
-//! layout of the reference iDP3 / DemoGen datasets. Frames are streamed:
+//! Chunks of 100 frames along T, Blosc with byte shuffle and the run's
+//! [`Codec`] (`--codec`, default [`DEFAULT_CODEC`]; the reference iDP3 /
+//! DemoGen datasets use zstd level 3). Frames are streamed:
 //! a chunk is compressed and stored as soon as it is full; the shapes are
 //! written at [`ZarrWriter::finish`]. Everything goes to `OUT.zarr.partial`
 //! first and is renamed at the end, so an interrupted run leaves nothing
@@ -268,18 +269,73 @@ fn zerr(path: &str, e: impl std::fmt::Display) -> ZarrError {
     }
 }
 
+/// The Blosc compressor of every array of a dataset (`--codec NAME:LEVEL`):
+/// a Blosc internal compressor and its level, always with byte shuffle and
+/// automatic block size, as numcodecs writes it (`{"id": "blosc", "cname",
+/// "clevel", "shuffle": 1, "blocksize": 0}`), so Python zarr 2 and 3 and
+/// the iDP3 / DP3 loaders read every choice.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Codec {
+    /// Blosc's internal compressor: `zstd`, `lz4`, `lz4hc`, `zlib` or `blosclz`.
+    pub cname: &'static str,
+    /// Compression level, 1..=9.
+    pub clevel: u8,
+}
+
+impl Codec {
+    /// The compressors Blosc is built with here.
+    pub const NAMES: [&'static str; 5] = ["zstd", "lz4", "lz4hc", "zlib", "blosclz"];
+
+    /// Parses `NAME:LEVEL` (`lz4:1`, `zstd:3`); `NAME` alone takes level 5.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let (name, level) = s.split_once(':').unwrap_or((s, "5"));
+        let cname = Self::NAMES.iter().find(|n| **n == name).ok_or_else(|| {
+            format!(
+                "{s:?}: compressor {name:?} is not one of {}",
+                Self::NAMES.join(", ")
+            )
+        })?;
+        let clevel: u8 = level
+            .parse()
+            .ok()
+            .filter(|l| (1..=9).contains(l))
+            .ok_or_else(|| format!("{s:?}: level {level:?} is not 1..9"))?;
+        Ok(Self { cname, clevel })
+    }
+}
+
+impl Default for Codec {
+    /// The default codec (see [`DEFAULT_CODEC`]).
+    fn default() -> Self {
+        DEFAULT_CODEC
+    }
+}
+
+impl std::fmt::Display for Codec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}:{}", self.cname, self.clevel)
+    }
+}
+
+/// The default dataset codec, chosen by measurement (docs/benchmarks.md).
+pub const DEFAULT_CODEC: Codec = Codec {
+    cname: "zstd",
+    clevel: 3,
+};
+
 fn v2_meta(
     shape: &[u64],
     chunks: &[u64],
     dtype: &str,
     fill: serde_json::Value,
+    codec: Codec,
 ) -> Result<ArrayMetadataV2, ZarrError> {
     let json = serde_json::json!({
         "zarr_format": 2,
         "shape": shape,
         "chunks": chunks,
         "dtype": dtype,
-        "compressor": {"id": "blosc", "cname": "zstd", "clevel": 3, "shuffle": 1, "blocksize": 0},
+        "compressor": {"id": "blosc", "cname": codec.cname, "clevel": codec.clevel, "shuffle": 1, "blocksize": 0},
         "fill_value": fill,
         "order": "C",
         "filters": null,
@@ -292,12 +348,13 @@ impl Stream {
         store: &Arc<FilesystemStore>,
         name: &'static str,
         inner: Vec<u64>,
+        codec: Codec,
     ) -> Result<Self, ZarrError> {
         let mut shape = vec![0u64];
         shape.extend(&inner);
         let mut chunks = vec![CHUNK_FRAMES as u64];
         chunks.extend(&inner);
-        let meta = v2_meta(&shape, &chunks, "<f4", serde_json::json!(0.0))?;
+        let meta = v2_meta(&shape, &chunks, "<f4", serde_json::json!(0.0), codec)?;
         let array = Array::new_with_metadata(store.clone(), name, ArrayMetadata::V2(meta))
             .map_err(|e| zerr(name, e))?;
         let per_frame = inner.iter().product::<u64>() as usize;
@@ -375,6 +432,7 @@ pub struct ZarrWriter {
     /// the writer removes the partial directory.
     finished: bool,
     store: Arc<FilesystemStore>,
+    codec: Codec,
     points: Stream,
     state: Stream,
     action: Stream,
@@ -393,15 +451,16 @@ impl std::fmt::Debug for ZarrWriter {
 impl ZarrWriter {
     /// Starts `out` (which must not exist, or be a dataset this program
     /// wrote when `replace`: see [`OutputClaim`]) with `points` points per
-    /// frame and `dims` state/action columns; writes into `out.partial`
-    /// until [`Self::finish`].
+    /// frame and `dims` state/action columns, compressed with `codec`;
+    /// writes into `out.partial` until [`Self::finish`].
     pub fn create(
         out: &Path,
         points: usize,
         dims: usize,
+        codec: Codec,
         replace: bool,
     ) -> Result<Self, ZarrError> {
-        Self::create_claimed(OutputClaim::new(out, replace)?, points, dims)
+        Self::create_claimed(OutputClaim::new(out, replace)?, points, dims, codec)
     }
 
     /// [`Self::create`] on an output claimed earlier. The partial
@@ -411,6 +470,7 @@ impl ZarrWriter {
         claim: OutputClaim,
         points: usize,
         dims: usize,
+        codec: Codec,
     ) -> Result<Self, ZarrError> {
         let io = |path: &Path, error| ZarrError::Io {
             path: path.into(),
@@ -433,10 +493,11 @@ impl ZarrWriter {
         }
         let store = Arc::new(FilesystemStore::new(&partial).map_err(|e| zerr("store", e))?);
         Ok(Self {
-            points: Stream::new(&store, "/data/point_cloud", vec![points as u64, 6])?,
-            state: Stream::new(&store, "/data/state", vec![dims as u64])?,
-            action: Stream::new(&store, "/data/action", vec![dims as u64])?,
+            points: Stream::new(&store, "/data/point_cloud", vec![points as u64, 6], codec)?,
+            state: Stream::new(&store, "/data/state", vec![dims as u64], codec)?,
+            action: Stream::new(&store, "/data/action", vec![dims as u64], codec)?,
             store,
+            codec,
             out: out.into(),
             partial,
             finished: false,
@@ -503,6 +564,7 @@ impl ZarrWriter {
             &[e],
             "<i8",
             serde_json::json!(0),
+            self.codec,
         )?;
         let name = "/meta/episode_ends";
         let array = Array::new_with_metadata(self.store.clone(), name, ArrayMetadata::V2(meta))
@@ -582,9 +644,11 @@ pub fn blosc_reference(dataset: &Path) -> Result<BloscReference, ZarrError> {
             .copied()
             .unwrap_or(0)
             .div_ceil(CHUNK_FRAMES as u64);
-        let mut cshape = vec![CHUNK_FRAMES as u64];
-        cshape.extend(&inner);
-        let meta = v2_meta(&shape, &cshape, "<f4", serde_json::json!(0.0))?;
+        // the dataset's own metadata: its codec, chunks and shape
+        let meta = match array.metadata() {
+            ArrayMetadata::V2(m) => m.clone(),
+            _ => return Err(zerr(name, "not a zarr v2 array")),
+        };
         for c in 0..n {
             let mut idx = vec![c];
             idx.extend(inner.iter().map(|_| 0u64));

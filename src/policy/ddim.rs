@@ -97,8 +97,10 @@ impl DdimScheduler {
 
     /// One denoising step at timestep `t`: `sample` (x_t) becomes x_{t-Δ} in
     /// place, given the network output at (x_t, t). Allocates nothing.
+    /// A `t` past the training schedule steps as its last timestep.
     pub fn step(&self, model_output: &[f32], t: usize, sample: &mut [f32]) {
-        let a_t = self.alphas_cumprod[t.min(self.alphas_cumprod.len() - 1)];
+        let t = t.min(self.alphas_cumprod.len().saturating_sub(1));
+        let a_t = self.alphas_cumprod[t];
         let a_prev = if t >= self.step_ratio {
             self.alphas_cumprod[t - self.step_ratio]
         } else {

@@ -162,28 +162,89 @@ impl Episode {
                 got: cmds.len(),
             }));
         }
-        let mut was_width = Vec::with_capacity(n);
+        let mut qs = Vec::with_capacity(n);
         for (arm, (world_from_ee, _)) in cmds.iter().enumerate() {
             let base_from_ee = self.robot().world_from_arm_base(arm).inverse() * world_from_ee;
-            let seed = self.robot().q[arm].clone();
+            let seed = &self.robot().q[arm];
             let q = self.solvers[arm]
-                .solve(&base_from_ee, &seed)
+                .solve(&base_from_ee, seed)
                 .map_err(|error| EpisodeError::Ik { frame, error })?;
-            for (i, (a, b)) in q.iter().zip(&seed).enumerate() {
-                if (a - b).abs() > self.max_joint_step {
-                    let joint = self.robot().rig.arms[arm].chain.joints[i].name.clone();
-                    return Err(EpisodeError::Ik {
+            self.check_joint_step(frame, arm, &q, Some(base_from_ee))?;
+            qs.push(q);
+        }
+        let widths: Vec<f64> = cmds.iter().map(|c| c.1).collect();
+        self.apply_joints(qs, &widths)
+    }
+
+    /// A joint jump of arm `arm` to `q` larger than `max_joint_step` is an
+    /// error ([`IkError::BranchFlip`], naming the joint).
+    fn check_joint_step(
+        &self,
+        frame: usize,
+        arm: usize,
+        q: &[f64],
+        target: Option<Isometry3<f64>>,
+    ) -> Result<(), EpisodeError> {
+        let seed = &self.robot().q[arm];
+        for (i, (a, b)) in q.iter().zip(seed).enumerate() {
+            if (a - b).abs() > self.max_joint_step {
+                let joint = self.robot().rig.arms[arm].chain.joints[i].name.clone();
+                let target = match target {
+                    Some(t) => t,
+                    None => self.robot().rig.arms[arm].chain.fk(q)?,
+                };
+                return Err(EpisodeError::Ik {
+                    frame,
+                    error: IkError::BranchFlip {
                         frame,
-                        error: IkError::BranchFlip {
-                            frame,
-                            joint,
-                            jump: (a - b).abs(),
-                            max: self.max_joint_step,
-                            target: base_from_ee,
-                        },
-                    });
-                }
+                        joint,
+                        jump: (a - b).abs(),
+                        max: self.max_joint_step,
+                        target,
+                    },
+                });
             }
+        }
+        Ok(())
+    }
+
+    /// Executes one joint command per arm (chain order, radians; a jump
+    /// larger than `max_joint_step` is an error, and so is a wrong joint
+    /// count) and each gripper to its width, with the grasp model of
+    /// [`Self::step_all`]: what a joint-position driver does.
+    pub fn step_joints(
+        &mut self,
+        frame: usize,
+        q: &[Vec<f64>],
+        widths: &[f64],
+    ) -> Result<(), EpisodeError> {
+        let n = self.arm_count();
+        if q.len() != n || widths.len() != n {
+            return Err(EpisodeError::Robot(RobotError::JointCount {
+                what: "commands per arm",
+                expected: n,
+                got: q.len().min(widths.len()),
+            }));
+        }
+        for (arm, qa) in q.iter().enumerate() {
+            let dof = self.robot().rig.arms[arm].chain.dof();
+            if qa.len() != dof {
+                return Err(EpisodeError::Robot(RobotError::JointCount {
+                    what: "joints",
+                    expected: dof,
+                    got: qa.len(),
+                }));
+            }
+            self.check_joint_step(frame, arm, qa, None)?;
+        }
+        self.apply_joints(q.to_vec(), widths)
+    }
+
+    /// Sets the joints, then releases, grasps and moves held objects.
+    fn apply_joints(&mut self, qs: Vec<Vec<f64>>, widths: &[f64]) -> Result<(), EpisodeError> {
+        let n = self.arm_count();
+        let mut was_width = Vec::with_capacity(n);
+        for (arm, q) in qs.into_iter().enumerate() {
             was_width.push(self.robot().width[arm]);
             self.robot_mut().q[arm] = q;
         }
@@ -193,7 +254,7 @@ impl Episode {
         }
         // releases first, then grasps
         for arm in 0..n {
-            if cmds[arm].1 > was_width[arm] + 1e-6
+            if widths[arm] > was_width[arm] + 1e-6
                 && let Some((k, _)) = self.attached[arm].take()
                 && !self.attached.iter().flatten().any(|(j, _)| *j == k)
             {
@@ -201,7 +262,7 @@ impl Episode {
             }
         }
         for arm in 0..n {
-            if cmds[arm].1 < was_width[arm] - 1e-6 && self.attached[arm].is_none() {
+            if widths[arm] < was_width[arm] - 1e-6 && self.attached[arm].is_none() {
                 self.attached[arm] = self.object_between_fingers(&ees[arm]).map(|k| {
                     let obj = self.world.bodies[self.first_object + k].world_from_body;
                     (k, ees[arm].inverse() * obj)
@@ -210,7 +271,7 @@ impl Episode {
         }
         let mut moved: Vec<usize> = Vec::new();
         for arm in 0..n {
-            let mut w = cmds[arm].1;
+            let mut w = widths[arm];
             if let Some((k, ee_from_obj)) = self.attached[arm] {
                 if let Some(g) = self.task.objects[k].grasp {
                     w = w.max(g.width);

@@ -1,0 +1,322 @@
+//! The deploy loop on the sim backend with the expert policy: the task is
+//! solved through the whole loop (camera frames through the camera-aware
+//! processing, state rows, chunks spliced after an injected inference
+//! latency, 500 Hz interpolation, IK, the safety filter) on both rigs;
+//! splicing matters; faults end in the documented state with the reason.
+
+use r2rgen::camera::CameraAwareProcessor;
+use r2rgen::dataset::{Rotation, StateLayout};
+use r2rgen::drivers::sim::{SimBackend, SimFaults, SimProbe};
+use r2rgen::drivers::{
+    ArmCommand, ArmTarget, CameraDriver, DriverError, RobotDriver, VirtualClock,
+};
+use r2rgen::robot::{Rig, builtin_rig};
+use r2rgen::runtime::expert::ExpertPolicy;
+use r2rgen::runtime::{
+    ChunkPolicy, DeployLoop, EpisodeOutcome, LoopConfig, LoopState, Observation, RuntimeError,
+    SafetyLimits, homes,
+};
+use r2rgen::sim::task::TaskSpec;
+
+struct Setup {
+    rig: Rig,
+    camera: String,
+    task: TaskSpec,
+}
+
+fn setup(task: &str) -> Setup {
+    let task = TaskSpec::builtin(task).unwrap();
+    let rig = builtin_rig(&task.robot).unwrap();
+    let camera = task.cameras[0].clone();
+    Setup { rig, camera, task }
+}
+
+fn config(rig: &Rig, latency_s: f64, splice: bool) -> LoopConfig {
+    LoopConfig {
+        rate_hz: 5.0,
+        replan_below: 2,
+        inference_latency_s: latency_s,
+        splice,
+        max_ticks: 400,
+        limits: SafetyLimits::for_rig(rig, 1.2),
+        max_frame_age_s: 0.1,
+    }
+}
+
+/// The expert with a schedule of simulated inference times (cycled).
+struct Jittered {
+    inner: ExpertPolicy,
+    latencies: Vec<f64>,
+    n: usize,
+}
+
+impl ChunkPolicy for Jittered {
+    fn name(&self) -> &str {
+        "jittered expert"
+    }
+    fn observe(&mut self, obs: &Observation<'_>) -> Result<(), RuntimeError> {
+        self.inner.observe(obs)
+    }
+    fn predict(&mut self, rows: &mut Vec<Vec<f32>>) -> Result<(), RuntimeError> {
+        self.inner.predict(rows)
+    }
+    fn done(&self) -> bool {
+        self.inner.done()
+    }
+    fn virtual_latency_s(&mut self) -> Option<f64> {
+        self.n += 1;
+        (!self.latencies.is_empty()).then(|| self.latencies[(self.n - 1) % self.latencies.len()])
+    }
+}
+
+fn episode(
+    s: &Setup,
+    layout_seed: Option<u64>,
+    cfg: LoopConfig,
+    faults: SimFaults,
+) -> (EpisodeOutcome, SimProbe) {
+    episode_with(s, layout_seed, cfg, faults, &[])
+}
+
+fn episode_with(
+    s: &Setup,
+    layout_seed: Option<u64>,
+    cfg: LoopConfig,
+    faults: SimFaults,
+    latencies: &[f64],
+) -> (EpisodeOutcome, SimProbe) {
+    let layout = match layout_seed {
+        Some(seed) => s.task.sample_layout(seed).unwrap(),
+        None => s.task.default_layout(),
+    };
+    let servo = if s.rig.name.contains("piper") {
+        200.0
+    } else {
+        500.0
+    };
+    let mut b = SimBackend::new(s.task.clone(), s.rig.clone(), layout, &s.camera, servo);
+    b.faults = faults;
+    let mut clock = VirtualClock::default();
+    let (mut cam, mut robot, probe) = b.build(clock.clone()).unwrap();
+    let layout = StateLayout {
+        rotation: Rotation::RotvecHome,
+        home: homes(&s.rig),
+    };
+    let profile = s
+        .rig
+        .cameras
+        .iter()
+        .find(|c| c.name == s.camera)
+        .unwrap()
+        .profile
+        .clone();
+    let processing = profile.processing();
+    let points = processing.points;
+    let mut expert = Jittered {
+        inner: ExpertPolicy::new(&probe, &layout, 8).unwrap(),
+        latencies: latencies.to_vec(),
+        n: 0,
+    };
+    let mut lp = DeployLoop {
+        config: cfg,
+        rig: &s.rig,
+        layout,
+        processor: CameraAwareProcessor::new(profile.intrinsics, processing).unwrap(),
+        points,
+    };
+    let out = lp
+        .run_episode(&mut cam, &mut robot, &mut expert, &mut clock)
+        .unwrap();
+    (out, probe)
+}
+
+#[test]
+fn the_expert_solves_place_bottle_through_the_loop_with_150_ms_inference() {
+    let s = setup("place_bottle");
+    for seed in [None, Some(3), Some(11)] {
+        let (out, probe) = episode(&s, seed, config(&s.rig, 0.15, true), SimFaults::default());
+        assert_eq!(
+            out.state,
+            LoopState::Stopped,
+            "{seed:?}: {:?}",
+            out.transitions
+        );
+        assert!(probe.succeeded(), "{seed:?}: the task failed: {out:?}");
+        assert!(out.predictions >= out.ticks / 8, "{out:?}");
+        // 100 servo periods per tick, every one commanded
+        assert_eq!(out.commands, 100 * (out.ticks - 1), "{out:?}");
+        assert!(out.max_tcp_speed <= 1.0 + 1e-9, "{out:?}");
+        assert!(out.max_tracking_error_m < 1e-6, "{out:?}");
+    }
+}
+
+#[test]
+fn the_expert_solves_grasp_box_with_both_piper_arms_in_one_cycle() {
+    let s = setup("grasp_box");
+    assert_eq!(s.rig.arms.len(), 2);
+    let (out, probe) = episode(&s, None, config(&s.rig, 0.15, true), SimFaults::default());
+    assert_eq!(out.state, LoopState::Stopped, "{:?}", out.transitions);
+    assert!(probe.succeeded(), "{out:?}");
+    assert_eq!(
+        out.commands,
+        40 * (out.ticks - 1),
+        "200 Hz: 40 periods a tick"
+    );
+}
+
+#[test]
+fn splicing_at_the_elapsed_time_keeps_the_command_smooth_under_latency_jitter() {
+    let s = setup("place_bottle");
+    // inference alternating 150 and 60 ms: executing each chunk from its
+    // first row on arrival shifts the timeline by 90 ms at every boundary,
+    // and the commanded velocity jumps there
+    let jitter = [0.15, 0.06];
+    let (spliced, p1) = episode_with(
+        &s,
+        None,
+        config(&s.rig, 0.15, true),
+        SimFaults::default(),
+        &jitter,
+    );
+    let (naive, _) = episode_with(
+        &s,
+        None,
+        config(&s.rig, 0.15, false),
+        SimFaults::default(),
+        &jitter,
+    );
+    assert!(p1.succeeded(), "{spliced:?}");
+    assert!(
+        naive.max_boundary_jump_m > 2.0 * spliced.max_boundary_jump_m,
+        "spliced {} m, naive {} m",
+        spliced.max_boundary_jump_m,
+        naive.max_boundary_jump_m
+    );
+    // a constant latency gives the same smooth command both ways
+    let (a, _) = episode(&s, None, config(&s.rig, 0.15, true), SimFaults::default());
+    let (b, _) = episode(&s, None, config(&s.rig, 0.15, false), SimFaults::default());
+    assert!((a.max_boundary_jump_m - b.max_boundary_jump_m).abs() < 1e-9);
+}
+
+#[test]
+fn faults_end_in_their_documented_state_with_the_reason() {
+    let s = setup("place_bottle");
+    // a camera that stalls at frame 5: holding, the camera named
+    let stall = SimFaults {
+        camera_stall_from_seq: Some(5),
+        ..SimFaults::default()
+    };
+    let (out, probe) = episode(&s, None, config(&s.rig, 0.15, true), stall);
+    assert_eq!(out.state, LoopState::Holding, "{:?}", out.transitions);
+    assert_eq!(out.ticks, 6);
+    let last = out.transitions.last().unwrap();
+    assert!(
+        last.reason.contains("camera") && last.reason.contains("nothing within"),
+        "{last:?}"
+    );
+    assert!(!probe.succeeded());
+    // the robot link drops at 2.5 s: faulted, the robot named
+    let drop = SimFaults {
+        robot_disconnect_at_ns: Some(2_500_000_000),
+        ..SimFaults::default()
+    };
+    let (out, _) = episode(&s, None, config(&s.rig, 0.15, true), drop);
+    assert_eq!(out.state, LoopState::Faulted, "{:?}", out.transitions);
+    let last = out.transitions.last().unwrap();
+    assert!(last.reason.contains("disconnected"), "{last:?}");
+    assert!(
+        last.t_ns >= 2_500_000_000 && last.t_ns < 2_500_000_000 + 2_000_000,
+        "{last:?}"
+    );
+    // an inference spike of 2 s on the fourth prediction: every row of
+    // its chunk is late when it arrives
+    let spike = [0.15, 0.15, 0.15, 2.0];
+    let (out, _) = episode_with(
+        &s,
+        None,
+        config(&s.rig, 0.15, true),
+        SimFaults::default(),
+        &spike,
+    );
+    assert_eq!(out.state, LoopState::Holding, "{:?}", out.transitions);
+    assert!(
+        out.transitions
+            .last()
+            .unwrap()
+            .reason
+            .contains("inference over budget")
+    );
+    // a workspace box the plan leaves: holding before any command outside it
+    let mut cfg = config(&s.rig, 0.15, true);
+    for b in &mut cfg.limits.box_max {
+        b[2] = 0.0;
+    }
+    let (out, _) = episode(&s, None, cfg, SimFaults::default());
+    assert_eq!(out.state, LoopState::Holding, "{:?}", out.transitions);
+    assert!(
+        out.transitions
+            .last()
+            .unwrap()
+            .reason
+            .contains("outside the workspace box")
+    );
+}
+
+#[test]
+fn sim_drivers_refuse_calls_out_of_lifecycle_order() {
+    let s = setup("place_bottle");
+    let b = SimBackend::new(
+        s.task.clone(),
+        s.rig.clone(),
+        s.task.default_layout(),
+        &s.camera,
+        500.0,
+    );
+    let (mut cam, mut robot, _) = b.build(VirtualClock::default()).unwrap();
+    let hold = |robot: &mut dyn RobotDriver| {
+        let st = robot.state().unwrap();
+        st.arms
+            .iter()
+            .map(|a| ArmCommand {
+                target: ArmTarget::Joints(a.q.clone()),
+                gripper_width: a.gripper_width,
+            })
+            .collect::<Vec<_>>()
+    };
+    assert!(matches!(
+        cam.next_frame(),
+        Err(DriverError::Lifecycle {
+            call: "next_frame",
+            ..
+        })
+    ));
+    assert!(matches!(robot.state(), Err(DriverError::Lifecycle { .. })));
+    robot.connect().unwrap();
+    let cmd = hold(&mut robot);
+    assert!(matches!(
+        robot.command(&cmd),
+        Err(DriverError::Lifecycle {
+            call: "command",
+            ..
+        })
+    ));
+    assert!(robot.connect().is_err(), "connect twice");
+    robot.activate().unwrap();
+    robot.command(&cmd).unwrap();
+    // a joint jump is refused, the arm stays
+    let mut jump = cmd.clone();
+    if let ArmTarget::Joints(q) = &mut jump[0].target {
+        q[0] += 1.0;
+    }
+    assert!(matches!(
+        robot.command(&jump),
+        Err(DriverError::Refused { .. })
+    ));
+    assert_eq!(hold(&mut robot), cmd);
+    robot.stop().unwrap();
+    assert!(robot.command(&cmd).is_err(), "stopped");
+    cam.start().unwrap();
+    let f0 = cam.next_frame().unwrap();
+    let f1 = cam.next_frame().unwrap();
+    assert_eq!((f0.seq, f1.seq), (0, 1));
+}

@@ -69,6 +69,88 @@ impl ChunkPolicy for Jittered {
     }
 }
 
+/// The sim robot, every command it is sent kept (the loop's command log).
+struct Logged<R> {
+    inner: R,
+    sent: Vec<Vec<ArmCommand>>,
+}
+
+impl<R: RobotDriver> RobotDriver for Logged<R> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn servo_hz(&self) -> f64 {
+        self.inner.servo_hz()
+    }
+    fn connect(&mut self) -> Result<(), DriverError> {
+        self.inner.connect()
+    }
+    fn activate(&mut self) -> Result<(), DriverError> {
+        self.inner.activate()
+    }
+    fn state(&mut self) -> Result<r2rgen::drivers::RobotState, DriverError> {
+        self.inner.state()
+    }
+    fn command(&mut self, arms: &[ArmCommand]) -> Result<(), DriverError> {
+        self.sent.push(arms.to_vec());
+        self.inner.command(arms)
+    }
+    fn stop(&mut self) -> Result<(), DriverError> {
+        self.inner.stop()
+    }
+    fn deactivate(&mut self) -> Result<(), DriverError> {
+        self.inner.deactivate()
+    }
+}
+
+/// Every command sent is inside the limits: the TCP (FK of the joints
+/// sent) in its arm's box, no joint or TCP faster than allowed from the
+/// previous command (or from the start), the gripper in its range.
+fn check_commands(
+    rig: &Rig,
+    cfg: &LoopConfig,
+    servo_hz: f64,
+    start: &[Vec<f64>],
+    sent: &[Vec<ArmCommand>],
+) {
+    let mut prev: Vec<Vec<f64>> = start.to_vec();
+    for (i, cmds) in sent.iter().enumerate() {
+        assert_eq!(cmds.len(), rig.arms.len(), "command {i}: one per arm");
+        for (k, c) in cmds.iter().enumerate() {
+            let ArmTarget::Joints(q) = &c.target else {
+                panic!("command {i}: the loop sends joint targets")
+            };
+            let arm = &rig.arms[k];
+            let p = arm.chain.fk(q).unwrap().translation.vector;
+            let p0 = arm.chain.fk(&prev[k]).unwrap().translation.vector;
+            let (lo, hi) = (cfg.limits.box_min[k], cfg.limits.box_max[k]);
+            assert!(
+                (0..3).all(|j| p[j] >= lo[j] - 1e-9 && p[j] <= hi[j] + 1e-9),
+                "command {i} arm {k}: TCP {p:?} outside the box"
+            );
+            assert!(
+                (p - p0).norm() <= cfg.limits.max_tcp_speed / servo_hz + 1e-7,
+                "command {i} arm {k}: TCP step {}",
+                (p - p0).norm()
+            );
+            for (a, b) in q.iter().zip(&prev[k]) {
+                assert!(
+                    (a - b).abs() <= cfg.limits.max_joint_speed / servo_hz + 1e-9,
+                    "command {i} arm {k}: joint step {}",
+                    (a - b).abs()
+                );
+            }
+            let max_w = arm.gripper.as_ref().map_or(0.0, |g| g.max_width);
+            assert!(
+                c.gripper_width.is_finite() && (0.0..=max_w).contains(&c.gripper_width),
+                "command {i} arm {k}: gripper {}",
+                c.gripper_width
+            );
+            prev[k] = q.clone();
+        }
+    }
+}
+
 fn episode(
     s: &Setup,
     layout_seed: Option<u64>,
@@ -85,6 +167,31 @@ fn episode_with(
     faults: SimFaults,
     latencies: &[f64],
 ) -> (EpisodeOutcome, SimProbe) {
+    let latencies = latencies.to_vec();
+    run_loop(s, layout_seed, cfg, faults, move |probe, layout, _| {
+        Box::new(Jittered {
+            inner: ExpertPolicy::new(probe, layout, 8).unwrap(),
+            latencies,
+            n: 0,
+        })
+    })
+    .map(|(o, p, _)| (o, p))
+    .unwrap()
+}
+
+type MakePolicy<'a> =
+    dyn FnOnce(&SimProbe, &StateLayout, &CameraAwareProcessor) -> Box<dyn ChunkPolicy> + 'a;
+
+/// One episode with the policy `make` builds; `None` when it builds none
+/// (a model whose runtime is missing). The commands are checked.
+fn run_loop<'a>(
+    s: &Setup,
+    layout_seed: Option<u64>,
+    cfg: LoopConfig,
+    faults: SimFaults,
+    make: impl FnOnce(&SimProbe, &StateLayout, &CameraAwareProcessor) -> Box<dyn ChunkPolicy> + 'a,
+) -> Option<(EpisodeOutcome, SimProbe, usize)> {
+    let make: Box<MakePolicy<'a>> = Box::new(make);
     let layout = match layout_seed {
         Some(seed) => s.task.sample_layout(seed).unwrap(),
         None => s.task.default_layout(),
@@ -97,7 +204,11 @@ fn episode_with(
     let mut b = SimBackend::new(s.task.clone(), s.rig.clone(), layout, &s.camera, servo);
     b.faults = faults;
     let mut clock = VirtualClock::default();
-    let (mut cam, mut robot, probe) = b.build(clock.clone()).unwrap();
+    let (mut cam, robot, probe) = b.build(clock.clone()).unwrap();
+    let mut robot = Logged {
+        inner: robot,
+        sent: Vec::new(),
+    };
     let layout = StateLayout {
         rotation: Rotation::RotvecHome,
         home: homes(&s.rig),
@@ -112,22 +223,31 @@ fn episode_with(
         .clone();
     let processing = profile.processing();
     let points = processing.points;
-    let mut expert = Jittered {
-        inner: ExpertPolicy::new(&probe, &layout, 8).unwrap(),
-        latencies: latencies.to_vec(),
-        n: 0,
-    };
+    let processor = CameraAwareProcessor::new(profile.intrinsics, processing).unwrap();
+    let mut policy = make(&probe, &layout, &processor);
+    let start: Vec<Vec<f64>> = s.rig.arms.iter().map(|a| a.home.clone()).collect();
+    let check_cfg = cfg.clone();
     let mut lp = DeployLoop {
         config: cfg,
         rig: &s.rig,
         layout,
-        processor: CameraAwareProcessor::new(profile.intrinsics, processing).unwrap(),
+        processor,
         points,
     };
     let out = lp
-        .run_episode(&mut cam, &mut robot, &mut expert, &mut clock)
+        .run_episode(&mut cam, &mut robot, policy.as_mut(), &mut clock)
         .unwrap();
-    (out, probe)
+    check_commands(&s.rig, &check_cfg, servo, &start, &robot.sent);
+    // a command the driver refused (a fault) was sent but not counted
+    assert!(
+        robot.sent.len() == out.commands
+            || (out.state == LoopState::Faulted && robot.sent.len() == out.commands + 1),
+        "{} sent, {} counted",
+        robot.sent.len(),
+        out.commands
+    );
+    let n = robot.sent.len();
+    Some((out, probe, n))
 }
 
 #[test]
@@ -319,4 +439,68 @@ fn sim_drivers_refuse_calls_out_of_lifecycle_order() {
     let f0 = cam.next_frame().unwrap();
     let f1 = cam.next_frame().unwrap();
     assert_eq!((f0.seq, f1.seq), (0, 1));
+}
+
+fn tiny(name: &str) -> Option<r2rgen::policy::Policy> {
+    use r2rgen::policy::{BackendKind, LoadOptions, Policy, PolicyError, Precision};
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join(name);
+    let opts = LoadOptions {
+        backend: BackendKind::Ort,
+        threads: 2,
+        precision: Precision::Float32,
+    };
+    match Policy::load(&dir, opts) {
+        Ok(p) => Some(p),
+        Err(e @ (PolicyError::OrtLibrary { .. } | PolicyError::Runtime { .. }))
+            if std::env::var("R2RGEN_REQUIRE_ORT").as_deref() != Ok("1") =>
+        {
+            eprintln!("SKIPPED: onnxruntime unavailable: {e}");
+            None
+        }
+        Err(e) => panic!("{name}: {e}"),
+    }
+}
+
+#[test]
+fn the_tiny_idp3_models_run_through_the_loop_on_both_rigs_and_stay_inside_the_limits() {
+    use r2rgen::runtime::idp3::Idp3Policy;
+    for (model, task) in [
+        ("tiny_ur5e", "place_bottle"),
+        ("tiny_dual_piper", "grasp_box"),
+    ] {
+        let Some(policy) = tiny(model) else { return };
+        let s = setup(task);
+        let mut cfg = config(&s.rig, 0.15, true);
+        cfg.max_ticks = 12;
+        // random-init weights: the rows are arbitrary poses within the
+        // normalizer's range, so the safety filter is what keeps the arms
+        // in their limits (every command is checked in run_loop)
+        let (out, _, sent) = run_loop(
+            &s,
+            None,
+            cfg,
+            SimFaults::default(),
+            move |_, layout, processor| {
+                Box::new(Idp3Policy::new(policy, layout, processor, 7).unwrap())
+            },
+        )
+        .unwrap();
+        assert!(out.predictions >= 1, "{model}: {out:?}");
+        assert!(sent >= 1, "{model}: no command sent: {out:?}");
+        assert!(
+            matches!(out.state, LoopState::Stopped | LoopState::Holding),
+            "{model}: {:?}",
+            out.transitions
+        );
+        eprintln!(
+            "{model} on {task}: {:?} after {} ticks, {} predictions, {sent} commands, {} limited; {:?}",
+            out.state,
+            out.ticks,
+            out.predictions,
+            out.limited,
+            out.transitions.last()
+        );
+    }
 }

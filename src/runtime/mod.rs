@@ -21,6 +21,7 @@
 //! background inference thread does on a real clock, deterministically.
 
 pub mod expert;
+pub mod idp3;
 
 use std::collections::VecDeque;
 

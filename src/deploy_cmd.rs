@@ -1,6 +1,7 @@
 //! `r2rgen deploy`: the deploy loop on a backend with a policy. This first
-//! version runs the `sim` backend with the `expert` policy on a virtual
-//! clock (the whole loop without hardware or a trained model).
+//! version runs the `sim` backend on a virtual clock with the `expert`
+//! policy (the whole loop without hardware or a trained model) or an iDP3
+//! model directory.
 
 use anyhow::anyhow;
 use clap::Args;
@@ -8,9 +9,11 @@ use r2rgen::camera::CameraAwareProcessor;
 use r2rgen::dataset::{Rotation, StateLayout};
 use r2rgen::drivers::VirtualClock;
 use r2rgen::drivers::sim::SimBackend;
+use r2rgen::policy::{LoadOptions, Policy, PolicyError};
 use r2rgen::robot::builtin_rig;
 use r2rgen::runtime::expert::ExpertPolicy;
-use r2rgen::runtime::{DeployLoop, LoopConfig, SafetyLimits, homes};
+use r2rgen::runtime::idp3::Idp3Policy;
+use r2rgen::runtime::{ChunkPolicy, DeployLoop, LoopConfig, SafetyLimits, homes};
 
 use crate::{print_json, user};
 
@@ -20,9 +23,16 @@ pub struct DeployArgs {
     /// Backend: sim (the only one so far).
     #[arg(long, default_value = "sim")]
     pub backend: String,
-    /// Policy: expert (the sim's scripted expert through the chunked interface).
+    /// Policy: expert (the sim's scripted expert through the chunked
+    /// interface) or an iDP3 model directory (tools/idp3_export.py).
     #[arg(long, default_value = "expert")]
     pub policy: String,
+    /// State/action rotation of the rows (the dataset's): rotvec_home, rot6d, quat.
+    #[arg(long, default_value = "rotvec_home")]
+    pub rotation: String,
+    /// Intra-op threads of an iDP3 model.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
     /// Task (built-in name or task TOML).
     #[arg(long, default_value = "place_bottle")]
     pub task: String,
@@ -51,11 +61,17 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
             a.backend
         )));
     }
-    if a.policy != "expert" {
+    let model = (a.policy != "expert").then(|| std::path::PathBuf::from(&a.policy));
+    if let Some(dir) = &model
+        && !dir.join("policy.json").is_file()
+    {
         return Err(user(anyhow!(
-            "--policy {}: only expert exists so far (the iDP3 policy through the loop comes next)",
+            "--policy {}: neither expert nor a model directory (no policy.json in it)",
             a.policy
         )));
+    }
+    if a.threads == 0 || a.threads > 64 {
+        return Err(user(anyhow!("--threads {}: need 1 to 64", a.threads)));
     }
     if a.episodes == 0 || a.episodes > 10_000 {
         return Err(user(anyhow!("--episodes {}: need 1 to 10000", a.episodes)));
@@ -69,6 +85,12 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
     if a.chunk == 0 || a.chunk > 64 {
         return Err(user(anyhow!("--chunk {}: need 1 to 64", a.chunk)));
     }
+    let rotation = Rotation::parse(&a.rotation).ok_or_else(|| {
+        user(anyhow!(
+            "--rotation {}: expected rotvec_home, rot6d or quat",
+            a.rotation
+        ))
+    })?;
     let task = crate::generate_cmd::load_task(&a.task)?;
     let rig = builtin_rig(&task.robot).map_err(user)?;
     let camera = a
@@ -112,28 +134,49 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
         let mut clock = VirtualClock::default();
         let (mut cam, mut robot, probe) = backend.build(clock.clone())?;
         let layout = StateLayout {
-            rotation: Rotation::RotvecHome,
+            rotation,
             home: homes(&rig),
         };
         let processing = profile.processing();
         let points = processing.points;
-        let mut policy = ExpertPolicy::new(&probe, &layout, a.chunk)?;
+        let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
+        let expert = ExpertPolicy::new(&probe, &layout, a.chunk)?;
+        let max_ticks = expert.len() + 40;
+        let mut policy: Box<dyn ChunkPolicy> = match &model {
+            None => Box::new(expert),
+            Some(dir) => {
+                let opts = LoadOptions {
+                    threads: a.threads,
+                    ..LoadOptions::default()
+                };
+                let p = Policy::load(dir, opts).map_err(|e| match e {
+                    PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => {
+                        anyhow::Error::new(e)
+                    }
+                    other => user(other),
+                })?;
+                Box::new(
+                    Idp3Policy::new(p, &layout, &processor, a.seed.wrapping_add(e as u64))
+                        .map_err(user)?,
+                )
+            }
+        };
         let mut lp = DeployLoop {
             config: LoopConfig {
                 rate_hz: 5.0,
                 replan_below: 2,
                 inference_latency_s: a.latency_ms / 1e3,
                 splice: true,
-                max_ticks: policy.len() + 40,
+                max_ticks,
                 limits: SafetyLimits::for_rig(&rig, 1.2),
                 max_frame_age_s: 0.1,
             },
             rig: &rig,
             layout,
-            processor: CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?,
+            processor,
             points,
         };
-        let out = lp.run_episode(&mut cam, &mut robot, &mut policy, &mut clock)?;
+        let out = lp.run_episode(&mut cam, &mut robot, policy.as_mut(), &mut clock)?;
         let success = probe.succeeded();
         successes += success as usize;
         let reason = out
@@ -148,6 +191,20 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
             out.state,
             out.predictions,
             out.commands
+        );
+        let t = &out.timings;
+        eprintln!(
+            "  compute ms p50/p99: capture {:.2}/{:.2}, processing {:.2}/{:.2}, observe {:.2}/{:.2}, predict {:.2}/{:.2}, servo period {:.3}/{:.3}",
+            t.capture_ms.p50,
+            t.capture_ms.p99,
+            t.processing_ms.p50,
+            t.processing_ms.p99,
+            t.observe_ms.p50,
+            t.observe_ms.p99,
+            t.predict_ms.p50,
+            t.predict_ms.p99,
+            t.servo_ms.p50,
+            t.servo_ms.p99
         );
         outcomes.push(serde_json::json!({
             "episode": e,

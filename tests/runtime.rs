@@ -504,3 +504,17 @@ fn the_tiny_idp3_models_run_through_the_loop_on_both_rigs_and_stay_inside_the_li
         );
     }
 }
+
+#[test]
+fn percentiles_are_nearest_rank() {
+    use r2rgen::runtime::Percentiles;
+    let v: Vec<f64> = (1..=100).rev().map(f64::from).collect();
+    let p = Percentiles::of(&v);
+    assert_eq!(
+        (p.n, p.p50, p.p90, p.p99, p.max),
+        (100, 50.0, 90.0, 99.0, 100.0)
+    );
+    let p = Percentiles::of(&[3.0]);
+    assert_eq!((p.p50, p.p99, p.max), (3.0, 3.0, 3.0));
+    assert_eq!(Percentiles::of(&[]).n, 0);
+}

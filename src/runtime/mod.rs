@@ -193,6 +193,56 @@ fn interpolate(a: &Keypoint, b: &Keypoint, t_ns: u64) -> Vec<(Isometry3<f64>, f6
         .collect()
 }
 
+/// Percentiles of a stage's compute time (milliseconds of wall time, also
+/// on a virtual clock: what the computer spent).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct Percentiles {
+    /// Samples.
+    pub n: usize,
+    /// Median.
+    pub p50: f64,
+    /// 90th percentile.
+    pub p90: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl Percentiles {
+    /// Of `ms` (nearest-rank percentiles).
+    pub fn of(ms: &[f64]) -> Self {
+        if ms.is_empty() {
+            return Self::default();
+        }
+        let mut v = ms.to_vec();
+        v.sort_by(f64::total_cmp);
+        let at = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+        Self {
+            n: v.len(),
+            p50: at(0.5),
+            p90: at(0.9),
+            p99: at(0.99),
+            max: v[v.len() - 1],
+        }
+    }
+}
+
+/// Compute time per stage over an episode.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct StageTimings {
+    /// The driver calls for the frame and the state, and the state row.
+    pub capture_ms: Percentiles,
+    /// The camera-aware processing of a frame.
+    pub processing_ms: Percentiles,
+    /// The policy's observe (encoding) per tick.
+    pub observe_ms: Percentiles,
+    /// One prediction.
+    pub predict_ms: Percentiles,
+    /// One servo period: interpolation, safety filter, IK and the driver's command call.
+    pub servo_ms: Percentiles,
+}
+
 /// The outcome of one episode.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct EpisodeOutcome {
@@ -216,6 +266,8 @@ pub struct EpisodeOutcome {
     pub max_boundary_jump_m: f64,
     /// Largest distance between the commanded and the measured TCP (metres).
     pub max_tracking_error_m: f64,
+    /// Compute time per stage.
+    pub timings: StageTimings,
 }
 
 /// The loop, borrowed drivers and a policy.
@@ -335,7 +387,11 @@ impl DeployLoop<'_> {
             max_tcp_speed: 0.0,
             max_boundary_jump_m: 0.0,
             max_tracking_error_m: 0.0,
+            timings: StageTimings::default(),
         };
+        let (mut cap_ms, mut proc_ms, mut obs_ms, mut pred_ms, mut servo_ms) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
         let mut prev_step: Option<Vec<Vector3<f64>>> = None;
         // the delay of the first chunk: the fixed lag of the timeline
         let mut lag_ns: Option<u64> = None;
@@ -347,6 +403,7 @@ impl DeployLoop<'_> {
             clock.sleep_until(t_tick);
             out.ticks = tick + 1;
             // observe
+            let tw = std::time::Instant::now();
             let frame = match camera.next_frame() {
                 Ok(f) => f,
                 Err(e) => {
@@ -376,6 +433,8 @@ impl DeployLoop<'_> {
                 out.max_tracking_error_m = out.max_tracking_error_m.max(e);
             }
             let row = rows_of(&state, &self.layout);
+            cap_ms.push(ms(tw));
+            let tw = std::time::Instant::now();
             if let Err(e) =
                 self.process(&frame.depth, frame.colour.as_deref(), frame.seq, &mut cloud)
             {
@@ -398,11 +457,14 @@ impl DeployLoop<'_> {
                 );
                 break;
             }
+            proc_ms.push(ms(tw));
+            let tw = std::time::Instant::now();
             policy.observe(&Observation {
                 tick,
                 cloud: &cloud,
                 state: &row,
             })?;
+            obs_ms.push(ms(tw));
             if policy.done() && queue.is_empty() && pending.is_none() {
                 run.go(clock.now_ns(), LoopState::Stopped, "the policy is done");
                 break;
@@ -410,7 +472,9 @@ impl DeployLoop<'_> {
             let future = queue.iter().filter(|k| k.t_ns > t_tick).count();
             if pending.is_none() && future <= cfg.replan_below && !policy.done() {
                 rows.clear();
+                let tw = std::time::Instant::now();
                 policy.predict(&mut rows)?;
+                pred_ms.push(ms(tw));
                 out.predictions += 1;
                 let latency = policy
                     .virtual_latency_s()
@@ -421,6 +485,7 @@ impl DeployLoop<'_> {
             for s in 0..servo_per_tick {
                 let tau = t_tick + s as u64 * servo_ns;
                 clock.sleep_until(tau);
+                let tw = std::time::Instant::now();
                 if let Some((ready, obs_tick, chunk)) = pending.take_if(|p| p.0 <= tau) {
                     let _ = ready;
                     // the first chunk starts at its arrival (the arm does not
@@ -577,6 +642,7 @@ impl DeployLoop<'_> {
                     run.go(tau, LoopState::Faulted, format!("robot: {e}"));
                     break 'ticks;
                 }
+                servo_ms.push(ms(tw));
                 out.commands += 1;
             }
         }
@@ -588,6 +654,13 @@ impl DeployLoop<'_> {
         let _ = camera.stop();
         out.state = run.state;
         out.transitions = run.transitions;
+        out.timings = StageTimings {
+            capture_ms: Percentiles::of(&cap_ms),
+            processing_ms: Percentiles::of(&proc_ms),
+            observe_ms: Percentiles::of(&obs_ms),
+            predict_ms: Percentiles::of(&pred_ms),
+            servo_ms: Percentiles::of(&servo_ms),
+        };
         Ok(out)
     }
 

@@ -13,6 +13,7 @@ use r2rgen::policy::{LoadOptions, Policy, PolicyError};
 use r2rgen::robot::builtin_rig;
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::idp3::Idp3Policy;
+use r2rgen::runtime::log::DeployLog;
 use r2rgen::runtime::{ChunkPolicy, DeployLoop, LoopConfig, SafetyLimits, homes};
 
 use crate::{print_json, user};
@@ -48,6 +49,9 @@ pub struct DeployArgs {
     /// Simulated inference time per chunk (ms, virtual clock).
     #[arg(long, default_value_t = 150.0)]
     pub latency_ms: f64,
+    /// Write each episode's deployment log as DIR/episode_NNNN.mcap (Foxglove).
+    #[arg(long, value_name = "DIR")]
+    pub log: Option<std::path::PathBuf>,
     /// Actions per chunk (Ta).
     #[arg(long, default_value_t = 8)]
     pub chunk: usize,
@@ -176,7 +180,27 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
             processor,
             points,
         };
-        let out = lp.run_episode(&mut cam, &mut robot, policy.as_mut(), &mut clock)?;
+        let mut log = match &a.log {
+            Some(dir) => Some(
+                DeployLog::create(
+                    &dir.join(format!("episode_{e:04}.mcap")),
+                    &rig.arms.iter().map(|x| x.name.clone()).collect::<Vec<_>>(),
+                )
+                .map_err(user)?,
+            ),
+            None => None,
+        };
+        let out = lp.run_logged(
+            &mut cam,
+            &mut robot,
+            policy.as_mut(),
+            &mut clock,
+            log.as_mut(),
+        )?;
+        let log_path = match log {
+            Some(l) => Some(l.finish()?),
+            None => None,
+        };
         let success = probe.succeeded();
         successes += success as usize;
         let reason = out
@@ -209,6 +233,7 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
         outcomes.push(serde_json::json!({
             "episode": e,
             "success": success,
+            "log": log_path,
             "outcome": out,
         }));
     }

@@ -597,6 +597,15 @@ fn a_length_one_normalizer_is_broadcast_over_its_input() {
         e.contains("field normalizer.agent_pos") && e.contains("2 scales"),
         "{e}"
     );
+    // one scale with seven offsets (or the reverse) is a broken file, not a
+    // broadcast: refused, the given values never overwritten
+    for (scale, offset) in [(vec![2.0], vec![0.0; 7]), (vec![2.0; 7], vec![0.5])] {
+        edit_spec(d.path(), |v| {
+            v["normalizer"]["agent_pos"] = serde_json::json!({"scale": scale, "offset": offset});
+        });
+        let e = PolicySpec::load(d.path()).unwrap_err().to_string();
+        assert!(e.contains("field normalizer.agent_pos"), "{e}");
+    }
 }
 
 /// `scheduler.sample_direction` in policy.json picks the DDIM variant a
@@ -622,4 +631,39 @@ fn the_sample_direction_of_policy_json_reaches_the_sampler() {
     });
     let e = PolicySpec::load(d.path()).unwrap_err().to_string();
     assert!(e.contains("policy.json") && e.contains("x0"), "{e}");
+}
+
+/// Each limit of policy.json's validation, at its boundary: the last valid
+/// value loads, the first invalid one is refused naming its field.
+#[test]
+fn policy_json_limits_are_refused_at_their_boundaries() {
+    let d = copy_fixture("tiny_ur5e");
+    let original = std::fs::read_to_string(d.path().join("policy.json")).unwrap();
+    let try_edit = |edit: &dyn Fn(&mut serde_json::Value)| {
+        std::fs::write(d.path().join("policy.json"), &original).unwrap();
+        edit_spec(d.path(), |v| edit(v));
+        PolicySpec::load(d.path()).map_err(|e| e.to_string())
+    };
+    // To - 1 + Ta may fill the horizon (16) exactly, not exceed it
+    assert!(try_edit(&|v| v["n_action_steps"] = 15.into()).is_ok());
+    let e = try_edit(&|v| v["n_action_steps"] = 16.into()).unwrap_err();
+    assert!(
+        e.contains("field n_action_steps") && e.contains("exceeds the horizon 16"),
+        "{e}"
+    );
+    // a zero scale alone (JSON cannot carry a non-finite number)
+    let e = try_edit(&|v| v["normalizer"]["action"]["scale"][2] = 0.0.into()).unwrap_err();
+    assert!(
+        e.contains("field normalizer.action") && e.contains("zero scale"),
+        "{e}"
+    );
+    // alphas_cumprod: each bound alone
+    for (bad, why) in [(0.0, "zero"), (-0.1, "negative"), (1.0000001, "above one")] {
+        let e = try_edit(&|v| v["scheduler"]["alphas_cumprod"][3] = bad.into()).unwrap_err();
+        assert!(
+            e.contains("field scheduler.alphas_cumprod") && e.contains("(0, 1]"),
+            "{why}: {e}"
+        );
+    }
+    assert!(try_edit(&|v| v["scheduler"]["alphas_cumprod"][0] = 1.0.into()).is_ok());
 }

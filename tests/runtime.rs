@@ -518,3 +518,82 @@ fn percentiles_are_nearest_rank() {
     assert_eq!((p.p50, p.p99, p.max), (3.0, 3.0, 3.0));
     assert_eq!(Percentiles::of(&[]).n, 0);
 }
+
+#[test]
+fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
+    use r2rgen::runtime::log::DeployLog;
+    let s = setup("place_bottle");
+    let tmp = tempfile::tempdir().unwrap();
+    let names: Vec<String> = s.rig.arms.iter().map(|a| a.name.clone()).collect();
+    let mut run = |name: &str| {
+        let path = tmp.path().join(name);
+        let mut log = DeployLog::create(&path, &names).unwrap();
+        let layout = match None::<u64> {
+            Some(seed) => s.task.sample_layout(seed).unwrap(),
+            None => s.task.default_layout(),
+        };
+        let b = SimBackend::new(s.task.clone(), s.rig.clone(), layout, &s.camera, 500.0);
+        let mut clock = VirtualClock::default();
+        let (mut cam, mut robot, probe) = b.build(clock.clone()).unwrap();
+        let rows = StateLayout {
+            rotation: Rotation::RotvecHome,
+            home: homes(&s.rig),
+        };
+        let profile = s
+            .rig
+            .cameras
+            .iter()
+            .find(|c| c.name == s.camera)
+            .unwrap()
+            .profile
+            .clone();
+        let processing = profile.processing();
+        let points = processing.points;
+        let mut expert = ExpertPolicy::new(&probe, &rows, 8).unwrap();
+        let mut lp = DeployLoop {
+            config: config(&s.rig, 0.15, true),
+            rig: &s.rig,
+            layout: rows,
+            processor: CameraAwareProcessor::new(profile.intrinsics, processing).unwrap(),
+            points,
+        };
+        let out = lp
+            .run_logged(
+                &mut cam,
+                &mut robot,
+                &mut expert,
+                &mut clock,
+                Some(&mut log),
+            )
+            .unwrap();
+        assert!(
+            path.with_extension("mcap.partial").exists(),
+            "written to a partial file"
+        );
+        assert_eq!(log.finish().unwrap(), path);
+        assert!(!path.with_extension("mcap.partial").exists());
+        (out, std::fs::read(&path).unwrap())
+    };
+    let (out, bytes) = run("a.mcap");
+    let (_, again) = run("b.mcap");
+    assert!(bytes == again, "one seed, two different logs");
+    let mut count = std::collections::BTreeMap::<String, usize>::new();
+    let mut last_command = None;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        *count.entry(m.channel.topic.clone()).or_default() += 1;
+        if m.channel.topic == "/command" {
+            last_command = Some(serde_json::from_slice::<serde_json::Value>(&m.data).unwrap());
+        }
+    }
+    assert_eq!(count["/points"], out.ticks - 1 + 1, "{count:?}");
+    assert_eq!(count["/state"], count["/points"]);
+    assert_eq!(count["/tf"], count["/points"]);
+    assert_eq!(count["/chunk"], out.predictions);
+    assert_eq!(count["/command"], out.commands);
+    assert_eq!(count["/event"], out.transitions.len());
+    let c = last_command.unwrap();
+    assert_eq!(c["q"][0].as_array().unwrap().len(), 6, "{c}");
+    // a log is never overwritten
+    assert!(DeployLog::create(&tmp.path().join("a.mcap"), &names).is_err());
+}

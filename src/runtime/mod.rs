@@ -22,6 +22,7 @@
 
 pub mod expert;
 pub mod idp3;
+pub mod log;
 
 use std::collections::VecDeque;
 
@@ -53,6 +54,9 @@ pub enum RuntimeError {
     /// The policy failed.
     #[error("policy: {0}")]
     Policy(String),
+    /// Writing the deployment log.
+    #[error("deployment log {0}")]
+    Log(String),
 }
 
 /// The loop's state machine.
@@ -284,18 +288,32 @@ pub struct DeployLoop<'a> {
     pub points: usize,
 }
 
-struct Run {
+struct Run<'l> {
     state: LoopState,
     transitions: Vec<Transition>,
+    log: Option<&'l mut log::DeployLog>,
+    /// The first error writing the log (the episode goes on; it is returned at the end).
+    log_error: Option<RuntimeError>,
 }
 
-impl Run {
+impl Run<'_> {
+    fn logged(&mut self, f: impl FnOnce(&mut log::DeployLog) -> Result<(), RuntimeError>) {
+        if let Some(l) = self.log.as_deref_mut()
+            && self.log_error.is_none()
+            && let Err(e) = f(l)
+        {
+            self.log_error = Some(e);
+        }
+    }
+
     fn go(&mut self, t_ns: u64, to: LoopState, reason: impl Into<String>) {
         if self.state == to {
             return;
         }
         let reason = reason.into();
         tracing::info!(from = ?self.state, to = ?to, %reason, "deploy loop");
+        let from = self.state;
+        self.logged(|l| l.event(t_ns, from, to, &reason));
         self.transitions.push(Transition {
             t_ns,
             from: self.state,
@@ -324,6 +342,18 @@ impl DeployLoop<'_> {
         robot: &mut dyn RobotDriver,
         policy: &mut dyn ChunkPolicy,
         clock: &mut dyn Clock,
+    ) -> Result<EpisodeOutcome, RuntimeError> {
+        self.run_logged(camera, robot, policy, clock, None)
+    }
+
+    /// [`Self::run_episode`], every tick written to `log` (see [`log`]).
+    pub fn run_logged(
+        &mut self,
+        camera: &mut dyn CameraDriver,
+        robot: &mut dyn RobotDriver,
+        policy: &mut dyn ChunkPolicy,
+        clock: &mut dyn Clock,
+        log: Option<&mut log::DeployLog>,
     ) -> Result<EpisodeOutcome, RuntimeError> {
         let cfg = self.config.clone();
         let n_arms = self.rig.arms.len();
@@ -360,6 +390,8 @@ impl DeployLoop<'_> {
         let mut run = Run {
             state: LoopState::Idle,
             transitions: Vec::new(),
+            log,
+            log_error: None,
         };
         let t0 = clock.now_ns();
         let measured = robot.state()?;
@@ -458,6 +490,8 @@ impl DeployLoop<'_> {
                 break;
             }
             proc_ms.push(ms(tw));
+            let t_obs = clock.now_ns();
+            run.logged(|l| l.observation(t_obs, tick, frame.seq, &cloud, &state, &row));
             let tw = std::time::Instant::now();
             policy.observe(&Observation {
                 tick,
@@ -476,6 +510,7 @@ impl DeployLoop<'_> {
                 policy.predict(&mut rows)?;
                 pred_ms.push(ms(tw));
                 out.predictions += 1;
+                run.logged(|l| l.chunk(t_tick, tick, &rows));
                 let latency = policy
                     .virtual_latency_s()
                     .map_or(latency_ns, |s| (s.max(0.0) * 1e9) as u64);
@@ -559,6 +594,7 @@ impl DeployLoop<'_> {
                 // the safety filter
                 let mut cmds = Vec::with_capacity(n_arms);
                 let mut step = Vec::with_capacity(n_arms);
+                let limited_before = out.limited;
                 for (k, (pose, width)) in target.iter().enumerate() {
                     let p = pose.translation.vector;
                     if !p
@@ -644,6 +680,11 @@ impl DeployLoop<'_> {
                 }
                 servo_ms.push(ms(tw));
                 out.commands += 1;
+                let limited = out.limited > limited_before;
+                run.logged(|l| {
+                    let widths: Vec<f64> = cmds.iter().map(|c| c.gripper_width).collect();
+                    l.command(tau, &q_sent, &widths, limited)
+                });
             }
         }
         if run.state == LoopState::Running {
@@ -652,6 +693,9 @@ impl DeployLoop<'_> {
         // a controlled stop whatever happened (the arm holds where it is)
         let _ = robot.stop();
         let _ = camera.stop();
+        if let Some(e) = run.log_error.take() {
+            return Err(e);
+        }
         out.state = run.state;
         out.transitions = run.transitions;
         out.timings = StageTimings {

@@ -525,7 +525,7 @@ fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
     let s = setup("place_bottle");
     let tmp = tempfile::tempdir().unwrap();
     let names: Vec<String> = s.rig.arms.iter().map(|a| a.name.clone()).collect();
-    let mut run = |name: &str| {
+    let run = |name: &str| {
         let path = tmp.path().join(name);
         let mut log = DeployLog::create(&path, &names).unwrap();
         let layout = match None::<u64> {

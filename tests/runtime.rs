@@ -528,10 +528,7 @@ fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
     let run = |name: &str| {
         let path = tmp.path().join(name);
         let mut log = DeployLog::create(&path, &names).unwrap();
-        let layout = match None::<u64> {
-            Some(seed) => s.task.sample_layout(seed).unwrap(),
-            None => s.task.default_layout(),
-        };
+        let layout = s.task.default_layout();
         let b = SimBackend::new(s.task.clone(), s.rig.clone(), layout, &s.camera, 500.0);
         let mut clock = VirtualClock::default();
         let (mut cam, mut robot, probe) = b.build(clock.clone()).unwrap();

@@ -666,4 +666,20 @@ fn policy_json_limits_are_refused_at_their_boundaries() {
         );
     }
     assert!(try_edit(&|v| v["scheduler"]["alphas_cumprod"][0] = 1.0.into()).is_ok());
+    // inference steps: 1..=num_train_timesteps (50), with their even timesteps
+    let all: Vec<usize> = (0..50).rev().collect();
+    assert!(
+        try_edit(&|v| {
+            v["scheduler"]["num_inference_steps"] = 50.into();
+            v["scheduler"]["timesteps"] = serde_json::json!(all);
+        })
+        .is_ok()
+    );
+    for n in [0usize, 51] {
+        let e = try_edit(&|v| v["scheduler"]["num_inference_steps"] = n.into()).unwrap_err();
+        assert!(
+            e.contains("field scheduler.num_inference_steps"),
+            "{n}: {e}"
+        );
+    }
 }

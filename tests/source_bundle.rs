@@ -438,3 +438,23 @@ fn reader_errors_name_file_field_and_frame() {
     std::fs::write(d.join("recording.mcap"), b"not an mcap").unwrap();
     expect_error(&d, &["recording.mcap", "mcap"]);
 }
+
+#[test]
+fn a_segment_lists_the_objects_of_every_hand() {
+    let s = Segment {
+        frame: 9,
+        kind: SegmentKind::Skill,
+        target: vec![7],
+        hand: vec![1],
+        left_hand: vec![2, 4],
+        right_hand: vec![3],
+    };
+    assert_eq!(s.in_hand().collect::<Vec<_>>(), vec![1, 2, 4, 3]);
+    let bare = Segment {
+        hand: vec![],
+        left_hand: vec![],
+        right_hand: vec![],
+        ..s.clone()
+    };
+    assert_eq!(bare.in_hand().count(), 0, "the target is not in hand");
+}

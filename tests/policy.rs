@@ -682,4 +682,18 @@ fn policy_json_limits_are_refused_at_their_boundaries() {
             "{n}: {e}"
         );
     }
+    // a clip range must be positive when clipping is on
+    assert!(try_edit(&|v| v["scheduler"]["clip_sample_range"] = 0.5.into()).is_ok());
+    for r in [0.0, -1.0] {
+        let e = try_edit(&|v| v["scheduler"]["clip_sample_range"] = r.into()).unwrap_err();
+        assert!(e.contains("field scheduler.clip_sample_range"), "{r}: {e}");
+    }
+    assert!(
+        try_edit(&|v| {
+            v["scheduler"]["clip_sample"] = false.into();
+            v["scheduler"]["clip_sample_range"] = 0.0.into();
+        })
+        .is_ok(),
+        "no clipping, no range to check"
+    );
 }

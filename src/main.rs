@@ -64,7 +64,7 @@ enum DatasetCmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
-    /// End-to-end generation of place_bottle (exterior -> exterior): frames/s including writing, per-stage times, peak memory, and Blosc-zstd alone on the same bytes.
+    /// End-to-end generation of place_bottle (exterior -> exterior): frames/s including writing, per-stage times, peak memory, and the same Blosc codec alone on the same bytes.
     Generate(generate_cmd::BenchGenerateArgs),
 }
 

@@ -317,10 +317,14 @@ impl std::fmt::Display for Codec {
     }
 }
 
-/// The default dataset codec, chosen by measurement (docs/benchmarks.md).
+/// The default dataset codec, chosen by measurement (docs/benchmarks.md):
+/// Blosc zstd level 1 compressed the default job's 187 MB of chunks 6×
+/// faster than zstd level 3 (0.58 s against 3.43 s on 2 cores) into 21 %
+/// more bytes (120 MB against 100 MB); lz4 was another 1.4× faster for 25 %
+/// more again. Every choice is read by numcodecs (iDP3, DP3, Python zarr).
 pub const DEFAULT_CODEC: Codec = Codec {
     cname: "zstd",
-    clevel: 3,
+    clevel: 1,
 };
 
 fn v2_meta(

@@ -102,23 +102,10 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
         .clone()
         .or_else(|| task.cameras.first().cloned())
         .ok_or_else(|| user(anyhow!("task {} names no camera; give --camera", task.name)))?;
-    let profile = rig
-        .cameras
-        .iter()
-        .find(|c| c.name == camera)
-        .ok_or_else(|| {
-            user(anyhow!(
-                "--camera {camera}: rig {} has {}",
-                rig.name,
-                rig.cameras
-                    .iter()
-                    .map(|c| c.name.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ))
-        })?
-        .profile
-        .clone();
+    let cam = rig
+        .camera_index(&camera)
+        .map_err(|e| user(anyhow!("--camera: rig {}: {e}", rig.name)))?;
+    let profile = rig.cameras[cam].profile.clone();
     let servo_hz = if rig.name.contains("piper") {
         200.0
     } else {

@@ -191,6 +191,18 @@ fn run_loop<'a>(
     faults: SimFaults,
     make: impl FnOnce(&SimProbe, &StateLayout, &CameraAwareProcessor) -> Box<dyn ChunkPolicy> + 'a,
 ) -> Option<(EpisodeOutcome, SimProbe, usize)> {
+    run_loop_logged(s, layout_seed, cfg, faults, make, None)
+}
+
+/// [`run_loop`], every tick written to `log`.
+fn run_loop_logged<'a>(
+    s: &Setup,
+    layout_seed: Option<u64>,
+    cfg: LoopConfig,
+    faults: SimFaults,
+    make: impl FnOnce(&SimProbe, &StateLayout, &CameraAwareProcessor) -> Box<dyn ChunkPolicy> + 'a,
+    log: Option<&mut r2rgen::runtime::log::DeployLog>,
+) -> Option<(EpisodeOutcome, SimProbe, usize)> {
     let make: Box<MakePolicy<'a>> = Box::new(make);
     let layout = match layout_seed {
         Some(seed) => s.task.sample_layout(seed).unwrap(),
@@ -235,7 +247,7 @@ fn run_loop<'a>(
         points,
     };
     let out = lp
-        .run_episode(&mut cam, &mut robot, policy.as_mut(), &mut clock)
+        .run_logged(&mut cam, &mut robot, policy.as_mut(), &mut clock, log)
         .unwrap();
     check_commands(&s.rig, &check_cfg, servo, &start, &robot.sent);
     // a command the driver refused (a fault) was sent but not counted
@@ -528,41 +540,15 @@ fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
     let run = |name: &str| {
         let path = tmp.path().join(name);
         let mut log = DeployLog::create(&path, &names).unwrap();
-        let layout = s.task.default_layout();
-        let b = SimBackend::new(s.task.clone(), s.rig.clone(), layout, &s.camera, 500.0);
-        let mut clock = VirtualClock::default();
-        let (mut cam, mut robot, probe) = b.build(clock.clone()).unwrap();
-        let rows = StateLayout {
-            rotation: Rotation::RotvecHome,
-            home: homes(&s.rig),
-        };
-        let profile = s
-            .rig
-            .cameras
-            .iter()
-            .find(|c| c.name == s.camera)
-            .unwrap()
-            .profile
-            .clone();
-        let processing = profile.processing();
-        let points = processing.points;
-        let mut expert = ExpertPolicy::new(&probe, &rows, 8).unwrap();
-        let mut lp = DeployLoop {
-            config: config(&s.rig, 0.15, true),
-            rig: &s.rig,
-            layout: rows,
-            processor: CameraAwareProcessor::new(profile.intrinsics, processing).unwrap(),
-            points,
-        };
-        let out = lp
-            .run_logged(
-                &mut cam,
-                &mut robot,
-                &mut expert,
-                &mut clock,
-                Some(&mut log),
-            )
-            .unwrap();
+        let (out, _, _) = run_loop_logged(
+            &s,
+            None,
+            config(&s.rig, 0.15, true),
+            SimFaults::default(),
+            |probe, rows, _| Box::new(ExpertPolicy::new(probe, rows, 8).unwrap()),
+            Some(&mut log),
+        )
+        .unwrap();
         assert!(
             path.with_extension("mcap.partial").exists(),
             "written to a partial file"

@@ -123,22 +123,8 @@ impl SimBackend {
         };
         let cam = self
             .rig
-            .cameras
-            .iter()
-            .position(|c| c.name == self.camera)
-            .ok_or_else(|| {
-                device(format!(
-                    "rig {} has no camera {:?} (it has {})",
-                    self.rig.name,
-                    self.camera,
-                    self.rig
-                        .cameras
-                        .iter()
-                        .map(|c| c.name.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ))
-            })?;
+            .camera_index(&self.camera)
+            .map_err(|e| device(format!("rig {}: {e}", self.rig.name)))?;
         let profile = self.rig.cameras[cam].profile.clone();
         let k = profile.intrinsics;
         let episode =

@@ -523,6 +523,23 @@ impl Rig {
             .unwrap_or_default()
     }
 
+    /// Index of a camera by name (the error lists the rig's cameras).
+    pub fn camera_index(&self, name: &str) -> Result<usize, RobotError> {
+        self.cameras
+            .iter()
+            .position(|c| c.name == name)
+            .ok_or_else(|| RobotError::UnknownName {
+                kind: "camera",
+                name: name.into(),
+                known: self
+                    .cameras
+                    .iter()
+                    .map(|c| c.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            })
+    }
+
     /// Index of an arm by name.
     pub fn arm_index(&self, name: &str) -> Result<usize, RobotError> {
         self.arms

@@ -14,7 +14,7 @@ use r2rgen::robot::builtin_rig;
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::idp3::Idp3Policy;
 use r2rgen::runtime::log::DeployLog;
-use r2rgen::runtime::{ChunkPolicy, DeployLoop, LoopConfig, SafetyLimits, homes};
+use r2rgen::runtime::{ChunkPolicy, DeployLoop, LoopConfig, homes};
 
 use crate::{print_json, user};
 
@@ -152,21 +152,10 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
                 )
             }
         };
-        let mut lp = DeployLoop {
-            config: LoopConfig {
-                rate_hz: 5.0,
-                replan_below: 2,
-                inference_latency_s: a.latency_ms / 1e3,
-                splice: true,
-                max_ticks,
-                limits: SafetyLimits::for_rig(&rig, 1.2),
-                max_frame_age_s: 0.1,
-            },
-            rig: &rig,
-            layout,
-            processor,
-            points,
-        };
+        let mut config = LoopConfig::for_rig(&rig);
+        config.inference_latency_s = a.latency_ms / 1e3;
+        config.max_ticks = max_ticks;
+        let mut lp = DeployLoop::new(config, &rig, layout, processor, points);
         let mut log = match &a.log {
             Some(dir) => Some(
                 DeployLog::create(

@@ -8,13 +8,13 @@ use r2rgen::camera::CameraAwareProcessor;
 use r2rgen::dataset::{Rotation, StateLayout};
 use r2rgen::drivers::sim::{SimBackend, SimFaults, SimProbe};
 use r2rgen::drivers::{
-    ArmCommand, ArmTarget, CameraDriver, DriverError, RobotDriver, VirtualClock,
+    ArmCommand, ArmTarget, CameraDriver, Clock, DriverError, RobotDriver, VirtualClock, WallClock,
 };
 use r2rgen::robot::{Rig, builtin_rig};
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::{
-    ChunkPolicy, DeployLoop, EpisodeOutcome, LoopConfig, LoopState, Observation, RuntimeError,
-    SafetyLimits, homes,
+    ChunkPolicy, DeployLoop, EpisodeOutcome, LoopConfig, LoopState, Merge, Observation,
+    RuntimeError, StopHandle, homes,
 };
 use r2rgen::sim::task::TaskSpec;
 
@@ -32,15 +32,11 @@ fn setup(task: &str) -> Setup {
 }
 
 fn config(rig: &Rig, latency_s: f64, splice: bool) -> LoopConfig {
-    LoopConfig {
-        rate_hz: 5.0,
-        replan_below: 2,
-        inference_latency_s: latency_s,
-        splice,
-        max_ticks: 400,
-        limits: SafetyLimits::for_rig(rig, 1.2),
-        max_frame_age_s: 0.1,
-    }
+    let mut c = LoopConfig::for_rig(rig);
+    c.inference_latency_s = latency_s;
+    c.splice = splice;
+    c.max_ticks = 400;
+    c
 }
 
 /// The expert with a schedule of simulated inference times (cycled).
@@ -67,6 +63,66 @@ impl ChunkPolicy for Jittered {
         self.n += 1;
         (!self.latencies.is_empty()).then(|| self.latencies[(self.n - 1) % self.latencies.len()])
     }
+}
+
+/// The expert, each chunk edited by `edit(prediction index, rows)` and
+/// each observation shown to `seen(tick)`.
+struct Edited<F, G> {
+    inner: ExpertPolicy,
+    n: usize,
+    edit: F,
+    seen: G,
+}
+
+impl<F, G> ChunkPolicy for Edited<F, G>
+where
+    F: FnMut(usize, &mut Vec<Vec<f32>>) + Send,
+    G: FnMut(usize) + Send,
+{
+    fn name(&self) -> &str {
+        "edited expert"
+    }
+    fn observe(&mut self, obs: &Observation<'_>) -> Result<(), RuntimeError> {
+        (self.seen)(obs.tick);
+        self.inner.observe(obs)
+    }
+    fn predict(&mut self, rows: &mut Vec<Vec<f32>>) -> Result<(), RuntimeError> {
+        self.inner.predict(rows)?;
+        (self.edit)(self.n, rows);
+        self.n += 1;
+        Ok(())
+    }
+    fn done(&self) -> bool {
+        self.inner.done()
+    }
+}
+
+/// One episode of the edited expert on `s`'s default layout.
+fn edited(
+    s: &Setup,
+    cfg: LoopConfig,
+    stop: StopHandle,
+    edit: impl FnMut(usize, &mut Vec<Vec<f32>>) + Send + 'static,
+    seen: impl FnMut(usize) + Send + 'static,
+) -> (EpisodeOutcome, usize) {
+    let (out, _, sent) = run_loop_logged(
+        s,
+        None,
+        cfg,
+        SimFaults::default(),
+        move |probe, layout, _| {
+            Box::new(Edited {
+                inner: ExpertPolicy::new(probe, layout, 8).unwrap(),
+                n: 0,
+                edit,
+                seen,
+            })
+        },
+        None,
+        stop,
+    )
+    .unwrap();
+    (out, sent)
 }
 
 /// The sim robot, every command it is sent kept (the loop's command log).
@@ -191,10 +247,10 @@ fn run_loop<'a>(
     faults: SimFaults,
     make: impl FnOnce(&SimProbe, &StateLayout, &CameraAwareProcessor) -> Box<dyn ChunkPolicy> + 'a,
 ) -> Option<(EpisodeOutcome, SimProbe, usize)> {
-    run_loop_logged(s, layout_seed, cfg, faults, make, None)
+    run_loop_logged(s, layout_seed, cfg, faults, make, None, StopHandle::new())
 }
 
-/// [`run_loop`], every tick written to `log`.
+/// [`run_loop`], every tick written to `log`, stoppable through `stop`.
 fn run_loop_logged<'a>(
     s: &Setup,
     layout_seed: Option<u64>,
@@ -202,6 +258,31 @@ fn run_loop_logged<'a>(
     faults: SimFaults,
     make: impl FnOnce(&SimProbe, &StateLayout, &CameraAwareProcessor) -> Box<dyn ChunkPolicy> + 'a,
     log: Option<&mut r2rgen::runtime::log::DeployLog>,
+    stop: StopHandle,
+) -> Option<(EpisodeOutcome, SimProbe, usize)> {
+    run_loop_on(
+        s,
+        layout_seed,
+        cfg,
+        faults,
+        make,
+        log,
+        stop,
+        VirtualClock::default(),
+    )
+}
+
+/// [`run_loop_logged`] on `clock`.
+#[allow(clippy::too_many_arguments)]
+fn run_loop_on<'a, C: Clock + Clone + 'static>(
+    s: &Setup,
+    layout_seed: Option<u64>,
+    cfg: LoopConfig,
+    faults: SimFaults,
+    make: impl FnOnce(&SimProbe, &StateLayout, &CameraAwareProcessor) -> Box<dyn ChunkPolicy> + 'a,
+    log: Option<&mut r2rgen::runtime::log::DeployLog>,
+    stop: StopHandle,
+    mut clock: C,
 ) -> Option<(EpisodeOutcome, SimProbe, usize)> {
     let make: Box<MakePolicy<'a>> = Box::new(make);
     let layout = match layout_seed {
@@ -215,7 +296,6 @@ fn run_loop_logged<'a>(
     };
     let mut b = SimBackend::new(s.task.clone(), s.rig.clone(), layout, &s.camera, servo);
     b.faults = faults;
-    let mut clock = VirtualClock::default();
     let (mut cam, robot, probe) = b.build(clock.clone()).unwrap();
     let mut robot = Logged {
         inner: robot,
@@ -239,13 +319,8 @@ fn run_loop_logged<'a>(
     let mut policy = make(&probe, &layout, &processor);
     let start: Vec<Vec<f64>> = s.rig.arms.iter().map(|a| a.home.clone()).collect();
     let check_cfg = cfg.clone();
-    let mut lp = DeployLoop {
-        config: cfg,
-        rig: &s.rig,
-        layout,
-        processor,
-        points,
-    };
+    let mut lp = DeployLoop::new(cfg, &s.rig, layout, processor, points);
+    lp.stop = stop;
     let out = lp
         .run_logged(&mut cam, &mut robot, policy.as_mut(), &mut clock, log)
         .unwrap();
@@ -483,24 +558,66 @@ fn the_tiny_idp3_models_run_through_the_loop_on_both_rigs_and_stay_inside_the_li
         ("tiny_dual_piper", "grasp_box"),
     ] {
         let Some(policy) = tiny(model) else { return };
+        let Some(again) = tiny(model) else { return };
         let s = setup(task);
         let mut cfg = config(&s.rig, 0.15, true);
         cfg.max_ticks = 12;
         // random-init weights: the rows are arbitrary poses within the
-        // normalizer's range, so the safety filter is what keeps the arms
-        // in their limits (every command is checked in run_loop)
-        let (out, _, sent) = run_loop(
+        // normalizer's range; the first is farther from home than a row
+        // step may be, which holds the arm at once
+        let (out, _, _) = run_loop(
             &s,
             None,
-            cfg,
+            cfg.clone(),
             SimFaults::default(),
             move |_, layout, processor| {
                 Box::new(Idp3Policy::new(policy, layout, processor, 7).unwrap())
             },
         )
         .unwrap();
-        assert!(out.predictions >= 1, "{model}: {out:?}");
-        assert!(sent >= 1, "{model}: no command sent: {out:?}");
+        assert_eq!(
+            out.state,
+            LoopState::Holding,
+            "{model}: {:?}",
+            out.transitions
+        );
+        assert!(
+            out.transitions
+                .last()
+                .unwrap()
+                .reason
+                .contains("action jump"),
+            "{model}: {:?}",
+            out.transitions
+        );
+        // with the row-step check off, the speed and joint limits are what
+        // keep the arms in their limits (every command is checked in run_loop)
+        cfg.limits.max_row_step_m = 100.0;
+        let (out, _, sent) = run_loop(
+            &s,
+            None,
+            cfg,
+            SimFaults::default(),
+            move |_, layout, processor| {
+                Box::new(Idp3Policy::new(again, layout, processor, 7).unwrap())
+            },
+        )
+        .unwrap();
+        // commands from the chunk were sent (it arrived after 150 ms),
+        // until a safety limit held the arm or the episode ended
+        let servo = if s.rig.name.contains("piper") {
+            200
+        } else {
+            500
+        };
+        assert!(sent > servo * 15 / 100, "{model}: {out:?}");
+        assert!(
+            !out.transitions
+                .iter()
+                .any(|t| t.reason.contains("action jump")),
+            "{model}: {:?}",
+            out.transitions
+        );
         assert!(
             matches!(out.state, LoopState::Stopped | LoopState::Holding),
             "{model}: {:?}",
@@ -547,6 +664,7 @@ fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
             SimFaults::default(),
             |probe, rows, _| Box::new(ExpertPolicy::new(probe, rows, 8).unwrap()),
             Some(&mut log),
+            StopHandle::new(),
         )
         .unwrap();
         assert!(
@@ -579,4 +697,228 @@ fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
     assert_eq!(c["q"][0].as_array().unwrap().len(), 6, "{c}");
     // a log is never overwritten
     assert!(DeployLog::create(&tmp.path().join("a.mcap"), &names).is_err());
+}
+
+#[test]
+fn a_nan_frame_a_nan_action_and_an_action_jump_end_in_their_documented_state() {
+    let s = setup("place_bottle");
+    // a frame of NaN depth (metres) at seq 7: holding, the frame named
+    let nan = SimFaults {
+        nan_frame_at_seq: Some(7),
+        ..SimFaults::default()
+    };
+    let (out, _) = episode(&s, None, config(&s.rig, 0.15, true), nan);
+    assert_eq!(out.state, LoopState::Holding, "{:?}", out.transitions);
+    assert_eq!(out.ticks, 8);
+    let last = out.transitions.last().unwrap();
+    assert!(
+        last.reason.contains("frame 7") && last.reason.contains("no valid depth"),
+        "{last:?}"
+    );
+    // the policy's third chunk has a NaN: faulted, before any command from it
+    let (out, sent) = edited(
+        &s,
+        config(&s.rig, 0.15, true),
+        StopHandle::new(),
+        |n, rows| {
+            if n == 2 {
+                rows[3][1] = f32::NAN;
+            }
+        },
+        |_| {},
+    );
+    assert_eq!(out.state, LoopState::Faulted, "{:?}", out.transitions);
+    let last = out.transitions.last().unwrap();
+    assert!(last.reason.contains("non-finite action (row 3"), "{last:?}");
+    assert_eq!(sent, out.commands);
+    // the fourth chunk jumps 0.3 m in x from its fifth row on: holding
+    // before any command towards it (every command is checked in run_loop)
+    let (out, _) = edited(
+        &s,
+        config(&s.rig, 0.15, true),
+        StopHandle::new(),
+        |n, rows| {
+            if n == 3 {
+                for r in &mut rows[4..] {
+                    r[0] += 0.3;
+                }
+            }
+        },
+        |_| {},
+    );
+    assert_eq!(out.state, LoopState::Holding, "{:?}", out.transitions);
+    let last = out.transitions.last().unwrap();
+    assert!(
+        last.reason.contains("action jump: arm 0, row 4") && last.reason.contains("0.3"),
+        "{last:?}"
+    );
+    // a jump just under the limit is executed (the speed limit shortens it)
+    let mut cfg = config(&s.rig, 0.15, true);
+    cfg.limits.max_row_step_m = 0.35;
+    let (out, _) = edited(
+        &s,
+        cfg,
+        StopHandle::new(),
+        |n, rows| {
+            if n == 3 {
+                for r in &mut rows[4..] {
+                    r[0] += 0.3;
+                }
+            }
+        },
+        |_| {},
+    );
+    assert!(out.limited > 0, "{out:?}");
+    assert!(
+        !out.transitions
+            .iter()
+            .any(|t| t.reason.contains("action jump")),
+        "{:?}",
+        out.transitions
+    );
+}
+
+#[test]
+fn a_stop_request_ends_the_episode_within_one_servo_period() {
+    let s = setup("place_bottle");
+    for emergency in [false, true] {
+        let stop = StopHandle::new();
+        let asker = stop.clone();
+        let (out, sent) = edited(
+            &s,
+            config(&s.rig, 0.15, true),
+            stop,
+            |_, _| {},
+            move |tick| {
+                if tick == 9 {
+                    if emergency {
+                        asker.emergency("test e-stop");
+                    } else {
+                        asker.request("test");
+                    }
+                }
+            },
+        );
+        assert_eq!(out.state, LoopState::Stopped, "{:?}", out.transitions);
+        let last = out.transitions.last().unwrap();
+        let want = if emergency {
+            "emergency stop: test e-stop"
+        } else {
+            "stop requested: test"
+        };
+        assert_eq!(last.reason, want);
+        // asked during tick 9's observation (t = 1.8 s, in its first servo
+        // period): obeyed at the next servo period, nothing sent after it
+        assert_eq!(last.t_ns, 1_802_000_000, "{last:?}");
+        assert_eq!(sent, 9 * 100 + 1, "{out:?}");
+    }
+    // a plain stop does not replace an emergency one
+    let h = StopHandle::new();
+    h.emergency("first");
+    h.request("second");
+    assert_eq!(h.pending().unwrap().reason, "first");
+    h.clear();
+    assert!(h.pending().is_none());
+}
+
+#[test]
+fn temporal_ensembling_smooths_chunks_that_disagree() {
+    let s = setup("place_bottle");
+    let mut cfg = config(&s.rig, 0.15, true);
+    cfg.replan_below = 5;
+    let (plain, _) = edited(&s, cfg.clone(), StopHandle::new(), |_, _| {}, |_| {});
+    // every chunk disagrees with the one before by 2 cm in x
+    let zigzag = |n: usize, rows: &mut Vec<Vec<f32>>| {
+        let dx = if n.is_multiple_of(2) { 0.01 } else { -0.01 };
+        for r in rows.iter_mut() {
+            r[0] += dx;
+        }
+    };
+    let (latest, _) = edited(&s, cfg.clone(), StopHandle::new(), zigzag, |_| {});
+    cfg.merge = Merge::Ensemble { m: 0.01 };
+    let (ens, _) = edited(&s, cfg, StopHandle::new(), zigzag, |_| {});
+    assert_eq!(ens.state, LoopState::Stopped, "{:?}", ens.transitions);
+    // the disagreement shows as speed on top of the plan's: ensembling
+    // (overlapping rows averaged) keeps less of it than latest-only
+    let extra = |o: &EpisodeOutcome| o.max_tcp_speed - plain.max_tcp_speed;
+    eprintln!(
+        "max TCP speed: plan {:.4} m/s, latest-only +{:.4}, ensembled +{:.4}",
+        plain.max_tcp_speed,
+        extra(&latest),
+        extra(&ens)
+    );
+    assert!(extra(&latest) > 0.02, "{latest:?}");
+    assert!(extra(&ens) < 0.5 * extra(&latest), "{latest:?} vs {ens:?}");
+}
+
+/// The expert taking `sleep` of real time per prediction, on whichever
+/// thread runs it.
+struct Slow {
+    inner: ExpertPolicy,
+    sleep: std::time::Duration,
+    threads: std::sync::Arc<std::sync::Mutex<Vec<std::thread::ThreadId>>>,
+}
+
+impl ChunkPolicy for Slow {
+    fn name(&self) -> &str {
+        "slow expert"
+    }
+    fn observe(&mut self, obs: &Observation<'_>) -> Result<(), RuntimeError> {
+        self.inner.observe(obs)
+    }
+    fn predict(&mut self, rows: &mut Vec<Vec<f32>>) -> Result<(), RuntimeError> {
+        self.threads
+            .lock()
+            .unwrap()
+            .push(std::thread::current().id());
+        std::thread::sleep(self.sleep);
+        self.inner.predict(rows)
+    }
+    fn done(&self) -> bool {
+        self.inner.done()
+    }
+}
+
+#[test]
+fn on_the_wall_clock_inference_runs_off_the_control_thread_and_the_arm_never_waits() {
+    let s = setup("place_bottle");
+    let mut cfg = config(&s.rig, 0.0, true);
+    cfg.max_ticks = 8; // 1.6 s of real time
+    let threads = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let seen = threads.clone();
+    let (out, _, sent) = run_loop_on(
+        &s,
+        None,
+        cfg,
+        SimFaults::default(),
+        move |probe, layout, _| {
+            Box::new(Slow {
+                inner: ExpertPolicy::new(probe, layout, 8).unwrap(),
+                sleep: std::time::Duration::from_millis(120),
+                threads: seen,
+            })
+        },
+        None,
+        StopHandle::new(),
+        WallClock::default(),
+    )
+    .unwrap();
+    assert_eq!(out.state, LoopState::Stopped, "{:?}", out.transitions);
+    assert_eq!(out.transitions.last().unwrap().reason, "max_ticks reached");
+    // a command every servo period of every tick, also while a prediction ran
+    assert_eq!(sent, 8 * 100, "{out:?}");
+    let t = &out.timings;
+    assert!(t.inference_ms.n >= 2, "{t:?}");
+    assert!(t.inference_ms.p50 >= 120.0, "{t:?}");
+    assert!(t.predict_ms.p50 >= 120.0, "{t:?}");
+    let ids = threads.lock().unwrap().clone();
+    assert!(ids.len() >= 2);
+    assert!(
+        ids.iter().all(|id| *id != std::thread::current().id()),
+        "a prediction ran on the control thread"
+    );
+    eprintln!(
+        "wall clock: {} predictions, inference {:.1} ms p50, frame to command {:.1} ms p50, {} overruns",
+        out.predictions, t.inference_ms.p50, t.obs_to_command_ms.p50, out.overruns
+    );
 }

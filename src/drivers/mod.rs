@@ -198,6 +198,12 @@ pub trait Clock: Send {
     fn now_ns(&self) -> u64;
     /// Waits until `t_ns` (a virtual clock jumps there).
     fn sleep_until(&mut self, t_ns: u64);
+    /// Whether time moves only when the loop sleeps (the deploy loop then
+    /// computes predictions inline and releases them after the simulated
+    /// latency, instead of on its inference thread).
+    fn is_virtual(&self) -> bool {
+        false
+    }
 }
 
 /// A virtual clock shared by the loop and the sim backend: time moves
@@ -212,6 +218,9 @@ impl Clock for VirtualClock {
     }
     fn sleep_until(&mut self, t_ns: u64) {
         self.0.fetch_max(t_ns, std::sync::atomic::Ordering::SeqCst);
+    }
+    fn is_virtual(&self) -> bool {
+        true
     }
 }
 

@@ -1,6 +1,6 @@
 //! The `sim` backend: the kinematic world of [`crate::sim`] (its depth
 //! renderer, sensor model and grasp model) behind the driver traits, on a
-//! [`VirtualClock`]. A camera frame renders the world as it is at the
+//! [`super::VirtualClock`]. A camera frame renders the world as it is at the
 //! clock's time; a robot command moves it one servo period (joint targets
 //! directly, TCP targets through the arm's IK). [`SimProbe`] gives what
 //! only a simulator knows (object poses, task success) to the expert
@@ -12,7 +12,7 @@ use nalgebra::Isometry3;
 
 use super::{
     ArmCommand, ArmState, ArmTarget, CameraDriver, CameraFrame, CameraInfo, Clock, DriverError,
-    Lifecycle, RobotDriver, RobotMode, RobotState, VirtualClock,
+    Lifecycle, RobotDriver, RobotMode, RobotState,
 };
 use crate::camera::DepthImage;
 use crate::robot::Rig;
@@ -31,6 +31,9 @@ pub struct SimFaults {
     /// From this time on (virtual nanoseconds) the robot answers
     /// [`DriverError::Disconnected`].
     pub robot_disconnect_at_ns: Option<u64>,
+    /// The frame with this sequence number is all NaN, in metres (what a
+    /// float depth stream sends when the sensor saw nothing).
+    pub nan_frame_at_seq: Option<u64>,
 }
 
 struct Shared {
@@ -42,7 +45,7 @@ struct Shared {
     target: RenderTarget,
     seed: u64,
     seq: u64,
-    clock: VirtualClock,
+    clock: Box<dyn Clock>,
     faults: SimFaults,
     camera: Lifecycle,
     robot: Lifecycle,
@@ -112,10 +115,12 @@ impl SimBackend {
         }
     }
 
-    /// The drivers and the probe, sharing one world and `clock`.
+    /// The drivers and the probe, sharing one world and `clock` (a
+    /// [`super::VirtualClock`] shared with the loop, or a [`super::WallClock`]
+    /// clone to run the sim in real time).
     pub fn build(
         self,
-        clock: VirtualClock,
+        clock: impl Clock + 'static,
     ) -> Result<(SimCamera, SimRobot, SimProbe), DriverError> {
         let device = |why: String| DriverError::Refused {
             device: "sim".into(),
@@ -146,7 +151,7 @@ impl SimBackend {
             target: RenderTarget::new(k.width, k.height),
             seed: self.seed,
             seq: 0,
-            clock,
+            clock: Box::new(clock),
             faults: self.faults,
             camera: Lifecycle::Unconfigured,
             robot: Lifecycle::Unconfigured,
@@ -211,6 +216,18 @@ impl CameraDriver for SimCamera {
         let seq = s.seq;
         s.seq += 1;
         let noise = s.seed.wrapping_mul(1_000_003).wrapping_add(seq);
+        if s.faults.nan_frame_at_seq == Some(seq) {
+            return Ok(CameraFrame {
+                seq,
+                stamp_ns: s.clock.now_ns(),
+                depth: DepthImage::Metres {
+                    width: k.width,
+                    height: k.height,
+                    data: vec![f32::NAN; (k.width * k.height) as usize],
+                },
+                colour: Some(s.target.rgb.clone()),
+            });
+        }
         Ok(CameraFrame {
             seq,
             stamp_ns: s.clock.now_ns(),

@@ -1,8 +1,8 @@
 //! The deploy loop: camera frames through the one camera-aware processing
 //! function generation uses, state rows through the dataset's own layout
-//! code, a chunked policy, latency-aware splicing of chunks, interpolation
-//! to the driver's servo rate, per-arm IK, a safety filter and a state
-//! machine with the reason of every transition.
+//! code, a chunked policy off the control thread, latency-aware splicing
+//! of chunks, interpolation to the driver's servo rate, per-arm IK, a
+//! safety filter and a state machine with the reason of every transition.
 //!
 //! Timing (the dataset's convention): the observation of tick `t` (time
 //! `t / rate`) yields a chunk whose row `k` is the commanded TCP and
@@ -10,21 +10,42 @@
 //! arrival, and its delay `L₀` becomes the loop's fixed lag; every later
 //! chunk is spliced at its rows' times `t_obs + L₀ + (k + 1) / rate`
 //! whatever its own inference took: rows already past at its arrival are
-//! skipped (all of them: the chunk was over budget, the loop holds), the
-//! rest replace the queued rows (latest-only merge); the commanded pose is
+//! skipped, the rest are merged with the queued rows ([`Merge`]: the
+//! latest chunk only, or ACT's temporal ensembling); the commanded pose is
 //! interpolated from where the arm is commanded now through the queued
 //! rows (linear position and width, spherical orientation), one servo
 //! period at a time, so the arm never stops between chunks.
 //!
-//! On a [`crate::drivers::VirtualClock`] a prediction is computed at its
-//! observation and released `inference_latency` later, which is what a
-//! background inference thread does on a real clock, deterministically.
+//! Inference: on a wall clock the policy runs on a worker thread (the
+//! control thread sends it every observation and, when at most
+//! [`LoopConfig::replan_below`] future rows are queued, a request to
+//! predict; it polls for the chunk every servo period). On a
+//! [`crate::drivers::VirtualClock`] a prediction is computed at its
+//! observation and released `inference_latency` later, which is what the
+//! worker does on a real clock, deterministically.
+//!
+//! Watchdogs and the state each ends in (the reason is logged):
+//!
+//! | condition | state |
+//! |---|---|
+//! | a stop or emergency-stop request ([`StopHandle`]), checked every servo period | `stopped` |
+//! | the camera errs or stalls; a frame older than `max_frame_age_s` | `holding` |
+//! | a frame without one valid depth pixel (all NaN, inf or 0) | `holding` |
+//! | a prediction running longer than `inference_budget_s`, or arriving after all its rows' times | `holding` |
+//! | a target outside the workspace box, a chunk row farther than `max_row_step_m` from the one before (an action jump), IK failing, a joint outside its limits or faster than `max_joint_speed` | `holding` |
+//! | a non-finite value in a chunk or a target; the policy erring | `faulted` |
+//! | the robot driver erring (a disconnect, a protective stop) | `faulted` |
+//!
+//! Holding keeps the last commanded pose: the loop ends and the driver's
+//! controlled `stop` holds the arm where it is; nothing drops torque.
 
 pub mod expert;
 pub mod idp3;
 pub mod log;
 
 use std::collections::VecDeque;
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
 
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
@@ -89,6 +110,56 @@ pub struct Transition {
     pub reason: String,
 }
 
+/// A request to end the episode.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StopRequest {
+    /// An emergency stop (reported as such; both end in `stopped` within
+    /// one servo period with the driver's controlled stop).
+    pub emergency: bool,
+    /// Who asked and why (in the transition's reason).
+    pub reason: String,
+}
+
+/// Asks a running loop to stop, from any thread (a Ctrl-C handler, a
+/// service's stop key). Clones share the request.
+#[derive(Debug, Clone, Default)]
+pub struct StopHandle(Arc<Mutex<Option<StopRequest>>>);
+
+impl StopHandle {
+    /// A handle with no request.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn set(&self, emergency: bool, reason: String) {
+        let mut r = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        // an emergency overrides a plain stop, never the other way round
+        if r.as_ref().is_none_or(|old| emergency && !old.emergency) {
+            *r = Some(StopRequest { emergency, reason });
+        }
+    }
+
+    /// Requests a stop.
+    pub fn request(&self, reason: impl Into<String>) {
+        self.set(false, reason.into());
+    }
+
+    /// Requests an emergency stop.
+    pub fn emergency(&self, reason: impl Into<String>) {
+        self.set(true, reason.into());
+    }
+
+    /// The request, if any.
+    pub fn pending(&self) -> Option<StopRequest> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// Forgets the request (before the next episode).
+    pub fn clear(&self) {
+        *self.0.lock().unwrap_or_else(|p| p.into_inner()) = None;
+    }
+}
+
 /// Limits the safety filter enforces on every servo command.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SafetyLimits {
@@ -100,13 +171,18 @@ pub struct SafetyLimits {
     pub max_tcp_speed: f64,
     /// Largest joint speed (rad/s); a faster IK step holds the arm.
     pub max_joint_speed: f64,
+    /// Largest TCP distance (metres) between consecutive rows of a chunk,
+    /// and from the commanded pose to the first row executed: a larger
+    /// one is an action jump, and the arm holds.
+    pub max_row_step_m: f64,
 }
 
 impl SafetyLimits {
     /// Limits for `rig`: a box of ± `reach` metres around each arm base
     /// (z from −`reach`/2), 1 m/s TCP, π rad/s joints (180°/s, every UR5e
     /// joint's limit in its manual; the PiPER's public velocity limits are
-    /// placeholders, so it gets the same).
+    /// placeholders, so it gets the same), rows at most 0.2 m apart (1 m/s
+    /// at 5 Hz).
     pub fn for_rig(rig: &Rig, reach: f64) -> Self {
         let n = rig.arms.len();
         Self {
@@ -114,8 +190,25 @@ impl SafetyLimits {
             box_max: vec![[reach, reach, reach]; n],
             max_tcp_speed: 1.0,
             max_joint_speed: std::f64::consts::PI,
+            max_row_step_m: 0.2,
         }
     }
+}
+
+/// How a newly arrived chunk is merged with the rows still queued.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[serde(rename_all = "snake_case", tag = "rule")]
+pub enum Merge {
+    /// The new chunk replaces the queue (the default).
+    LatestOnly,
+    /// ACT's temporal ensembling: a row time covered by `i` earlier
+    /// predictions gets the new one with weight `exp(−m·i)` against the
+    /// sum of theirs (older predictions weigh more); positions and widths
+    /// are averaged, orientations slerped by the new weight's share.
+    Ensemble {
+        /// The decay `m` (ACT uses 0.01; larger trusts new chunks less).
+        m: f64,
+    },
 }
 
 /// How the loop runs.
@@ -127,16 +220,40 @@ pub struct LoopConfig {
     pub replan_below: usize,
     /// On a virtual clock: the inference time to simulate (seconds).
     pub inference_latency_s: f64,
+    /// A prediction running longer than this holds the arm (seconds).
+    pub inference_budget_s: f64,
     /// Splice chunks at the row matching the time passed since their
     /// observation (true, the default); false executes every chunk from
     /// its first row on arrival (what a loop unaware of latency does).
     pub splice: bool,
+    /// The merge rule.
+    pub merge: Merge,
     /// Longest episode (ticks).
     pub max_ticks: usize,
     /// The safety filter's limits.
     pub limits: SafetyLimits,
     /// A frame older than this is stale (seconds): the loop holds.
     pub max_frame_age_s: f64,
+}
+
+impl LoopConfig {
+    /// The defaults for `rig`: 5 Hz, replan at 2 rows left, 150 ms
+    /// simulated inference, a 1 s budget, splicing, latest-only,
+    /// 600 ticks (2 minutes), [`SafetyLimits::for_rig`] with a 1.2 m
+    /// reach, frames at most 100 ms old.
+    pub fn for_rig(rig: &Rig) -> Self {
+        Self {
+            rate_hz: 5.0,
+            replan_below: 2,
+            inference_latency_s: 0.15,
+            inference_budget_s: 1.0,
+            splice: true,
+            merge: Merge::LatestOnly,
+            max_ticks: 600,
+            limits: SafetyLimits::for_rig(rig, 1.2),
+            max_frame_age_s: 0.1,
+        }
+    }
 }
 
 /// What a policy sees each tick.
@@ -150,8 +267,9 @@ pub struct Observation<'a> {
     pub state: &'a [f32],
 }
 
-/// A policy answering in chunks of rows.
-pub trait ChunkPolicy {
+/// A policy answering in chunks of rows. It runs on the loop's inference
+/// thread, hence `Send`.
+pub trait ChunkPolicy: Send {
     /// Name in logs.
     fn name(&self) -> &str;
     /// Appends one observation to the policy's history.
@@ -171,21 +289,44 @@ pub trait ChunkPolicy {
     fn virtual_latency_s(&mut self) -> Option<f64> {
         None
     }
+    /// Whether the policy wants warm-up predictions before the episode
+    /// (a learned model's first inferences are slow: allocation, caches).
+    fn wants_warm_up(&self) -> bool {
+        false
+    }
+    /// Warm-up predictions on `obs`, leaving the history empty; the loop
+    /// calls it before the episode's clock starts, so they count neither
+    /// in the lag nor in the latency figures. Returns how many it ran.
+    fn warm_up(&mut self, _obs: &Observation<'_>) -> Result<usize, RuntimeError> {
+        Ok(0)
+    }
 }
 
-/// A commanded point of the trajectory: every arm's TCP and gripper.
+/// A commanded point of the trajectory: every arm's TCP and gripper, and
+/// (temporal ensembling) the predictions merged into it and their weight.
 #[derive(Debug, Clone, PartialEq)]
 struct Keypoint {
     t_ns: u64,
     arms: Vec<(Isometry3<f64>, f64)>,
+    merged: u32,
+    weight: f64,
 }
 
 fn interpolate(a: &Keypoint, b: &Keypoint, t_ns: u64) -> Vec<(Isometry3<f64>, f64)> {
     let span = b.t_ns.saturating_sub(a.t_ns).max(1) as f64;
     let s = ((t_ns.saturating_sub(a.t_ns)) as f64 / span).clamp(0.0, 1.0);
-    a.arms
-        .iter()
-        .zip(&b.arms)
+    blend(&a.arms, &b.arms, s)
+}
+
+/// `a` moved by `s` (0..1) towards `b`: positions and widths linearly,
+/// orientations by slerp.
+fn blend(
+    a: &[(Isometry3<f64>, f64)],
+    b: &[(Isometry3<f64>, f64)],
+    s: f64,
+) -> Vec<(Isometry3<f64>, f64)> {
+    a.iter()
+        .zip(b)
         .map(|((pa, wa), (pb, wb))| {
             let t = pa.translation.vector.lerp(&pb.translation.vector, s);
             let r = pa
@@ -195,6 +336,25 @@ fn interpolate(a: &Keypoint, b: &Keypoint, t_ns: u64) -> Vec<(Isometry3<f64>, f6
             (Isometry3::from_parts(t.into(), r), wa + (wb - wa) * s)
         })
         .collect()
+}
+
+/// The queued trajectory at a time: every arm's pose and width, and the
+/// ensemble count and weight of the keypoint after it.
+type Queued = (Vec<(Isometry3<f64>, f64)>, u32, f64);
+
+/// Merges `f` into the queued trajectory's `(pose, merged, weight)` at
+/// its time by ACT's rule: the `i`-th prediction of a time gets weight
+/// `exp(−m·i)` (`i` from 0), the result is the weighted mean of all of
+/// them (orientations slerped by the new one's share).
+fn ensemble(
+    f: &mut Keypoint,
+    (old, merged, weight): (Vec<(Isometry3<f64>, f64)>, u32, f64),
+    m: f64,
+) {
+    let w = (-m * merged as f64).exp();
+    f.arms = blend(&old, &f.arms, w / (weight + w));
+    f.merged = merged + 1;
+    f.weight = weight + w;
 }
 
 /// Percentiles of a stage's compute time (milliseconds of wall time, also
@@ -245,6 +405,12 @@ pub struct StageTimings {
     pub predict_ms: Percentiles,
     /// One servo period: interpolation, safety filter, IK and the driver's command call.
     pub servo_ms: Percentiles,
+    /// From an observation to its chunk's arrival on the loop's clock
+    /// (the injected latency on a virtual clock).
+    pub inference_ms: Percentiles,
+    /// From a frame's capture stamp to the first servo command from its
+    /// chunk, on the loop's clock.
+    pub obs_to_command_ms: Percentiles,
 }
 
 /// The outcome of one episode.
@@ -270,11 +436,16 @@ pub struct EpisodeOutcome {
     pub max_boundary_jump_m: f64,
     /// Largest distance between the commanded and the measured TCP (metres).
     pub max_tracking_error_m: f64,
+    /// Servo periods that started more than one period late (wall clock).
+    pub overruns: usize,
+    /// Warm-up predictions run before the episode (excluded from every figure).
+    pub warm_up: usize,
     /// Compute time per stage.
     pub timings: StageTimings,
 }
 
-/// The loop, borrowed drivers and a policy.
+/// The loop: the rig, the row layout and the processing; drivers, a
+/// policy and a clock are lent to each episode ([`Self::run_episode`]).
 pub struct DeployLoop<'a> {
     /// Configuration.
     pub config: LoopConfig,
@@ -286,17 +457,368 @@ pub struct DeployLoop<'a> {
     pub processor: CameraAwareProcessor,
     /// Points per processed cloud.
     pub points: usize,
+    /// Stop requests; clone it to stop the loop from another thread.
+    pub stop: StopHandle,
 }
 
-struct Run<'l> {
+/// Compute times collected over an episode (milliseconds).
+#[derive(Default)]
+struct Samples {
+    capture: Vec<f64>,
+    processing: Vec<f64>,
+    observe: Vec<f64>,
+    predict: Vec<f64>,
+    servo: Vec<f64>,
+    inference: Vec<f64>,
+    obs_to_command: Vec<f64>,
+}
+
+fn ms_since(t: std::time::Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// A tick's frame, processed (or why not).
+struct Perceived {
+    tick: usize,
+    seq: u64,
+    stamp_ns: u64,
+    cloud: PointCloud,
+    capture_ms: f64,
+    processing_ms: f64,
+}
+
+/// A frame, checked for valid depth and processed into exactly `points`
+/// points; the state and reason of the watchdog otherwise.
+fn perceive(
+    camera: &mut dyn CameraDriver,
+    processor: &mut CameraAwareProcessor,
+    points: usize,
+    tick: usize,
+    mut cloud: PointCloud,
+) -> Result<Perceived, (LoopState, String)> {
+    let tw = std::time::Instant::now();
+    let frame = camera
+        .next_frame()
+        .map_err(|e| (LoopState::Holding, format!("camera: {e}")))?;
+    let capture_ms = ms_since(tw);
+    if valid_pixels(&frame.depth) == 0 {
+        return Err((
+            LoopState::Holding,
+            format!(
+                "frame {}: no valid depth pixel (every one NaN, infinite or 0)",
+                frame.seq
+            ),
+        ));
+    }
+    let tw = std::time::Instant::now();
+    processor
+        .process_depth(&frame.depth, frame.colour.as_deref(), frame.seq, &mut cloud)
+        .map_err(|e| {
+            (
+                LoopState::Holding,
+                format!("frame {}: processing: {e}", frame.seq),
+            )
+        })?;
+    if cloud.len() != points {
+        return Err((
+            LoopState::Holding,
+            format!(
+                "frame {}: processing gave {} points, the policy wants {points}",
+                frame.seq,
+                cloud.len()
+            ),
+        ));
+    }
+    Ok(Perceived {
+        tick,
+        seq: frame.seq,
+        stamp_ns: frame.stamp_ns,
+        cloud,
+        capture_ms,
+        processing_ms: ms_since(tw),
+    })
+}
+
+type PerceiveResult = Result<Perceived, (LoopState, String)>;
+
+/// Where frames are captured and processed: inline (virtual clock), or on
+/// the perception thread (wall clock), so that the servo stream never
+/// waits for a frame.
+enum Perception<'c> {
+    Inline {
+        camera: &'c mut dyn CameraDriver,
+        processor: &'c mut CameraAwareProcessor,
+        points: usize,
+        ready: Option<PerceiveResult>,
+        spare: PointCloud,
+    },
+    Background {
+        requests: mpsc::Sender<(usize, PointCloud)>,
+        results: mpsc::Receiver<PerceiveResult>,
+        spare: PointCloud,
+    },
+}
+
+impl Perception<'_> {
+    /// Asks for tick `tick`'s frame.
+    fn request(&mut self, tick: usize) -> Result<(), (LoopState, String)> {
+        match self {
+            Self::Inline {
+                camera,
+                processor,
+                points,
+                ready,
+                spare,
+            } => {
+                *ready = Some(perceive(
+                    &mut **camera,
+                    processor,
+                    *points,
+                    tick,
+                    std::mem::take(spare),
+                ));
+                Ok(())
+            }
+            Self::Background {
+                requests, spare, ..
+            } => requests
+                .send((tick, std::mem::take(spare)))
+                .map_err(|_| (LoopState::Faulted, "the perception thread ended".into())),
+        }
+    }
+
+    /// A processed frame, when one is ready.
+    fn poll(&mut self) -> Option<PerceiveResult> {
+        match self {
+            Self::Inline { ready, .. } => ready.take(),
+            Self::Background { results, .. } => match results.try_recv() {
+                Ok(r) => Some(r),
+                Err(mpsc::TryRecvError::Empty) => None,
+                Err(mpsc::TryRecvError::Disconnected) => Some(Err((
+                    LoopState::Faulted,
+                    "the perception thread ended".into(),
+                ))),
+            },
+        }
+    }
+
+    /// Gives a cloud's buffer back for the next frame.
+    fn recycle(&mut self, cloud: PointCloud) {
+        match self {
+            Self::Inline { spare, .. } | Self::Background { spare, .. } => *spare = cloud,
+        }
+    }
+}
+
+/// The perception thread: one frame per request, in order, until the
+/// loop drops its end of the channel.
+fn perception_worker(
+    camera: &mut dyn CameraDriver,
+    processor: &mut CameraAwareProcessor,
+    points: usize,
+    requests: mpsc::Receiver<(usize, PointCloud)>,
+    results: mpsc::Sender<PerceiveResult>,
+) {
+    for (tick, cloud) in requests {
+        if results
+            .send(perceive(camera, processor, points, tick, cloud))
+            .is_err()
+        {
+            return;
+        }
+    }
+}
+
+/// Work for the inference thread.
+enum Job {
+    Observe {
+        tick: usize,
+        cloud: PointCloud,
+        state: Vec<f32>,
+    },
+    Predict,
+}
+
+/// What the inference thread answers.
+enum Reply {
+    Observed { done: bool, ms: f64 },
+    Chunk { rows: Vec<Vec<f32>>, ms: f64 },
+    Failed(RuntimeError),
+}
+
+/// The inference thread: observations and predictions in the order sent,
+/// until the loop drops its end of the channel.
+fn worker(policy: &mut dyn ChunkPolicy, jobs: mpsc::Receiver<Job>, replies: mpsc::Sender<Reply>) {
+    for job in jobs {
+        let t = std::time::Instant::now();
+        let reply = match job {
+            Job::Observe { tick, cloud, state } => match policy.observe(&Observation {
+                tick,
+                cloud: &cloud,
+                state: &state,
+            }) {
+                Ok(()) => Reply::Observed {
+                    done: policy.done(),
+                    ms: ms_since(t),
+                },
+                Err(e) => Reply::Failed(e),
+            },
+            Job::Predict => {
+                let mut rows = Vec::new();
+                match policy.predict(&mut rows) {
+                    Ok(()) => Reply::Chunk {
+                        rows,
+                        ms: ms_since(t),
+                    },
+                    Err(e) => Reply::Failed(e),
+                }
+            }
+        };
+        let failed = matches!(reply, Reply::Failed(_));
+        if replies.send(reply).is_err() || failed {
+            return;
+        }
+    }
+}
+
+/// Where predictions run: inline with a simulated latency (virtual
+/// clock), or on the worker thread (wall clock).
+enum Inference<'p> {
+    Inline {
+        policy: &'p mut dyn ChunkPolicy,
+        latency_ns: u64,
+        /// (release time, rows)
+        pending: Option<(u64, Vec<Vec<f32>>)>,
+    },
+    Background {
+        jobs: mpsc::Sender<Job>,
+        replies: mpsc::Receiver<Reply>,
+        done: bool,
+    },
+}
+
+fn thread_gone() -> RuntimeError {
+    RuntimeError::Policy("the inference thread ended".into())
+}
+
+impl Inference<'_> {
+    fn observe(
+        &mut self,
+        obs: &Observation<'_>,
+        samples: &mut Samples,
+    ) -> Result<(), RuntimeError> {
+        match self {
+            Self::Inline { policy, .. } => {
+                let t = std::time::Instant::now();
+                policy.observe(obs)?;
+                samples.observe.push(ms_since(t));
+                Ok(())
+            }
+            Self::Background { jobs, .. } => jobs
+                .send(Job::Observe {
+                    tick: obs.tick,
+                    cloud: obs.cloud.clone(),
+                    state: obs.state.to_vec(),
+                })
+                .map_err(|_| thread_gone()),
+        }
+    }
+
+    fn predict(&mut self, t_obs: u64, samples: &mut Samples) -> Result<(), RuntimeError> {
+        match self {
+            Self::Inline {
+                policy,
+                latency_ns,
+                pending,
+            } => {
+                let mut rows = Vec::new();
+                let t = std::time::Instant::now();
+                policy.predict(&mut rows)?;
+                samples.predict.push(ms_since(t));
+                let latency = policy
+                    .virtual_latency_s()
+                    .map_or(*latency_ns, |s| (s.max(0.0) * 1e9) as u64);
+                *pending = Some((t_obs + latency, rows));
+                Ok(())
+            }
+            Self::Background { jobs, .. } => jobs.send(Job::Predict).map_err(|_| thread_gone()),
+        }
+    }
+
+    fn done(&self) -> bool {
+        match self {
+            Self::Inline { policy, .. } => policy.done(),
+            Self::Background { done, .. } => *done,
+        }
+    }
+
+    /// The chunk, when it has arrived by `tau`.
+    fn poll(
+        &mut self,
+        tau: u64,
+        samples: &mut Samples,
+    ) -> Result<Option<Vec<Vec<f32>>>, RuntimeError> {
+        match self {
+            Self::Inline { pending, .. } => {
+                Ok(pending.take_if(|p| p.0 <= tau).map(|(_, rows)| rows))
+            }
+            Self::Background { replies, done, .. } => loop {
+                match replies.try_recv() {
+                    Ok(Reply::Observed { done: d, ms }) => {
+                        *done = d;
+                        samples.observe.push(ms);
+                    }
+                    Ok(Reply::Chunk { rows, ms }) => {
+                        samples.predict.push(ms);
+                        return Ok(Some(rows));
+                    }
+                    Ok(Reply::Failed(e)) => return Err(e),
+                    Err(mpsc::TryRecvError::Empty) => return Ok(None),
+                    Err(mpsc::TryRecvError::Disconnected) => return Err(thread_gone()),
+                }
+            },
+        }
+    }
+}
+
+/// One episode's state between servo periods.
+struct Cycle<'l> {
+    cfg: LoopConfig,
+    n_arms: usize,
+    t0: u64,
+    tick_ns: u64,
+    servo_hz: f64,
+    solvers: Vec<Box<dyn IkSolver + Send + Sync>>,
     state: LoopState,
     transitions: Vec<Transition>,
     log: Option<&'l mut log::DeployLog>,
     /// The first error writing the log (the episode goes on; it is returned at the end).
     log_error: Option<RuntimeError>,
+    /// The joints last sent, per arm.
+    q_sent: Vec<Vec<f64>>,
+    /// The commanded keypoint the queue starts from.
+    last: Keypoint,
+    /// The pose and width last sent, per arm.
+    last_sent: Vec<(Isometry3<f64>, f64)>,
+    queue: VecDeque<Keypoint>,
+    /// The delay of the first chunk: the fixed lag of the timeline.
+    lag_ns: Option<u64>,
+    /// Servo periods left to watch after a chunk arrived.
+    watch: usize,
+    prev_step: Option<Vec<Vector3<f64>>>,
+    /// The frame stamp of every tick's observation.
+    stamps: Vec<u64>,
+    /// A chunk's frame stamp until its first command is sent.
+    awaiting: Option<u64>,
+    out: EpisodeOutcome,
+    samples: Samples,
 }
 
-impl Run<'_> {
+type Flow = std::ops::ControlFlow<()>;
+const END: Flow = Flow::Break(());
+const GO: Flow = Flow::Continue(());
+
+impl Cycle<'_> {
     fn logged(&mut self, f: impl FnOnce(&mut log::DeployLog) -> Result<(), RuntimeError>) {
         if let Some(l) = self.log.as_deref_mut()
             && self.log_error.is_none()
@@ -316,11 +838,270 @@ impl Run<'_> {
         self.logged(|l| l.event(t_ns, from, to, &reason));
         self.transitions.push(Transition {
             t_ns,
-            from: self.state,
+            from,
             to,
             reason,
         });
         self.state = to;
+    }
+
+    /// Ends the episode in `to` with `reason`.
+    fn end(&mut self, t_ns: u64, to: LoopState, reason: impl Into<String>) -> Flow {
+        self.go(t_ns, to, reason);
+        END
+    }
+
+    fn check_stop(&mut self, t_ns: u64, stop: &StopHandle) -> Flow {
+        match stop.pending() {
+            Some(r) if r.emergency => self.end(
+                t_ns,
+                LoopState::Stopped,
+                format!("emergency stop: {}", r.reason),
+            ),
+            Some(r) => self.end(
+                t_ns,
+                LoopState::Stopped,
+                format!("stop requested: {}", r.reason),
+            ),
+            None => GO,
+        }
+    }
+
+    /// The commanded trajectory at `t_ns` (from the last keypoint towards the next).
+    fn commanded(&self, t_ns: u64) -> Vec<(Isometry3<f64>, f64)> {
+        match self.queue.front() {
+            Some(next) => interpolate(&self.last, next, t_ns),
+            None => self.last.arms.clone(),
+        }
+    }
+
+    /// The queued keypoint pair around `t_ns`: the pose there and the later
+    /// keypoint's ensemble count and weight; `None` past the queue's end.
+    fn queued_at(&self, t_ns: u64) -> Option<Queued> {
+        let mut a = &self.last;
+        for b in &self.queue {
+            if t_ns <= b.t_ns {
+                return Some((interpolate(a, b, t_ns), b.merged, b.weight));
+            }
+            a = b;
+        }
+        None
+    }
+
+    /// Splices a chunk observed at `obs_tick` that arrived at `tau`.
+    fn accept(
+        &mut self,
+        tau: u64,
+        now_ns: u64,
+        obs_tick: usize,
+        chunk: &[Vec<f32>],
+        layout: &StateLayout,
+    ) -> Flow {
+        let moving = !self.queue.is_empty();
+        let t_obs = self.t0 + obs_tick as u64 * self.tick_ns;
+        self.samples
+            .inference
+            .push(now_ns.saturating_sub(t_obs) as f64 / 1e6);
+        self.logged(|l| l.chunk(tau, obs_tick, chunk));
+        // the first chunk starts at its arrival (the arm does not race to
+        // catch up with the time spent waiting for it); that delay is the
+        // loop's fixed lag, and every later chunk is spliced at its
+        // observation's time plus the lag, whatever its own inference took
+        let lag = *self.lag_ns.get_or_insert(tau.saturating_sub(t_obs));
+        let anchor = if self.cfg.splice { t_obs + lag } else { tau };
+        let mut fresh: Vec<(usize, Keypoint)> = Vec::with_capacity(chunk.len());
+        for (k, r) in chunk.iter().enumerate() {
+            if r.iter().any(|v| !v.is_finite()) {
+                return self.end(
+                    tau,
+                    LoopState::Faulted,
+                    format!("the policy returned a non-finite action (row {k} of the chunk for tick {obs_tick})"),
+                );
+            }
+            let t_row = anchor + (k as u64 + 1) * self.tick_ns;
+            if t_row <= tau {
+                continue; // its time has passed
+            }
+            let mut arms = Vec::with_capacity(self.n_arms);
+            for arm in 0..self.n_arms {
+                match layout.decode_arm(arm, r) {
+                    Some(a) => arms.push(a),
+                    None => {
+                        return self.end(
+                            tau,
+                            LoopState::Faulted,
+                            format!(
+                                "the policy returned a row of {} columns for {} arms ({} each)",
+                                r.len(),
+                                self.n_arms,
+                                layout.dims() / self.n_arms.max(1)
+                            ),
+                        );
+                    }
+                }
+            }
+            let kp = Keypoint {
+                t_ns: t_row,
+                arms,
+                merged: 1,
+                weight: 1.0,
+            };
+            fresh.push((k, kp));
+        }
+        if fresh.is_empty() {
+            return self.end(
+                tau,
+                LoopState::Holding,
+                format!(
+                    "inference over budget: the chunk for tick {obs_tick} arrived after all of its rows' times"
+                ),
+            );
+        }
+        if let Merge::Ensemble { m } = self.cfg.merge {
+            for (_, f) in &mut fresh {
+                if let Some(old) = self.queued_at(f.t_ns) {
+                    ensemble(f, old, m);
+                }
+            }
+        }
+        let now = self.commanded(tau);
+        // an action jump: a row too far from the pose before it
+        let mut prev: Vec<Vector3<f64>> = now.iter().map(|(p, _)| p.translation.vector).collect();
+        for (k, f) in &fresh {
+            for (arm, (p, _)) in f.arms.iter().enumerate() {
+                let d = (p.translation.vector - prev[arm]).norm();
+                if d > self.cfg.limits.max_row_step_m {
+                    return self.end(
+                        tau,
+                        LoopState::Holding,
+                        format!(
+                            "action jump: arm {arm}, row {k} of the chunk for tick {obs_tick} is {d:.3} m from the pose before it (limit {:.3} m)",
+                            self.cfg.limits.max_row_step_m
+                        ),
+                    );
+                }
+                prev[arm] = p.translation.vector;
+            }
+        }
+        self.last = Keypoint {
+            t_ns: tau,
+            arms: now,
+            merged: 1,
+            weight: 1.0,
+        };
+        self.queue = fresh.into_iter().map(|(_, f)| f).collect();
+        if moving {
+            self.watch = 3;
+        }
+        self.awaiting = self.stamps.get(obs_tick).copied();
+        GO
+    }
+
+    /// One servo period at `tau`: the target, the safety filter, IK and the command.
+    fn servo(&mut self, tau: u64, now_ns: u64, rig: &Rig, robot: &mut dyn RobotDriver) -> Flow {
+        while self.queue.front().is_some_and(|k| k.t_ns <= tau) {
+            if let Some(k) = self.queue.pop_front() {
+                self.last = k;
+            }
+        }
+        let target = self.commanded(tau);
+        let limits = self.cfg.limits.clone();
+        let mut cmds = Vec::with_capacity(self.n_arms);
+        let mut step = Vec::with_capacity(self.n_arms);
+        let limited_before = self.out.limited;
+        for (k, (pose, width)) in target.iter().enumerate() {
+            let p = pose.translation.vector;
+            if !p
+                .iter()
+                .chain(pose.rotation.coords.iter())
+                .all(|v| v.is_finite())
+                || !width.is_finite()
+            {
+                return self.end(
+                    tau,
+                    LoopState::Faulted,
+                    format!("arm {k}: non-finite target"),
+                );
+            }
+            let (lo, hi) = (limits.box_min[k], limits.box_max[k]);
+            if (0..3).any(|i| p[i] < lo[i] || p[i] > hi[i]) {
+                return self.end(
+                    tau,
+                    LoopState::Holding,
+                    format!(
+                        "arm {k}: target ({:.3}, {:.3}, {:.3}) m outside the workspace box",
+                        p.x, p.y, p.z
+                    ),
+                );
+            }
+            let from = self.last_sent[k].0.translation.vector;
+            let mut d = p - from;
+            let max_step = limits.max_tcp_speed / self.servo_hz;
+            if d.norm() > max_step {
+                d *= max_step / d.norm();
+                self.out.limited += 1;
+            }
+            self.out.max_tcp_speed = self.out.max_tcp_speed.max(d.norm() * self.servo_hz);
+            let safe = Isometry3::from_parts((from + d).into(), pose.rotation);
+            let q = match self.solvers[k].solve(&safe, &self.q_sent[k]) {
+                Ok(q) => q,
+                Err(e) => return self.end(tau, LoopState::Holding, format!("arm {k}: IK: {e}")),
+            };
+            if let Err(e) = rig.arms[k].chain.check_limits(&q, 1e-9) {
+                return self.end(tau, LoopState::Holding, format!("arm {k}: {e}"));
+            }
+            let max_dq = limits.max_joint_speed / self.servo_hz;
+            if let Some((j, dq)) = q
+                .iter()
+                .zip(&self.q_sent[k])
+                .map(|(a, b)| (a - b).abs())
+                .enumerate()
+                .find(|(_, dq)| *dq > max_dq)
+            {
+                return self.end(
+                    tau,
+                    LoopState::Holding,
+                    format!("arm {k}: joint {j} would move {dq:.4} rad in one servo period (limit {max_dq:.4})"),
+                );
+            }
+            let max_w = rig.arms[k].gripper.as_ref().map_or(0.0, |g| g.max_width);
+            let width = width.clamp(0.0, max_w);
+            cmds.push(ArmCommand {
+                target: ArmTarget::Joints(q.clone()),
+                gripper_width: width,
+            });
+            step.push(d);
+            self.q_sent[k] = q;
+            self.last_sent[k] = (safe, width);
+        }
+        if self.watch > 0 {
+            if let Some(prev) = &self.prev_step {
+                for (a, b) in step.iter().zip(prev) {
+                    self.out.max_boundary_jump_m = self.out.max_boundary_jump_m.max((a - b).norm());
+                }
+            }
+            self.watch -= 1;
+        }
+        self.prev_step = Some(step);
+        if let Err(e) = robot.command(&cmds) {
+            return self.end(tau, LoopState::Faulted, format!("robot: {e}"));
+        }
+        self.out.commands += 1;
+        if let Some(stamp) = self.awaiting.take() {
+            self.samples
+                .obs_to_command
+                .push(now_ns.saturating_sub(stamp) as f64 / 1e6);
+        }
+        let limited = self.out.limited > limited_before;
+        let q_sent = &self.q_sent;
+        let widths: Vec<f64> = cmds.iter().map(|c| c.gripper_width).collect();
+        if let Some(l) = self.log.as_deref_mut()
+            && self.log_error.is_none()
+            && let Err(e) = l.command(tau, q_sent, &widths, limited)
+        {
+            self.log_error = Some(e);
+        }
+        GO
     }
 }
 
@@ -332,10 +1113,40 @@ fn rows_of(state: &RobotState, layout: &StateLayout) -> Vec<f32> {
     row
 }
 
-impl DeployLoop<'_> {
+/// Pixels of `depth` that are a return (finite and positive).
+fn valid_pixels(depth: &DepthImage) -> usize {
+    match depth {
+        DepthImage::Millimetres { data, .. } => data.iter().filter(|&&d| d > 0).count(),
+        DepthImage::Metres { data, .. } => {
+            data.iter().filter(|d| d.is_finite() && **d > 0.0).count()
+        }
+    }
+}
+
+impl<'a> DeployLoop<'a> {
+    /// A loop for `rig` with `config`, rows in `layout`, frames processed
+    /// by `processor` into clouds of `points` points.
+    pub fn new(
+        config: LoopConfig,
+        rig: &'a Rig,
+        layout: StateLayout,
+        processor: CameraAwareProcessor,
+        points: usize,
+    ) -> Self {
+        Self {
+            config,
+            rig,
+            layout,
+            processor,
+            points,
+            stop: StopHandle::new(),
+        }
+    }
+
     /// Runs one episode: connects and activates the robot, starts the
-    /// camera, loops until the policy is done, `max_ticks`, or a fault;
-    /// stops under control at the end.
+    /// camera, warms the policy up if it asks, loops until the policy is
+    /// done, `max_ticks`, a stop request or a fault; stops under control
+    /// at the end whatever happened.
     pub fn run_episode(
         &mut self,
         camera: &mut dyn CameraDriver,
@@ -355,7 +1166,7 @@ impl DeployLoop<'_> {
         clock: &mut dyn Clock,
         log: Option<&mut log::DeployLog>,
     ) -> Result<EpisodeOutcome, RuntimeError> {
-        let cfg = self.config.clone();
+        let cfg = &self.config;
         let n_arms = self.rig.arms.len();
         if cfg.limits.box_min.len() != n_arms || cfg.limits.box_max.len() != n_arms {
             return Err(RuntimeError::Config {
@@ -363,10 +1174,32 @@ impl DeployLoop<'_> {
                 why: format!("one box per arm: the rig has {n_arms}"),
             });
         }
-        if !cfg.rate_hz.is_finite() || cfg.rate_hz <= 0.0 {
+        for (field, v) in [
+            ("rate_hz", cfg.rate_hz),
+            ("inference_budget_s", cfg.inference_budget_s),
+            ("limits.max_tcp_speed", cfg.limits.max_tcp_speed),
+            ("limits.max_joint_speed", cfg.limits.max_joint_speed),
+            ("limits.max_row_step_m", cfg.limits.max_row_step_m),
+        ] {
+            if !v.is_finite() || v <= 0.0 {
+                return Err(RuntimeError::Config {
+                    field,
+                    why: format!("{v} is not positive"),
+                });
+            }
+        }
+        if !(cfg.inference_latency_s.is_finite() && cfg.inference_latency_s >= 0.0) {
             return Err(RuntimeError::Config {
-                field: "rate_hz",
-                why: format!("{} is not positive", cfg.rate_hz),
+                field: "inference_latency_s",
+                why: format!("{} is not 0 or more", cfg.inference_latency_s),
+            });
+        }
+        if let Merge::Ensemble { m } = cfg.merge
+            && !(m.is_finite() && m >= 0.0)
+        {
+            return Err(RuntimeError::Config {
+                field: "merge.m",
+                why: format!("{m} is not 0 or more"),
             });
         }
         let solvers: Vec<Box<dyn IkSolver + Send + Sync>> = self
@@ -380,36 +1213,167 @@ impl DeployLoop<'_> {
                 why: e.to_string(),
             })?;
         robot.connect()?;
-        robot.activate()?;
-        camera.start()?;
-        let servo_hz = robot.servo_hz();
-        let tick_ns = (1e9 / cfg.rate_hz) as u64;
-        let servo_per_tick = (servo_hz / cfg.rate_hz).round().max(1.0) as usize;
-        let servo_ns = tick_ns / servo_per_tick as u64;
-        let latency_ns = (cfg.inference_latency_s * 1e9) as u64;
-        let mut run = Run {
-            state: LoopState::Idle,
-            transitions: Vec::new(),
-            log,
-            log_error: None,
+        let started = robot.activate().and_then(|()| camera.start().map(|_| ()));
+        if let Err(e) = started {
+            let _ = robot.stop();
+            return Err(e.into());
+        }
+        let mut warm = 0;
+        if policy.wants_warm_up() {
+            match self.warm_up(camera, robot, policy) {
+                Ok(n) => warm = n,
+                Err(e) => {
+                    let _ = robot.stop();
+                    let _ = camera.stop();
+                    return Err(e);
+                }
+            }
+        }
+        let latency_ns = (self.config.inference_latency_s * 1e9) as u64;
+        let DeployLoop {
+            config,
+            rig,
+            layout,
+            processor,
+            points,
+            stop,
+        } = self;
+        let ctx = Ctx {
+            cfg: config.clone(),
+            rig,
+            layout,
+            stop,
         };
-        let t0 = clock.now_ns();
-        let measured = robot.state()?;
-        let mut q_sent: Vec<Vec<f64>> = measured.arms.iter().map(|a| a.q.clone()).collect();
-        let mut last = Keypoint {
-            t_ns: t0,
-            arms: measured
-                .arms
-                .iter()
-                .map(|a| (a.base_from_ee, a.gripper_width))
-                .collect(),
+        let points = *points;
+        let out = if clock.is_virtual() {
+            let perception = Perception::Inline {
+                camera: &mut *camera,
+                processor,
+                points,
+                ready: None,
+                spare: PointCloud::new(),
+            };
+            let inference = Inference::Inline {
+                policy,
+                latency_ns,
+                pending: None,
+            };
+            cycle(&ctx, robot, clock, perception, inference, log, solvers)
+        } else {
+            let cam: &mut dyn CameraDriver = &mut *camera;
+            std::thread::scope(|s| {
+                let (jobs, job_rx) = mpsc::channel();
+                let (reply_tx, replies) = mpsc::channel();
+                s.spawn(move || worker(policy, job_rx, reply_tx));
+                let (requests, request_rx) = mpsc::channel();
+                let (result_tx, results) = mpsc::channel();
+                s.spawn(move || perception_worker(cam, processor, points, request_rx, result_tx));
+                let perception = Perception::Background {
+                    requests,
+                    results,
+                    spare: PointCloud::new(),
+                };
+                let inference = Inference::Background {
+                    jobs,
+                    replies,
+                    done: false,
+                };
+                // returning drops both channels: the threads end after
+                // the frame or the prediction they may be working on
+                cycle(&ctx, robot, clock, perception, inference, log, solvers)
+            })
         };
-        let mut last_sent = last.arms.clone();
-        let mut queue: VecDeque<Keypoint> = VecDeque::new();
-        let mut pending: Option<(u64, usize, Vec<Vec<f32>>)> = None;
+        let _ = camera.stop();
+        let mut out = out?;
+        out.warm_up = warm;
+        Ok(out)
+    }
+
+    /// One observation for the policy's warm-up (before the episode).
+    fn warm_up(
+        &mut self,
+        camera: &mut dyn CameraDriver,
+        robot: &mut dyn RobotDriver,
+        policy: &mut dyn ChunkPolicy,
+    ) -> Result<usize, RuntimeError> {
+        let frame = camera.next_frame()?;
+        let state = robot.state()?;
+        let row = rows_of(&state, &self.layout);
         let mut cloud = PointCloud::new();
-        let mut rows: Vec<Vec<f32>> = Vec::new();
-        let mut out = EpisodeOutcome {
+        self.processor
+            .process_depth(&frame.depth, frame.colour.as_deref(), frame.seq, &mut cloud)
+            .map_err(|e| RuntimeError::Policy(format!("warm-up frame {}: {e}", frame.seq)))?;
+        policy.warm_up(&Observation {
+            tick: 0,
+            cloud: &cloud,
+            state: &row,
+        })
+    }
+}
+
+/// What an episode reads of its loop.
+struct Ctx<'x> {
+    cfg: LoopConfig,
+    rig: &'x Rig,
+    layout: &'x StateLayout,
+    stop: &'x StopHandle,
+}
+
+/// One episode: ticks of observation, prediction and servo periods.
+fn cycle(
+    ctx: &Ctx<'_>,
+    robot: &mut dyn RobotDriver,
+    clock: &mut dyn Clock,
+    mut perception: Perception<'_>,
+    mut inference: Inference<'_>,
+    log: Option<&mut log::DeployLog>,
+    solvers: Vec<Box<dyn IkSolver + Send + Sync>>,
+) -> Result<EpisodeOutcome, RuntimeError> {
+    let cfg = ctx.cfg.clone();
+    let servo_hz = robot.servo_hz();
+    let tick_ns = (1e9 / cfg.rate_hz) as u64;
+    let servo_per_tick = (servo_hz / cfg.rate_hz).round().max(1.0) as usize;
+    let servo_ns = tick_ns / servo_per_tick as u64;
+    let budget_ns = (cfg.inference_budget_s * 1e9) as u64;
+    let max_age_ns = (cfg.max_frame_age_s * 1e9) as u64;
+    let t0 = clock.now_ns();
+    let measured = match robot.state() {
+        Ok(m) => m,
+        Err(e) => {
+            let _ = robot.stop();
+            return Err(e.into());
+        }
+    };
+    let arms: Vec<(Isometry3<f64>, f64)> = measured
+        .arms
+        .iter()
+        .map(|a| (a.base_from_ee, a.gripper_width))
+        .collect();
+    let mut c = Cycle {
+        n_arms: ctx.rig.arms.len(),
+        t0,
+        tick_ns,
+        servo_hz,
+        solvers,
+        state: LoopState::Idle,
+        transitions: Vec::new(),
+        log,
+        log_error: None,
+        q_sent: measured.arms.iter().map(|a| a.q.clone()).collect(),
+        last: Keypoint {
+            t_ns: t0,
+            arms: arms.clone(),
+            merged: 1,
+            weight: 1.0,
+        },
+        last_sent: arms,
+        queue: VecDeque::new(),
+        lag_ns: None,
+        watch: 0,
+        prev_step: None,
+        stamps: Vec::new(),
+        awaiting: None,
+        out: EpisodeOutcome {
             ticks: 0,
             state: LoopState::Idle,
             transitions: Vec::new(),
@@ -419,304 +1383,171 @@ impl DeployLoop<'_> {
             max_tcp_speed: 0.0,
             max_boundary_jump_m: 0.0,
             max_tracking_error_m: 0.0,
+            overruns: 0,
+            warm_up: 0,
             timings: StageTimings::default(),
+        },
+        samples: Samples::default(),
+        cfg,
+    };
+    // the state and row of every tick whose frame is being processed
+    let mut measured_at: VecDeque<(usize, RobotState, Vec<f32>)> = VecDeque::new();
+    // the tick and start time of the prediction underway
+    let mut in_flight: Option<(usize, u64)> = None;
+    c.go(t0, LoopState::Running, "episode start");
+    'ticks: for tick in 0..c.cfg.max_ticks {
+        let t_tick = t0 + tick as u64 * tick_ns;
+        clock.sleep_until(t_tick);
+        c.out.ticks = tick + 1;
+        if c.check_stop(t_tick, ctx.stop).is_break() {
+            break;
+        }
+        let tw = std::time::Instant::now();
+        let state = match robot.state() {
+            Ok(s) => s,
+            Err(e) => {
+                c.go(clock.now_ns(), LoopState::Faulted, format!("robot: {e}"));
+                break;
+            }
         };
-        let (mut cap_ms, mut proc_ms, mut obs_ms, mut pred_ms, mut servo_ms) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
-        let mut prev_step: Option<Vec<Vector3<f64>>> = None;
-        // the delay of the first chunk: the fixed lag of the timeline
-        let mut lag_ns: Option<u64> = None;
-        // servo periods left to watch after a chunk arrived
-        let mut watch = 0usize;
-        run.go(t0, LoopState::Running, "episode start");
-        'ticks: for tick in 0..cfg.max_ticks {
-            let t_tick = t0 + tick as u64 * tick_ns;
-            clock.sleep_until(t_tick);
-            out.ticks = tick + 1;
-            // observe
+        for (k, a) in state.arms.iter().enumerate() {
+            if let Some((sent, _)) = c.last_sent.get(k) {
+                let e = (a.base_from_ee.translation.vector - sent.translation.vector).norm();
+                c.out.max_tracking_error_m = c.out.max_tracking_error_m.max(e);
+            }
+        }
+        let row = rows_of(&state, ctx.layout);
+        let state_ms = ms_since(tw);
+        measured_at.push_back((tick, state, row));
+        if let Err((to, why)) = perception.request(tick) {
+            c.go(clock.now_ns(), to, why);
+            break;
+        }
+        for s in 0..servo_per_tick {
+            let tau = t_tick + s as u64 * servo_ns;
+            clock.sleep_until(tau);
+            let now = clock.now_ns();
+            if now > tau + servo_ns {
+                c.out.overruns += 1;
+            }
+            if c.check_stop(tau, ctx.stop).is_break() {
+                break 'ticks;
+            }
             let tw = std::time::Instant::now();
-            let frame = match camera.next_frame() {
-                Ok(f) => f,
-                Err(e) => {
-                    run.go(clock.now_ns(), LoopState::Holding, format!("camera: {e}"));
-                    break;
-                }
-            };
-            let age = clock.now_ns().saturating_sub(frame.stamp_ns) as f64 / 1e9;
-            if age > cfg.max_frame_age_s {
-                run.go(
-                    clock.now_ns(),
-                    LoopState::Holding,
-                    format!("stale frame {}: {age:.3} s old", frame.seq),
-                );
-                break;
-            }
-            let state = match robot.state() {
-                Ok(s) => s,
-                Err(e) => {
-                    run.go(clock.now_ns(), LoopState::Faulted, format!("robot: {e}"));
-                    break;
-                }
-            };
-            for (k, a) in state.arms.iter().enumerate() {
-                let e =
-                    (a.base_from_ee.translation.vector - last_sent[k].0.translation.vector).norm();
-                out.max_tracking_error_m = out.max_tracking_error_m.max(e);
-            }
-            let row = rows_of(&state, &self.layout);
-            cap_ms.push(ms(tw));
-            let tw = std::time::Instant::now();
-            if let Err(e) =
-                self.process(&frame.depth, frame.colour.as_deref(), frame.seq, &mut cloud)
-            {
-                run.go(
-                    clock.now_ns(),
-                    LoopState::Holding,
-                    format!("processing: {e}"),
-                );
-                break;
-            }
-            if cloud.len() != self.points {
-                run.go(
-                    clock.now_ns(),
-                    LoopState::Holding,
-                    format!(
-                        "processing gave {} points, the policy wants {}",
-                        cloud.len(),
-                        self.points
-                    ),
-                );
-                break;
-            }
-            proc_ms.push(ms(tw));
-            let t_obs = clock.now_ns();
-            run.logged(|l| l.observation(t_obs, tick, frame.seq, &cloud, &state, &row));
-            let tw = std::time::Instant::now();
-            policy.observe(&Observation {
-                tick,
-                cloud: &cloud,
-                state: &row,
-            })?;
-            obs_ms.push(ms(tw));
-            if policy.done() && queue.is_empty() && pending.is_none() {
-                run.go(clock.now_ns(), LoopState::Stopped, "the policy is done");
-                break;
-            }
-            let future = queue.iter().filter(|k| k.t_ns > t_tick).count();
-            if pending.is_none() && future <= cfg.replan_below && !policy.done() {
-                rows.clear();
-                let tw = std::time::Instant::now();
-                policy.predict(&mut rows)?;
-                pred_ms.push(ms(tw));
-                out.predictions += 1;
-                run.logged(|l| l.chunk(t_tick, tick, &rows));
-                let latency = policy
-                    .virtual_latency_s()
-                    .map_or(latency_ns, |s| (s.max(0.0) * 1e9) as u64);
-                pending = Some((t_tick + latency, tick, rows.clone()));
-            }
-            // execute this tick's servo periods
-            for s in 0..servo_per_tick {
-                let tau = t_tick + s as u64 * servo_ns;
-                clock.sleep_until(tau);
-                let tw = std::time::Instant::now();
-                if let Some((ready, obs_tick, chunk)) = pending.take_if(|p| p.0 <= tau) {
-                    let _ = ready;
-                    // the first chunk starts at its arrival (the arm does not
-                    // race to catch up with the time spent waiting for it);
-                    // that delay is the loop's fixed lag, and every later
-                    // chunk is spliced at its observation's time plus the
-                    // lag, whatever its own inference took
-                    let moving = !queue.is_empty();
-                    let t_obs = t0 + obs_tick as u64 * tick_ns;
-                    let lag = *lag_ns.get_or_insert(tau.saturating_sub(t_obs));
-                    let anchor = if cfg.splice { t_obs + lag } else { tau };
-                    let mut fresh = Vec::with_capacity(chunk.len());
-                    for (k, r) in chunk.iter().enumerate() {
-                        if r.iter().any(|v| !v.is_finite()) {
-                            run.go(
-                                tau,
-                                LoopState::Faulted,
-                                format!("the policy returned a non-finite action (row {k})"),
-                            );
-                            break 'ticks;
-                        }
-                        let t_row = anchor + (k as u64 + 1) * tick_ns;
-                        if t_row <= tau {
-                            continue; // its time has passed
-                        }
-                        let mut arms = Vec::with_capacity(n_arms);
-                        for arm in 0..n_arms {
-                            match self.layout.decode_arm(arm, r) {
-                                Some(a) => arms.push(a),
-                                None => {
-                                    return Err(RuntimeError::Policy(format!(
-                                        "a row of {} columns for {n_arms} arms",
-                                        r.len()
-                                    )));
-                                }
-                            }
-                        }
-                        fresh.push(Keypoint { t_ns: t_row, arms });
-                    }
-                    if fresh.is_empty() {
-                        run.go(
-                            tau,
-                            LoopState::Holding,
-                            "a chunk arrived after all of its rows' times (inference over budget)",
-                        );
+            // a processed frame: the observation
+            if let Some(p) = perception.poll() {
+                let p = match p {
+                    Ok(p) => p,
+                    Err((to, why)) => {
+                        c.go(now, to, why);
                         break 'ticks;
                     }
-                    // latest-only: from the commanded pose now through the new rows
-                    let now = match queue.front() {
-                        Some(next) => interpolate(&last, next, tau),
-                        None => last.arms.clone(),
-                    };
-                    last = Keypoint {
-                        t_ns: tau,
-                        arms: now,
-                    };
-                    queue = fresh.into();
-                    if moving {
-                        watch = 3;
-                    }
-                }
-                while queue.front().is_some_and(|k| k.t_ns <= tau) {
-                    if let Some(k) = queue.pop_front() {
-                        last = k;
-                    }
-                }
-                let target = match queue.front() {
-                    Some(next) => interpolate(&last, next, tau),
-                    None => last.arms.clone(),
                 };
-                // the safety filter
-                let mut cmds = Vec::with_capacity(n_arms);
-                let mut step = Vec::with_capacity(n_arms);
-                let limited_before = out.limited;
-                for (k, (pose, width)) in target.iter().enumerate() {
-                    let p = pose.translation.vector;
-                    if !p
-                        .iter()
-                        .chain(pose.rotation.coords.iter())
-                        .all(|v| v.is_finite())
-                        || !width.is_finite()
-                    {
-                        run.go(
-                            tau,
-                            LoopState::Faulted,
-                            format!("arm {k}: non-finite target"),
-                        );
-                        break 'ticks;
-                    }
-                    let (lo, hi) = (cfg.limits.box_min[k], cfg.limits.box_max[k]);
-                    if (0..3).any(|i| p[i] < lo[i] || p[i] > hi[i]) {
-                        run.go(
-                            tau,
-                            LoopState::Holding,
-                            format!(
-                                "arm {k}: target ({:.3}, {:.3}, {:.3}) m outside the workspace box",
-                                p.x, p.y, p.z
-                            ),
-                        );
-                        break 'ticks;
-                    }
-                    let from = last_sent[k].0.translation.vector;
-                    let mut d = p - from;
-                    let max_step = cfg.limits.max_tcp_speed / servo_hz;
-                    if d.norm() > max_step {
-                        d *= max_step / d.norm();
-                        out.limited += 1;
-                    }
-                    out.max_tcp_speed = out.max_tcp_speed.max(d.norm() * servo_hz);
-                    let safe = Isometry3::from_parts((from + d).into(), pose.rotation);
-                    let q = match solvers[k].solve(&safe, &q_sent[k]) {
-                        Ok(q) => q,
-                        Err(e) => {
-                            run.go(tau, LoopState::Holding, format!("arm {k}: IK: {e}"));
-                            break 'ticks;
-                        }
-                    };
-                    let max_dq = cfg.limits.max_joint_speed / servo_hz;
-                    if let Some((j, dq)) = q
-                        .iter()
-                        .zip(&q_sent[k])
-                        .map(|(a, b)| (a - b).abs())
-                        .enumerate()
-                        .find(|(_, dq)| *dq > max_dq)
-                    {
-                        run.go(
-                            tau,
-                            LoopState::Holding,
-                            format!("arm {k}: joint {j} would move {dq:.4} rad in one servo period (limit {max_dq:.4})"),
-                        );
-                        break 'ticks;
-                    }
-                    let max_w = self.rig.arms[k]
-                        .gripper
-                        .as_ref()
-                        .map_or(0.0, |g| g.max_width);
-                    cmds.push(ArmCommand {
-                        target: ArmTarget::Joints(q.clone()),
-                        gripper_width: width.clamp(0.0, max_w),
-                    });
-                    step.push(d);
-                    q_sent[k] = q;
-                    last_sent[k] = (safe, width.clamp(0.0, max_w));
-                }
-                if watch > 0 {
-                    if let Some(prev) = &prev_step {
-                        for (a, b) in step.iter().zip(prev) {
-                            out.max_boundary_jump_m = out.max_boundary_jump_m.max((a - b).norm());
-                        }
-                    }
-                    watch -= 1;
-                }
-                prev_step = Some(step);
-                if let Err(e) = robot.command(&cmds) {
-                    run.go(tau, LoopState::Faulted, format!("robot: {e}"));
+                let t_obs = t0 + p.tick as u64 * tick_ns;
+                let age = t_obs.saturating_sub(p.stamp_ns);
+                if age > max_age_ns {
+                    c.go(
+                        now,
+                        LoopState::Holding,
+                        format!("stale frame {}: {:.3} s old", p.seq, age as f64 / 1e9),
+                    );
                     break 'ticks;
                 }
-                servo_ms.push(ms(tw));
-                out.commands += 1;
-                let limited = out.limited > limited_before;
-                run.logged(|l| {
-                    let widths: Vec<f64> = cmds.iter().map(|c| c.gripper_width).collect();
-                    l.command(tau, &q_sent, &widths, limited)
-                });
+                let Some((_, state, row)) = measured_at
+                    .iter()
+                    .position(|m| m.0 == p.tick)
+                    .and_then(|i| measured_at.drain(..=i).next_back())
+                else {
+                    c.go(
+                        now,
+                        LoopState::Faulted,
+                        format!("a frame for tick {} nobody asked for", p.tick),
+                    );
+                    break 'ticks;
+                };
+                c.samples.capture.push(p.capture_ms + state_ms);
+                c.samples.processing.push(p.processing_ms);
+                c.stamps.push(p.stamp_ns);
+                c.logged(|l| l.observation(t_obs, p.tick, p.seq, &p.cloud, &state, &row));
+                let obs = Observation {
+                    tick: p.tick,
+                    cloud: &p.cloud,
+                    state: &row,
+                };
+                if let Err(e) = inference.observe(&obs, &mut c.samples) {
+                    c.go(now, LoopState::Faulted, format!("policy: {e}"));
+                    break 'ticks;
+                }
+                perception.recycle(p.cloud);
+                if inference.done() && c.queue.is_empty() && in_flight.is_none() {
+                    c.go(now, LoopState::Stopped, "the policy is done");
+                    break 'ticks;
+                }
+                let future = c.queue.iter().filter(|k| k.t_ns > t_obs).count();
+                if in_flight.is_none() && future <= c.cfg.replan_below && !inference.done() {
+                    if let Err(e) = inference.predict(t_obs, &mut c.samples) {
+                        c.go(now, LoopState::Faulted, format!("policy: {e}"));
+                        break 'ticks;
+                    }
+                    c.out.predictions += 1;
+                    in_flight = Some((p.tick, t_obs));
+                }
             }
+            match inference.poll(tau, &mut c.samples) {
+                Err(e) => {
+                    c.go(tau, LoopState::Faulted, format!("policy: {e}"));
+                    break 'ticks;
+                }
+                Ok(Some(rows)) => {
+                    let obs_tick = in_flight.take().map_or(tick, |f| f.0);
+                    if c.accept(tau, now, obs_tick, &rows, ctx.layout).is_break() {
+                        break 'ticks;
+                    }
+                }
+                Ok(None) => {}
+            }
+            if let Some((obs_tick, started)) = in_flight
+                && tau.saturating_sub(started) > budget_ns
+            {
+                c.go(
+                    tau,
+                    LoopState::Holding,
+                    format!(
+                        "inference over budget: the prediction for tick {obs_tick} has run {:.3} s (budget {:.3} s)",
+                        tau.saturating_sub(started) as f64 / 1e9,
+                        c.cfg.inference_budget_s
+                    ),
+                );
+                break 'ticks;
+            }
+            if c.servo(tau, now, ctx.rig, robot).is_break() {
+                break 'ticks;
+            }
+            c.samples.servo.push(ms_since(tw));
         }
-        if run.state == LoopState::Running {
-            run.go(clock.now_ns(), LoopState::Stopped, "max_ticks reached");
-        }
-        // a controlled stop whatever happened (the arm holds where it is)
-        let _ = robot.stop();
-        let _ = camera.stop();
-        if let Some(e) = run.log_error.take() {
-            return Err(e);
-        }
-        out.state = run.state;
-        out.transitions = run.transitions;
-        out.timings = StageTimings {
-            capture_ms: Percentiles::of(&cap_ms),
-            processing_ms: Percentiles::of(&proc_ms),
-            observe_ms: Percentiles::of(&obs_ms),
-            predict_ms: Percentiles::of(&pred_ms),
-            servo_ms: Percentiles::of(&servo_ms),
-        };
-        Ok(out)
     }
-
-    fn process(
-        &mut self,
-        depth: &DepthImage,
-        colour: Option<&[crate::geom::Rgb]>,
-        seq: u64,
-        cloud: &mut PointCloud,
-    ) -> Result<(), crate::camera::CameraError> {
-        self.processor.process_depth(depth, colour, seq, cloud)
+    if c.state == LoopState::Running {
+        c.go(clock.now_ns(), LoopState::Stopped, "max_ticks reached");
     }
+    // a controlled stop whatever happened (the arm holds where it is)
+    let _ = robot.stop();
+    if let Some(e) = c.log_error.take() {
+        return Err(e);
+    }
+    let s = &c.samples;
+    let mut out = c.out;
+    out.state = c.state;
+    out.transitions = c.transitions;
+    out.timings = StageTimings {
+        capture_ms: Percentiles::of(&s.capture),
+        processing_ms: Percentiles::of(&s.processing),
+        observe_ms: Percentiles::of(&s.observe),
+        predict_ms: Percentiles::of(&s.predict),
+        servo_ms: Percentiles::of(&s.servo),
+        inference_ms: Percentiles::of(&s.inference),
+        obs_to_command_ms: Percentiles::of(&s.obs_to_command),
+    };
+    Ok(out)
 }
 
 /// The home orientations of a rig's arms (the rows' `rotvec_home` origin).
@@ -725,4 +1556,50 @@ pub fn homes(rig: &Rig) -> Vec<UnitQuaternion<f64>> {
         .iter()
         .map(|a| a.home_base_from_ee().rotation)
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(x: f64, w: f64) -> Vec<(Isometry3<f64>, f64)> {
+        vec![(Isometry3::translation(x, 0.0, 0.0), w)]
+    }
+
+    #[test]
+    fn ensembling_is_acts_weighted_mean() {
+        // three predictions of one time: 0, then 1, then 1, with m = ln 2:
+        // weights 1, 1/2, 1/4, so the mean is (1/2 + 1/4) / (7/4) = 3/7
+        let m = std::f64::consts::LN_2;
+        let mut f = Keypoint {
+            t_ns: 5,
+            arms: at(1.0, 0.08),
+            merged: 1,
+            weight: 1.0,
+        };
+        ensemble(&mut f, (at(0.0, 0.0), 1, 1.0), m);
+        assert!((f.arms[0].0.translation.x - 1.0 / 3.0).abs() < 1e-12);
+        assert!((f.arms[0].1 - 0.08 / 3.0).abs() < 1e-12);
+        assert_eq!(f.merged, 2);
+        assert!((f.weight - 1.5).abs() < 1e-12);
+        let prev = f.clone();
+        let mut g = Keypoint {
+            arms: at(1.0, 0.08),
+            ..prev.clone()
+        };
+        ensemble(&mut g, (prev.arms, prev.merged, prev.weight), m);
+        assert!(
+            (g.arms[0].0.translation.x - 3.0 / 7.0).abs() < 1e-12,
+            "{g:?}"
+        );
+        assert_eq!(g.merged, 3);
+        assert!((g.weight - 1.75).abs() < 1e-12);
+        // m = 0: the plain mean
+        let mut h = Keypoint {
+            arms: at(3.0, 0.0),
+            ..prev
+        };
+        ensemble(&mut h, (at(0.0, 0.0), 2, 2.0), 0.0);
+        assert!((h.arms[0].0.translation.x - 1.0).abs() < 1e-12);
+    }
 }

@@ -1,143 +1,304 @@
-//! `r2rgen deploy`: the deploy loop on a backend with a policy. This first
-//! version runs the `sim` backend on a virtual clock with the `expert`
-//! policy (the whole loop without hardware or a trained model) or an iDP3
-//! model directory.
+//! `r2rgen deploy`: the deploy loop on a backend with a policy: the `sim`
+//! backend (on a virtual clock, or in real time on the wall clock with
+//! perception and inference on their own threads) with the `expert` policy
+//! (the whole loop without hardware or a trained model) or an iDP3 model
+//! directory. Settings come from a deploy config (`--config`,
+//! `configs/deploy/*.toml`, defaults built in); flags override it.
+
+use std::path::{Path, PathBuf};
 
 use anyhow::anyhow;
 use clap::Args;
 use r2rgen::camera::CameraAwareProcessor;
 use r2rgen::dataset::{Rotation, StateLayout};
-use r2rgen::drivers::VirtualClock;
 use r2rgen::drivers::sim::SimBackend;
+use r2rgen::drivers::{Clock, VirtualClock, WallClock};
 use r2rgen::policy::{LoadOptions, Policy, PolicyError};
 use r2rgen::robot::builtin_rig;
+use r2rgen::runtime::config::{ClockKind, DeployConfig, MergeKind};
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::idp3::Idp3Policy;
 use r2rgen::runtime::log::DeployLog;
-use r2rgen::runtime::{ChunkPolicy, DeployLoop, LoopConfig, homes};
+use r2rgen::runtime::{ChunkPolicy, DeployLoop, StopHandle, homes};
 
 use crate::{print_json, user};
 
-/// `r2rgen deploy` arguments.
+/// `r2rgen deploy` arguments; each flag overrides the config's field.
 #[derive(Args)]
 pub struct DeployArgs {
+    /// A deploy config (configs/deploy/*.toml); default: the built-in one
+    /// (configs/deploy/ur5e.toml spells it out).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
     /// Backend: sim (the only one so far).
-    #[arg(long, default_value = "sim")]
-    pub backend: String,
+    #[arg(long)]
+    pub backend: Option<String>,
     /// Policy: expert (the sim's scripted expert through the chunked
     /// interface) or an iDP3 model directory (tools/idp3_export.py).
-    #[arg(long, default_value = "expert")]
-    pub policy: String,
+    #[arg(long)]
+    pub policy: Option<String>,
     /// State/action rotation of the rows (the dataset's): rotvec_home, rot6d, quat.
-    #[arg(long, default_value = "rotvec_home")]
-    pub rotation: String,
+    #[arg(long)]
+    pub rotation: Option<String>,
     /// Intra-op threads of an iDP3 model.
-    #[arg(long, default_value_t = 2)]
-    pub threads: usize,
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Task (built-in name or task TOML).
-    #[arg(long, default_value = "place_bottle")]
-    pub task: String,
+    #[arg(long)]
+    pub task: Option<String>,
     /// Camera (default: the task's first).
     #[arg(long)]
     pub camera: Option<String>,
     /// Episodes, each from a layout sampled from the seed.
-    #[arg(long, default_value_t = 3)]
-    pub episodes: usize,
+    #[arg(long)]
+    pub episodes: Option<usize>,
     /// Seed of the layouts and the sensor noise.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Clock: virtual (deterministic, as fast as possible) or wall (real time).
+    #[arg(long)]
+    pub clock: Option<String>,
     /// Simulated inference time per chunk (ms, virtual clock).
-    #[arg(long, default_value_t = 150.0)]
-    pub latency_ms: f64,
+    #[arg(long)]
+    pub latency_ms: Option<f64>,
+    /// Merge rule of chunks: latest_only or ensemble.
+    #[arg(long)]
+    pub merge: Option<String>,
+    /// Longest episode (ticks at the policy rate).
+    #[arg(long)]
+    pub max_ticks: Option<usize>,
     /// Write each episode's deployment log as DIR/episode_NNNN.mcap (Foxglove).
     #[arg(long, value_name = "DIR")]
-    pub log: Option<std::path::PathBuf>,
-    /// Actions per chunk (Ta).
-    #[arg(long, default_value_t = 8)]
-    pub chunk: usize,
+    pub log: Option<PathBuf>,
+    /// Actions per expert chunk (Ta).
+    #[arg(long)]
+    pub chunk: Option<usize>,
+}
+
+/// The config with the flags applied; the path names it in errors.
+fn resolve(a: &DeployArgs) -> anyhow::Result<(DeployConfig, PathBuf)> {
+    let (mut c, path) = match &a.config {
+        Some(p) => (DeployConfig::load(p).map_err(user)?, p.clone()),
+        None => (
+            DeployConfig::default(),
+            PathBuf::from("<built-in deploy config>"),
+        ),
+    };
+    if let Some(v) = &a.backend {
+        c.backend = v.clone();
+    }
+    if let Some(v) = &a.policy {
+        c.policy = v.clone();
+    }
+    if let Some(v) = &a.rotation {
+        c.rotation = v.clone();
+    }
+    if let Some(v) = a.threads {
+        c.threads = v;
+    }
+    if let Some(v) = &a.task {
+        c.task = v.clone();
+        c.rig = None; // the flag's task brings its own robot
+        c.camera = None;
+    }
+    if let Some(v) = &a.camera {
+        c.camera = Some(v.clone());
+    }
+    if let Some(v) = a.episodes {
+        c.episodes = v;
+    }
+    if let Some(v) = a.seed {
+        c.seed = v;
+    }
+    if let Some(v) = &a.clock {
+        c.clock = match v.as_str() {
+            "virtual" => ClockKind::Virtual,
+            "wall" => ClockKind::Wall,
+            _ => return Err(user(anyhow!("--clock {v}: expected virtual or wall"))),
+        };
+    }
+    if let Some(v) = a.latency_ms {
+        if !(0.0..60_000.0).contains(&v) {
+            return Err(user(anyhow!("--latency-ms {v}: need 0 to 60000")));
+        }
+        c.loop_.inference_latency_ms = v;
+    }
+    if let Some(v) = &a.merge {
+        c.loop_.merge = match v.as_str() {
+            "latest_only" => MergeKind::LatestOnly,
+            "ensemble" => MergeKind::Ensemble,
+            _ => {
+                return Err(user(anyhow!(
+                    "--merge {v}: expected latest_only or ensemble"
+                )));
+            }
+        };
+    }
+    if let Some(v) = a.max_ticks {
+        c.loop_.max_ticks = v;
+    }
+    if let Some(v) = a.chunk {
+        c.chunk = v;
+    }
+    Ok((c, path))
 }
 
 /// Runs `r2rgen deploy`.
 pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
-    if a.backend != "sim" {
-        return Err(user(anyhow!(
-            "--backend {}: only sim exists so far (real drivers come with the drivers issue)",
-            a.backend
-        )));
+    let (c, path) = resolve(a)?;
+    let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
+    if c.backend != "sim" {
+        return Err(at(
+            "backend",
+            format!(
+                "{}: only sim exists so far (real drivers come with the drivers issue)",
+                c.backend
+            ),
+        ));
     }
-    let model = (a.policy != "expert").then(|| std::path::PathBuf::from(&a.policy));
+    let model = (c.policy != "expert").then(|| PathBuf::from(&c.policy));
     if let Some(dir) = &model
         && !dir.join("policy.json").is_file()
     {
-        return Err(user(anyhow!(
-            "--policy {}: neither expert nor a model directory (no policy.json in it)",
-            a.policy
-        )));
+        return Err(at(
+            "policy",
+            format!(
+                "{}: neither expert nor a model directory (no policy.json in it)",
+                c.policy
+            ),
+        ));
     }
-    if a.threads == 0 || a.threads > 64 {
-        return Err(user(anyhow!("--threads {}: need 1 to 64", a.threads)));
+    if c.threads == 0 || c.threads > 64 {
+        return Err(at("threads", format!("{}: need 1 to 64", c.threads)));
     }
-    if a.episodes == 0 || a.episodes > 10_000 {
-        return Err(user(anyhow!("--episodes {}: need 1 to 10000", a.episodes)));
+    if c.episodes == 0 || c.episodes > 10_000 {
+        return Err(at("episodes", format!("{}: need 1 to 10000", c.episodes)));
     }
-    if !(a.latency_ms >= 0.0 && a.latency_ms < 60_000.0) {
-        return Err(user(anyhow!(
-            "--latency-ms {}: need 0 to 60000",
-            a.latency_ms
-        )));
+    if c.chunk == 0 || c.chunk > 64 {
+        return Err(at("chunk", format!("{}: need 1 to 64", c.chunk)));
     }
-    if a.chunk == 0 || a.chunk > 64 {
-        return Err(user(anyhow!("--chunk {}: need 1 to 64", a.chunk)));
-    }
-    let rotation = Rotation::parse(&a.rotation).ok_or_else(|| {
-        user(anyhow!(
-            "--rotation {}: expected rotvec_home, rot6d or quat",
-            a.rotation
-        ))
+    let rotation = Rotation::parse(&c.rotation).ok_or_else(|| {
+        at(
+            "rotation",
+            format!("{}: expected rotvec_home, rot6d or quat", c.rotation),
+        )
     })?;
-    let task = crate::generate_cmd::load_task(&a.task)?;
+    let task = crate::generate_cmd::load_task(&c.task)?;
+    if let Some(r) = &c.rig
+        && *r != task.robot
+    {
+        return Err(at(
+            "rig",
+            format!("{r}, but task {} runs on {}", task.name, task.robot),
+        ));
+    }
     let rig = builtin_rig(&task.robot).map_err(user)?;
-    let camera = a
+    let camera = c
         .camera
         .clone()
         .or_else(|| task.cameras.first().cloned())
-        .ok_or_else(|| user(anyhow!("task {} names no camera; give --camera", task.name)))?;
+        .ok_or_else(|| at("camera", format!("task {} names no camera", task.name)))?;
     let cam = rig
         .camera_index(&camera)
-        .map_err(|e| user(anyhow!("--camera: rig {}: {e}", rig.name)))?;
+        .map_err(|e| at("camera", format!("rig {}: {e}", rig.name)))?;
     let profile = rig.cameras[cam].profile.clone();
-    let servo_hz = if rig.name.contains("piper") {
-        200.0
-    } else {
-        500.0
+    let config = c.loop_config(&rig, &path).map_err(user)?;
+    let servo_hz = c.servo_hz(&rig);
+    // Ctrl-C or SIGTERM stops the episode within one servo period (the
+    // robot holds under control), then the run ends as interrupted
+    let stop = StopHandle::new();
+    let watcher = {
+        let stop = stop.clone();
+        let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let d = done.clone();
+        let h = std::thread::spawn(move || {
+            while !d.load(std::sync::atomic::Ordering::SeqCst) {
+                if r2rgen::interrupt::requested() {
+                    stop.request("interrupted (Ctrl-C or SIGTERM)");
+                }
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+        });
+        (done, h)
     };
+    let result = run_episodes(
+        &c,
+        &task,
+        &rig,
+        &camera,
+        &profile,
+        config,
+        servo_hz,
+        model.as_deref(),
+        rotation,
+        &stop,
+        a.log.as_deref(),
+    );
+    watcher.0.store(true, std::sync::atomic::Ordering::SeqCst);
+    let _ = watcher.1.join();
+    let (outcomes, successes) = result?;
+    eprintln!(
+        "{}: {successes}/{} episodes succeeded",
+        task.name,
+        outcomes.len()
+    );
+    print_json(&serde_json::json!({
+        "task": task.name,
+        "config": c,
+        "successes": successes,
+        "episodes": outcomes,
+    }))
+}
+
+/// Every episode; their JSON outcomes and the number that succeeded.
+#[allow(clippy::too_many_arguments)]
+fn run_episodes(
+    c: &DeployConfig,
+    task: &r2rgen::sim::task::TaskSpec,
+    rig: &r2rgen::robot::Rig,
+    camera: &str,
+    profile: &r2rgen::camera::CameraProfile,
+    config: r2rgen::runtime::LoopConfig,
+    servo_hz: f64,
+    model: Option<&Path>,
+    rotation: Rotation,
+    stop: &StopHandle,
+    log_dir: Option<&Path>,
+) -> anyhow::Result<(Vec<serde_json::Value>, usize)> {
     let mut outcomes = Vec::new();
     let mut successes = 0;
-    for e in 0..a.episodes {
+    for e in 0..c.episodes {
         if r2rgen::interrupt::requested() {
             return Err(crate::interrupted());
         }
-        let layout = task
-            .sample_layout(a.seed.wrapping_add(e as u64))
-            .map_err(user)?;
-        let mut backend = SimBackend::new(task.clone(), rig.clone(), layout, &camera, servo_hz);
-        backend.seed = a.seed.wrapping_add(e as u64);
-        let mut clock = VirtualClock::default();
-        let (mut cam, mut robot, probe) = backend.build(clock.clone())?;
+        let seed = c.seed.wrapping_add(e as u64);
+        let layout = task.sample_layout(seed).map_err(user)?;
+        let mut backend = SimBackend::new(task.clone(), rig.clone(), layout, camera, servo_hz);
+        backend.seed = seed;
+        let (mut clock, (mut cam, mut robot, probe)): (Box<dyn Clock>, _) = match c.clock {
+            ClockKind::Virtual => {
+                let clock = VirtualClock::default();
+                let drivers = backend.build(clock.clone())?;
+                (Box::new(clock), drivers)
+            }
+            ClockKind::Wall => {
+                let clock = WallClock::default();
+                let drivers = backend.build(clock.clone())?;
+                (Box::new(clock), drivers)
+            }
+        };
         let layout = StateLayout {
             rotation,
-            home: homes(&rig),
+            home: homes(rig),
         };
         let processing = profile.processing();
         let points = processing.points;
         let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
-        let expert = ExpertPolicy::new(&probe, &layout, a.chunk)?;
-        let max_ticks = expert.len() + 40;
-        let mut policy: Box<dyn ChunkPolicy> = match &model {
-            None => Box::new(expert),
+        let mut policy: Box<dyn ChunkPolicy> = match model {
+            None => Box::new(ExpertPolicy::new(&probe, &layout, c.chunk)?),
             Some(dir) => {
                 let opts = LoadOptions {
-                    threads: a.threads,
+                    threads: c.threads,
                     ..LoadOptions::default()
                 };
                 let p = Policy::load(dir, opts).map_err(|e| match e {
@@ -146,17 +307,12 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
                     }
                     other => user(other),
                 })?;
-                Box::new(
-                    Idp3Policy::new(p, &layout, &processor, a.seed.wrapping_add(e as u64))
-                        .map_err(user)?,
-                )
+                Box::new(Idp3Policy::new(p, &layout, &processor, seed).map_err(user)?)
             }
         };
-        let mut config = LoopConfig::for_rig(&rig);
-        config.inference_latency_s = a.latency_ms / 1e3;
-        config.max_ticks = max_ticks;
-        let mut lp = DeployLoop::new(config, &rig, layout, processor, points);
-        let mut log = match &a.log {
+        let mut lp = DeployLoop::new(config.clone(), rig, layout, processor, points);
+        lp.stop = stop.clone();
+        let mut log = match log_dir {
             Some(dir) => Some(
                 DeployLog::create(
                     &dir.join(format!("episode_{e:04}.mcap")),
@@ -170,7 +326,7 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
             &mut cam,
             &mut robot,
             policy.as_mut(),
-            &mut clock,
+            clock.as_mut(),
             log.as_mut(),
         )?;
         let log_path = match log {
@@ -206,22 +362,27 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
             t.servo_ms.p50,
             t.servo_ms.p99
         );
+        eprintln!(
+            "  loop-clock ms p50/p99: observation to chunk {:.1}/{:.1}, frame to first command {:.1}/{:.1}; {} late servo periods",
+            t.inference_ms.p50,
+            t.inference_ms.p99,
+            t.obs_to_command_ms.p50,
+            t.obs_to_command_ms.p99,
+            out.overruns
+        );
+        let stopped = out
+            .transitions
+            .last()
+            .is_some_and(|t| t.reason.starts_with("stop requested: interrupted"));
         outcomes.push(serde_json::json!({
             "episode": e,
             "success": success,
             "log": log_path,
             "outcome": out,
         }));
+        if stopped {
+            return Err(crate::interrupted());
+        }
     }
-    eprintln!(
-        "{}: {successes}/{} episodes succeeded",
-        task.name, a.episodes
-    );
-    print_json(&serde_json::json!({
-        "task": task.name,
-        "backend": a.backend,
-        "policy": a.policy,
-        "successes": successes,
-        "episodes": outcomes,
-    }))
+    Ok((outcomes, successes))
 }

@@ -17,9 +17,10 @@ use super::{
 use crate::camera::DepthImage;
 use crate::robot::Rig;
 use crate::sim::episode::Episode;
-use crate::sim::raster::{RenderTarget, TriangleSoup};
+use crate::sim::raster::{RenderTarget, TriangleSoup, render};
 use crate::sim::sensor::SensorModel;
 use crate::sim::task::{TablePose, TaskSpec};
+use crate::sim::world::RENDER_NEAR_M;
 
 /// Faults the sim backend injects on request (each test of the loop's
 /// watchdogs turns one on).
@@ -185,58 +186,79 @@ impl CameraDriver for SimCamera {
     }
 
     fn next_frame(&mut self) -> Result<CameraFrame, DriverError> {
-        let s = &mut *lock(&self.0);
-        if s.camera != Lifecycle::Active {
-            return Err(DriverError::Lifecycle {
-                device: self.1.clone(),
-                call: "next_frame",
-                state: s.camera,
-            });
-        }
-        if s.faults.camera_stall_from_seq.is_some_and(|k| s.seq >= k) {
-            return Err(DriverError::Timeout {
-                device: self.1.clone(),
-                waited_ms: (1000.0 / s.info.rate_hz) as u64 * 3,
-            });
-        }
         let refused = |why: String| DriverError::Refused {
             device: "sim camera".into(),
             why,
         };
-        let world_from_cam = s
-            .episode
-            .robot()
-            .world_from_cam(s.cam)
-            .map_err(|e| refused(e.to_string()))?;
-        let k = s.info.intrinsics;
-        s.episode
-            .world()
-            .render(&world_from_cam.inverse(), &k, &mut s.soup, &mut s.target)
-            .map_err(|e| refused(e.to_string()))?;
-        let seq = s.seq;
-        s.seq += 1;
-        let noise = s.seed.wrapping_mul(1_000_003).wrapping_add(seq);
-        if s.faults.nan_frame_at_seq == Some(seq) {
-            return Ok(CameraFrame {
+        // the scene's triangles are taken under the lock (the world as it
+        // is now: the frame's stamp); rasterizing and the sensor model run
+        // outside it, so that the robot is commanded meanwhile, as a real
+        // camera does not stop a real arm
+        let (mut soup, mut target, cam_from_world, k, sensor, noise, seq, stamp_ns, nan) = {
+            let s = &mut *lock(&self.0);
+            if s.camera != Lifecycle::Active {
+                return Err(DriverError::Lifecycle {
+                    device: self.1.clone(),
+                    call: "next_frame",
+                    state: s.camera,
+                });
+            }
+            if s.faults.camera_stall_from_seq.is_some_and(|k| s.seq >= k) {
+                return Err(DriverError::Timeout {
+                    device: self.1.clone(),
+                    waited_ms: (1000.0 / s.info.rate_hz) as u64 * 3,
+                });
+            }
+            let world_from_cam = s
+                .episode
+                .robot()
+                .world_from_cam(s.cam)
+                .map_err(|e| refused(e.to_string()))?;
+            let mut soup = std::mem::take(&mut s.soup);
+            s.episode
+                .world()
+                .triangles(&mut soup)
+                .map_err(|e| refused(e.to_string()))?;
+            let seq = s.seq;
+            s.seq += 1;
+            let k = s.info.intrinsics;
+            let target = std::mem::replace(&mut s.target, RenderTarget::new(0, 0));
+            (
+                soup,
+                target,
+                world_from_cam.inverse(),
+                k,
+                s.sensor,
+                s.seed.wrapping_mul(1_000_003).wrapping_add(seq),
                 seq,
-                stamp_ns: s.clock.now_ns(),
-                depth: DepthImage::Metres {
-                    width: k.width,
-                    height: k.height,
-                    data: vec![f32::NAN; (k.width * k.height) as usize],
-                },
-                colour: Some(s.target.rgb.clone()),
-            });
-        }
-        Ok(CameraFrame {
-            seq,
-            stamp_ns: s.clock.now_ns(),
-            depth: DepthImage::Millimetres {
+                s.clock.now_ns(),
+                s.faults.nan_frame_at_seq == Some(seq),
+            )
+        };
+        render(&soup, &cam_from_world, &k, RENDER_NEAR_M, &mut target);
+        let depth = if nan {
+            DepthImage::Metres {
                 width: k.width,
                 height: k.height,
-                data: s.sensor.capture_mm(&s.target, noise),
-            },
-            colour: Some(s.target.rgb.clone()),
+                data: vec![f32::NAN; (k.width * k.height) as usize],
+            }
+        } else {
+            DepthImage::Millimetres {
+                width: k.width,
+                height: k.height,
+                data: sensor.capture_mm(&target, noise),
+            }
+        };
+        let colour = Some(target.rgb.clone());
+        soup.clear();
+        let s = &mut *lock(&self.0);
+        s.soup = soup;
+        s.target = target;
+        Ok(CameraFrame {
+            seq,
+            stamp_ns,
+            depth,
+            colour,
         })
     }
 

@@ -39,6 +39,7 @@
 //! Holding keeps the last commanded pose: the loop ends and the driver's
 //! controlled `stop` holds the arm where it is; nothing drops torque.
 
+pub mod config;
 pub mod expert;
 pub mod idp3;
 pub mod log;

@@ -320,6 +320,9 @@ impl SimRobot {
     }
 }
 
+/// The renderer's near plane (metres).
+pub const RENDER_NEAR_M: f32 = 0.05;
+
 /// The whole sim scene.
 #[derive(Debug, Clone)]
 pub struct World {
@@ -350,7 +353,7 @@ impl World {
         target: &mut RenderTarget,
     ) -> Result<(), RobotError> {
         self.triangles(soup)?;
-        render(soup, cam_from_world, intrinsics, 0.05, target);
+        render(soup, cam_from_world, intrinsics, RENDER_NEAR_M, target);
         Ok(())
     }
 }

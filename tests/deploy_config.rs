@@ -1,0 +1,205 @@
+//! Deploy configs (`configs/deploy/*.toml`) and `r2rgen deploy` as a user
+//! runs it: the shipped files parse and run, the built-in defaults are
+//! what `ur5e.toml` spells out, mistakes are refused naming file and field
+//! with exit code 2.
+
+use std::path::Path;
+use std::process::Command;
+
+use r2rgen::robot::builtin_rig;
+use r2rgen::runtime::Merge;
+use r2rgen::runtime::config::{ClockKind, DeployConfig, MergeKind};
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn r2rgen(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_r2rgen"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+#[test]
+fn the_shipped_configs_parse_and_ur5e_toml_is_the_built_in_default() {
+    let ur5e = DeployConfig::load(&root().join("configs/deploy/ur5e.toml")).unwrap();
+    // the file names what the defaults leave to the task and the rig
+    let want = DeployConfig {
+        rig: Some("ur5e".into()),
+        camera: Some("exterior".into()),
+        servo_hz: Some(500.0),
+        ..DeployConfig::default()
+    };
+    assert_eq!(ur5e, want);
+    let rig = builtin_rig("ur5e").unwrap();
+    let p = Path::new("ur5e.toml");
+    assert_eq!(
+        ur5e.loop_config(&rig, p).unwrap(),
+        DeployConfig::default().loop_config(&rig, p).unwrap()
+    );
+    assert_eq!(ur5e.servo_hz(&rig), 500.0);
+    let piper = DeployConfig::load(&root().join("configs/deploy/dual_piper.toml")).unwrap();
+    let rig = builtin_rig("dual_piper").unwrap();
+    let c = piper.loop_config(&rig, p).unwrap();
+    assert_eq!(c.limits.box_min, vec![[-0.7, -0.7, -0.3]; 2]);
+    assert_eq!(c.limits.box_max, vec![[0.7, 0.7, 0.7]; 2]);
+    assert_eq!(piper.servo_hz(&rig), 200.0);
+    assert_eq!(DeployConfig::default().servo_hz(&rig), 200.0);
+    assert_eq!(piper.task, "grasp_box");
+}
+
+#[test]
+fn every_field_reaches_the_loop_config() {
+    let text = r#"
+[loop]
+rate_hz = 10.0
+replan_below = 3
+inference_latency_ms = 80.0
+inference_budget_ms = 400.0
+splice = false
+merge = "ensemble"
+ensemble_m = 0.2
+max_ticks = 50
+max_frame_age_ms = 40.0
+
+[limits]
+reach_m = 0.9
+max_tcp_speed = 0.5
+max_joint_speed = 1.5
+max_row_step_m = 0.05
+"#;
+    let c = DeployConfig::parse(text, Path::new("x.toml")).unwrap();
+    assert_eq!(c.loop_.merge, MergeKind::Ensemble);
+    assert_eq!(c.clock, ClockKind::Virtual);
+    let rig = builtin_rig("ur5e").unwrap();
+    let l = c.loop_config(&rig, Path::new("x.toml")).unwrap();
+    assert_eq!(l.rate_hz, 10.0);
+    assert_eq!(l.replan_below, 3);
+    assert!((l.inference_latency_s - 0.08).abs() < 1e-12);
+    assert!((l.inference_budget_s - 0.4).abs() < 1e-12);
+    assert!(!l.splice);
+    assert_eq!(l.merge, Merge::Ensemble { m: 0.2 });
+    assert_eq!(l.max_ticks, 50);
+    assert!((l.max_frame_age_s - 0.04).abs() < 1e-12);
+    assert_eq!(l.limits.box_min, vec![[-0.9, -0.9, -0.45]]);
+    assert_eq!(l.limits.box_max, vec![[0.9, 0.9, 0.9]]);
+    assert_eq!(l.limits.max_tcp_speed, 0.5);
+    assert_eq!(l.limits.max_joint_speed, 1.5);
+    assert_eq!(l.limits.max_row_step_m, 0.05);
+}
+
+#[test]
+fn config_mistakes_name_the_file_and_the_field() {
+    let rig = builtin_rig("ur5e").unwrap();
+    let p = Path::new("bad.toml");
+    let parse = |t: &str| DeployConfig::parse(t, p).map_err(|e| e.to_string());
+    let e = parse("[loop]\nrate_hz = 5.0\nreplan_belo = 2\n").unwrap_err();
+    assert!(
+        e.starts_with("bad.toml: ") && e.contains("replan_belo"),
+        "{e}"
+    );
+    let e = parse("polcy = \"expert\"\n").unwrap_err();
+    assert!(e.contains("polcy"), "{e}");
+    let e = parse("clock = \"sundial\"\n").unwrap_err();
+    assert!(e.contains("sundial"), "{e}");
+    let e = parse("[limits]\nmax_tcp_speed = \"fast\"\n").unwrap_err();
+    assert!(e.contains("max_tcp_speed"), "{e}");
+    let checked = |t: &str| {
+        DeployConfig::parse(t, p)
+            .unwrap()
+            .loop_config(&rig, p)
+            .map_err(|e| e.to_string())
+    };
+    for (text, field) in [
+        ("[loop]\nrate_hz = 0.0\n", "loop.rate_hz"),
+        ("[loop]\nrate_hz = -5.0\n", "loop.rate_hz"),
+        (
+            "[loop]\ninference_budget_ms = 0.0\n",
+            "loop.inference_budget_ms",
+        ),
+        ("[loop]\nmax_frame_age_ms = -1.0\n", "loop.max_frame_age_ms"),
+        (
+            "[loop]\ninference_latency_ms = -1.0\n",
+            "loop.inference_latency_ms",
+        ),
+        ("[loop]\nensemble_m = -0.5\n", "loop.ensemble_m"),
+        ("[loop]\nmax_ticks = 0\n", "loop.max_ticks"),
+        ("[limits]\nreach_m = 0.0\n", "limits.reach_m"),
+        ("[limits]\nmax_tcp_speed = 0.0\n", "limits.max_tcp_speed"),
+        (
+            "[limits]\nmax_joint_speed = -1.0\n",
+            "limits.max_joint_speed",
+        ),
+        ("[limits]\nmax_row_step_m = 0.0\n", "limits.max_row_step_m"),
+        ("servo_hz = 2.0\n", "servo_hz"),
+        (
+            "[[limits.box]]\nmin = [0.0, 0.0, 0.0]\nmax = [1.0, 1.0, 1.0]\n[[limits.box]]\nmin = [0.0, 0.0, 0.0]\nmax = [1.0, 1.0, 1.0]\n",
+            "limits.box",
+        ),
+        (
+            "[[limits.box]]\nmin = [0.0, 0.0, 1.0]\nmax = [1.0, 1.0, 1.0]\n",
+            "limits.box[0]",
+        ),
+    ] {
+        let e = checked(text).unwrap_err();
+        assert!(
+            e.starts_with(&format!("bad.toml: {field}: ")),
+            "{text}: {e}"
+        );
+    }
+    // the bounds themselves are allowed
+    assert!(
+        checked("[loop]\ninference_latency_ms = 0.0\nensemble_m = 0.0\nmax_ticks = 1\n").is_ok()
+    );
+    assert!(checked("servo_hz = 5.0\n").is_ok());
+}
+
+#[test]
+fn deploy_runs_a_shipped_config_and_refuses_bad_ones_with_exit_2() {
+    let (code, out, err) = r2rgen(&[
+        "deploy",
+        "--config",
+        "configs/deploy/dual_piper.toml",
+        "--episodes",
+        "1",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["task"], "grasp_box");
+    assert_eq!(v["successes"], 1, "{err}");
+    assert_eq!(v["config"]["servo_hz"], 200.0);
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("bad.toml");
+    std::fs::write(&bad, "task = \"place_bottle\"\n[loop]\nrate_hz = 0.0\n").unwrap();
+    let (code, _, err) = r2rgen(&["deploy", "--config", bad.to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("bad.toml") && err.contains("loop.rate_hz"),
+        "{err}"
+    );
+    std::fs::write(&bad, "rig = \"dual_piper\"\n").unwrap();
+    let (code, _, err) = r2rgen(&["deploy", "--config", bad.to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("rig") && err.contains("runs on ur5e"), "{err}");
+    let (code, _, err) = r2rgen(&["deploy", "--config", "configs/deploy/nope.toml"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("nope.toml"), "{err}");
+    for (flag, value) in [
+        ("--clock", "sundial"),
+        ("--merge", "average"),
+        ("--latency-ms", "-3"),
+        ("--episodes", "0"),
+        ("--policy", "no/such/model"),
+        ("--camera", "nope"),
+    ] {
+        let (code, _, err) = r2rgen(&["deploy", flag, value]);
+        assert_eq!(code, 2, "{flag} {value}: {err}");
+    }
+}

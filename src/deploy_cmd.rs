@@ -19,12 +19,12 @@ use r2rgen::runtime::config::{ClockKind, DeployConfig, MergeKind};
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::idp3::Idp3Policy;
 use r2rgen::runtime::log::DeployLog;
-use r2rgen::runtime::{ChunkPolicy, DeployLoop, StopHandle, homes};
+use r2rgen::runtime::{ChunkPolicy, DeployLoop, EpisodeOutcome, Percentiles, StopHandle, homes};
 
 use crate::{print_json, user};
 
 /// `r2rgen deploy` arguments; each flag overrides the config's field.
-#[derive(Args)]
+#[derive(Args, Clone)]
 pub struct DeployArgs {
     /// A deploy config (configs/deploy/*.toml); default: the built-in one
     /// (configs/deploy/ur5e.toml spells it out).
@@ -143,8 +143,106 @@ fn resolve(a: &DeployArgs) -> anyhow::Result<(DeployConfig, PathBuf)> {
     Ok((c, path))
 }
 
-/// Runs `r2rgen deploy`.
+/// Runs `r2rgen deploy`: per-episode lines on stderr, JSON on stdout.
 pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
+    let (c, task, episodes) = run(a)?;
+    let successes = episodes.iter().filter(|e| e.success).count();
+    eprintln!("{task}: {successes}/{} episodes succeeded", episodes.len());
+    print_json(&serde_json::json!({
+        "task": task,
+        "config": c,
+        "successes": successes,
+        "episodes": episodes,
+    }))
+}
+
+/// Runs `r2rgen bench deploy`: the episodes of [`deploy`] (on the wall
+/// clock unless `--clock` says otherwise), then the loop's figures.
+pub fn bench_deploy(a: &DeployArgs) -> anyhow::Result<()> {
+    let mut a = a.clone();
+    a.clock.get_or_insert_with(|| "wall".into());
+    let (c, task, episodes) = run(&a)?;
+    let cat = |f: fn(&EpisodeOutcome) -> &Percentiles| -> Vec<String> {
+        episodes
+            .iter()
+            .map(|e| {
+                let p = f(&e.outcome);
+                format!("{:.3} / {:.3} / {:.3}", p.p50, p.p99, p.max)
+            })
+            .collect()
+    };
+    println!(
+        "r2rgen bench deploy: {task}, policy {}, {:?} clock, {} episodes, built {}",
+        c.policy,
+        c.clock,
+        episodes.len(),
+        if cfg!(debug_assertions) {
+            "debug"
+        } else {
+            "release"
+        }
+    );
+    println!(
+        "| figure (ms: p50 / p99 / max) | {} |",
+        (0..episodes.len())
+            .map(|e| format!("episode {e}"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    println!("|---|{}", "---|".repeat(episodes.len()));
+    let rows: [(&str, fn(&EpisodeOutcome) -> &Percentiles); 9] = [
+        (
+            "control thread per tick (state + every servo period)",
+            |o| &o.timings.control_ms,
+        ),
+        (
+            "one servo period (interpolation, safety filter, IK, command)",
+            |o| &o.timings.servo_ms,
+        ),
+        (
+            "the driver's command call in it (sim: stepping the world)",
+            |o| &o.timings.command_ms,
+        ),
+        ("capture (frame + robot state)", |o| &o.timings.capture_ms),
+        ("processing (depth to the policy cloud)", |o| {
+            &o.timings.processing_ms
+        }),
+        ("observe (policy encoding)", |o| &o.timings.observe_ms),
+        ("predict (inference alone)", |o| &o.timings.predict_ms),
+        ("observation to chunk (loop clock)", |o| {
+            &o.timings.inference_ms
+        }),
+        ("frame to first command (loop clock)", |o| {
+            &o.timings.obs_to_command_ms
+        }),
+    ];
+    for (name, f) in rows {
+        println!("| {name} | {} |", cat(f).join(" | "));
+    }
+    let late: Vec<String> = episodes
+        .iter()
+        .map(|e| format!("{} of {}", e.outcome.overruns, e.outcome.commands))
+        .collect();
+    println!(
+        "| servo periods started > 1 period late | {} |",
+        late.join(" | ")
+    );
+    let ok: Vec<String> = episodes
+        .iter()
+        .map(|e| {
+            format!(
+                "{} ({:?})",
+                if e.success { "success" } else { "failed" },
+                e.outcome.state
+            )
+        })
+        .collect();
+    println!("| outcome | {} |", ok.join(" | "));
+    Ok(())
+}
+
+/// The episodes `a` asks for: the resolved config, the task's name, each episode.
+fn run(a: &DeployArgs) -> anyhow::Result<(DeployConfig, String, Vec<Episode>)> {
     let (c, path) = resolve(a)?;
     let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
     if c.backend != "sim" {
@@ -236,21 +334,19 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
     );
     watcher.0.store(true, std::sync::atomic::Ordering::SeqCst);
     let _ = watcher.1.join();
-    let (outcomes, successes) = result?;
-    eprintln!(
-        "{}: {successes}/{} episodes succeeded",
-        task.name,
-        outcomes.len()
-    );
-    print_json(&serde_json::json!({
-        "task": task.name,
-        "config": c,
-        "successes": successes,
-        "episodes": outcomes,
-    }))
+    Ok((c, task.name.clone(), result?))
 }
 
-/// Every episode; their JSON outcomes and the number that succeeded.
+/// One episode's result.
+#[derive(serde::Serialize)]
+struct Episode {
+    episode: usize,
+    success: bool,
+    log: Option<PathBuf>,
+    outcome: EpisodeOutcome,
+}
+
+/// Every episode.
 #[allow(clippy::too_many_arguments)]
 fn run_episodes(
     c: &DeployConfig,
@@ -264,9 +360,8 @@ fn run_episodes(
     rotation: Rotation,
     stop: &StopHandle,
     log_dir: Option<&Path>,
-) -> anyhow::Result<(Vec<serde_json::Value>, usize)> {
+) -> anyhow::Result<Vec<Episode>> {
     let mut outcomes = Vec::new();
-    let mut successes = 0;
     for e in 0..c.episodes {
         if r2rgen::interrupt::requested() {
             return Err(crate::interrupted());
@@ -334,7 +429,6 @@ fn run_episodes(
             None => None,
         };
         let success = probe.succeeded();
-        successes += success as usize;
         let reason = out
             .transitions
             .last()
@@ -374,15 +468,15 @@ fn run_episodes(
             .transitions
             .last()
             .is_some_and(|t| t.reason.starts_with("stop requested: interrupted"));
-        outcomes.push(serde_json::json!({
-            "episode": e,
-            "success": success,
-            "log": log_path,
-            "outcome": out,
-        }));
+        outcomes.push(Episode {
+            episode: e,
+            success,
+            log: log_path,
+            outcome: out,
+        });
         if stopped {
             return Err(crate::interrupted());
         }
     }
-    Ok((outcomes, successes))
+    Ok(outcomes)
 }

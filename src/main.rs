@@ -66,6 +66,8 @@ enum DatasetCmd {
 enum BenchCmd {
     /// End-to-end generation of place_bottle (exterior -> exterior): frames/s including writing, per-stage times, peak memory, and the same Blosc codec alone on the same bytes.
     Generate(generate_cmd::BenchGenerateArgs),
+    /// The deploy loop's figures (wall clock unless --clock virtual): control-thread compute per tick and per servo period, late servo periods, capture, processing, inference alone, observation to chunk and frame to first command, per episode; takes every `deploy` flag.
+    Deploy(deploy_cmd::DeployArgs),
 }
 
 #[derive(Subcommand)]
@@ -308,6 +310,7 @@ fn main() -> ExitCode {
         Command::Deploy(args) => deploy_cmd::deploy(&args),
         Command::Eval(EvalCmd::Fidelity(args)) => generate_cmd::eval_fidelity(&args),
         Command::Bench(BenchCmd::Generate(args)) => generate_cmd::bench_generate(&args),
+        Command::Bench(BenchCmd::Deploy(args)) => deploy_cmd::bench_deploy(&args),
         Command::Policy(cmd) => policy_cmd::policy(&cmd),
     };
     match result {

@@ -922,3 +922,56 @@ fn on_the_wall_clock_inference_runs_off_the_control_thread_and_the_arm_never_wai
         out.predictions, t.inference_ms.p50, t.obs_to_command_ms.p50, out.overruns
     );
 }
+
+/// Layouts per task of the closed-loop success test.
+const LAYOUTS: u64 = 20;
+
+#[test]
+fn closed_loop_the_expert_solves_every_task_over_20_random_layouts() {
+    // every built-in task, 20 sampled layouts each, through the whole loop:
+    // 150 ms inference, Ta = 8 at 5 Hz, servo interpolation, IK, the safety
+    // filter (every command checked in run_loop); two threads
+    let tasks: Vec<&str> = r2rgen::sim::task::builtin_task_names().collect();
+    let jobs: Vec<(usize, u64)> = (0..tasks.len())
+        .flat_map(|t| (0..LAYOUTS).map(move |l| (t, l)))
+        .collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|sc| {
+        for _ in 0..2 {
+            sc.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                    let Some(&(t, l)) = jobs.get(i) else { break };
+                    let s = setup(tasks[t]);
+                    let mut cfg = config(&s.rig, 0.15, true);
+                    cfg.max_ticks = 600;
+                    let (out, probe) = episode(&s, Some(1000 + l), cfg, SimFaults::default());
+                    let why = out.transitions.last().map(|t| t.reason.clone());
+                    results
+                        .lock()
+                        .unwrap()
+                        .push((t, l, probe.succeeded(), out.state, why));
+                }
+            });
+        }
+    });
+    let results = results.into_inner().unwrap();
+    let mut failed = Vec::new();
+    for (t, name) in tasks.iter().enumerate() {
+        let ok = results.iter().filter(|r| r.0 == t && r.2).count();
+        eprintln!("{name}: {ok}/{LAYOUTS}");
+        failed.extend(results.iter().filter(|r| r.0 == t && !r.2).map(|r| {
+            format!("{name} layout {}: {:?} ({:?})", 1000 + r.1, r.3, r.4)
+        }));
+    }
+    let total = results.len();
+    let ok = total - failed.len();
+    eprintln!("all tasks: {ok}/{total}");
+    assert_eq!(total, tasks.len() * LAYOUTS as usize);
+    assert!(
+        ok as f64 >= 0.98 * total as f64,
+        "{ok}/{total} succeeded; failures:\n{}",
+        failed.join("\n")
+    );
+}

@@ -406,6 +406,13 @@ pub struct StageTimings {
     pub predict_ms: Percentiles,
     /// One servo period: interpolation, safety filter, IK and the driver's command call.
     pub servo_ms: Percentiles,
+    /// The control thread's compute per tick (the robot state and every
+    /// servo period of the tick; perception and inference excluded, they
+    /// have their own threads on a wall clock): the loop's overhead.
+    pub control_ms: Percentiles,
+    /// The driver's `command` call alone, per servo period (the sim
+    /// backend steps its world in it; a real driver writes a socket).
+    pub command_ms: Percentiles,
     /// From an observation to its chunk's arrival on the loop's clock
     /// (the injected latency on a virtual clock).
     pub inference_ms: Percentiles,
@@ -470,6 +477,8 @@ struct Samples {
     observe: Vec<f64>,
     predict: Vec<f64>,
     servo: Vec<f64>,
+    control: Vec<f64>,
+    driver: Vec<f64>,
     inference: Vec<f64>,
     obs_to_command: Vec<f64>,
 }
@@ -1084,7 +1093,10 @@ impl Cycle<'_> {
             self.watch -= 1;
         }
         self.prev_step = Some(step);
-        if let Err(e) = robot.command(&cmds) {
+        let tw = std::time::Instant::now();
+        let sent = robot.command(&cmds);
+        self.samples.driver.push(ms_since(tw));
+        if let Err(e) = sent {
             return self.end(tau, LoopState::Faulted, format!("robot: {e}"));
         }
         self.out.commands += 1;
@@ -1419,6 +1431,7 @@ fn cycle(
         }
         let row = rows_of(&state, ctx.layout);
         let state_ms = ms_since(tw);
+        let mut control_ms = state_ms;
         measured_at.push_back((tick, state, row));
         if let Err((to, why)) = perception.request(tick) {
             c.go(clock.now_ns(), to, why);
@@ -1524,8 +1537,11 @@ fn cycle(
             if c.servo(tau, now, ctx.rig, robot).is_break() {
                 break 'ticks;
             }
-            c.samples.servo.push(ms_since(tw));
+            let servo_ms = ms_since(tw);
+            c.samples.servo.push(servo_ms);
+            control_ms += servo_ms;
         }
+        c.samples.control.push(control_ms);
     }
     if c.state == LoopState::Running {
         c.go(clock.now_ns(), LoopState::Stopped, "max_ticks reached");
@@ -1545,6 +1561,8 @@ fn cycle(
         observe_ms: Percentiles::of(&s.observe),
         predict_ms: Percentiles::of(&s.predict),
         servo_ms: Percentiles::of(&s.servo),
+        control_ms: Percentiles::of(&s.control),
+        command_ms: Percentiles::of(&s.driver),
         inference_ms: Percentiles::of(&s.inference),
         obs_to_command_ms: Percentiles::of(&s.obs_to_command),
     };

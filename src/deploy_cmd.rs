@@ -73,6 +73,12 @@ pub struct DeployArgs {
     /// Actions per expert chunk (Ta).
     #[arg(long)]
     pub chunk: Option<usize>,
+    /// Replay a deployment log (`--log`'s episode_NNNN.mcap) through the
+    /// loop: its frames and states, its chunks (or `--policy MODEL` on its
+    /// frames), its config (flags override); every command is compared
+    /// with the recorded one; exit 1 when they differ.
+    #[arg(long, value_name = "LOG.mcap")]
+    pub replay: Option<PathBuf>,
 }
 
 /// The config with the flags applied; the path names it in errors.
@@ -84,6 +90,12 @@ fn resolve(a: &DeployArgs) -> anyhow::Result<(DeployConfig, PathBuf)> {
             PathBuf::from("<built-in deploy config>"),
         ),
     };
+    apply_flags(&mut c, a)?;
+    Ok((c, path))
+}
+
+/// Each flag given overrides its field of `c`.
+fn apply_flags(c: &mut DeployConfig, a: &DeployArgs) -> anyhow::Result<()> {
     if let Some(v) = &a.backend {
         c.backend = v.clone();
     }
@@ -140,11 +152,14 @@ fn resolve(a: &DeployArgs) -> anyhow::Result<(DeployConfig, PathBuf)> {
     if let Some(v) = a.chunk {
         c.chunk = v;
     }
-    Ok((c, path))
+    Ok(())
 }
 
 /// Runs `r2rgen deploy`: per-episode lines on stderr, JSON on stdout.
 pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
+    if let Some(file) = &a.replay {
+        return replay(a, file);
+    }
     let (c, task, episodes) = run(a)?;
     let successes = episodes.iter().filter(|e| e.success).count();
     eprintln!("{task}: {successes}/{} episodes succeeded", episodes.len());
@@ -162,7 +177,7 @@ pub fn bench_deploy(a: &DeployArgs) -> anyhow::Result<()> {
     let mut a = a.clone();
     a.clock.get_or_insert_with(|| "wall".into());
     let (c, task, episodes) = run(&a)?;
-    let cat = |f: fn(&EpisodeOutcome) -> &Percentiles| -> Vec<String> {
+    let cat = |f: Figure| -> Vec<String> {
         episodes
             .iter()
             .map(|e| {
@@ -190,7 +205,7 @@ pub fn bench_deploy(a: &DeployArgs) -> anyhow::Result<()> {
             .join(" | ")
     );
     println!("|---|{}", "---|".repeat(episodes.len()));
-    let rows: [(&str, fn(&EpisodeOutcome) -> &Percentiles); 9] = [
+    let rows: [(&str, Figure); 9] = [
         (
             "control thread per tick (state + every servo period)",
             |o| &o.timings.control_ms,
@@ -337,6 +352,9 @@ fn run(a: &DeployArgs) -> anyhow::Result<(DeployConfig, String, Vec<Episode>)> {
     Ok((c, task.name.clone(), result?))
 }
 
+/// Which figure of an episode a bench row shows.
+type Figure = fn(&EpisodeOutcome) -> &Percentiles;
+
 /// One episode's result.
 #[derive(serde::Serialize)]
 struct Episode {
@@ -408,13 +426,12 @@ fn run_episodes(
         let mut lp = DeployLoop::new(config.clone(), rig, layout, processor, points);
         lp.stop = stop.clone();
         let mut log = match log_dir {
-            Some(dir) => Some(
-                DeployLog::create(
-                    &dir.join(format!("episode_{e:04}.mcap")),
-                    &rig.arms.iter().map(|x| x.name.clone()).collect::<Vec<_>>(),
-                )
-                .map_err(user)?,
-            ),
+            Some(dir) => Some(create_log(
+                &dir.join(format!("episode_{e:04}.mcap")),
+                c,
+                rig,
+                camera,
+            )?),
             None => None,
         };
         let out = lp.run_logged(
@@ -479,4 +496,175 @@ fn run_episodes(
         }
     }
     Ok(outcomes)
+}
+
+/// A deployment log at `path` whose metadata says what the run was.
+fn create_log(
+    path: &Path,
+    c: &DeployConfig,
+    rig: &r2rgen::robot::Rig,
+    camera: &str,
+) -> anyhow::Result<DeployLog> {
+    let mut log = DeployLog::create(
+        path,
+        &rig.arms.iter().map(|x| x.name.clone()).collect::<Vec<_>>(),
+    )
+    .map_err(user)?;
+    let mut meta = std::collections::BTreeMap::new();
+    let mut resolved = c.clone();
+    resolved.camera = Some(camera.into());
+    resolved.rig = Some(rig.name.clone());
+    meta.insert("config".into(), serde_json::to_string(&resolved)?);
+    meta.insert("rig".into(), rig.name.clone());
+    meta.insert("camera".into(), camera.into());
+    log.metadata(&meta)?;
+    Ok(log)
+}
+
+/// `r2rgen deploy --replay LOG.mcap`.
+fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
+    use r2rgen::drivers::replay::{self, Recording, ReplayPolicy};
+    let rec = std::sync::Arc::new(Recording::read(file).map_err(user)?);
+    let text = rec.metadata.get("config").ok_or_else(|| {
+        user(anyhow!(
+            "{}: no r2rgen.deploy metadata: not a log of r2rgen deploy --log",
+            file.display()
+        ))
+    })?;
+    let mut c: DeployConfig = serde_json::from_str(text)
+        .map_err(|e| user(anyhow!("{}: metadata config: {e}", file.display())))?;
+    let recorded_policy = c.policy.clone();
+    c.policy = "replay".into();
+    apply_flags(&mut c, a)?;
+    if a.config.is_some() {
+        return Err(user(anyhow!(
+            "--config with --replay: the log's own config is used (flags override it)"
+        )));
+    }
+    if c.policy == "expert" {
+        return Err(user(anyhow!(
+            "--policy expert with --replay: the expert plans in the sim; replay the recorded chunks (no --policy) or give a model directory"
+        )));
+    }
+    let path = file.to_path_buf();
+    let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
+    let rotation = Rotation::parse(&c.rotation).ok_or_else(|| {
+        at(
+            "config.rotation",
+            format!("{} is not a rotation", c.rotation),
+        )
+    })?;
+    let task = crate::generate_cmd::load_task(&c.task)?;
+    let rig = builtin_rig(&task.robot).map_err(user)?;
+    let camera = c
+        .camera
+        .clone()
+        .ok_or_else(|| at("config.camera", "missing".into()))?;
+    let cam = rig
+        .camera_index(&camera)
+        .map_err(|e| at("config.camera", format!("rig {}: {e}", rig.name)))?;
+    let profile = rig.cameras[cam].profile.clone();
+    let config = c.loop_config(&rig, &path).map_err(user)?;
+    let servo_hz = c.servo_hz(&rig);
+    let clock = VirtualClock::default();
+    let (mut cam, mut robot, probe) = replay::drivers(
+        rec.clone(),
+        &rig,
+        &camera,
+        profile.intrinsics,
+        servo_hz,
+        clock.clone(),
+    );
+    let layout = StateLayout {
+        rotation,
+        home: homes(&rig),
+    };
+    let processing = profile.processing();
+    let points = processing.points;
+    let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
+    let mut policy: Box<dyn ChunkPolicy> = if c.policy == "replay" {
+        Box::new(ReplayPolicy::new(rec.clone(), config.rate_hz))
+    } else {
+        let dir = PathBuf::from(&c.policy);
+        if !dir.join("policy.json").is_file() {
+            return Err(at(
+                "policy",
+                format!("{}: not a model directory (no policy.json in it)", c.policy),
+            ));
+        }
+        let opts = LoadOptions {
+            threads: c.threads,
+            ..LoadOptions::default()
+        };
+        let p = Policy::load(&dir, opts).map_err(|e| match e {
+            PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => anyhow::Error::new(e),
+            other => user(other),
+        })?;
+        Box::new(Idp3Policy::new(p, &layout, &processor, c.seed).map_err(user)?)
+    };
+    let mut config = config;
+    // the recording's length bounds the replay
+    config.max_ticks = config.max_ticks.min(rec.states.len());
+    let mut lp = DeployLoop::new(config, &rig, layout, processor, points);
+    let mut log = match &a.log {
+        Some(dir) => Some(create_log(&dir.join("replay.mcap"), &c, &rig, &camera)?),
+        None => None,
+    };
+    let mut clock = clock;
+    let out = lp.run_logged(
+        &mut cam,
+        &mut robot,
+        policy.as_mut(),
+        &mut clock,
+        log.as_mut(),
+    )?;
+    let log_path = match log {
+        Some(l) => Some(l.finish()?),
+        None => None,
+    };
+    let cmp = probe.finish();
+    let recorded_end = rec.events.last().cloned();
+    let replayed_end = out.transitions.last().cloned();
+    let same_end = match (&recorded_end, &replayed_end) {
+        (Some(r), Some(t)) => {
+            r.3 == t.reason && serde_json::to_value(t.to).ok() == Some(serde_json::json!(r.2))
+        }
+        _ => false,
+    };
+    eprintln!(
+        "replay of {} ({} ticks, policy {}): {} commands compared, {} differing (largest joint difference {:.3e} rad), {} extra, {} missing, {} mistimed; ended {:?} ({}), recorded {}",
+        file.display(),
+        rec.states.len(),
+        if c.policy == "replay" {
+            format!("the recorded chunks of {recorded_policy}")
+        } else {
+            c.policy.clone()
+        },
+        cmp.compared,
+        cmp.differing,
+        cmp.max_joint_diff,
+        cmp.extra,
+        cmp.missing,
+        cmp.mistimed,
+        out.state,
+        replayed_end.as_ref().map_or("", |t| t.reason.as_str()),
+        recorded_end
+            .as_ref()
+            .map_or("nothing".to_string(), |r| format!("{} ({})", r.2, r.3)),
+    );
+    print_json(&serde_json::json!({
+        "replay": file,
+        "config": c,
+        "comparison": cmp,
+        "identical": cmp.identical() && same_end,
+        "recorded_end": recorded_end.map(|r| serde_json::json!({"t_ns": r.0, "to": r.2, "reason": r.3})),
+        "log": log_path,
+        "outcome": out,
+    }))?;
+    if !(cmp.identical() && same_end) {
+        return Err(anyhow!(
+            "the replayed commands differ from the recorded ones (see the comparison)"
+        ));
+    }
+    Ok(())
 }

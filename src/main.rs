@@ -67,7 +67,7 @@ enum BenchCmd {
     /// End-to-end generation of place_bottle (exterior -> exterior): frames/s including writing, per-stage times, peak memory, and the same Blosc codec alone on the same bytes.
     Generate(generate_cmd::BenchGenerateArgs),
     /// The deploy loop's figures (wall clock unless --clock virtual): control-thread compute per tick and per servo period, late servo periods, capture, processing, inference alone, observation to chunk and frame to first command, per episode; takes every `deploy` flag.
-    Deploy(deploy_cmd::DeployArgs),
+    Deploy(Box<deploy_cmd::DeployArgs>),
 }
 
 #[derive(Subcommand)]

@@ -203,3 +203,53 @@ fn deploy_runs_a_shipped_config_and_refuses_bad_ones_with_exit_2() {
         assert_eq!(code, 2, "{flag} {value}: {err}");
     }
 }
+
+#[test]
+fn deploy_replay_reproduces_a_logged_episode_and_says_when_it_does_not() {
+    let tmp = tempfile::tempdir().unwrap();
+    let logs = tmp.path().join("logs");
+    let (code, _, err) = r2rgen(&[
+        "deploy",
+        "--config",
+        "configs/deploy/dual_piper.toml",
+        "--episodes",
+        "1",
+        "--log",
+        logs.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let log = logs.join("episode_0000.mcap");
+    let (code, out, err) = r2rgen(&["deploy", "--replay", log.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["identical"], true, "{err}");
+    assert!(v["comparison"]["compared"].as_u64().unwrap() > 100);
+    assert!(err.contains("0 differing"), "{err}");
+    // a change of the loop shows: exit 1, the comparison on stdout
+    let (code, out, err) = r2rgen(&[
+        "deploy",
+        "--replay",
+        log.to_str().unwrap(),
+        "--max-ticks",
+        "5",
+    ]);
+    assert_eq!(code, 1, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["identical"], false);
+    assert!(v["comparison"]["missing"].as_u64().unwrap() > 0);
+    // the user's mistakes: exit 2, the file named
+    let junk = tmp.path().join("junk.mcap");
+    std::fs::write(&junk, b"junk").unwrap();
+    for (file, extra) in [
+        (junk.to_str().unwrap(), None),
+        ("no/such/log.mcap", None),
+        (log.to_str().unwrap(), Some("expert")),
+    ] {
+        let mut args = vec!["deploy", "--replay", file];
+        if let Some(p) = extra {
+            args.extend(["--policy", p]);
+        }
+        let (code, _, err) = r2rgen(&args);
+        assert_eq!(code, 2, "{args:?}: {err}");
+    }
+}

@@ -689,6 +689,8 @@ fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
     }
     assert_eq!(count["/points"], out.ticks - 1 + 1, "{count:?}");
     assert_eq!(count["/state"], count["/points"]);
+    assert_eq!(count["/depth"], count["/points"]);
+    assert_eq!(count["/color"], count["/points"]);
     assert_eq!(count["/tf"], count["/points"]);
     assert_eq!(count["/chunk"], out.predictions);
     assert_eq!(count["/command"], out.commands);
@@ -961,9 +963,12 @@ fn closed_loop_the_expert_solves_every_task_over_20_random_layouts() {
     for (t, name) in tasks.iter().enumerate() {
         let ok = results.iter().filter(|r| r.0 == t && r.2).count();
         eprintln!("{name}: {ok}/{LAYOUTS}");
-        failed.extend(results.iter().filter(|r| r.0 == t && !r.2).map(|r| {
-            format!("{name} layout {}: {:?} ({:?})", 1000 + r.1, r.3, r.4)
-        }));
+        failed.extend(
+            results
+                .iter()
+                .filter(|r| r.0 == t && !r.2)
+                .map(|r| format!("{name} layout {}: {:?} ({:?})", 1000 + r.1, r.3, r.4)),
+        );
     }
     let total = results.len();
     let ok = total - failed.len();
@@ -974,4 +979,95 @@ fn closed_loop_the_expert_solves_every_task_over_20_random_layouts() {
         "{ok}/{total} succeeded; failures:\n{}",
         failed.join("\n")
     );
+}
+
+#[test]
+fn a_deployment_log_replays_through_the_loop_to_the_same_commands() {
+    use r2rgen::drivers::replay::{self, Recording, ReplayPolicy};
+    use r2rgen::runtime::log::DeployLog;
+    let s = setup("place_bottle");
+    let tmp = tempfile::tempdir().unwrap();
+    let names: Vec<String> = s.rig.arms.iter().map(|a| a.name.clone()).collect();
+    let path = tmp.path().join("run.mcap");
+    let mut log = DeployLog::create(&path, &names).unwrap();
+    let cfg = config(&s.rig, 0.15, true);
+    let (recorded, _, sent) = run_loop_logged(
+        &s,
+        None,
+        cfg.clone(),
+        SimFaults::default(),
+        |probe, rows, _| Box::new(ExpertPolicy::new(probe, rows, 8).unwrap()),
+        Some(&mut log),
+        StopHandle::new(),
+    )
+    .unwrap();
+    log.finish().unwrap();
+    let rec = std::sync::Arc::new(Recording::read(&path).unwrap());
+    assert_eq!(rec.states.len(), recorded.ticks);
+    assert_eq!(rec.frames.len(), recorded.ticks);
+    assert_eq!(rec.commands.len(), sent);
+    assert_eq!(rec.chunks.len(), recorded.predictions);
+    assert!(rec.frames.iter().all(|f| f.colour.is_some()));
+    let replay_with = |cfg: LoopConfig| {
+        let profile = s.rig.cameras[s.rig.camera_index(&s.camera).unwrap()]
+            .profile
+            .clone();
+        let clock = VirtualClock::default();
+        let (mut cam, mut robot, probe) = replay::drivers(
+            rec.clone(),
+            &s.rig,
+            &s.camera,
+            profile.intrinsics,
+            500.0,
+            clock.clone(),
+        );
+        let processing = profile.processing();
+        let points = processing.points;
+        let processor = CameraAwareProcessor::new(profile.intrinsics, processing).unwrap();
+        let layout = StateLayout {
+            rotation: Rotation::RotvecHome,
+            home: homes(&s.rig),
+        };
+        let mut lp = DeployLoop::new(cfg, &s.rig, layout, processor, points);
+        let mut policy = ReplayPolicy::new(rec.clone(), 5.0);
+        let mut clock = clock;
+        let out = lp
+            .run_episode(&mut cam, &mut robot, &mut policy, &mut clock)
+            .unwrap();
+        (out, probe.finish())
+    };
+    let (out, cmp) = replay_with(cfg.clone());
+    assert!(cmp.identical(), "{cmp:?}");
+    assert_eq!(cmp.compared, sent);
+    assert_eq!(cmp.max_joint_diff, 0.0);
+    assert_eq!(out.transitions, recorded.transitions);
+    // a loop with a lower speed limit sends other commands, and the
+    // comparison says where they start to differ
+    let mut other = cfg.clone();
+    other.limits.max_tcp_speed = 0.1;
+    let (_, cmp) = replay_with(other);
+    assert!(!cmp.identical() && cmp.differing > 0, "{cmp:?}");
+    assert!(
+        cmp.first_difference.is_some() && cmp.max_joint_diff > 1e-6,
+        "{cmp:?}"
+    );
+    // a shorter replay leaves recorded commands unsent
+    let mut short = cfg;
+    short.max_ticks = 10;
+    let (_, cmp) = replay_with(short);
+    assert!(cmp.missing > 0 && !cmp.identical(), "{cmp:?}");
+    // a truncated log, or a file that is not one, names the file
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = tmp.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = Recording::read(&cut).unwrap_err().to_string();
+    assert!(e.contains("cut.mcap"), "{e}");
+    let junk = tmp.path().join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file").unwrap();
+    let e = Recording::read(&junk).unwrap_err().to_string();
+    assert!(e.contains("junk.mcap"), "{e}");
+    let e = Recording::read(&tmp.path().join("nope.mcap"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("nope.mcap"), "{e}");
 }

@@ -15,6 +15,7 @@
 //! (`0` = no return), stamped with the driver's monotonic clock
 //! (nanoseconds).
 
+pub mod replay;
 pub mod sim;
 
 use nalgebra::Isometry3;

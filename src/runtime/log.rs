@@ -3,12 +3,18 @@
 //!
 //! | topic | schema | what |
 //! |---|---|---|
+//! | `/depth` | foxglove.RawImage | the camera frame's depth as captured: `16UC1` millimetres or `32FC1` metres, its capture stamp |
+//! | `/color` | foxglove.RawImage | its colour, `rgb8`, when the camera streams it |
 //! | `/points` | foxglove.PointCloud | the processed policy cloud in the camera frame `cam` (x, y, z float32) |
 //! | `/tf` | foxglove.FrameTransforms | measured `base` → `ee` of every arm (`left_base` → `left_ee` ... on a dual rig) |
 //! | `/state` | JSON | `{"tick", "seq", "stamp_ns", "row", "q": [[...]...], "width": [...]}`: the state row the policy saw and the joints |
 //! | `/chunk` | JSON | `{"tick", "rows"}` for every prediction, at its observation's time |
 //! | `/command` | JSON | `{"q": [[...]...], "width": [...], "limited": bool}` every servo period: what was sent, and whether the safety filter shortened it |
 //! | `/event` | JSON | `{"from", "to", "reason"}` for every state transition |
+//!
+//! A metadata record `r2rgen.deploy` holds what the run was (the deploy
+//! config as JSON under `config`, the rig under `rig`), which the `replay`
+//! backend reads back.
 //!
 //! Log and publish times are the loop's clock (nanoseconds; a virtual
 //! clock starts at 0). Nothing in the log depends on the computer's speed, so
@@ -21,11 +27,12 @@ use std::path::{Path, PathBuf};
 
 use foxglove::Encode;
 use foxglove::messages::{
-    FrameTransforms, PackedElementField, PointCloud, packed_element_field::NumericType,
+    FrameTransforms, PackedElementField, PointCloud, RawImage, packed_element_field::NumericType,
 };
 
 use super::{LoopState, RuntimeError};
-use crate::drivers::RobotState;
+use crate::camera::DepthImage;
+use crate::drivers::{CameraFrame, RobotState};
 use crate::source::bundle::{base_frame_name, ee_frame_name, tf};
 
 fn err(path: &Path, e: impl std::fmt::Display) -> RuntimeError {
@@ -34,6 +41,8 @@ fn err(path: &Path, e: impl std::fmt::Display) -> RuntimeError {
 
 /// Channels of the log.
 struct Channels {
+    depth: u16,
+    color: u16,
     points: u16,
     tf: u16,
     state: u16,
@@ -94,6 +103,10 @@ impl DeployLog {
         let pc = PointCloud::get_schema().ok_or_else(|| err(&partial, "no PointCloud schema"))?;
         let ft = FrameTransforms::get_schema()
             .ok_or_else(|| err(&partial, "no FrameTransforms schema"))?;
+        let img = RawImage::get_schema().ok_or_else(|| err(&partial, "no RawImage schema"))?;
+        let img_sid = w
+            .add_schema(&img.name, &img.encoding, &img.data)
+            .map_err(e)?;
         let pc_sid = w.add_schema(&pc.name, &pc.encoding, &pc.data).map_err(e)?;
         let tf_sid = w.add_schema(&ft.name, &ft.encoding, &ft.data).map_err(e)?;
         let meta = BTreeMap::new();
@@ -102,6 +115,12 @@ impl DeployLog {
             w.add_channel(sid, topic, "json", &meta)
         };
         let ch = Channels {
+            depth: w
+                .add_channel(img_sid, "/depth", "protobuf", &BTreeMap::new())
+                .map_err(e)?,
+            color: w
+                .add_channel(img_sid, "/color", "protobuf", &BTreeMap::new())
+                .map_err(e)?,
             points: w
                 .add_channel(pc_sid, "/points", "protobuf", &BTreeMap::new())
                 .map_err(e)?,
@@ -149,6 +168,76 @@ impl DeployLog {
         self.data.clear();
         serde_json::to_writer(&mut self.data, v).map_err(|e| err(&self.partial, e))?;
         self.write(channel, t_ns, Which::Data)
+    }
+
+    /// What the run was, as the `r2rgen.deploy` metadata record (written
+    /// once, before the first tick).
+    pub fn metadata(&mut self, fields: &BTreeMap<String, String>) -> Result<(), RuntimeError> {
+        let m = mcap::records::Metadata {
+            name: "r2rgen.deploy".into(),
+            metadata: fields.clone(),
+        };
+        match self.writer.as_mut() {
+            Some(w) => w.write_metadata(&m).map_err(|e| err(&self.partial, e)),
+            None => Err(err(&self.partial, "the log was finished")),
+        }
+    }
+
+    /// A tick's camera frame as captured (depth and colour).
+    pub fn frame(&mut self, t_ns: u64, frame: &CameraFrame) -> Result<(), RuntimeError> {
+        let ts = foxglove::messages::Timestamp::new(
+            (frame.stamp_ns / 1_000_000_000) as u32,
+            (frame.stamp_ns % 1_000_000_000) as u32,
+        );
+        let (w, h) = frame.depth.size();
+        self.data.clear();
+        let (encoding, step) = match &frame.depth {
+            DepthImage::Millimetres { data, .. } => {
+                for d in data {
+                    self.data.extend_from_slice(&d.to_le_bytes());
+                }
+                ("16UC1", w * 2)
+            }
+            DepthImage::Metres { data, .. } => {
+                for d in data {
+                    self.data.extend_from_slice(&d.to_le_bytes());
+                }
+                ("32FC1", w * 4)
+            }
+        };
+        let msg = RawImage {
+            timestamp: Some(ts),
+            frame_id: "cam".into(),
+            width: w,
+            height: h,
+            encoding: encoding.into(),
+            step,
+            data: std::mem::take(&mut self.data).into(),
+        };
+        self.buf.clear();
+        msg.encode(&mut self.buf)
+            .map_err(|e| err(&self.partial, e))?;
+        self.write(self.ch.depth, t_ns, Which::Buf)?;
+        if let Some(rgb) = &frame.colour {
+            let mut data = Vec::with_capacity(rgb.len() * 3);
+            for p in rgb {
+                data.extend_from_slice(p);
+            }
+            let msg = RawImage {
+                timestamp: Some(ts),
+                frame_id: "cam".into(),
+                width: w,
+                height: h,
+                encoding: "rgb8".into(),
+                step: w * 3,
+                data: data.into(),
+            };
+            self.buf.clear();
+            msg.encode(&mut self.buf)
+                .map_err(|e| err(&self.partial, e))?;
+            self.write(self.ch.color, t_ns, Which::Buf)?;
+        }
+        Ok(())
     }
 
     /// One tick's observation: the processed cloud, the measured TCPs, the state row.

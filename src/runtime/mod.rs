@@ -53,7 +53,7 @@ use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use crate::camera::{CameraAwareProcessor, DepthImage};
 use crate::dataset::StateLayout;
 use crate::drivers::{
-    ArmCommand, ArmTarget, CameraDriver, Clock, DriverError, RobotDriver, RobotState,
+    ArmCommand, ArmTarget, CameraDriver, CameraFrame, Clock, DriverError, RobotDriver, RobotState,
 };
 use crate::geom::PointCloud;
 use crate::robot::{IkSolver, Rig};
@@ -492,6 +492,8 @@ struct Perceived {
     tick: usize,
     seq: u64,
     stamp_ns: u64,
+    /// The frame as captured (logged).
+    frame: CameraFrame,
     cloud: PointCloud,
     capture_ms: f64,
     processing_ms: f64,
@@ -543,6 +545,7 @@ fn perceive(
         tick,
         seq: frame.seq,
         stamp_ns: frame.stamp_ns,
+        frame,
         cloud,
         capture_ms,
         processing_ms: ms_since(tw),
@@ -747,8 +750,8 @@ impl Inference<'_> {
                 samples.predict.push(ms_since(t));
                 let latency = policy
                     .virtual_latency_s()
-                    .map_or(*latency_ns, |s| (s.max(0.0) * 1e9) as u64);
-                *pending = Some((t_obs + latency, rows));
+                    .map_or(*latency_ns, |s| (s.max(0.0) * 1e9).round() as u64);
+                *pending = Some((t_obs.saturating_add(latency), rows));
                 Ok(())
             }
             Self::Background { jobs, .. } => jobs.send(Job::Predict).map_err(|_| thread_gone()),
@@ -1242,7 +1245,7 @@ impl<'a> DeployLoop<'a> {
                 }
             }
         }
-        let latency_ns = (self.config.inference_latency_s * 1e9) as u64;
+        let latency_ns = (self.config.inference_latency_s * 1e9).round() as u64;
         let DeployLoop {
             config,
             rig,
@@ -1482,6 +1485,7 @@ fn cycle(
                 c.samples.capture.push(p.capture_ms + state_ms);
                 c.samples.processing.push(p.processing_ms);
                 c.stamps.push(p.stamp_ns);
+                c.logged(|l| l.frame(t_obs, &p.frame));
                 c.logged(|l| l.observation(t_obs, p.tick, p.seq, &p.cloud, &state, &row));
                 let obs = Observation {
                     tick: p.tick,

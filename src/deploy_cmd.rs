@@ -256,15 +256,27 @@ pub fn bench_deploy(a: &DeployArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The episodes `a` asks for: the resolved config, the task's name, each episode.
-fn run(a: &DeployArgs) -> anyhow::Result<(DeployConfig, String, Vec<Episode>)> {
-    let (c, path) = resolve(a)?;
+/// A deploy run, resolved and checked.
+struct Plan {
+    c: DeployConfig,
+    task: r2rgen::sim::task::TaskSpec,
+    rig: r2rgen::robot::Rig,
+    camera: String,
+    profile: r2rgen::camera::CameraProfile,
+    config: r2rgen::runtime::LoopConfig,
+    servo_hz: f64,
+    model: Option<PathBuf>,
+    rotation: Rotation,
+}
+
+/// Checks `c` (read from `path`) into a plan.
+fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
     let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
     if c.backend != "sim" {
         return Err(at(
             "backend",
             format!(
-                "{}: only sim exists so far (real drivers come with the drivers issue)",
+                "{}: only sim exists so far, and replay with --replay (real drivers come with the drivers issue)",
                 c.backend
             ),
         ));
@@ -315,41 +327,72 @@ fn run(a: &DeployArgs) -> anyhow::Result<(DeployConfig, String, Vec<Episode>)> {
         .camera_index(&camera)
         .map_err(|e| at("camera", format!("rig {}: {e}", rig.name)))?;
     let profile = rig.cameras[cam].profile.clone();
-    let config = c.loop_config(&rig, &path).map_err(user)?;
+    let config = c.loop_config(&rig, path).map_err(user)?;
     let servo_hz = c.servo_hz(&rig);
-    // Ctrl-C or SIGTERM stops the episode within one servo period (the
-    // robot holds under control), then the run ends as interrupted
+    Ok(Plan {
+        c,
+        task,
+        rig,
+        camera,
+        profile,
+        config,
+        servo_hz,
+        model,
+        rotation,
+    })
+}
+
+/// Runs `f` with a stop handle that Ctrl-C or SIGTERM trips: the episode
+/// then stops within one servo period (the robot holds under control).
+fn with_ctrl_c<T>(f: impl FnOnce(&StopHandle) -> anyhow::Result<T>) -> anyhow::Result<T> {
     let stop = StopHandle::new();
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let watcher = {
         let stop = stop.clone();
-        let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let d = done.clone();
-        let h = std::thread::spawn(move || {
+        std::thread::spawn(move || {
             while !d.load(std::sync::atomic::Ordering::SeqCst) {
                 if r2rgen::interrupt::requested() {
                     stop.request("interrupted (Ctrl-C or SIGTERM)");
                 }
                 std::thread::sleep(std::time::Duration::from_millis(2));
             }
-        });
-        (done, h)
+        })
     };
-    let result = run_episodes(
-        &c,
-        &task,
-        &rig,
-        &camera,
-        &profile,
-        config,
-        servo_hz,
-        model.as_deref(),
-        rotation,
-        &stop,
-        a.log.as_deref(),
-    );
-    watcher.0.store(true, std::sync::atomic::Ordering::SeqCst);
-    let _ = watcher.1.join();
-    Ok((c, task.name.clone(), result?))
+    let out = f(&stop);
+    done.store(true, std::sync::atomic::Ordering::SeqCst);
+    let _ = watcher.join();
+    out
+}
+
+/// The episodes `a` asks for: the resolved config, the task's name, each episode.
+fn run(a: &DeployArgs) -> anyhow::Result<(DeployConfig, String, Vec<Episode>)> {
+    let (c, path) = resolve(a)?;
+    let p = plan(c, &path)?;
+    let episodes = with_ctrl_c(|stop| {
+        let mut out = Vec::new();
+        for e in 0..p.c.episodes {
+            if r2rgen::interrupt::requested() {
+                return Err(crate::interrupted());
+            }
+            let layout = p
+                .task
+                .sample_layout(p.c.seed.wrapping_add(e as u64))
+                .map_err(user)?;
+            let ep = one_episode(&p, e, layout, None, stop, a.log.as_deref(), true)?;
+            let stopped = ep
+                .outcome
+                .transitions
+                .last()
+                .is_some_and(|t| t.reason.starts_with("stop requested: interrupted"));
+            out.push(ep);
+            if stopped {
+                return Err(crate::interrupted());
+            }
+        }
+        Ok(out)
+    })?;
+    Ok((p.c.clone(), p.task.name.clone(), episodes))
 }
 
 /// Which figure of an episode a bench row shows.
@@ -364,138 +407,128 @@ struct Episode {
     outcome: EpisodeOutcome,
 }
 
-/// Every episode.
-#[allow(clippy::too_many_arguments)]
-fn run_episodes(
-    c: &DeployConfig,
-    task: &r2rgen::sim::task::TaskSpec,
-    rig: &r2rgen::robot::Rig,
-    camera: &str,
-    profile: &r2rgen::camera::CameraProfile,
-    config: r2rgen::runtime::LoopConfig,
-    servo_hz: f64,
-    model: Option<&Path>,
-    rotation: Rotation,
+/// Episode `e` of plan `p` at `layout` (the base at `base`, or docked);
+/// per-episode lines on stderr when `verbose`.
+fn one_episode(
+    p: &Plan,
+    e: usize,
+    layout: Vec<r2rgen::sim::task::TablePose>,
+    base: Option<nalgebra::Isometry3<f64>>,
     stop: &StopHandle,
     log_dir: Option<&Path>,
-) -> anyhow::Result<Vec<Episode>> {
-    let mut outcomes = Vec::new();
-    for e in 0..c.episodes {
-        if r2rgen::interrupt::requested() {
-            return Err(crate::interrupted());
+    verbose: bool,
+) -> anyhow::Result<Episode> {
+    let (c, task, rig, camera, profile) = (&p.c, &p.task, &p.rig, p.camera.as_str(), &p.profile);
+    let seed = c.seed.wrapping_add(e as u64);
+    let mut backend = SimBackend::new(task.clone(), rig.clone(), layout, camera, p.servo_hz);
+    backend.seed = seed;
+    backend.world_from_mobile_base = base;
+    let (mut clock, (mut cam, mut robot, probe)): (Box<dyn Clock>, _) = match c.clock {
+        ClockKind::Virtual => {
+            let clock = VirtualClock::default();
+            let drivers = backend.build(clock.clone())?;
+            (Box::new(clock), drivers)
         }
-        let seed = c.seed.wrapping_add(e as u64);
-        let layout = task.sample_layout(seed).map_err(user)?;
-        let mut backend = SimBackend::new(task.clone(), rig.clone(), layout, camera, servo_hz);
-        backend.seed = seed;
-        let (mut clock, (mut cam, mut robot, probe)): (Box<dyn Clock>, _) = match c.clock {
-            ClockKind::Virtual => {
-                let clock = VirtualClock::default();
-                let drivers = backend.build(clock.clone())?;
-                (Box::new(clock), drivers)
-            }
-            ClockKind::Wall => {
-                let clock = WallClock::default();
-                let drivers = backend.build(clock.clone())?;
-                (Box::new(clock), drivers)
-            }
-        };
-        let layout = StateLayout {
-            rotation,
-            home: homes(rig),
-        };
-        let processing = profile.processing();
-        let points = processing.points;
-        let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
-        let mut policy: Box<dyn ChunkPolicy> = match model {
-            None => Box::new(ExpertPolicy::new(&probe, &layout, c.chunk)?),
-            Some(dir) => {
-                let opts = LoadOptions {
-                    threads: c.threads,
-                    ..LoadOptions::default()
-                };
-                let p = Policy::load(dir, opts).map_err(|e| match e {
-                    PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => {
-                        anyhow::Error::new(e)
-                    }
-                    other => user(other),
-                })?;
-                Box::new(Idp3Policy::new(p, &layout, &processor, seed).map_err(user)?)
-            }
-        };
-        let mut lp = DeployLoop::new(config.clone(), rig, layout, processor, points);
-        lp.stop = stop.clone();
-        let mut log = match log_dir {
-            Some(dir) => Some(create_log(
-                &dir.join(format!("episode_{e:04}.mcap")),
-                c,
-                rig,
-                camera,
-            )?),
-            None => None,
-        };
-        let out = lp.run_logged(
-            &mut cam,
-            &mut robot,
-            policy.as_mut(),
-            clock.as_mut(),
-            log.as_mut(),
-        )?;
-        let log_path = match log {
-            Some(l) => Some(l.finish()?),
-            None => None,
-        };
-        let success = probe.succeeded();
-        let reason = out
-            .transitions
-            .last()
-            .map(|t| t.reason.clone())
-            .unwrap_or_default();
-        eprintln!(
-            "episode {e}: {} after {} ticks ({:?}: {reason}), {} predictions, {} servo commands",
-            if success { "success" } else { "FAILED" },
-            out.ticks,
-            out.state,
-            out.predictions,
-            out.commands
-        );
-        let t = &out.timings;
-        eprintln!(
-            "  compute ms p50/p99: capture {:.2}/{:.2}, processing {:.2}/{:.2}, observe {:.2}/{:.2}, predict {:.2}/{:.2}, servo period {:.3}/{:.3}",
-            t.capture_ms.p50,
-            t.capture_ms.p99,
-            t.processing_ms.p50,
-            t.processing_ms.p99,
-            t.observe_ms.p50,
-            t.observe_ms.p99,
-            t.predict_ms.p50,
-            t.predict_ms.p99,
-            t.servo_ms.p50,
-            t.servo_ms.p99
-        );
-        eprintln!(
-            "  loop-clock ms p50/p99: observation to chunk {:.1}/{:.1}, frame to first command {:.1}/{:.1}; {} late servo periods",
-            t.inference_ms.p50,
-            t.inference_ms.p99,
-            t.obs_to_command_ms.p50,
-            t.obs_to_command_ms.p99,
-            out.overruns
-        );
-        let stopped = out
-            .transitions
-            .last()
-            .is_some_and(|t| t.reason.starts_with("stop requested: interrupted"));
-        outcomes.push(Episode {
-            episode: e,
-            success,
-            log: log_path,
-            outcome: out,
-        });
-        if stopped {
-            return Err(crate::interrupted());
+        ClockKind::Wall => {
+            let clock = WallClock::default();
+            let drivers = backend.build(clock.clone())?;
+            (Box::new(clock), drivers)
         }
+    };
+    let layout = StateLayout {
+        rotation: p.rotation,
+        home: homes(rig),
+    };
+    let processing = profile.processing();
+    let points = processing.points;
+    let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
+    let mut policy: Box<dyn ChunkPolicy> = match &p.model {
+        None => Box::new(ExpertPolicy::new(&probe, &layout, c.chunk)?),
+        Some(dir) => {
+            let opts = LoadOptions {
+                threads: c.threads,
+                ..LoadOptions::default()
+            };
+            let m = Policy::load(dir, opts).map_err(|e| match e {
+                PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => {
+                    anyhow::Error::new(e)
+                }
+                other => user(other),
+            })?;
+            Box::new(Idp3Policy::new(m, &layout, &processor, seed).map_err(user)?)
+        }
+    };
+    let mut lp = DeployLoop::new(p.config.clone(), rig, layout, processor, points);
+    lp.stop = stop.clone();
+    let mut log = match log_dir {
+        Some(dir) => Some(create_log(
+            &dir.join(format!("episode_{e:04}.mcap")),
+            c,
+            rig,
+            camera,
+        )?),
+        None => None,
+    };
+    let out = lp.run_logged(
+        &mut cam,
+        &mut robot,
+        policy.as_mut(),
+        clock.as_mut(),
+        log.as_mut(),
+    )?;
+    let log_path = match log {
+        Some(l) => Some(l.finish()?),
+        None => None,
+    };
+    let success = probe.succeeded();
+    if verbose {
+        print_episode(e, success, &out);
     }
-    Ok(outcomes)
+    Ok(Episode {
+        episode: e,
+        success,
+        log: log_path,
+        outcome: out,
+    })
+}
+
+/// An episode's lines on stderr.
+fn print_episode(e: usize, success: bool, out: &EpisodeOutcome) {
+    let reason = out
+        .transitions
+        .last()
+        .map(|t| t.reason.clone())
+        .unwrap_or_default();
+    eprintln!(
+        "episode {e}: {} after {} ticks ({:?}: {reason}), {} predictions, {} servo commands",
+        if success { "success" } else { "FAILED" },
+        out.ticks,
+        out.state,
+        out.predictions,
+        out.commands
+    );
+    let t = &out.timings;
+    eprintln!(
+        "  compute ms p50/p99: capture {:.2}/{:.2}, processing {:.2}/{:.2}, observe {:.2}/{:.2}, predict {:.2}/{:.2}, servo period {:.3}/{:.3}",
+        t.capture_ms.p50,
+        t.capture_ms.p99,
+        t.processing_ms.p50,
+        t.processing_ms.p99,
+        t.observe_ms.p50,
+        t.observe_ms.p99,
+        t.predict_ms.p50,
+        t.predict_ms.p99,
+        t.servo_ms.p50,
+        t.servo_ms.p99
+    );
+    eprintln!(
+        "  loop-clock ms p50/p99: observation to chunk {:.1}/{:.1}, frame to first command {:.1}/{:.1}; {} late servo periods",
+        t.inference_ms.p50,
+        t.inference_ms.p99,
+        t.obs_to_command_ms.p50,
+        t.obs_to_command_ms.p99,
+        out.overruns
+    );
 }
 
 /// A deployment log at `path` whose metadata says what the run was.
@@ -667,4 +700,214 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
         ));
     }
     Ok(())
+}
+
+/// `r2rgen eval policy` arguments: a deploy run (every `deploy` flag but
+/// `--episodes` and `--log`) over a grid of conditions.
+#[derive(Args, Clone)]
+pub struct EvalPolicyArgs {
+    /// The deploy run (config, task, policy, clock, ...).
+    #[command(flatten)]
+    pub deploy: DeployArgs,
+    /// Placements: an N × N grid over every object's region (cell centres).
+    #[arg(long, default_value_t = 3)]
+    pub grid: usize,
+    /// Object yaws per placement, cell centres of each region's yaw range.
+    #[arg(long, default_value_t = 2)]
+    pub rotations: usize,
+    /// Base poses: B shifts along the docked base's y, centred on the dock.
+    #[arg(long, default_value_t = 3)]
+    pub bases: usize,
+    /// Spacing of the base shifts (metres).
+    #[arg(long, default_value_t = 0.05)]
+    pub base_shift: f64,
+}
+
+/// The centre of cell `i` of `n` over `range` (its first value when the range is empty).
+fn cell(range: [f64; 2], i: usize, n: usize) -> f64 {
+    if range[1] > range[0] {
+        range[0] + (i as f64 + 0.5) / n as f64 * (range[1] - range[0])
+    } else {
+        range[0]
+    }
+}
+
+/// Runs `r2rgen eval policy`: the paper's closed-loop protocol in the sim.
+pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
+    use r2rgen::sim::task::TablePose;
+    for (flag, v) in [
+        ("--grid", a.grid),
+        ("--rotations", a.rotations),
+        ("--bases", a.bases),
+    ] {
+        if v == 0 || v > 20 {
+            return Err(user(anyhow!("{flag} {v}: need 1 to 20")));
+        }
+    }
+    if !(a.base_shift.is_finite() && (0.0..=1.0).contains(&a.base_shift)) {
+        return Err(user(anyhow!(
+            "--base-shift {}: need 0 to 1 m",
+            a.base_shift
+        )));
+    }
+    if a.deploy.log.is_some() || a.deploy.replay.is_some() || a.deploy.episodes.is_some() {
+        return Err(user(anyhow!(
+            "--log, --replay and --episodes are deploy's; eval policy runs one episode per condition"
+        )));
+    }
+    let (c, path) = resolve(&a.deploy)?;
+    let p = plan(c, &path)?;
+    let dock = r2rgen::sim::SimRobot::docked(p.rig.clone(), &r2rgen::sim::TableSpec::default())
+        .map_err(user)?
+        .world_from_mobile_base;
+    struct Condition {
+        cell: (usize, usize),
+        rotation: usize,
+        base: usize,
+        base_y_m: f64,
+        layout: Vec<TablePose>,
+    }
+    let mut conditions = Vec::new();
+    let mut overlapping = 0;
+    for gx in 0..a.grid {
+        for gy in 0..a.grid {
+            for r in 0..a.rotations {
+                let layout: Vec<TablePose> = p
+                    .task
+                    .objects
+                    .iter()
+                    .map(|o| TablePose {
+                        x: cell(o.region.x, gx, a.grid),
+                        y: cell(o.region.y, gy, a.grid),
+                        yaw: cell(o.region.yaw, r, a.rotations),
+                    })
+                    .collect();
+                if !p.task.layout_is_clear(&layout) {
+                    overlapping += a.bases;
+                    continue;
+                }
+                for b in 0..a.bases {
+                    let base_y_m = (b as f64 - (a.bases - 1) as f64 / 2.0) * a.base_shift;
+                    conditions.push(Condition {
+                        cell: (gx, gy),
+                        rotation: r,
+                        base: b,
+                        base_y_m,
+                        layout: layout.clone(),
+                    });
+                }
+            }
+        }
+    }
+    let bar = indicatif::ProgressBar::new(conditions.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {msg} [{elapsed}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let results = with_ctrl_c(|stop| {
+        let mut out = Vec::new();
+        for (e, cond) in conditions.iter().enumerate() {
+            if r2rgen::interrupt::requested() {
+                return Err(crate::interrupted());
+            }
+            let base = dock * nalgebra::Translation3::new(0.0, cond.base_y_m, 0.0);
+            // a condition the sim cannot set up (the base in the table, an
+            // arm that cannot reach home) is a failure with its reason
+            let ep = one_episode(&p, e, cond.layout.clone(), Some(base), stop, None, false)
+                .map_err(|e| format!("setup: {e:#}"));
+            if let Ok(ep) = &ep
+                && ep
+                    .outcome
+                    .transitions
+                    .last()
+                    .is_some_and(|t| t.reason.starts_with("stop requested: interrupted"))
+            {
+                return Err(crate::interrupted());
+            }
+            bar.inc(1);
+            out.push(ep);
+        }
+        Ok(out)
+    });
+    bar.finish_and_clear();
+    let results = results?;
+    let rate = |f: &dyn Fn(&Condition) -> bool| -> (usize, usize) {
+        let mut n = 0;
+        let mut ok = 0;
+        for (cond, r) in conditions.iter().zip(&results) {
+            if f(cond) {
+                n += 1;
+                ok += r.as_ref().is_ok_and(|r| r.success) as usize;
+            }
+        }
+        (ok, n)
+    };
+    let pct = |(ok, n): (usize, usize)| {
+        format!(
+            "{ok}/{n} ({:.0} %)",
+            if n == 0 {
+                0.0
+            } else {
+                100.0 * ok as f64 / n as f64
+            }
+        )
+    };
+    eprintln!(
+        "r2rgen eval policy: {}, policy {}, {} placements × {} rotations × {} base poses ({} conditions skipped: objects overlap)",
+        p.task.name,
+        p.c.policy,
+        a.grid * a.grid,
+        a.rotations,
+        a.bases,
+        overlapping
+    );
+    eprintln!("| condition | success |");
+    eprintln!("|---|---|");
+    for gx in 0..a.grid {
+        for gy in 0..a.grid {
+            eprintln!(
+                "| placement cell ({gx}, {gy}) | {} |",
+                pct(rate(&|c| c.cell == (gx, gy)))
+            );
+        }
+    }
+    for r in 0..a.rotations {
+        eprintln!("| rotation {r} | {} |", pct(rate(&|c| c.rotation == r)));
+    }
+    for b in 0..a.bases {
+        let y = (b as f64 - (a.bases - 1) as f64 / 2.0) * a.base_shift;
+        eprintln!(
+            "| base {b} ({:+.3} m along y) | {} |",
+            y,
+            pct(rate(&|c| c.base == b))
+        );
+    }
+    let all = rate(&|_| true);
+    eprintln!("| all | {} |", pct(all));
+    let json = serde_json::json!({
+        "task": p.task.name,
+        "config": p.c,
+        "grid": a.grid,
+        "rotations": a.rotations,
+        "bases": a.bases,
+        "base_shift_m": a.base_shift,
+        "skipped_overlapping": overlapping,
+        "successes": all.0,
+        "episodes": all.1,
+        "conditions": conditions.iter().zip(&results).map(|(c, r)| serde_json::json!({
+            "cell": [c.cell.0, c.cell.1],
+            "rotation": c.rotation,
+            "base": c.base,
+            "base_y_m": c.base_y_m,
+            "layout": c.layout.iter().map(|l| [l.x, l.y, l.yaw]).collect::<Vec<_>>(),
+            "success": r.as_ref().is_ok_and(|r| r.success),
+            "state": r.as_ref().ok().map(|r| r.outcome.state),
+            "reason": match r {
+                Ok(r) => r.outcome.transitions.last().map(|t| t.reason.clone()),
+                Err(e) => Some(e.clone()),
+            },
+            "ticks": r.as_ref().map_or(0, |r| r.outcome.ticks),
+        })).collect::<Vec<_>>(),
+    });
+    print_json(&json)
 }

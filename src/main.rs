@@ -74,6 +74,8 @@ enum BenchCmd {
 enum EvalCmd {
     /// Generate, replay every generated demo in the sim and compare its clouds with the rendered truth.
     Fidelity(generate_cmd::FidelityArgs),
+    /// The paper's closed-loop protocol in the sim: one deploy episode per placement (an N x N grid over each object's region) x object rotation x base pose; the success rate per condition as a table on stderr, every episode as JSON on stdout.
+    Policy(Box<deploy_cmd::EvalPolicyArgs>),
 }
 
 #[derive(Args)]
@@ -309,6 +311,7 @@ fn main() -> ExitCode {
         Command::Dataset(DatasetCmd::Merge(args)) => generate_cmd::merge(&args),
         Command::Deploy(args) => deploy_cmd::deploy(&args),
         Command::Eval(EvalCmd::Fidelity(args)) => generate_cmd::eval_fidelity(&args),
+        Command::Eval(EvalCmd::Policy(args)) => deploy_cmd::eval_policy(&args),
         Command::Bench(BenchCmd::Generate(args)) => generate_cmd::bench_generate(&args),
         Command::Bench(BenchCmd::Deploy(args)) => deploy_cmd::bench_deploy(&args),
         Command::Policy(cmd) => policy_cmd::policy(&cmd),

@@ -253,3 +253,58 @@ fn deploy_replay_reproduces_a_logged_episode_and_says_when_it_does_not() {
         assert_eq!(code, 2, "{args:?}: {err}");
     }
 }
+
+#[test]
+fn eval_policy_runs_the_grid_and_counts_every_condition() {
+    let (code, out, err) = r2rgen(&[
+        "eval",
+        "policy",
+        "--config",
+        "configs/deploy/dual_piper.toml",
+        "--grid",
+        "2",
+        "--rotations",
+        "1",
+        "--bases",
+        "3",
+        "--base-shift",
+        "0.6",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let conds = v["conditions"].as_array().unwrap();
+    assert_eq!(conds.len(), 2 * 2 * 3);
+    assert_eq!(v["episodes"], 12);
+    // four distinct placements, each at three base poses
+    let mut layouts: Vec<String> = conds.iter().map(|c| c["layout"].to_string()).collect();
+    layouts.sort();
+    layouts.dedup();
+    assert_eq!(layouts.len(), 4);
+    let ys: Vec<f64> = conds
+        .iter()
+        .map(|c| c["base_y_m"].as_f64().unwrap())
+        .collect();
+    assert_eq!(&ys[..3], &[-0.6, 0.0, 0.6]);
+    // the expert solves every docked condition; 0.6 m off the dock it
+    // cannot reach, and each such failure is counted with its reason
+    for c in conds {
+        let docked = c["base_y_m"].as_f64().unwrap() == 0.0;
+        assert_eq!(c["success"], docked, "{c}");
+        assert!(c["reason"].as_str().is_some_and(|r| !r.is_empty()), "{c}");
+    }
+    assert_eq!(v["successes"], 4);
+    assert!(err.contains("| all | 4/12 (33 %) |"), "{err}");
+    assert!(
+        err.contains("| base 1 (+0.000 m along y) | 4/4 (100 %) |"),
+        "{err}"
+    );
+    for bad in [
+        ["--grid", "0"],
+        ["--bases", "21"],
+        ["--base-shift", "-1"],
+        ["--episodes", "3"],
+    ] {
+        let (code, _, err) = r2rgen(&["eval", "policy", bad[0], bad[1]]);
+        assert_eq!(code, 2, "{bad:?}: {err}");
+    }
+}

@@ -138,6 +138,9 @@ impl<R: RobotDriver> RobotDriver for Logged<R> {
     fn servo_hz(&self) -> f64 {
         self.inner.servo_hz()
     }
+    fn lifecycle(&self) -> r2rgen::drivers::Lifecycle {
+        self.inner.lifecycle()
+    }
     fn connect(&mut self) -> Result<(), DriverError> {
         self.inner.connect()
     }
@@ -1070,4 +1073,68 @@ fn a_deployment_log_replays_through_the_loop_to_the_same_commands() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("nope.mcap"), "{e}");
+}
+
+#[test]
+fn the_runtime_builder_owns_boxed_drivers_and_names_what_is_missing() {
+    use r2rgen::runtime::embed::{Runtime, RuntimeBuilder};
+    let s = setup("place_bottle");
+    let missing = |b: RuntimeBuilder| match b.build() {
+        Err(RuntimeError::Config { field, .. }) => field,
+        Err(e) => panic!("{e}"),
+        Ok(_) => panic!("built without a part"),
+    };
+    let sim = || {
+        let clock = VirtualClock::default();
+        let b = SimBackend::new(
+            s.task.clone(),
+            s.rig.clone(),
+            s.task.default_layout(),
+            &s.camera,
+            500.0,
+        );
+        let (cam, robot, probe) = b.build(clock.clone()).unwrap();
+        (cam, robot, probe, clock)
+    };
+    let layout = StateLayout {
+        rotation: Rotation::RotvecHome,
+        home: homes(&s.rig),
+    };
+    assert_eq!(missing(Runtime::builder(s.rig.clone(), "nope")), "camera");
+    let (cam, robot, _, _) = sim();
+    assert_eq!(
+        missing(Runtime::builder(s.rig.clone(), &s.camera).camera(Box::new(cam))),
+        "robot"
+    );
+    let (cam, _, _, _) = sim();
+    assert_eq!(
+        missing(
+            Runtime::builder(s.rig.clone(), &s.camera)
+                .camera(Box::new(cam))
+                .robot(Box::new(robot))
+        ),
+        "policy"
+    );
+    // a whole episode through the builder, on the sim's clock
+    let (cam, robot, probe, clock) = sim();
+    let expert = ExpertPolicy::new(&probe, &layout, 8).unwrap();
+    let mut rt = Runtime::builder(s.rig.clone(), &s.camera)
+        .config(config(&s.rig, 0.15, true))
+        .camera(Box::new(cam))
+        .robot(Box::new(robot))
+        .policy(Box::new(expert))
+        .clock(Box::new(clock))
+        .build()
+        .unwrap();
+    let out = rt.run_episode().unwrap();
+    assert_eq!(out.state, LoopState::Stopped, "{:?}", out.transitions);
+    assert!(probe.succeeded());
+    // a stop asked before an episode is forgotten when the next one starts
+    rt.stop_handle().request("old");
+    let again = rt.run_episode().unwrap();
+    assert!(
+        again.transitions.iter().all(|t| !t.reason.contains("old")),
+        "{:?}",
+        again.transitions
+    );
 }

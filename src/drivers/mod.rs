@@ -179,6 +179,10 @@ pub trait RobotDriver: Send {
     /// The servo rate the driver expects commands at (Hz): 500 for a UR
     /// e-Series, about 200 for a PiPER.
     fn servo_hz(&self) -> f64;
+    /// Where the driver is in its lifecycle (the loop connects an
+    /// unconfigured robot and activates a connected or stopped one, so
+    /// that one driver serves episode after episode).
+    fn lifecycle(&self) -> Lifecycle;
     /// Opens the device.
     fn connect(&mut self) -> Result<(), DriverError>;
     /// Lets the robot accept commands.

@@ -494,6 +494,10 @@ impl RobotDriver for ReplayRobot {
         self.servo_hz
     }
 
+    fn lifecycle(&self) -> Lifecycle {
+        lock(&self.shared).robot
+    }
+
     fn connect(&mut self) -> Result<(), DriverError> {
         lock(&self.shared).robot = Lifecycle::Connected;
         Ok(())

@@ -91,6 +91,8 @@ pub struct SimBackend {
     pub camera_hz: f64,
     /// Injected faults.
     pub faults: SimFaults,
+    /// The mobile base's pose in the world (`None`: the default dock).
+    pub world_from_mobile_base: Option<Isometry3<f64>>,
 }
 
 impl SimBackend {
@@ -113,6 +115,7 @@ impl SimBackend {
             servo_hz,
             camera_hz: 30.0,
             faults: SimFaults::default(),
+            world_from_mobile_base: None,
         }
     }
 
@@ -133,8 +136,11 @@ impl SimBackend {
             .map_err(|e| device(format!("rig {}: {e}", self.rig.name)))?;
         let profile = self.rig.cameras[cam].profile.clone();
         let k = profile.intrinsics;
-        let episode =
-            Episode::new(self.task, self.rig, &self.layout).map_err(|e| device(e.to_string()))?;
+        let episode = match self.world_from_mobile_base {
+            Some(b) => Episode::with_base(self.task, self.rig, &self.layout, b),
+            None => Episode::new(self.task, self.rig, &self.layout),
+        }
+        .map_err(|e| device(e.to_string()))?;
         let shared = Shared {
             episode,
             cam,
@@ -297,6 +303,10 @@ impl RobotDriver for SimRobot {
 
     fn servo_hz(&self) -> f64 {
         self.2
+    }
+
+    fn lifecycle(&self) -> Lifecycle {
+        lock(&self.0).robot
     }
 
     fn connect(&mut self) -> Result<(), DriverError> {

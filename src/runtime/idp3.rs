@@ -70,6 +70,29 @@ impl ChunkPolicy for Idp3Policy {
             .map_err(|e| RuntimeError::Policy(format!("tick {}: {e}", obs.tick)))
     }
 
+    fn wants_warm_up(&self) -> bool {
+        true
+    }
+
+    /// Two predictions on a history of `obs` repeated To times (the first
+    /// inference of a session allocates and fills caches); the history is
+    /// emptied after, and the sampler's seed sequence is untouched.
+    fn warm_up(&mut self, obs: &Observation<'_>) -> Result<usize, RuntimeError> {
+        let to = self.policy.spec().n_obs_steps;
+        for _ in 0..to {
+            self.observe(obs)?;
+        }
+        let mut chunk = vec![0.0; self.chunk.len()];
+        for k in 0..2u64 {
+            self.policy.noise(u64::MAX - k, &mut self.noise);
+            self.policy
+                .predict(&self.noise, &mut chunk)
+                .map_err(|e| RuntimeError::Policy(format!("warm-up: {e}")))?;
+        }
+        self.policy.reset();
+        Ok(2)
+    }
+
     fn predict(&mut self, rows: &mut Vec<Vec<f32>>) -> Result<(), RuntimeError> {
         let seed = self
             .seed

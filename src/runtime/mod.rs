@@ -40,6 +40,7 @@
 //! controlled `stop` holds the arm where it is; nothing drops torque.
 
 pub mod config;
+pub mod embed;
 pub mod expert;
 pub mod idp3;
 pub mod log;
@@ -53,7 +54,8 @@ use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use crate::camera::{CameraAwareProcessor, DepthImage};
 use crate::dataset::StateLayout;
 use crate::drivers::{
-    ArmCommand, ArmTarget, CameraDriver, CameraFrame, Clock, DriverError, RobotDriver, RobotState,
+    ArmCommand, ArmTarget, CameraDriver, CameraFrame, Clock, DriverError, Lifecycle, RobotDriver,
+    RobotState,
 };
 use crate::geom::PointCloud;
 use crate::robot::{IkSolver, Rig};
@@ -1228,8 +1230,23 @@ impl<'a> DeployLoop<'a> {
                 field: "rig",
                 why: e.to_string(),
             })?;
-        robot.connect()?;
-        let started = robot.activate().and_then(|()| camera.start().map(|_| ()));
+        match robot.lifecycle() {
+            Lifecycle::Unconfigured => robot.connect()?,
+            Lifecycle::Finalized => {
+                return Err(DriverError::Lifecycle {
+                    device: robot.name().into(),
+                    call: "run_episode",
+                    state: Lifecycle::Finalized,
+                }
+                .into());
+            }
+            Lifecycle::Connected | Lifecycle::Active | Lifecycle::Stopped => {}
+        }
+        let started = match robot.lifecycle() {
+            Lifecycle::Active => Ok(()),
+            _ => robot.activate(),
+        }
+        .and_then(|()| camera.start().map(|_| ()));
         if let Err(e) = started {
             let _ = robot.stop();
             return Err(e.into());

@@ -774,20 +774,30 @@ impl TaskSpec {
                     }
                 })
                 .collect();
-            let on_table = |i: usize| self.objects[i].rests_on.is_none();
-            let clear = (0..layout.len()).filter(|i| on_table(*i)).all(|i| {
-                (i + 1..layout.len()).filter(|j| on_table(*j)).all(|j| {
-                    (layout[i].x - layout[j].x).hypot(layout[i].y - layout[j].y)
-                        > radii[i] + radii[j] + 0.02
-                })
-            });
-            if clear {
+            if self.clear_of(&layout, &radii) {
                 return Ok(layout);
             }
         }
         Err(TaskError::NoLayout {
             task: self.name.clone(),
             tries,
+        })
+    }
+
+    /// Whether `layout` (one pose per object) keeps the footprints of the
+    /// objects standing on the table at least 2 cm apart.
+    pub fn layout_is_clear(&self, layout: &[TablePose]) -> bool {
+        let radii: Vec<f64> = self.objects.iter().map(|o| o.footprint_radius()).collect();
+        layout.len() == self.objects.len() && self.clear_of(layout, &radii)
+    }
+
+    fn clear_of(&self, layout: &[TablePose], radii: &[f64]) -> bool {
+        let on_table = |i: usize| self.objects[i].rests_on.is_none();
+        (0..layout.len()).filter(|i| on_table(*i)).all(|i| {
+            (i + 1..layout.len()).filter(|j| on_table(*j)).all(|j| {
+                (layout[i].x - layout[j].x).hypot(layout[i].y - layout[j].y)
+                    > radii[i] + radii[j] + 0.02
+            })
         })
     }
 

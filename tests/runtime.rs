@@ -593,6 +593,9 @@ fn the_tiny_idp3_models_run_through_the_loop_on_both_rigs_and_stay_inside_the_li
             "{model}: {:?}",
             out.transitions
         );
+        // two warm-up inferences before the clock started, in no figure
+        assert_eq!(out.warm_up, 2, "{model}");
+        assert_eq!(out.timings.predict_ms.n, out.predictions, "{model}");
         // with the row-step check off, the speed and joint limits are what
         // keep the arms in their limits (every command is checked in run_loop)
         cfg.limits.max_row_step_m = 100.0;
@@ -817,13 +820,21 @@ fn a_stop_request_ends_the_episode_within_one_servo_period() {
         assert_eq!(last.t_ns, 1_802_000_000, "{last:?}");
         assert_eq!(sent, 9 * 100 + 1, "{out:?}");
     }
-    // a plain stop does not replace an emergency one
+    // a plain stop does not replace an emergency one, an emergency
+    // replaces a plain one, and the first request of a kind stays
     let h = StopHandle::new();
     h.emergency("first");
     h.request("second");
     assert_eq!(h.pending().unwrap().reason, "first");
     h.clear();
     assert!(h.pending().is_none());
+    h.request("a");
+    h.request("b");
+    assert_eq!(h.pending().unwrap().reason, "a");
+    h.emergency("e");
+    h.emergency("f");
+    let p = h.pending().unwrap();
+    assert!(p.emergency && p.reason == "e", "{p:?}");
 }
 
 #[test]

@@ -703,8 +703,12 @@ fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
     assert_eq!(count["/event"], out.transitions.len());
     let c = last_command.unwrap();
     assert_eq!(c["q"][0].as_array().unwrap().len(), 6, "{c}");
-    // a log is never overwritten
+    // a log is never overwritten, and two runs never write one file
     assert!(DeployLog::create(&tmp.path().join("a.mcap"), &names).is_err());
+    let first = DeployLog::create(&tmp.path().join("c.mcap"), &names).unwrap();
+    let e = DeployLog::create(&tmp.path().join("c.mcap"), &names).unwrap_err();
+    assert!(e.to_string().contains("another run"), "{e}");
+    assert_eq!(first.finish().unwrap(), tmp.path().join("c.mcap"));
 }
 
 #[test]

@@ -94,7 +94,19 @@ impl DeployLog {
         let mut partial = path.as_os_str().to_owned();
         partial.push(".partial");
         let partial = PathBuf::from(partial);
-        let file = std::fs::File::create(&partial).map_err(|e| err(&partial, e))?;
+        // create_new: a second run logging to the same path at the same
+        // time is refused instead of truncating the first one's file
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&partial)
+            .map_err(|e| match e.kind() {
+                std::io::ErrorKind::AlreadyExists => err(
+                    &partial,
+                    "exists: another run is writing this log, or a killed one left it (remove it)",
+                ),
+                _ => err(&partial, e),
+            })?;
         let opts = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("");

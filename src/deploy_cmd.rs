@@ -606,6 +606,7 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
         &camera,
         profile.intrinsics,
         servo_hz,
+        config.rate_hz,
         clock.clone(),
     );
     let layout = StateLayout {
@@ -664,8 +665,26 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
         }
         _ => false,
     };
+    // on a wall clock a tick's frame is handled when perception delivers
+    // it, a few servo periods into the tick; the replay handles it at the
+    // tick's start, so an episode that ends on an observation ends those
+    // few periods earlier: recorded commands of the last tick after the
+    // replay's end are no difference of the loop
+    let tick_ns = (1e9 / lp.config.rate_hz) as u64;
+    let end_ns = replayed_end.as_ref().map_or(0, |t| t.t_ns);
+    let tail = rec
+        .commands
+        .iter()
+        .skip(cmp.compared)
+        .filter(|c| c.t_ns >= end_ns && c.t_ns < end_ns + tick_ns)
+        .count();
+    let identical = cmp.differing == 0
+        && cmp.extra == 0
+        && cmp.mistimed == 0
+        && cmp.missing == tail
+        && same_end;
     eprintln!(
-        "replay of {} ({} ticks, policy {}): {} commands compared, {} differing (largest joint difference {:.3e} rad), {} extra, {} missing, {} mistimed; ended {:?} ({}), recorded {}",
+        "replay of {} ({} ticks, policy {}): {} commands compared, {} differing (largest joint difference {:.3e} rad), {} extra, {} missing ({tail} of them in the last tick after the replay's end), {} mistimed; ended {:?} ({}), recorded {}",
         file.display(),
         rec.states.len(),
         if c.policy == "replay" {
@@ -689,12 +708,13 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
         "replay": file,
         "config": c,
         "comparison": cmp,
-        "identical": cmp.identical() && same_end,
+        "identical": identical,
+        "missing_in_last_tick": tail,
         "recorded_end": recorded_end.map(|r| serde_json::json!({"t_ns": r.0, "to": r.2, "reason": r.3})),
         "log": log_path,
         "outcome": out,
     }))?;
-    if !(cmp.identical() && same_end) {
+    if !identical {
         return Err(anyhow!(
             "the replayed commands differ from the recorded ones (see the comparison)"
         ));

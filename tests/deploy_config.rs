@@ -237,6 +237,30 @@ fn deploy_replay_reproduces_a_logged_episode_and_says_when_it_does_not() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["identical"], false);
     assert!(v["comparison"]["missing"].as_u64().unwrap() > 0);
+    // a real-time run replays too (on its own timeline: the wall clock's
+    // start is not 0, frames are handled a few servo periods into a tick)
+    let wall = tmp.path().join("wall");
+    let (code, _, err) = r2rgen(&[
+        "deploy",
+        "--config",
+        "configs/deploy/dual_piper.toml",
+        "--episodes",
+        "1",
+        "--clock",
+        "wall",
+        "--log",
+        wall.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (code, out, err) = r2rgen(&[
+        "deploy",
+        "--replay",
+        wall.join("episode_0000.mcap").to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["comparison"]["differing"], 0, "{err}");
+    assert_eq!(v["comparison"]["mistimed"], 0, "{err}");
     // the user's mistakes: exit 2, the file named
     let junk = tmp.path().join("junk.mcap");
     std::fs::write(&junk, b"junk").unwrap();

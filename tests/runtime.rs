@@ -903,7 +903,7 @@ impl ChunkPolicy for Slow {
 fn on_the_wall_clock_inference_runs_off_the_control_thread_and_the_arm_never_waits() {
     let s = setup("place_bottle");
     let mut cfg = config(&s.rig, 0.0, true);
-    cfg.max_ticks = 8; // 1.6 s of real time
+    cfg.max_ticks = 15; // 3 s of real time: two chunks even on a loaded machine
     let threads = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
     let seen = threads.clone();
     let (out, _, sent) = run_loop_on(
@@ -926,7 +926,7 @@ fn on_the_wall_clock_inference_runs_off_the_control_thread_and_the_arm_never_wai
     assert_eq!(out.state, LoopState::Stopped, "{:?}", out.transitions);
     assert_eq!(out.transitions.last().unwrap().reason, "max_ticks reached");
     // a command every servo period of every tick, also while a prediction ran
-    assert_eq!(sent, 8 * 100, "{out:?}");
+    assert_eq!(sent, 15 * 100, "{out:?}");
     let t = &out.timings;
     assert!(t.inference_ms.n >= 2, "{t:?}");
     assert!(t.inference_ms.p50 >= 120.0, "{t:?}");
@@ -1037,6 +1037,7 @@ fn a_deployment_log_replays_through_the_loop_to_the_same_commands() {
             &s.camera,
             profile.intrinsics,
             500.0,
+            5.0,
             clock.clone(),
         );
         let processing = profile.processing();

@@ -1,7 +1,7 @@
 //! The `replay` backend: a deployment log written by this runtime
 //! ([`crate::runtime::log`]) played back through the driver traits. The
 //! camera returns the recorded frames in order, the robot the recorded
-//! state of the tick (the latest whose stamp is not after the clock), and
+//! state of the tick the clock is in, and
 //! every command the loop sends is compared with the recorded one of the
 //! same servo period ([`Comparison`]); [`ReplayPolicy`] answers with the
 //! recorded chunks, released after their recorded latency. A loop run on
@@ -324,6 +324,15 @@ impl Recording {
     }
 }
 
+impl Recording {
+    /// When the recorded episode started on its clock (its first event,
+    /// "episode start"; 0 for a virtual clock, the wall clock's reading
+    /// for a real-time run).
+    pub fn t0_ns(&self) -> u64 {
+        self.events.first().map_or(0, |e| e.0)
+    }
+}
+
 /// How the replayed commands compare with the recorded ones.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct Comparison {
@@ -380,6 +389,8 @@ pub struct ReplayRobot {
     rig: Rig,
     clock: Box<dyn Clock>,
     servo_hz: f64,
+    t0: u64,
+    tick_ns: u64,
 }
 
 /// The comparison of a replay, while and after it runs.
@@ -399,15 +410,21 @@ impl ReplayProbe {
 
 /// Builds the replay drivers of `rec` for `rig` (its arms' FK gives the
 /// recorded states' TCPs), the camera streaming with `intrinsics`,
-/// commanded at `servo_hz`, on `clock` (a virtual clock shared with the loop).
+/// commanded at `servo_hz`, the policy at `rate_hz`, on `clock` (a virtual
+/// clock shared with the loop, moved to the recording's start so that both
+/// share one timeline).
 pub fn drivers(
     rec: Arc<Recording>,
     rig: &Rig,
     camera: &str,
     intrinsics: PinholeIntrinsics,
     servo_hz: f64,
+    rate_hz: f64,
     clock: impl Clock + 'static,
 ) -> (ReplayCamera, ReplayRobot, ReplayProbe) {
+    let mut clock = clock;
+    let t0 = rec.t0_ns();
+    clock.sleep_until(t0);
     let shared = Arc::new(Mutex::new(Shared {
         rec,
         camera: Lifecycle::Unconfigured,
@@ -430,6 +447,8 @@ pub fn drivers(
             rig: rig.clone(),
             clock: Box::new(clock),
             servo_hz,
+            t0,
+            tick_ns: (1e9 / rate_hz) as u64,
         },
         ReplayProbe(shared),
     )
@@ -512,11 +531,10 @@ impl RobotDriver for ReplayRobot {
         let now = self.clock.now_ns();
         let s = lock(&self.shared);
         let states = &s.rec.states;
-        let st = states
-            .iter()
-            .rev()
-            .find(|x| x.stamp_ns <= now)
-            .unwrap_or(&states[0]);
+        // the state of the tick now is in (a state's stamp may be a little
+        // after its tick's start on a wall clock)
+        let k = (now.saturating_sub(self.t0) / self.tick_ns.max(1)) as usize;
+        let st = &states[k.min(states.len() - 1)];
         if st.q.len() != self.rig.arms.len() || st.width.len() != self.rig.arms.len() {
             return Err(self.device(format!(
                 "tick {}: {} arms recorded, rig {} has {}",
@@ -665,7 +683,7 @@ impl ChunkPolicy for ReplayPolicy {
         };
         self.next += 1;
         rows.extend(c.rows.iter().cloned());
-        let t_obs = c.tick as u64 * self.tick_ns;
+        let t_obs = self.rec.t0_ns() + c.tick as u64 * self.tick_ns;
         self.latency = Some(c.t_ns.saturating_sub(t_obs) as f64 / 1e9);
         Ok(())
     }

@@ -396,6 +396,11 @@ def normalizer_of(sd, key, dim):
     # the official workspace's identity normalizers have shape (1,): broadcast as PyTorch does
     if s.numel() == 1 and o.numel() == 1:
         s, o = s.expand(dim), o.expand(dim)
+    # the point-cloud normalizer is fitted on the dataset's (N, 6) rows
+    # (xyz + rgb); the encoder reads xyz only (use_pc_color false), so the
+    # first three entries are the ones that apply
+    if key == "point_cloud" and s.numel() == o.numel() == 6 and dim == 3:
+        s, o = s[:3], o[:3]
     if s.numel() != dim or o.numel() != dim:
         sys.exit(f"normalizer {key}: {s.numel()} scales / {o.numel()} offsets for dimension {dim}")
     return {"scale": [float(v) for v in s], "offset": [float(v) for v in o]}

@@ -13,7 +13,7 @@ use foxglove::messages::{
 };
 
 use crate::augment::DeployCamera;
-use crate::generate::GeneratedDemo;
+use crate::dataset::GeneratedDemo;
 use crate::source::bundle::{base_frame_name, ee_frame_name, tf, timestamp};
 
 /// Encodes `g` as MCAP bytes: `points` points per frame (x, y, z float32

@@ -9,9 +9,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::dataset::report::Report;
 use crate::dataset::zarr::{Codec, DATASET_FORMAT, DatasetReader, OutputClaim};
 use crate::dataset::{ZarrError, ZarrWriter};
-use crate::generate::Report;
 
 /// Errors of a merge; each names the part (or output) and the field.
 #[derive(Debug, thiserror::Error)]

@@ -25,14 +25,17 @@
 //! The state is the measured TCP at frame `t`; the action is the commanded
 //! TCP (the next frame's) and the commanded gripper width.
 
+pub mod demo;
 pub mod mcap;
 pub mod merge;
 pub mod preview;
+pub mod report;
 pub mod zarr;
 
 use nalgebra::{Isometry3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
+pub use demo::GeneratedDemo;
 pub use zarr::{BloscReference, ZarrError, ZarrWriter, blosc_reference};
 
 /// Rotation representation of state and action rows.

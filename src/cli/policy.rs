@@ -10,7 +10,7 @@ use r2rgen::policy::{BackendKind, LoadOptions, Policy, PolicyError, PolicySpec, 
 use r2rgen::robot::builtin_rig;
 use r2rgen::source::Bundle;
 
-use crate::{print_json, user};
+use super::{print_json, user};
 
 #[derive(Subcommand)]
 pub enum PolicyCmd {
@@ -339,7 +339,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     let spec = policy.spec().clone();
     let n = spec.num_points;
     // first (before ONNX Runtime's pool is busy), the live preprocessing of one rendered 640x576 frame (place_bottle, exterior)
-    let frame = crate::render_frame(None, Some("place_bottle"), None, None, false, 0)?;
+    let frame = super::sim::render_frame(None, Some("place_bottle"), None, None, false, 0)?;
     let mut processor =
         CameraAwareProcessor::new(frame.profile.intrinsics, frame.profile.processing())
             .map_err(user)?;

@@ -21,7 +21,7 @@ use r2rgen::runtime::idp3::Idp3Policy;
 use r2rgen::runtime::log::DeployLog;
 use r2rgen::runtime::{ChunkPolicy, DeployLoop, EpisodeOutcome, Percentiles, StopHandle, homes};
 
-use crate::{print_json, user};
+use super::{print_json, user};
 
 /// `r2rgen deploy` arguments; each flag overrides the config's field.
 #[derive(Args, Clone)]
@@ -308,7 +308,7 @@ fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
             format!("{}: expected rotvec_home, rot6d or quat", c.rotation),
         )
     })?;
-    let task = crate::generate_cmd::load_task(&c.task)?;
+    let task = super::generate::load_task(&c.task)?;
     if let Some(r) = &c.rig
         && *r != task.robot
     {
@@ -373,7 +373,7 @@ fn run(a: &DeployArgs) -> anyhow::Result<(DeployConfig, String, Vec<Episode>)> {
         let mut out = Vec::new();
         for e in 0..p.c.episodes {
             if r2rgen::interrupt::requested() {
-                return Err(crate::interrupted());
+                return Err(super::interrupted());
             }
             let layout = p
                 .task
@@ -387,7 +387,7 @@ fn run(a: &DeployArgs) -> anyhow::Result<(DeployConfig, String, Vec<Episode>)> {
                 .is_some_and(|t| t.reason.starts_with("stop requested: interrupted"));
             out.push(ep);
             if stopped {
-                return Err(crate::interrupted());
+                return Err(super::interrupted());
             }
         }
         Ok(out)
@@ -587,7 +587,7 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
             format!("{} is not a rotation", c.rotation),
         )
     })?;
-    let task = crate::generate_cmd::load_task(&c.task)?;
+    let task = super::generate::load_task(&c.task)?;
     let rig = builtin_rig(&task.robot).map_err(user)?;
     let camera = c
         .camera
@@ -828,7 +828,7 @@ pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
         let mut out = Vec::new();
         for (e, cond) in conditions.iter().enumerate() {
             if r2rgen::interrupt::requested() {
-                return Err(crate::interrupted());
+                return Err(super::interrupted());
             }
             let base = dock * nalgebra::Translation3::new(0.0, cond.base_y_m, 0.0);
             // a condition the sim cannot set up (the base in the table, an
@@ -842,7 +842,7 @@ pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
                     .last()
                     .is_some_and(|t| t.reason.starts_with("stop requested: interrupted"))
             {
-                return Err(crate::interrupted());
+                return Err(super::interrupted());
             }
             bar.inc(1);
             out.push(ep);

@@ -15,7 +15,7 @@ use r2rgen::robot::builtin_rig;
 use r2rgen::sim::task::TaskSpec;
 use r2rgen::source::Bundle;
 
-use crate::{print_json, user};
+use super::{print_json, user};
 
 /// `r2rgen generate` arguments.
 #[derive(Args)]
@@ -105,7 +105,7 @@ pub fn merge(args: &MergeArgs) -> anyhow::Result<()> {
         }
     })
     .map_err(|e| match e {
-        MergeError::Interrupted => crate::interrupted(),
+        MergeError::Interrupted => super::interrupted(),
         e if e.is_user_error() => user(e),
         e => e.into(),
     })?;
@@ -275,7 +275,7 @@ fn cli_error(e: r2rgen::generate::GenerateError) -> anyhow::Error {
     use r2rgen::generate::GenerateError;
     match e {
         GenerateError::Zarr(z) if z.is_user_error() => user(z),
-        GenerateError::Interrupted => crate::interrupted(),
+        GenerateError::Interrupted => super::interrupted(),
         e => e.into(),
     }
 }

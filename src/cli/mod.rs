@@ -1,0 +1,70 @@
+//! The command line's subcommands, one file per command group, and what
+//! they share: the user-error and interrupt exit codes, JSON output.
+
+pub mod deploy;
+pub mod generate;
+pub mod inspect;
+pub mod policy;
+pub mod robot;
+pub mod sim;
+
+use serde::Serialize;
+
+/// An error the user can fix (bad argument or file): exit code 2.
+#[derive(Debug)]
+pub struct UserError(anyhow::Error);
+
+impl std::fmt::Display for UserError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:#}", self.0)
+    }
+}
+impl std::error::Error for UserError {}
+
+pub fn user<E: Into<anyhow::Error>>(e: E) -> anyhow::Error {
+    anyhow::Error::new(UserError(e.into()))
+}
+
+/// Work stopped by Ctrl-C or SIGTERM: exit code 130.
+#[derive(Debug)]
+pub struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "interrupted; the partial output was removed")
+    }
+}
+impl std::error::Error for Interrupted {}
+
+pub fn interrupted() -> anyhow::Error {
+    anyhow::Error::new(Interrupted)
+}
+
+/// Ctrl-C / SIGTERM: the first asks running work to stop (it removes what
+/// it half-wrote and exits 130); a second one exits at once.
+pub fn install_interrupt_handler() {
+    let result = ctrlc::set_handler(|| {
+        if r2rgen::interrupt::requested() {
+            eprintln!("interrupted again: exiting now");
+            std::process::exit(130);
+        }
+        eprintln!("interrupt: stopping after the current demos (again to exit at once) ...");
+        r2rgen::interrupt::request();
+    });
+    if let Err(e) = result {
+        tracing::warn!("no Ctrl-C handler: {e}");
+    }
+}
+
+/// Pretty JSON on stdout; a closed pipe (`| head`) is not an error.
+pub fn print_json<T: Serialize>(v: &T) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let r = serde_json::to_writer_pretty(&mut out, v)
+        .map_err(std::io::Error::from)
+        .and_then(|()| writeln!(out));
+    match r {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        other => Ok(other?),
+    }
+}

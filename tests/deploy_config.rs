@@ -332,3 +332,71 @@ fn eval_policy_runs_the_grid_and_counts_every_condition() {
         assert_eq!(code, 2, "{bad:?}: {err}");
     }
 }
+
+/// A copy of `models/NAME` whose policy.json gets `edit`.
+fn model_copy(name: &str, dir: &Path, edit: impl FnOnce(&mut serde_json::Value)) -> String {
+    std::fs::create_dir_all(dir).unwrap();
+    for e in std::fs::read_dir(root().join("models").join(name)).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), dir.join(e.file_name())).unwrap();
+    }
+    let path = dir.join("policy.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    edit(&mut v);
+    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    dir.to_str().unwrap().to_string()
+}
+
+#[test]
+fn the_rows_rotation_comes_from_the_model_and_a_different_one_is_refused() {
+    // the expert's rows: rotvec_home, recorded resolved in the run's config
+    let (code, out, err) = r2rgen(&["deploy", "--episodes", "1", "--max-ticks", "2"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["config"]["rotation"], "rotvec_home", "{out}");
+    let tmp = tempfile::tempdir().unwrap();
+    // a rotation whose per-arm width does not divide the rows: refused on load
+    let m = model_copy("tiny_ur5e", &tmp.path().join("rot6d"), |v| {
+        v["rotation"] = "rot6d".into();
+    });
+    let (code, _, err) = r2rgen(&["deploy", "--policy", &m, "--episodes", "1"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("policy.json") && err.contains("rotation") && err.contains("rot6d"),
+        "{err}"
+    );
+    // the model says rotvec_home: asking for quat rows is refused, naming both
+    let m = model_copy("tiny_ur5e", &tmp.path().join("rotvec"), |v| {
+        v["rotation"] = "rotvec_home".into();
+    });
+    let (code, _, err) = r2rgen(&["deploy", "--policy", &m, "--rotation", "quat"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("rotation") && err.contains("quat") && err.contains("trained on rotvec_home"),
+        "{err}"
+    );
+    // unset: the model's, through the loop (needs onnxruntime)
+    let plain = root().join("models/tiny_ur5e");
+    for model in [m.as_str(), plain.to_str().unwrap()] {
+        let (code, out, err) = r2rgen(&[
+            "deploy",
+            "--policy",
+            model,
+            "--episodes",
+            "1",
+            "--max-ticks",
+            "3",
+        ]);
+        if code == 1
+            && err.contains("onnxruntime")
+            && std::env::var_os("R2RGEN_REQUIRE_ORT").is_none()
+        {
+            eprintln!("SKIPPED the model half: no onnxruntime ({err})");
+            return;
+        }
+        assert_eq!(code, 0, "{model}: {err}");
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        assert_eq!(v["config"]["rotation"], "rotvec_home", "{model}: {out}");
+    }
+}

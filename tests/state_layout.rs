@@ -264,3 +264,28 @@ fn rotation_names_parse_to_their_layouts_and_match_the_serde_names() {
     }
     assert_eq!(Rotation::default(), Rotation::RotvecHome);
 }
+
+#[test]
+fn a_row_width_names_its_rotation_for_a_given_number_of_arms() {
+    // xyz 3 + rotation + gripper width 1 per arm
+    for (width, arms, want) in [
+        (7, 1, Some(Rotation::RotvecHome)),
+        (10, 1, Some(Rotation::Rot6d)),
+        (8, 1, Some(Rotation::Quat)),
+        (14, 2, Some(Rotation::RotvecHome)),
+        (20, 2, Some(Rotation::Rot6d)),
+        (16, 2, Some(Rotation::Quat)),
+        (7, 2, None),
+        (9, 1, None),
+        (32, 1, None),
+    ] {
+        assert_eq!(
+            Rotation::of_row_width(width, arms),
+            want,
+            "{width} wide, {arms} arms"
+        );
+    }
+    for r in Rotation::ALL {
+        assert_eq!(Rotation::parse(r.name()), Some(r));
+    }
+}

@@ -525,6 +525,8 @@ def export(sd, c, out, args, label):
         "normalizer": norm,
         "preprocess": {"near_m": args.near, "far_m": args.far, "voxel_m": 0.005, "num_points": n},
     }
+    if args.rotation:
+        spec["rotation"] = args.rotation
     # reference: raw inputs through PyTorch eager (unsplit encoder), DDIM, unnormalize
     g = torch.Generator().manual_seed(args.seed + 1)
     lo = np.array(norm["agent_pos"]["offset"])
@@ -630,9 +632,22 @@ def main():
     ap.add_argument("--n-groups", type=int, default=8)
     ap.add_argument("--train-steps", type=int, default=50)
     ap.add_argument("--inference-steps", type=int, default=10)
+    ap.add_argument("--rotation", choices=["rotvec_home", "rot6d", "quat"],
+                    help="the rotation representation of the rows it was trained on (the dataset's report.json "
+                    "rotation); written to policy.json, where deploy reads it (unset: deploy infers it from the row width)")
+    ap.add_argument("--dataset", type=pathlib.Path,
+                    help="the training dataset (.zarr) whose report.json gives --rotation")
     ap.add_argument("--near", type=float, default=0.5, help="live preprocessing near crop (m); femto_bolt_nfov: 0.5")
     ap.add_argument("--far", type=float, default=2.0, help="live preprocessing far crop (m); femto_bolt_nfov: 2.0")
     args = ap.parse_args()
+    if args.dataset:
+        try:
+            rot = json.loads((args.dataset / "report.json").read_text())["rotation"]
+        except (OSError, KeyError, ValueError) as e:
+            sys.exit(f"{args.dataset}/report.json: no rotation ({e})")
+        if args.rotation and args.rotation != rot:
+            sys.exit(f"--rotation {args.rotation}, but {args.dataset} was written with {rot}")
+        args.rotation = rot
     if args.checkpoint:
         sd, cfg = load_checkpoint(args.checkpoint)
         label = f"checkpoint {args.checkpoint.name}"

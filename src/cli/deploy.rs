@@ -13,7 +13,7 @@ use r2rgen::camera::CameraAwareProcessor;
 use r2rgen::dataset::{Rotation, StateLayout};
 use r2rgen::drivers::sim::SimBackend;
 use r2rgen::drivers::{Clock, VirtualClock, WallClock};
-use r2rgen::policy::{LoadOptions, Policy, PolicyError};
+use r2rgen::policy::{LoadOptions, Policy, PolicyError, PolicySpec};
 use r2rgen::robot::builtin_rig;
 use r2rgen::runtime::config::{ClockKind, DeployConfig, MergeKind};
 use r2rgen::runtime::expert::ExpertPolicy;
@@ -103,7 +103,7 @@ fn apply_flags(c: &mut DeployConfig, a: &DeployArgs) -> anyhow::Result<()> {
         c.policy = v.clone();
     }
     if let Some(v) = &a.rotation {
-        c.rotation = v.clone();
+        c.rotation = Some(v.clone());
     }
     if let Some(v) = a.threads {
         c.threads = v;
@@ -182,7 +182,11 @@ pub fn bench_deploy(a: &DeployArgs) -> anyhow::Result<()> {
             .iter()
             .map(|e| {
                 let p = f(&e.outcome);
-                format!("{:.3} / {:.3} / {:.3}", p.p50, p.p99, p.max)
+                if p.n == 0 {
+                    "no sample".to_string()
+                } else {
+                    format!("{:.3} / {:.3} / {:.3}", p.p50, p.p99, p.max)
+                }
             })
             .collect()
     };
@@ -269,6 +273,61 @@ struct Plan {
     rotation: Rotation,
 }
 
+/// The rows' rotation representation: the config's or flag's when given
+/// (checked against the model's `policy.json` `rotation`), else the
+/// model's, else the one representation whose width for `arms` arms is the
+/// model's `state_dim`; `rotvec_home` for the expert.
+fn resolve_rotation(
+    c: &DeployConfig,
+    model: Option<&Path>,
+    arms: usize,
+    at: &dyn Fn(&str, String) -> anyhow::Error,
+) -> anyhow::Result<Rotation> {
+    let given = c
+        .rotation
+        .as_deref()
+        .map(|r| {
+            Rotation::parse(r).ok_or_else(|| {
+                at(
+                    "rotation",
+                    format!("{r}: expected rotvec_home, rot6d or quat"),
+                )
+            })
+        })
+        .transpose()?;
+    let Some(dir) = model else {
+        return Ok(given.unwrap_or_default());
+    };
+    let spec = PolicySpec::load(dir).map_err(user)?;
+    match (given, spec.rotation) {
+        (Some(g), Some(m)) if g != m => Err(at(
+            "rotation",
+            format!(
+                "{}, but {} was trained on {} rows (its policy.json rotation)",
+                g.name(),
+                dir.display(),
+                m.name()
+            ),
+        )),
+        (Some(g), _) => Ok(g),
+        (None, Some(m)) => Ok(m),
+        (None, None) => Rotation::of_row_width(spec.state_dim, arms).ok_or_else(|| {
+            at(
+                "rotation",
+                format!(
+                    "unset, and {}'s state rows are {} wide: no representation gives that for {arms} arm(s) \
+                     (rotvec_home {}, rot6d {}, quat {})",
+                    dir.display(),
+                    spec.state_dim,
+                    arms * 7,
+                    arms * 10,
+                    arms * 8
+                ),
+            )
+        }),
+    }
+}
+
 /// Checks `c` (read from `path`) into a plan.
 fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
     let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
@@ -302,13 +361,11 @@ fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
     if c.chunk == 0 || c.chunk > 64 {
         return Err(at("chunk", format!("{}: need 1 to 64", c.chunk)));
     }
-    let rotation = Rotation::parse(&c.rotation).ok_or_else(|| {
-        at(
-            "rotation",
-            format!("{}: expected rotvec_home, rot6d or quat", c.rotation),
-        )
-    })?;
     let task = super::generate::load_task(&c.task)?;
+    let arms = builtin_rig(&task.robot).map_err(user)?.arms.len();
+    let rotation = resolve_rotation(&c, model.as_deref(), arms, &at)?;
+    let mut c = c;
+    c.rotation = Some(rotation.name().to_string());
     if let Some(r) = &c.rig
         && *r != task.robot
     {
@@ -508,25 +565,25 @@ fn print_episode(e: usize, success: bool, out: &EpisodeOutcome) {
         out.commands
     );
     let t = &out.timings;
+    let p = |p: &Percentiles, digits: usize| {
+        if p.n == 0 {
+            "-".to_string()
+        } else {
+            format!("{:.digits$}/{:.digits$}", p.p50, p.p99)
+        }
+    };
     eprintln!(
-        "  compute ms p50/p99: capture {:.2}/{:.2}, processing {:.2}/{:.2}, observe {:.2}/{:.2}, predict {:.2}/{:.2}, servo period {:.3}/{:.3}",
-        t.capture_ms.p50,
-        t.capture_ms.p99,
-        t.processing_ms.p50,
-        t.processing_ms.p99,
-        t.observe_ms.p50,
-        t.observe_ms.p99,
-        t.predict_ms.p50,
-        t.predict_ms.p99,
-        t.servo_ms.p50,
-        t.servo_ms.p99
+        "  compute ms p50/p99: capture {}, processing {}, observe {}, predict {}, servo period {}",
+        p(&t.capture_ms, 2),
+        p(&t.processing_ms, 2),
+        p(&t.observe_ms, 2),
+        p(&t.predict_ms, 2),
+        p(&t.servo_ms, 3),
     );
     eprintln!(
-        "  loop-clock ms p50/p99: observation to chunk {:.1}/{:.1}, frame to first command {:.1}/{:.1}; {} late servo periods",
-        t.inference_ms.p50,
-        t.inference_ms.p99,
-        t.obs_to_command_ms.p50,
-        t.obs_to_command_ms.p99,
+        "  loop-clock ms p50/p99: observation to chunk {}, frame to first command {}; {} late servo periods",
+        p(&t.inference_ms, 1),
+        p(&t.obs_to_command_ms, 1),
         out.overruns
     );
 }
@@ -581,12 +638,15 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
     }
     let path = file.to_path_buf();
     let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
-    let rotation = Rotation::parse(&c.rotation).ok_or_else(|| {
-        at(
-            "config.rotation",
-            format!("{} is not a rotation", c.rotation),
-        )
-    })?;
+    let rotation = c
+        .rotation
+        .as_deref()
+        .map(|r| {
+            Rotation::parse(r)
+                .ok_or_else(|| at("config.rotation", format!("{r} is not a rotation")))
+        })
+        .transpose()?
+        .ok_or_else(|| at("config.rotation", "missing".into()))?;
     let task = super::generate::load_task(&c.task)?;
     let rig = builtin_rig(&task.robot).map_err(user)?;
     let camera = c

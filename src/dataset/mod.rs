@@ -61,6 +61,31 @@ impl Rotation {
         }
     }
 
+    /// The name [`Rotation::parse`] reads (`rotvec_home`, `rot6d`, `quat`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Rotation::RotvecHome => "rotvec_home",
+            Rotation::Rot6d => "rot6d",
+            Rotation::Quat => "quat",
+        }
+    }
+
+    /// Every representation, in the order of [`Rotation::parse`]'s names.
+    pub const ALL: [Rotation; 3] = [Rotation::RotvecHome, Rotation::Rot6d, Rotation::Quat];
+
+    /// The representation whose rows are `width` numbers wide for `arms`
+    /// arms (position 3 + rotation + gripper 1 per arm), if exactly one is.
+    pub fn of_row_width(width: usize, arms: usize) -> Option<Self> {
+        let mut fits = Self::ALL
+            .into_iter()
+            .filter(|r| arms * (4 + r.dims()) == width);
+        let first = fits.next();
+        match fits.next() {
+            None => first,
+            Some(_) => None,
+        }
+    }
+
     /// Parses `rotvec_home`, `rot6d` or `quat`.
     pub fn parse(s: &str) -> Option<Self> {
         match s {

@@ -155,6 +155,12 @@ pub struct PolicySpec {
     /// Reduced-precision UNets by name (`int8`), optional.
     #[serde(default)]
     pub reduced: std::collections::BTreeMap<String, ReducedSpec>,
+    /// The rotation representation of the state and action rows the policy
+    /// was trained on (the dataset's `report.json` `rotation`), when the
+    /// exporter was told it; `deploy` builds its rows with it. Absent: the
+    /// one representation whose row width is `state_dim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotation: Option<crate::dataset::Rotation>,
 }
 
 fn bad(path: &Path, field: &str, why: impl Into<String>) -> PolicyError {
@@ -228,6 +234,24 @@ impl PolicySpec {
         ] {
             if v == 0 {
                 return Err(bad(path, field, "must be positive"));
+            }
+        }
+        if let Some(r) = self.rotation {
+            let per_arm = 4 + r.dims();
+            for (field, width) in [
+                ("state_dim", self.state_dim),
+                ("action_dim", self.action_dim),
+            ] {
+                if width % per_arm != 0 {
+                    return Err(bad(
+                        path,
+                        "rotation",
+                        format!(
+                            "{}: rows are {per_arm} numbers per arm (xyz, rotation, width), {field} {width} is no whole number of arms",
+                            r.name()
+                        ),
+                    ));
+                }
             }
         }
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon {

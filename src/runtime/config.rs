@@ -162,8 +162,10 @@ pub struct DeployConfig {
     pub episodes: usize,
     /// Seed of layouts, sensor noise and the policy's sampler.
     pub seed: u64,
-    /// Rotation representation of the rows (`rotvec_home`, `rot6d`, `quat`).
-    pub rotation: String,
+    /// Rotation representation of the rows (`rotvec_home`, `rot6d`, `quat`);
+    /// unset: the model's (policy.json `rotation`, else the one whose row
+    /// width is its `state_dim`), `rotvec_home` for the expert.
+    pub rotation: Option<String>,
     /// Rows per expert chunk (Ta).
     pub chunk: usize,
     /// Intra-op threads of an iDP3 model.
@@ -188,7 +190,7 @@ impl Default for DeployConfig {
             clock: ClockKind::Virtual,
             episodes: 3,
             seed: 0,
-            rotation: "rotvec_home".into(),
+            rotation: None,
             chunk: 8,
             threads: 2,
             servo_hz: None,

@@ -43,6 +43,19 @@ impl Idp3Policy {
                 ),
             });
         }
+        if let Some(r) = s.rotation
+            && r != layout.rotation
+        {
+            return Err(RuntimeError::Config {
+                field: "rotation",
+                why: format!(
+                    "{}: trained on {} rows (policy.json rotation), the loop builds {} rows",
+                    policy.dir().display(),
+                    r.name(),
+                    layout.rotation.name()
+                ),
+            });
+        }
         let chunk = vec![0.0; s.n_action_steps * s.action_dim];
         Ok(Self {
             policy,

@@ -218,12 +218,6 @@ impl<'a> Pipeline<'a> {
                 rc.name, rc.profile.name
             )));
         }
-        let home = src
-            .rig
-            .arms
-            .iter()
-            .map(|a| a.home_base_from_ee().rotation)
-            .collect();
         let mut processing = profile.processing();
         if let Some(f) = opts.fill {
             processing.fill = f;
@@ -260,10 +254,7 @@ impl<'a> Pipeline<'a> {
             robot,
             spacing_m,
             env_spacing_m,
-            layout: StateLayout {
-                rotation: opts.rotation,
-                home,
-            },
+            layout: StateLayout::for_rig(&src.rig, opts.rotation),
             opts,
         })
     }

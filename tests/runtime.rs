@@ -14,7 +14,7 @@ use r2rgen::robot::{Rig, builtin_rig};
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::{
     ChunkPolicy, DeployLoop, EpisodeOutcome, LoopConfig, LoopState, Merge, Observation,
-    RuntimeError, StopHandle, homes,
+    RuntimeError, StopHandle,
 };
 use r2rgen::sim::task::TaskSpec;
 
@@ -304,10 +304,7 @@ fn run_loop_on<'a, C: Clock + Clone + 'static>(
         inner: robot,
         sent: Vec::new(),
     };
-    let layout = StateLayout {
-        rotation: Rotation::RotvecHome,
-        home: homes(&s.rig),
-    };
+    let layout = StateLayout::for_rig(&s.rig, Rotation::RotvecHome);
     let profile = s
         .rig
         .cameras
@@ -1043,10 +1040,7 @@ fn a_deployment_log_replays_through_the_loop_to_the_same_commands() {
         let processing = profile.processing();
         let points = processing.points;
         let processor = CameraAwareProcessor::new(profile.intrinsics, processing).unwrap();
-        let layout = StateLayout {
-            rotation: Rotation::RotvecHome,
-            home: homes(&s.rig),
-        };
+        let layout = StateLayout::for_rig(&s.rig, Rotation::RotvecHome);
         let mut lp = DeployLoop::new(cfg, &s.rig, layout, processor, points);
         let mut policy = ReplayPolicy::new(rec.clone(), 5.0);
         let mut clock = clock;
@@ -1112,10 +1106,7 @@ fn the_runtime_builder_owns_boxed_drivers_and_names_what_is_missing() {
         let (cam, robot, probe) = b.build(clock.clone()).unwrap();
         (cam, robot, probe, clock)
     };
-    let layout = StateLayout {
-        rotation: Rotation::RotvecHome,
-        home: homes(&s.rig),
-    };
+    let layout = StateLayout::for_rig(&s.rig, Rotation::RotvecHome);
     assert_eq!(missing(Runtime::builder(s.rig.clone(), "nope")), "camera");
     let (cam, robot, _, _) = sim();
     assert_eq!(
@@ -1153,4 +1144,154 @@ fn the_runtime_builder_owns_boxed_drivers_and_names_what_is_missing() {
         "{:?}",
         again.transitions
     );
+}
+
+/// A policy that keeps every state row it is shown (and answers as `inner`).
+struct SeesRows {
+    inner: Box<dyn ChunkPolicy>,
+    seen: Vec<(usize, Vec<f32>)>,
+}
+
+impl ChunkPolicy for SeesRows {
+    fn name(&self) -> &str {
+        "sees-rows"
+    }
+    fn observe(&mut self, obs: &Observation<'_>) -> Result<(), RuntimeError> {
+        self.seen.push((obs.tick, obs.state.to_vec()));
+        self.inner.observe(obs)
+    }
+    fn predict(&mut self, rows: &mut Vec<Vec<f32>>) -> Result<(), RuntimeError> {
+        self.inner.predict(rows)
+    }
+    fn done(&self) -> bool {
+        self.inner.done()
+    }
+}
+
+/// A robot driver that keeps every state it reports.
+struct ReportsStates<R> {
+    inner: R,
+    states: Vec<r2rgen::drivers::RobotState>,
+}
+
+impl<R: RobotDriver> RobotDriver for ReportsStates<R> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn servo_hz(&self) -> f64 {
+        self.inner.servo_hz()
+    }
+    fn lifecycle(&self) -> r2rgen::drivers::Lifecycle {
+        self.inner.lifecycle()
+    }
+    fn connect(&mut self) -> Result<(), DriverError> {
+        self.inner.connect()
+    }
+    fn activate(&mut self) -> Result<(), DriverError> {
+        self.inner.activate()
+    }
+    fn state(&mut self) -> Result<r2rgen::drivers::RobotState, DriverError> {
+        let s = self.inner.state()?;
+        self.states.push(s.clone());
+        Ok(s)
+    }
+    fn command(&mut self, arms: &[ArmCommand]) -> Result<(), DriverError> {
+        self.inner.command(arms)
+    }
+    fn stop(&mut self) -> Result<(), DriverError> {
+        self.inner.stop()
+    }
+    fn deactivate(&mut self) -> Result<(), DriverError> {
+        self.inner.deactivate()
+    }
+}
+
+/// The rows the policy is shown in the loop are, bit for bit, the rows the
+/// dataset stores for the same measured states: a sim episode's states go
+/// through the dataset writer (its layout for the rig and rotation, the
+/// zarr writer, read back) and through the loop (driver state → the
+/// observation), on both rigs and in every rotation representation.
+#[test]
+fn the_rows_the_policy_sees_are_the_datasets_rows_bit_for_bit() {
+    use r2rgen::dataset::ZarrWriter;
+    use r2rgen::dataset::zarr::{Codec, DatasetReader};
+    let tmp = tempfile::tempdir().unwrap();
+    for task in ["place_bottle", "grasp_box"] {
+        let s = setup(task);
+        for rotation in Rotation::ALL {
+            let mut clock = VirtualClock::default();
+            let servo = if s.rig.name.contains("piper") {
+                200.0
+            } else {
+                500.0
+            };
+            let b = SimBackend::new(
+                s.task.clone(),
+                s.rig.clone(),
+                s.task.sample_layout(7).unwrap(),
+                &s.camera,
+                servo,
+            );
+            let (mut cam, robot, probe) = b.build(clock.clone()).unwrap();
+            let mut robot = ReportsStates {
+                inner: robot,
+                states: Vec::new(),
+            };
+            let layout = StateLayout::for_rig(&s.rig, rotation);
+            let profile = s.rig.cameras[s.rig.camera_index(&s.camera).unwrap()]
+                .profile
+                .clone();
+            let processing = profile.processing();
+            let points = processing.points;
+            let processor = CameraAwareProcessor::new(profile.intrinsics, processing).unwrap();
+            let mut policy = SeesRows {
+                inner: Box::new(ExpertPolicy::new(&probe, &layout, 8).unwrap()),
+                seen: Vec::new(),
+            };
+            let mut cfg = config(&s.rig, 0.15, true);
+            cfg.max_ticks = 25;
+            let mut lp = DeployLoop::new(cfg, &s.rig, layout, processor, points);
+            lp.run_logged(&mut cam, &mut robot, &mut policy, &mut clock, None)
+                .unwrap();
+            let what = format!("{task} {rotation:?}");
+            assert!(
+                policy.seen.len() >= 20,
+                "{what}: {} observations",
+                policy.seen.len()
+            );
+            // the dataset side: the state read at each observed tick (the
+            // first state is read before tick 0), written and read back
+            let layout = StateLayout::for_rig(&s.rig, rotation);
+            let d = layout.dims();
+            let mut state = Vec::new();
+            for (tick, _) in &policy.seen {
+                let m = &robot.states[tick + 1];
+                for (k, a) in m.arms.iter().enumerate() {
+                    layout.push_arm(k, &a.base_from_ee, a.gripper_width, &mut state);
+                }
+            }
+            let frames = policy.seen.len();
+            let out = tmp.path().join(format!("{task}_{rotation:?}.zarr"));
+            let mut w = ZarrWriter::create(&out, points, d, Codec::default(), false).unwrap();
+            w.push_episode(frames, &vec![1.0; frames * points * 6], &state, &state)
+                .unwrap();
+            w.finish(&[]).unwrap();
+            let stored = DatasetReader::open(&out).unwrap().episode(0).unwrap().state;
+            assert_eq!(stored.len(), frames * d, "{what}");
+            let moved = policy.seen.first().map(|r| &r.1) != policy.seen.last().map(|r| &r.1);
+            assert!(
+                moved,
+                "{what}: the arm never moved, the comparison would be weak"
+            );
+            for (f, (tick, row)) in policy.seen.iter().enumerate() {
+                let want = &stored[f * d..(f + 1) * d];
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(row),
+                    bits(want),
+                    "{what}: tick {tick}: loop {row:?}, dataset {want:?}"
+                );
+            }
+        }
+    }
 }

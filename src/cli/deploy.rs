@@ -19,7 +19,7 @@ use r2rgen::runtime::config::{ClockKind, DeployConfig, MergeKind};
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::idp3::Idp3Policy;
 use r2rgen::runtime::log::DeployLog;
-use r2rgen::runtime::{ChunkPolicy, DeployLoop, EpisodeOutcome, Percentiles, StopHandle, homes};
+use r2rgen::runtime::{ChunkPolicy, DeployLoop, EpisodeOutcome, Percentiles, StopHandle};
 
 use super::{print_json, user};
 
@@ -492,10 +492,7 @@ fn one_episode(
             (Box::new(clock), drivers)
         }
     };
-    let layout = StateLayout {
-        rotation: p.rotation,
-        home: homes(rig),
-    };
+    let layout = StateLayout::for_rig(rig, p.rotation);
     let processing = profile.processing();
     let points = processing.points;
     let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
@@ -669,10 +666,7 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
         config.rate_hz,
         clock.clone(),
     );
-    let layout = StateLayout {
-        rotation,
-        home: homes(&rig),
-    };
+    let layout = StateLayout::for_rig(&rig, rotation);
     let processing = profile.processing();
     let points = processing.points;
     let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;

@@ -201,12 +201,7 @@ fn run(a: &RunArgs) -> anyhow::Result<()> {
             a.rotation
         ))
     })?;
-    let home = rig
-        .arms
-        .iter()
-        .map(|arm| arm.home_base_from_ee().rotation)
-        .collect();
-    let layout = StateLayout { rotation, home };
+    let layout = StateLayout::for_rig(&rig, rotation);
     if layout.dims() != spec.state_dim || layout.dims() != spec.action_dim {
         return Err(user(anyhow!(
             "{}: the {} rig with {} rows has {} columns; the policy wants state {} / action {}",

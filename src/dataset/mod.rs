@@ -107,6 +107,21 @@ pub struct StateLayout {
 }
 
 impl StateLayout {
+    /// The rows of `rig` in `rotation`: every arm in rig order, homed at
+    /// its home configuration's TCP orientation. The one constructor that
+    /// generation (the dataset's rows), `policy run` and the deploy loop
+    /// (the rows the policy sees) all use, so the two sides cannot differ.
+    pub fn for_rig(rig: &crate::robot::Rig, rotation: Rotation) -> Self {
+        Self {
+            rotation,
+            home: rig
+                .arms
+                .iter()
+                .map(|a| a.home_base_from_ee().rotation)
+                .collect(),
+        }
+    }
+
     /// Columns per row.
     pub fn dims(&self) -> usize {
         self.home.len() * (4 + self.rotation.dims())

@@ -18,7 +18,7 @@
 //! # let _ = (stop, outcome); Ok(()) }
 //! ```
 
-use super::{ChunkPolicy, DeployLoop, EpisodeOutcome, LoopConfig, RuntimeError, StopHandle, homes};
+use super::{ChunkPolicy, DeployLoop, EpisodeOutcome, LoopConfig, RuntimeError, StopHandle};
 use crate::camera::CameraAwareProcessor;
 use crate::dataset::{Rotation, StateLayout};
 use crate::drivers::{CameraDriver, Clock, RobotDriver, WallClock};
@@ -163,10 +163,7 @@ impl RuntimeBuilder {
                 why: e.to_string(),
             }
         })?;
-        let layout = StateLayout {
-            rotation: self.rotation,
-            home: homes(&self.rig),
-        };
+        let layout = StateLayout::for_rig(&self.rig, self.rotation);
         let config = self
             .config
             .unwrap_or_else(|| LoopConfig::for_rig(&self.rig));

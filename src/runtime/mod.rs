@@ -49,7 +49,7 @@ use std::collections::VecDeque;
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 
-use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Vector3};
 
 use crate::camera::{CameraAwareProcessor, DepthImage};
 use crate::dataset::StateLayout;
@@ -1588,14 +1588,6 @@ fn cycle(
         obs_to_command_ms: Percentiles::of(&s.obs_to_command),
     };
     Ok(out)
-}
-
-/// The home orientations of a rig's arms (the rows' `rotvec_home` origin).
-pub fn homes(rig: &Rig) -> Vec<UnitQuaternion<f64>> {
-    rig.arms
-        .iter()
-        .map(|a| a.home_base_from_ee().rotation)
-        .collect()
 }
 
 #[cfg(test)]

@@ -529,10 +529,17 @@ fn sim_drivers_refuse_calls_out_of_lifecycle_order() {
 }
 
 fn tiny(name: &str) -> Option<r2rgen::policy::Policy> {
+    tiny_at(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models")
+            .join(name),
+    )
+}
+
+/// The model directory `dir` on onnxruntime, `None` (loudly) without it.
+fn tiny_at(dir: &std::path::Path) -> Option<r2rgen::policy::Policy> {
     use r2rgen::policy::{BackendKind, LoadOptions, Policy, PolicyError, Precision};
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("models")
-        .join(name);
+    let name = dir.display();
     let opts = LoadOptions {
         backend: BackendKind::Ort,
         threads: 2,
@@ -1290,6 +1297,51 @@ fn the_rows_the_policy_sees_are_the_datasets_rows_bit_for_bit() {
                     bits(row),
                     bits(want),
                     "{what}: tick {tick}: loop {row:?}, dataset {want:?}"
+                );
+            }
+        }
+    }
+}
+
+/// A model that says which rows it was trained on (policy.json `rotation`)
+/// is refused by a loop building other rows, naming both, before any
+/// column count is compared.
+#[test]
+fn an_embedded_idp3_policy_refuses_rows_of_another_rotation() {
+    use r2rgen::runtime::idp3::Idp3Policy;
+    let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/tiny_ur5e");
+    let tmp = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), tmp.path().join(e.file_name())).unwrap();
+    }
+    let path = tmp.path().join("policy.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    v["rotation"] = "rotvec_home".into();
+    std::fs::write(&path, v.to_string()).unwrap();
+    let s = setup("place_bottle");
+    let profile = s.rig.cameras[s.rig.camera_index(&s.camera).unwrap()]
+        .profile
+        .clone();
+    let processor = CameraAwareProcessor::new(profile.intrinsics, profile.processing()).unwrap();
+    for (rotation, ok) in [
+        (Rotation::RotvecHome, true),
+        (Rotation::Quat, false),
+        (Rotation::Rot6d, false),
+    ] {
+        let Some(policy) = tiny_at(tmp.path()) else {
+            return;
+        };
+        let layout = StateLayout::for_rig(&s.rig, rotation);
+        match Idp3Policy::new(policy, &layout, &processor, 0) {
+            Ok(_) => assert!(ok, "{rotation:?} rows accepted"),
+            Err(e) => {
+                assert!(!ok, "{rotation:?}: {e}");
+                let e = e.to_string();
+                assert!(
+                    e.contains("trained on rotvec_home") && e.contains(rotation.name()),
+                    "{e}"
                 );
             }
         }

@@ -30,19 +30,6 @@ impl Idp3Policy {
             .check_processor(processor)
             .map_err(|e| RuntimeError::Policy(e.to_string()))?;
         let s = policy.spec();
-        if s.state_dim != layout.dims() || s.action_dim != layout.dims() {
-            return Err(RuntimeError::Config {
-                field: "model",
-                why: format!(
-                    "{}: state {} / action {} columns, the rig's rows have {} ({:?} rotations)",
-                    policy.dir().display(),
-                    s.state_dim,
-                    s.action_dim,
-                    layout.dims(),
-                    layout.rotation
-                ),
-            });
-        }
         if let Some(r) = s.rotation
             && r != layout.rotation
         {
@@ -53,6 +40,19 @@ impl Idp3Policy {
                     policy.dir().display(),
                     r.name(),
                     layout.rotation.name()
+                ),
+            });
+        }
+        if s.state_dim != layout.dims() || s.action_dim != layout.dims() {
+            return Err(RuntimeError::Config {
+                field: "model",
+                why: format!(
+                    "{}: state {} / action {} columns, the rig's rows have {} ({:?} rotations)",
+                    policy.dir().display(),
+                    s.state_dim,
+                    s.action_dim,
+                    layout.dims(),
+                    layout.rotation
                 ),
             });
         }

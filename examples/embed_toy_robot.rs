@@ -10,8 +10,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use r2rgen::camera::{DepthImage, PinholeIntrinsics};
 use r2rgen::drivers::{
-    ArmCommand, ArmState, ArmTarget, CameraDriver, CameraFrame, CameraInfo, Clock, DriverError,
-    Lifecycle, RobotDriver, RobotMode, RobotState, VirtualClock,
+    ArmCommand, ArmTarget, CameraDriver, CameraFrame, CameraInfo, Clock, DriverError, Lifecycle,
+    RobotDriver, RobotMode, RobotState, VirtualClock,
 };
 use r2rgen::robot::{Rig, builtin_rig};
 use r2rgen::runtime::embed::Runtime;
@@ -46,23 +46,16 @@ impl RobotDriver for ToyRobot {
         Ok(())
     }
     fn state(&mut self) -> Result<RobotState, DriverError> {
-        let mut arms = Vec::new();
-        for (k, arm) in self.rig.arms.iter().enumerate() {
-            let base_from_ee = arm.chain.fk(&self.q[k]).map_err(|e| DriverError::Refused {
-                device: "toy robot".into(),
-                why: e.to_string(),
-            })?;
-            arms.push(ArmState {
-                name: arm.name.clone(),
-                q: self.q[k].clone(),
-                base_from_ee,
-                gripper_width: self.width[k],
-            });
-        }
-        Ok(RobotState {
-            stamp_ns: self.clock.now_ns(),
-            arms,
-            mode: RobotMode::Running,
+        RobotState::from_joints(
+            &self.rig,
+            &self.q,
+            &self.width,
+            self.clock.now_ns(),
+            RobotMode::Running,
+        )
+        .map_err(|why| DriverError::Refused {
+            device: "toy robot".into(),
+            why,
         })
     }
     fn command(&mut self, arms: &[ArmCommand]) -> Result<(), DriverError> {

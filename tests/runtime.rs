@@ -545,7 +545,7 @@ fn tiny_at(dir: &std::path::Path) -> Option<r2rgen::policy::Policy> {
         threads: 2,
         precision: Precision::Float32,
     };
-    match Policy::load(&dir, opts) {
+    match Policy::load(dir, opts) {
         Ok(p) => Some(p),
         Err(e @ (PolicyError::OrtLibrary { .. } | PolicyError::Runtime { .. }))
             if std::env::var("R2RGEN_REQUIRE_ORT").as_deref() != Ok("1") =>

@@ -154,6 +154,48 @@ pub struct RobotState {
     pub mode: RobotMode,
 }
 
+impl RobotState {
+    /// The state of `rig` at joints `q` (per arm, chain order, radians) and
+    /// gripper widths `widths` (metres), every `base_from_ee` by the arm's
+    /// forward kinematics: what a driver that measures joints reports.
+    /// Errors name the arm (a wrong joint count, a non-finite joint).
+    pub fn from_joints(
+        rig: &crate::robot::Rig,
+        q: &[Vec<f64>],
+        widths: &[f64],
+        stamp_ns: u64,
+        mode: RobotMode,
+    ) -> Result<Self, String> {
+        if q.len() != rig.arms.len() || widths.len() != rig.arms.len() {
+            return Err(format!(
+                "{} joint vectors and {} widths for the {} arms of {}",
+                q.len(),
+                widths.len(),
+                rig.arms.len(),
+                rig.name
+            ));
+        }
+        let mut arms = Vec::with_capacity(q.len());
+        for ((arm, q), &gripper_width) in rig.arms.iter().zip(q).zip(widths) {
+            let base_from_ee = arm
+                .chain
+                .fk(q)
+                .map_err(|e| format!("arm {}: {e}", arm.name))?;
+            arms.push(ArmState {
+                name: arm.name.clone(),
+                q: q.clone(),
+                base_from_ee,
+                gripper_width,
+            });
+        }
+        Ok(Self {
+            stamp_ns,
+            arms,
+            mode,
+        })
+    }
+}
+
 /// What one arm is commanded to.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ArmTarget {

@@ -20,8 +20,8 @@ use foxglove::Decode;
 use foxglove::messages::RawImage;
 
 use super::{
-    ArmCommand, ArmState, ArmTarget, CameraDriver, CameraFrame, CameraInfo, Clock, DriverError,
-    Lifecycle, RobotDriver, RobotMode, RobotState,
+    ArmCommand, ArmTarget, CameraDriver, CameraFrame, CameraInfo, Clock, DriverError, Lifecycle,
+    RobotDriver, RobotMode, RobotState,
 };
 use crate::camera::{DepthImage, PinholeIntrinsics};
 use crate::geom::Rgb;
@@ -544,28 +544,13 @@ impl RobotDriver for ReplayRobot {
                 self.rig.arms.len()
             )));
         }
-        let mut arms = Vec::with_capacity(st.q.len());
-        for (k, arm) in self.rig.arms.iter().enumerate() {
-            let base_from_ee = arm
-                .chain
-                .fk(&st.q[k])
-                .map_err(|e| self.device(format!("tick {}: arm {}: {e}", st.tick, arm.name)))?;
-            arms.push(ArmState {
-                name: arm.name.clone(),
-                q: st.q[k].clone(),
-                base_from_ee,
-                gripper_width: st.width[k],
-            });
-        }
-        Ok(RobotState {
-            stamp_ns: st.stamp_ns,
-            arms,
-            mode: if s.robot == Lifecycle::Active {
-                RobotMode::Running
-            } else {
-                RobotMode::Idle
-            },
-        })
+        let mode = if s.robot == Lifecycle::Active {
+            RobotMode::Running
+        } else {
+            RobotMode::Idle
+        };
+        RobotState::from_joints(&self.rig, &st.q, &st.width, st.stamp_ns, mode)
+            .map_err(|e| self.device(format!("tick {}: {e}", st.tick)))
     }
 
     fn command(&mut self, arms: &[ArmCommand]) -> Result<(), DriverError> {

@@ -11,8 +11,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use nalgebra::Isometry3;
 
 use super::{
-    ArmCommand, ArmState, ArmTarget, CameraDriver, CameraFrame, CameraInfo, Clock, DriverError,
-    Lifecycle, RobotDriver, RobotMode, RobotState,
+    ArmCommand, ArmTarget, CameraDriver, CameraFrame, CameraInfo, Clock, DriverError, Lifecycle,
+    RobotDriver, RobotMode, RobotState,
 };
 use crate::camera::DepthImage;
 use crate::robot::Rig;
@@ -331,26 +331,16 @@ impl RobotDriver for SimRobot {
             &[Lifecycle::Connected, Lifecycle::Active, Lifecycle::Stopped],
         )?;
         let r = s.episode.robot();
-        let mut arms = Vec::with_capacity(r.rig.arms.len());
-        for (k, arm) in r.rig.arms.iter().enumerate() {
-            arms.push(ArmState {
-                name: arm.name.clone(),
-                q: r.q[k].clone(),
-                base_from_ee: arm.chain.fk(&r.q[k]).map_err(|e| DriverError::Refused {
-                    device: self.1.clone(),
-                    why: e.to_string(),
-                })?,
-                gripper_width: r.width[k],
-            });
-        }
-        Ok(RobotState {
-            stamp_ns: s.clock.now_ns(),
-            arms,
-            mode: if s.robot == Lifecycle::Active {
-                RobotMode::Running
-            } else {
-                RobotMode::Idle
-            },
+        let mode = if s.robot == Lifecycle::Active {
+            RobotMode::Running
+        } else {
+            RobotMode::Idle
+        };
+        RobotState::from_joints(&r.rig, &r.q, &r.width, s.clock.now_ns(), mode).map_err(|why| {
+            DriverError::Refused {
+                device: self.1.clone(),
+                why,
+            }
         })
     }
 

@@ -400,3 +400,61 @@ fn the_rows_rotation_comes_from_the_model_and_a_different_one_is_refused() {
         assert_eq!(v["config"]["rotation"], "rotvec_home", "{model}: {out}");
     }
 }
+
+#[test]
+fn deploy_replays_a_source_bundle_against_its_recorded_actions() {
+    let tmp = tempfile::tempdir().unwrap();
+    let b = tmp.path().join("bundle");
+    let b = b.to_str().unwrap();
+    let (code, _, err) = r2rgen(&["sim", "record", "--replays", "2", "--out", b]);
+    assert_eq!(code, 0, "{err}");
+    // the recorded actions through the loop: every chunk row is the
+    // recorded row of its time (an off-by-one tick would differ: the arm moves)
+    for recording in ["0", "1"] {
+        let (code, out, err) = r2rgen(&["deploy", "--replay", b, "--recording", recording]);
+        assert_eq!(code, 0, "{err}");
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let e = &v["action_errors"];
+        let frames = v["frames"].as_u64().unwrap();
+        assert!(frames > 20, "{out}");
+        assert_eq!(v["outcome"]["ticks"].as_u64(), Some(frames), "{err}");
+        assert!(e["rows"].as_u64().unwrap() >= frames, "{e}");
+        for x in e["max_abs"].as_array().unwrap() {
+            assert_eq!(x.as_f64(), Some(0.0), "{e}");
+        }
+        assert!(
+            v["outcome"]["commands"].as_u64().unwrap() > 100 * (frames - 2),
+            "{err}"
+        );
+        assert_eq!(v["config"]["rotation"], "rotvec_home");
+    }
+    // what a user gets wrong: a recording the bundle lacks, the expert, a broken bundle
+    let (code, _, err) = r2rgen(&["deploy", "--replay", b, "--recording", "5"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("recording 5") && err.contains("bundle"),
+        "{err}"
+    );
+    let (code, _, err) = r2rgen(&["deploy", "--replay", b, "--policy", "expert"]);
+    assert_eq!(code, 2, "{err}");
+    let broken = tmp.path().join("broken");
+    std::fs::create_dir(&broken).unwrap();
+    let (code, _, err) = r2rgen(&["deploy", "--replay", broken.to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("setup.toml"), "{err}");
+    // a model on the human demo's frames: its chunks measured against the
+    // recorded actions (random weights: far from them, but finite)
+    let model = root().join("models/tiny_ur5e");
+    let (code, out, err) = r2rgen(&["deploy", "--replay", b, "--policy", model.to_str().unwrap()]);
+    if code == 1 && err.contains("onnxruntime") && std::env::var_os("R2RGEN_REQUIRE_ORT").is_none()
+    {
+        eprintln!("SKIPPED the model half: no onnxruntime ({err})");
+        return;
+    }
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let e = &v["action_errors"];
+    assert!(e["rows"].as_u64().unwrap() > 0, "{e}");
+    let worst = e["max_position_m"][0].as_f64().unwrap();
+    assert!(worst.is_finite() && worst > 1e-4, "{e}");
+}

@@ -76,9 +76,14 @@ pub struct DeployArgs {
     /// Replay a deployment log (`--log`'s episode_NNNN.mcap) through the
     /// loop: its frames and states, its chunks (or `--policy MODEL` on its
     /// frames), its config (flags override); every command is compared
-    /// with the recorded one; exit 1 when they differ.
-    #[arg(long, value_name = "LOG.mcap")]
+    /// with the recorded one; exit 1 when they differ. Or a source bundle
+    /// (a directory): its frames and states open loop, the policy (a model,
+    /// default its recorded actions) compared with the recorded actions.
+    #[arg(long, value_name = "LOG.mcap|BUNDLE")]
     pub replay: Option<PathBuf>,
+    /// With `--replay BUNDLE`: which of its recordings (0-based).
+    #[arg(long, default_value_t = 0)]
+    pub recording: usize,
 }
 
 /// The config with the flags applied; the path names it in errors.
@@ -158,6 +163,9 @@ fn apply_flags(c: &mut DeployConfig, a: &DeployArgs) -> anyhow::Result<()> {
 /// Runs `r2rgen deploy`: per-episode lines on stderr, JSON on stdout.
 pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
     if let Some(file) = &a.replay {
+        if file.is_dir() {
+            return replay_bundle(a, file);
+        }
         return replay(a, file);
     }
     let (c, task, episodes) = run(a)?;
@@ -606,6 +614,142 @@ fn create_log(
     meta.insert("camera".into(), camera.into());
     log.metadata(&meta)?;
     Ok(log)
+}
+
+/// `r2rgen deploy --replay BUNDLE`: the bundle's frames and measured
+/// states through the loop (open loop: the robot is where the recording
+/// was, whatever is commanded), the policy's chunks against the recorded
+/// actions.
+fn replay_bundle(a: &DeployArgs, dir: &Path) -> anyhow::Result<()> {
+    use r2rgen::drivers::replay::{self, AgainstRecorded, BundleReplay, RecordedActions};
+    use r2rgen::source::bundle::Bundle;
+    let bundle = Bundle::read(dir).map_err(user)?;
+    let (mut c, path) = match &a.config {
+        Some(p) => (DeployConfig::load(p).map_err(user)?, p.clone()),
+        None => (DeployConfig::default(), PathBuf::from("(defaults)")),
+    };
+    c.policy = "recorded".into();
+    if let Some(t) = &bundle.setup.task {
+        c.task = t.clone();
+    }
+    c.rig = Some(bundle.setup.robot.clone());
+    c.camera = Some(bundle.setup.camera.name.clone());
+    apply_flags(&mut c, a)?;
+    if c.policy == "expert" {
+        return Err(user(anyhow!(
+            "--policy expert with a bundle: the expert plans in the sim; give a model directory, or no --policy for the recorded actions"
+        )));
+    }
+    let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
+    let rig = builtin_rig(&bundle.setup.robot)
+        .map_err(|e| user(anyhow!("{}: setup.toml robot: {e}", dir.display())))?;
+    let model = (c.policy != "recorded").then(|| PathBuf::from(&c.policy));
+    if let Some(m) = &model
+        && !m.join("policy.json").is_file()
+    {
+        return Err(at(
+            "policy",
+            format!(
+                "{}: not a model directory (no policy.json in it)",
+                m.display()
+            ),
+        ));
+    }
+    let rotation = resolve_rotation(&c, model.as_deref(), rig.arms.len(), &at)?;
+    c.rotation = Some(rotation.name().to_string());
+    let mut config = c.loop_config(&rig, &path).map_err(user)?;
+    let servo_hz = c.servo_hz(&rig);
+    let replayed = BundleReplay::new(&bundle, dir, a.recording, &rig).map_err(user)?;
+    if (replayed.rate_hz - config.rate_hz).abs() > 1e-9 {
+        return Err(user(anyhow!(
+            "{}: recorded at {} Hz (setup.toml rate_hz), the loop runs at {} Hz (loop.rate_hz of --config)",
+            dir.display(),
+            replayed.rate_hz,
+            config.rate_hz
+        )));
+    }
+    let frames = replayed.recording.frames.len();
+    config.max_ticks = config.max_ticks.min(frames);
+    let layout = StateLayout::for_rig(&rig, rotation);
+    let recorded_rows = replayed.action_rows(&layout);
+    // the recorded stream's own camera: its intrinsics and processing
+    let profile = bundle.setup.camera.profile.clone();
+    let processing = profile.processing();
+    let points = processing.points;
+    let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
+    let inner: Box<dyn ChunkPolicy> = match &model {
+        None => Box::new(RecordedActions::new(recorded_rows.clone(), c.chunk)),
+        Some(m) => {
+            let opts = LoadOptions {
+                threads: c.threads,
+                ..LoadOptions::default()
+            };
+            let p = Policy::load(m, opts).map_err(|e| match e {
+                PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => {
+                    anyhow::Error::new(e)
+                }
+                other => user(other),
+            })?;
+            Box::new(Idp3Policy::new(p, &layout, &processor, c.seed).map_err(user)?)
+        }
+    };
+    let mut policy = AgainstRecorded::new(inner, recorded_rows, &layout);
+    let clock = VirtualClock::default();
+    let rec = std::sync::Arc::new(replayed.recording);
+    let (mut cam, mut robot, _probe) = replay::drivers(
+        rec,
+        &rig,
+        &bundle.setup.camera.name,
+        profile.intrinsics,
+        servo_hz,
+        config.rate_hz,
+        clock.clone(),
+    );
+    let camera = bundle.setup.camera.name.clone();
+    let mut lp = DeployLoop::new(config, &rig, layout, processor, points);
+    let mut log = match &a.log {
+        Some(d) => Some(create_log(&d.join("replay.mcap"), &c, &rig, &camera)?),
+        None => None,
+    };
+    let mut clock = clock;
+    let out = lp.run_logged(&mut cam, &mut robot, &mut policy, &mut clock, log.as_mut())?;
+    let log_path = match log {
+        Some(l) => Some(l.finish()?),
+        None => None,
+    };
+    let e = &policy.errors;
+    let mm = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{:.1}", x * 1e3))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    eprintln!(
+        "replay of bundle {} recording {} ({frames} frames, policy {}): {} chunks, {} rows compared with the recorded actions; TCP position error per arm max [{}] mm, mean [{}] mm; {} servo commands; ended {:?} ({})",
+        dir.display(),
+        a.recording,
+        if model.is_some() {
+            c.policy.as_str()
+        } else {
+            "the recorded actions"
+        },
+        e.chunks,
+        e.rows,
+        mm(&e.max_position_m),
+        mm(&e.mean_position_m),
+        out.commands,
+        out.state,
+        out.transitions.last().map_or("", |t| t.reason.as_str()),
+    );
+    print_json(&serde_json::json!({
+        "replay": dir,
+        "recording": a.recording,
+        "frames": frames,
+        "config": c,
+        "action_errors": e,
+        "log": log_path,
+        "outcome": out,
+    }))
 }
 
 /// `r2rgen deploy --replay LOG.mcap`.

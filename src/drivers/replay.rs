@@ -11,6 +11,11 @@
 //!
 //! Nothing moves: the robot state is the recording's whatever is
 //! commanded, so a replay is only meaningful up to the first difference.
+//!
+//! A source bundle (a human demonstration) replays too ([`BundleReplay`]):
+//! its frames and measured states drive the loop open loop, the policy is
+//! a model or the recorded actions ([`RecordedActions`]), and every chunk
+//! is compared with the recorded action rows ([`AgainstRecorded`]).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -23,7 +28,10 @@ use super::{
     ArmCommand, ArmTarget, CameraDriver, CameraFrame, CameraInfo, Clock, DriverError, Lifecycle,
     RobotDriver, RobotMode, RobotState,
 };
+use nalgebra::Isometry3;
+
 use crate::camera::{DepthImage, PinholeIntrinsics};
+use crate::dataset::StateLayout;
 use crate::geom::Rgb;
 use crate::robot::Rig;
 use crate::runtime::{ChunkPolicy, Observation, RuntimeError};
@@ -675,5 +683,278 @@ impl ChunkPolicy for ReplayPolicy {
 
     fn virtual_latency_s(&mut self) -> Option<f64> {
         self.latency.take()
+    }
+}
+
+/// A source bundle's recording played back: its frames and measured
+/// states as a [`Recording`] (no chunks, commands or events: nothing of a
+/// loop was recorded), and per frame every arm's recorded action.
+#[derive(Debug, Clone)]
+pub struct BundleReplay {
+    /// Frames and states, one per bundle frame, stamped at the bundle's
+    /// rate from 0 on the loop's clock (`seq` = the frame index).
+    pub recording: Recording,
+    /// Per frame, per arm (rig order): the commanded `base_from_ee` (the
+    /// arm's base frame, metres) and gripper width (metres).
+    pub actions: Vec<Vec<(Isometry3<f64>, f64)>>,
+    /// The bundle's frame rate (Hz, setup.toml `rate_hz`).
+    pub rate_hz: f64,
+}
+
+impl BundleReplay {
+    /// Recording `k` of `bundle` (read from `dir`), for `rig`: every frame's
+    /// arms must be the rig's, in its order.
+    pub fn new(
+        bundle: &crate::source::bundle::Bundle,
+        dir: &Path,
+        k: usize,
+        rig: &Rig,
+    ) -> Result<Self, ReplayError> {
+        let err = |what: String| ReplayError {
+            path: dir.to_path_buf(),
+            what,
+        };
+        let rec = bundle.recordings.get(k).ok_or_else(|| {
+            err(format!(
+                "recording {k}: the bundle holds {} (0..{})",
+                bundle.recordings.len(),
+                bundle.recordings.len()
+            ))
+        })?;
+        if rec.frames.is_empty() {
+            return Err(err(format!("recording {k} has no frame")));
+        }
+        let rate_hz = bundle.setup.rate_hz;
+        if !(rate_hz.is_finite() && rate_hz > 0.0) {
+            return Err(err(format!("setup.toml rate_hz {rate_hz}: not a rate")));
+        }
+        let intr = bundle.setup.camera.profile.intrinsics;
+        let tick_ns = 1e9 / rate_hz;
+        let mut frames = Vec::with_capacity(rec.frames.len());
+        let mut states = Vec::with_capacity(rec.frames.len());
+        let mut actions = Vec::with_capacity(rec.frames.len());
+        for (i, f) in rec.frames.iter().enumerate() {
+            let names: Vec<&str> = f.arms.iter().map(|a| a.name.as_str()).collect();
+            let want: Vec<&str> = rig.arms.iter().map(|a| a.name.as_str()).collect();
+            if names != want {
+                return Err(err(format!(
+                    "recording {k} frame {i}: arms {names:?}, rig {} has {want:?}",
+                    rig.name
+                )));
+            }
+            let stamp_ns = (i as f64 * tick_ns).round() as u64;
+            frames.push(RecordedFrame {
+                stamp_ns,
+                depth: DepthImage::Millimetres {
+                    width: intr.width,
+                    height: intr.height,
+                    data: f.depth_mm.clone(),
+                },
+                colour: (!f.colour.is_empty()).then(|| f.colour.clone()),
+            });
+            states.push(RecordedState {
+                tick: i,
+                seq: i as u64,
+                stamp_ns,
+                q: f.arms.iter().map(|a| a.joints.clone()).collect(),
+                width: f.arms.iter().map(|a| a.gripper_width).collect(),
+            });
+            actions.push(
+                f.arms
+                    .iter()
+                    .map(|a| (a.action_base_from_ee, a.action_gripper_width))
+                    .collect(),
+            );
+        }
+        let mut metadata = BTreeMap::new();
+        metadata.insert("source".into(), "bundle".into());
+        metadata.insert("rig".into(), bundle.setup.robot.clone());
+        metadata.insert("camera".into(), bundle.setup.camera.name.clone());
+        Ok(Self {
+            recording: Recording {
+                path: dir.to_path_buf(),
+                metadata,
+                frames,
+                states,
+                chunks: Vec::new(),
+                commands: Vec::new(),
+                events: Vec::new(),
+            },
+            actions,
+            rate_hz,
+        })
+    }
+
+    /// The recorded actions as rows of `layout` (one per frame).
+    pub fn action_rows(&self, layout: &StateLayout) -> Vec<Vec<f32>> {
+        self.actions
+            .iter()
+            .map(|arms| {
+                let mut row = Vec::with_capacity(layout.dims());
+                for (k, (base_from_ee, width)) in arms.iter().enumerate() {
+                    layout.push_arm(k, base_from_ee, *width, &mut row);
+                }
+                row
+            })
+            .collect()
+    }
+}
+
+/// A policy answering with recorded action rows: the chunk for an
+/// observation at tick `t` is rows `t .. t + chunk` (the dataset's
+/// convention: row `t` is the action commanded at frame `t`). Done once a
+/// chunk has reached the last row.
+pub struct RecordedActions {
+    rows: Vec<Vec<f32>>,
+    chunk: usize,
+    tick: usize,
+    issued_to: usize,
+}
+
+impl RecordedActions {
+    /// Over `rows`, `chunk` rows per prediction (at least 1).
+    pub fn new(rows: Vec<Vec<f32>>, chunk: usize) -> Self {
+        Self {
+            rows,
+            chunk: chunk.max(1),
+            tick: 0,
+            issued_to: 0,
+        }
+    }
+}
+
+impl ChunkPolicy for RecordedActions {
+    fn name(&self) -> &str {
+        "recorded actions"
+    }
+
+    fn observe(&mut self, obs: &Observation<'_>) -> Result<(), RuntimeError> {
+        self.tick = obs.tick;
+        Ok(())
+    }
+
+    fn done(&self) -> bool {
+        self.issued_to >= self.rows.len()
+    }
+
+    fn predict(&mut self, rows: &mut Vec<Vec<f32>>) -> Result<(), RuntimeError> {
+        let start = self.tick.min(self.rows.len());
+        let end = (start + self.chunk).min(self.rows.len());
+        rows.extend(self.rows[start..end].iter().cloned());
+        self.issued_to = self.issued_to.max(end);
+        Ok(())
+    }
+}
+
+/// How a policy's chunks compare with recorded action rows: every row `j`
+/// of the chunk predicted at tick `t` against recorded row `t + j` (rows
+/// past the recording are not compared).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct ActionErrors {
+    /// Chunks seen.
+    pub chunks: usize,
+    /// Rows compared.
+    pub rows: usize,
+    /// Per column the largest |predicted − recorded| (the row's units:
+    /// metres, the rotation representation's numbers, metres of width).
+    pub max_abs: Vec<f64>,
+    /// Per column the mean |predicted − recorded|.
+    pub mean_abs: Vec<f64>,
+    /// Per arm the largest TCP position error (metres, Euclidean over the
+    /// arm's xyz columns).
+    pub max_position_m: Vec<f64>,
+    /// Per arm the mean TCP position error (metres).
+    pub mean_position_m: Vec<f64>,
+}
+
+/// A policy whose chunks are compared with recorded rows as they are made
+/// ([`ActionErrors`]); it answers as `inner` does.
+pub struct AgainstRecorded {
+    inner: Box<dyn ChunkPolicy>,
+    recorded: Vec<Vec<f32>>,
+    per_arm: usize,
+    tick: usize,
+    sums: (Vec<f64>, Vec<f64>),
+    /// The comparison so far.
+    pub errors: ActionErrors,
+}
+
+impl AgainstRecorded {
+    /// `inner` against `recorded` rows of `layout`.
+    pub fn new(inner: Box<dyn ChunkPolicy>, recorded: Vec<Vec<f32>>, layout: &StateLayout) -> Self {
+        let d = layout.dims();
+        let arms = layout.home.len();
+        Self {
+            inner,
+            recorded,
+            per_arm: d / arms.max(1),
+            tick: 0,
+            sums: (vec![0.0; d], vec![0.0; arms]),
+            errors: ActionErrors {
+                max_abs: vec![0.0; d],
+                mean_abs: vec![0.0; d],
+                max_position_m: vec![0.0; arms],
+                mean_position_m: vec![0.0; arms],
+                ..ActionErrors::default()
+            },
+        }
+    }
+}
+
+impl ChunkPolicy for AgainstRecorded {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn observe(&mut self, obs: &Observation<'_>) -> Result<(), RuntimeError> {
+        self.tick = obs.tick;
+        self.inner.observe(obs)
+    }
+
+    fn done(&self) -> bool {
+        self.inner.done()
+    }
+
+    fn virtual_latency_s(&mut self) -> Option<f64> {
+        self.inner.virtual_latency_s()
+    }
+
+    fn wants_warm_up(&self) -> bool {
+        self.inner.wants_warm_up()
+    }
+
+    fn warm_up(&mut self, obs: &Observation<'_>) -> Result<usize, RuntimeError> {
+        self.inner.warm_up(obs)
+    }
+
+    fn predict(&mut self, rows: &mut Vec<Vec<f32>>) -> Result<(), RuntimeError> {
+        let first = rows.len();
+        self.inner.predict(rows)?;
+        let e = &mut self.errors;
+        e.chunks += 1;
+        for (j, row) in rows[first..].iter().enumerate() {
+            let Some(want) = self.recorded.get(self.tick + j) else {
+                break;
+            };
+            e.rows += 1;
+            for (c, (p, w)) in row.iter().zip(want).enumerate() {
+                let d = (*p as f64 - *w as f64).abs();
+                e.max_abs[c] = e.max_abs[c].max(d);
+                self.sums.0[c] += d;
+            }
+            for k in 0..e.max_position_m.len() {
+                let at = k * self.per_arm;
+                let sq: f64 = (at..at + 3)
+                    .map(|c| (row[c] as f64 - want[c] as f64).powi(2))
+                    .sum();
+                let d = sq.sqrt();
+                e.max_position_m[k] = e.max_position_m[k].max(d);
+                self.sums.1[k] += d;
+            }
+        }
+        let n = e.rows.max(1) as f64;
+        e.mean_abs = self.sums.0.iter().map(|s| s / n).collect();
+        e.mean_position_m = self.sums.1.iter().map(|s| s / n).collect();
+        Ok(())
     }
 }

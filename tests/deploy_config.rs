@@ -257,6 +257,17 @@ fn deploy_replay_reproduces_a_logged_episode_and_says_when_it_does_not() {
         "--replay",
         wall.join("episode_0000.mcap").to_str().unwrap(),
     ]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    if code == 1 && v["late_observations_recorded"].as_u64() > Some(0) {
+        // the recorded run was starved of CPU (other tests, another job):
+        // a frame handled a tick late cannot be replayed exactly, and the
+        // replay must say so
+        assert!(err.contains("cannot reproduce those ticks"), "{err}");
+        eprintln!(
+            "SKIPPED the real-time replay's exactness: the recording has late frames ({err})"
+        );
+        return;
+    }
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["comparison"]["differing"], 0, "{err}");
@@ -376,10 +387,15 @@ fn the_rows_rotation_comes_from_the_model_and_a_different_one_is_refused() {
         err.contains("rotation") && err.contains("quat") && err.contains("trained on rotvec_home"),
         "{err}"
     );
-    // unset: the model's, through the loop (needs onnxruntime)
+    // unset: the model's, through the loop (needs onnxruntime); given and
+    // the same as the model's: accepted
     let plain = root().join("models/tiny_ur5e");
-    for model in [m.as_str(), plain.to_str().unwrap()] {
-        let (code, out, err) = r2rgen(&[
+    for (model, flag) in [
+        (m.as_str(), None),
+        (m.as_str(), Some("rotvec_home")),
+        (plain.to_str().unwrap(), None),
+    ] {
+        let mut args = vec![
             "deploy",
             "--policy",
             model,
@@ -387,7 +403,11 @@ fn the_rows_rotation_comes_from_the_model_and_a_different_one_is_refused() {
             "1",
             "--max-ticks",
             "3",
-        ]);
+        ];
+        if let Some(r) = flag {
+            args.extend(["--rotation", r]);
+        }
+        let (code, out, err) = r2rgen(&args);
         if code == 1
             && err.contains("onnxruntime")
             && std::env::var_os("R2RGEN_REQUIRE_ORT").is_none()

@@ -690,12 +690,49 @@ fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
     assert!(bytes == again, "one seed, two different logs");
     let mut count = std::collections::BTreeMap::<String, usize>::new();
     let mut last_command = None;
+    let mut timings = Vec::new();
+    let mut latencies = Vec::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         *count.entry(m.channel.topic.clone()).or_default() += 1;
-        if m.channel.topic == "/command" {
-            last_command = Some(serde_json::from_slice::<serde_json::Value>(&m.data).unwrap());
+        let v = || serde_json::from_slice::<serde_json::Value>(&m.data).unwrap();
+        match m.channel.topic.as_str() {
+            "/command" => last_command = Some(v()),
+            "/timing" => timings.push(v()),
+            "/chunk" => latencies.push(v()["latency_ms"].as_f64().unwrap()),
+            _ => {}
         }
+    }
+    // every tick that ran to its end has its figures; on the virtual clock
+    // the compute times are left out (they would differ run to run) and the
+    // loop-clock ones are exact: each frame is the one of its own tick,
+    // taken at the tick's start, every chunk 150 ms after its observation
+    assert!(
+        timings.len() + 1 >= out.ticks && timings.len() <= out.ticks,
+        "{count:?}"
+    );
+    for (k, t) in timings.iter().enumerate() {
+        assert_eq!(t["tick"], k, "{t}");
+        assert!(
+            t["control_ms"].is_null() && t["capture_ms"].is_null(),
+            "{t}"
+        );
+        if let Some(age) = t["frame_age_ms"].as_f64() {
+            assert_eq!(t["observed_tick"], k, "{t}");
+            assert!(age.abs() < 1e-9, "{t}");
+        }
+    }
+    assert!(
+        timings
+            .iter()
+            .filter(|t| t["frame_age_ms"].is_number())
+            .count()
+            + 1
+            >= out.ticks
+    );
+    assert!(!latencies.is_empty());
+    for l in &latencies {
+        assert!((l - 150.0).abs() < 2.0, "chunk latency {l} ms");
     }
     assert_eq!(count["/points"], out.ticks - 1 + 1, "{count:?}");
     assert_eq!(count["/state"], count["/points"]);

@@ -902,11 +902,18 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
             .as_ref()
             .map_or("nothing".to_string(), |r| format!("{} ({})", r.2, r.3)),
     );
+    if !identical && rec.late_observations > 0 {
+        eprintln!(
+            "note: in {} ticks the recorded run handled an earlier tick's frame (perception took longer than a tick: a loaded computer); a replay handles every frame in its own tick, so it cannot reproduce those ticks",
+            rec.late_observations
+        );
+    }
     print_json(&serde_json::json!({
         "replay": file,
         "config": c,
         "comparison": cmp,
         "identical": identical,
+        "late_observations_recorded": rec.late_observations,
         "missing_in_last_tick": tail,
         "recorded_end": recorded_end.map(|r| serde_json::json!({"t_ns": r.0, "to": r.2, "reason": r.3})),
         "log": log_path,

@@ -113,6 +113,13 @@ pub trait CameraDriver: Send {
     fn next_frame(&mut self) -> Result<CameraFrame, DriverError>;
     /// Stops streaming.
     fn stop(&mut self) -> Result<(), DriverError>;
+    /// For a replayed frame `seq`: when (the loop's clock, nanoseconds)
+    /// the recorded run had it processed and in hand. On a virtual clock
+    /// the loop hands a frame over no earlier, so a real-time run's
+    /// decisions replay at their recorded times. A live camera: `None`.
+    fn handled_ns(&self, _seq: u64) -> Option<u64> {
+        None
+    }
 }
 
 /// The robot controller's mode.

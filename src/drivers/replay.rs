@@ -66,6 +66,9 @@ pub struct RecordedState {
     pub seq: u64,
     /// The state's stamp (nanoseconds).
     pub stamp_ns: u64,
+    /// When the loop had the tick's processed frame in hand (nanoseconds;
+    /// `None` in logs that predate the field, and for a bundle).
+    pub handled_ns: Option<u64>,
     /// Joints per arm (radians).
     pub q: Vec<Vec<f64>>,
     /// Gripper width per arm (metres).
@@ -111,6 +114,11 @@ pub struct Recording {
     pub commands: Vec<RecordedCommand>,
     /// The state machine's transitions: `(t_ns, from, to, reason)`.
     pub events: Vec<(u64, String, String, String)>,
+    /// Ticks whose `/timing` says the recorded run handled an earlier
+    /// tick's frame in them (a loaded computer: perception took longer
+    /// than a tick). A replay handles every frame in its own tick, so it
+    /// cannot reproduce those ticks exactly.
+    pub late_observations: usize,
 }
 
 fn field<'a>(
@@ -195,6 +203,7 @@ impl Recording {
             chunks: Vec::new(),
             commands: Vec::new(),
             events: Vec::new(),
+            late_observations: 0,
         };
         let mut counts: BTreeMap<String, usize> = BTreeMap::new();
         let stream = mcap::MessageStream::new_with_options(
@@ -279,6 +288,7 @@ impl Recording {
                         tick: as_u64(&v, "tick", topic, i)? as usize,
                         seq: as_u64(&v, "seq", topic, i)?,
                         stamp_ns: as_u64(&v, "stamp_ns", topic, i)?,
+                        handled_ns: v.get("handled_ns").and_then(|h| h.as_u64()),
                         q: f64_rows(field(&v, "q", topic, i)?, &format!("{what}: q"))?,
                         width: f64s(field(&v, "width", topic, i)?, &format!("{what}: width"))?,
                     });
@@ -303,6 +313,16 @@ impl Recording {
                         q: f64_rows(field(&v, "q", topic, i)?, &format!("{what}: q"))?,
                         width: f64s(field(&v, "width", topic, i)?, &format!("{what}: width"))?,
                     });
+                }
+                "/timing" => {
+                    let v = json()?;
+                    let tick = as_u64(&v, "tick", topic, i)?;
+                    if v.get("observed_tick")
+                        .and_then(|t| t.as_u64())
+                        .is_some_and(|o| o < tick)
+                    {
+                        rec.late_observations += 1;
+                    }
                 }
                 "/event" => {
                     let v = json()?;
@@ -500,6 +520,15 @@ impl CameraDriver for ReplayCamera {
     fn stop(&mut self) -> Result<(), DriverError> {
         lock(&self.shared).camera = Lifecycle::Stopped;
         Ok(())
+    }
+
+    fn handled_ns(&self, seq: u64) -> Option<u64> {
+        let s = lock(&self.shared);
+        s.rec
+            .states
+            .iter()
+            .find(|st| st.seq == seq)
+            .and_then(|st| st.handled_ns)
     }
 }
 
@@ -756,6 +785,7 @@ impl BundleReplay {
                 tick: i,
                 seq: i as u64,
                 stamp_ns,
+                handled_ns: None,
                 q: f.arms.iter().map(|a| a.joints.clone()).collect(),
                 width: f.arms.iter().map(|a| a.gripper_width).collect(),
             });
@@ -779,6 +809,7 @@ impl BundleReplay {
                 chunks: Vec::new(),
                 commands: Vec::new(),
                 events: Vec::new(),
+                late_observations: 0,
             },
             actions,
             rate_hz,

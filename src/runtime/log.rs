@@ -47,8 +47,32 @@ struct Channels {
     tf: u16,
     state: u16,
     chunk: u16,
+    timing: u16,
     command: u16,
     event: u16,
+}
+
+/// One tick's figures on `/timing` (milliseconds). The compute times are
+/// measured on the computer and so differ run to run: on a virtual clock
+/// they are `None`, which keeps one seed's log byte-identical.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct TickTiming {
+    /// The tick.
+    pub tick: usize,
+    /// Its servo periods that started more than one period late (loop clock).
+    pub late_periods: usize,
+    /// The tick whose observation was handled in this one, if any.
+    pub observed_tick: Option<usize>,
+    /// That frame's age at its tick's start (loop clock).
+    pub frame_age_ms: Option<f64>,
+    /// Control-thread compute of the tick (state read and every servo period).
+    pub control_ms: Option<f64>,
+    /// The longest servo period's compute.
+    pub servo_max_ms: Option<f64>,
+    /// Capture (frame and state) of the handled observation.
+    pub capture_ms: Option<f64>,
+    /// Its processing (depth to the policy cloud).
+    pub processing_ms: Option<f64>,
 }
 
 /// An episode's MCAP log being written.
@@ -141,6 +165,7 @@ impl DeployLog {
                 .map_err(e)?,
             state: json(&mut w, "r2rgen.DeployState", "/state").map_err(e)?,
             chunk: json(&mut w, "r2rgen.Chunk", "/chunk").map_err(e)?,
+            timing: json(&mut w, "r2rgen.Timing", "/timing").map_err(e)?,
             command: json(&mut w, "r2rgen.Command", "/command").map_err(e)?,
             event: json(&mut w, "r2rgen.Event", "/event").map_err(e)?,
         };
@@ -252,10 +277,13 @@ impl DeployLog {
         Ok(())
     }
 
-    /// One tick's observation: the processed cloud, the measured TCPs, the state row.
+    /// One tick's observation: the processed cloud, the measured TCPs, the
+    /// state row; `handled_ns` when the loop had it in hand (loop clock).
+    #[allow(clippy::too_many_arguments)]
     pub fn observation(
         &mut self,
         t_ns: u64,
+        handled_ns: u64,
         tick: usize,
         seq: u64,
         cloud: &crate::geom::PointCloud,
@@ -311,6 +339,7 @@ impl DeployLog {
             "tick": tick,
             "seq": seq,
             "stamp_ns": state.stamp_ns,
+            "handled_ns": handled_ns,
             "row": row,
             "q": state.arms.iter().map(|a| a.q.clone()).collect::<Vec<_>>(),
             "width": state.arms.iter().map(|a| a.gripper_width).collect::<Vec<_>>(),
@@ -318,10 +347,23 @@ impl DeployLog {
         self.json(self.ch.state, t_ns, &v)
     }
 
-    /// A prediction made from the observation of `tick`.
-    pub fn chunk(&mut self, t_ns: u64, tick: usize, rows: &[Vec<f32>]) -> Result<(), RuntimeError> {
-        let v = serde_json::json!({ "tick": tick, "rows": rows });
+    /// A prediction made from the observation of `tick`, arriving at
+    /// `t_ns`, `latency_ms` after that observation's time (loop clock).
+    pub fn chunk(
+        &mut self,
+        t_ns: u64,
+        tick: usize,
+        latency_ms: f64,
+        rows: &[Vec<f32>],
+    ) -> Result<(), RuntimeError> {
+        let v = serde_json::json!({ "tick": tick, "latency_ms": latency_ms, "rows": rows });
         self.json(self.ch.chunk, t_ns, &v)
+    }
+
+    /// One tick's figures, logged at its last servo period.
+    pub fn timing(&mut self, t_ns: u64, timing: &TickTiming) -> Result<(), RuntimeError> {
+        let v = serde_json::to_value(timing).map_err(|e| err(&self.partial, e))?;
+        self.json(self.ch.timing, t_ns, &v)
     }
 
     /// One servo period's command as sent.

@@ -564,7 +564,9 @@ enum Perception<'c> {
         camera: &'c mut dyn CameraDriver,
         processor: &'c mut CameraAwareProcessor,
         points: usize,
-        ready: Option<PerceiveResult>,
+        /// Frames processed, in order, each with when it may be handed
+        /// over (a replay's recorded handling time; 0 otherwise).
+        ready: VecDeque<(u64, PerceiveResult)>,
         spare: PointCloud,
     },
     Background {
@@ -585,13 +587,18 @@ impl Perception<'_> {
                 ready,
                 spare,
             } => {
-                *ready = Some(perceive(
+                let r = perceive(
                     &mut **camera,
                     processor,
                     *points,
                     tick,
                     std::mem::take(spare),
-                ));
+                );
+                let at = match &r {
+                    Ok(p) => camera.handled_ns(p.seq).unwrap_or(0),
+                    Err(_) => 0,
+                };
+                ready.push_back((at, r));
                 Ok(())
             }
             Self::Background {
@@ -602,10 +609,15 @@ impl Perception<'_> {
         }
     }
 
-    /// A processed frame, when one is ready.
-    fn poll(&mut self) -> Option<PerceiveResult> {
+    /// A processed frame, when one is ready in the servo period that ends
+    /// at `period_end_ns` (a replayed frame: in the period the recorded
+    /// run handled it in).
+    fn poll(&mut self, period_end_ns: u64) -> Option<PerceiveResult> {
         match self {
-            Self::Inline { ready, .. } => ready.take(),
+            Self::Inline { ready, .. } => match ready.front() {
+                Some((at, _)) if *at < period_end_ns => ready.pop_front().map(|(_, r)| r),
+                _ => None,
+            },
             Self::Background { results, .. } => match results.try_recv() {
                 Ok(r) => Some(r),
                 Err(mpsc::TryRecvError::Empty) => None,
@@ -797,6 +809,94 @@ impl Inference<'_> {
 }
 
 /// One episode's state between servo periods.
+/// One record of the deployment log, owned, so that it can be written on
+/// another thread.
+enum LogRecord {
+    Frame(u64, CameraFrame),
+    Observation {
+        t_ns: u64,
+        handled_ns: u64,
+        tick: usize,
+        seq: u64,
+        cloud: PointCloud,
+        state: RobotState,
+        row: Vec<f32>,
+    },
+    Chunk {
+        t_ns: u64,
+        tick: usize,
+        latency_ms: f64,
+        rows: Vec<Vec<f32>>,
+    },
+    Command {
+        t_ns: u64,
+        q: Vec<Vec<f64>>,
+        widths: Vec<f64>,
+        limited: bool,
+    },
+    Event {
+        t_ns: u64,
+        from: LoopState,
+        to: LoopState,
+        reason: String,
+    },
+    Timing(u64, log::TickTiming),
+}
+
+impl LogRecord {
+    fn write(self, l: &mut log::DeployLog) -> Result<(), RuntimeError> {
+        match self {
+            LogRecord::Frame(t, f) => l.frame(t, &f),
+            LogRecord::Observation {
+                t_ns,
+                handled_ns,
+                tick,
+                seq,
+                cloud,
+                state,
+                row,
+            } => l.observation(t_ns, handled_ns, tick, seq, &cloud, &state, &row),
+            LogRecord::Chunk {
+                t_ns,
+                tick,
+                latency_ms,
+                rows,
+            } => l.chunk(t_ns, tick, latency_ms, &rows),
+            LogRecord::Command {
+                t_ns,
+                q,
+                widths,
+                limited,
+            } => l.command(t_ns, &q, &widths, limited),
+            LogRecord::Event {
+                t_ns,
+                from,
+                to,
+                reason,
+            } => l.event(t_ns, from, to, &reason),
+            LogRecord::Timing(t, timing) => l.timing(t, &timing),
+        }
+    }
+}
+
+/// Records the writer thread may fall behind by (about 8 s of a 500 Hz
+/// arm's commands) before records are dropped, counted, and the episode's
+/// log is reported incomplete.
+const LOG_BACKLOG: usize = 4096;
+
+/// Where a cycle's log records go: written on the control thread (on a
+/// virtual clock: nothing else runs, and the file stays deterministic), or
+/// sent to a writer thread (on the wall clock: compressing a frame takes
+/// milliseconds, and written inline it made one servo period in ten late).
+enum LogSink<'l> {
+    Off,
+    Inline(&'l mut log::DeployLog),
+    Thread {
+        tx: mpsc::SyncSender<LogRecord>,
+        dropped: usize,
+    },
+}
+
 struct Cycle<'l> {
     cfg: LoopConfig,
     n_arms: usize,
@@ -806,7 +906,7 @@ struct Cycle<'l> {
     solvers: Vec<Box<dyn IkSolver + Send + Sync>>,
     state: LoopState,
     transitions: Vec<Transition>,
-    log: Option<&'l mut log::DeployLog>,
+    log: LogSink<'l>,
     /// The first error writing the log (the episode goes on; it is returned at the end).
     log_error: Option<RuntimeError>,
     /// The joints last sent, per arm.
@@ -834,12 +934,27 @@ const END: Flow = Flow::Break(());
 const GO: Flow = Flow::Continue(());
 
 impl Cycle<'_> {
-    fn logged(&mut self, f: impl FnOnce(&mut log::DeployLog) -> Result<(), RuntimeError>) {
-        if let Some(l) = self.log.as_deref_mut()
-            && self.log_error.is_none()
-            && let Err(e) = f(l)
-        {
-            self.log_error = Some(e);
+    /// Logs the record `make` builds (built only when there is a log).
+    fn logged(&mut self, make: impl FnOnce() -> LogRecord) {
+        if self.log_error.is_some() {
+            return;
+        }
+        match &mut self.log {
+            LogSink::Off => {}
+            LogSink::Inline(l) => {
+                if let Err(e) = make().write(l) {
+                    self.log_error = Some(e);
+                }
+            }
+            LogSink::Thread { tx, dropped } => match tx.try_send(make()) {
+                Ok(()) => {}
+                Err(mpsc::TrySendError::Full(_)) => *dropped += 1,
+                Err(mpsc::TrySendError::Disconnected(_)) => {
+                    self.log_error = Some(RuntimeError::Log(
+                        "writer stopped (its error is reported at the end)".into(),
+                    ));
+                }
+            },
         }
     }
 
@@ -850,7 +965,13 @@ impl Cycle<'_> {
         let reason = reason.into();
         tracing::info!(from = ?self.state, to = ?to, %reason, "deploy loop");
         let from = self.state;
-        self.logged(|l| l.event(t_ns, from, to, &reason));
+        let r = reason.clone();
+        self.logged(|| LogRecord::Event {
+            t_ns,
+            from,
+            to,
+            reason: r,
+        });
         self.transitions.push(Transition {
             t_ns,
             from,
@@ -917,7 +1038,13 @@ impl Cycle<'_> {
         self.samples
             .inference
             .push(now_ns.saturating_sub(t_obs) as f64 / 1e6);
-        self.logged(|l| l.chunk(tau, obs_tick, chunk));
+        let latency_ms = tau.saturating_sub(t_obs) as f64 / 1e6;
+        self.logged(|| LogRecord::Chunk {
+            t_ns: tau,
+            tick: obs_tick,
+            latency_ms,
+            rows: chunk.to_vec(),
+        });
         // the first chunk starts at its arrival (the arm does not race to
         // catch up with the time spent waiting for it); that delay is the
         // loop's fixed lag, and every later chunk is spliced at its
@@ -1111,13 +1238,15 @@ impl Cycle<'_> {
                 .push(now_ns.saturating_sub(stamp) as f64 / 1e6);
         }
         let limited = self.out.limited > limited_before;
-        let q_sent = &self.q_sent;
-        let widths: Vec<f64> = cmds.iter().map(|c| c.gripper_width).collect();
-        if let Some(l) = self.log.as_deref_mut()
-            && self.log_error.is_none()
-            && let Err(e) = l.command(tau, q_sent, &widths, limited)
-        {
-            self.log_error = Some(e);
+        if !matches!(self.log, LogSink::Off) {
+            let q = self.q_sent.clone();
+            let widths: Vec<f64> = cmds.iter().map(|c| c.gripper_width).collect();
+            self.logged(|| LogRecord::Command {
+                t_ns: tau,
+                q,
+                widths,
+                limited,
+            });
         }
         GO
     }
@@ -1283,13 +1412,17 @@ impl<'a> DeployLoop<'a> {
                 camera: &mut *camera,
                 processor,
                 points,
-                ready: None,
+                ready: VecDeque::new(),
                 spare: PointCloud::new(),
             };
             let inference = Inference::Inline {
                 policy,
                 latency_ns,
                 pending: None,
+            };
+            let log = match log {
+                Some(l) => LogSink::Inline(l),
+                None => LogSink::Off,
             };
             cycle(&ctx, robot, clock, perception, inference, log, solvers)
         } else {
@@ -1311,9 +1444,37 @@ impl<'a> DeployLoop<'a> {
                     replies,
                     done: false,
                 };
-                // returning drops both channels: the threads end after
-                // the frame or the prediction they may be working on
-                cycle(&ctx, robot, clock, perception, inference, log, solvers)
+                let (sink, writer) = match log {
+                    Some(l) => {
+                        let (tx, rx) = mpsc::sync_channel::<LogRecord>(LOG_BACKLOG);
+                        let writer = s.spawn(move || -> Result<(), RuntimeError> {
+                            let mut first = None;
+                            for r in rx {
+                                if first.is_none()
+                                    && let Err(e) = r.write(l)
+                                {
+                                    first = Some(e);
+                                }
+                            }
+                            first.map_or(Ok(()), Err)
+                        });
+                        (LogSink::Thread { tx, dropped: 0 }, Some(writer))
+                    }
+                    None => (LogSink::Off, None),
+                };
+                // returning drops every channel: the threads end after the
+                // frame or the prediction they may be working on, the log
+                // writer once it has written every record
+                let out = cycle(&ctx, robot, clock, perception, inference, sink, solvers);
+                let written = match writer.map(|w| w.join()) {
+                    None | Some(Ok(Ok(()))) => Ok(()),
+                    Some(Ok(Err(e))) => Err(e),
+                    Some(Err(_)) => Err(RuntimeError::Log("writer panicked".into())),
+                };
+                match (out, written) {
+                    (Ok(_), Err(e)) => Err(e),
+                    (out, _) => out,
+                }
             })
         };
         let _ = camera.stop();
@@ -1359,7 +1520,7 @@ fn cycle(
     clock: &mut dyn Clock,
     mut perception: Perception<'_>,
     mut inference: Inference<'_>,
-    log: Option<&mut log::DeployLog>,
+    log: LogSink<'_>,
     solvers: Vec<Box<dyn IkSolver + Send + Sync>>,
 ) -> Result<EpisodeOutcome, RuntimeError> {
     let cfg = ctx.cfg.clone();
@@ -1370,6 +1531,7 @@ fn cycle(
     let budget_ns = (cfg.inference_budget_s * 1e9) as u64;
     let max_age_ns = (cfg.max_frame_age_s * 1e9) as u64;
     let t0 = clock.now_ns();
+    let virtual_clock = clock.is_virtual();
     let measured = match robot.state() {
         Ok(m) => m,
         Err(e) => {
@@ -1452,6 +1614,11 @@ fn cycle(
         let row = rows_of(&state, ctx.layout);
         let state_ms = ms_since(tw);
         let mut control_ms = state_ms;
+        let mut timing = log::TickTiming {
+            tick,
+            ..log::TickTiming::default()
+        };
+        let mut servo_max_ms = 0.0f64;
         measured_at.push_back((tick, state, row));
         if let Err((to, why)) = perception.request(tick) {
             c.go(clock.now_ns(), to, why);
@@ -1463,13 +1630,14 @@ fn cycle(
             let now = clock.now_ns();
             if now > tau + servo_ns {
                 c.out.overruns += 1;
+                timing.late_periods += 1;
             }
             if c.check_stop(tau, ctx.stop).is_break() {
                 break 'ticks;
             }
             let tw = std::time::Instant::now();
             // a processed frame: the observation
-            if let Some(p) = perception.poll() {
+            if let Some(p) = perception.poll(tau + servo_ns) {
                 let p = match p {
                     Ok(p) => p,
                     Err((to, why)) => {
@@ -1501,9 +1669,24 @@ fn cycle(
                 };
                 c.samples.capture.push(p.capture_ms + state_ms);
                 c.samples.processing.push(p.processing_ms);
+                timing.observed_tick = Some(p.tick);
+                timing.frame_age_ms = Some(age as f64 / 1e6);
+                if !virtual_clock {
+                    timing.capture_ms = Some(p.capture_ms + state_ms);
+                    timing.processing_ms = Some(p.processing_ms);
+                }
                 c.stamps.push(p.stamp_ns);
-                c.logged(|l| l.frame(t_obs, &p.frame));
-                c.logged(|l| l.observation(t_obs, p.tick, p.seq, &p.cloud, &state, &row));
+                let frame = p.frame;
+                c.logged(|| LogRecord::Frame(t_obs, frame));
+                c.logged(|| LogRecord::Observation {
+                    t_ns: t_obs,
+                    handled_ns: now,
+                    tick: p.tick,
+                    seq: p.seq,
+                    cloud: p.cloud.clone(),
+                    state: state.clone(),
+                    row: row.clone(),
+                });
                 let obs = Observation {
                     tick: p.tick,
                     cloud: &p.cloud,
@@ -1560,9 +1743,16 @@ fn cycle(
             }
             let servo_ms = ms_since(tw);
             c.samples.servo.push(servo_ms);
+            servo_max_ms = servo_max_ms.max(servo_ms);
             control_ms += servo_ms;
         }
         c.samples.control.push(control_ms);
+        if !virtual_clock {
+            timing.control_ms = Some(control_ms);
+            timing.servo_max_ms = Some(servo_max_ms);
+        }
+        let t_last = t_tick + (servo_per_tick as u64 - 1) * servo_ns;
+        c.logged(|| LogRecord::Timing(t_last, timing));
     }
     if c.state == LoopState::Running {
         c.go(clock.now_ns(), LoopState::Stopped, "max_ticks reached");
@@ -1571,6 +1761,13 @@ fn cycle(
     let _ = robot.stop();
     if let Some(e) = c.log_error.take() {
         return Err(e);
+    }
+    if let LogSink::Thread { dropped, .. } = c.log
+        && dropped > 0
+    {
+        return Err(RuntimeError::Log(format!(
+            "incomplete: {dropped} records dropped (its writer fell {LOG_BACKLOG} records behind: the disk is too slow)"
+        )));
     }
     let s = &c.samples;
     let mut out = c.out;

@@ -697,7 +697,25 @@ fn the_deployment_log_holds_every_tick_and_is_byte_identical_for_a_seed() {
         *count.entry(m.channel.topic.clone()).or_default() += 1;
         let v = || serde_json::from_slice::<serde_json::Value>(&m.data).unwrap();
         match m.channel.topic.as_str() {
-            "/command" => last_command = Some(v()),
+            "/command" => {
+                // what the filter changed agrees with the limited flag
+                let c = v();
+                let cut: Vec<f64> = c["tcp_shortened_m"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect();
+                assert_eq!(cut.len(), 1, "{c}");
+                assert!(cut.iter().all(|x| *x >= 0.0), "{c}");
+                assert_eq!(
+                    c["limited"].as_bool().unwrap(),
+                    cut.iter().any(|x| *x > 0.0),
+                    "{c}"
+                );
+                assert_eq!(c["width_clamped_m"][0].as_f64(), Some(0.0), "{c}");
+                last_command = Some(c);
+            }
             "/timing" => timings.push(v()),
             "/chunk" => latencies.push(v()["latency_ms"].as_f64().unwrap()),
             _ => {}

@@ -366,15 +366,26 @@ impl DeployLog {
         self.json(self.ch.timing, t_ns, &v)
     }
 
-    /// One servo period's command as sent.
+    /// One servo period's command as sent, and per arm what the safety
+    /// filter changed (`[TCP metres the speed limit took off the step,
+    /// gripper metres the range clamp took off]`).
     pub fn command(
         &mut self,
         t_ns: u64,
         q: &[Vec<f64>],
         width: &[f64],
         limited: bool,
+        changed: &[[f64; 2]],
     ) -> Result<(), RuntimeError> {
-        let v = serde_json::json!({ "q": q, "width": width, "limited": limited });
+        let tcp: Vec<f64> = changed.iter().map(|c| c[0]).collect();
+        let grip: Vec<f64> = changed.iter().map(|c| c[1]).collect();
+        let v = serde_json::json!({
+            "q": q,
+            "width": width,
+            "limited": limited,
+            "tcp_shortened_m": tcp,
+            "width_clamped_m": grip,
+        });
         self.json(self.ch.command, t_ns, &v)
     }
 

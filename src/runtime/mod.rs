@@ -833,6 +833,7 @@ enum LogRecord {
         q: Vec<Vec<f64>>,
         widths: Vec<f64>,
         limited: bool,
+        changed: Vec<[f64; 2]>,
     },
     Event {
         t_ns: u64,
@@ -867,7 +868,8 @@ impl LogRecord {
                 q,
                 widths,
                 limited,
-            } => l.command(t_ns, &q, &widths, limited),
+                changed,
+            } => l.command(t_ns, &q, &widths, limited, &changed),
             LogRecord::Event {
                 t_ns,
                 from,
@@ -1147,9 +1149,15 @@ impl Cycle<'_> {
             }
         }
         let target = self.commanded(tau);
-        let limits = self.cfg.limits.clone();
+        let (max_tcp_speed, max_joint_speed) = (
+            self.cfg.limits.max_tcp_speed,
+            self.cfg.limits.max_joint_speed,
+        );
         let mut cmds = Vec::with_capacity(self.n_arms);
         let mut step = Vec::with_capacity(self.n_arms);
+        // what the safety filter changed, per arm: the TCP metres the speed
+        // limit took off the step, the gripper metres the range clamp took
+        let mut changed = Vec::with_capacity(self.n_arms);
         let limited_before = self.out.limited;
         for (k, (pose, width)) in target.iter().enumerate() {
             let p = pose.translation.vector;
@@ -1165,7 +1173,7 @@ impl Cycle<'_> {
                     format!("arm {k}: non-finite target"),
                 );
             }
-            let (lo, hi) = (limits.box_min[k], limits.box_max[k]);
+            let (lo, hi) = (self.cfg.limits.box_min[k], self.cfg.limits.box_max[k]);
             if (0..3).any(|i| p[i] < lo[i] || p[i] > hi[i]) {
                 return self.end(
                     tau,
@@ -1178,9 +1186,10 @@ impl Cycle<'_> {
             }
             let from = self.last_sent[k].0.translation.vector;
             let mut d = p - from;
-            let max_step = limits.max_tcp_speed / self.servo_hz;
-            if d.norm() > max_step {
-                d *= max_step / d.norm();
+            let max_step = max_tcp_speed / self.servo_hz;
+            let asked = d.norm();
+            if asked > max_step {
+                d *= max_step / asked;
                 self.out.limited += 1;
             }
             self.out.max_tcp_speed = self.out.max_tcp_speed.max(d.norm() * self.servo_hz);
@@ -1192,7 +1201,7 @@ impl Cycle<'_> {
             if let Err(e) = rig.arms[k].chain.check_limits(&q, 1e-9) {
                 return self.end(tau, LoopState::Holding, format!("arm {k}: {e}"));
             }
-            let max_dq = limits.max_joint_speed / self.servo_hz;
+            let max_dq = max_joint_speed / self.servo_hz;
             if let Some((j, dq)) = q
                 .iter()
                 .zip(&self.q_sent[k])
@@ -1207,7 +1216,9 @@ impl Cycle<'_> {
                 );
             }
             let max_w = rig.arms[k].gripper.as_ref().map_or(0.0, |g| g.max_width);
-            let width = width.clamp(0.0, max_w);
+            let clamped = width.clamp(0.0, max_w);
+            changed.push([asked - d.norm(), width - clamped]);
+            let width = clamped;
             cmds.push(ArmCommand {
                 target: ArmTarget::Joints(q.clone()),
                 gripper_width: width,
@@ -1246,6 +1257,7 @@ impl Cycle<'_> {
                 q,
                 widths,
                 limited,
+                changed,
             });
         }
         GO

@@ -1402,3 +1402,67 @@ fn an_embedded_idp3_policy_refuses_rows_of_another_rotation() {
         }
     }
 }
+
+/// The log says what the safety filter changed: a chunk that jumps 0.3 m
+/// (under the action-jump limit) is executed at the TCP speed limit, and
+/// exactly the commands it shortened say by how much.
+#[test]
+fn the_log_records_what_the_safety_filter_took_off_each_command() {
+    use r2rgen::runtime::log::DeployLog;
+    let s = setup("place_bottle");
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("limited.mcap");
+    let names: Vec<String> = s.rig.arms.iter().map(|a| a.name.clone()).collect();
+    let mut log = DeployLog::create(&path, &names).unwrap();
+    let mut cfg = config(&s.rig, 0.15, true);
+    cfg.limits.max_row_step_m = 0.35;
+    cfg.max_ticks = 30;
+    let max_step = cfg.limits.max_tcp_speed / 500.0;
+    let (out, _, _) = run_loop_logged(
+        &s,
+        None,
+        cfg,
+        SimFaults::default(),
+        move |probe, layout, _| {
+            Box::new(Edited {
+                inner: ExpertPolicy::new(probe, layout, 8).unwrap(),
+                n: 0,
+                edit: |n: usize, rows: &mut Vec<Vec<f32>>| {
+                    if n == 3 {
+                        for r in &mut rows[4..] {
+                            r[0] += 0.3;
+                        }
+                    }
+                },
+                seen: |_| {},
+            })
+        },
+        Some(&mut log),
+        StopHandle::new(),
+    )
+    .unwrap();
+    log.finish().unwrap();
+    assert!(out.limited > 0, "{out:?}");
+    let bytes = std::fs::read(&path).unwrap();
+    let (mut limited, mut cut_total) = (0, 0.0);
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic != "/command" {
+            continue;
+        }
+        let c: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+        let cut = c["tcp_shortened_m"][0].as_f64().unwrap();
+        assert!(cut >= 0.0, "{c}");
+        if c["limited"].as_bool().unwrap() {
+            limited += 1;
+            assert!(cut > 0.0, "{c}");
+            cut_total += cut;
+        } else {
+            assert_eq!(cut, 0.0, "{c}");
+        }
+    }
+    assert_eq!(limited, out.limited);
+    // the interpolation spreads the 0.3 m over a tick's periods, each one
+    // asking more than the limit allows by less than the jump
+    assert!(cut_total > max_step, "{cut_total}");
+}

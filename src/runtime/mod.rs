@@ -1158,7 +1158,8 @@ impl Cycle<'_> {
         // what the safety filter changed, per arm: the TCP metres the speed
         // limit took off the step, the gripper metres the range clamp took
         let mut changed = Vec::with_capacity(self.n_arms);
-        let limited_before = self.out.limited;
+        // counted once per command, and only for a command that is sent
+        let mut limited = false;
         for (k, (pose, width)) in target.iter().enumerate() {
             let p = pose.translation.vector;
             if !p
@@ -1190,7 +1191,7 @@ impl Cycle<'_> {
             let asked = d.norm();
             if asked > max_step {
                 d *= max_step / asked;
-                self.out.limited += 1;
+                limited = true;
             }
             self.out.max_tcp_speed = self.out.max_tcp_speed.max(d.norm() * self.servo_hz);
             let safe = Isometry3::from_parts((from + d).into(), pose.rotation);
@@ -1243,12 +1244,12 @@ impl Cycle<'_> {
             return self.end(tau, LoopState::Faulted, format!("robot: {e}"));
         }
         self.out.commands += 1;
+        self.out.limited += usize::from(limited);
         if let Some(stamp) = self.awaiting.take() {
             self.samples
                 .obs_to_command
                 .push(now_ns.saturating_sub(stamp) as f64 / 1e6);
         }
-        let limited = self.out.limited > limited_before;
         if !matches!(self.log, LogSink::Off) {
             let q = self.q_sent.clone();
             let widths: Vec<f64> = cmds.iter().map(|c| c.gripper_width).collect();

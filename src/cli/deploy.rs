@@ -626,7 +626,7 @@ fn replay_bundle(a: &DeployArgs, dir: &Path) -> anyhow::Result<()> {
     let bundle = Bundle::read(dir).map_err(user)?;
     let (mut c, path) = match &a.config {
         Some(p) => (DeployConfig::load(p).map_err(user)?, p.clone()),
-        None => (DeployConfig::default(), PathBuf::from("(defaults)")),
+        None => (DeployConfig::default(), dir.to_path_buf()),
     };
     c.policy = "recorded".into();
     if let Some(t) = &bundle.setup.task {

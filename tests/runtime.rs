@@ -1466,3 +1466,92 @@ fn the_log_records_what_the_safety_filter_took_off_each_command() {
     // asking more than the limit allows by less than the jump
     assert!(cut_total > max_step, "{cut_total}");
 }
+
+/// [`AgainstRecorded`] from its definition: a policy that answers the
+/// recorded rows moved by known offsets has exactly those errors, per
+/// column and per arm, over exactly the rows inside the recording.
+#[test]
+fn chunks_are_scored_against_the_recorded_row_of_their_time() {
+    use r2rgen::drivers::replay::{AgainstRecorded, RecordedActions};
+    let rig = builtin_rig("dual_piper").unwrap();
+    let layout = StateLayout::for_rig(&rig, Rotation::RotvecHome);
+    let d = layout.dims();
+    assert_eq!(d, 14);
+    // 12 recorded rows; row t holds t in every column
+    let recorded: Vec<Vec<f32>> = (0..12).map(|t| vec![t as f32; d]).collect();
+    // the answer: rows t.. of the recording with x of arm 0 moved 3 cm,
+    // y of arm 1 moved 4 cm and z of arm 1 moved 3 cm (5 cm in all),
+    // arm 1's gripper 1 cm
+    let mut moved = recorded.clone();
+    for r in &mut moved {
+        r[0] += 0.03;
+        r[7 + 1] += 0.04;
+        r[7 + 2] += 0.03;
+        r[13] += 0.01;
+    }
+    let mut p = AgainstRecorded::new(Box::new(RecordedActions::new(moved, 8)), recorded, &layout);
+    let cloud = r2rgen::geom::PointCloud::new();
+    let state = vec![0.0; d];
+    for tick in [0, 8] {
+        p.observe(&Observation {
+            tick,
+            cloud: &cloud,
+            state: &state,
+        })
+        .unwrap();
+        let mut rows = Vec::new();
+        p.predict(&mut rows).unwrap();
+        // the chunk is the recorded rows of its time (moved)
+        assert_eq!(rows[0][1], tick as f32, "tick {tick}");
+    }
+    let e = &p.errors;
+    assert_eq!(e.chunks, 2);
+    // 8 rows from tick 0, then rows 8..12 from tick 8 (the rest is past the end)
+    assert_eq!(e.rows, 12);
+    let near = |a: f64, b: f64| (a - b).abs() < 1e-6;
+    for (c, want) in [
+        (0, 0.03),
+        (1, 0.0),
+        (8, 0.04),
+        (9, 0.03),
+        (13, 0.01),
+        (6, 0.0),
+    ] {
+        assert!(near(e.max_abs[c], want), "column {c}: max {}", e.max_abs[c]);
+        assert!(
+            near(e.mean_abs[c], want),
+            "column {c}: mean {}",
+            e.mean_abs[c]
+        );
+    }
+    assert!(
+        near(e.max_position_m[0], 0.03) && near(e.mean_position_m[0], 0.03),
+        "{e:?}"
+    );
+    assert!(
+        near(e.max_position_m[1], 0.05) && near(e.mean_position_m[1], 0.05),
+        "{e:?}"
+    );
+    // a single row inside the recording, 10 cm off in x: the means are over that row alone
+    let mut once = vec![vec![0.0f32; d]; 1];
+    once[0][0] = 0.1;
+    let mut p = AgainstRecorded::new(
+        Box::new(RecordedActions::new(once, 8)),
+        vec![vec![0.0f32; d]; 13],
+        &layout,
+    );
+    p.observe(&Observation {
+        tick: 0,
+        cloud: &cloud,
+        state: &state,
+    })
+    .unwrap();
+    let mut rows = Vec::new();
+    p.predict(&mut rows).unwrap();
+    assert_eq!(p.errors.rows, 1);
+    assert!(near(p.errors.mean_position_m[0], 0.1) && near(p.errors.mean_position_m[1], 0.0));
+    assert!(
+        p.done(),
+        "a chunk that reached the last row ends the recorded actions"
+    );
+}

@@ -506,19 +506,7 @@ fn one_episode(
     let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
     let mut policy: Box<dyn ChunkPolicy> = match &p.model {
         None => Box::new(ExpertPolicy::new(&probe, &layout, c.chunk)?),
-        Some(dir) => {
-            let opts = LoadOptions {
-                threads: c.threads,
-                ..LoadOptions::default()
-            };
-            let m = Policy::load(dir, opts).map_err(|e| match e {
-                PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => {
-                    anyhow::Error::new(e)
-                }
-                other => user(other),
-            })?;
-            Box::new(Idp3Policy::new(m, &layout, &processor, seed).map_err(user)?)
-        }
+        Some(dir) => load_model(dir, c.threads, &layout, &processor, seed)?,
     };
     let mut lp = DeployLoop::new(p.config.clone(), rig, layout, processor, points);
     lp.stop = stop.clone();
@@ -552,6 +540,29 @@ fn one_episode(
         log: log_path,
         outcome: out,
     })
+}
+
+/// The iDP3 model in `dir` on `threads` intra-op threads, checked against
+/// the loop's rows and processing. A missing onnxruntime or a runtime
+/// failure is exit 1; a model that does not fit is the user's (exit 2).
+fn load_model(
+    dir: &Path,
+    threads: usize,
+    layout: &StateLayout,
+    processor: &CameraAwareProcessor,
+    seed: u64,
+) -> anyhow::Result<Box<dyn ChunkPolicy>> {
+    let opts = LoadOptions {
+        threads,
+        ..LoadOptions::default()
+    };
+    let m = Policy::load(dir, opts).map_err(|e| match e {
+        PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => anyhow::Error::new(e),
+        other => user(other),
+    })?;
+    Ok(Box::new(
+        Idp3Policy::new(m, layout, processor, seed).map_err(user)?,
+    ))
 }
 
 /// An episode's lines on stderr.
@@ -679,19 +690,7 @@ fn replay_bundle(a: &DeployArgs, dir: &Path) -> anyhow::Result<()> {
     let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
     let inner: Box<dyn ChunkPolicy> = match &model {
         None => Box::new(RecordedActions::new(recorded_rows.clone(), c.chunk)),
-        Some(m) => {
-            let opts = LoadOptions {
-                threads: c.threads,
-                ..LoadOptions::default()
-            };
-            let p = Policy::load(m, opts).map_err(|e| match e {
-                PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => {
-                    anyhow::Error::new(e)
-                }
-                other => user(other),
-            })?;
-            Box::new(Idp3Policy::new(p, &layout, &processor, c.seed).map_err(user)?)
-        }
+        Some(m) => load_model(m, c.threads, &layout, &processor, c.seed)?,
     };
     let mut policy = AgainstRecorded::new(inner, recorded_rows, &layout);
     let clock = VirtualClock::default();
@@ -824,15 +823,7 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
                 format!("{}: not a model directory (no policy.json in it)", c.policy),
             ));
         }
-        let opts = LoadOptions {
-            threads: c.threads,
-            ..LoadOptions::default()
-        };
-        let p = Policy::load(&dir, opts).map_err(|e| match e {
-            PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => anyhow::Error::new(e),
-            other => user(other),
-        })?;
-        Box::new(Idp3Policy::new(p, &layout, &processor, c.seed).map_err(user)?)
+        load_model(&dir, c.threads, &layout, &processor, c.seed)?
     };
     let mut config = config;
     // the recording's length bounds the replay

@@ -15,6 +15,8 @@
 //! (`0` = no return), stamped with the driver's monotonic clock
 //! (nanoseconds).
 
+pub mod can;
+pub mod piper;
 pub mod replay;
 pub mod sim;
 

@@ -55,7 +55,7 @@ use crate::camera::{CameraAwareProcessor, DepthImage};
 use crate::dataset::StateLayout;
 use crate::drivers::{
     ArmCommand, ArmTarget, CameraDriver, CameraFrame, Clock, DriverError, Lifecycle, RobotDriver,
-    RobotState,
+    RobotMode, RobotState,
 };
 use crate::geom::PointCloud;
 use crate::robot::{IkSolver, Rig};
@@ -1618,6 +1618,20 @@ fn cycle(
                 break;
             }
         };
+        // a stop the controller made itself (a collision, a person's
+        // emergency stop, a fault): the episode ends; the robot is not
+        // commanded again until a person has cleared it
+        if matches!(
+            state.mode,
+            RobotMode::ProtectiveStop | RobotMode::EmergencyStop | RobotMode::Fault
+        ) {
+            c.go(
+                clock.now_ns(),
+                LoopState::Faulted,
+                format!("{}: {:?}", robot.name(), state.mode),
+            );
+            break;
+        }
         for (k, a) in state.arms.iter().enumerate() {
             if let Some((sent, _)) = c.last_sent.get(k) {
                 let e = (a.base_from_ee.translation.vector - sent.translation.vector).norm();

@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod cli;
 
-use cli::{Interrupted, UserError, deploy, generate, inspect, policy, robot, sim};
+use cli::{Interrupted, UserError, deploy, driver, generate, inspect, policy, robot, sim};
 
 #[derive(Parser)]
 #[command(
@@ -36,6 +36,9 @@ enum Command {
     Inspect(inspect::InspectArgs),
     /// Run the deploy loop: a backend, a policy, episodes (for now: the sim with the scripted expert).
     Deploy(deploy::DeployArgs),
+    /// Robot devices (UR5e over RTDE + WSG-50, PiPER over CAN): check a connection without moving anything.
+    #[command(subcommand)]
+    Driver(driver::DriverCmd),
     /// Generated datasets: join the parts of a sharded run.
     #[command(subcommand)]
     Dataset(DatasetCmd),
@@ -88,6 +91,7 @@ fn main() -> ExitCode {
         Command::Generate(args) => generate::generate(&args),
         Command::Dataset(DatasetCmd::Merge(args)) => generate::merge(&args),
         Command::Deploy(args) => deploy::deploy(&args),
+        Command::Driver(cmd) => driver::driver(&cmd),
         Command::Eval(EvalCmd::Fidelity(args)) => generate::eval_fidelity(&args),
         Command::Eval(EvalCmd::Policy(args)) => deploy::eval_policy(&args),
         Command::Bench(BenchCmd::Generate(args)) => generate::bench_generate(&args),

@@ -6,6 +6,8 @@
 //! a pulled cable, malformed and unknown frames, a motor that will not
 //! enable) end where they should, without a panic.
 
+#![cfg(feature = "piper")]
+
 use r2rgen::camera::CameraAwareProcessor;
 use r2rgen::dataset::{Rotation, StateLayout};
 use r2rgen::drivers::can::{CanBus, CanFrame};

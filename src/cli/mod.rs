@@ -2,6 +2,7 @@
 //! they share: the user-error and interrupt exit codes, JSON output.
 
 pub mod deploy;
+pub mod driver;
 pub mod generate;
 pub mod inspect;
 pub mod policy;

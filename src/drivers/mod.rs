@@ -15,10 +15,16 @@
 //! (`0` = no return), stamped with the driver's monotonic clock
 //! (nanoseconds).
 
+#[cfg(feature = "piper")]
 pub mod can;
+#[cfg(feature = "piper")]
 pub mod piper;
 pub mod replay;
 pub mod sim;
+#[cfg(feature = "ur5e")]
+pub mod ur;
+#[cfg(feature = "ur5e")]
+pub mod wsg;
 
 use nalgebra::Isometry3;
 

@@ -1,0 +1,122 @@
+//! `r2rgen driver check` end to end: against the built-in fakes it prints
+//! what the devices report, measured rates, and changes nothing; a device
+//! that is not there, or a wrong argument, is exit 2 with one line.
+
+#![cfg(all(feature = "ur5e", feature = "piper"))]
+
+use std::process::Command;
+
+fn r2rgen(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_r2rgen"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn the_ur5e_check_reads_version_modes_joints_and_rates_and_powers_nothing_on() {
+    let (rc, out, err) = r2rgen(&["driver", "check", "--rig", "ur5e", "--fake"]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["controller_version"], "5.15.0.1234");
+    // the fake boots powered off, and a check leaves it so
+    assert_eq!(v["robot_mode"], "POWER_OFF");
+    assert_eq!(v["safety_mode"], "NORMAL");
+    assert_eq!(v["runtime_state"], 1);
+    let q: Vec<f64> = serde_json::from_value(v["joints_rad"].clone()).unwrap();
+    assert_eq!(q.len(), 6);
+    assert!((q[1] + 1.5449).abs() < 1e-3, "the rig's home: {q:?}");
+    // the rig's TCP at home is (0.50, 0.133, 0.30) m in the URDF base; the
+    // controller's base is a half turn about z from it
+    let p: Vec<f64> = serde_json::from_value(v["base_from_ee_xyz_m"].clone()).unwrap();
+    let c: Vec<f64> = serde_json::from_value(v["controller_tcp_pose"].clone()).unwrap();
+    assert!(
+        (p[0] - 0.5).abs() < 1e-6 && (p[2] - 0.3).abs() < 1e-6,
+        "{p:?}"
+    );
+    assert!((c[0] + p[0]).abs() < 1e-9 && (c[1] + p[1]).abs() < 1e-9 && (c[2] - p[2]).abs() < 1e-9);
+    let rate = v["rtde_packages_per_s"].as_f64().unwrap();
+    assert!(rate > 400.0 && rate < 520.0, "{rate}");
+    assert_eq!(v["rtde_malformed"], 0);
+    assert!(v["gripper_reports_per_s"].as_f64().unwrap() > 20.0);
+    assert!((v["gripper_width_m"].as_f64().unwrap() - 0.055).abs() < 1e-6);
+}
+
+#[test]
+fn the_dual_piper_check_reads_both_arms_and_enables_nothing() {
+    let (rc, out, err) = r2rgen(&["driver", "check", "--rig", "dual_piper", "--fake"]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let arms = v["arms"].as_array().unwrap();
+    assert_eq!(arms.len(), 2);
+    for (a, name) in arms.iter().zip(["left", "right"]) {
+        assert_eq!(a["arm"], name);
+        assert_eq!(a["interface"], format!("mem:{name}"));
+        assert_eq!(a["arm_status_name"], "normal");
+        assert_eq!(a["ctrl_mode"], 0, "standby: nothing switched it");
+        assert_eq!(
+            a["motors_enabled"],
+            serde_json::json!([false, false, false, false, false, false])
+        );
+        let q: Vec<f64> = serde_json::from_value(a["joints_rad"].clone()).unwrap();
+        // the rig's home, to the wire's 0.001 deg
+        for (x, h) in q.iter().zip([0.0, 1.2, -1.0, 0.0, 0.6, 0.0]) {
+            assert!((x - h).abs() < 1e-5, "{q:?}");
+        }
+        let hz = a["joint_feedback_per_s"].as_f64().unwrap();
+        assert!(hz > 100.0 && hz <= 201.0, "{hz}");
+        assert_eq!(a["malformed"], 0);
+    }
+}
+
+#[test]
+fn a_device_that_is_not_there_or_a_wrong_argument_is_exit_2_with_one_line() {
+    // a port nobody listens on (bound, then closed)
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let host = format!("127.0.0.1:{port}");
+    for (args, want) in [
+        (
+            vec![
+                "--rig",
+                "ur5e",
+                "--host",
+                "127.0.0.1",
+                "--timeout-ms",
+                "300",
+            ],
+            "dashboard 127.0.0.1:29999",
+        ),
+        (vec!["--rig", "ur5e", "--host", host.as_str()], "refused"),
+        (vec!["--rig", "ur5e"], "needs --host"),
+        (
+            vec!["--rig", "ur5e", "--host", "127.0.0.1:x"],
+            "the port is not a number",
+        ),
+        (
+            vec!["--rig", "dual_piper", "--can", "can0"],
+            "1 interfaces for the 2 arms",
+        ),
+        (vec!["--rig", "nope", "--fake"], "--rig nope"),
+        (
+            vec!["--rig", "ur5e", "--fake", "--seconds", "0"],
+            "--seconds 0",
+        ),
+    ] {
+        let mut a = vec!["driver", "check"];
+        a.extend(args.iter());
+        let (rc, out, err) = r2rgen(&a);
+        assert_eq!(rc, 2, "{a:?}: {err}");
+        assert!(out.is_empty(), "{a:?}: {out}");
+        assert_eq!(err.trim().lines().count(), 1, "{a:?}: {err}");
+        assert!(err.contains(want), "{a:?}: {err}");
+    }
+}

@@ -120,3 +120,69 @@ fn a_device_that_is_not_there_or_a_wrong_argument_is_exit_2_with_one_line() {
         assert!(err.contains(want), "{a:?}: {err}");
     }
 }
+
+#[test]
+fn deploy_runs_the_rigs_real_drivers_against_the_fakes_and_refuses_what_cannot_run() {
+    // the dual PiPER over CAN frames, on the virtual clock: solved, and in
+    // the same number of commands as the sim backend (one per servo period)
+    let args = ["deploy", "--task", "grasp_box", "--episodes", "1"];
+    let run = |extra: &[&str]| {
+        let mut a = args.to_vec();
+        a.extend_from_slice(extra);
+        let (rc, out, err) = r2rgen(&a);
+        assert_eq!(rc, 0, "{a:?}: {err}");
+        serde_json::from_str::<serde_json::Value>(&out).unwrap()
+    };
+    let can = run(&["--backend", "dual_piper", "--fake"]);
+    let sim = run(&[]);
+    assert_eq!(can["config"]["backend"], "dual_piper");
+    assert_eq!(can["config"]["hardware"]["fake"], true);
+    assert_eq!(can["episodes"][0]["success"], true, "{can}");
+    let (c, s) = (
+        &can["episodes"][0]["outcome"],
+        &sim["episodes"][0]["outcome"],
+    );
+    assert_eq!(c["state"], "stopped");
+    let ticks = c["ticks"].as_u64().unwrap();
+    assert_eq!(c["commands"].as_u64().unwrap(), 40 * (ticks - 1));
+    assert!(
+        ticks.abs_diff(s["ticks"].as_u64().unwrap()) <= 1,
+        "{c} vs {s}"
+    );
+    // the UR5e over RTDE and the WSG-50 protocol, in real time: 10 ticks
+    let (rc, out, err) = r2rgen(&[
+        "deploy",
+        "--backend",
+        "ur5e",
+        "--fake",
+        "--clock",
+        "wall",
+        "--episodes",
+        "1",
+        "--max-ticks",
+        "10",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let o = &v["episodes"][0]["outcome"];
+    assert_eq!(o["state"], "stopped", "{o}");
+    assert_eq!(o["commands"], 10 * 100, "500 Hz: 100 periods a tick");
+    for (args, want) in [
+        (vec!["--backend", "ur5e"], "iceoryx2 camera service"),
+        (vec!["--backend", "ur5e", "--fake"], "clock = \"wall\""),
+        (
+            vec!["--backend", "dual_piper", "--fake"],
+            "but task place_bottle runs on ur5e",
+        ),
+        (
+            vec!["--backend", "kuka"],
+            "kuka: expected sim, ur5e, piper or dual_piper",
+        ),
+    ] {
+        let mut a = vec!["deploy", "--episodes", "1"];
+        a.extend(args.iter());
+        let (rc, _, err) = r2rgen(&a);
+        assert_eq!(rc, 2, "{a:?}: {err}");
+        assert!(err.contains(want), "{a:?}: {err}");
+    }
+}

@@ -30,9 +30,15 @@ pub struct DeployArgs {
     /// (configs/deploy/ur5e.toml spells it out).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Backend: sim (the only one so far).
+    /// Backend: sim, or the rig's drivers: ur5e (RTDE + WSG-50), piper or
+    /// dual_piper (CAN); a driver backend runs with --fake for now (the
+    /// camera service for hardware comes next).
     #[arg(long)]
     pub backend: Option<String>,
+    /// A driver backend against the built-in fakes (the real driver over
+    /// its wire protocol, the sim world behind the fakes, the sim camera).
+    #[arg(long)]
+    pub fake: bool,
     /// Policy: expert (the sim's scripted expert through the chunked
     /// interface) or an iDP3 model directory (tools/idp3_export.py).
     #[arg(long)]
@@ -103,6 +109,9 @@ fn resolve(a: &DeployArgs) -> anyhow::Result<(DeployConfig, PathBuf)> {
 fn apply_flags(c: &mut DeployConfig, a: &DeployArgs) -> anyhow::Result<()> {
     if let Some(v) = &a.backend {
         c.backend = v.clone();
+    }
+    if a.fake {
+        c.hardware.fake = true;
     }
     if let Some(v) = &a.policy {
         c.policy = v.clone();
@@ -339,13 +348,28 @@ fn resolve_rotation(
 /// Checks `c` (read from `path`) into a plan.
 fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
     let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
-    if c.backend != "sim" {
+    if !["sim", "ur5e", "piper", "dual_piper"].contains(&c.backend.as_str()) {
         return Err(at(
             "backend",
             format!(
-                "{}: only sim exists so far, and replay with --replay (real drivers come with the drivers issue)",
+                "{}: expected sim, ur5e, piper or dual_piper (and --replay for logs and bundles)",
                 c.backend
             ),
+        ));
+    }
+    if c.backend != "sim" && !c.hardware.fake {
+        return Err(at(
+            "backend",
+            format!(
+                "{}: on hardware the camera comes through the iceoryx2 camera service, which this build does not have yet; hardware.fake = true (--fake) runs the {} driver over its wire protocol against the built-in fakes",
+                c.backend, c.backend
+            ),
+        ));
+    }
+    if c.backend == "ur5e" && c.clock == ClockKind::Virtual {
+        return Err(at(
+            "clock",
+            "virtual: the ur5e backend talks to its controller in real time (clock = \"wall\", --clock wall)".into(),
         ));
     }
     let model = (c.policy != "expert").then(|| PathBuf::from(&c.policy));
@@ -383,6 +407,12 @@ fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
         ));
     }
     let rig = builtin_rig(&task.robot).map_err(user)?;
+    if c.backend != "sim" && c.backend != rig.name {
+        return Err(at(
+            "backend",
+            format!("{}, but task {} runs on {}", c.backend, task.name, rig.name),
+        ));
+    }
     let camera = c
         .camera
         .clone()
@@ -488,16 +518,19 @@ fn one_episode(
     let mut backend = SimBackend::new(task.clone(), rig.clone(), layout, camera, p.servo_hz);
     backend.seed = seed;
     backend.world_from_mobile_base = base;
-    let (mut clock, (mut cam, mut robot, probe)): (Box<dyn Clock>, _) = match c.clock {
+    let (mut clock, mut cam, mut robot, probe, _fakes): (Box<dyn Clock>, _, _, _, _) = match c.clock
+    {
         ClockKind::Virtual => {
             let clock = VirtualClock::default();
-            let drivers = backend.build(clock.clone())?;
-            (Box::new(clock), drivers)
+            let (cam, sim, probe) = backend.build(clock.clone())?;
+            let (robot, fakes) = drivers(p, sim, &clock)?;
+            (Box::new(clock), cam, robot, probe, fakes)
         }
         ClockKind::Wall => {
             let clock = WallClock::default();
-            let drivers = backend.build(clock.clone())?;
-            (Box::new(clock), drivers)
+            let (cam, sim, probe) = backend.build(clock.clone())?;
+            let (robot, fakes) = drivers(p, sim, &clock)?;
+            (Box::new(clock), cam, robot, probe, fakes)
         }
     };
     let layout = StateLayout::for_rig(rig, p.rotation);
@@ -521,7 +554,7 @@ fn one_episode(
     };
     let out = lp.run_logged(
         &mut cam,
-        &mut robot,
+        robot.as_mut(),
         policy.as_mut(),
         clock.as_mut(),
         log.as_mut(),
@@ -540,6 +573,61 @@ fn one_episode(
         log: log_path,
         outcome: out,
     })
+}
+
+/// The robot driver of plan `p`'s backend on `clock`: the sim robot, or
+/// the rig's real driver talking its wire protocol to the built-in fakes,
+/// whose body is the sim robot (kept alive by the second value).
+fn drivers<C: Clock + Clone + 'static>(
+    p: &Plan,
+    sim: r2rgen::drivers::sim::SimRobot,
+    clock: &C,
+) -> anyhow::Result<(
+    Box<dyn r2rgen::drivers::RobotDriver>,
+    Box<dyn std::any::Any>,
+)> {
+    match p.c.backend.as_str() {
+        #[cfg(feature = "ur5e")]
+        "ur5e" => {
+            use r2rgen::drivers::ur::fake::{Body, FakeUr, FakeWsg};
+            use r2rgen::drivers::ur::{Ur5eRobot, UrConfig};
+            let body = Body::new(Box::new(sim))?;
+            let ur = FakeUr::start(body.clone())?;
+            let wsg = FakeWsg::start(body)?;
+            let mut cfg = UrConfig::for_hosts("127.0.0.1", "127.0.0.1");
+            cfg.rtde = ur.rtde_addr.clone();
+            cfg.script = ur.script_addr.clone();
+            cfg.dashboard = ur.dashboard_addr.clone();
+            cfg.gripper = wsg.addr.clone();
+            cfg.servo_hz = p.servo_hz;
+            let robot = Ur5eRobot::new(&p.rig, cfg, Box::new(clock.clone())).map_err(user)?;
+            Ok((Box::new(robot), Box::new((ur, wsg))))
+        }
+        #[cfg(feature = "piper")]
+        "piper" | "dual_piper" => {
+            use r2rgen::drivers::can::CanBus;
+            use r2rgen::drivers::piper::fake::FakePiper;
+            use r2rgen::drivers::piper::{PiperConfig, PiperRobot};
+            let n = p.rig.arms.len();
+            let fake = FakePiper::new(Box::new(sim), Box::new(clock.clone()), n)?;
+            let buses = (0..n)
+                .map(|k| {
+                    Box::new(fake.bus(k, &format!("mem:{}", p.rig.arms[k].name))) as Box<dyn CanBus>
+                })
+                .collect();
+            let cfg = PiperConfig {
+                servo_hz: p.servo_hz,
+                ..PiperConfig::default()
+            };
+            let robot =
+                PiperRobot::new(&p.rig, buses, Box::new(clock.clone()), cfg).map_err(user)?;
+            Ok((Box::new(robot), Box::new(fake)))
+        }
+        "sim" => Ok((Box::new(sim), Box::new(()))),
+        other => Err(user(anyhow!(
+            "backend {other}: this r2rgen was built without its driver feature"
+        ))),
+    }
 }
 
 /// The iDP3 model in `dir` on `threads` intra-op threads, checked against

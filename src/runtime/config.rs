@@ -142,6 +142,21 @@ impl Default for LimitsSection {
     }
 }
 
+/// The `[hardware]` table: where a hardware backend's devices are.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HardwareSection {
+    /// ur5e: the controller's host (RTDE 30004, script 30003, dashboard 29999).
+    pub host: Option<String>,
+    /// ur5e: the WSG-50's host (port 1000).
+    pub gripper: Option<String>,
+    /// piper / dual_piper: one CAN interface per arm, rig order.
+    pub can: Vec<String>,
+    /// Run the real driver over its wire protocol against the built-in
+    /// fakes, the sim world behind them and the sim camera in front.
+    pub fake: bool,
+}
+
 /// A deploy configuration (see the module documentation).
 #[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
@@ -154,8 +169,10 @@ pub struct DeployConfig {
     pub camera: Option<String>,
     /// `expert` or an iDP3 model directory.
     pub policy: String,
-    /// The backend (`sim`).
+    /// The backend: `sim`, or a rig's drivers (`ur5e`, `piper`, `dual_piper`).
     pub backend: String,
+    /// The hardware backend's devices.
+    pub hardware: HardwareSection,
     /// The clock.
     pub clock: ClockKind,
     /// Episodes (each from a layout sampled from the seed).
@@ -187,6 +204,7 @@ impl Default for DeployConfig {
             camera: None,
             policy: "expert".into(),
             backend: "sim".into(),
+            hardware: HardwareSection::default(),
             clock: ClockKind::Virtual,
             episodes: 3,
             seed: 0,

@@ -261,6 +261,10 @@ fn both_piper_arms_solve_grasp_box_over_the_can_frames() {
             );
         }
         assert_eq!(fb.malformed, 0);
+        // a feedback set (three joint frames among eleven) per servo period
+        assert_eq!(fb.joint_frames % 3, 0);
+        assert!(fb.joint_frames >= 3 * out.commands as u64, "{fb:?}");
+        assert!(fb.frames >= fb.joint_frames / 3 * 11, "{fb:?}");
     }
     assert!(
         b.fake.body_errors().is_empty(),
@@ -268,6 +272,18 @@ fn both_piper_arms_solve_grasp_box_over_the_can_frames() {
         b.fake.body_errors()
     );
     assert_eq!(robot.lifecycle(), Lifecycle::Stopped);
+    // what the driver reports is the body's state, to the wire's resolution
+    let s = robot.state().unwrap();
+    assert_eq!(s.mode, RobotMode::Idle, "stopped: not following commands");
+    let truth = b.probe.tcps().unwrap();
+    for (k, (a, (_, w))) in s.arms.iter().zip(&truth).enumerate() {
+        assert!(
+            (a.gripper_width - w).abs() < 1e-6,
+            "arm {k}: {} vs {w}",
+            a.gripper_width
+        );
+    }
+    assert!(truth.iter().any(|(_, w)| *w > 0.01), "{truth:?}");
 }
 
 #[test]
@@ -390,6 +406,43 @@ fn connect_and_activate_name_what_is_missing_when_an_arm_does_not_answer() {
         "{e}"
     );
     assert_eq!(robot.lifecycle(), Lifecycle::Unconfigured);
+    // an arm that reports status and gripper but not every joint: not connected
+    for frames in [
+        vec![
+            protocol::ArmStatus {
+                ctrl_mode: 0,
+                arm_status: 0,
+                move_mode: 0,
+                teach_status: 0,
+                motion_status: 0,
+                trajectory_point: 0,
+                err_code: 0,
+            }
+            .frame(),
+            protocol::GripperFeedback {
+                stroke_um: 1000,
+                effort_mnm: 0,
+                status: 0,
+            }
+            .frame(),
+            protocol::joint_feedback(0, [0, 0]),
+            protocol::joint_feedback(1, [0, 0]),
+        ],
+        vec![
+            protocol::joint_feedback(0, [0, 0]),
+            protocol::joint_feedback(1, [0, 0]),
+            protocol::joint_feedback(2, [0, 0]),
+        ],
+    ] {
+        let (b, mut robot) = bench("grasp_box", PiperConfig::default());
+        b.fake.set_silent(1, true);
+        let n = frames.len();
+        for f in frames {
+            b.fake.inject(1, f);
+        }
+        let e = robot.connect().unwrap_err().to_string();
+        assert!(e.contains(&format!("right (mem:right): {n} frames")), "{e}");
+    }
     // motors that do not enable: activate names the joints, keeps asking
     let (b, mut robot) = bench("grasp_box", PiperConfig::default());
     b.fake.set_refuse_enable(0, true);
@@ -413,6 +466,11 @@ fn connect_and_activate_name_what_is_missing_when_an_arm_does_not_answer() {
 fn a_command_out_of_range_sends_nothing_to_either_arm() {
     let (b, mut robot) = bench("grasp_box", PiperConfig::default());
     robot.connect().unwrap();
+    assert_eq!(
+        robot.state().unwrap().mode,
+        RobotMode::Idle,
+        "connected, not active"
+    );
     robot.activate().unwrap();
     let s = robot.state().unwrap();
     assert_eq!(s.mode, RobotMode::Running);
@@ -474,4 +532,86 @@ fn the_fake_arm_does_not_move_before_it_is_enabled_and_in_can_joint_mode() {
     assert_eq!(b.fake.stats(0).applied, 0);
     send(&mut bus, &joints);
     assert_eq!(b.fake.stats(0).applied, 1);
+}
+
+/// The driver, reporting `mode` in every state from state call `from` on
+/// (commands still pass: only the loop's own check can stop it).
+struct ModeFrom {
+    inner: PiperRobot,
+    n: usize,
+    from: usize,
+    mode: RobotMode,
+    commands_after: usize,
+}
+
+impl RobotDriver for ModeFrom {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn servo_hz(&self) -> f64 {
+        self.inner.servo_hz()
+    }
+    fn lifecycle(&self) -> Lifecycle {
+        self.inner.lifecycle()
+    }
+    fn connect(&mut self) -> Result<(), DriverError> {
+        self.inner.connect()
+    }
+    fn activate(&mut self) -> Result<(), DriverError> {
+        self.inner.activate()
+    }
+    fn state(&mut self) -> Result<r2rgen::drivers::RobotState, DriverError> {
+        let mut s = self.inner.state()?;
+        self.n += 1;
+        if self.n > self.from {
+            s.mode = self.mode;
+        }
+        Ok(s)
+    }
+    fn command(&mut self, arms: &[ArmCommand]) -> Result<(), DriverError> {
+        if self.n > self.from {
+            self.commands_after += 1;
+        }
+        self.inner.command(arms)
+    }
+    fn stop(&mut self) -> Result<(), DriverError> {
+        self.inner.stop()
+    }
+    fn deactivate(&mut self) -> Result<(), DriverError> {
+        self.inner.deactivate()
+    }
+}
+
+#[test]
+fn the_loop_faults_when_the_controller_reports_a_stop_and_commands_nothing_after() {
+    for mode in [
+        RobotMode::ProtectiveStop,
+        RobotMode::EmergencyStop,
+        RobotMode::Fault,
+    ] {
+        let (mut b, inner) = bench("grasp_box", PiperConfig::default());
+        let mut robot = ModeFrom {
+            inner,
+            n: 0,
+            from: 6,
+            mode,
+            commands_after: 0,
+        };
+        let out = episode(&mut b, &mut robot);
+        assert_eq!(out.state, LoopState::Faulted, "{:?}", out.transitions);
+        let why = last_reason(&out);
+        assert!(why.contains(&format!("{mode:?}")), "{why}");
+        assert_eq!(robot.commands_after, 0, "{why}");
+    }
+    // Idle and Running do not stop it
+    let (mut b, inner) = bench("grasp_box", PiperConfig::default());
+    let mut robot = ModeFrom {
+        inner,
+        n: 0,
+        from: 6,
+        mode: RobotMode::Idle,
+        commands_after: 0,
+    };
+    let out = episode(&mut b, &mut robot);
+    assert_eq!(out.state, LoopState::Stopped, "{:?}", out.transitions);
 }

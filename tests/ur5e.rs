@@ -120,6 +120,19 @@ fn bench() -> Bench {
     }
 }
 
+/// Polls `f` until it holds; fails after 3 s (a loaded CI machine may
+/// take a few periods longer than a quiet one, never seconds).
+fn eventually(what: &str, mut f: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !f() {
+        assert!(
+            t.elapsed() < Duration::from_secs(3),
+            "not within 3 s: {what}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
 fn robot(b: &Bench) -> Ur5eRobot {
     Ur5eRobot::new(&b.rig, b.cfg.clone(), Box::new(WallClock::default())).unwrap()
 }
@@ -159,15 +172,16 @@ fn the_handshake_reads_the_version_and_refuses_unknown_fields_and_a_second_write
     assert!(e.to_string().contains("IN_USE"), "{e}");
     drop(c);
     // released with the connection
-    std::thread::sleep(Duration::from_millis(100));
-    RtdeClient::connect(
-        &b.cfg.rtde,
-        t,
-        500.0,
-        &["timestamp"],
-        &[&["input_int_register_24"]],
-    )
-    .unwrap();
+    eventually("the inputs are free again", || {
+        RtdeClient::connect(
+            &b.cfg.rtde,
+            t,
+            500.0,
+            &["timestamp"],
+            &[&["input_int_register_24"]],
+        )
+        .is_ok()
+    });
 }
 
 #[test]
@@ -297,28 +311,37 @@ fn hold_command(r: &mut Ur5eRobot) -> ArmCommand {
 
 #[test]
 fn the_watchdog_stops_the_arm_when_the_host_stops_writing() {
-    let b = bench();
+    let mut b = bench();
+    // 4 Hz: a host silent for 250 ms is stopped (a margin for a loaded
+    // machine's scheduling while the host does write)
+    b.cfg.watchdog_hz = 4.0;
     let mut r = active(&b);
-    // joint 1 towards +1 rad (over 300 ms at 180 deg/s) for 30 periods, then stall
+    // joint 1 towards +2 rad (over 640 ms at 180 deg/s) for 30 periods, then stall
     let mut c = hold_command(&mut r);
     let q0 = b.ur.joints()[0];
     if let ArmTarget::Joints(q) = &mut c.target {
-        q[0] += 1.0;
+        q[0] += 2.0;
     }
     for _ in 0..30 {
         r.command(std::slice::from_ref(&c)).unwrap();
         std::thread::sleep(Duration::from_millis(2));
     }
     assert_eq!(b.ur.runtime_state(), 2);
-    std::thread::sleep(Duration::from_millis(300));
-    assert_eq!(b.ur.runtime_state(), 1, "the program stopped");
+    let stalled = Instant::now();
+    eventually("the program stopped", || b.ur.runtime_state() == 1);
+    assert!(
+        stalled.elapsed() >= Duration::from_millis(200),
+        "{:?}",
+        stalled.elapsed()
+    );
+    assert_eq!(b.ur.stats().watchdog_hz, Some(4.0));
     assert_eq!(b.ur.stats().watchdog_trips, 1);
     let q1 = b.ur.joints();
     std::thread::sleep(Duration::from_millis(100));
     assert_eq!(b.ur.joints(), q1, "the arm holds");
     // it had moved, and stopped short of the target the registers still hold
     let moved = q1[0] - q0;
-    assert!(moved > 0.05 && moved < 0.9, "joint 1 moved {moved} rad");
+    assert!(moved > 0.05 && moved < 1.8, "joint 1 moved {moved} rad");
     let s = r.state().unwrap();
     assert_eq!(
         s.mode,
@@ -342,8 +365,9 @@ fn a_protective_stop_is_reported_refused_and_needs_a_person_to_unlock() {
     let c = hold_command(&mut r);
     r.command(std::slice::from_ref(&c)).unwrap();
     b.ur.protective_stop();
-    std::thread::sleep(Duration::from_millis(20));
-    assert_eq!(r.state().unwrap().mode, RobotMode::ProtectiveStop);
+    eventually("a protective stop reported", || {
+        r.state().unwrap().mode == RobotMode::ProtectiveStop
+    });
     let e = r.command(std::slice::from_ref(&c)).unwrap_err().to_string();
     assert!(e.contains("PROTECTIVE_STOP"), "{e}");
     r.stop().unwrap();
@@ -353,7 +377,9 @@ fn a_protective_stop_is_reported_refused_and_needs_a_person_to_unlock() {
     let e = robot(&b).connect().unwrap_err().to_string();
     assert!(e.contains("unlock protective stop"), "{e}");
     r.dashboard().unwrap().unlock_protective_stop().unwrap();
-    std::thread::sleep(Duration::from_millis(20));
+    eventually("normal safety mode again", || {
+        r.state().unwrap().mode == RobotMode::Idle
+    });
     r.activate().unwrap();
     let h = hold_command(&mut r);
     r.command(std::slice::from_ref(&h)).unwrap();
@@ -371,13 +397,21 @@ fn a_stalled_stream_and_a_dropped_link_are_disconnections_and_a_new_driver_recon
         "{e}"
     );
     b.ur.stall_output(false);
-    std::thread::sleep(Duration::from_millis(20));
-    r.state().unwrap();
+    eventually("fresh packages again", || r.state().is_ok());
     // the link goes: the driver is released, a new one connects (the
     // input registers are free again)
     drop(r);
-    std::thread::sleep(Duration::from_millis(100));
-    let mut r = active(&b);
+    let mut again = None;
+    eventually("a new driver connects", || {
+        let mut r = robot(&b);
+        let ok = r.connect().is_ok();
+        if ok {
+            again = Some(r);
+        }
+        ok
+    });
+    let mut r = again.unwrap();
+    r.activate().unwrap();
     let h = hold_command(&mut r);
     r.command(std::slice::from_ref(&h)).unwrap();
     assert_eq!(r.lifecycle(), Lifecycle::Active);
@@ -490,9 +524,7 @@ fn the_fake_controller_refuses_malformed_packages_without_dying() {
 fn the_gripper_streams_its_width_moves_and_refuses_out_of_range_before_sending() {
     let b = bench();
     let mut g = WsgClient::connect(&b.cfg.gripper, Duration::from_secs(2), 15.0, 10).unwrap();
-    std::thread::sleep(Duration::from_millis(100));
-    let s = g.stream();
-    assert!(s.reports >= 5, "{s:?}");
+    eventually("width reports", || g.stream().reports >= 5);
     assert_eq!(b.wsg.stats().period_ms, Some(10));
     assert_eq!(b.wsg.stats().force_n, Some(15.0));
     let moves = b.wsg.stats().moves;
@@ -507,19 +539,17 @@ fn the_gripper_streams_its_width_moves_and_refuses_out_of_range_before_sending()
     }
     let s = g.stream();
     assert_eq!(s.move_status, Some(wsg::E_SUCCESS), "{s:?}");
-    std::thread::sleep(Duration::from_millis(30));
-    assert!(
-        (g.stream().width_m.unwrap() - 0.03).abs() < 1e-4,
-        "{:?}",
-        g.stream()
-    );
+    eventually("the width reported at the target", || {
+        (g.stream().width_m.unwrap() - 0.03).abs() < 1e-4
+    });
     // a frame with a bad CRC is ignored by the gripper
     let mut f = wsg::move_frame(0.08, 0.1).unwrap();
     let n = f.len();
     f[n - 2] ^= 0x55;
     let mut raw = TcpStream::connect(&b.cfg.gripper).unwrap();
     raw.write_all(&f).unwrap();
-    std::thread::sleep(Duration::from_millis(50));
+    eventually("the bad frame seen", || b.wsg.stats().crc_errors == 1);
+    std::thread::sleep(Duration::from_millis(20));
     assert_eq!(b.wsg.stats().crc_errors, 1);
     assert_eq!(b.wsg.stats().moves, moves + 1);
 }

@@ -939,6 +939,8 @@ fn wsg_session(mut s: TcpStream, st: &Mutex<Wsg>, stop: &AtomicBool) {
     let mut chunk = [0u8; 1024];
     let mut auto: Option<(Duration, Instant)> = None;
     let mut pending_move = false;
+    // this session's CRC errors already counted (sessions add theirs)
+    let mut counted = 0u64;
     let reply = |id: u8, status: u16, extra: &[u8]| {
         let mut p = status.to_le_bytes().to_vec();
         p.extend_from_slice(extra);
@@ -956,7 +958,6 @@ fn wsg_session(mut s: TcpStream, st: &Mutex<Wsg>, stop: &AtomicBool) {
         }
         while let Some(f) = d.next_frame() {
             let mut g = lock(st);
-            g.stats.crc_errors = d.crc_errors;
             match f.id {
                 wsg::CMD_MOVE if f.payload.len() == 9 => {
                     let w = f.f32_at(1).map_or(f64::NAN, f64::from);
@@ -1003,7 +1004,8 @@ fn wsg_session(mut s: TcpStream, st: &Mutex<Wsg>, stop: &AtomicBool) {
         }
         {
             let mut g = lock(st);
-            g.stats.crc_errors = d.crc_errors;
+            g.stats.crc_errors += d.crc_errors - counted;
+            counted = d.crc_errors;
             if pending_move
                 && let Some((t, _)) = g.target
                 && (g.width_mm - t).abs() < 1e-6

@@ -323,7 +323,6 @@ pub struct Ur5eRobot {
     gripper: Option<WsgClient>,
     counter: i32,
     gripper_sent: Option<f64>,
-    gripper_wanted: Option<f64>,
 }
 
 fn field<'v>(rtde: &RtdeClient, values: &'v [Value], name: &str) -> Option<&'v Value> {
@@ -365,7 +364,6 @@ impl Ur5eRobot {
             gripper: None,
             counter: 0,
             gripper_sent: None,
-            gripper_wanted: None,
         })
     }
 
@@ -720,7 +718,6 @@ impl RobotDriver for Ur5eRobot {
         }
         self.send_inputs(1, q)?;
         // the gripper: a new target once the last move has ended
-        self.gripper_wanted = Some(w.clamp(0.0, max_w));
         let wanted = w.clamp(0.0, max_w);
         let (speed, band) = (self.cfg.gripper_speed_m_s, self.cfg.gripper_deadband_m);
         let addr = self.cfg.gripper.clone();

@@ -241,7 +241,7 @@ pub struct GripperStream {
     pub move_pending: bool,
     /// Frames whose CRC failed.
     pub crc_errors: u64,
-    /// Replies with a status other than success or pending (id, status).
+    /// The newest 16 replies with a status other than success or pending (id, status).
     pub errors: Vec<(u8, u16)>,
     /// Why the link ended, once it has.
     pub ended: Option<String>,
@@ -328,6 +328,11 @@ impl WsgClient {
                                 _ => {}
                             }
                             g.crc_errors = d.crc_errors;
+                            // the newest 16: the stream is copied every servo period
+                            let n = g.errors.len();
+                            if n > 16 {
+                                g.errors.drain(..n - 16);
+                            }
                         }
                     }
                 })

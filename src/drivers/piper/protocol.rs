@@ -280,20 +280,23 @@ fn be_i32(b: &[u8]) -> i32 {
     i32::from_be_bytes([b[0], b[1], b[2], b[3]])
 }
 
+/// `f`'s data bytes when it has exactly `want` of them, else [`Malformed`].
+fn sized(f: &CanFrame, want: u8) -> Result<&[u8], Malformed> {
+    if f.len == want {
+        Ok(f.bytes())
+    } else {
+        Err(Malformed {
+            id: f.id,
+            len: f.len,
+            want,
+        })
+    }
+}
+
 /// Decodes one frame from the arm; a known id with the wrong length is
 /// [`Malformed`] (never a panic, never a guess).
 pub fn decode(f: &CanFrame) -> Result<Feedback, Malformed> {
-    let want = |want: u8| {
-        if f.len == want {
-            Ok(f.bytes())
-        } else {
-            Err(Malformed {
-                id: f.id,
-                len: f.len,
-                want,
-            })
-        }
-    };
+    let want = |n: u8| sized(f, n);
     Ok(match f.id {
         ID_STATUS => {
             let d = want(8)?;
@@ -387,17 +390,7 @@ pub enum Command {
 
 /// Decodes one frame from the host.
 pub fn decode_command(f: &CanFrame) -> Result<Command, Malformed> {
-    let want = |want: u8| {
-        if f.len == want {
-            Ok(f.bytes())
-        } else {
-            Err(Malformed {
-                id: f.id,
-                len: f.len,
-                want,
-            })
-        }
-    };
+    let want = |n: u8| sized(f, n);
     Ok(match f.id {
         ID_MOTION_CTRL_1 => Command::MotionCtrl1 {
             emergency: want(8)?[0],

@@ -6,7 +6,9 @@ use clap::{Parser, Subcommand};
 
 mod cli;
 
-use cli::{Interrupted, UserError, deploy, driver, generate, inspect, policy, robot, sim};
+use cli::{
+    Interrupted, UserError, camera, deploy, driver, generate, inspect, policy, record, robot, sim,
+};
 
 #[derive(Parser)]
 #[command(
@@ -35,7 +37,12 @@ enum Command {
     /// Summarize a source bundle (and optionally write a PNG of a frame).
     Inspect(inspect::InspectArgs),
     /// Run the deploy loop: a backend, a policy, episodes (for now: the sim with the scripted expert).
-    Deploy(deploy::DeployArgs),
+    Deploy(Box<deploy::DeployArgs>),
+    /// Record a demonstration on the robot (or in the sim) into a source bundle: the recording at the policy rate, the empty scene, a wrist camera's sweep; lists what the bundle still lacks.
+    Record(Box<record::RecordArgs>),
+    /// The camera service (iceoryx2): publish a recording or synthetic frames as a camera process does.
+    #[command(subcommand)]
+    Camera(camera::CameraCmd),
     /// Robot devices (UR5e over RTDE + WSG-50, PiPER over CAN): check a connection without moving anything.
     #[command(subcommand)]
     Driver(driver::DriverCmd),
@@ -92,6 +99,8 @@ fn main() -> ExitCode {
         Command::Dataset(DatasetCmd::Merge(args)) => generate::merge(&args),
         Command::Deploy(args) => deploy::deploy(&args),
         Command::Driver(cmd) => driver::driver(&cmd),
+        Command::Camera(cmd) => camera::camera(&cmd),
+        Command::Record(args) => record::record(&args),
         Command::Eval(EvalCmd::Fidelity(args)) => generate::eval_fidelity(&args),
         Command::Eval(EvalCmd::Policy(args)) => deploy::eval_policy(&args),
         Command::Bench(BenchCmd::Generate(args)) => generate::bench_generate(&args),

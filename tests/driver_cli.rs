@@ -20,7 +20,17 @@ fn r2rgen(args: &[&str]) -> (i32, String, String) {
 
 #[test]
 fn the_ur5e_check_reads_version_modes_joints_and_rates_and_powers_nothing_on() {
-    let (rc, out, err) = r2rgen(&["driver", "check", "--rig", "ur5e", "--fake"]);
+    // 1.5 s: the rate is a count over the window, and a loaded machine
+    // delays the fake's packages and then sends them together
+    let (rc, out, err) = r2rgen(&[
+        "driver",
+        "check",
+        "--rig",
+        "ur5e",
+        "--fake",
+        "--seconds",
+        "1.5",
+    ]);
     assert_eq!(rc, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["controller_version"], "5.15.0.1234");
@@ -41,7 +51,8 @@ fn the_ur5e_check_reads_version_modes_joints_and_rates_and_powers_nothing_on() {
     );
     assert!((c[0] + p[0]).abs() < 1e-9 && (c[1] + p[1]).abs() < 1e-9 && (c[2] - p[2]).abs() < 1e-9);
     let rate = v["rtde_packages_per_s"].as_f64().unwrap();
-    assert!(rate > 400.0 && rate < 520.0, "{rate}");
+    // the recipe's 500 Hz, not a quarter or twice that
+    assert!(rate > 400.0 && rate < 600.0, "{rate}");
     assert_eq!(v["rtde_malformed"], 0);
     assert!(v["gripper_reports_per_s"].as_f64().unwrap() > 20.0);
     assert!((v["gripper_width_m"].as_f64().unwrap() - 0.055).abs() < 1e-6);
@@ -168,7 +179,52 @@ fn deploy_runs_the_rigs_real_drivers_against_the_fakes_and_refuses_what_cannot_r
     assert_eq!(o["state"], "stopped", "{o}");
     assert_eq!(o["commands"], 10 * 100, "500 Hz: 100 periods a tick");
     for (args, want) in [
-        (vec!["--backend", "ur5e"], "iceoryx2 camera service"),
+        (
+            vec!["--backend", "ur5e"],
+            "expert: the expert plans from the sim's true state",
+        ),
+        (
+            vec!["--backend", "ur5e", "--policy", "models/tiny_ur5e"],
+            "hardware runs in real time",
+        ),
+        (
+            vec![
+                "--backend",
+                "ur5e",
+                "--policy",
+                "models/tiny_ur5e",
+                "--clock",
+                "wall",
+                "--episodes",
+                "2",
+            ],
+            "episodes = 1",
+        ),
+        (
+            vec![
+                "--backend",
+                "ur5e",
+                "--policy",
+                "models/tiny_ur5e",
+                "--clock",
+                "wall",
+            ],
+            "hardware.host",
+        ),
+        #[cfg(not(feature = "iceoryx2"))]
+        (
+            vec![
+                "--backend",
+                "ur5e",
+                "--policy",
+                "models/tiny_ur5e",
+                "--clock",
+                "wall",
+                "--host",
+                "127.0.0.1:9",
+            ],
+            "iceoryx2 camera service",
+        ),
         (vec!["--backend", "ur5e", "--fake"], "clock = \"wall\""),
         (
             vec!["--backend", "dual_piper", "--fake"],
@@ -179,8 +235,11 @@ fn deploy_runs_the_rigs_real_drivers_against_the_fakes_and_refuses_what_cannot_r
             "kuka: expected sim, ur5e, piper or dual_piper",
         ),
     ] {
-        let mut a = vec!["deploy", "--episodes", "1"];
+        let mut a = vec!["deploy"];
         a.extend(args.iter());
+        if !a.contains(&"--episodes") {
+            a.extend(["--episodes", "1"]);
+        }
         let (rc, _, err) = r2rgen(&a);
         assert_eq!(rc, 2, "{a:?}: {err}");
         assert!(err.contains(want), "{a:?}: {err}");

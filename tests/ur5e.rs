@@ -294,6 +294,66 @@ fn place_bottle_is_solved_through_rtde_and_the_wsg_in_real_time() {
     assert!(b.body.errors().is_empty(), "{:?}", b.body.errors());
 }
 
+/// The expert with a learned model's slow start: a warm-up of 400 ms,
+/// four RTDE watchdog periods.
+struct SlowStart(ExpertPolicy);
+
+impl r2rgen::runtime::ChunkPolicy for SlowStart {
+    fn name(&self) -> &str {
+        "slow start"
+    }
+    fn observe(
+        &mut self,
+        obs: &r2rgen::runtime::Observation<'_>,
+    ) -> Result<(), r2rgen::runtime::RuntimeError> {
+        self.0.observe(obs)
+    }
+    fn predict(&mut self, rows: &mut Vec<Vec<f32>>) -> Result<(), r2rgen::runtime::RuntimeError> {
+        self.0.predict(rows)
+    }
+    fn done(&self) -> bool {
+        self.0.done()
+    }
+    fn wants_warm_up(&self) -> bool {
+        true
+    }
+    fn warm_up(
+        &mut self,
+        _obs: &r2rgen::runtime::Observation<'_>,
+    ) -> Result<usize, r2rgen::runtime::RuntimeError> {
+        std::thread::sleep(Duration::from_millis(400));
+        Ok(1)
+    }
+}
+
+#[test]
+fn a_slow_model_warm_up_happens_before_the_control_script_starts() {
+    // found by deploying a model on the fake controller: warmed up after
+    // activation, the host wrote nothing for longer than the watchdog's
+    // 100 ms and the controller stopped the program before the first tick
+    let mut b = bench();
+    let mut robot = robot(&b);
+    let layout = StateLayout::for_rig(&b.rig, Rotation::RotvecHome);
+    let profile = b.rig.cameras[b.rig.camera_index(&b.task.cameras[0]).unwrap()]
+        .profile
+        .clone();
+    let processing = profile.processing();
+    let points = processing.points;
+    let processor = CameraAwareProcessor::new(profile.intrinsics, processing).unwrap();
+    let mut policy = SlowStart(ExpertPolicy::new(&b.probe, &layout, 8).unwrap());
+    let mut cfg = LoopConfig::for_rig(&b.rig);
+    cfg.max_ticks = 5;
+    let mut lp = DeployLoop::new(cfg, &b.rig, layout, processor, points);
+    let mut clock = WallClock::default();
+    let out = lp
+        .run_logged(&mut b.camera, &mut robot, &mut policy, &mut clock, None)
+        .unwrap();
+    assert_eq!(out.warm_up, 1);
+    assert_eq!(out.state, LoopState::Stopped, "{:?}", out.transitions);
+    assert_eq!(out.ticks, 5, "{:?}", out.transitions);
+    assert_eq!(b.ur.stats().watchdog_trips, 0, "{:?}", b.ur.stats());
+}
+
 fn active(b: &Bench) -> Ur5eRobot {
     let mut r = robot(b);
     r.connect().unwrap();

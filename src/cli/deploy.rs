@@ -31,14 +31,33 @@ pub struct DeployArgs {
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Backend: sim, or the rig's drivers: ur5e (RTDE + WSG-50), piper or
-    /// dual_piper (CAN); a driver backend runs with --fake for now (the
-    /// camera service for hardware comes next).
+    /// dual_piper (CAN), on hardware (an iDP3 model, the wall clock, the
+    /// camera through its iceoryx2 service, one episode) or with --fake.
     #[arg(long)]
     pub backend: Option<String>,
     /// A driver backend against the built-in fakes (the real driver over
     /// its wire protocol, the sim world behind the fakes, the sim camera).
     #[arg(long)]
     pub fake: bool,
+    /// ur5e hardware: the controller, HOST or HOST:RTDE_PORT (hardware.host).
+    #[arg(long)]
+    pub host: Option<String>,
+    /// ur5e hardware: the WSG-50, HOST or HOST:PORT (hardware.gripper).
+    #[arg(long)]
+    pub gripper: Option<String>,
+    /// piper / dual_piper hardware: CAN interfaces, one per arm (hardware.can).
+    #[arg(long, value_delimiter = ',')]
+    pub can: Vec<String>,
+    /// Hardware: the iceoryx2 camera service (hardware.camera_service;
+    /// default r2rgen/camera/CAMERA).
+    #[arg(long)]
+    pub camera_service: Option<String>,
+    /// Hardware: the camera service's iceoryx2 root directory (hardware.iox_root).
+    #[arg(long)]
+    pub iox_root: Option<String>,
+    /// Hardware: the camera service's iceoryx2 file prefix (hardware.iox_prefix).
+    #[arg(long)]
+    pub iox_prefix: Option<String>,
     /// Policy: expert (the sim's scripted expert through the chunked
     /// interface) or an iDP3 model directory (tools/idp3_export.py).
     #[arg(long)]
@@ -113,6 +132,21 @@ fn apply_flags(c: &mut DeployConfig, a: &DeployArgs) -> anyhow::Result<()> {
     if a.fake {
         c.hardware.fake = true;
     }
+    let h = &mut c.hardware;
+    for (field, v) in [
+        (&mut h.host, &a.host),
+        (&mut h.gripper, &a.gripper),
+        (&mut h.camera_service, &a.camera_service),
+        (&mut h.iox_root, &a.iox_root),
+        (&mut h.iox_prefix, &a.iox_prefix),
+    ] {
+        if v.is_some() {
+            field.clone_from(v);
+        }
+    }
+    if !a.can.is_empty() {
+        h.can.clone_from(&a.can);
+    }
     if let Some(v) = &a.policy {
         c.policy = v.clone();
     }
@@ -178,8 +212,15 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
         return replay(a, file);
     }
     let (c, task, episodes) = run(a)?;
-    let successes = episodes.iter().filter(|e| e.success).count();
-    eprintln!("{task}: {successes}/{} episodes succeeded", episodes.len());
+    let successes = episodes.iter().filter(|e| e.success == Some(true)).count();
+    if episodes.iter().all(|e| e.success.is_some()) {
+        eprintln!("{task}: {successes}/{} episodes succeeded", episodes.len());
+    } else {
+        eprintln!(
+            "{task}: {} episodes on hardware (success is the person's to judge)",
+            episodes.len()
+        );
+    }
     print_json(&serde_json::json!({
         "task": task,
         "config": c,
@@ -268,7 +309,11 @@ pub fn bench_deploy(a: &DeployArgs) -> anyhow::Result<()> {
         .map(|e| {
             format!(
                 "{} ({:?})",
-                if e.success { "success" } else { "failed" },
+                match e.success {
+                    Some(true) => "success",
+                    Some(false) => "failed",
+                    None => "ended",
+                },
                 e.outcome.state
             )
         })
@@ -357,14 +402,29 @@ fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
             ),
         ));
     }
-    if c.backend != "sim" && !c.hardware.fake {
-        return Err(at(
-            "backend",
-            format!(
-                "{}: on hardware the camera comes through the iceoryx2 camera service, which this build does not have yet; hardware.fake = true (--fake) runs the {} driver over its wire protocol against the built-in fakes",
-                c.backend, c.backend
-            ),
-        ));
+    let hardware = c.backend != "sim" && !c.hardware.fake;
+    if hardware {
+        if c.policy == "expert" {
+            return Err(at(
+                "policy",
+                "expert: the expert plans from the sim's true state; on hardware give an iDP3 model directory".into(),
+            ));
+        }
+        if c.clock == ClockKind::Virtual {
+            return Err(at(
+                "clock",
+                "virtual: hardware runs in real time (clock = \"wall\", --clock wall)".into(),
+            ));
+        }
+        if c.episodes != 1 {
+            return Err(at(
+                "episodes",
+                format!(
+                    "{}: on hardware each episode is one `r2rgen deploy` run (the scene is reset by hand between them): episodes = 1",
+                    c.episodes
+                ),
+            ));
+        }
     }
     if c.backend == "ur5e" && c.clock == ClockKind::Virtual {
         return Err(at(
@@ -497,7 +557,8 @@ type Figure = fn(&EpisodeOutcome) -> &Percentiles;
 #[derive(serde::Serialize)]
 struct Episode {
     episode: usize,
-    success: bool,
+    /// The task's success predicate at the end (sim); `None` on hardware.
+    success: Option<bool>,
     log: Option<PathBuf>,
     outcome: EpisodeOutcome,
 }
@@ -515,6 +576,9 @@ fn one_episode(
 ) -> anyhow::Result<Episode> {
     let (c, task, rig, camera, profile) = (&p.c, &p.task, &p.rig, p.camera.as_str(), &p.profile);
     let seed = c.seed.wrapping_add(e as u64);
+    if c.backend != "sim" && !c.hardware.fake {
+        return hardware_episode(p, e, seed, stop, log_dir, verbose);
+    }
     let mut backend = SimBackend::new(task.clone(), rig.clone(), layout, camera, p.servo_hz);
     backend.seed = seed;
     backend.world_from_mobile_base = base;
@@ -565,11 +629,72 @@ fn one_episode(
     };
     let success = probe.succeeded();
     if verbose {
-        print_episode(e, success, &out);
+        print_episode(e, Some(success), &out);
     }
     Ok(Episode {
         episode: e,
-        success,
+        success: Some(success),
+        log: log_path,
+        outcome: out,
+    })
+}
+
+/// Episode `e` of plan `p` on the rig's hardware: the real driver on the
+/// `[hardware]` devices, the camera from its iceoryx2 service, the model,
+/// the wall clock. Nobody knows the task's success but the person watching:
+/// `success` is then `None`.
+fn hardware_episode(
+    p: &Plan,
+    e: usize,
+    seed: u64,
+    stop: &StopHandle,
+    log_dir: Option<&Path>,
+    verbose: bool,
+) -> anyhow::Result<Episode> {
+    let (c, rig, camera, profile) = (&p.c, &p.rig, p.camera.as_str(), &p.profile);
+    let mut clock = WallClock::default();
+    let mut robot = super::hw::robot(&c.backend, rig, &c.hardware, p.servo_hz, &clock)
+        .map_err(|e| user(anyhow!(e)))?;
+    let mut cam =
+        super::hw::camera(rig, camera, &c.hardware, &clock).map_err(|e| user(anyhow!(e)))?;
+    let layout = StateLayout::for_rig(rig, p.rotation);
+    let processing = profile.processing();
+    let points = processing.points;
+    let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
+    let Some(dir) = &p.model else {
+        return Err(user(anyhow!("policy: hardware needs an iDP3 model")));
+    };
+    let mut policy = load_model(dir, c.threads, &layout, &processor, seed)?;
+    let mut lp = DeployLoop::new(p.config.clone(), rig, layout, processor, points);
+    lp.stop = stop.clone();
+    let mut log = match log_dir {
+        Some(dir) => Some(create_log(
+            &dir.join(format!("episode_{e:04}.mcap")),
+            c,
+            rig,
+            camera,
+        )?),
+        None => None,
+    };
+    let out = lp.run_logged(
+        cam.as_mut(),
+        robot.as_mut(),
+        policy.as_mut(),
+        &mut clock,
+        log.as_mut(),
+    );
+    let _ = robot.deactivate();
+    let out = out?;
+    let log_path = match log {
+        Some(l) => Some(l.finish()?),
+        None => None,
+    };
+    if verbose {
+        print_episode(e, None, &out);
+    }
+    Ok(Episode {
+        episode: e,
+        success: None,
         log: log_path,
         outcome: out,
     })
@@ -586,7 +711,23 @@ fn drivers<C: Clock + Clone + 'static>(
     Box<dyn r2rgen::drivers::RobotDriver>,
     Box<dyn std::any::Any>,
 )> {
-    match p.c.backend.as_str() {
+    fake_drivers(&p.c.backend, &p.rig, p.servo_hz, sim, clock)
+}
+
+/// The robot driver of `backend` for `rig` at `servo_hz` on `clock`: the
+/// sim robot, or the rig's real driver talking its wire protocol to the
+/// built-in fakes, whose body is the sim robot (kept alive by the second value).
+pub(super) fn fake_drivers<C: Clock + Clone + 'static>(
+    backend: &str,
+    rig: &r2rgen::robot::Rig,
+    servo_hz: f64,
+    sim: r2rgen::drivers::sim::SimRobot,
+    clock: &C,
+) -> anyhow::Result<(
+    Box<dyn r2rgen::drivers::RobotDriver>,
+    Box<dyn std::any::Any>,
+)> {
+    match backend {
         #[cfg(feature = "ur5e")]
         "ur5e" => {
             use r2rgen::drivers::ur::fake::{Body, FakeUr, FakeWsg};
@@ -599,8 +740,8 @@ fn drivers<C: Clock + Clone + 'static>(
             cfg.script = ur.script_addr.clone();
             cfg.dashboard = ur.dashboard_addr.clone();
             cfg.gripper = wsg.addr.clone();
-            cfg.servo_hz = p.servo_hz;
-            let robot = Ur5eRobot::new(&p.rig, cfg, Box::new(clock.clone())).map_err(user)?;
+            cfg.servo_hz = servo_hz;
+            let robot = Ur5eRobot::new(rig, cfg, Box::new(clock.clone())).map_err(user)?;
             Ok((Box::new(robot), Box::new((ur, wsg))))
         }
         #[cfg(feature = "piper")]
@@ -608,19 +749,18 @@ fn drivers<C: Clock + Clone + 'static>(
             use r2rgen::drivers::can::CanBus;
             use r2rgen::drivers::piper::fake::FakePiper;
             use r2rgen::drivers::piper::{PiperConfig, PiperRobot};
-            let n = p.rig.arms.len();
+            let n = rig.arms.len();
             let fake = FakePiper::new(Box::new(sim), Box::new(clock.clone()), n)?;
             let buses = (0..n)
                 .map(|k| {
-                    Box::new(fake.bus(k, &format!("mem:{}", p.rig.arms[k].name))) as Box<dyn CanBus>
+                    Box::new(fake.bus(k, &format!("mem:{}", rig.arms[k].name))) as Box<dyn CanBus>
                 })
                 .collect();
             let cfg = PiperConfig {
-                servo_hz: p.servo_hz,
+                servo_hz,
                 ..PiperConfig::default()
             };
-            let robot =
-                PiperRobot::new(&p.rig, buses, Box::new(clock.clone()), cfg).map_err(user)?;
+            let robot = PiperRobot::new(rig, buses, Box::new(clock.clone()), cfg).map_err(user)?;
             Ok((Box::new(robot), Box::new(fake)))
         }
         "sim" => Ok((Box::new(sim), Box::new(()))),
@@ -654,7 +794,7 @@ fn load_model(
 }
 
 /// An episode's lines on stderr.
-fn print_episode(e: usize, success: bool, out: &EpisodeOutcome) {
+fn print_episode(e: usize, success: Option<bool>, out: &EpisodeOutcome) {
     let reason = out
         .transitions
         .last()
@@ -662,7 +802,11 @@ fn print_episode(e: usize, success: bool, out: &EpisodeOutcome) {
         .unwrap_or_default();
     eprintln!(
         "episode {e}: {} after {} ticks ({:?}: {reason}), {} predictions, {} servo commands",
-        if success { "success" } else { "FAILED" },
+        match success {
+            Some(true) => "success",
+            Some(false) => "FAILED",
+            None => "ended",
+        },
         out.ticks,
         out.state,
         out.predictions,
@@ -1141,7 +1285,7 @@ pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
         for (cond, r) in conditions.iter().zip(&results) {
             if f(cond) {
                 n += 1;
-                ok += r.as_ref().is_ok_and(|r| r.success) as usize;
+                ok += r.as_ref().is_ok_and(|r| r.success == Some(true)) as usize;
             }
         }
         (ok, n)
@@ -1204,7 +1348,7 @@ pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
             "base": c.base,
             "base_y_m": c.base_y_m,
             "layout": c.layout.iter().map(|l| [l.x, l.y, l.yaw]).collect::<Vec<_>>(),
-            "success": r.as_ref().is_ok_and(|r| r.success),
+            "success": r.as_ref().is_ok_and(|r| r.success == Some(true)),
             "state": r.as_ref().ok().map(|r| r.outcome.state),
             "reason": match r {
                 Ok(r) => r.outcome.transitions.last().map(|t| t.reason.clone()),

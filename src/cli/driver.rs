@@ -29,8 +29,18 @@ pub enum DriverCmd {
 #[derive(Args)]
 pub struct CheckArgs {
     /// The rig: ur5e (UR5e over RTDE + WSG-50), piper or dual_piper (CAN).
+    #[arg(long, required_unless_present = "camera", conflicts_with = "camera")]
+    pub rig: Option<String>,
+    /// The camera service (iceoryx2, e.g. r2rgen/camera/head): its frame
+    /// rate, frame age at hand-over and valid-depth fraction.
     #[arg(long)]
-    pub rig: String,
+    pub camera: Option<String>,
+    /// iceoryx2 root directory of the camera service (default /tmp/iceoryx2).
+    #[arg(long, requires = "camera")]
+    pub iox_root: Option<std::path::PathBuf>,
+    /// iceoryx2 shared-memory file prefix of the camera service (default iox2_).
+    #[arg(long, requires = "camera")]
+    pub iox_prefix: Option<String>,
     /// The UR controller, HOST or HOST:RTDE_PORT (dashboard 29999 and
     /// script 30003 on the same host).
     #[arg(long)]
@@ -63,8 +73,11 @@ fn check(a: &CheckArgs) -> anyhow::Result<()> {
     if !(a.seconds.is_finite() && a.seconds > 0.0 && a.seconds <= 60.0) {
         return Err(user(anyhow!("--seconds {}: give 0 < s <= 60", a.seconds)));
     }
-    let rig = builtin_rig(&a.rig).map_err(|e| user(anyhow!("--rig {}: {e}", a.rig)))?;
-    match a.rig.as_str() {
+    let Some(name) = &a.rig else {
+        return check_camera(a);
+    };
+    let rig = builtin_rig(name).map_err(|e| user(anyhow!("--rig {name}: {e}")))?;
+    match name.as_str() {
         "ur5e" => check_ur(a, &rig),
         "piper" | "dual_piper" => check_piper(a, &rig),
         other => Err(user(anyhow!(
@@ -357,4 +370,205 @@ fn check_piper(_: &CheckArgs, _: &Rig) -> anyhow::Result<()> {
     Err(user(anyhow!(
         "this r2rgen was built without the piper feature"
     )))
+}
+
+#[cfg(not(feature = "iceoryx2"))]
+fn check_camera(_: &CheckArgs) -> anyhow::Result<()> {
+    Err(user(anyhow!(
+        "this r2rgen was built without the camera service: cargo build --release --features iceoryx2"
+    )))
+}
+
+/// `--camera SERVICE`: subscribe, take frames for `--seconds`, print the
+/// stream's description and figures. `--fake`: a synthetic Femto Bolt
+/// NFOV stream published from this process on a private iceoryx2 root.
+#[cfg(feature = "iceoryx2")]
+fn check_camera(a: &CheckArgs) -> anyhow::Result<()> {
+    use r2rgen::camera::DepthImage;
+    use r2rgen::drivers::iox::{IoxCamera, IoxCameraConfig, IoxConfig};
+    use r2rgen::drivers::{CameraDriver, Clock, DriverError, WallClock};
+
+    #[derive(Serialize)]
+    struct Figures {
+        p50: f64,
+        p99: f64,
+        max: f64,
+    }
+    #[derive(Serialize)]
+    struct Report {
+        service: String,
+        camera: String,
+        profile: String,
+        depth: [u32; 2],
+        intrinsics: r2rgen::camera::PinholeIntrinsics,
+        colour: bool,
+        nominal_rate_hz: f64,
+        frames: u64,
+        rate_hz: Option<f64>,
+        age_at_handover_ms: Option<Figures>,
+        valid_depth_fraction: f64,
+        lost: u64,
+        malformed: u64,
+        colour_dropped: u64,
+        fake: bool,
+    }
+
+    let service = a.camera.clone().unwrap_or_default();
+    let mut iox = IoxConfig {
+        service: service.clone(),
+        root: a.iox_root.clone(),
+        prefix: a.iox_prefix.clone(),
+    };
+    let fake = if a.fake {
+        let dir = tempfile_dir()?;
+        iox.root = Some(dir.clone());
+        iox.prefix = Some(format!("r2rchk{}_", std::process::id()));
+        Some(FakeStream::start(iox.clone())?)
+    } else {
+        None
+    };
+    let cfg = IoxCameraConfig {
+        iox,
+        camera: None,
+        size: None,
+        connect_timeout: Duration::from_millis(a.timeout_ms),
+        frame_timeout: Duration::from_millis(a.timeout_ms),
+        poll: Duration::from_micros(200),
+    };
+    let clock = WallClock::default();
+    let mut cam = IoxCamera::new(cfg, Box::new(clock.clone()));
+    let fail = |e: DriverError| user(anyhow!("{e}"));
+    let info = cam.start().map_err(fail)?;
+    let t0 = Instant::now();
+    let (mut ages, mut valid, mut pixels) = (Vec::new(), 0u64, 0u64);
+    let mut seqs: Vec<(u64, Instant)> = Vec::new();
+    let mut colour = false;
+    while t0.elapsed().as_secs_f64() < a.seconds {
+        let f = cam.next_frame().map_err(fail)?;
+        let now = Instant::now();
+        ages.push(clock.now_ns().saturating_sub(f.stamp_ns) as f64 / 1e6);
+        if let DepthImage::Millimetres { data, .. } = &f.depth {
+            valid += data.iter().filter(|&&d| d > 0).count() as u64;
+            pixels += data.len() as u64;
+        }
+        colour |= f.colour.is_some();
+        seqs.push((f.seq, now));
+    }
+    let stats = cam.stats();
+    let _ = cam.stop();
+    drop(cam);
+    drop(fake);
+    let rate_hz = match (seqs.first(), seqs.last()) {
+        (Some(a), Some(b)) if b.0 > a.0 => {
+            Some((b.0 - a.0) as f64 / b.1.duration_since(a.1).as_secs_f64())
+        }
+        _ => None,
+    };
+    ages.sort_by(f64::total_cmp);
+    let q = |p: f64| ages[((ages.len() - 1) as f64 * p).round() as usize];
+    print_json(&Report {
+        service,
+        camera: info.name,
+        profile: info.profile,
+        depth: [info.intrinsics.width, info.intrinsics.height],
+        intrinsics: info.intrinsics,
+        colour,
+        nominal_rate_hz: info.rate_hz,
+        frames: seqs.len() as u64,
+        rate_hz,
+        age_at_handover_ms: (!ages.is_empty()).then(|| Figures {
+            p50: q(0.5),
+            p99: q(0.99),
+            max: q(1.0),
+        }),
+        valid_depth_fraction: if pixels == 0 {
+            0.0
+        } else {
+            valid as f64 / pixels as f64
+        },
+        lost: stats.lost,
+        malformed: stats.malformed,
+        colour_dropped: stats.colour_dropped,
+        fake: a.fake,
+    })
+}
+
+/// A private directory for a fake camera service's iceoryx2 files.
+#[cfg(feature = "iceoryx2")]
+fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
+    let dir = std::env::temp_dir().join(format!("r2rgen-camera-check-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}
+
+/// A synthetic 30 Hz Femto Bolt NFOV stream (640x576 depth, 1280x720
+/// colour) published from a thread; stops and removes its files on drop.
+#[cfg(feature = "iceoryx2")]
+struct FakeStream {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    iox: r2rgen::drivers::iox::IoxConfig,
+}
+
+#[cfg(feature = "iceoryx2")]
+impl FakeStream {
+    fn start(iox: r2rgen::drivers::iox::IoxConfig) -> anyhow::Result<Self> {
+        use r2rgen::drivers::iox::{FrameHeader, FramePublisher, monotonic_ns};
+        use std::sync::atomic::Ordering;
+        let k = r2rgen::camera::builtin_profile("femto_bolt_nfov")?.intrinsics;
+        let colour = vec![128u8; 1280 * 720 * 3];
+        let depth: Vec<u16> = (0..k.width * k.height)
+            .map(|i| {
+                if i % 13 == 0 {
+                    0
+                } else {
+                    1000 + (i % 500) as u16
+                }
+            })
+            .collect();
+        let publisher = FramePublisher::create(&iox, 2 * depth.len() + colour.len())
+            .map_err(|e| anyhow!("{e}"))?;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::spawn(move || {
+            let t0 = Instant::now();
+            let period = Duration::from_secs_f64(1.0 / 30.0);
+            let mut seq = 0u64;
+            while !flag.load(Ordering::Relaxed) {
+                let h = FrameHeader::new(
+                    "head",
+                    "femto_bolt_nfov",
+                    &k,
+                    30.0,
+                    seq,
+                    monotonic_ns(),
+                    (1280, 720),
+                    false,
+                );
+                if publisher.send(&h, &depth, &colour).is_err() {
+                    break;
+                }
+                seq += 1;
+                std::thread::sleep(
+                    (t0 + period * seq as u32).saturating_duration_since(Instant::now()),
+                );
+            }
+        });
+        Ok(Self {
+            stop,
+            thread: Some(thread),
+            iox,
+        })
+    }
+}
+
+#[cfg(feature = "iceoryx2")]
+impl Drop for FakeStream {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        self.iox.remove_files();
+    }
 }

@@ -1,11 +1,14 @@
 //! The command line's subcommands, one file per command group, and what
 //! they share: the user-error and interrupt exit codes, JSON output.
 
+pub mod camera;
 pub mod deploy;
 pub mod driver;
 pub mod generate;
+pub mod hw;
 pub mod inspect;
 pub mod policy;
+pub mod record;
 pub mod robot;
 pub mod sim;
 

@@ -17,6 +17,8 @@
 
 #[cfg(feature = "piper")]
 pub mod can;
+#[cfg(feature = "iceoryx2")]
+pub mod iox;
 #[cfg(feature = "piper")]
 pub mod piper;
 pub mod replay;

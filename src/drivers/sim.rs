@@ -436,6 +436,73 @@ impl SimProbe {
             .collect()
     }
 
+    /// Moves the arms as a person's hand does (freedrive, another
+    /// teleoperation program): each TCP to its `world_from_ee` with the
+    /// gripper at its width (metres), whatever the robot driver's lifecycle;
+    /// the sim's grasp model applies. One call is one servo step.
+    pub fn hand_guide(&self, world_from_ee: &[(Isometry3<f64>, f64)]) -> Result<(), DriverError> {
+        let s = &mut *lock(&self.0);
+        let frame = s.steps;
+        s.steps += 1;
+        s.episode
+            .step_all(frame, world_from_ee)
+            .map_err(|e| DriverError::Refused {
+                device: "sim hand".into(),
+                why: e.to_string(),
+            })
+    }
+
+    /// Moves the arms by hand to joints `q` (per arm, chain order, radians)
+    /// with the grippers at `widths` (metres), in steps the sim accepts.
+    pub fn hand_guide_joints(&self, q: &[Vec<f64>], widths: &[f64]) -> Result<(), DriverError> {
+        let s = &mut *lock(&self.0);
+        let refused = |why: String| DriverError::Refused {
+            device: "sim hand".into(),
+            why,
+        };
+        let from = s.episode.robot().q.clone();
+        if from.len() != q.len() || from.iter().zip(q).any(|(a, b)| a.len() != b.len()) {
+            return Err(refused(format!(
+                "joints for {} arms of the wrong size",
+                q.len()
+            )));
+        }
+        let span = from
+            .iter()
+            .zip(q)
+            .flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs()))
+            .fold(0.0_f64, f64::max);
+        let step = 0.5 * s.episode.max_joint_step;
+        let n = (span / step).ceil().max(1.0) as usize;
+        for i in 1..=n {
+            let f = i as f64 / n as f64;
+            let qi: Vec<Vec<f64>> = from
+                .iter()
+                .zip(q)
+                .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x + f * (y - x)).collect())
+                .collect();
+            let frame = s.steps;
+            s.steps += 1;
+            s.episode
+                .step_joints(frame, &qi, widths)
+                .map_err(|e| refused(e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    /// Takes every task object off the table (the empty-scene capture).
+    pub fn clear_objects(&self) {
+        lock(&self.0).episode.clear_objects();
+    }
+
+    /// The mobile base's pose in the world now (`world_from_mobile_base`)
+    /// and the lift position (metres).
+    pub fn world_from_mobile_base(&self) -> (Isometry3<f64>, f64) {
+        let s = lock(&self.0);
+        let r = s.episode.robot();
+        (r.world_from_mobile_base, r.lift)
+    }
+
     /// The rig's arm names, rig order.
     pub fn arm_names(&self) -> Vec<String> {
         lock(&self.0)

@@ -146,12 +146,25 @@ impl Default for LimitsSection {
 #[derive(Debug, Clone, PartialEq, Default, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct HardwareSection {
-    /// ur5e: the controller's host (RTDE 30004, script 30003, dashboard 29999).
+    /// ur5e: the controller, `HOST` or `HOST:RTDE_PORT` (RTDE 30004,
+    /// script 30003, dashboard 29999 on that host).
     pub host: Option<String>,
-    /// ur5e: the WSG-50's host (port 1000).
+    /// ur5e: the controller's script port when it is not 30003 (URSim
+    /// in a container with remapped ports).
+    pub script_port: Option<u16>,
+    /// ur5e: the controller's dashboard port when it is not 29999.
+    pub dashboard_port: Option<u16>,
+    /// ur5e: the WSG-50, `HOST` or `HOST:PORT` (default: `host`'s host, port 1000).
     pub gripper: Option<String>,
     /// piper / dual_piper: one CAN interface per arm, rig order.
     pub can: Vec<String>,
+    /// The camera service (iceoryx2) the frames come from (default
+    /// `r2rgen/camera/<camera>`).
+    pub camera_service: Option<String>,
+    /// iceoryx2 root directory of the camera service (default `/tmp/iceoryx2`).
+    pub iox_root: Option<String>,
+    /// iceoryx2 shared-memory file prefix of the camera service (default `iox2_`).
+    pub iox_prefix: Option<String>,
     /// Run the real driver over its wire protocol against the built-in
     /// fakes, the sim world behind them and the sim camera in front.
     pub fake: bool,

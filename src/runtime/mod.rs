@@ -44,6 +44,7 @@ pub mod embed;
 pub mod expert;
 pub mod idp3;
 pub mod log;
+pub mod record;
 
 use std::collections::VecDeque;
 use std::sync::mpsc;
@@ -1384,13 +1385,17 @@ impl<'a> DeployLoop<'a> {
             }
             Lifecycle::Connected | Lifecycle::Active | Lifecycle::Stopped => {}
         }
-        let started = match robot.lifecycle() {
-            Lifecycle::Active => Ok(()),
-            _ => robot.activate(),
-        }
-        .and_then(|()| camera.start().map(|_| ()));
-        if let Err(e) = started {
-            let _ = robot.stop();
+        // the policy warms up on a frame and the measured state before the
+        // robot is activated: an activated UR's control script stops when
+        // the host writes nothing for 100 ms (its RTDE watchdog), and a
+        // model's first inferences take longer than that
+        let stop_if_active = |robot: &mut dyn RobotDriver| {
+            if robot.lifecycle() == Lifecycle::Active {
+                let _ = robot.stop();
+            }
+        };
+        if let Err(e) = camera.start() {
+            stop_if_active(robot);
             return Err(e.into());
         }
         let mut warm = 0;
@@ -1398,11 +1403,18 @@ impl<'a> DeployLoop<'a> {
             match self.warm_up(camera, robot, policy) {
                 Ok(n) => warm = n,
                 Err(e) => {
-                    let _ = robot.stop();
+                    stop_if_active(robot);
                     let _ = camera.stop();
                     return Err(e);
                 }
             }
+        }
+        if robot.lifecycle() != Lifecycle::Active
+            && let Err(e) = robot.activate()
+        {
+            let _ = robot.stop();
+            let _ = camera.stop();
+            return Err(e.into());
         }
         let latency_ns = (self.config.inference_latency_s * 1e9).round() as u64;
         let DeployLoop {

@@ -139,6 +139,16 @@ impl Episode {
         self.step_all(frame, &cmds)
     }
 
+    /// Takes every task object off the table (what a person does before the
+    /// empty-scene capture): the world keeps the environment and the robot;
+    /// nothing stays attached.
+    pub fn clear_objects(&mut self) {
+        self.world.bodies.truncate(self.first_object);
+        for a in &mut self.attached {
+            *a = None;
+        }
+    }
+
     /// Number of arms.
     pub fn arm_count(&self) -> usize {
         self.robot().rig.arms.len()

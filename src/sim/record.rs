@@ -316,6 +316,66 @@ pub fn record(
 /// take the camera.
 pub const SCAN_SWEEP_STEP_M: f64 = 0.15;
 
+/// One pose of a wrist camera's scan sweep.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepPose {
+    /// The pose's number in the sweep before unreachable poses are left
+    /// out (row-major over the 3 × 3 grid, the centre skipped unless the
+    /// camera is foreign to the source).
+    pub index: usize,
+    /// The arm that carries the camera (rig order).
+    pub arm: usize,
+    /// Its offset from the start view (world x and y, metres).
+    pub offset_m: [f64; 2],
+    /// The arm's joints there (chain order, radians), solved from the start joints.
+    pub q: Vec<f64>,
+}
+
+/// The reachable poses of wrist camera `cam`'s scan sweep for `robot` at
+/// its current joints (the start view): the camera at its current height
+/// and orientation moved over a [`SCAN_SWEEP_STEP_M`] 3 × 3 grid in world
+/// x and y; `foreign` keeps the centre (the start view is not a source
+/// frame then). Empty for a camera that is not on a wrist. Poses the arm
+/// cannot reach are left out.
+pub fn scan_sweep_poses(
+    robot: &super::world::SimRobot,
+    cam: usize,
+    foreign: bool,
+) -> Result<Vec<SweepPose>, RecordError> {
+    let crate::robot::CameraAttach::Wrist { arm, ee_from_cam } = robot.rig.cameras[cam].attach
+    else {
+        return Ok(Vec::new());
+    };
+    let solver = robot.rig.arms[arm]
+        .ik_solver()
+        .map_err(EpisodeError::from)?;
+    let world_from_cam0 = robot.world_from_cam(cam).map_err(EpisodeError::from)?;
+    let q0 = robot.q[arm].clone();
+    let g = SCAN_SWEEP_STEP_M;
+    let mut out = Vec::new();
+    for (index, (dx, dy)) in [-g, 0.0, g]
+        .into_iter()
+        .flat_map(|x| [-g, 0.0, g].map(|y| (x, y)))
+        .filter(|(x, y)| foreign || *x != 0.0 || *y != 0.0)
+        .enumerate()
+    {
+        let world_from_cam = nalgebra::Translation3::new(dx, dy, 0.0) * world_from_cam0;
+        let base_from_ee =
+            robot.world_from_arm_base(arm).inverse() * world_from_cam * ee_from_cam.inverse();
+        let Ok(q) = solver.solve(&base_from_ee, &q0) else {
+            tracing::debug!(dx, dy, "scan sweep: pose out of reach, left out");
+            continue;
+        };
+        out.push(SweepPose {
+            index,
+            arm,
+            offset_m: [dx, dy],
+            q,
+        });
+    }
+    Ok(out)
+}
+
 /// The wrist camera `cam` of `empty`'s robot moved, at its frame-0 height
 /// and orientation, to the points of a [`SCAN_SWEEP_STEP_M`] 3 × 3 grid
 /// around its frame-0 position, and the empty scene captured there by
@@ -330,7 +390,7 @@ fn scan_sweep(
     seed: u64,
 ) -> Result<Vec<ScanView>, RecordError> {
     let rig_cam = &empty.robot.rig.cameras[cam];
-    let crate::robot::CameraAttach::Wrist { arm, ee_from_cam } = rig_cam.attach else {
+    let crate::robot::CameraAttach::Wrist { arm, .. } = rig_cam.attach else {
         return Ok(Vec::new());
     };
     let profile = &rig_cam.profile;
@@ -345,29 +405,9 @@ fn scan_sweep(
     });
     let mut soup = TriangleSoup::default();
     let mut target = RenderTarget::new(k.width, k.height);
-    let solver = empty.robot.rig.arms[arm]
-        .ik_solver()
-        .map_err(EpisodeError::from)?;
-    let world_from_cam0 = empty
-        .robot
-        .world_from_cam(cam)
-        .map_err(EpisodeError::from)?;
-    let q0 = empty.robot.q[arm].clone();
     let mut views = Vec::new();
-    let g = SCAN_SWEEP_STEP_M;
-    for (i, (dx, dy)) in [-g, 0.0, g]
-        .into_iter()
-        .flat_map(|x| [-g, 0.0, g].map(|y| (x, y)))
-        .filter(|(x, y)| foreign || *x != 0.0 || *y != 0.0)
-        .enumerate()
-    {
-        let world_from_cam = nalgebra::Translation3::new(dx, dy, 0.0) * world_from_cam0;
-        let base_from_ee =
-            empty.robot.world_from_arm_base(arm).inverse() * world_from_cam * ee_from_cam.inverse();
-        let Ok(q) = solver.solve(&base_from_ee, &q0) else {
-            tracing::debug!(dx, dy, "scan sweep: pose out of reach, left out");
-            continue;
-        };
+    for pose in scan_sweep_poses(&empty.robot, cam, foreign)? {
+        let (i, q) = (pose.index, pose.q);
         let mut world = empty.clone();
         world.robot.q[arm] = q;
         let world_from_cam = world

@@ -416,6 +416,25 @@ fn write_mcap(rec: &Recording, setup: &Setup) -> Result<Vec<u8>, String> {
 /// The setup's values that the TOML types cannot check: the rate, the
 /// replay count and the camera profile (intrinsics, depth range,
 /// processing, exactly as a profile file is checked). `Err((field, why))`.
+/// `setup.toml` of the bundle in `dir`, parsed and checked.
+fn read_setup(dir: &Path) -> Result<Setup, SourceError> {
+    let path = dir.join("setup.toml");
+    let field = |field: &str, what: String| SourceError::Field {
+        path: path.clone(),
+        field: field.into(),
+        frame: None,
+        what,
+    };
+    let text =
+        crate::fsutil::read_regular_to_string(&path, TEXT_FILE_BYTES).map_err(io_err(&path))?;
+    let setup: Setup = toml::from_str(&text).map_err(|e| field("toml", e.to_string()))?;
+    iso_from_rows(&setup.camera.calibration).map_err(|w| field("camera.calibration", w))?;
+    iso_from_rows(&setup.base.world_from_mobile_base)
+        .map_err(|w| field("base.world_from_mobile_base", w))?;
+    check_setup(&setup).map_err(|(f, w)| field(f, w))?;
+    Ok(setup)
+}
+
 fn check_setup(setup: &Setup) -> Result<(), (&'static str, String)> {
     if !(setup.rate_hz.is_finite() && setup.rate_hz > 0.0) {
         return Err((
@@ -803,57 +822,70 @@ impl Bundle {
     /// a failure leaves no half-written bundle.
     pub fn write(&self, dir: &Path) -> Result<(), SourceError> {
         self.validate(dir)?;
-        if dir.exists() {
-            return Err(SourceError::Field {
-                path: dir.into(),
-                field: "output".into(),
-                frame: None,
-                what: "already exists; choose a new directory".into(),
-            });
+        write_dir_atomically(dir, |tmp| self.write_into(tmp))
+    }
+
+    /// Writes what a recording on the robot produces, the bundle less its
+    /// annotation, masks, templates and poses: `setup.toml`, replay 0's
+    /// `recording.mcap` and `empty_scene/` (with its views), into `dir`
+    /// (which must not exist), through a temporary sibling renamed into
+    /// place. [`Bundle::read_recording`] reads it back.
+    pub fn write_recorded(
+        dir: &Path,
+        setup: &Setup,
+        recording: &Recording,
+        empty_scene: &EmptyScene,
+    ) -> Result<(), SourceError> {
+        let k = &setup.camera.profile.intrinsics;
+        let px = (k.width * k.height) as usize;
+        let bad = |field: &str, frame: Option<usize>, what: String| SourceError::Field {
+            path: dir.into(),
+            field: field.into(),
+            frame,
+            what,
+        };
+        if recording.frames.is_empty() {
+            return Err(bad("recording", None, "no frames".into()));
         }
-        let name = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "bundle".into());
-        let tmp = dir.with_file_name(format!(".{name}.tmp.{}", std::process::id()));
-        let result = self
-            .write_into(&tmp)
-            .and_then(|()| std::fs::rename(&tmp, dir).map_err(io_err(dir)));
-        if result.is_err() {
-            let _ = std::fs::remove_dir_all(&tmp);
+        for (t, f) in recording.frames.iter().enumerate() {
+            if f.depth_mm.len() != px || f.colour.len() != px {
+                return Err(bad(
+                    "recording",
+                    Some(t),
+                    format!(
+                        "{} depth and {} colour pixels for a {}x{} camera",
+                        f.depth_mm.len(),
+                        f.colour.len(),
+                        k.width,
+                        k.height
+                    ),
+                ));
+            }
         }
-        result
+        if empty_scene.depth_mm.len() != px || empty_scene.colour.len() != px {
+            return Err(bad(
+                "empty_scene",
+                None,
+                format!("not {}x{}", k.width, k.height),
+            ));
+        }
+        write_dir_atomically(dir, |tmp| {
+            write_recorded_into(tmp, setup, std::slice::from_ref(recording), empty_scene)
+        })
     }
 
     fn write_into(&self, tmp: &Path) -> Result<(), SourceError> {
-        let enc = |path: &Path| {
-            let p = path.to_path_buf();
-            move |what: String| SourceError::Field {
-                path: p.clone(),
-                field: "encode".into(),
-                frame: None,
-                what,
-            }
-        };
-        for sub in ["masks", "objects", "poses", "empty_scene"] {
+        let enc = encode_err;
+        write_recorded_into(tmp, &self.setup, &self.recordings, &self.empty_scene)?;
+        for sub in ["masks", "objects", "poses"] {
             std::fs::create_dir_all(tmp.join(sub)).map_err(io_err(tmp))?;
         }
         let put = |rel: &str, bytes: &[u8]| {
             std::fs::write(tmp.join(rel), bytes).map_err(io_err(&tmp.join(rel)))
         };
-        let setup = toml::to_string(&self.setup)
-            .map_err(|e| enc(&tmp.join("setup.toml"))(e.to_string()))?;
-        put("setup.toml", setup.as_bytes())?;
         let ann = serde_json::to_string_pretty(&self.annotation)
             .map_err(|e| enc(&tmp.join("annotation.json"))(e.to_string()))?;
         put("annotation.json", ann.as_bytes())?;
-        for (r, rec) in self.recordings.iter().enumerate() {
-            let name = recording_name(r);
-            put(
-                &name,
-                &write_mcap(rec, &self.setup).map_err(enc(&tmp.join(&name)))?,
-            )?;
-        }
         let k = &self.setup.camera.profile.intrinsics;
         for o in &self.objects {
             let mask = format!("masks/{}.png", o.id);
@@ -884,33 +916,19 @@ impl Bundle {
                 put(&format!("poses/{}/{f:06}.txt", o.id), text.as_bytes())?;
             }
         }
-        put(
-            "empty_scene/depth.png",
-            &encode_depth_png(k.width, k.height, &self.empty_scene.depth_mm)
-                .map_err(enc(&tmp.join("empty_scene")))?,
-        )?;
-        put(
-            "empty_scene/colour.png",
-            &encode_rgb_png(k.width, k.height, &self.empty_scene.colour)
-                .map_err(enc(&tmp.join("empty_scene")))?,
-        )?;
-        for (i, v) in self.empty_scene.views.iter().enumerate() {
-            let d = scan_view_dir(i);
-            std::fs::create_dir_all(tmp.join(&d)).map_err(io_err(&tmp.join(&d)))?;
-            let vk = v.intrinsics(k);
-            put(
-                &format!("{d}/depth.png"),
-                &encode_depth_png(vk.width, vk.height, &v.depth_mm).map_err(enc(&tmp.join(&d)))?,
-            )?;
-            put(
-                &format!("{d}/colour.png"),
-                &encode_rgb_png(vk.width, vk.height, &v.colour).map_err(enc(&tmp.join(&d)))?,
-            )?;
-            let json =
-                serde_json::to_string_pretty(v).map_err(|e| enc(&tmp.join(&d))(e.to_string()))?;
-            put(&format!("{d}/view.json"), json.as_bytes())?;
-        }
         Ok(())
+    }
+
+    /// Reads only `setup.toml` and replay `k`'s MCAP of the bundle in `dir`
+    /// (a bundle just recorded on the robot has no annotation yet), checked
+    /// as [`Bundle::read`] checks them.
+    pub fn read_recording(dir: &Path, k: usize) -> Result<(Setup, Recording), SourceError> {
+        let setup = read_setup(dir)?;
+        let p = dir.join(recording_name(k));
+        let bytes =
+            crate::fsutil::read_regular(&p, crate::fsutil::MAX_FILE_BYTES).map_err(io_err(&p))?;
+        let rec = read_mcap_guarded(&bytes, &setup, &p)?;
+        Ok((setup, rec))
     }
 
     /// Reads and validates a bundle; the first problem is one error naming
@@ -927,19 +945,7 @@ impl Bundle {
             crate::fsutil::read_regular_to_string(&dir.join(rel), TEXT_FILE_BYTES)
                 .map_err(io_err(&dir.join(rel)))
         };
-        let setup: Setup = toml::from_str(&text("setup.toml")?)
-            .map_err(|e| field(dir.join("setup.toml"), "toml", None, e.to_string()))?;
-        iso_from_rows(&setup.camera.calibration)
-            .map_err(|w| field(dir.join("setup.toml"), "camera.calibration", None, w))?;
-        iso_from_rows(&setup.base.world_from_mobile_base).map_err(|w| {
-            field(
-                dir.join("setup.toml"),
-                "base.world_from_mobile_base",
-                None,
-                w,
-            )
-        })?;
-        check_setup(&setup).map_err(|(f, w)| field(dir.join("setup.toml"), f, None, w))?;
+        let setup = read_setup(dir)?;
         let annotation: Annotation = serde_json::from_str(&text("annotation.json")?)
             .map_err(|e| field(dir.join("annotation.json"), "json", None, e.to_string()))?;
         let mut recordings = Vec::new();
@@ -1186,4 +1192,106 @@ impl Bundle {
         bundle.validate(dir)?;
         Ok(bundle)
     }
+}
+
+/// Runs `write` on a temporary sibling of `dir` (which must not exist) and
+/// renames it into place; on failure the temporary directory is removed.
+fn write_dir_atomically(
+    dir: &Path,
+    write: impl FnOnce(&Path) -> Result<(), SourceError>,
+) -> Result<(), SourceError> {
+    if dir.exists() {
+        return Err(SourceError::Field {
+            path: dir.into(),
+            field: "output".into(),
+            frame: None,
+            what: "already exists; choose a new directory".into(),
+        });
+    }
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "bundle".into());
+    let tmp = dir.with_file_name(format!(".{name}.tmp.{}", std::process::id()));
+    let result = write(&tmp).and_then(|()| {
+        std::fs::rename(&tmp, dir).map_err(|e| {
+            if dir.exists() {
+                // another run finished first: its bundle stays, ours goes
+                SourceError::Field {
+                    path: dir.into(),
+                    field: "output".into(),
+                    frame: None,
+                    what: "another run wrote it while this one ran; choose a new directory".into(),
+                }
+            } else {
+                io_err(dir)(e)
+            }
+        })
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    result
+}
+
+/// An encoder's failure for the file at `path`.
+fn encode_err(path: &Path) -> impl Fn(String) -> SourceError + use<> {
+    let p = path.to_path_buf();
+    move |what: String| SourceError::Field {
+        path: p.clone(),
+        field: "encode".into(),
+        frame: None,
+        what,
+    }
+}
+
+/// Writes `setup.toml`, the recordings and `empty_scene/` into `tmp`.
+fn write_recorded_into(
+    tmp: &Path,
+    setup: &Setup,
+    recordings: &[Recording],
+    empty_scene: &EmptyScene,
+) -> Result<(), SourceError> {
+    let enc = encode_err;
+    std::fs::create_dir_all(tmp.join("empty_scene")).map_err(io_err(tmp))?;
+    let put = |rel: &str, bytes: &[u8]| {
+        std::fs::write(tmp.join(rel), bytes).map_err(io_err(&tmp.join(rel)))
+    };
+    let text = toml::to_string(setup).map_err(|e| enc(&tmp.join("setup.toml"))(e.to_string()))?;
+    put("setup.toml", text.as_bytes())?;
+    for (r, rec) in recordings.iter().enumerate() {
+        let name = recording_name(r);
+        put(
+            &name,
+            &write_mcap(rec, setup).map_err(enc(&tmp.join(&name)))?,
+        )?;
+    }
+    let k = &setup.camera.profile.intrinsics;
+    put(
+        "empty_scene/depth.png",
+        &encode_depth_png(k.width, k.height, &empty_scene.depth_mm)
+            .map_err(enc(&tmp.join("empty_scene")))?,
+    )?;
+    put(
+        "empty_scene/colour.png",
+        &encode_rgb_png(k.width, k.height, &empty_scene.colour)
+            .map_err(enc(&tmp.join("empty_scene")))?,
+    )?;
+    for (i, v) in empty_scene.views.iter().enumerate() {
+        let d = scan_view_dir(i);
+        std::fs::create_dir_all(tmp.join(&d)).map_err(io_err(&tmp.join(&d)))?;
+        let vk = v.intrinsics(k);
+        put(
+            &format!("{d}/depth.png"),
+            &encode_depth_png(vk.width, vk.height, &v.depth_mm).map_err(enc(&tmp.join(&d)))?,
+        )?;
+        put(
+            &format!("{d}/colour.png"),
+            &encode_rgb_png(vk.width, vk.height, &v.colour).map_err(enc(&tmp.join(&d)))?,
+        )?;
+        let json =
+            serde_json::to_string_pretty(v).map_err(|e| enc(&tmp.join(&d))(e.to_string()))?;
+        put(&format!("{d}/view.json"), json.as_bytes())?;
+    }
+    Ok(())
 }

@@ -93,15 +93,37 @@ impl Body {
 
     fn set_width(&self, w: f64) {
         let mut b = lock(&self.0);
+        // the joints where the arm is now (a hand may have moved it)
+        Self::measure(&mut b);
         b.width = w;
         Self::step(&mut b);
     }
 
-    fn q(&self) -> Vec<f64> {
-        lock(&self.0).q.clone()
+    /// The body's measured joints into `q` (a person moving the arm in
+    /// freedrive moves the body, not the controller's target); the
+    /// measured opening is returned.
+    fn measure(b: &mut BodyInner) -> Option<f64> {
+        let s = b.driver.state().ok()?;
+        let a = s.arms.first()?;
+        b.q.clone_from(&a.q);
+        Some(a.gripper_width)
     }
 
+    /// The joints now, as measured (freedrive included).
+    fn q(&self) -> Vec<f64> {
+        let mut b = lock(&self.0);
+        Self::measure(&mut b);
+        b.q.clone()
+    }
+
+    /// The opening now, as measured (a grasped object stops the fingers).
     fn width(&self) -> f64 {
+        let mut b = lock(&self.0);
+        Self::measure(&mut b).unwrap_or(b.width)
+    }
+
+    /// The opening last commanded.
+    fn commanded_width(&self) -> f64 {
         lock(&self.0).width
     }
 
@@ -889,7 +911,7 @@ impl FakeWsg {
                         }
                     };
                     if let Some(w) = w
-                        && (body.width() - w / 1000.0).abs() > 1e-9
+                        && (body.commanded_width() - w / 1000.0).abs() > 1e-9
                     {
                         body.set_width(w / 1000.0);
                     }

@@ -152,3 +152,167 @@ impl Annotation {
             .collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! Each rule of the format broken alone (and its boundary kept), on a
+    //! two-object, 20-frame demonstration: motion 0-4, grasp 5-9 (target 1),
+    //! carry 10-14 (1 in hand), place 15-19 (target 2, 1 in hand).
+    use super::*;
+
+    fn seg(frame: usize, kind: SegmentKind, target: &[u32], hand: &[u32]) -> Segment {
+        Segment {
+            frame,
+            kind,
+            target: target.to_vec(),
+            hand: hand.to_vec(),
+            left_hand: vec![],
+            right_hand: vec![],
+        }
+    }
+
+    fn good() -> Annotation {
+        use SegmentKind::*;
+        Annotation {
+            masks: [(1, "masks/1.png".into()), (2, "masks/2.png".into())].into(),
+            arms: vec!["arm".into()],
+            annotations: vec![
+                seg(4, Motion, &[], &[]),
+                seg(9, Skill, &[1], &[]),
+                seg(14, Motion, &[], &[1]),
+                seg(19, Skill, &[2], &[1]),
+            ],
+        }
+    }
+
+    fn refused(a: &Annotation, frames: usize, needle: &str) {
+        match a.validate(frames) {
+            Ok(()) => panic!("accepted, expected an error with {needle:?}"),
+            Err(e) => assert!(e.contains(needle), "{e:?} lacks {needle:?}"),
+        }
+    }
+
+    #[test]
+    fn the_example_is_valid_and_its_ranges_are_inclusive_and_contiguous() {
+        let a = good();
+        assert_eq!(a.validate(20), Ok(()));
+        assert_eq!(a.ranges(), vec![(0, 4), (5, 9), (10, 14), (15, 19)]);
+        let b = Annotation {
+            annotations: vec![
+                seg(0, SegmentKind::Motion, &[], &[]),
+                seg(3, SegmentKind::Skill, &[2], &[]),
+            ],
+            ..good()
+        };
+        // a one-frame segment at frame 0 is a segment
+        assert_eq!(b.validate(4), Ok(()));
+        assert_eq!(b.ranges(), vec![(0, 0), (1, 3)]);
+    }
+
+    #[test]
+    fn segments_must_cover_the_recording_in_order_without_overlap() {
+        refused(
+            &Annotation {
+                annotations: vec![],
+                ..good()
+            },
+            20,
+            "no segments",
+        );
+        // the last segment must end at the last frame: one frame short, one over
+        refused(
+            &good(),
+            21,
+            "segments end at frame 19 but the recording has 21 frames",
+        );
+        refused(
+            &good(),
+            19,
+            "annotations[3]: frame 19 is out of range (recording has 19 frames)",
+        );
+        // out of order: the third ends before it starts
+        let mut a = good();
+        a.annotations[2].frame = 8;
+        refused(
+            &a,
+            20,
+            "annotations[2]: ends at frame 8 before it starts (frame 10)",
+        );
+        // ending where the previous ended is an overlap too; one frame later is not
+        a.annotations[2].frame = 9;
+        refused(&a, 20, "annotations[2]");
+        a.annotations[2].frame = 10;
+        assert_eq!(a.validate(20), Ok(()));
+    }
+
+    #[test]
+    fn object_ids_are_1_to_k_and_every_one_used_has_a_mask() {
+        let mut a = good();
+        a.masks.insert(0, "masks/0.png".into());
+        refused(&a, 20, "masks: object ids start at 1");
+        for field in 0..4 {
+            let mut a = good();
+            let s = &mut a.annotations[1];
+            match field {
+                0 => s.target = vec![7],
+                1 => s.hand = vec![7],
+                2 => s.left_hand = vec![7],
+                _ => s.right_hand = vec![7],
+            }
+            refused(
+                &a,
+                20,
+                "annotations[1]: unknown object id 7 (masks has [1, 2])",
+            );
+        }
+    }
+
+    #[test]
+    fn a_skill_needs_an_object_and_a_motion_no_target() {
+        use SegmentKind::*;
+        let mut a = good();
+        a.annotations[1] = seg(9, Skill, &[], &[]);
+        refused(&a, 20, "annotations[1]: a skill with no objects");
+        // an object in any one hand is enough for a skill
+        for hand in 0..3 {
+            let mut s = seg(9, Skill, &[], &[]);
+            match hand {
+                0 => s.hand = vec![2],
+                1 => s.left_hand = vec![2],
+                _ => s.right_hand = vec![2],
+            }
+            a.annotations[1] = s;
+            assert_eq!(a.validate(20), Ok(()), "hand {hand}");
+        }
+        let mut a = good();
+        a.annotations[2] = seg(14, Motion, &[2], &[1]);
+        refused(&a, 20, "annotations[2]: a motion has no target");
+    }
+
+    #[test]
+    fn one_arm_writes_hand_and_two_arms_left_and_right_never_both() {
+        for other in 0..2 {
+            let mut a = good();
+            let s = &mut a.annotations[3];
+            if other == 0 {
+                s.left_hand = vec![2];
+            } else {
+                s.right_hand = vec![2];
+            }
+            refused(
+                &a,
+                20,
+                "annotations[3]: use either hand (one arm) or left_hand/right_hand",
+            );
+        }
+        let mut a = good();
+        let s = &mut a.annotations[3];
+        s.hand.clear();
+        s.left_hand = vec![1];
+        s.right_hand = vec![2];
+        assert_eq!(a.validate(20), Ok(()));
+        assert_eq!(a.annotations[3].in_hand().collect::<Vec<_>>(), vec![1, 2]);
+        let s = seg(0, SegmentKind::Skill, &[], &[2]);
+        assert_eq!(s.in_hand().collect::<Vec<_>>(), vec![2]);
+    }
+}

@@ -175,3 +175,307 @@ impl LinkShapes {
         Ok(Self { shapes })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! The grid and the shapes against geometry computed here: a box's
+    //! containment from its half extents in its own frame, cells from
+    //! `floor((p - lo) / cell)`, transforms by nalgebra.
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use std::collections::BTreeSet;
+
+    fn box_hull(h: Vec3) -> ConvexPolyhedron {
+        let mut v = Vec::new();
+        for sx in [-1.0, 1.0] {
+            for sy in [-1.0, 1.0] {
+                for sz in [-1.0, 1.0] {
+                    v.push(Vec3::new(sx * h.x, sy * h.y, sz * h.z));
+                }
+            }
+        }
+        ConvexPolyhedron::from_convex_hull(&v).expect("a box has volume")
+    }
+
+    fn random_iso(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> Isometry3<f64> {
+        let t = Vector3::new(
+            rng.random_range(lo..hi),
+            rng.random_range(lo..hi),
+            rng.random_range(lo..hi),
+        );
+        let axis = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0f64),
+        );
+        let angle = rng.random_range(-3.0..3.0);
+        Isometry3::from_parts(
+            Translation3::from(t),
+            UnitQuaternion::from_scaled_axis(axis.normalize() * angle),
+        )
+    }
+
+    /// The centre of the cell of `p` in a grid of `cell` metres starting at `lo`.
+    fn centre_of(p: Vec3, lo: Vec3, cell: f32) -> Vec3 {
+        lo + (((p - lo) / cell).floor() + 0.5) * cell
+    }
+
+    #[test]
+    fn a_box_hits_exactly_when_an_occupied_cell_centre_lies_inside_it() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let (lo, hi, cell) = (Vec3::new(-0.2, 0.1, 0.0), Vec3::new(0.3, 0.5, 0.25), 0.02);
+        let (mut hits, mut misses, mut near_edge) = (0, 0, 0);
+        for _ in 0..300 {
+            let n = rng.random_range(1..40);
+            let pts: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    Vec3::new(
+                        rng.random_range(lo.x..hi.x),
+                        rng.random_range(lo.y..hi.y),
+                        rng.random_range(lo.z..hi.z),
+                    )
+                })
+                .collect();
+            let mut g = ObstacleGrid::new(lo, hi, cell);
+            g.insert(&pts);
+            // boxes of 1-15 cm half extents anywhere around (and past) the grid
+            let h = Vec3::new(
+                rng.random_range(0.01..0.15),
+                rng.random_range(0.01..0.15),
+                rng.random_range(0.01..0.15),
+            );
+            // half of them centred near a point, half anywhere
+            let mut iso = random_iso(&mut rng, -0.3, 0.6);
+            if rng.random_bool(0.5) {
+                let p = pts[0];
+                iso.translation.vector = Vector3::new(p.x as f64, p.y as f64, p.z as f64)
+                    + Vector3::new(
+                        rng.random_range(-0.1..0.1),
+                        rng.random_range(-0.1..0.1),
+                        rng.random_range(-0.1..0.1),
+                    );
+            }
+            let shape_from_world = iso.inverse();
+            let mut inside = false;
+            let mut edge = false;
+            for p in &pts {
+                let c = centre_of(*p, lo, cell);
+                let l =
+                    shape_from_world * nalgebra::Point3::new(c.x as f64, c.y as f64, c.z as f64);
+                let margin = (h.x as f64 - l.x.abs())
+                    .min(h.y as f64 - l.y.abs())
+                    .min(h.z as f64 - l.z.abs());
+                edge |= margin.abs() < 1e-4;
+                inside |= margin > 0.0;
+            }
+            if edge {
+                // a centre on a face: float rounding decides, not the grid
+                near_edge += 1;
+                continue;
+            }
+            assert_eq!(
+                g.hits(&box_hull(h), &pose3(&iso)),
+                inside,
+                "box {h} at {iso}"
+            );
+            if inside {
+                hits += 1;
+            } else {
+                misses += 1;
+            }
+        }
+        assert!(hits > 60 && misses > 60, "{hits} hits, {misses} misses");
+        assert!(near_edge < 10);
+    }
+
+    #[test]
+    fn the_corner_cells_and_shapes_past_the_grid_are_handled() {
+        let (lo, hi, cell) = (Vec3::ZERO, Vec3::splat(0.1), 0.01);
+        let b = box_hull(Vec3::splat(0.004));
+        let at = |x: f64, y: f64, z: f64| pose3(&Isometry3::translation(x, y, z));
+        for corner in [Vec3::splat(0.003), Vec3::splat(0.097)] {
+            let mut g = ObstacleGrid::new(lo, hi, cell);
+            g.insert(&[corner]);
+            assert_eq!(g.occupied(), 1);
+            let c = centre_of(corner, lo, cell);
+            let (x, y, z) = (c.x as f64, c.y as f64, c.z as f64);
+            assert!(g.hits(&b, &at(x, y, z)), "on the cell at {corner}");
+            // a box reaching in from outside the grid on every side still finds it
+            let big = box_hull(Vec3::splat(0.2));
+            assert!(g.hits(&big, &at(x, y, z)));
+            // beside it (one cell away) nothing
+            assert!(!g.hits(&b, &at(x + 0.01, y, z)));
+            assert!(!g.hits(&b, &at(x, y - 0.01, z)));
+            assert!(!g.hits(&b, &at(x, y, z + 0.01)));
+            // wholly outside the grid, on either side of every axis
+            for k in 0..3 {
+                for s in [-1.0, 1.0] {
+                    let mut p = [0.05, 0.05, 0.05];
+                    p[k] += s * 0.2;
+                    assert!(!g.hits(&b, &at(p[0], p[1], p[2])), "axis {k} side {s}");
+                }
+            }
+        }
+        // an empty grid hits nothing, not even a shape covering it
+        let g = ObstacleGrid::new(lo, hi, cell);
+        assert!(!g.hits(&box_hull(Vec3::splat(1.0)), &at(0.05, 0.05, 0.05)));
+    }
+
+    #[test]
+    fn cells_are_counted_once_and_points_outside_or_not_finite_are_ignored() {
+        let (lo, hi, cell) = (Vec3::ZERO, Vec3::new(0.1, 0.2, 0.3), 0.01);
+        let mut g = ObstacleGrid::new(lo, hi, cell);
+        g.insert(&[
+            Vec3::new(0.015, 0.015, 0.015),
+            Vec3::new(0.019, 0.011, 0.012),
+        ]);
+        assert_eq!(g.occupied(), 1, "two points in one cell");
+        g.insert(&[Vec3::new(0.015, 0.015, 0.015)]);
+        assert_eq!(g.occupied(), 1, "the same point again");
+        g.insert(&[
+            Vec3::new(0.025, 0.015, 0.015),
+            Vec3::new(0.015, 0.025, 0.015),
+            Vec3::new(0.015, 0.015, 0.025),
+        ]);
+        assert_eq!(g.occupied(), 4, "a neighbour along each axis");
+        g.insert(&[
+            Vec3::new(-0.005, 0.05, 0.05),
+            Vec3::new(0.05, -0.005, 0.05),
+            Vec3::new(0.05, 0.05, -0.005),
+            Vec3::new(0.5, 0.05, 0.05),
+            Vec3::new(0.05, 0.5, 0.05),
+            Vec3::new(0.05, 0.05, 0.5),
+            Vec3::new(f32::NAN, 0.05, 0.05),
+            Vec3::new(0.05, f32::INFINITY, 0.05),
+        ]);
+        assert_eq!(g.occupied(), 4, "outside or not finite");
+        // every cell of a dense fill of the box is distinct: the grid covers [lo, hi]
+        let mut g = ObstacleGrid::new(lo, hi, cell);
+        let mut cells = BTreeSet::new();
+        let mut pts = Vec::new();
+        for i in 0..10 {
+            for j in 0..20 {
+                for k in 0..30 {
+                    let p = Vec3::new(i as f32, j as f32, k as f32) * cell + 0.005;
+                    cells.insert((i, j, k));
+                    pts.push(p);
+                }
+            }
+        }
+        g.insert(&pts);
+        assert_eq!(g.occupied(), cells.len());
+        assert_eq!(g.occupied(), 6000);
+    }
+
+    #[test]
+    fn a_grid_from_points_holds_them_all_and_its_pad_is_empty() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let pts: Vec<Vec3> = (0..500)
+            .map(|_| {
+                Vec3::new(
+                    rng.random_range(0.4..0.9),
+                    rng.random_range(-0.3..0.1),
+                    rng.random_range(0.7..0.8),
+                )
+            })
+            .chain([Vec3::new(f32::NAN, 0.0, 0.0), Vec3::splat(f32::INFINITY)])
+            .collect();
+        let (cell, pad) = (0.02, 0.05);
+        let g = ObstacleGrid::from_points(&pts, cell, pad);
+        let finite: Vec<Vec3> = pts.iter().copied().filter(|p| p.is_finite()).collect();
+        let lo = finite.iter().fold(Vec3::splat(f32::MAX), |a, p| a.min(*p)) - pad;
+        let distinct: BTreeSet<[i64; 3]> = finite
+            .iter()
+            .map(|p| {
+                let c = ((*p - lo) / cell).floor();
+                [c.x as i64, c.y as i64, c.z as i64]
+            })
+            .collect();
+        assert_eq!(
+            g.occupied(),
+            distinct.len(),
+            "every finite point, once per cell"
+        );
+        // a small box on each point hits; in the pad (no points) nothing
+        let b = box_hull(Vec3::splat(0.011));
+        for p in finite.iter().step_by(37) {
+            let iso = Isometry3::translation(p.x as f64, p.y as f64, p.z as f64);
+            assert!(g.hits(&b, &pose3(&iso)), "at {p}");
+        }
+        let small = box_hull(Vec3::splat(0.005));
+        let pad_at = Isometry3::translation(0.4 - 0.03, -0.1, 0.75);
+        assert!(!g.hits(&small, &pose3(&pad_at)));
+        // no finite point: an empty grid
+        let g = ObstacleGrid::from_points(&[Vec3::splat(f32::NAN)], cell, pad);
+        assert_eq!(g.occupied(), 0);
+        let g = ObstacleGrid::from_points(&[], cell, pad);
+        assert_eq!(g.occupied(), 0);
+    }
+
+    #[test]
+    fn pose3_moves_points_as_the_isometry_does() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for _ in 0..100 {
+            let iso = random_iso(&mut rng, -2.0, 2.0);
+            let p = nalgebra::Point3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0f64),
+            );
+            let want = iso * p;
+            let got = pose3(&iso).transform_point(Vec3::new(p.x as f32, p.y as f32, p.z as f32));
+            let err = (Vec3::new(want.x as f32, want.y as f32, want.z as f32) - got).length();
+            assert!(err < 1e-5, "{err} for {iso}");
+        }
+    }
+
+    #[test]
+    fn a_hull_needs_four_points_with_volume_and_contains_what_they_span() {
+        let cloud = |v: &[[f32; 3]]| PointCloud {
+            xyz: v.iter().map(|p| Vec3::from(*p)).collect(),
+            ..Default::default()
+        };
+        assert!(hull_of(&cloud(&[[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])).is_none());
+        let tet = [[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let h = hull_of(&cloud(&tet)).expect("a tetrahedron has volume");
+        let id = Pose3::IDENTITY;
+        assert!(h.contains_point(&id, Vec3::splat(0.2)));
+        assert!(
+            !h.contains_point(&id, Vec3::splat(0.4)),
+            "past the slanted face"
+        );
+        assert!(!h.contains_point(&id, Vec3::new(-0.1, 0.1, 0.1)));
+    }
+
+    #[test]
+    fn link_shapes_are_the_links_a_joint_moves_and_only_those() {
+        let rig = crate::robot::builtin_rig("ur5e").expect("the built-in UR5e rig");
+        let model = &rig.arms[0].model;
+        let shapes = LinkShapes::new(model, &rig.search_path).expect("its meshes load");
+        let names: BTreeSet<&str> = shapes
+            .shapes
+            .iter()
+            .map(|(li, _)| model.links[*li].name.as_str())
+            .collect();
+        // the mounting base and its fixed inertia frame never move
+        assert!(!names.contains("base_link_inertia"), "{names:?}");
+        assert!(!names.contains("base_link"), "{names:?}");
+        // the shoulder only turns about its own origin (no translation), a
+        // finger only slides (no rotation): both are moved and both are shapes
+        for moved in [
+            "shoulder_link",
+            "upper_arm_link",
+            "forearm_link",
+            "wrist_1_link",
+            "wrist_2_link",
+            "wrist_3_link",
+            "wsg50_body",
+            "wsg50_finger_left",
+            "wsg50_finger_right",
+        ] {
+            assert!(names.contains(moved), "{moved} missing from {names:?}");
+        }
+    }
+}

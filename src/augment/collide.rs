@@ -415,6 +415,60 @@ mod tests {
     }
 
     #[test]
+    fn a_single_point_or_a_flat_cloud_is_held_where_it_is() {
+        // one point, and a wall of points sharing x (or y, or z): the grid's
+        // box is flat along that axis and must still hold them
+        let b = box_hull(Vec3::splat(0.006));
+        let p = Vec3::new(0.52, -0.31, 0.87);
+        let g = ObstacleGrid::from_points(&[p], 0.01, 0.0);
+        assert_eq!(g.occupied(), 1);
+        let at = |q: Vec3| pose3(&Isometry3::translation(q.x as f64, q.y as f64, q.z as f64));
+        assert!(g.hits(&b, &at(p)));
+        for k in 0..3 {
+            let wall: Vec<Vec3> = (0..20)
+                .map(|i| {
+                    let mut q = [0.3 + 0.02 * i as f32, 0.6 - 0.02 * i as f32, 0.9];
+                    q[k] = 0.75;
+                    Vec3::from(q)
+                })
+                .collect();
+            let g = ObstacleGrid::from_points(&wall, 0.01, 0.02);
+            assert_eq!(g.occupied(), 20, "axis {k}");
+            for q in &wall {
+                assert!(g.hits(&b, &at(*q)), "axis {k}: {q}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_point_past_the_grid_is_no_obstacle_anywhere_else() {
+        // points just past the far end of an axis must not reappear at the
+        // near end of the next row (or anywhere else in the grid)
+        let (lo, hi, cell) = (Vec3::ZERO, Vec3::splat(0.1), 0.01);
+        for k in 0..3 {
+            let mut g = ObstacleGrid::new(lo, hi, cell);
+            let past: Vec<Vec3> = [0.5f32, 1.5, 2.5, 3.5]
+                .iter()
+                .map(|f| {
+                    let mut q = [0.055; 3];
+                    q[k] = 0.1 + f * cell;
+                    Vec3::from(q)
+                })
+                .collect();
+            g.insert(&past);
+            // a box over the whole grid but the last 3 cm of axis k
+            let mut h = [0.1f64; 3];
+            let mut c = [0.05f64; 3];
+            h[k] = 0.06;
+            c[k] = 0.01;
+            let far_side = box_hull(Vec3::new(h[0] as f32, h[1] as f32, h[2] as f32));
+            let iso = Isometry3::translation(c[0], c[1], c[2]);
+            assert!(!g.hits(&far_side, &pose3(&iso)), "axis {k}");
+            assert!(g.occupied() <= past.len());
+        }
+    }
+
+    #[test]
     fn pose3_moves_points_as_the_isometry_does() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         for _ in 0..100 {

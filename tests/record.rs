@@ -520,6 +520,24 @@ fn bad_requests_are_refused_by_name_and_write_nothing() {
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: one line: {err}");
         assert!(!out.exists(), "{args:?} wrote {o}");
     }
+    // an --out that cannot be written (under a regular file): one line
+    // naming --out, and no temporary directory left behind
+    let file = d.path().join("file");
+    std::fs::write(&file, b"not a directory").unwrap();
+    let under = file.join("x");
+    let (code, _, err) = r2rgen(&["record", "--frames", "3", "--out", p(&under)]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains(&format!("--out {}", under.display())), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    let left: Vec<_> = std::fs::read_dir(d.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(
+        left,
+        vec![std::ffi::OsString::from("file")],
+        "nothing else written"
+    );
     // hardware without a camera service (this build) or without a host
     #[cfg(not(feature = "iceoryx2"))]
     {

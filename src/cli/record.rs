@@ -270,7 +270,8 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<()> {
         Err(e @ RecordError::Driver(_)) => return Err(anyhow!("{e}")),
         Err(e) => return Err(user(anyhow!("{e}"))),
     };
-    demo.write(&a.out).map_err(user)?;
+    demo.write(&a.out)
+        .map_err(|e| user(anyhow!("--out {}: {e}", a.out.display())))?;
     let frames = &demo.recording.frames;
     let px: usize = frames.iter().map(|f| f.depth_mm.len()).sum();
     let valid = frames

@@ -30,7 +30,9 @@
 //! (fidelity against the sim), [`policy`] (iDP3 inference: the model
 //! directory, the ONNX Runtime and tract backends, full- and weight-only
 //! reduced-precision UNets, the DDIM sampler, the normalizers and the
-//! observation history) and [`interrupt`] (cooperative Ctrl-C).
+//! observation history), [`runtime`] (the deploy loop), [`service`] (the
+//! docking-point service's site file and protocol) and [`interrupt`]
+//! (cooperative Ctrl-C).
 //!
 //! Frame naming: a transform is `a_from_b: Isometry3<f64>` mapping
 //! coordinates in frame `b` to frame `a`, so `a_from_c = a_from_b * b_from_c`.
@@ -51,6 +53,7 @@ pub mod parse;
 pub mod policy;
 pub mod robot;
 pub mod runtime;
+pub mod service;
 pub mod sim;
 pub mod source;
 

@@ -7,7 +7,8 @@ use clap::{Parser, Subcommand};
 mod cli;
 
 use cli::{
-    Interrupted, UserError, camera, deploy, driver, generate, inspect, policy, record, robot, sim,
+    Interrupted, UserError, camera, deploy, driver, generate, inspect, policy, record, robot,
+    serve, sim,
 };
 
 #[derive(Parser)]
@@ -43,6 +44,8 @@ enum Command {
     /// The camera service (iceoryx2): publish a recording or synthetic frames as a camera process does.
     #[command(subcommand)]
     Camera(camera::CameraCmd),
+    /// The docking-point service over zenoh (--features zenoh): dock events run a point's task, with status, results, stops, health and generation on the robot computer.
+    Serve(Box<serve::ServeArgs>),
     /// Robot devices (UR5e over RTDE + WSG-50, PiPER over CAN): check a connection without moving anything.
     #[command(subcommand)]
     Driver(driver::DriverCmd),
@@ -98,6 +101,7 @@ fn main() -> ExitCode {
         Command::Generate(args) => generate::generate(&args),
         Command::Dataset(DatasetCmd::Merge(args)) => generate::merge(&args),
         Command::Deploy(args) => deploy::deploy(&args),
+        Command::Serve(args) => serve::serve(&args),
         Command::Driver(cmd) => driver::driver(&cmd),
         Command::Camera(cmd) => camera::camera(&cmd),
         Command::Record(args) => record::record(&args),

@@ -19,12 +19,12 @@ use r2rgen::runtime::config::{ClockKind, DeployConfig, MergeKind};
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::idp3::Idp3Policy;
 use r2rgen::runtime::log::DeployLog;
-use r2rgen::runtime::{ChunkPolicy, DeployLoop, EpisodeOutcome, Percentiles, StopHandle};
+use r2rgen::runtime::{ChunkPolicy, DeployLoop, EpisodeOutcome, Percentiles, Progress, StopHandle};
 
 use super::{print_json, user};
 
 /// `r2rgen deploy` arguments; each flag overrides the config's field.
-#[derive(Args, Clone)]
+#[derive(Args, Clone, Default)]
 pub struct DeployArgs {
     /// A deploy config (configs/deploy/*.toml); default: the built-in one
     /// (configs/deploy/ur5e.toml spells it out).
@@ -112,7 +112,7 @@ pub struct DeployArgs {
 }
 
 /// The config with the flags applied; the path names it in errors.
-fn resolve(a: &DeployArgs) -> anyhow::Result<(DeployConfig, PathBuf)> {
+pub(super) fn resolve(a: &DeployArgs) -> anyhow::Result<(DeployConfig, PathBuf)> {
     let (mut c, path) = match &a.config {
         Some(p) => (DeployConfig::load(p).map_err(user)?, p.clone()),
         None => (
@@ -323,16 +323,16 @@ pub fn bench_deploy(a: &DeployArgs) -> anyhow::Result<()> {
 }
 
 /// A deploy run, resolved and checked.
-struct Plan {
-    c: DeployConfig,
-    task: r2rgen::sim::task::TaskSpec,
-    rig: r2rgen::robot::Rig,
-    camera: String,
-    profile: r2rgen::camera::CameraProfile,
-    config: r2rgen::runtime::LoopConfig,
-    servo_hz: f64,
-    model: Option<PathBuf>,
-    rotation: Rotation,
+pub(super) struct Plan {
+    pub c: DeployConfig,
+    pub task: r2rgen::sim::task::TaskSpec,
+    pub rig: r2rgen::robot::Rig,
+    pub camera: String,
+    pub profile: r2rgen::camera::CameraProfile,
+    pub config: r2rgen::runtime::LoopConfig,
+    pub servo_hz: f64,
+    pub model: Option<PathBuf>,
+    pub rotation: Rotation,
 }
 
 /// The rows' rotation representation: the config's or flag's when given
@@ -391,7 +391,7 @@ fn resolve_rotation(
 }
 
 /// Checks `c` (read from `path`) into a plan.
-fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
+pub(super) fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
     let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
     if !["sim", "ur5e", "piper", "dual_piper"].contains(&c.backend.as_str()) {
         return Err(at(
@@ -534,7 +534,7 @@ fn run(a: &DeployArgs) -> anyhow::Result<(DeployConfig, String, Vec<Episode>)> {
                 .task
                 .sample_layout(p.c.seed.wrapping_add(e as u64))
                 .map_err(user)?;
-            let ep = one_episode(&p, e, layout, None, stop, a.log.as_deref(), true)?;
+            let ep = one_episode(&p, EpisodeRun::new(e, layout, stop, a.log.as_deref()))?;
             let stopped = ep
                 .outcome
                 .transitions
@@ -555,33 +555,75 @@ type Figure = fn(&EpisodeOutcome) -> &Percentiles;
 
 /// One episode's result.
 #[derive(serde::Serialize)]
-struct Episode {
-    episode: usize,
+pub(super) struct Episode {
+    /// The episode's index.
+    pub episode: usize,
     /// The task's success predicate at the end (sim); `None` on hardware.
-    success: Option<bool>,
-    log: Option<PathBuf>,
-    outcome: EpisodeOutcome,
+    pub success: Option<bool>,
+    /// The deployment log written.
+    pub log: Option<PathBuf>,
+    /// The loop's outcome.
+    pub outcome: EpisodeOutcome,
 }
 
-/// Episode `e` of plan `p` at `layout` (the base at `base`, or docked);
-/// per-episode lines on stderr when `verbose`.
-fn one_episode(
-    p: &Plan,
-    e: usize,
-    layout: Vec<r2rgen::sim::task::TablePose>,
-    base: Option<nalgebra::Isometry3<f64>>,
-    stop: &StopHandle,
-    log_dir: Option<&Path>,
-    verbose: bool,
-) -> anyhow::Result<Episode> {
-    let (c, task, rig, camera, profile) = (&p.c, &p.task, &p.rig, p.camera.as_str(), &p.profile);
-    let seed = c.seed.wrapping_add(e as u64);
-    if c.backend != "sim" && !c.hardware.fake {
-        return hardware_episode(p, e, seed, stop, log_dir, verbose);
+/// One episode to run: what [`one_episode`] needs beyond the plan.
+pub(super) struct EpisodeRun<'a> {
+    /// The episode's index (its seed is the config's plus it, its log
+    /// `episode_NNNN.mcap` under `log_dir`).
+    pub e: usize,
+    /// The seed of the layout, the noise and the policy's sampler; default
+    /// the config's plus `e`.
+    pub seed: Option<u64>,
+    /// The objects' table poses (sim).
+    pub layout: Vec<r2rgen::sim::task::TablePose>,
+    /// The mobile base in the sim's world (`None`: the default dock).
+    pub base: Option<nalgebra::Isometry3<f64>>,
+    /// Stops the episode from another thread.
+    pub stop: &'a StopHandle,
+    /// The episode's deployment log.
+    pub log: Option<PathBuf>,
+    /// Per-episode lines on stderr.
+    pub verbose: bool,
+    /// A model kept loaded across episodes (a service's); `None` loads the
+    /// plan's model (or builds the expert) for this episode.
+    pub policy: Option<&'a mut dyn ChunkPolicy>,
+    /// The loop's progress, shared with a watcher.
+    pub progress: Option<Progress>,
+}
+
+impl<'a> EpisodeRun<'a> {
+    /// Episode `e` at `layout`, its log in `log_dir` as `episode_NNNN.mcap`.
+    fn new(
+        e: usize,
+        layout: Vec<r2rgen::sim::task::TablePose>,
+        stop: &'a StopHandle,
+        log_dir: Option<&Path>,
+    ) -> Self {
+        Self {
+            e,
+            seed: None,
+            layout,
+            base: None,
+            stop,
+            log: log_dir.map(|d| d.join(format!("episode_{e:04}.mcap"))),
+            verbose: true,
+            policy: None,
+            progress: None,
+        }
     }
-    let mut backend = SimBackend::new(task.clone(), rig.clone(), layout, camera, p.servo_hz);
+}
+
+/// Runs episode `r` of plan `p`: on the sim (or the fakes), or on the
+/// rig's hardware.
+pub(super) fn one_episode(p: &Plan, r: EpisodeRun<'_>) -> anyhow::Result<Episode> {
+    let (c, task, rig, camera, profile) = (&p.c, &p.task, &p.rig, p.camera.as_str(), &p.profile);
+    let seed = r.seed.unwrap_or(c.seed.wrapping_add(r.e as u64));
+    if c.backend != "sim" && !c.hardware.fake {
+        return hardware_episode(p, r, seed);
+    }
+    let mut backend = SimBackend::new(task.clone(), rig.clone(), r.layout, camera, p.servo_hz);
     backend.seed = seed;
-    backend.world_from_mobile_base = base;
+    backend.world_from_mobile_base = r.base;
     let (mut clock, mut cam, mut robot, probe, _fakes): (Box<dyn Clock>, _, _, _, _) = match c.clock
     {
         ClockKind::Virtual => {
@@ -601,25 +643,31 @@ fn one_episode(
     let processing = profile.processing();
     let points = processing.points;
     let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
-    let mut policy: Box<dyn ChunkPolicy> = match &p.model {
-        None => Box::new(ExpertPolicy::new(&probe, &layout, c.chunk)?),
-        Some(dir) => load_model(dir, c.threads, &layout, &processor, seed)?,
+    let mut owned: Box<dyn ChunkPolicy>;
+    let policy: &mut dyn ChunkPolicy = match (r.policy, &p.model) {
+        (Some(kept), _) => kept,
+        (None, None) => {
+            owned = Box::new(ExpertPolicy::new(&probe, &layout, c.chunk)?);
+            owned.as_mut()
+        }
+        (None, Some(dir)) => {
+            owned = load_model(dir, c.threads, &layout, &processor, seed)?;
+            owned.as_mut()
+        }
     };
     let mut lp = DeployLoop::new(p.config.clone(), rig, layout, processor, points);
-    lp.stop = stop.clone();
-    let mut log = match log_dir {
-        Some(dir) => Some(create_log(
-            &dir.join(format!("episode_{e:04}.mcap")),
-            c,
-            rig,
-            camera,
-        )?),
+    lp.stop = r.stop.clone();
+    if let Some(g) = r.progress {
+        lp.progress = g;
+    }
+    let mut log = match &r.log {
+        Some(path) => Some(create_log(path, c, rig, camera)?),
         None => None,
     };
     let out = lp.run_logged(
         &mut cam,
         robot.as_mut(),
-        policy.as_mut(),
+        policy,
         clock.as_mut(),
         log.as_mut(),
     )?;
@@ -628,29 +676,22 @@ fn one_episode(
         None => None,
     };
     let success = probe.succeeded();
-    if verbose {
-        print_episode(e, Some(success), &out);
+    if r.verbose {
+        print_episode(r.e, Some(success), &out);
     }
     Ok(Episode {
-        episode: e,
+        episode: r.e,
         success: Some(success),
         log: log_path,
         outcome: out,
     })
 }
 
-/// Episode `e` of plan `p` on the rig's hardware: the real driver on the
+/// Episode `r` of plan `p` on the rig's hardware: the real driver on the
 /// `[hardware]` devices, the camera from its iceoryx2 service, the model,
 /// the wall clock. Nobody knows the task's success but the person watching:
 /// `success` is then `None`.
-fn hardware_episode(
-    p: &Plan,
-    e: usize,
-    seed: u64,
-    stop: &StopHandle,
-    log_dir: Option<&Path>,
-    verbose: bool,
-) -> anyhow::Result<Episode> {
+fn hardware_episode(p: &Plan, r: EpisodeRun<'_>, seed: u64) -> anyhow::Result<Episode> {
     let (c, rig, camera, profile) = (&p.c, &p.rig, p.camera.as_str(), &p.profile);
     let mut clock = WallClock::default();
     let mut robot = super::hw::robot(&c.backend, rig, &c.hardware, p.servo_hz, &clock)
@@ -661,25 +702,28 @@ fn hardware_episode(
     let processing = profile.processing();
     let points = processing.points;
     let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
-    let Some(dir) = &p.model else {
-        return Err(user(anyhow!("policy: hardware needs an iDP3 model")));
+    let mut owned: Box<dyn ChunkPolicy>;
+    let policy: &mut dyn ChunkPolicy = match (r.policy, &p.model) {
+        (Some(kept), _) => kept,
+        (None, Some(dir)) => {
+            owned = load_model(dir, c.threads, &layout, &processor, seed)?;
+            owned.as_mut()
+        }
+        (None, None) => return Err(user(anyhow!("policy: hardware needs an iDP3 model"))),
     };
-    let mut policy = load_model(dir, c.threads, &layout, &processor, seed)?;
     let mut lp = DeployLoop::new(p.config.clone(), rig, layout, processor, points);
-    lp.stop = stop.clone();
-    let mut log = match log_dir {
-        Some(dir) => Some(create_log(
-            &dir.join(format!("episode_{e:04}.mcap")),
-            c,
-            rig,
-            camera,
-        )?),
+    lp.stop = r.stop.clone();
+    if let Some(g) = r.progress {
+        lp.progress = g;
+    }
+    let mut log = match &r.log {
+        Some(path) => Some(create_log(path, c, rig, camera)?),
         None => None,
     };
     let out = lp.run_logged(
         cam.as_mut(),
         robot.as_mut(),
-        policy.as_mut(),
+        policy,
         &mut clock,
         log.as_mut(),
     );
@@ -689,11 +733,11 @@ fn hardware_episode(
         Some(l) => Some(l.finish()?),
         None => None,
     };
-    if verbose {
-        print_episode(e, None, &out);
+    if r.verbose {
+        print_episode(r.e, None, &out);
     }
     Ok(Episode {
-        episode: e,
+        episode: r.e,
         success: None,
         log: log_path,
         outcome: out,
@@ -773,7 +817,7 @@ pub(super) fn fake_drivers<C: Clock + Clone + 'static>(
 /// The iDP3 model in `dir` on `threads` intra-op threads, checked against
 /// the loop's rows and processing. A missing onnxruntime or a runtime
 /// failure is exit 1; a model that does not fit is the user's (exit 2).
-fn load_model(
+pub(super) fn load_model(
     dir: &Path,
     threads: usize,
     layout: &StateLayout,
@@ -1261,8 +1305,15 @@ pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
             let base = dock * nalgebra::Translation3::new(0.0, cond.base_y_m, 0.0);
             // a condition the sim cannot set up (the base in the table, an
             // arm that cannot reach home) is a failure with its reason
-            let ep = one_episode(&p, e, cond.layout.clone(), Some(base), stop, None, false)
-                .map_err(|e| format!("setup: {e:#}"));
+            let ep = one_episode(
+                &p,
+                EpisodeRun {
+                    base: Some(base),
+                    verbose: false,
+                    ..EpisodeRun::new(e, cond.layout.clone(), stop, None)
+                },
+            )
+            .map_err(|e| format!("setup: {e:#}"));
             if let Ok(ep) = &ep
                 && ep
                     .outcome

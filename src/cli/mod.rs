@@ -10,6 +10,7 @@ pub mod inspect;
 pub mod policy;
 pub mod record;
 pub mod robot;
+pub mod serve;
 pub mod sim;
 
 use serde::Serialize;

@@ -13,6 +13,7 @@ pub struct Idp3Policy {
     policy: Policy,
     seed: u64,
     predictions: u64,
+    warmed: bool,
     noise: Vec<f32>,
     chunk: Vec<f32>,
 }
@@ -61,6 +62,7 @@ impl Idp3Policy {
             policy,
             seed,
             predictions: 0,
+            warmed: false,
             noise: Vec::new(),
             chunk,
         })
@@ -83,8 +85,14 @@ impl ChunkPolicy for Idp3Policy {
             .map_err(|e| RuntimeError::Policy(format!("tick {}: {e}", obs.tick)))
     }
 
+    /// Until warmed once: a model kept loaded (a service's) warms up once.
     fn wants_warm_up(&self) -> bool {
-        true
+        !self.warmed
+    }
+
+    fn reset(&mut self) {
+        self.policy.reset();
+        self.predictions = 0;
     }
 
     /// Two predictions on a history of `obs` repeated To times (the first
@@ -103,6 +111,7 @@ impl ChunkPolicy for Idp3Policy {
                 .map_err(|e| RuntimeError::Policy(format!("warm-up: {e}")))?;
         }
         self.policy.reset();
+        self.warmed = true;
         Ok(2)
     }
 

@@ -164,6 +164,133 @@ impl StopHandle {
     }
 }
 
+/// A running episode's progress, readable from any thread while the loop
+/// runs (a service's status publisher). Clones share it; the loop resets
+/// it when an episode starts.
+#[derive(Debug, Clone, Default)]
+pub struct Progress(Arc<ProgressInner>);
+
+#[derive(Debug, Default)]
+struct ProgressInner {
+    tick: std::sync::atomic::AtomicUsize,
+    commands: std::sync::atomic::AtomicUsize,
+    state: std::sync::atomic::AtomicU8,
+    first_command: Mutex<Option<std::time::Instant>>,
+    preview_on: std::sync::atomic::AtomicBool,
+    /// The newest observation's cloud (camera frame), its tick, and
+    /// whether it was taken already.
+    preview: Mutex<(usize, Vec<glam::Vec3>, bool)>,
+}
+
+impl Progress {
+    /// A progress at nothing (no tick, idle).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn reset(&self) {
+        use std::sync::atomic::Ordering::SeqCst;
+        self.0.tick.store(0, SeqCst);
+        self.0.commands.store(0, SeqCst);
+        self.0.state.store(LoopState::Idle as u8, SeqCst);
+        *self
+            .0
+            .first_command
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()) = None;
+    }
+
+    /// Ticks started in the episode (the tick running is `ticks() - 1`).
+    pub fn ticks(&self) -> usize {
+        self.0.tick.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Servo commands sent in the episode.
+    pub fn commands(&self) -> usize {
+        self.0.commands.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// The loop's state.
+    pub fn state(&self) -> LoopState {
+        match self.0.state.load(std::sync::atomic::Ordering::SeqCst) {
+            1 => LoopState::Running,
+            2 => LoopState::Holding,
+            3 => LoopState::Stopped,
+            4 => LoopState::Faulted,
+            _ => LoopState::Idle,
+        }
+    }
+
+    /// When (the process's monotonic clock) the episode's first servo
+    /// command was sent.
+    pub fn first_command_at(&self) -> Option<std::time::Instant> {
+        *self
+            .0
+            .first_command
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Keeps a copy of every observation's cloud from now on, for
+    /// [`Self::take_preview`] (a remote viewer's low-rate preview).
+    pub fn enable_preview(&self) {
+        self.0
+            .preview_on
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    /// The newest observation's tick and processed cloud (the policy's
+    /// points, camera frame, metres) when one arrived since the last call.
+    pub fn take_preview(&self) -> Option<(usize, Vec<glam::Vec3>)> {
+        let mut p = self.0.preview.lock().unwrap_or_else(|p| p.into_inner());
+        if p.2 || p.1.is_empty() {
+            return None;
+        }
+        p.2 = true;
+        Some((p.0, p.1.clone()))
+    }
+
+    /// Copies `cloud` for the preview when one is wanted (into the kept
+    /// buffer: no allocation once it has the cloud's size).
+    fn offer_preview(&self, tick: usize, cloud: &PointCloud) {
+        if !self.0.preview_on.load(std::sync::atomic::Ordering::SeqCst) {
+            return;
+        }
+        let mut p = self.0.preview.lock().unwrap_or_else(|p| p.into_inner());
+        p.0 = tick;
+        p.1.clear();
+        p.1.extend_from_slice(&cloud.xyz);
+        p.2 = false;
+    }
+
+    fn set_tick(&self, ticks: usize) {
+        self.0
+            .tick
+            .store(ticks, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    fn set_state(&self, s: LoopState) {
+        self.0
+            .state
+            .store(s as u8, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    fn command_sent(&self) {
+        if self
+            .0
+            .commands
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst)
+            == 0
+        {
+            *self
+                .0
+                .first_command
+                .lock()
+                .unwrap_or_else(|p| p.into_inner()) = Some(std::time::Instant::now());
+        }
+    }
+}
+
 /// Limits the safety filter enforces on every servo command.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SafetyLimits {
@@ -304,6 +431,10 @@ pub trait ChunkPolicy: Send {
     fn warm_up(&mut self, _obs: &Observation<'_>) -> Result<usize, RuntimeError> {
         Ok(0)
     }
+    /// Forgets the previous episode (its history, its sampler's sequence):
+    /// the loop calls it when an episode starts, so that a policy kept
+    /// loaded across episodes (a service's) starts each one as if new.
+    fn reset(&mut self) {}
 }
 
 /// A commanded point of the trajectory: every arm's TCP and gripper, and
@@ -470,6 +601,8 @@ pub struct DeployLoop<'a> {
     pub points: usize,
     /// Stop requests; clone it to stop the loop from another thread.
     pub stop: StopHandle,
+    /// The running episode's progress; clone it to watch from another thread.
+    pub progress: Progress,
 }
 
 /// Compute times collected over an episode (milliseconds).
@@ -930,6 +1063,7 @@ struct Cycle<'l> {
     awaiting: Option<u64>,
     out: EpisodeOutcome,
     samples: Samples,
+    progress: Progress,
 }
 
 type Flow = std::ops::ControlFlow<()>;
@@ -982,6 +1116,7 @@ impl Cycle<'_> {
             reason,
         });
         self.state = to;
+        self.progress.set_state(to);
     }
 
     /// Ends the episode in `to` with `reason`.
@@ -1245,6 +1380,7 @@ impl Cycle<'_> {
             return self.end(tau, LoopState::Faulted, format!("robot: {e}"));
         }
         self.out.commands += 1;
+        self.progress.command_sent();
         self.out.limited += usize::from(limited);
         if let Some(stamp) = self.awaiting.take() {
             self.samples
@@ -1301,6 +1437,7 @@ impl<'a> DeployLoop<'a> {
             processor,
             points,
             stop: StopHandle::new(),
+            progress: Progress::new(),
         }
     }
 
@@ -1327,6 +1464,8 @@ impl<'a> DeployLoop<'a> {
         clock: &mut dyn Clock,
         log: Option<&mut log::DeployLog>,
     ) -> Result<EpisodeOutcome, RuntimeError> {
+        self.progress.reset();
+        policy.reset();
         let cfg = &self.config;
         let n_arms = self.rig.arms.len();
         if cfg.limits.box_min.len() != n_arms || cfg.limits.box_max.len() != n_arms {
@@ -1424,12 +1563,14 @@ impl<'a> DeployLoop<'a> {
             processor,
             points,
             stop,
+            progress,
         } = self;
         let ctx = Ctx {
             cfg: config.clone(),
             rig,
             layout,
             stop,
+            progress,
         };
         let points = *points;
         let out = if clock.is_virtual() {
@@ -1536,6 +1677,7 @@ struct Ctx<'x> {
     rig: &'x Rig,
     layout: &'x StateLayout,
     stop: &'x StopHandle,
+    progress: &'x Progress,
 }
 
 /// One episode: ticks of observation, prediction and servo periods.
@@ -1608,6 +1750,7 @@ fn cycle(
             timings: StageTimings::default(),
         },
         samples: Samples::default(),
+        progress: ctx.progress.clone(),
         cfg,
     };
     // the state and row of every tick whose frame is being processed
@@ -1619,6 +1762,7 @@ fn cycle(
         let t_tick = t0 + tick as u64 * tick_ns;
         clock.sleep_until(t_tick);
         c.out.ticks = tick + 1;
+        c.progress.set_tick(tick + 1);
         if c.check_stop(t_tick, ctx.stop).is_break() {
             break;
         }
@@ -1726,6 +1870,7 @@ fn cycle(
                     state: state.clone(),
                     row: row.clone(),
                 });
+                c.progress.offer_preview(p.tick, &p.cloud);
                 let obs = Observation {
                     tick: p.tick,
                     cloud: &p.cloud,

@@ -309,6 +309,38 @@ fn a_dock_event_runs_the_points_task_with_status_in_order_and_a_result() {
     assert_eq!(h["state"], "idle");
     assert_eq!(h["recent_results"][0]["request_id"], "d1");
     assert_eq!(h["points"].as_array().unwrap().len(), 2);
+    // a second episode's status starts from its own tick 0: never the
+    // last episode's figures
+    while c.status.try_recv().ok().flatten().is_some() {}
+    c.dock("d2", "fast", Some([x, y, yaw]));
+    assert_eq!(c.ack_of(Some("d2"))["accepted"], true);
+    // right after the ack (the sim is still being set up) health shows d2
+    // at its start, not d1's last tick
+    let h = c.health();
+    if h["busy_request_id"] == "d2" {
+        let d1_ticks = result["ticks"].as_u64().unwrap();
+        assert!(h["tick"].as_u64().unwrap() < d1_ticks / 2, "{h}");
+    }
+    let r2 = c.result_of("d2", Duration::from_secs(120));
+    assert_eq!(r2["outcome"], "success");
+    let mut d2 = Vec::new();
+    while let Ok(Some(s)) = c.status.try_recv() {
+        let v: Value = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
+        if v["request_id"] == "d2" {
+            d2.push(v);
+        }
+    }
+    for w in d2.windows(2) {
+        assert!(
+            w[1]["tick"].as_u64() >= w[0]["tick"].as_u64(),
+            "{} then {}",
+            w[0],
+            w[1]
+        );
+    }
+    if let Some(first) = d2.first() {
+        assert!(first["tick"].as_u64() < r2["ticks"].as_u64(), "{first}");
+    }
     // the same request id again is refused (a re-sent event runs once)
     c.dock("d1", "fast", Some([x, y, yaw]));
     let again = c.ack_of(Some("d1"));

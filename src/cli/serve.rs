@@ -769,6 +769,7 @@ mod imp {
                         _ => None,
                     };
                     stop.clear();
+                    progress.reset();
                     {
                         let mut sh = lock(&shared);
                         sh.busy = Busy::Episode {

@@ -188,7 +188,10 @@ impl Progress {
         Self::default()
     }
 
-    fn reset(&self) {
+    /// Back to nothing: no tick, idle, no command, no preview (the loop
+    /// calls it when an episode starts; a watcher may call it earlier, when
+    /// it accepts the work, so that it never shows the last episode's figures).
+    pub fn reset(&self) {
         use std::sync::atomic::Ordering::SeqCst;
         self.0.tick.store(0, SeqCst);
         self.0.commands.store(0, SeqCst);

@@ -788,6 +788,27 @@ fn a_generate_request_runs_generation_on_the_robot_computer() {
             .contains("busy: generation request g1"),
         "{a}"
     );
+    // progress: demos done of the total, never falling, up to the total
+    let mut seen: Vec<[u64; 2]> = Vec::new();
+    let t = Instant::now();
+    loop {
+        let v = Client::next(&c.status, None, Duration::from_secs(300));
+        if v["state"] != "generating" {
+            break;
+        }
+        if !v["demos"].is_null() {
+            seen.push([0, 1].map(|k| v["demos"][k].as_u64().unwrap()));
+        }
+        assert!(t.elapsed() < Duration::from_secs(300));
+    }
+    assert!(!seen.is_empty(), "no progress reported while generating");
+    for w in seen.windows(2) {
+        assert!(w[1][0] >= w[0][0] && w[1][1] == w[0][1], "{seen:?}");
+    }
+    assert!(
+        seen.iter().all(|[d, n]| d <= n && *n == 3),
+        "1 layout: 3 candidates: {seen:?}"
+    );
     let r = c.result_of("g1", Duration::from_secs(300));
     assert_eq!(r["outcome"], "success", "{r}\n{}", svc.log());
     assert_eq!(PathBuf::from(r["path"].as_str().unwrap()), out);

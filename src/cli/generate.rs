@@ -332,6 +332,15 @@ pub fn validate_bundle(
 
 /// Runs `r2rgen generate`.
 pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
+    generate_with(args, &mut |_, _| {})
+}
+
+/// [`generate`], telling `on_progress(done, total)` after each batch of
+/// demos (the docking service's status).
+pub fn generate_with(
+    args: &GenerateArgs,
+    on_progress: &mut dyn FnMut(usize, usize),
+) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     check_layouts(args.layouts)?;
     let shard = args
@@ -418,6 +427,7 @@ pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
         args.ablate.clone(),
         Some(task.name.clone()),
         |done, total| {
+            on_progress(done, total);
             bar.set_length(total as u64);
             bar.set_position(done as u64);
             // the bar draws only on a terminal: a log gets a line per tenth

@@ -106,6 +106,8 @@ mod imp {
         Generating {
             request_id: String,
             at: Instant,
+            /// Demos done and the total, as generation reports them.
+            demos: Arc<Mutex<Option<[usize; 2]>>>,
         },
     }
 
@@ -850,9 +852,11 @@ mod imp {
                         continue;
                     }
                     seen.insert(r.request_id.clone());
+                    let demos = Arc::new(Mutex::new(None));
                     lock(&shared).busy = Busy::Generating {
                         request_id: r.request_id.clone(),
                         at,
+                        demos: demos.clone(),
                     };
                     ack(
                         &session,
@@ -868,7 +872,7 @@ mod imp {
                     );
                     let tx = tx.clone();
                     worker = Some(std::thread::spawn(move || {
-                        let _ = tx.send(generate_job(&r, at));
+                        let _ = tx.send(generate_job(&r, at, &demos));
                     }));
                 }
             }
@@ -953,6 +957,10 @@ mod imp {
             elapsed_s: at.map_or(0.0, |a| a.elapsed().as_secs_f64()),
             request_to_first_command_ms: first,
             uptime_s: started.elapsed().as_secs_f64(),
+            demos: match &sh.busy {
+                Busy::Generating { demos, .. } => *demos.lock().unwrap_or_else(|p| p.into_inner()),
+                _ => None,
+            },
         }
     }
 
@@ -1057,7 +1065,7 @@ mod imp {
 
     /// Runs an accepted generation request as `r2rgen generate --source
     /// BUNDLE --out OUT [--layouts N] [--seed S]` would.
-    fn generate_job(r: &GenerateRequest, at: Instant) -> Event {
+    fn generate_job(r: &GenerateRequest, at: Instant, demos: &Mutex<Option<[usize; 2]>>) -> Event {
         #[derive(clap::Parser)]
         struct Wrap {
             #[command(flatten)]
@@ -1097,7 +1105,9 @@ mod imp {
             Err(e) => return done("error", e.to_string(), None),
         };
         let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            super::super::generate::generate(&args)
+            super::super::generate::generate_with(&args, &mut |done, total| {
+                *demos.lock().unwrap_or_else(|p| p.into_inner()) = Some([done, total]);
+            })
         }));
         match ran {
             Ok(Ok(())) => done("success", "dataset written".into(), Some(r.out.clone())),

@@ -531,6 +531,8 @@ pub struct Status {
     pub request_to_first_command_ms: Option<f64>,
     /// Seconds since the service started.
     pub uptime_s: f64,
+    /// Generation: demos done and the total (known after the first batch).
+    pub demos: Option<[usize; 2]>,
 }
 
 /// Reads a payload's text: UTF-8 JSON as sent by a zenoh client, or the

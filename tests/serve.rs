@@ -275,7 +275,11 @@ fn a_dock_event_runs_the_points_task_with_status_in_order_and_a_result() {
     assert_eq!(result["outcome"], "success", "{result}\n{}", svc.log());
     assert_eq!(result["point"], "fast");
     assert!(result["ticks"].as_u64().unwrap() > 10, "{result}");
-    assert!(result["request_to_first_command_ms"].as_f64().unwrap() > 0.0);
+    let first = result["request_to_first_command_ms"].as_f64().unwrap();
+    let first_policy = result["request_to_first_policy_command_ms"]
+        .as_f64()
+        .unwrap();
+    assert!(first > 0.0 && first_policy > first, "{result}");
     // the log is where the result says, named by the request
     let log = PathBuf::from(result["path"].as_str().unwrap());
     assert_eq!(log, svc.dir.path().join("logs/d1.mcap"));

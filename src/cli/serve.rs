@@ -930,14 +930,13 @@ mod imp {
             Busy::Generating { at, .. } => (None, Some(*at), 0, false),
             Busy::Idle => (None, None, 0, false),
         };
-        let first = if episode {
-            progress
-                .first_command_at()
-                .zip(at)
+        let since = |f: Option<Instant>| {
+            f.zip(at)
+                .filter(|_| episode)
                 .map(|(f, a)| f.saturating_duration_since(a).as_secs_f64() * 1e3)
-        } else {
-            None
         };
+        let first = since(progress.first_command_at());
+        let first_policy = since(progress.first_chunk_command_at());
         Status {
             version: PROTOCOL_VERSION,
             seq,
@@ -956,6 +955,7 @@ mod imp {
             commands: if episode { progress.commands() } else { 0 },
             elapsed_s: at.map_or(0.0, |a| a.elapsed().as_secs_f64()),
             request_to_first_command_ms: first,
+            request_to_first_policy_command_ms: first_policy,
             uptime_s: started.elapsed().as_secs_f64(),
             demos: match &sh.busy {
                 Busy::Generating { demos, .. } => *demos.lock().unwrap_or_else(|p| p.into_inner()),
@@ -1023,10 +1023,11 @@ mod imp {
                 .last()
                 .map(|t| t.reason.clone())
                 .unwrap_or_default();
-            let first = self
-                .progress
-                .first_command_at()
-                .map(|f| f.saturating_duration_since(self.at).as_secs_f64() * 1e3);
+            let since = |f: Option<Instant>| {
+                f.map(|f| f.saturating_duration_since(self.at).as_secs_f64() * 1e3)
+            };
+            let first = since(self.progress.first_command_at());
+            let first_policy = since(self.progress.first_chunk_command_at());
             Event::Done {
                 result: ResultMessage {
                     version: PROTOCOL_VERSION,
@@ -1038,6 +1039,7 @@ mod imp {
                     duration_s: self.at.elapsed().as_secs_f64(),
                     ticks: ep.outcome.ticks,
                     request_to_first_command_ms: first,
+                    request_to_first_policy_command_ms: first_policy,
                     path: ep.log,
                 },
                 point: Some((self.point, self.policy)),
@@ -1056,6 +1058,7 @@ mod imp {
                     duration_s: self.at.elapsed().as_secs_f64(),
                     ticks: self.progress.ticks(),
                     request_to_first_command_ms: None,
+                    request_to_first_policy_command_ms: None,
                     path: None,
                 },
                 point: Some((self.point, self.policy)),
@@ -1096,6 +1099,7 @@ mod imp {
                 duration_s: at.elapsed().as_secs_f64(),
                 ticks: 0,
                 request_to_first_command_ms: None,
+                request_to_first_policy_command_ms: None,
                 path,
             },
             point: None,

@@ -176,6 +176,7 @@ struct ProgressInner {
     commands: std::sync::atomic::AtomicUsize,
     state: std::sync::atomic::AtomicU8,
     first_command: Mutex<Option<std::time::Instant>>,
+    first_chunk_command: Mutex<Option<std::time::Instant>>,
     preview_on: std::sync::atomic::AtomicBool,
     /// The newest observation's cloud (camera frame), its tick, and
     /// whether it was taken already.
@@ -201,6 +202,14 @@ impl Progress {
             .first_command
             .lock()
             .unwrap_or_else(|p| p.into_inner()) = None;
+        *self
+            .0
+            .first_chunk_command
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()) = None;
+        let mut p = self.0.preview.lock().unwrap_or_else(|p| p.into_inner());
+        p.1.clear();
+        p.2 = true;
     }
 
     /// Ticks started in the episode (the tick running is `ticks() - 1`).
@@ -225,13 +234,33 @@ impl Progress {
     }
 
     /// When (the process's monotonic clock) the episode's first servo
-    /// command was sent.
+    /// command was sent (the loop in control, holding the measured pose
+    /// until the first chunk arrives).
     pub fn first_command_at(&self) -> Option<std::time::Instant> {
         *self
             .0
             .first_command
             .lock()
             .unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// When the first servo command taken from the policy's first chunk
+    /// was sent (the one before it held the measured pose).
+    pub fn first_chunk_command_at(&self) -> Option<std::time::Instant> {
+        *self
+            .0
+            .first_chunk_command
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn chunk_command_sent(&self) {
+        let mut f = self
+            .0
+            .first_chunk_command
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        f.get_or_insert_with(std::time::Instant::now);
     }
 
     /// Keeps a copy of every observation's cloud from now on, for
@@ -1386,6 +1415,7 @@ impl Cycle<'_> {
         self.progress.command_sent();
         self.out.limited += usize::from(limited);
         if let Some(stamp) = self.awaiting.take() {
+            self.progress.chunk_command_sent();
             self.samples
                 .obs_to_command
                 .push(now_ns.saturating_sub(stamp) as f64 / 1e6);
@@ -2017,5 +2047,60 @@ mod tests {
         };
         ensemble(&mut h, (at(0.0, 0.0), 2, 2.0), 0.0);
         assert!((h.arms[0].0.translation.x - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn progress_counts_resets_and_hands_each_preview_once() {
+        let p = Progress::new();
+        let cloud = PointCloud::from_xyz(vec![glam::Vec3::new(0.0, 0.0, 1.0); 3]);
+        // off by default: nothing kept
+        p.offer_preview(0, &cloud);
+        assert!(p.take_preview().is_none());
+        p.enable_preview();
+        p.offer_preview(4, &cloud);
+        let (tick, xyz) = p.take_preview().unwrap();
+        assert_eq!((tick, xyz.len()), (4, 3));
+        assert!(p.take_preview().is_none(), "each cloud once");
+        p.set_tick(7);
+        p.set_state(LoopState::Holding);
+        assert!(p.first_command_at().is_none() && p.first_chunk_command_at().is_none());
+        p.command_sent();
+        let first = p.first_command_at().unwrap();
+        p.command_sent();
+        assert_eq!(
+            p.first_command_at(),
+            Some(first),
+            "the first stays the first"
+        );
+        p.chunk_command_sent();
+        let chunk = p.first_chunk_command_at().unwrap();
+        p.chunk_command_sent();
+        assert_eq!(p.first_chunk_command_at(), Some(chunk));
+        assert!(chunk >= first);
+        assert_eq!(
+            (p.ticks(), p.commands(), p.state()),
+            (7, 2, LoopState::Holding)
+        );
+        for s in [
+            LoopState::Idle,
+            LoopState::Running,
+            LoopState::Stopped,
+            LoopState::Faulted,
+        ] {
+            p.set_state(s);
+            assert_eq!(p.state(), s);
+        }
+        p.offer_preview(9, &cloud);
+        p.reset();
+        assert_eq!(
+            (p.ticks(), p.commands(), p.state()),
+            (0, 0, LoopState::Idle)
+        );
+        assert!(p.first_command_at().is_none() && p.first_chunk_command_at().is_none());
+        assert!(p.take_preview().is_none(), "no cloud of the last episode");
+        // clones share it
+        let q = p.clone();
+        q.set_tick(3);
+        assert_eq!(p.ticks(), 3);
     }
 }

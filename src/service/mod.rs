@@ -496,8 +496,11 @@ pub struct ResultMessage {
     /// Ticks run.
     pub ticks: usize,
     /// Milliseconds from the request's arrival to the first servo command
-    /// (dock requests that commanded the arm).
+    /// (dock requests that commanded the arm: the loop holding the pose).
     pub request_to_first_command_ms: Option<f64>,
+    /// Milliseconds from the request's arrival to the first servo command
+    /// taken from the policy's first chunk (the arm moving as the policy says).
+    pub request_to_first_policy_command_ms: Option<f64>,
     /// The deployment log or the dataset written.
     pub path: Option<PathBuf>,
 }
@@ -529,6 +532,9 @@ pub struct Status {
     pub elapsed_s: f64,
     /// Milliseconds from the running request's arrival to its first servo command.
     pub request_to_first_command_ms: Option<f64>,
+    /// Milliseconds from the running request's arrival to the first servo
+    /// command from the policy's first chunk.
+    pub request_to_first_policy_command_ms: Option<f64>,
     /// Seconds since the service started.
     pub uptime_s: f64,
     /// Generation: demos done and the total (known after the first batch).
@@ -727,6 +733,22 @@ mod tests {
         let s = SiteConfig::parse(BUILTIN_SITE, Path::new("lab.toml")).unwrap();
         assert!(!s.points.is_empty());
         assert_eq!(s.keys().dock, format!("{}/{}/dock", s.prefix, s.robot));
+    }
+
+    #[test]
+    fn a_minimal_site_takes_the_documented_defaults() {
+        let s = site("").unwrap();
+        assert_eq!((s.robot.as_str(), s.prefix.as_str()), ("robot1", "r2rgen"));
+        assert_eq!(s.keys().dock, "r2rgen/robot1/dock");
+        assert_eq!(s.backend, "sim");
+        assert!(!s.fake && s.log_dir.is_none());
+        assert_eq!((s.status_hz, s.preview_hz), (4.0, 1.0));
+        assert_eq!(s.zenoh, ZenohSection::default());
+        assert_eq!(s.zenoh.mode, "peer");
+        assert!(!s.zenoh.multicast_scouting && s.zenoh.listen.is_none());
+        let p = &s.points[0];
+        assert!(p.policy.is_none() && p.deploy.is_none());
+        assert!(p.map_from_dock.is_none() && p.tolerance.is_none());
     }
 
     #[test]

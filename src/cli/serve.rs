@@ -389,40 +389,41 @@ mod imp {
 
         // stops act in the callback itself: the loop sees them at its next
         // servo period, whatever the main loop is doing
-        let _stop_sub = {
+        let stop_sub = |key: &str, emergency: bool| {
             let (stop, shared) = (stop.clone(), shared.clone());
             session
-                .declare_subscriber(&keys.stop)
+                .declare_subscriber(key)
                 .callback(move |sample| {
                     let why = StopMessage::parse(&sample.payload().to_bytes())
                         .reason
-                        .unwrap_or_else(|| "stop key".into());
-                    if matches!(lock(&shared).busy, Busy::Episode { .. }) {
-                        stop.request(format!("{why} (zenoh)"));
-                    }
-                    tracing::warn!("serve: stop: {why}");
-                })
-                .wait()
-                .map_err(|e| zerr("subscribe", &keys.stop, e))?
-        };
-        let _estop_sub = {
-            let (stop, shared) = (stop.clone(), shared.clone());
-            session
-                .declare_subscriber(&keys.estop)
-                .callback(move |sample| {
-                    let why = StopMessage::parse(&sample.payload().to_bytes())
-                        .reason
-                        .unwrap_or_else(|| "emergency stop key".into());
+                        .unwrap_or_else(|| {
+                            if emergency {
+                                "emergency stop key"
+                            } else {
+                                "stop key"
+                            }
+                            .into()
+                        });
                     let mut sh = lock(&shared);
                     if matches!(sh.busy, Busy::Episode { .. }) {
-                        stop.emergency(format!("{why} (zenoh)"));
+                        if emergency {
+                            stop.emergency(format!("{why} (zenoh)"));
+                        } else {
+                            stop.request(format!("{why} (zenoh)"));
+                        }
                     }
-                    sh.estop.get_or_insert(why.clone());
-                    tracing::error!("serve: emergency stop: {why}");
+                    if emergency {
+                        sh.estop.get_or_insert(why.clone());
+                        tracing::error!("serve: emergency stop: {why}");
+                    } else {
+                        tracing::warn!("serve: stop: {why}");
+                    }
                 })
                 .wait()
-                .map_err(|e| zerr("subscribe", &keys.estop, e))?
+                .map_err(|e| zerr("subscribe", key, e))
         };
+        let _stop_sub = stop_sub(&keys.stop, false)?;
+        let _estop_sub = stop_sub(&keys.estop, true)?;
         let sub = |key: &str, make: fn(Vec<u8>, Option<Query>) -> Event| {
             let tx = tx.clone();
             session

@@ -838,3 +838,26 @@ fn a_generate_request_runs_generation_on_the_robot_computer() {
     let r = c.result_of("g3", Duration::from_secs(60));
     assert!(r["reason"].as_str().unwrap().contains("/no/bundle"), "{r}");
 }
+
+#[test]
+fn a_dock_runs_through_the_real_can_driver_against_the_fake_pipers() {
+    let dir = tempfile::tempdir().unwrap();
+    let site = dir.path().join("site.toml");
+    std::fs::write(
+        &site,
+        "version = 1\nrobot = \"bot\"\nprefix = \"test\"\nbackend = \"dual_piper\"\nfake = true\n\
+         [[point]]\nid = \"boxes\"\ntask = \"grasp_box\"\npolicy = \"expert\"\n",
+    )
+    .unwrap();
+    let svc = Service::start_with(dir, &site, &[]);
+    let c = Client::connect(&svc);
+    c.dock("b1", "boxes", None);
+    assert_eq!(c.ack_of(Some("b1"))["accepted"], true);
+    let r = c.result_of("b1", Duration::from_secs(120));
+    assert_eq!(r["outcome"], "success", "{r}\n{}", svc.log());
+    assert!(
+        svc.log().contains("backend dual_piper (fakes)"),
+        "{}",
+        svc.log()
+    );
+}

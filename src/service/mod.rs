@@ -341,9 +341,10 @@ impl SiteConfig {
     /// `p` resolved against the directory of the site file `site`
     /// (absolute paths and the built-in site's paths stay as they are).
     pub fn resolve(site: Option<&Path>, p: &Path) -> PathBuf {
+        // joining an absolute path gives that path
         match site.and_then(Path::parent) {
-            Some(dir) if p.is_relative() => dir.join(p),
-            _ => p.to_path_buf(),
+            Some(dir) => dir.join(p),
+            None => p.to_path_buf(),
         }
     }
 
@@ -747,6 +748,8 @@ mod tests {
         assert_eq!(s.zenoh.mode, "peer");
         assert!(!s.zenoh.multicast_scouting && s.zenoh.listen.is_none());
         let p = &s.points[0];
+        assert_eq!(s.point("a"), Some(p));
+        assert_eq!(s.point("b"), None);
         assert!(p.policy.is_none() && p.deploy.is_none());
         assert!(p.map_from_dock.is_none() && p.tolerance.is_none());
     }

@@ -566,7 +566,10 @@ pub fn payload_text(bytes: &[u8]) -> Result<String, RequestError> {
                     "a CDR std_msgs/msg/String that does not decode: {e}"
                 ))
             })?;
-            if s.data.len() + 5 > body.len() || body.get(4 + s.data.len()) != Some(&0) {
+            // the crate takes the declared length less one as the string
+            // and does not look at the NUL: a length that overshoots the
+            // string's end shows here
+            if body.get(4 + s.data.len()) != Some(&0) {
                 return Err(bad(
                     "a CDR std_msgs/msg/String whose length does not end at its NUL".into(),
                 ));

@@ -45,7 +45,7 @@ pub mod camera;
 pub mod dataset;
 pub mod drivers;
 pub mod eval;
-mod fsutil;
+pub mod fsutil;
 pub mod generate;
 pub mod geom;
 pub mod interrupt;

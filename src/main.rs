@@ -7,8 +7,8 @@ use clap::{Parser, Subcommand};
 mod cli;
 
 use cli::{
-    Interrupted, UserError, camera, deploy, driver, generate, inspect, policy, record, robot,
-    serve, sim,
+    Interrupted, UserError, camera, deploy, driver, generate, import, inspect, policy, record,
+    robot, serve, sim,
 };
 
 #[derive(Parser)]
@@ -35,6 +35,9 @@ enum Command {
     /// Evaluations against the sim's ground truth.
     #[command(subcommand)]
     Eval(EvalCmd),
+    /// Recordings made elsewhere into source bundles: ROS 2 bags.
+    #[command(subcommand)]
+    Import(import::ImportCmd),
     /// Summarize a source bundle (and optionally write a PNG of a frame).
     Inspect(inspect::InspectArgs),
     /// Run the deploy loop: a backend, a policy, episodes (for now: the sim with the scripted expert).
@@ -98,6 +101,7 @@ fn main() -> ExitCode {
         Command::Sim(sim::SimCmd::Record(args)) => sim::sim_record(&args),
         Command::Sim(sim::SimCmd::Replay(args)) => sim::sim_replay(&args),
         Command::Inspect(args) => inspect::inspect(&args),
+        Command::Import(cmd) => import::import_cmd(cmd),
         Command::Generate(args) => generate::generate(&args),
         Command::Dataset(DatasetCmd::Merge(args)) => generate::merge(&args),
         Command::Deploy(args) => deploy::deploy(&args),

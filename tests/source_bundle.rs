@@ -155,6 +155,7 @@ fn sim_bundle(replays: usize) -> Bundle {
             mask,
             cam_from_obj: poses,
         }],
+        rig: None,
         empty_scene: EmptyScene {
             views: vec![
                 ScanView {

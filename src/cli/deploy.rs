@@ -14,7 +14,6 @@ use r2rgen::dataset::{Rotation, StateLayout};
 use r2rgen::drivers::sim::SimBackend;
 use r2rgen::drivers::{Clock, VirtualClock, WallClock};
 use r2rgen::policy::{LoadOptions, Policy, PolicyError, PolicySpec};
-use r2rgen::robot::builtin_rig;
 use r2rgen::runtime::config::{ClockKind, DeployConfig, MergeKind};
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::idp3::Idp3Policy;
@@ -454,19 +453,20 @@ pub(super) fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
         return Err(at("chunk", format!("{}: need 1 to 64", c.chunk)));
     }
     let task = super::generate::load_task(&c.task)?;
-    let arms = builtin_rig(&task.robot).map_err(user)?.arms.len();
+    // the config's rig (a built-in name or a rig.toml), else the task's
+    let rig = match &c.rig {
+        Some(r) => {
+            let rig = r2rgen::robot::load_rig(r, &super::ros_package_path())
+                .map_err(|e| at("rig", e.to_string()))?;
+            super::check_task_rig(&task, &rig, &format!("{}: rig", path.display()))?;
+            rig
+        }
+        None => super::load_rig(&task.robot, &format!("task {} robot", task.name))?,
+    };
+    let arms = rig.arms.len();
     let rotation = resolve_rotation(&c, model.as_deref(), arms, &at)?;
     let mut c = c;
     c.rotation = Some(rotation.name().to_string());
-    if let Some(r) = &c.rig
-        && *r != task.robot
-    {
-        return Err(at(
-            "rig",
-            format!("{r}, but task {} runs on {}", task.name, task.robot),
-        ));
-    }
-    let rig = builtin_rig(&task.robot).map_err(user)?;
     if c.backend != "sim" && c.backend != rig.name {
         return Err(at(
             "backend",
@@ -895,7 +895,9 @@ fn create_log(
     let mut meta = std::collections::BTreeMap::new();
     let mut resolved = c.clone();
     resolved.camera = Some(camera.into());
-    resolved.rig = Some(rig.name.clone());
+    if resolved.rig.is_none() {
+        resolved.rig = Some(rig.name.clone());
+    }
     meta.insert("config".into(), serde_json::to_string(&resolved)?);
     meta.insert("rig".into(), rig.name.clone());
     meta.insert("camera".into(), camera.into());
@@ -919,7 +921,11 @@ fn replay_bundle(a: &DeployArgs, dir: &Path) -> anyhow::Result<()> {
     if let Some(t) = &bundle.setup.task {
         c.task = t.clone();
     }
-    c.rig = Some(bundle.setup.robot.clone());
+    c.rig = Some(if bundle.setup.robot == r2rgen::robot::SNAPSHOT_RIG {
+        dir.join(r2rgen::robot::SNAPSHOT_RIG).display().to_string()
+    } else {
+        bundle.setup.robot.clone()
+    });
     c.camera = Some(bundle.setup.camera.name.clone());
     apply_flags(&mut c, a)?;
     if c.policy == "expert" {
@@ -928,8 +934,7 @@ fn replay_bundle(a: &DeployArgs, dir: &Path) -> anyhow::Result<()> {
         )));
     }
     let at = |field: &str, why: String| user(anyhow!("{}: {field}: {why}", path.display()));
-    let rig = builtin_rig(&bundle.setup.robot)
-        .map_err(|e| user(anyhow!("{}: setup.toml robot: {e}", dir.display())))?;
+    let rig = super::bundle_rig(dir, &bundle.setup)?;
     let model = (c.policy != "recorded").then(|| PathBuf::from(&c.policy));
     if let Some(m) = &model
         && !m.join("policy.json").is_file()
@@ -1064,7 +1069,14 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
         .transpose()?
         .ok_or_else(|| at("config.rotation", "missing".into()))?;
     let task = super::generate::load_task(&c.task)?;
-    let rig = builtin_rig(&task.robot).map_err(user)?;
+    let rig = match &c.rig {
+        Some(r) => {
+            let rig = super::load_rig(r, "the log's config rig")?;
+            super::check_task_rig(&task, &rig, "the log's config rig")?;
+            rig
+        }
+        None => super::load_rig(&task.robot, &format!("task {} robot", task.name))?,
+    };
     let camera = c
         .camera
         .clone()

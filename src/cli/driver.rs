@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use r2rgen::drivers::RobotDriver;
 use r2rgen::drivers::sim::SimBackend;
-use r2rgen::robot::{Rig, builtin_rig};
+use r2rgen::robot::Rig;
 use r2rgen::sim::task::TaskSpec;
 
 use super::{print_json, user};
@@ -28,7 +28,8 @@ pub enum DriverCmd {
 /// `r2rgen driver check` arguments.
 #[derive(Args)]
 pub struct CheckArgs {
-    /// The rig: ur5e (UR5e over RTDE + WSG-50), piper or dual_piper (CAN).
+    /// The rig: ur5e (UR5e over RTDE + WSG-50), piper or dual_piper (CAN),
+    /// or a rig.toml of one of those robots (its `name`).
     #[arg(long, required_unless_present = "camera", conflicts_with = "camera")]
     pub rig: Option<String>,
     /// The camera service (iceoryx2, e.g. r2rgen/camera/head): its frame
@@ -76,8 +77,8 @@ fn check(a: &CheckArgs) -> anyhow::Result<()> {
     let Some(name) = &a.rig else {
         return check_camera(a);
     };
-    let rig = builtin_rig(name).map_err(|e| user(anyhow!("--rig {name}: {e}")))?;
-    match name.as_str() {
+    let rig = super::load_rig(name, "--rig")?;
+    match rig.name.as_str() {
         "ur5e" => check_ur(a, &rig),
         "piper" | "dual_piper" => check_piper(a, &rig),
         other => Err(user(anyhow!(

@@ -299,35 +299,33 @@ fn source_task_and_rig(
         }
     };
     let task = load_task(&task_name)?;
-    if task.robot != bundle.setup.robot {
-        return Err(user(anyhow!(
-            "--task {}: a task of the {} rig, and {} was recorded on {} (setup.toml robot)",
-            task.name,
-            task.robot,
-            source_dir.display(),
-            bundle.setup.robot
-        )));
-    }
-    let rig = builtin_rig(&bundle.setup.robot).map_err(user)?;
+    // the bundle's rig is the one it was recorded with; the task must run on that robot
+    let rig = super::bundle_rig(source_dir, &bundle.setup)?;
+    super::check_task_rig(
+        &task,
+        &rig,
+        &format!("{} (setup.toml robot)", source_dir.display()),
+    )?;
     Ok((task, rig))
 }
 
 /// What `generate` checks of a bundle before it generates, with its default
 /// options: the task and rig, the pre-processing (SP) and the pipeline's
 /// set-up. `inspect` runs this, so a bundle that inspects clean generates.
+/// Returns the bundle's rig.
 pub fn validate_bundle(
     bundle: &Bundle,
     source_dir: &std::path::Path,
     task_arg: Option<&str>,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<r2rgen::robot::Rig> {
     let (task, rig) = source_task_and_rig(bundle, source_dir, task_arg)?;
-    let src = ParsedSource::new(bundle, rig, &ParseOptions::default()).map_err(user)?;
+    let src = ParsedSource::new(bundle, rig.clone(), &ParseOptions::default()).map_err(user)?;
     let opts = GenerateOptions::new(
         AugmentOptions::new(Workspace::of_task(&task), 1, 0),
         &bundle.setup.camera.name,
     );
     Pipeline::new(&src, opts).map_err(user)?;
-    Ok(())
+    Ok(rig)
 }
 
 /// Runs `r2rgen generate`.
@@ -369,7 +367,8 @@ pub fn generate_with(
         None => {
             let task = TaskSpec::builtin("place_bottle").map_err(user)?;
             eprintln!("recording the place_bottle source demonstration in the sim ...");
-            let b = record_source(&task, "exterior", 3, args.seed)?;
+            let rig = builtin_rig(&task.robot).map_err(user)?;
+            let b = record_source(&task, &rig, "exterior", 3, args.seed)?;
             tmp = tempdir_path("r2rgen-source")?;
             b.write(&tmp)?;
             if args.keep_source {
@@ -494,6 +493,10 @@ pub struct FidelityArgs {
     /// Source camera (exterior, wrist, head; default: the task's first camera).
     #[arg(long)]
     pub camera: Option<String>,
+    /// Rig to record and generate with: a built-in name or a rig.toml
+    /// (default: the task's); the robot the task runs on (the same rig `name`).
+    #[arg(long)]
+    pub robot: Option<String>,
     /// Deployment camera (default: the source camera).
     #[arg(long)]
     pub deploy_camera: Option<String>,
@@ -523,12 +526,12 @@ pub struct FidelityArgs {
 /// Records a source for `task` in the sim.
 pub fn record_source(
     task: &TaskSpec,
+    rig: &r2rgen::robot::Rig,
     camera: &str,
     replays: usize,
     seed: u64,
 ) -> anyhow::Result<Bundle> {
     use r2rgen::sim::record::{RecordOptions, record};
-    let rig = builtin_rig(&task.robot).map_err(user)?;
     let opts = RecordOptions {
         camera: camera.into(),
         replays,
@@ -537,7 +540,7 @@ pub fn record_source(
         sensor: r2rgen::sim::SensorModel::default(),
         template_density: r2rgen::sim::record::TEMPLATE_DENSITY,
     };
-    record(task, rig, &opts, |_| {}).map_err(user)
+    record(task, rig.clone(), &opts, |_| {}).map_err(user)
 }
 
 /// Runs `r2rgen eval fidelity`.
@@ -609,7 +612,15 @@ fn fidelity_rows(
         )));
     }
     eprintln!("recording the {} source ({} camera) ...", task.name, camera);
-    let bundle = record_source(task, &camera, args.replays, args.seed)?;
+    let rig = match &args.robot {
+        Some(r) => {
+            let rig = super::load_rig(r, "--robot")?;
+            super::check_task_rig(task, &rig, "--robot")?;
+            rig
+        }
+        None => super::load_rig(&task.robot, &format!("task {} robot", task.name))?,
+    };
+    let bundle = record_source(task, &rig, &camera, args.replays, args.seed)?;
     let deploy = args.deploy_camera.clone().unwrap_or_else(|| camera.clone());
     let mut ablations: Vec<Option<String>> = vec![None];
     for a in args
@@ -629,8 +640,7 @@ fn fidelity_rows(
         );
         gen_opts.fill = parse_fill(args.fill.as_deref())?;
         apply_ablation(ablation.as_deref(), &mut parse_opts, &mut gen_opts)?;
-        let rig = builtin_rig(&task.robot).map_err(user)?;
-        let src = ParsedSource::new(&bundle, rig, &parse_opts).map_err(user)?;
+        let src = ParsedSource::new(&bundle, rig.clone(), &parse_opts).map_err(user)?;
         let pipe = Pipeline::new(&src, gen_opts).map_err(user)?;
         let specs = pipe.specs();
         let sensor = r2rgen::sim::SensorModel {
@@ -790,9 +800,9 @@ pub fn bench_generate(args: &BenchGenerateArgs) -> anyhow::Result<()> {
         "recording place_bottle (exterior, {} replays) in the sim ...",
         args.replays
     );
-    let bundle = record_source(&task, "exterior", args.replays, args.seed)?;
-    let t0 = std::time::Instant::now();
     let rig = builtin_rig(&task.robot).map_err(user)?;
+    let bundle = record_source(&task, &rig, "exterior", args.replays, args.seed)?;
+    let t0 = std::time::Instant::now();
     let src = ParsedSource::new(&bundle, rig, &ParseOptions::default()).map_err(user)?;
     let parse_s = t0.elapsed().as_secs_f64();
     let t1 = std::time::Instant::now();

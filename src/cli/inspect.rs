@@ -48,7 +48,7 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
     }
     let b = Bundle::read(&args.dir).map_err(user)?;
     // exactly what generate checks before it starts
-    super::generate::validate_bundle(&b, &args.dir, None)?;
+    let rig = super::generate::validate_bundle(&b, &args.dir, None)?;
     let k = b.setup.camera.profile.intrinsics;
     let n = b.frame_count();
     let ranges = b.annotation.ranges();
@@ -102,7 +102,7 @@ pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
             .map_err(|e| user(anyhow!("{}: {e}", png.display())))?;
     }
     print_json(&serde_json::json!({
-        "dir": args.dir, "robot": b.setup.robot, "task": b.setup.task, "camera": b.setup.camera.name,
+        "dir": args.dir, "robot": b.setup.robot, "rig": rig.name, "task": b.setup.task, "camera": b.setup.camera.name,
         "setup": b.setup.camera.setup, "rate_hz": b.setup.rate_hz, "frames": n, "replays": b.recordings.len(),
         "resolution": [k.width, k.height], "objects": b.objects.iter().map(|o| serde_json::json!({"id": o.id, "template_points": o.template.len(), "mask_pixels": o.mask.iter().filter(|m| **m > 0).count()})).collect::<Vec<_>>(),
         "segments": segments, "scan_views": b.empty_scene.views.len(),

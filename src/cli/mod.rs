@@ -6,6 +6,7 @@ pub mod deploy;
 pub mod driver;
 pub mod generate;
 pub mod hw;
+pub mod import;
 pub mod inspect;
 pub mod policy;
 pub mod record;
@@ -28,6 +29,57 @@ impl std::error::Error for UserError {}
 
 pub fn user<E: Into<anyhow::Error>>(e: E) -> anyhow::Error {
     anyhow::Error::new(UserError(e.into()))
+}
+
+/// `ROS_PACKAGE_PATH`'s directories: where `package://` meshes resolve.
+pub fn ros_package_path() -> Vec<std::path::PathBuf> {
+    std::env::var_os("ROS_PACKAGE_PATH")
+        .map(|v| std::env::split_paths(&v).collect())
+        .unwrap_or_default()
+}
+
+/// A rig by built-in name or rig.toml path (what every `--robot` and a
+/// task's `robot` take); a bad one is a user error naming `what`.
+pub fn load_rig(spec: &str, what: &str) -> anyhow::Result<r2rgen::robot::Rig> {
+    r2rgen::robot::load_rig(spec, &ros_package_path())
+        .map_err(|e| user(anyhow::anyhow!("{what} {spec}: {e}")))
+}
+
+/// `rig`, checked to be the robot `task` runs on: the same rig `name`
+/// (a user's copy of the UR5e rig with a camera moved keeps `name = "ur5e"`).
+pub fn check_task_rig(
+    task: &r2rgen::sim::task::TaskSpec,
+    rig: &r2rgen::robot::Rig,
+    what: &str,
+) -> anyhow::Result<()> {
+    let want = load_rig(&task.robot, &format!("task {} robot", task.name))?;
+    if want.name != rig.name {
+        let from = |r: &r2rgen::robot::Rig| {
+            if r.builtin {
+                String::new()
+            } else {
+                format!(" ({})", r.source.display())
+            }
+        };
+        return Err(user(anyhow::anyhow!(
+            "{what}: rig {}{}, but task {} runs on {}{}; a rig file's `name` says which robot it is",
+            rig.name,
+            from(rig),
+            task.name,
+            want.name,
+            from(&want)
+        )));
+    }
+    Ok(())
+}
+
+/// The rig of the bundle in `dir`: the built-in one its setup.toml names,
+/// or its own copy under `rig/`.
+pub fn bundle_rig(
+    dir: &std::path::Path,
+    setup: &r2rgen::source::Setup,
+) -> anyhow::Result<r2rgen::robot::Rig> {
+    r2rgen::source::bundle_rig(dir, setup).map_err(user)
 }
 
 /// Work stopped by Ctrl-C or SIGTERM: exit code 130.

@@ -7,7 +7,6 @@ use clap::{Args, Subcommand};
 use r2rgen::camera::{CameraAwareProcessor, DepthImage};
 use r2rgen::dataset::{Rotation, StateLayout};
 use r2rgen::policy::{BackendKind, LoadOptions, Policy, PolicyError, PolicySpec, Precision};
-use r2rgen::robot::builtin_rig;
 use r2rgen::source::Bundle;
 
 use super::{print_json, user};
@@ -193,8 +192,7 @@ fn run(a: &RunArgs) -> anyhow::Result<()> {
             bundle.recordings.len()
         ))
     })?;
-    let rig = builtin_rig(&bundle.setup.robot)
-        .map_err(|e| user(anyhow!("{}: setup.toml robot: {e}", a.bundle.display())))?;
+    let rig = super::bundle_rig(&a.bundle, &bundle.setup)?;
     let rotation = Rotation::parse(&a.rotation).ok_or_else(|| {
         user(anyhow!(
             "--rotation {}: expected rotvec_home, rot6d or quat",

@@ -12,13 +12,11 @@ use clap::{Args, ValueEnum};
 
 use r2rgen::drivers::sim::SimBackend;
 use r2rgen::drivers::{CameraDriver, Clock, RobotDriver, VirtualClock, WallClock};
-use r2rgen::robot::builtin_rig;
 use r2rgen::runtime::StopHandle;
 use r2rgen::runtime::record::{
     MovePurpose, Moves, Operator, Prompt, RecordConfig, RecordError, RecordPhase, SimOperator,
     record_demonstration,
 };
-use r2rgen::sim::task::TaskSpec;
 
 use super::{interrupted, print_json, user};
 
@@ -52,10 +50,16 @@ pub struct RecordArgs {
     /// Run a driver backend against the built-in fakes.
     #[arg(long)]
     pub fake: bool,
-    /// The task (a built-in name): its rig, and on the sim its world; on
+    /// The task (a built-in name or a task TOML): its rig, and on the sim its world; on
     /// hardware it is only written into setup.toml.
     #[arg(long, default_value = "place_bottle")]
     pub task: String,
+    /// The rig: a built-in name or a rig.toml (default: the backend's on
+    /// hardware, else the task's). It must be the robot the task runs on
+    /// (the same rig `name`); one that is not built in is copied into the
+    /// bundle's `rig/`.
+    #[arg(long)]
+    pub robot: Option<String>,
     /// The rig camera the frames come from (default: the task's first).
     #[arg(long)]
     pub camera: Option<String>,
@@ -120,6 +124,32 @@ pub struct RecordArgs {
 }
 
 /// `r2rgen record`.
+/// `--base-pose x,y,z,roll,pitch,yaw` as `world_from_mobile_base`; none:
+/// docked as in the sim (the table top at z = 0), where the built-in
+/// tasks' regions are.
+pub fn base_pose(p: &[f64], rig: &r2rgen::robot::Rig) -> anyhow::Result<nalgebra::Isometry3<f64>> {
+    if p.is_empty() {
+        return Ok(
+            r2rgen::sim::SimRobot::docked(rig.clone(), &r2rgen::sim::TableSpec::default())
+                .map_err(user)?
+                .world_from_mobile_base,
+        );
+    }
+    if p.len() != 6 {
+        return Err(user(anyhow!(
+            "--base-pose: {} numbers; give x,y,z,roll,pitch,yaw (m, rad)",
+            p.len()
+        )));
+    }
+    if p.iter().any(|v| !v.is_finite()) {
+        return Err(user(anyhow!("--base-pose {p:?}: not finite")));
+    }
+    Ok(r2rgen::geom::iso_from_xyz_rpy(
+        [p[0], p[1], p[2]],
+        [p[3], p[4], p[5]],
+    ))
+}
+
 pub fn record(a: &RecordArgs) -> anyhow::Result<()> {
     if a.out.exists() {
         return Err(user(anyhow!(
@@ -133,20 +163,24 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<()> {
             a.backend
         )));
     }
-    let task = TaskSpec::builtin(&a.task).map_err(|e| user(anyhow!("--task {}: {e}", a.task)))?;
-    let rig_name = if a.backend == "sim" {
-        task.robot.clone()
-    } else {
-        a.backend.clone()
+    let task = super::generate::load_task(&a.task)
+        .map_err(|e| user(anyhow!("--task {}: {e:#}", a.task)))?;
+    // --robot, else the backend's rig on hardware, else the task's
+    let rig = match (&a.robot, a.backend.as_str()) {
+        (Some(r), _) => super::load_rig(r, "--robot")?,
+        (None, "sim") => super::load_rig(&task.robot, &format!("task {} robot", task.name))?,
+        (None, backend) => super::load_rig(backend, "--backend")?,
     };
-    if rig_name != task.robot {
+    super::check_task_rig(&task, &rig, "--robot")?;
+    if a.backend != "sim" && rig.name != a.backend {
         return Err(user(anyhow!(
-            "--task {} is a task of {}, not of {rig_name}",
-            task.name,
-            task.robot
+            "--backend {}: drives a {} rig, and the rig is '{}' ({})",
+            a.backend,
+            a.backend,
+            rig.name,
+            rig.source.display()
         )));
     }
-    let rig = builtin_rig(&rig_name).map_err(user)?;
     let camera = a
         .camera
         .clone()
@@ -185,27 +219,7 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<()> {
         MovesArg::Person => Moves::Person,
         MovesArg::Robot => Moves::Robot,
     };
-    if !a.base_pose.is_empty() {
-        let p = &a.base_pose;
-        if p.len() != 6 {
-            return Err(user(anyhow!(
-                "--base-pose: {} numbers; give x,y,z,roll,pitch,yaw (m, rad)",
-                p.len()
-            )));
-        }
-        if p.iter().any(|v| !v.is_finite()) {
-            return Err(user(anyhow!("--base-pose {p:?}: not finite")));
-        }
-        cfg.world_from_mobile_base =
-            r2rgen::geom::iso_from_xyz_rpy([p[0], p[1], p[2]], [p[3], p[4], p[5]]);
-    } else {
-        // the built-in tasks' regions are in the sim's world: the rig
-        // docked at its table, the table top at z = 0
-        cfg.world_from_mobile_base =
-            r2rgen::sim::SimRobot::docked(rig.clone(), &r2rgen::sim::TableSpec::default())
-                .map_err(user)?
-                .world_from_mobile_base;
-    }
+    cfg.world_from_mobile_base = base_pose(&a.base_pose, &rig)?;
     let stop = StopHandle::new();
     let watcher = {
         let stop = stop.clone();

@@ -24,6 +24,20 @@ pub enum RobotCmd {
     Ik(IkArgs),
     /// Sample the arm point cloud at given joints and write it as PLY.
     Cloud(CloudArgs),
+    /// Write a rig's files (rig.toml, URDFs, meshes, camera profiles) into a
+    /// new directory: a built-in rig to start your own from, or a rig file
+    /// made self-contained.
+    Export(ExportArgs),
+}
+
+#[derive(Args)]
+pub struct ExportArgs {
+    /// Built-in rig (ur5e, piper, dual_piper) or a rig.toml.
+    #[arg(long, default_value = "ur5e")]
+    robot: String,
+    /// Directory to write (must not exist).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args, Clone)]
@@ -249,7 +263,38 @@ pub fn robot_cmd(cmd: RobotCmd) -> anyhow::Result<()> {
         RobotCmd::Fk(args) => fk(&args),
         RobotCmd::Ik(args) => ik(&args),
         RobotCmd::Cloud(args) => cloud(&args),
+        RobotCmd::Export(args) => export(&args),
     }
+}
+
+/// `robot export`: the rig's self-contained copy, written through a
+/// temporary sibling renamed into place.
+fn export(args: &ExportArgs) -> anyhow::Result<()> {
+    let rig = super::load_rig(&args.robot, "--robot")?;
+    let snap = rig.snapshot().map_err(user)?;
+    let out = &args.out;
+    if out.exists() {
+        return Err(user(anyhow!(
+            "--out {}: already exists; choose a new directory",
+            out.display()
+        )));
+    }
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "rig".into());
+    let tmp = out.with_file_name(format!(".{name}.tmp.{}", std::process::id()));
+    let written = snap
+        .write_into(&tmp)
+        .and_then(|()| std::fs::rename(&tmp, out));
+    if let Err(e) = written {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(user(anyhow!("--out {}: {e}", out.display())));
+    }
+    print_json(&serde_json::json!({
+        "robot": args.robot, "name": rig.name, "out": out,
+        "files": snap.files.keys().collect::<Vec<_>>(),
+    }))
 }
 
 pub fn info(args: &RobotArgs) -> anyhow::Result<()> {

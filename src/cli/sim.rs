@@ -4,15 +4,19 @@ use std::path::PathBuf;
 
 use anyhow::{anyhow, bail};
 use clap::{Args, Subcommand};
-use r2rgen::robot::{Rig, builtin_rig};
 
 use super::{print_json, user};
 
 #[derive(Args)]
 pub struct RecordArgs {
-    /// Task (built-in name: place_bottle).
+    /// Task (built-in name, e.g. place_bottle, or a task TOML).
     #[arg(long, default_value = "place_bottle")]
     task: String,
+    /// Rig to record with: a built-in name or a rig.toml (default: the
+    /// task's). It must be the robot the task runs on (the same rig
+    /// `name`); one that is not built in is copied into the bundle's `rig/`.
+    #[arg(long)]
+    robot: Option<String>,
     /// Rig camera the source is recorded with (one the task lists, e.g.
     /// exterior, wrist or head; default: the task's first).
     #[arg(long)]
@@ -94,19 +98,12 @@ pub(crate) fn render_frame(
     use r2rgen::sim::{
         RenderTarget, SensorModel, SimRobot, TableSpec, TriangleSoup, World, tabletop_environment,
     };
-    let task = task
-        .map(r2rgen::sim::task::TaskSpec::builtin)
-        .transpose()
-        .map_err(user)?;
+    let task = task.map(super::generate::load_task).transpose()?;
     let robot_name = robot
         .map(str::to_string)
         .or_else(|| task.as_ref().map(|t| t.robot.clone()))
         .unwrap_or_else(|| "ur5e".into());
-    let rig = if robot_name.ends_with(".toml") {
-        Rig::load(&PathBuf::from(&robot_name), &[]).map_err(user)?
-    } else {
-        builtin_rig(&robot_name).map_err(user)?
-    };
+    let rig = super::load_rig(&robot_name, "--robot")?;
     let cam = match camera {
         Some(name) => rig
             .cameras
@@ -209,8 +206,15 @@ pub fn sim_render(args: &RenderArgs) -> anyhow::Result<()> {
 
 pub fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
     use r2rgen::sim::record::{RecordOptions, record};
-    use r2rgen::sim::task::TaskSpec;
-    let task = TaskSpec::builtin(&args.task).map_err(user)?;
+    let task = super::generate::load_task(&args.task)?;
+    let rig = match &args.robot {
+        Some(r) => {
+            let rig = super::load_rig(r, "--robot")?;
+            super::check_task_rig(&task, &rig, "--robot")?;
+            rig
+        }
+        None => super::load_rig(&task.robot, &format!("task {} robot", task.name))?,
+    };
     let camera = match &args.camera {
         Some(c) => c.clone(),
         None => task.cameras.first().cloned().unwrap_or_default(),
@@ -233,7 +237,6 @@ pub fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
             out.display()
         )));
     }
-    let rig = builtin_rig(&task.robot).map_err(user)?;
     let opts = RecordOptions {
         camera: camera.clone(),
         replays: args.replays,
@@ -282,7 +285,7 @@ pub fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
 
 pub fn sim_replay(args: &ReplayArgs) -> anyhow::Result<()> {
     use r2rgen::sim::episode::Episode;
-    use r2rgen::sim::task::{TablePose, TaskSpec};
+    use r2rgen::sim::task::TablePose;
     use r2rgen::source::Bundle;
     let b = Bundle::read(&args.dir).map_err(user)?;
     let task_name = b
@@ -290,8 +293,8 @@ pub fn sim_replay(args: &ReplayArgs) -> anyhow::Result<()> {
         .task
         .clone()
         .ok_or_else(|| user(anyhow!("{}: setup.toml names no task", args.dir.display())))?;
-    let task = TaskSpec::builtin(&task_name).map_err(user)?;
-    let rig = builtin_rig(&b.setup.robot).map_err(user)?;
+    let task = super::generate::load_task(&task_name)?;
+    let rig = super::bundle_rig(&args.dir, &b.setup)?;
     let frames = &b.recordings[0].frames;
     let first = frames
         .first()

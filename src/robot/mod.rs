@@ -3,7 +3,8 @@
 //! (closed-form for UR arms, damped least squares for any chain),
 //! trajectory IK with continuity, visual geometry (primitives and STL / OBJ /
 //! COLLADA meshes) and arm point clouds, and rigs (one or two arms on a
-//! mobile base with cameras), loaded from `robots/*/rig.toml`.
+//! mobile base with cameras), loaded from `robots/*/rig.toml` or a user's
+//! rig file, and self-contained copies of a user's rig for bundles.
 //!
 //! Frames: every link pose is `root_from_link` of its model; a chain's FK is
 //! `base_from_tip` where `base` is the chain's first link.
@@ -15,6 +16,7 @@ mod ik;
 mod model;
 mod rig;
 mod rig_cloud;
+mod snapshot;
 
 pub use chain::{Chain, ChainJoint, JointKind};
 pub use cloud::{
@@ -27,8 +29,10 @@ pub use ik::{
 pub use model::{Joint, Link, RobotModel, Visual};
 pub use rig::{
     Arm, CameraAttach, Gripper, IkConfig, MountedCamera, Rig, builtin_rig, builtin_rig_names,
+    load_rig,
 };
 pub use rig_cloud::RigCloudSampler;
+pub use snapshot::{RigSnapshot, SNAPSHOT_DIR, SNAPSHOT_RIG};
 
 use std::path::PathBuf;
 

@@ -54,6 +54,26 @@ pub fn builtin_rig_names() -> impl Iterator<Item = &'static str> {
         .filter_map(|(p, _)| p.strip_prefix("robots/")?.strip_suffix("/rig.toml"))
 }
 
+/// A rig by built-in name (`ur5e`, `piper`, `dual_piper`) or by the path
+/// of a `rig.toml` (URDFs, profiles and relative meshes next to it;
+/// `package://` meshes through `search_path`).
+pub fn load_rig(spec: &str, search_path: &[PathBuf]) -> Result<Rig, RobotError> {
+    if builtin_rig_names().any(|n| n == spec) {
+        return builtin_rig(spec);
+    }
+    let path = Path::new(spec);
+    if !path.is_file() {
+        return Err(RobotError::Description {
+            path: path.into(),
+            what: format!(
+                "neither a built-in rig ({}) nor a rig.toml file",
+                builtin_rig_names().collect::<Vec<_>>().join(", ")
+            ),
+        });
+    }
+    Rig::load(path, search_path)
+}
+
 /// A built-in rig by name (`ur5e`, `piper`, `dual_piper`).
 pub fn builtin_rig(name: &str) -> Result<Rig, RobotError> {
     let path = PathBuf::from(format!("robots/{name}/rig.toml"));
@@ -64,14 +84,22 @@ pub fn builtin_rig(name: &str) -> Result<Rig, RobotError> {
             known: builtin_rig_names().collect::<Vec<_>>().join(", "),
         });
     }
-    Rig::load_with(&path, &[], &|p: &Path| {
-        let norm = normalize(p);
-        FILES
-            .iter()
-            .find(|(f, _)| Path::new(f) == norm)
-            .map(|(_, t)| t.to_string())
+    let mut rig = Rig::load_with(&path, &[], &|p: &Path| {
+        builtin_file(p)
+            .map(str::to_string)
             .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::NotFound, "not a built-in file"))
-    })
+    })?;
+    rig.builtin = true;
+    Ok(rig)
+}
+
+/// The text of a built-in rig's file (`robots/NAME/…`, `..` resolved).
+pub(crate) fn builtin_file(p: &Path) -> Option<&'static str> {
+    let norm = normalize(p);
+    FILES
+        .iter()
+        .find(|(f, _)| Path::new(f) == norm)
+        .map(|(_, t)| *t)
 }
 
 fn normalize(p: &Path) -> PathBuf {
@@ -231,6 +259,9 @@ pub struct Rig {
     pub lift: Option<(f64, f64, f64)>,
     /// Directories searched for `package://` meshes of its URDFs.
     pub search_path: Vec<PathBuf>,
+    /// True for a rig compiled into the binary ([`builtin_rig`]): a bundle
+    /// names it; any other rig a bundle copies ([`Rig::snapshot`]).
+    pub builtin: bool,
 }
 
 #[derive(Deserialize)]
@@ -332,7 +363,9 @@ impl Rig {
         Self::load_with(path, search_path, &|p: &Path| std::fs::read_to_string(p))
     }
 
-    fn load_with(
+    /// [`Rig::load`] reading every file (rig.toml, URDFs, camera profiles)
+    /// through `read`.
+    pub(crate) fn load_with(
         path: &Path,
         search_path: &[PathBuf],
         read: &dyn Fn(&Path) -> std::io::Result<String>,
@@ -441,9 +474,16 @@ impl Rig {
         let mut cameras = Vec::new();
         for c in &f.cameras {
             let cerr = |what: String| err(format!("camera {}: {what}", c.name));
-            let mut profile = crate::camera::builtin_profile(&c.profile)
-                .or_else(|_| CameraProfile::load(&dir.join(&c.profile)))
-                .map_err(|e| cerr(format!("profile: {e}")))?;
+            let mut profile = match crate::camera::builtin_profile(&c.profile) {
+                Ok(p) => p,
+                Err(_) => {
+                    let p = dir.join(&c.profile);
+                    let text =
+                        read(&p).map_err(|e| cerr(format!("profile: {}: {e}", p.display())))?;
+                    CameraProfile::from_toml_str(&text, &p)
+                        .map_err(|e| cerr(format!("profile: {e}")))?
+                }
+            };
             if let Some(rect) = c.shrink {
                 // the mount's crop replaces the profile's, for generation
                 // and live frames alike (both read the mounted profile)
@@ -489,6 +529,7 @@ impl Rig {
             cameras,
             lift,
             search_path: search_path.to_vec(),
+            builtin: false,
         })
     }
 

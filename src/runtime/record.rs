@@ -79,10 +79,8 @@ pub enum Moves {
 /// What to record.
 #[derive(Debug, Clone)]
 pub struct RecordConfig {
-    /// The rig.
+    /// The rig (a built-in one, or a rig file: the bundle keeps a copy).
     pub rig: Rig,
-    /// What `setup.toml`'s `robot` says (a built-in name or a rig.toml path).
-    pub robot: String,
     /// The rig camera the frames come from.
     pub camera: String,
     /// Frame rate of the recording (Hz): the policy's rate.
@@ -118,7 +116,6 @@ impl RecordConfig {
     /// person moves, 0.02 rad / 5 mm back at the start, 0.25 rad/s, sweep on.
     pub fn new(rig: Rig, camera: &str) -> Self {
         Self {
-            robot: rig.name.clone(),
             rig,
             camera: camera.into(),
             rate_hz: 5.0,
@@ -229,6 +226,8 @@ pub struct RecordedDemo {
     pub recording: Recording,
     /// The empty scene and its views.
     pub empty_scene: EmptyScene,
+    /// The copy of a rig that is not built in, for the bundle's `rig/`.
+    pub rig: Option<crate::robot::RigSnapshot>,
     /// What happened.
     pub stats: RecordStats,
 }
@@ -237,21 +236,18 @@ impl RecordedDemo {
     /// Writes the partial bundle into `dir` (which must not exist), through
     /// a temporary directory renamed into place.
     pub fn write(&self, dir: &std::path::Path) -> Result<(), crate::source::SourceError> {
-        crate::source::Bundle::write_recorded(dir, &self.setup, &self.recording, &self.empty_scene)
+        crate::source::Bundle::write_recorded(
+            dir,
+            &self.setup,
+            &self.recording,
+            &self.empty_scene,
+            self.rig.as_ref(),
+        )
     }
 
     /// What the bundle lacks before `generate` can use it, one line each.
     pub fn missing(&self) -> Vec<String> {
-        let n = self.recording.frames.len();
-        vec![
-            "annotation.json: object ids, skill/motion segments over frames 0.. (docs/formats.md, Source bundle)".into(),
-            "masks/<id>.png: a first-frame mask per object (8-bit, 255 = object; SAM's output fits)".into(),
-            "objects/<id>.ply: a complete template per object, in the object's frame (a scan or a mesh sampled)".into(),
-            format!(
-                "poses/<id>/000000.txt .. {:06}.txt: cam_from_obj per frame (FoundationPose's output layout)",
-                n.saturating_sub(1)
-            ),
-        ]
+        crate::source::recorded_missing(self.recording.frames.len())
     }
 }
 
@@ -372,6 +368,9 @@ pub fn record_demonstration(
     let lift = rig
         .lift_position(cfg.lift)
         .map_err(|e| config("lift", e.to_string()))?;
+    // copied before the demonstration, so a rig that cannot be copied
+    // costs the person nothing
+    let rig_copy = crate::source::rig_copy(rig).map_err(|e| config("rig", e.to_string()))?;
     let rig_profile = rig.cameras[cam_index].profile.clone();
     if robot.lifecycle() == Lifecycle::Unconfigured {
         robot.connect()?;
@@ -626,7 +625,7 @@ pub fn record_demonstration(
     };
     Ok(RecordedDemo {
         setup: Setup {
-            robot: cfg.robot.clone(),
+            robot: crate::source::robot_field(&cfg.rig),
             task: cfg.task.clone(),
             rate_hz: cfg.rate_hz,
             replays: 1,
@@ -648,6 +647,7 @@ pub fn record_demonstration(
             colour,
             views,
         },
+        rig: rig_copy,
         stats,
     })
 }

@@ -144,6 +144,10 @@ pub fn record(
             opts.replays
         )));
     }
+    // a rig that is not built in travels with the bundle; copied first, so
+    // a rig that cannot be copied fails before the recording
+    let rig_copy = crate::source::rig_copy(&rig)
+        .map_err(|e| RecordError::Invalid(format!("the rig's copy for the bundle: {e}")))?;
     let layout = match &opts.layout {
         Some(l) => l.clone(),
         None => task
@@ -281,7 +285,7 @@ pub fn record(
         crate::robot::CameraAttach::Base { .. } => rig.arms[0].name.clone(),
     };
     let setup = Setup {
-        robot: rig.name.clone(),
+        robot: crate::source::robot_field(&rig),
         task: Some(task.name.clone()),
         rate_hz: 5.0,
         replays: opts.replays,
@@ -307,6 +311,7 @@ pub fn record(
             colour: empty_colour,
             views,
         },
+        rig: rig_copy,
     })
 }
 

@@ -564,7 +564,8 @@ pub enum Success {
 pub struct TaskSpec {
     /// Task name.
     pub name: String,
-    /// Rig the task is for.
+    /// Rig the task is for: a built-in name, or a rig.toml path (relative
+    /// to the task file as written; made so when the file is parsed).
     pub robot: String,
     /// Free text.
     #[serde(default)]
@@ -642,7 +643,13 @@ impl TaskSpec {
             path: path.into(),
             what,
         };
-        let t: Self = toml::from_str(text).map_err(|e| err(e.to_string()))?;
+        let mut t: Self = toml::from_str(text).map_err(|e| err(e.to_string()))?;
+        if !crate::robot::builtin_rig_names().any(|n| n == t.robot) {
+            // a rig file next to the task file is found from anywhere
+            if let Some(dir) = path.parent() {
+                t.robot = dir.join(&t.robot).to_string_lossy().into_owned();
+            }
+        }
         for (i, o) in t.objects.iter().enumerate() {
             if o.id as usize != i + 1 {
                 return Err(err(format!(

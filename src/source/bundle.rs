@@ -17,6 +17,9 @@
 //!                            colour.png as above, view.json (`world_from_cam`,
 //!                            each arm's joints and gripper width, and the
 //!                            camera's intrinsics and range if not the source's)
+//!   rig/                     a copy of the rig when it is not built in (setup.toml
+//!                            robot = "rig/rig.toml"): rig.toml, its URDFs,
+//!                            meshes/ and profiles/ (see robot::RigSnapshot)
 //! ```
 //!
 //! MCAP topics (Foxglove well-known schemas, protobuf; state and action JSON):
@@ -42,6 +45,7 @@ use super::annotation::Annotation;
 use super::image::{PngKind, encode_depth_png, encode_png, encode_rgb_png, read_png};
 use super::setup::{Setup, iso_from_rows, rows_from_iso};
 use crate::geom::{PlyFormat, PointCloud, Rgb, read_ply, write_ply};
+use crate::robot::{Rig, RigSnapshot, SNAPSHOT_DIR, SNAPSHOT_RIG};
 
 /// One arm's state and commanded action in a frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -183,6 +187,65 @@ pub struct Bundle {
     pub objects: Vec<ObjectTrack>,
     /// The empty-scene scan.
     pub empty_scene: EmptyScene,
+    /// The copy of the rig it was recorded with, under `rig/`, when that
+    /// rig is not built in (`setup.toml` `robot = "rig/rig.toml"`).
+    pub rig: Option<RigSnapshot>,
+}
+
+/// What a bundle of `frames` frames that holds only its recording
+/// (`record`, `import rosbag`) still lacks before `generate` can use it,
+/// one line each.
+pub fn recorded_missing(frames: usize) -> Vec<String> {
+    vec![
+        "annotation.json: object ids, skill/motion segments over frames 0.. (docs/formats.md, Source bundle)".into(),
+        "masks/<id>.png: a first-frame mask per object (8-bit, 255 = object; SAM's output fits)".into(),
+        "objects/<id>.ply: a complete template per object, in the object's frame (a scan or a mesh sampled)".into(),
+        format!(
+            "poses/<id>/000000.txt .. {:06}.txt: cam_from_obj per frame (FoundationPose's output layout)",
+            frames.saturating_sub(1)
+        ),
+    ]
+}
+
+/// What `setup.toml`'s `robot` says of `rig`: its name when built in,
+/// else `rig/rig.toml`, the bundle's copy ([`rig_copy`]).
+pub fn robot_field(rig: &Rig) -> String {
+    if rig.builtin {
+        rig.name.clone()
+    } else {
+        SNAPSHOT_RIG.into()
+    }
+}
+
+/// The copy a bundle keeps of `rig`: none for a built-in rig.
+pub fn rig_copy(rig: &Rig) -> Result<Option<RigSnapshot>, crate::robot::RobotError> {
+    if rig.builtin {
+        Ok(None)
+    } else {
+        rig.snapshot().map(Some)
+    }
+}
+
+/// The rig of the bundle in `dir` whose `setup.toml` is `setup`: the
+/// built-in one it names, or its own copy under `rig/`.
+pub fn bundle_rig(dir: &Path, setup: &Setup) -> Result<Rig, SourceError> {
+    let bad = |what: String| SourceError::Field {
+        path: dir.join("setup.toml"),
+        field: "robot".into(),
+        frame: None,
+        what,
+    };
+    if setup.robot == SNAPSHOT_RIG {
+        let copy = dir.join(SNAPSHOT_DIR);
+        let snap = RigSnapshot::read_dir(&copy).map_err(|e| bad(format!("the rig copy: {e}")))?;
+        // checks every mesh lies inside the copy, then loads it from disk
+        // (meshes resolve relative to its URDFs)
+        snap.load(&copy)
+            .map_err(|e| bad(format!("the rig copy: {e}")))?;
+        Rig::load(&dir.join(SNAPSHOT_RIG), &[]).map_err(|e| bad(format!("the rig copy: {e}")))
+    } else {
+        crate::robot::builtin_rig(&setup.robot).map_err(|e| bad(e.to_string()))
+    }
 }
 
 /// File name of replay `k`'s MCAP.
@@ -436,6 +499,18 @@ fn read_setup(dir: &Path) -> Result<Setup, SourceError> {
 }
 
 fn check_setup(setup: &Setup) -> Result<(), (&'static str, String)> {
+    if setup.robot != SNAPSHOT_RIG && !crate::robot::builtin_rig_names().any(|n| n == setup.robot) {
+        return Err((
+            "robot",
+            format!(
+                "'{}': a built-in rig ({}) or \"{SNAPSHOT_RIG}\", the bundle's own copy of its rig",
+                setup.robot,
+                crate::robot::builtin_rig_names()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        ));
+    }
     if !(setup.rate_hz.is_finite() && setup.rate_hz > 0.0) {
         return Err((
             "rate_hz",
@@ -716,6 +791,22 @@ impl Bundle {
                 frame,
                 what,
             };
+        if (self.setup.robot == SNAPSHOT_RIG) != self.rig.is_some() {
+            return Err(field(
+                "setup.toml",
+                "robot",
+                None,
+                format!(
+                    "says '{}' but the bundle {} a rig copy",
+                    self.setup.robot,
+                    if self.rig.is_some() {
+                        "holds"
+                    } else {
+                        "has no"
+                    }
+                ),
+            ));
+        }
         let n = self.frame_count();
         if self.recordings.is_empty() || self.recordings.len() > 3 {
             return Err(field(
@@ -835,7 +926,16 @@ impl Bundle {
         setup: &Setup,
         recording: &Recording,
         empty_scene: &EmptyScene,
+        rig: Option<&RigSnapshot>,
     ) -> Result<(), SourceError> {
+        if (setup.robot == SNAPSHOT_RIG) != rig.is_some() {
+            return Err(SourceError::Field {
+                path: dir.join("setup.toml"),
+                field: "robot".into(),
+                frame: None,
+                what: format!("says '{}', and the rig copy does not agree", setup.robot),
+            });
+        }
         let k = &setup.camera.profile.intrinsics;
         let px = (k.width * k.height) as usize;
         let bad = |field: &str, frame: Option<usize>, what: String| SourceError::Field {
@@ -870,13 +970,25 @@ impl Bundle {
             ));
         }
         write_dir_atomically(dir, |tmp| {
-            write_recorded_into(tmp, setup, std::slice::from_ref(recording), empty_scene)
+            write_recorded_into(
+                tmp,
+                setup,
+                std::slice::from_ref(recording),
+                empty_scene,
+                rig,
+            )
         })
     }
 
     fn write_into(&self, tmp: &Path) -> Result<(), SourceError> {
         let enc = encode_err;
-        write_recorded_into(tmp, &self.setup, &self.recordings, &self.empty_scene)?;
+        write_recorded_into(
+            tmp,
+            &self.setup,
+            &self.recordings,
+            &self.empty_scene,
+            self.rig.as_ref(),
+        )?;
         for sub in ["masks", "objects", "poses"] {
             std::fs::create_dir_all(tmp.join(sub)).map_err(io_err(tmp))?;
         }
@@ -1182,12 +1294,26 @@ impl Bundle {
             colour: colour(k, "empty_scene/colour.png")?,
             views,
         };
+        let rig = if setup.robot == SNAPSHOT_RIG {
+            // the copy is read and checked as generation will load it
+            bundle_rig(dir, &setup)?;
+            let d = dir.join(SNAPSHOT_DIR);
+            Some(RigSnapshot::read_dir(&d).map_err(|e| SourceError::Field {
+                path: d,
+                field: "rig".into(),
+                frame: None,
+                what: e.to_string(),
+            })?)
+        } else {
+            None
+        };
         let bundle = Bundle {
             setup,
             annotation,
             recordings,
             objects,
             empty_scene,
+            rig,
         };
         bundle.validate(dir)?;
         Ok(bundle)
@@ -1251,8 +1377,13 @@ fn write_recorded_into(
     setup: &Setup,
     recordings: &[Recording],
     empty_scene: &EmptyScene,
+    rig: Option<&RigSnapshot>,
 ) -> Result<(), SourceError> {
     let enc = encode_err;
+    if let Some(r) = rig {
+        let d = tmp.join(SNAPSHOT_DIR);
+        r.write_into(&d).map_err(io_err(&d))?;
+    }
     std::fs::create_dir_all(tmp.join("empty_scene")).map_err(io_err(tmp))?;
     let put = |rel: &str, bytes: &[u8]| {
         std::fs::write(tmp.join(rel), bytes).map_err(io_err(&tmp.join(rel)))

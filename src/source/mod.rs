@@ -5,12 +5,13 @@
 pub mod annotation;
 pub mod bundle;
 pub mod image;
+pub mod rosbag;
 pub mod setup;
 
 pub use annotation::{Annotation, Segment, SegmentKind};
 pub use bundle::{
     ArmFrame, Bundle, EmptyScene, Frame, ObjectTrack, Recording, ScanArm, ScanCamera, ScanView,
-    recording_name, scan_view_dir,
+    bundle_rig, recorded_missing, recording_name, rig_copy, robot_field, scan_view_dir,
 };
 pub use setup::{BaseSection, CameraSection, CameraSetup, Setup, iso_from_rows, rows_from_iso};
 

@@ -25,6 +25,11 @@ pub const SNAPSHOT_RIG: &str = "rig/rig.toml";
 /// Most files a copy may hold (rig file, URDFs, meshes, profiles).
 const MAX_FILES: usize = 512;
 
+/// More files than a copy may hold.
+fn too_many(files: usize) -> bool {
+    files > MAX_FILES
+}
+
 /// A rig's files, self-contained: relative path → bytes.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct RigSnapshot {
@@ -267,7 +272,7 @@ impl Rig {
             env!("CARGO_PKG_VERSION")
         );
         files.insert("rig.toml".into(), format!("{header}{body}").into_bytes());
-        if files.len() > MAX_FILES {
+        if too_many(files.len()) {
             return Err(err(format!(
                 "{} files to copy: more than a bundle keeps ({MAX_FILES})",
                 files.len()
@@ -374,7 +379,7 @@ impl RigSnapshot {
                             .into(),
                     });
                 }
-                if files.len() > MAX_FILES {
+                if too_many(files.len()) {
                     return Err(RobotError::Description {
                         path: dir.into(),
                         what: format!("more than {MAX_FILES} files"),
@@ -463,9 +468,68 @@ mod tests {
             .sum();
         assert!(tris >= 2, "{tris} triangles");
         assert_eq!(RigSnapshot::read_dir(&out).unwrap(), snap);
+        // a copy is one directory level deep; deeper is not a copy r2rgen wrote
+        std::fs::create_dir_all(out.join("meshes/deeper")).unwrap();
+        std::fs::write(out.join("meshes/deeper/x.stl"), b"solid x\nendsolid x\n").unwrap();
+        let e = RigSnapshot::read_dir(&out).unwrap_err().to_string();
+        assert!(
+            e.contains("deeper") && e.contains("one directory level deep"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(out.join("meshes/deeper")).unwrap();
         // what the copy says of the mast camera is the user's profile file
         let cam = back.camera_index("exterior").unwrap();
         assert_eq!(back.cameras[cam].profile, rig.cameras[cam].profile);
+    }
+
+    #[test]
+    fn fingerprints_tell_rigs_apart_and_copies_keep_comments() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = user_rig(tmp.path());
+        let rig = Rig::load(&path, &[]).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let edit = |from: &str, to: &str| {
+            assert!(text.contains(from), "{from}");
+            std::fs::write(&path, text.replacen(from, to, 1)).unwrap();
+            let r = Rig::load(&path, &[]).unwrap();
+            std::fs::write(&path, &text).unwrap();
+            r
+        };
+        let base = rig_fingerprint(&rig);
+        for (from, to) in [
+            ("xyz = [-0.30, -0.40, 1.55]", "xyz = [-0.30, -0.40, 1.56]"),
+            ("-1.5448675662468625", "-1.5"),
+            ("max_width = 0.11", "max_width = 0.1"),
+        ] {
+            assert_ne!(rig_fingerprint(&edit(from, to)), base, "{to}");
+        }
+        // a visual moved in a URDF changes the model's fingerprint; a mesh renamed alone does not
+        let urdf = tmp.path().join("mobile_base.urdf");
+        let u = std::fs::read_to_string(&urdf).unwrap();
+        std::fs::write(
+            &urdf,
+            u.replace("<origin xyz=\"0 0 1\"", "<origin xyz=\"0 0 1.1\""),
+        )
+        .unwrap();
+        let moved = Rig::load(&path, &[]).unwrap();
+        assert_ne!(
+            model_fingerprint(moved.base_model.as_ref().unwrap()),
+            model_fingerprint(rig.base_model.as_ref().unwrap())
+        );
+        std::fs::copy(
+            tmp.path().join("parts/tag.stl"),
+            tmp.path().join("parts/other.stl"),
+        )
+        .unwrap();
+        std::fs::write(&urdf, u.replace("parts/tag.stl", "parts/other.stl")).unwrap();
+        let renamed = Rig::load(&path, &[]).unwrap();
+        assert_eq!(rig_fingerprint(&renamed), base);
+        // the copy of a rig file is its text with the paths replaced: comments stay
+        let snap = renamed.snapshot().unwrap();
+        let copy = String::from_utf8(snap.files["rig.toml"].clone()).unwrap();
+        assert!(copy.contains("# ready pose: elbow up"), "{copy}");
+        assert!(copy.contains("profile = \"profiles/mast.toml\""), "{copy}");
+        assert!(too_many(MAX_FILES + 1) && !too_many(MAX_FILES));
     }
 
     #[test]
@@ -507,6 +571,8 @@ mod tests {
         let mut files = BTreeMap::new();
         files.insert("meshes/a.stl".to_string(), vec![]);
         assert_eq!(unique(&files, "meshes", "a.stl"), "meshes/1_a.stl");
+        files.insert("meshes/1_a.stl".to_string(), vec![]);
+        assert_eq!(unique(&files, "meshes", "a.stl"), "meshes/2_a.stl");
         assert_eq!(unique(&files, "meshes", "b.stl"), "meshes/b.stl");
         assert_eq!(unique(&files, "", "rig.toml"), "1_rig.toml");
         let mut t = "<mesh filename=\"x.stl\"/><mesh filename='x.stl'/>".to_string();

@@ -497,17 +497,7 @@ pub fn record_demonstration(
     }
     let duration_s = (clock.now_ns().saturating_sub(t0)) as f64 / 1e9;
     // the action of frame k is the state of frame k + 1; the last frame holds
-    for k in 0..n - 1 {
-        let next: Vec<(Isometry3<f64>, f64)> = rec.frames[k + 1]
-            .arms
-            .iter()
-            .map(|a| (a.base_from_ee, a.gripper_width))
-            .collect();
-        for (a, (p, w)) in rec.frames[k].arms.iter_mut().zip(next) {
-            a.action_base_from_ee = p;
-            a.action_gripper_width = w;
-        }
-    }
+    rec.actions_from_next_states();
 
     // back at the start pose, the table cleared: the empty scene
     let q0: Vec<Vec<f64>> = rec.frames[0]
@@ -758,16 +748,7 @@ fn capture(
         depths.push(d);
         colour = c;
     }
-    let mut out = vec![0u16; (w * h) as usize];
-    let mut px = Vec::with_capacity(n);
-    for (i, o) in out.iter_mut().enumerate() {
-        px.clear();
-        px.extend(depths.iter().map(|d| d[i]).filter(|v| *v > 0));
-        if !px.is_empty() {
-            px.sort_unstable();
-            *o = px[px.len() / 2];
-        }
-    }
+    let out = crate::source::median_depth(&depths);
     let state = fresh_state(robot, clock)?;
     check_state(&state, rig, None)?;
     Ok((out, colour, state))

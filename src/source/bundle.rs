@@ -174,6 +174,48 @@ pub fn scan_view_dir(k: usize) -> String {
     format!("empty_scene/views/{k:02}")
 }
 
+impl Recording {
+    /// Sets every frame's action to the next frame's measured state (its
+    /// `base_from_ee` and gripper width); the last frame holds. What a
+    /// recording on the robot stores as actions (`record`, `import rosbag`).
+    pub fn actions_from_next_states(&mut self) {
+        for k in 1..self.frames.len() {
+            let next: Vec<(Isometry3<f64>, f64)> = self.frames[k]
+                .arms
+                .iter()
+                .map(|a| (a.base_from_ee, a.gripper_width))
+                .collect();
+            for (a, (p, w)) in self.frames[k - 1].arms.iter_mut().zip(next) {
+                a.action_base_from_ee = p;
+                a.action_gripper_width = w;
+            }
+        }
+        if let Some(last) = self.frames.last_mut() {
+            for a in &mut last.arms {
+                a.action_base_from_ee = a.base_from_ee;
+                a.action_gripper_width = a.gripper_width;
+            }
+        }
+    }
+}
+
+/// The per-pixel median of the returns (non-zero values) of depth images
+/// of one size, 0 where none returned: an empty scene from several frames.
+pub fn median_depth(depths: &[Vec<u16>]) -> Vec<u16> {
+    let n = depths.first().map_or(0, Vec::len);
+    let mut out = vec![0u16; n];
+    let mut px = Vec::with_capacity(depths.len());
+    for (i, o) in out.iter_mut().enumerate() {
+        px.clear();
+        px.extend(depths.iter().filter_map(|d| d.get(i)).filter(|v| **v > 0));
+        if !px.is_empty() {
+            px.sort_unstable();
+            *o = px[px.len() / 2];
+        }
+    }
+    out
+}
+
 /// A source demonstration.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Bundle {
@@ -1425,4 +1467,43 @@ fn write_recorded_into(
         put(&format!("{d}/view.json"), json.as_bytes())?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_median_takes_returns_only_and_actions_are_the_next_states() {
+        let d = median_depth(&[vec![0, 5, 7, 1], vec![0, 9, 7, 2], vec![3, 0, 7, 3]]);
+        assert_eq!(d, [3, 9, 7, 2]);
+        assert!(median_depth(&[]).is_empty());
+        let frame = |x: f64, w: f64| Frame {
+            depth_mm: vec![],
+            colour: vec![],
+            world_from_cam: Isometry3::identity(),
+            arms: vec![ArmFrame {
+                name: "arm".into(),
+                joints: vec![],
+                gripper_width: w,
+                base_from_ee: Isometry3::translation(x, 0.0, 0.0),
+                world_from_base: Isometry3::identity(),
+                action_base_from_ee: Isometry3::translation(-9.0, 0.0, 0.0),
+                action_gripper_width: -9.0,
+            }],
+        };
+        let mut rec = Recording {
+            frames: vec![frame(1.0, 0.1), frame(2.0, 0.2), frame(3.0, 0.3)],
+        };
+        rec.actions_from_next_states();
+        let got: Vec<(f64, f64)> = rec
+            .frames
+            .iter()
+            .map(|f| {
+                let a = &f.arms[0];
+                (a.action_base_from_ee.translation.x, a.action_gripper_width)
+            })
+            .collect();
+        assert_eq!(got, [(2.0, 0.2), (3.0, 0.3), (3.0, 0.3)]);
+    }
 }

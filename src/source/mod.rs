@@ -11,7 +11,8 @@ pub mod setup;
 pub use annotation::{Annotation, Segment, SegmentKind};
 pub use bundle::{
     ArmFrame, Bundle, EmptyScene, Frame, ObjectTrack, Recording, ScanArm, ScanCamera, ScanView,
-    bundle_rig, recorded_missing, recording_name, rig_copy, robot_field, scan_view_dir,
+    bundle_rig, median_depth, recorded_missing, recording_name, rig_copy, robot_field,
+    scan_view_dir,
 };
 pub use setup::{BaseSection, CameraSection, CameraSetup, Setup, iso_from_rows, rows_from_iso};
 

@@ -914,22 +914,6 @@ impl JointTrack {
     }
 }
 
-/// The per-pixel median (over returns) of depth images, and the colour of the middle one.
-fn median_scene(depths: &[Vec<u16>], colours: &[Vec<Rgb>]) -> (Vec<u16>, Vec<Rgb>) {
-    let n = depths.first().map_or(0, Vec::len);
-    let mut out = vec![0u16; n];
-    let mut px = Vec::with_capacity(depths.len());
-    for (i, o) in out.iter_mut().enumerate() {
-        px.clear();
-        px.extend(depths.iter().map(|d| d[i]).filter(|v| *v > 0));
-        if !px.is_empty() {
-            px.sort_unstable();
-            *o = px[px.len() / 2];
-        }
-    }
-    (out, colours[colours.len() / 2].clone())
-}
-
 /// Indexes an image message of `topic` (ordinal, stamp, frame) into `v`.
 fn index_image(
     v: &mut Vec<Seen>,
@@ -1504,17 +1488,8 @@ pub fn import(
         });
     }
     let n = rec.frames.len();
-    for k in 0..n - 1 {
-        let next: Vec<(Isometry3<f64>, f64)> = rec.frames[k + 1]
-            .arms
-            .iter()
-            .map(|a| (a.base_from_ee, a.gripper_width))
-            .collect();
-        for (a, (p, w)) in rec.frames[k].arms.iter_mut().zip(next) {
-            a.action_base_from_ee = p;
-            a.action_gripper_width = w;
-        }
-    }
+    // the action of frame k is the state of frame k + 1; the last frame holds
+    rec.actions_from_next_states();
 
     let ed: Vec<Vec<u16>> = e_picks
         .iter()
@@ -1524,7 +1499,8 @@ pub fn import(
         .iter()
         .filter_map(|p| e_colours.get(&p.1).cloned())
         .collect();
-    let (e_depth_mm, e_colour_px) = median_scene(&ed, &ec);
+    let e_depth_mm = super::bundle::median_depth(&ed);
+    let e_colour_px = ec.get(ec.len() / 2).cloned().unwrap_or_default();
 
     let report = ImportReport {
         topics: topics.clone(),

@@ -1567,7 +1567,31 @@ mod tests {
                 .contains("shorter")
         );
         assert!(msg::decode::<msg::Time>(&le[..9]).is_err());
+        // a message with no fields (std_msgs/Empty) is the header alone
+        msg::decode::<()>(&[0, 1, 0, 0]).unwrap();
         assert_eq!(t.ns(), 7_000_000_009);
+    }
+
+    #[test]
+    fn a_zero_stamp_falls_back_to_the_log_time_and_metres_out_of_range_are_no_return() {
+        let h = |sec, nanosec| msg::Header {
+            stamp: msg::Time { sec, nanosec },
+            frame_id: String::new(),
+        };
+        assert_eq!(stamp_of(&h(2, 5), 77), 2_000_000_005);
+        assert_eq!(stamp_of(&h(0, 0), 77), 77);
+        let metres = [-1.0f32, 70.0, f32::INFINITY, 0.0, 65.535, 0.0004];
+        let data: Vec<u8> = metres.iter().flat_map(|m| m.to_le_bytes()).collect();
+        let img = msg::Image {
+            header: msg::Header::default(),
+            height: 1,
+            width: 6,
+            encoding: "32FC1".into(),
+            is_bigendian: 0,
+            step: 24,
+            data: &data,
+        };
+        assert_eq!(depth_pixels(&img, 6, 1).unwrap(), [0, 0, 0, 0, 65535, 0]);
     }
 
     #[test]
@@ -1603,6 +1627,8 @@ mod tests {
         let c = tf.a_from_b("tool", "cam", 1_800_000_000).unwrap();
         assert!((c.translation.x - (1.5 - 3.0)).abs() < 1e-12);
         assert!(tf.a_from_b("base_link", "elsewhere", 0).is_none());
+        // what a warning lists: every frame once, parents too
+        assert_eq!(tf.frames(), ["base_link", "cam", "mast", "tool"]);
         let mut bad = ts("a", "b", 0.0, 0);
         bad.transform.rotation.w = 2.0;
         assert!(tf.add(&bad, true).unwrap_err().contains("not a rigid"));
@@ -1629,6 +1655,12 @@ mod tests {
         assert!(track.at(21, &names, 10).unwrap_err().contains("after"));
         assert!(track.at(-1, &names, 10).unwrap_err().contains("before"));
         assert!(track.at(15, &names, 4).unwrap_err().contains("tolerance"));
+        // the gap is the farther neighbour, on either side; at the tolerance is within it
+        assert_eq!(track.at(12, &names, 10).unwrap().1, 8);
+        assert_eq!(track.at(18, &names, 10).unwrap().1, 8);
+        assert!(track.at(15, &names, 5).is_ok());
+        assert!(track.at(18, &names, 5).unwrap_err().contains("tolerance"));
+        assert!(track.at(12, &names, 5).unwrap_err().contains("tolerance"));
         let e = track.at(15, &["c".to_string()], 10).unwrap_err();
         assert!(e.contains("'c'") && e.contains("a, b"), "{e}");
     }
@@ -1652,6 +1684,17 @@ mod tests {
             depth_pixels(&img("16UC1", 1, 4, &[1, 2, 3, 4]), 2, 1).unwrap(),
             [0x0102, 0x0304]
         );
+        // two padded rows: each starts a step after the last
+        let two = msg::Image {
+            height: 2,
+            ..img("16UC1", 0, 6, &[1, 0, 2, 0, 9, 9, 3, 0, 4, 0])
+        };
+        assert_eq!(depth_pixels(&two, 2, 2).unwrap(), [1, 2, 3, 4]);
+        let short = msg::Image {
+            height: 2,
+            ..img("16UC1", 0, 6, &[1, 0, 2, 0, 9, 9, 3, 0, 4])
+        };
+        assert!(depth_pixels(&short, 2, 2).unwrap_err().contains("needs 10"));
         // padded rows: step 6 for 4 bytes of pixels
         assert_eq!(
             depth_pixels(&img("16UC1", 0, 6, &[1, 0, 2, 0, 9, 9]), 2, 1).unwrap(),

@@ -188,7 +188,7 @@ mod publish {
                     "recording place_bottle's source in the sim (seed {}) ...",
                     a.seed
                 );
-                let rig = super::load_rig(&task.robot, "task place_bottle robot")?;
+                let rig = super::super::load_rig(&task.robot, "task place_bottle robot")?;
                 let mut b = super::super::generate::record_source(&task, &rig, &camera, 1, a.seed)?;
                 (b.setup, b.recordings.swap_remove(0))
             }

@@ -7,8 +7,8 @@ use clap::{Parser, Subcommand};
 mod cli;
 
 use cli::{
-    Interrupted, UserError, camera, deploy, driver, generate, import, inspect, policy, record,
-    robot, serve, sim,
+    Interrupted, UserError, annotate, camera, deploy, driver, generate, import, inspect, policy,
+    record, robot, serve, sim,
 };
 
 #[derive(Parser)]
@@ -35,9 +35,14 @@ enum Command {
     /// Evaluations against the sim's ground truth.
     #[command(subcommand)]
     Eval(EvalCmd),
-    /// Recordings made elsewhere into source bundles: ROS 2 bags.
+    /// Recordings made elsewhere into source bundles: ROS 2 bags, objects from FoundationPose and SAM.
     #[command(subcommand)]
     Import(import::ImportCmd),
+    /// A bundle's frames for the tools that make its objects (FoundationPose, SAM).
+    #[command(subcommand)]
+    Export(import::ExportCmd),
+    /// Propose a bundle's annotation.json (skills and motions) from the gripper and the object poses; print, write or check it.
+    Annotate(annotate::AnnotateArgs),
     /// Summarize a source bundle (and optionally write a PNG of a frame).
     Inspect(inspect::InspectArgs),
     /// Run the deploy loop: a backend, a policy, episodes (for now: the sim with the scripted expert).
@@ -101,7 +106,9 @@ fn main() -> ExitCode {
         Command::Sim(sim::SimCmd::Record(args)) => sim::sim_record(&args),
         Command::Sim(sim::SimCmd::Replay(args)) => sim::sim_replay(&args),
         Command::Inspect(args) => inspect::inspect(&args),
+        Command::Annotate(args) => annotate::annotate(&args),
         Command::Import(cmd) => import::import_cmd(cmd),
+        Command::Export(cmd) => import::export_cmd(cmd),
         Command::Generate(args) => generate::generate(&args),
         Command::Dataset(DatasetCmd::Merge(args)) => generate::merge(&args),
         Command::Deploy(args) => deploy::deploy(&args),

@@ -268,9 +268,16 @@ fn sim_record_writes_a_bundle_that_inspect_reads() {
     let v = json(&stdout);
     let frames = v["frames"].as_u64().unwrap();
     assert!(frames > 20, "{frames} frames");
-    let png = dir.path().join("frame.png");
-    let (code, stdout, err) =
-        r2rgen(&["inspect", o, "--png", png.to_str().unwrap(), "--frame", "3"]);
+    let pics = dir.path().join("pics");
+    let (code, stdout, err) = r2rgen(&[
+        "inspect",
+        o,
+        "--png",
+        pics.to_str().unwrap(),
+        "--frames",
+        "3",
+    ]);
+    let png = pics.join("frame_000003.png");
     assert_eq!(code, 0, "{err}");
     let info = json(&stdout);
     assert_eq!(info["frames"].as_u64().unwrap(), frames);

@@ -210,13 +210,14 @@ fn recording_in_the_sim_measures_what_sim_record_wrote_and_completes_into_a_bund
         g.frames.len()
     );
     let missing = v["missing"].as_array().unwrap();
-    assert_eq!(missing.len(), 4, "{missing:?}");
+    assert_eq!(missing.len(), 2, "{missing:?}");
     assert!(
-        missing[3]
+        missing[0]
             .as_str()
             .unwrap()
             .contains(&format!("{:06}.txt", g.frames.len() - 1))
     );
+    assert!(missing[1].as_str().unwrap().contains("annotation.json"));
     // the empty scene: the table without the objects, from the start pose
     complete(&rec, &truth, &done);
     let bt = Bundle::read(&truth).unwrap();

@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::anyhow;
 use clap::{Args, Subcommand};
+use r2rgen::source::objects;
 use r2rgen::source::rosbag::{self, ImportOptions, Topics};
 
 use super::{print_json, user};
@@ -14,6 +15,61 @@ pub enum ImportCmd {
     /// TF into a bundle's recording, setup.toml and empty scene; lists the
     /// bag's topics with --list.
     Rosbag(Box<RosbagArgs>),
+    /// One object into a bundle: its poses from a FoundationPose output
+    /// directory, its template from a mesh (OBJ, PLY, STL; sampled) or a
+    /// completed cloud (PLY), its first-frame mask from a SAM-style PNG.
+    Object(ObjectArgs),
+}
+
+#[derive(Subcommand)]
+pub enum ExportCmd {
+    /// A bundle's frames in the layout FoundationPose and SAM read:
+    /// rgb/%06d.png, depth/%06d.png (mm), cam_K.txt.
+    Foundationpose(ExportFpArgs),
+}
+
+#[derive(Args)]
+pub struct ExportFpArgs {
+    /// The bundle (after `record` or `import rosbag`).
+    bundle: PathBuf,
+    /// Output directory (must not exist).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+pub struct ObjectArgs {
+    /// The bundle to add the object to.
+    bundle: PathBuf,
+    /// Object id (1, 2, …; the annotation's).
+    #[arg(long)]
+    id: u32,
+    /// FoundationPose's output for this object: the directory of one
+    /// NAME.txt per frame, the 4x4 cam_from_obj in metres (its ob_in_cam/).
+    #[arg(long)]
+    poses: PathBuf,
+    /// The object's template, in the frame FoundationPose tracked: a mesh
+    /// (.obj, .stl, .ply with faces), sampled, or a completed cloud (.ply).
+    #[arg(long)]
+    template: PathBuf,
+    /// Scale of the template file's units to metres (0.001 for millimetres).
+    #[arg(long, default_value_t = 1.0)]
+    scale: f64,
+    /// Mesh sampling density, points per m² (the sim's templates': 2.5 mm apart).
+    #[arg(long, default_value_t = r2rgen::sim::record::TEMPLATE_DENSITY)]
+    density: f64,
+    /// Mesh sampling seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The first frame's mask (SAM's output): any PNG; non-zero is the object.
+    #[arg(long)]
+    mask: PathBuf,
+    /// In a grey label image, the value that is this object.
+    #[arg(long)]
+    mask_label: Option<u16>,
+    /// Replace the object if the bundle has it.
+    #[arg(long)]
+    replace: bool,
 }
 
 #[derive(Args)]
@@ -91,7 +147,72 @@ pub struct RosbagArgs {
 pub fn import_cmd(cmd: ImportCmd) -> anyhow::Result<()> {
     match cmd {
         ImportCmd::Rosbag(a) => import_rosbag(&a),
+        ImportCmd::Object(a) => import_object(&a),
     }
+}
+
+pub fn export_cmd(cmd: ExportCmd) -> anyhow::Result<()> {
+    match cmd {
+        ExportCmd::Foundationpose(a) => {
+            if a.out.exists() {
+                return Err(user(anyhow!(
+                    "--out {}: already exists; choose a new directory",
+                    a.out.display()
+                )));
+            }
+            let n = objects::export_frames(&a.bundle, &a.out).map_err(user)?;
+            eprintln!(
+                "wrote {n} frames to {}: run SAM on rgb/000000.png for each object's mask and FoundationPose on the directory \
+                 (its ob_in_cam/ then holds one pose per frame), then r2rgen import object",
+                a.out.display()
+            );
+            print_json(&serde_json::json!({"bundle": a.bundle, "out": a.out, "frames": n}))
+        }
+    }
+}
+
+fn import_object(a: &ObjectArgs) -> anyhow::Result<()> {
+    use r2rgen::source::Bundle;
+    let (setup, rec) = Bundle::read_recording(&a.bundle, 0).map_err(user)?;
+    let k = setup.camera.profile.intrinsics;
+    let n = rec.frames.len();
+    let (cam_from_obj, span) = objects::read_pose_dir(&a.poses, n).map_err(user)?;
+    let (template, from) =
+        objects::template(&a.template, a.scale, a.density, a.seed).map_err(user)?;
+    let mask = objects::mask_from_png(&a.mask, k.width, k.height, a.mask_label).map_err(user)?;
+    let obj = objects::ImportedObject {
+        id: a.id,
+        template,
+        mask,
+        mask_size: (k.width, k.height),
+        cam_from_obj,
+    };
+    objects::write_object(&a.bundle, &obj, a.replace).map_err(user)?;
+    let report = objects::ObjectReport {
+        id: a.id,
+        template_points: obj.template.len(),
+        template_from: from,
+        extent_m: obj
+            .template
+            .bounds()
+            .map_or(0.0, |(lo, hi)| (hi - lo).max_element() as f64),
+        mask_pixels: obj.mask.iter().filter(|m| **m > 0).count(),
+        poses: span,
+    };
+    eprintln!(
+        "object {} into {}: {} template points ({}), {} mask pixels, poses {}.txt .. {}.txt as frames 0 .. {}; \
+         check them with r2rgen inspect {} --png DIR",
+        a.id,
+        a.bundle.display(),
+        report.template_points,
+        report.template_from,
+        report.mask_pixels,
+        report.poses.0,
+        report.poses.1,
+        n.saturating_sub(1),
+        a.bundle.display()
+    );
+    print_json(&report)
 }
 
 /// The .mcap file of a bag path: the file, or the one .mcap in its directory.

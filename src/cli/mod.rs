@@ -1,6 +1,7 @@
 //! The command line's subcommands, one file per command group, and what
 //! they share: the user-error and interrupt exit codes, JSON output.
 
+pub mod annotate;
 pub mod camera;
 pub mod deploy;
 pub mod driver;

@@ -19,7 +19,7 @@ pub use cloud::{PointCloud, Rgb};
 pub use frustum::ViewFrustum;
 pub use nn::{ChamferStats, NearestNeighbors, ProximityGrid, chamfer, chamfer_against};
 pub use plane::{Plane, PlaneFit, RansacParams, fit_plane_ransac};
-pub use ply::{PlyFormat, read_ply, write_ply};
+pub use ply::{PlyFormat, read_ply, read_ply_mesh, write_ply};
 pub(crate) use sample::voxel_cell;
 pub use sample::{VoxelDownsampler, farthest_point_indices, uniform_sample_exact};
 pub use se3::{

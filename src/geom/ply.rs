@@ -6,7 +6,9 @@
 //!
 //! Reading takes the `vertex` element's `x y z` (float or double) and
 //! optional `red green blue` (uchar) properties; other properties and
-//! elements (faces, normals) are skipped. Writing emits `float x y z` and,
+//! elements (normals) are skipped, and the `face` element's
+//! `vertex_indices` (or `vertex_index`) list is read by [`read_ply_mesh`]
+//! only. Writing emits `float x y z` and,
 //! for coloured clouds, `uchar red green blue`, through a temporary file
 //! renamed into place, so a crash never leaves a half-written PLY.
 
@@ -89,8 +91,15 @@ impl Scalar {
 
 #[derive(Debug, Clone)]
 enum Property {
-    Scalar { name: String, ty: Scalar },
-    List { count: Scalar, item: Scalar },
+    Scalar {
+        name: String,
+        ty: Scalar,
+    },
+    List {
+        name: String,
+        count: Scalar,
+        item: Scalar,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -102,6 +111,11 @@ struct Element {
 
 /// Reads a PLY file into a cloud (coloured when the vertices have `red green blue`).
 pub fn read_ply(path: &Path) -> Result<PointCloud, GeomError> {
+    read_ply_parts(path, false).map(|(c, _)| c)
+}
+
+/// Reads the file at `path` and parses it, with faces when `faces`.
+fn read_ply_parts(path: &Path, faces: bool) -> Result<(PointCloud, Vec<[u32; 3]>), GeomError> {
     let bytes =
         crate::fsutil::read_regular(path, crate::fsutil::MAX_FILE_BYTES).map_err(|source| {
             GeomError::Io {
@@ -109,13 +123,39 @@ pub fn read_ply(path: &Path) -> Result<PointCloud, GeomError> {
                 error: source,
             }
         })?;
-    parse_ply(&bytes).map_err(|what| GeomError::Ply {
+    parse_ply(&bytes, faces).map_err(|what| GeomError::Ply {
         path: path.into(),
         what,
     })
 }
 
-fn parse_ply(bytes: &[u8]) -> Result<PointCloud, String> {
+/// Reads a PLY mesh: the vertices as [`read_ply`] reads them, and the
+/// triangles of the `face` element's `vertex_indices` (or `vertex_index`)
+/// lists, polygons split into fans. Every index is checked against the
+/// vertex count; a file without faces gives an empty triangle list.
+pub fn read_ply_mesh(path: &Path) -> Result<(PointCloud, Vec<[u32; 3]>), GeomError> {
+    read_ply_parts(path, true)
+}
+
+/// Appends the fan triangles of polygon `idx` (vertex indices) to `out`,
+/// checked against `nv` vertices; `f` is the face's number, for the error.
+fn push_polygon(idx: &[f64], nv: usize, f: usize, out: &mut Vec<[u32; 3]>) -> Result<(), String> {
+    let mut v = Vec::with_capacity(idx.len());
+    for &i in idx {
+        if !(i >= 0.0 && (i as usize) < nv && i.fract() == 0.0) {
+            return Err(format!(
+                "element face: face {f} indexes vertex {i}, the file has {nv}"
+            ));
+        }
+        v.push(i as u32);
+    }
+    for k in 2..v.len() {
+        out.push([v[0], v[k - 1], v[k]]);
+    }
+    Ok(())
+}
+
+fn parse_ply(bytes: &[u8], faces: bool) -> Result<(PointCloud, Vec<[u32; 3]>), String> {
     // header
     let mut pos = 0usize;
     let mut line_no = 0usize;
@@ -158,13 +198,17 @@ fn parse_ply(bytes: &[u8]) -> Result<PointCloud, String> {
                     .map_err(|_| format!("element {name}: bad count '{count}'"))?,
                 props: Vec::new(),
             }),
-            ["property", "list", c, i, _name] => {
+            ["property", "list", c, i, name] => {
                 let el = elements.last_mut().ok_or("property before any element")?;
                 let count =
                     Scalar::parse(c).ok_or(format!("element {}: unknown type '{c}'", el.name))?;
                 let item =
                     Scalar::parse(i).ok_or(format!("element {}: unknown type '{i}'", el.name))?;
-                el.props.push(Property::List { count, item });
+                el.props.push(Property::List {
+                    name: name.to_string(),
+                    count,
+                    item,
+                });
             }
             ["property", t, name] => {
                 let el = elements.last_mut().ok_or("property before any element")?;
@@ -224,6 +268,7 @@ fn parse_ply(bytes: &[u8]) -> Result<PointCloud, String> {
         ));
     }
     let mut cloud = PointCloud::with_capacity(nv, colour.is_some());
+    let mut tris: Vec<[u32; 3]> = Vec::new();
     let mut vals = vec![0f64; vertex.props.len()];
     match format {
         PlyFormat::Ascii => {
@@ -264,6 +309,39 @@ fn parse_ply(bytes: &[u8]) -> Result<PointCloud, String> {
                     }
                 }
                 push_vertex(&mut cloud, &vals, [ix, iy, iz], colour);
+            }
+            if faces {
+                for el in &elements[vi + 1..] {
+                    let fi = face_list(el);
+                    for f in 0..el.count {
+                        let l = lines.next().ok_or(format!(
+                            "element {}: file ends at row {f} of {}",
+                            el.name, el.count
+                        ))?;
+                        let mut toks = l.split_whitespace();
+                        let bad = || format!("element {}: row {f}: bad or missing value", el.name);
+                        for (j, p) in el.props.iter().enumerate() {
+                            let n = match p {
+                                Property::Scalar { .. } => 1,
+                                Property::List { .. } => toks
+                                    .next()
+                                    .and_then(|t| t.parse::<usize>().ok())
+                                    .ok_or_else(bad)?,
+                            };
+                            let mut idx = Vec::with_capacity(n);
+                            for _ in 0..n {
+                                idx.push(
+                                    toks.next()
+                                        .and_then(|t| t.parse::<f64>().ok())
+                                        .ok_or_else(bad)?,
+                                );
+                            }
+                            if Some(j) == fi {
+                                push_polygon(&idx, nv, f, &mut tris)?;
+                            }
+                        }
+                    }
+                }
             }
         }
         PlyFormat::BinaryLittleEndian | PlyFormat::BinaryBigEndian => {
@@ -311,15 +389,60 @@ fn parse_ply(bytes: &[u8]) -> Result<PointCloud, String> {
                 }
                 push_vertex(&mut cloud, &vals, [ix, iy, iz], colour);
             }
+            if faces {
+                for el in &elements[vi + 1..] {
+                    let fi = face_list(el);
+                    for f in 0..el.count {
+                        for (j, p) in el.props.iter().enumerate() {
+                            match p {
+                                Property::List { count, item, .. } if Some(j) == fi => {
+                                    let c = body
+                                        .get(off..off + count.size())
+                                        .ok_or_else(|| short(&el.name))?;
+                                    let n = count.read(c, big);
+                                    off += count.size();
+                                    if !(n >= 0.0 && n as usize <= (body.len() - off) / item.size())
+                                    {
+                                        return Err(short(&el.name));
+                                    }
+                                    let idx: Vec<f64> = (0..n as usize)
+                                        .map(|i| {
+                                            let o = off + i * item.size();
+                                            item.read(&body[o..o + item.size()], big)
+                                        })
+                                        .collect();
+                                    off += n as usize * item.size();
+                                    push_polygon(&idx, nv, f, &mut tris)?;
+                                }
+                                _ => {
+                                    off = skip_property(body, off, p, big)
+                                        .ok_or_else(|| short(&el.name))?;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
         }
     }
-    Ok(cloud)
+    Ok((cloud, tris))
+}
+
+/// The index of the `face` element's vertex-index list property, when `el` is the face element.
+fn face_list(el: &Element) -> Option<usize> {
+    (el.name == "face")
+        .then(|| {
+            el.props.iter().position(|p| {
+                matches!(p, Property::List { name, .. } if name == "vertex_indices" || name == "vertex_index")
+            })
+        })
+        .flatten()
 }
 
 fn skip_property(body: &[u8], off: usize, p: &Property, big: bool) -> Option<usize> {
     match p {
         Property::Scalar { ty, .. } => (off + ty.size() <= body.len()).then_some(off + ty.size()),
-        Property::List { count, item } => {
+        Property::List { count, item, .. } => {
             let n = count.read(body.get(off..off + count.size())?, big) as usize;
             let end = off + count.size() + n * item.size();
             (end <= body.len()).then_some(end)
@@ -387,4 +510,66 @@ pub fn write_ply(path: &Path, cloud: &PointCloud, format: PlyFormat) -> Result<(
         }
     }
     crate::fsutil::write_atomic(path, &buf).map_err(io)
+}
+
+#[cfg(test)]
+mod mesh_tests {
+    use super::parse_ply;
+
+    const HEADER: &str = "element vertex 4\nproperty float x\nproperty float y\nproperty float z\nelement face 2\nproperty list uchar int vertex_indices\n";
+
+    #[test]
+    fn faces_are_read_in_ascii_and_binary_and_polygons_become_fans() {
+        let ascii = format!(
+            "ply\nformat ascii 1.0\n{HEADER}end_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n3 3 2 1\n"
+        );
+        let (v, t) = parse_ply(ascii.as_bytes(), true).unwrap();
+        assert_eq!(v.len(), 4);
+        assert_eq!(t, vec![[0, 1, 2], [0, 2, 3], [3, 2, 1]]);
+        // without faces asked for, none are read
+        assert!(parse_ply(ascii.as_bytes(), false).unwrap().1.is_empty());
+        for big in [false, true] {
+            let fmt = if big {
+                "binary_big_endian"
+            } else {
+                "binary_little_endian"
+            };
+            let mut b = format!("ply\nformat {fmt} 1.0\n{HEADER}end_header\n").into_bytes();
+            for p in [[0f32, 0., 0.], [1., 0., 0.], [1., 1., 0.], [0., 1., 0.]] {
+                for c in p {
+                    b.extend(if big {
+                        c.to_be_bytes()
+                    } else {
+                        c.to_le_bytes()
+                    });
+                }
+            }
+            for f in [&[0i32, 1, 2, 3][..], &[3, 2, 1]] {
+                b.push(f.len() as u8);
+                for i in f {
+                    b.extend(if big {
+                        i.to_be_bytes()
+                    } else {
+                        i.to_le_bytes()
+                    });
+                }
+            }
+            let (_, t) = parse_ply(&b, true).unwrap();
+            assert_eq!(t, vec![[0, 1, 2], [0, 2, 3], [3, 2, 1]], "{fmt}");
+            // a truncated face list and an index past the vertices are errors
+            let e = parse_ply(&b[..b.len() - 2], true).unwrap_err();
+            assert!(e.contains("face"), "{e}");
+            let mut bad = b.clone();
+            let n = bad.len();
+            bad[n - 4..].copy_from_slice(
+                &(if big {
+                    9i32.to_be_bytes()
+                } else {
+                    9i32.to_le_bytes()
+                }),
+            );
+            let e = parse_ply(&bad, true).unwrap_err();
+            assert!(e.contains("face 1") && e.contains("vertex 9"), "{e}");
+        }
+    }
 }

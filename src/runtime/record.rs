@@ -1151,8 +1151,11 @@ mod tests {
         assert_eq!(d.stats.start_pose_error_rad, 0.0);
         assert_eq!(d.setup.camera.setup, CameraSetup::Exterior);
         assert_eq!(d.setup.replays, 1);
-        assert_eq!(d.missing().len(), 4);
-        assert!(d.missing()[3].contains("000003.txt"));
+        assert_eq!(d.missing().len(), 2);
+        // four frames: poses 000000 .. 000003, and where each missing part comes from
+        assert!(d.missing()[0].contains("000003.txt"));
+        assert!(d.missing()[0].contains("r2rgen import object"));
+        assert!(d.missing()[1].contains("r2rgen annotate"));
     }
 
     #[test]

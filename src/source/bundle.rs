@@ -239,13 +239,12 @@ pub struct Bundle {
 /// one line each.
 pub fn recorded_missing(frames: usize) -> Vec<String> {
     vec![
-        "annotation.json: object ids, skill/motion segments over frames 0.. (docs/formats.md, Source bundle)".into(),
-        "masks/<id>.png: a first-frame mask per object (8-bit, 255 = object; SAM's output fits)".into(),
-        "objects/<id>.ply: a complete template per object, in the object's frame (a scan or a mesh sampled)".into(),
         format!(
-            "poses/<id>/000000.txt .. {:06}.txt: cam_from_obj per frame (FoundationPose's output layout)",
+            "per object ID: objects/ID.ply (a template), masks/ID.png (its first-frame mask), poses/ID/000000.txt .. {:06}.txt (cam_from_obj per frame): \
+             r2rgen export foundationpose writes the frames FoundationPose and SAM run on, r2rgen import object brings their output in",
             frames.saturating_sub(1)
         ),
+        "annotation.json: the skill/motion segments over frames 0..: r2rgen annotate proposes them from the gripper and the object poses".into(),
     ]
 }
 
@@ -1088,6 +1087,59 @@ impl Bundle {
     /// Reads and validates a bundle; the first problem is one error naming
     /// the file, the field and (where it applies) the frame.
     pub fn read(dir: &Path) -> Result<Self, SourceError> {
+        let ap = dir.join("annotation.json");
+        let text =
+            crate::fsutil::read_regular_to_string(&ap, TEXT_FILE_BYTES).map_err(io_err(&ap))?;
+        let annotation: Annotation =
+            serde_json::from_str(&text).map_err(|e| SourceError::Field {
+                path: ap.clone(),
+                field: "json".into(),
+                frame: None,
+                what: e.to_string(),
+            })?;
+        let bundle = Self::read_with(dir, annotation)?;
+        bundle.validate(dir)?;
+        Ok(bundle)
+    }
+
+    /// Reads a bundle that may still lack its annotation (after `record`,
+    /// `import rosbag` and `import object`, before `annotate`): with
+    /// annotation.json, exactly as [`Self::read`]; without it, the objects
+    /// found under `objects/`, `masks/` and `poses/` (each needs all three:
+    /// `objects/ID.ply`, `masks/ID.png`, `poses/ID/`) and an annotation with
+    /// those masks, the recording's arms and no segments. Every file is
+    /// checked as [`Self::read`] checks it; the segments are not, and
+    /// `complete` is `false`.
+    pub fn read_draft(dir: &Path) -> Result<DraftBundle, SourceError> {
+        if dir.join("annotation.json").exists() {
+            return Ok(DraftBundle {
+                bundle: Self::read(dir)?,
+                complete: true,
+            });
+        }
+        let ids = discover_objects(dir)?;
+        let (_, rec) = Self::read_recording(dir, 0)?;
+        let annotation = Annotation {
+            masks: ids
+                .iter()
+                .map(|id| (*id, format!("masks/{id}.png")))
+                .collect(),
+            arms: rec
+                .frames
+                .first()
+                .map(|f| f.arms.iter().map(|a| a.name.clone()).collect())
+                .unwrap_or_default(),
+            annotations: Vec::new(),
+        };
+        Ok(DraftBundle {
+            bundle: Self::read_with(dir, annotation)?,
+            complete: false,
+        })
+    }
+
+    /// Reads every file of the bundle at `dir` for `annotation` (its masks
+    /// name the objects), without [`Self::validate`].
+    fn read_with(dir: &Path, annotation: Annotation) -> Result<Self, SourceError> {
         let field =
             |file: PathBuf, field: &str, frame: Option<usize>, what: String| SourceError::Field {
                 path: file,
@@ -1100,8 +1152,6 @@ impl Bundle {
                 .map_err(io_err(&dir.join(rel)))
         };
         let setup = read_setup(dir)?;
-        let annotation: Annotation = serde_json::from_str(&text("annotation.json")?)
-            .map_err(|e| field(dir.join("annotation.json"), "json", None, e.to_string()))?;
         let mut recordings = Vec::new();
         for r in 0..setup.replays {
             let p = dir.join(recording_name(r));
@@ -1170,34 +1220,10 @@ impl Bundle {
             }
             let mut cam_from_obj = Vec::with_capacity(n);
             for f in 0..n {
-                let pp = dir.join(format!("poses/{id}/{f:06}.txt"));
-                let t =
-                    crate::fsutil::read_regular_to_string(&pp, TEXT_FILE_BYTES).map_err(|e| {
-                        field(
-                            pp.clone(),
-                            "pose",
-                            Some(f),
-                            format!("missing or unreadable: {e}"),
-                        )
-                    })?;
-                let vals: Vec<f64> = t
-                    .split_whitespace()
-                    .map(|s| s.parse::<f64>())
-                    .collect::<Result<_, _>>()
-                    .map_err(|e| {
-                        field(pp.clone(), "pose", Some(f), format!("not a number: {e}"))
-                    })?;
-                if vals.len() != 16 {
-                    return Err(field(
-                        pp,
-                        "pose",
-                        Some(f),
-                        format!("expected 16 numbers (4x4), got {}", vals.len()),
-                    ));
-                }
-                let rows: [[f64; 4]; 4] =
-                    std::array::from_fn(|r| std::array::from_fn(|c| vals[r * 4 + c]));
-                cam_from_obj.push(iso_from_rows(&rows).map_err(|w| field(pp, "pose", Some(f), w))?);
+                cam_from_obj.push(read_pose_file(
+                    &dir.join(format!("poses/{id}/{f:06}.txt")),
+                    f,
+                )?);
             }
             if dir.join(format!("poses/{id}/{n:06}.txt")).exists() {
                 return Err(field(
@@ -1349,22 +1375,129 @@ impl Bundle {
         } else {
             None
         };
-        let bundle = Bundle {
+        Ok(Bundle {
             setup,
             annotation,
             recordings,
             objects,
             empty_scene,
             rig,
-        };
-        bundle.validate(dir)?;
-        Ok(bundle)
+        })
     }
+}
+
+/// A bundle read by [`Bundle::read_draft`].
+#[derive(Debug, Clone)]
+pub struct DraftBundle {
+    /// The bundle; without annotation.json its annotation has no segments.
+    pub bundle: Bundle,
+    /// Whether annotation.json was there (and the bundle passed [`Bundle::read`]).
+    pub complete: bool,
+}
+
+/// Object ids of a bundle without annotation.json: those of
+/// `objects/ID.ply`, `masks/ID.png` and `poses/ID/`, each of which must
+/// have the other two; the error names the first that lacks one.
+fn discover_objects(dir: &Path) -> Result<Vec<u32>, SourceError> {
+    let mut found: std::collections::BTreeMap<u32, [bool; 3]> = Default::default();
+    for (slot, sub, ext) in [
+        (0, "objects", Some("ply")),
+        (1, "masks", Some("png")),
+        (2, "poses", None),
+    ] {
+        let d = dir.join(sub);
+        if !d.is_dir() {
+            continue;
+        }
+        for e in std::fs::read_dir(&d).map_err(io_err(&d))? {
+            let e = e.map_err(io_err(&d))?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            let stem = match ext {
+                Some(x) => name.strip_suffix(&format!(".{x}")),
+                None => Some(name.as_str()),
+            };
+            // hidden files (an editor's, a staging directory) are not objects
+            if name.starts_with('.') {
+                continue;
+            }
+            match stem
+                .and_then(|s| s.parse::<u32>().ok())
+                .filter(|id| *id > 0)
+            {
+                Some(id) => found.entry(id).or_default()[slot] = true,
+                None => {
+                    return Err(SourceError::Field {
+                        path: d.join(&name),
+                        field: sub.into(),
+                        frame: None,
+                        what: format!(
+                            "not an object file: expected {sub}/ID{} with ID 1, 2, …",
+                            ext.map(|x| format!(".{x}")).unwrap_or("/".into())
+                        ),
+                    });
+                }
+            }
+        }
+    }
+    for (id, has) in &found {
+        let names = [
+            format!("objects/{id}.ply"),
+            format!("masks/{id}.png"),
+            format!("poses/{id}/"),
+        ];
+        let roles = ["its template", "its first-frame mask", "its poses"];
+        if let Some(k) = has.iter().position(|h| !h) {
+            let present: Vec<&str> = names
+                .iter()
+                .zip(has)
+                .filter(|(_, h)| **h)
+                .map(|(n, _)| n.as_str())
+                .collect();
+            return Err(SourceError::Field {
+                path: dir.into(),
+                field: format!("object {id}"),
+                frame: None,
+                what: format!(
+                    "has {} but no {} ({}): r2rgen import object writes all three",
+                    present.join(" and "),
+                    names[k],
+                    roles[k]
+                ),
+            });
+        }
+    }
+    Ok(found.into_keys().collect())
+}
+
+/// Reads one pose file: 16 numbers, a rigid 4x4 `cam_from_obj` in rows
+/// (FoundationPose's `ob_in_cam/*.txt`, metres); `frame` names the frame in errors.
+pub fn read_pose_file(path: &Path, frame: usize) -> Result<Isometry3<f64>, SourceError> {
+    let field = |what: String| SourceError::Field {
+        path: path.into(),
+        field: "pose".into(),
+        frame: Some(frame),
+        what,
+    };
+    let t = crate::fsutil::read_regular_to_string(path, TEXT_FILE_BYTES)
+        .map_err(|e| field(format!("missing or unreadable: {e}")))?;
+    let vals: Vec<f64> = t
+        .split_whitespace()
+        .map(|s| s.parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| field(format!("not a number: {e}")))?;
+    if vals.len() != 16 {
+        return Err(field(format!(
+            "expected 16 numbers (4x4), got {}",
+            vals.len()
+        )));
+    }
+    let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| vals[r * 4 + c]));
+    iso_from_rows(&rows).map_err(field)
 }
 
 /// Runs `write` on a temporary sibling of `dir` (which must not exist) and
 /// renames it into place; on failure the temporary directory is removed.
-fn write_dir_atomically(
+pub(crate) fn write_dir_atomically(
     dir: &Path,
     write: impl FnOnce(&Path) -> Result<(), SourceError>,
 ) -> Result<(), SourceError> {

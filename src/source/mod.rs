@@ -2,17 +2,20 @@
 //! recordings, object templates and per-frame poses, masks, empty-scene
 //! scan), its writer and its validating reader.
 
+pub mod annotate;
 pub mod annotation;
 pub mod bundle;
+pub mod check;
 pub mod image;
+pub mod objects;
 pub mod rosbag;
 pub mod setup;
 
 pub use annotation::{Annotation, Segment, SegmentKind};
 pub use bundle::{
-    ArmFrame, Bundle, EmptyScene, Frame, ObjectTrack, Recording, ScanArm, ScanCamera, ScanView,
-    bundle_rig, median_depth, recorded_missing, recording_name, rig_copy, robot_field,
-    scan_view_dir,
+    ArmFrame, Bundle, DraftBundle, EmptyScene, Frame, ObjectTrack, Recording, ScanArm, ScanCamera,
+    ScanView, bundle_rig, median_depth, read_pose_file, recorded_missing, recording_name, rig_copy,
+    robot_field, scan_view_dir,
 };
 pub use setup::{BaseSection, CameraSection, CameraSetup, Setup, iso_from_rows, rows_from_iso};
 

@@ -369,10 +369,12 @@ fn foundationpose_and_sam_outputs_import_for_any_object_id() {
 fn inspect_flags_the_frames_whose_pose_is_off() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    record(d, "place_bottle", "b");
+    // named after its task, in the directory the commands run in: the task
+    // `place_bottle` is the built-in one, not this directory
+    record(d, "place_bottle", "place_bottle");
     // object 1 (the bottle, still on the table) shifted 3 cm sideways in frames 10..=12
     for f in 10..=12 {
-        let p = d.join(format!("b/poses/1/{f:06}.txt"));
+        let p = d.join(format!("place_bottle/poses/1/{f:06}.txt"));
         let mut v: Vec<f64> = std::fs::read_to_string(&p)
             .unwrap()
             .split_whitespace()
@@ -388,7 +390,17 @@ fn inspect_flags_the_frames_whose_pose_is_off() {
         )
         .unwrap();
     }
-    let (code, stdout, err) = r2rgen(d, &["inspect", "b", "--png", "pics", "--flag-mm", "10"]);
+    let (code, stdout, err) = r2rgen(
+        d,
+        &[
+            "inspect",
+            "place_bottle",
+            "--png",
+            "pics",
+            "--flag-mm",
+            "10",
+        ],
+    );
     assert_eq!(code, 0, "{err}");
     let info = json(&stdout);
     assert_eq!(
@@ -424,7 +436,17 @@ fn inspect_flags_the_frames_whose_pose_is_off() {
         .collect();
     assert_eq!(flagged, vec![(1, 10), (1, 11), (1, 12)]);
     // --frames picks the pictures; out of range is a user error
-    let (code, _, err) = r2rgen(d, &["inspect", "b", "--png", "pics2", "--frames", "5,7"]);
+    let (code, _, err) = r2rgen(
+        d,
+        &[
+            "inspect",
+            "place_bottle",
+            "--png",
+            "pics2",
+            "--frames",
+            "5,7",
+        ],
+    );
     assert_eq!(code, 0, "{err}");
     let mut names: Vec<String> = std::fs::read_dir(d.join("pics2"))
         .unwrap()
@@ -435,7 +457,7 @@ fn inspect_flags_the_frames_whose_pose_is_off() {
         names,
         ["frame_000005.png", "frame_000007.png", "residuals.csv"]
     );
-    let (code, _, err) = r2rgen(d, &["inspect", "b", "--frames", "100000"]);
+    let (code, _, err) = r2rgen(d, &["inspect", "place_bottle", "--frames", "100000"]);
     assert_eq!(code, 2, "{err}");
 }
 

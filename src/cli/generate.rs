@@ -125,7 +125,8 @@ pub fn merge(args: &MergeArgs) -> anyhow::Result<()> {
 /// Loads a task by built-in name or TOML path.
 pub fn load_task(name: &str) -> anyhow::Result<TaskSpec> {
     let p = PathBuf::from(name);
-    if p.extension().is_some_and(|e| e == "toml") || p.exists() {
+    // a directory of that name (a bundle called after its task) is not a task file
+    if p.extension().is_some_and(|e| e == "toml") || p.is_file() {
         let text = std::fs::read_to_string(&p)
             .with_context(|| format!("{}: cannot read the task file", p.display()))
             .map_err(user)?;

@@ -252,7 +252,8 @@ pub fn propose_from(
             if holding_until.is_some_and(|u| c <= u) {
                 continue;
             }
-            let r = opens.iter().copied().find(|o| *o > c);
+            // an open that starts where the close ended lets go at once
+            let r = opens.iter().copied().find(|o| *o >= c);
             let until = r.unwrap_or(n - 1);
             // the object that keeps its pose in the gripper and moves most
             let mut held: Option<(usize, f64, usize)> = None;
@@ -1005,6 +1006,134 @@ mod tests {
         );
         assert_eq!(p.annotation.arms, ["left", "right"]);
         p.annotation.validate(fr.len()).unwrap();
+    }
+
+    /// A 20 cm box grasped at frame 5 (its window reaching frame 0) and
+    /// turned with the gripper by `deg` over frames 6..=10 about `axis`
+    /// through the point `through` (world): whether it counts as held.
+    fn held_when_turned(deg: f64, axis: Vector3<f64>, through: Vector3<f64>) -> bool {
+        let n = 14;
+        let w: Vec<f64> = (0..n)
+            .map(|f| {
+                if f < 3 {
+                    0.08
+                } else if f < 5 {
+                    0.06
+                } else {
+                    0.04
+                }
+            })
+            .collect();
+        let turn = |f: usize| -> Isometry3<f64> {
+            let a = deg.to_radians() * ((f as f64 - 5.0) / 5.0).clamp(0.0, 1.0);
+            let r =
+                nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), a);
+            Translation3::from(through) * r * Translation3::from(-through)
+        };
+        let ee0 = Isometry3::translation(0.0, 0.0, 0.25);
+        let tcp: Vec<Vector3<f64>> = (0..n).map(|f| (turn(f) * ee0).translation.vector).collect();
+        let mut fr = frames(&[("arm", &tcp, &w)]);
+        for (f, x) in fr.iter_mut().enumerate() {
+            x.arms[0].base_from_ee = turn(f) * ee0;
+        }
+        let obj = ObjectTrack {
+            id: 1,
+            template: box_template(0.2, 0.2, 0.2),
+            mask: vec![],
+            cam_from_obj: (0..n).map(turn).collect(),
+        };
+        let p = propose_from(&fr, &[obj], &Default::default()).unwrap();
+        assert_eq!(
+            p.annotation.annotations[0].kind, Skill,
+            "the grasp's window reaches frame 0"
+        );
+        p.events
+            .iter()
+            .any(|e| e.kind == "close" && e.object == Some(1))
+    }
+
+    #[test]
+    fn what_moves_is_measured_at_the_far_corner_whichever_it_is() {
+        // the box spans x, y in ±0.1, z in 0..0.2. Turned about one of its
+        // edges, the opposite edge moves most: 2.5° moves it 0.2828 m × 0.0436
+        // = 1.23 cm (held), 2° 0.99 cm (not: under moved_m); the nearer
+        // corners move 0.87 cm or less at 2.5°
+        let z = Vector3::z();
+        for (x, y) in [(0.1, 0.1), (0.1, -0.1), (-0.1, 0.1), (-0.1, -0.1)] {
+            let at = Vector3::new(x, y, 0.0);
+            assert!(
+                held_when_turned(2.5, z, at),
+                "about the vertical edge at {x}, {y}"
+            );
+            assert!(
+                !held_when_turned(2.0, z, at),
+                "2° about the vertical edge at {x}, {y}"
+            );
+        }
+        // tilted about a horizontal edge along y, top or bottom, either side
+        for (x, zz) in [(0.1, 0.2), (-0.1, 0.2), (0.1, 0.0), (-0.1, 0.0)] {
+            let at = Vector3::new(x, 0.0, zz);
+            assert!(
+                held_when_turned(2.5, Vector3::y(), at),
+                "about the edge at x {x}, z {zz}"
+            );
+            assert!(
+                !held_when_turned(2.0, Vector3::y(), at),
+                "2° about the edge at x {x}, z {zz}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_squeeze_that_opens_at_once_holds_nothing_and_closing_on_the_way_down_still_grasps() {
+        // the fingers close over frames 13..15 and open from 15: then the open
+        // tool pushes the cube 5 cm sideways: not carried
+        let (tcp, w) = path(&[
+            ([0.0, 0.0, 0.30], 0.08, 0),
+            ([0.0, 0.0, 0.04], 0.08, 12),
+            ([0.0, 0.0, 0.04], 0.04, 3),
+            ([0.0, 0.0, 0.04], 0.08, 3),
+            ([0.05, 0.0, 0.04], 0.08, 5),
+        ]);
+        assert_eq!(width_runs(&w, 0.005), [(12, 15, -0.04), (15, 18, 0.04)]);
+        let cube = track(
+            1,
+            box_template(0.04, 0.04, 0.04),
+            [0.0; 3],
+            &tcp,
+            &[(18, tcp.len() - 1)],
+        );
+        let p = propose_from(&frames(&[("arm", &tcp, &w)]), &[cube], &Default::default()).unwrap();
+        let closes: Vec<_> = p
+            .events
+            .iter()
+            .filter(|e| e.kind == "close")
+            .map(|e| e.object)
+            .collect();
+        assert_eq!(closes, [None]);
+        // the fingers close while the tool still descends 2 cm a frame: the
+        // cube is held from the frame the close ends, not before
+        let (tcp, w) = path(&[
+            ([0.0, 0.0, 0.30], 0.08, 0),
+            ([0.0, 0.0, 0.10], 0.08, 10),
+            ([0.0, 0.0, 0.04], 0.04, 3),
+            ([0.0, 0.0, 0.20], 0.04, 6),
+        ]);
+        let cube = track(
+            1,
+            box_template(0.04, 0.04, 0.04),
+            [0.0; 3],
+            &tcp,
+            &[(13, tcp.len() - 1)],
+        );
+        let p = propose_from(&frames(&[("arm", &tcp, &w)]), &[cube], &Default::default()).unwrap();
+        let closes: Vec<_> = p
+            .events
+            .iter()
+            .filter(|e| e.kind == "close")
+            .map(|e| (e.frame, e.object))
+            .collect();
+        assert_eq!(closes, [(13, Some(1))]);
     }
 
     #[test]

@@ -43,7 +43,7 @@ enum Command {
     Export(import::ExportCmd),
     /// Propose a bundle's annotation.json (skills and motions) from the gripper and the object poses; print, write or check it.
     Annotate(annotate::AnnotateArgs),
-    /// Summarize a source bundle (and optionally write a PNG of a frame).
+    /// Check and summarize a source bundle (or a generated dataset); --png draws the objects' poses over frames, with their depth residuals.
     Inspect(inspect::InspectArgs),
     /// Run the deploy loop: a backend, a policy, episodes (for now: the sim with the scripted expert).
     Deploy(Box<deploy::DeployArgs>),

@@ -1087,6 +1087,8 @@ impl Bundle {
     /// Reads and validates a bundle; the first problem is one error naming
     /// the file, the field and (where it applies) the frame.
     pub fn read(dir: &Path) -> Result<Self, SourceError> {
+        // setup.toml first: a directory that is not a bundle is named by it
+        read_setup(dir)?;
         let ap = dir.join("annotation.json");
         let text =
             crate::fsutil::read_regular_to_string(&ap, TEXT_FILE_BYTES).map_err(io_err(&ap))?;
@@ -1111,6 +1113,7 @@ impl Bundle {
     /// checked as [`Self::read`] checks it; the segments are not, and
     /// `complete` is `false`.
     pub fn read_draft(dir: &Path) -> Result<DraftBundle, SourceError> {
+        read_setup(dir)?;
         if dir.join("annotation.json").exists() {
             return Ok(DraftBundle {
                 bundle: Self::read(dir)?,

@@ -1121,21 +1121,24 @@ impl Bundle {
             });
         }
         let ids = discover_objects(dir)?;
-        let (_, rec) = Self::read_recording(dir, 0)?;
         let annotation = Annotation {
             masks: ids
                 .iter()
                 .map(|id| (*id, format!("masks/{id}.png")))
                 .collect(),
-            arms: rec
-                .frames
-                .first()
-                .map(|f| f.arms.iter().map(|a| a.name.clone()).collect())
-                .unwrap_or_default(),
+            arms: Vec::new(),
             annotations: Vec::new(),
         };
+        let mut bundle = Self::read_with(dir, annotation)?;
+        // the arms the recording holds (read once, by read_with)
+        bundle.annotation.arms = bundle
+            .recordings
+            .first()
+            .and_then(|r| r.frames.first())
+            .map(|f| f.arms.iter().map(|a| a.name.clone()).collect())
+            .unwrap_or_default();
         Ok(DraftBundle {
-            bundle: Self::read_with(dir, annotation)?,
+            bundle,
             complete: false,
         })
     }

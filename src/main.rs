@@ -88,6 +88,8 @@ enum EvalCmd {
     Fidelity(generate::FidelityArgs),
     /// The paper's closed-loop protocol in the sim: one deploy episode per placement (an N x N grid over each object's region) x object rotation x base pose; the success rate per condition as a table on stderr, every episode as JSON on stdout.
     Policy(Box<deploy::EvalPolicyArgs>),
+    /// How a dataset's clouds look from a cloud source's camera: points outside what the source saw, out of view, hidden behind nearer points (the DemoGen comparison).
+    Clouds(cli::cloud::EvalCloudsArgs),
 }
 
 fn main() -> ExitCode {
@@ -118,6 +120,7 @@ fn main() -> ExitCode {
         Command::Record(args) => record::record(&args),
         Command::Eval(EvalCmd::Fidelity(args)) => generate::eval_fidelity(&args),
         Command::Eval(EvalCmd::Policy(args)) => deploy::eval_policy(&args),
+        Command::Eval(EvalCmd::Clouds(args)) => cli::cloud::eval(&args),
         Command::Bench(BenchCmd::Generate(args)) => generate::bench_generate(&args),
         Command::Bench(BenchCmd::Deploy(args)) => deploy::bench_deploy(&args),
         Command::Policy(cmd) => policy::policy(&cmd),

@@ -8,6 +8,7 @@
 //! `world_from_mobile_base_hat = X_b * world_from_mobile_base`.
 
 pub mod backtrack;
+pub mod cloud;
 pub mod collide;
 pub mod observe;
 pub mod plan;

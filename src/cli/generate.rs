@@ -67,6 +67,12 @@ pub struct GenerateArgs {
     /// parts with `r2rgen dataset merge`. Default output: ..._shardKofN.zarr.
     #[arg(long, value_name = "K/N")]
     pub shard: Option<String>,
+    /// Cloud sources only: DemoGen's grid, N demos per source episode
+    /// spanning each moved group's x/y range end to end (N = s^(2G) for G
+    /// independently moved groups: 9, 16, 100 for one; 16, 81 for two).
+    /// Without it, --layouts random draws per source episode.
+    #[arg(long, value_name = "N")]
+    pub grid: Option<usize>,
 }
 
 /// `r2rgen dataset merge` arguments.
@@ -183,7 +189,7 @@ fn print_expected_size(pipe: &Pipeline<'_>, src: &ParsedSource) {
 }
 
 /// `--codec NAME:LEVEL`.
-fn parse_codec(s: &str) -> anyhow::Result<r2rgen::dataset::zarr::Codec> {
+pub(crate) fn parse_codec(s: &str) -> anyhow::Result<r2rgen::dataset::zarr::Codec> {
     r2rgen::dataset::zarr::Codec::parse(s).map_err(|e| user(anyhow!("--codec {e}")))
 }
 
@@ -244,7 +250,7 @@ fn output_of(args: &GenerateArgs, shard: Option<Shard>) -> anyhow::Result<(PathB
 }
 
 /// Refuses an output that is, holds or lies inside the source bundle.
-fn check_apart(out: &std::path::Path, source: &std::path::Path) -> anyhow::Result<()> {
+pub(crate) fn check_apart(out: &std::path::Path, source: &std::path::Path) -> anyhow::Result<()> {
     let Ok(src) = std::fs::canonicalize(source) else {
         return Ok(());
     };
@@ -331,6 +337,11 @@ pub fn validate_bundle(
 
 /// Runs `r2rgen generate`.
 pub fn generate(args: &GenerateArgs) -> anyhow::Result<()> {
+    if let Some(src) = &args.source
+        && r2rgen::source::cloud::is_cloud_source(src)
+    {
+        return super::cloud::generate(args, src);
+    }
     generate_with(args, &mut |_, _| {})
 }
 
@@ -341,6 +352,11 @@ pub fn generate_with(
     on_progress: &mut dyn FnMut(usize, usize),
 ) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
+    if args.grid.is_some() {
+        return Err(user(anyhow!(
+            "--grid applies to cloud sources (import demogen); a bundle samples --layouts"
+        )));
+    }
     check_layouts(args.layouts)?;
     let shard = args
         .shard

@@ -19,6 +19,10 @@ pub enum ImportCmd {
     /// directory, its template from a mesh (OBJ, PLY, STL; sampled) or a
     /// completed cloud (PLY), its first-frame mask from a SAM-style PNG.
     Object(ObjectArgs),
+    /// A DP3/DemoGen zarr (clouds in the base frame, 7-D state and delta
+    /// actions) and its task file (first-frame object boxes, segments,
+    /// camera) into a cloud source for `generate --source`.
+    Demogen(super::cloud::DemogenArgs),
 }
 
 #[derive(Subcommand)]
@@ -148,6 +152,7 @@ pub fn import_cmd(cmd: ImportCmd) -> anyhow::Result<()> {
     match cmd {
         ImportCmd::Rosbag(a) => import_rosbag(&a),
         ImportCmd::Object(a) => import_object(&a),
+        ImportCmd::Demogen(a) => super::cloud::import(&a),
     }
 }
 

@@ -49,8 +49,13 @@ pub fn inspect_dataset(dir: &std::path::Path) -> anyhow::Result<()> {
 
 pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
     use r2rgen::source::{Bundle, check};
-    if args.dir.join("data/state/.zarray").is_file() {
+    if args.dir.join("data/state/.zarray").is_file()
+        || args.dir.join("data/agent_pos/.zarray").is_file()
+    {
         return inspect_dataset(&args.dir);
+    }
+    if r2rgen::source::cloud::is_cloud_source(&args.dir) {
+        return super::cloud::inspect(&args.dir);
     }
     let draft = Bundle::read_draft(&args.dir).map_err(user)?;
     let b = &draft.bundle;

@@ -3,6 +3,7 @@
 
 pub mod annotate;
 pub mod camera;
+pub mod cloud;
 pub mod deploy;
 pub mod driver;
 pub mod generate;

@@ -742,7 +742,14 @@ pub fn summarize(dataset: &Path) -> Result<DatasetSummary, ZarrError> {
         }
         Ok((shape, range))
     };
-    let (state_shape, state_range) = cols("/data/state")?;
+    // DemoGen writes the state as `data/agent_pos`
+    let state_name =
+        if dataset.join("data/state").is_dir() || !dataset.join("data/agent_pos").is_dir() {
+            "/data/state"
+        } else {
+            "/data/agent_pos"
+        };
+    let (state_shape, state_range) = cols(state_name)?;
     let (action_shape, action_range) = cols("/data/action")?;
     let points = Array::open(disk.clone(), "/data/point_cloud")
         .map_err(|e| zerr("/data/point_cloud", e))?
@@ -793,6 +800,8 @@ pub struct DatasetReader {
     points: Array<FilesystemStore>,
     state: Array<FilesystemStore>,
     action: Array<FilesystemStore>,
+    /// `data/state`, or `data/agent_pos` (DemoGen's name for it).
+    state_name: &'static str,
     /// `meta/episode_ends`: the exclusive end frame of each episode.
     pub episode_ends: Vec<i64>,
     /// Points per frame (`N` of `data/point_cloud`).
@@ -815,7 +824,7 @@ impl std::fmt::Debug for DatasetReader {
 
 impl DatasetReader {
     /// Opens the dataset at `dir`: `data/point_cloud` (T, N, 6),
-    /// `data/state` and `data/action` (T, D), `meta/episode_ends` (E,)
+    /// `data/state` (or DemoGen's `data/agent_pos`) and `data/action` (T, D), `meta/episode_ends` (E,)
     /// strictly increasing from above 0 to T. Errors name the array.
     pub fn open(dir: &Path) -> Result<Self, ZarrError> {
         let err = |name: &str, what: String| ZarrError::Zarr {
@@ -825,9 +834,16 @@ impl DatasetReader {
         let disk = Arc::new(FilesystemStore::new(dir).map_err(|e| err("", e.to_string()))?);
         let open =
             |name: &str| Array::open(disk.clone(), name).map_err(|e| err(name, e.to_string()));
+        // DemoGen writes the state as `data/agent_pos`
+        let state_name = if dir.join("data/state").is_dir() || !dir.join("data/agent_pos").is_dir()
+        {
+            "data/state"
+        } else {
+            "data/agent_pos"
+        };
         let (points, state, action, ends) = (
             open("/data/point_cloud")?,
-            open("/data/state")?,
+            open(&format!("/{state_name}"))?,
             open("/data/action")?,
             open("/meta/episode_ends")?,
         );
@@ -878,20 +894,23 @@ impl DatasetReader {
         }
         // zarr reads a missing chunk as the fill value (zeros): a part
         // copied incompletely must fail here, not merge as empty clouds
-        for (name, inner) in [
-            ("data/point_cloud", ".0.0"),
-            ("data/state", ".0"),
-            ("data/action", ".0"),
+        for (name, inner, array) in [
+            ("data/point_cloud", ".0.0", &points),
+            (state_name, ".0", &state),
+            ("data/action", ".0", &action),
         ] {
-            for c in 0..ps[0].div_ceil(CHUNK_FRAMES as u64) {
+            // frames per chunk as the array declares them (r2rgen: 100, like DP3 and DemoGen)
+            let chunk = array
+                .chunk_shape(&vec![0; array.dimensionality()])
+                .ok()
+                .and_then(|c| c.first().map(|n| n.get()))
+                .unwrap_or(CHUNK_FRAMES as u64);
+            for c in 0..ps[0].div_ceil(chunk) {
                 let file = dir.join(name).join(format!("{c}{inner}"));
                 if !std::fs::metadata(&file).is_ok_and(|m| m.is_file()) {
                     return Err(err(
                         name,
-                        format!(
-                            "chunk {c}{inner} (frames {}..) is missing",
-                            c * CHUNK_FRAMES as u64
-                        ),
+                        format!("chunk {c}{inner} (frames {}..) is missing", c * chunk),
                     ));
                 }
             }
@@ -901,6 +920,7 @@ impl DatasetReader {
             points,
             state,
             action,
+            state_name,
             episode_ends,
             points_per_frame: ps[1],
             dims: ss[1],
@@ -932,7 +952,7 @@ impl DatasetReader {
         let state = self
             .state
             .retrieve_array_subset::<Vec<f32>>(&vec![start..end, 0..d])
-            .map_err(|x| err("data/state", format!("episode {e}: {x}")))?;
+            .map_err(|x| err(self.state_name, format!("episode {e}: {x}")))?;
         let action = self
             .action
             .retrieve_array_subset::<Vec<f32>>(&vec![start..end, 0..d])

@@ -6,6 +6,7 @@ pub mod annotate;
 pub mod annotation;
 pub mod bundle;
 pub mod check;
+pub mod cloud;
 pub mod image;
 pub mod objects;
 pub mod rosbag;

@@ -1,0 +1,919 @@
+//! Cloud sources (DP3/DemoGen zarrs): import, generation with the
+//! group-wise backtracking and the camera-aware processing on clouds,
+//! and the visibility measure, on a scene this test builds itself.
+//!
+//! The scene (base frame, metres), seen by DemoGen's camera (built-in
+//! `mug` task file: about 1.2 m in front of the base, 0.38 m up, looking
+//! back at the table):
+//! - object 1, a 6 x 6 cm square of 8 x 8 points facing the camera at
+//!   x = 0.45, y = 0.15, z 0.10..0.16 (points 0..64);
+//! - object 2, a 14 x 14 cm square of 16 x 16 points at x = 0.45,
+//!   y = -0.15, z 0.08..0.22 (points 64..320);
+//! - the robot, two 4 x 4 cm squares of 8 x 8 points at the end effector.
+//!
+//! Motion 0-9 to object 1, skill 10-19 grasps it (gripper -1 -> 1),
+//! motion 20-29 carries it to object 2, skill 30-end places it. Two
+//! episodes, 40 and 43 frames.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use r2rgen::augment::cloud::{
+    CloudGenerator, CloudOptions, CloudRejection, CloudSpec, measure_visibility,
+};
+use r2rgen::dataset::zarr::{Codec, DatasetReader, ZarrWriter};
+use r2rgen::source::SegmentKind;
+use r2rgen::source::cloud::{CloudObject, CloudSegment, CloudSource, CloudTask, import_demogen};
+
+const N: usize = 64 + 256 + 128;
+const D: usize = 7;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("r2rgen-cloud-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A square of k x k points facing +x (the camera), centre `c`, side `a`.
+fn square(c: [f32; 3], a: f32, k: usize, rgb: [f32; 3], out: &mut Vec<f32>) {
+    for i in 0..k {
+        for j in 0..k {
+            let y = c[1] - a / 2.0 + a * i as f32 / (k - 1) as f32;
+            let z = c[2] - a / 2.0 + a * j as f32 / (k - 1) as f32;
+            out.extend_from_slice(&[c[0], y, z, rgb[0], rgb[1], rgb[2]]);
+        }
+    }
+}
+
+const OBJ1: [f32; 3] = [0.45, 0.15, 0.13];
+const OBJ2: [f32; 3] = [0.45, -0.15, 0.15];
+const HOME: [f32; 3] = [0.5, 0.0, 0.30];
+
+/// The end effector of episode `e` at frame `t` of `frames`, and whether object 1 is held.
+fn ee(t: usize, frames: usize) -> ([f32; 3], bool) {
+    let lerp = |a: [f32; 3], b: [f32; 3], s: f32| {
+        [
+            a[0] + (b[0] - a[0]) * s,
+            a[1] + (b[1] - a[1]) * s,
+            a[2] + (b[2] - a[2]) * s,
+        ]
+    };
+    let above1 = [OBJ1[0] + 0.02, OBJ1[1], OBJ1[2] + 0.12];
+    let at1 = [OBJ1[0] + 0.02, OBJ1[1], OBJ1[2] + 0.04];
+    let above2 = [OBJ2[0] + 0.02, OBJ2[1], OBJ2[2] + 0.15];
+    let at2 = [OBJ2[0] + 0.02, OBJ2[1], OBJ2[2] + 0.10];
+    match t {
+        0..=9 => (lerp(HOME, above1, (t + 1) as f32 / 10.0), false),
+        10..=19 => {
+            let s = (t - 9) as f32 / 5.0;
+            (
+                if s <= 1.0 {
+                    lerp(above1, at1, s)
+                } else {
+                    lerp(at1, above1, s - 1.0)
+                },
+                t >= 14,
+            )
+        }
+        20..=29 => (lerp(above1, above2, (t - 19) as f32 / 10.0), true),
+        _ => {
+            let s = ((t - 29) as f32 / 5.0).min(1.0);
+            (lerp(above2, at2, s), t < frames - 3)
+        }
+    }
+}
+
+/// Episode rows: points, state, action.
+fn episode(frames: usize, jitter: f32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (mut pts, mut st, mut ac) = (Vec::new(), Vec::new(), Vec::new());
+    let mut prev = [HOME[0], HOME[1], HOME[2], 0.0, 0.0, 0.0];
+    for t in 0..frames {
+        let (p, held) = ee(t, frames);
+        let p = [p[0] + jitter, p[1], p[2]];
+        let before = pts.len();
+        // object 1 rests in its place until grasped, then hangs under the gripper
+        let o1 = if t >= 20 || (held && t >= 15) {
+            [p[0] - 0.02, p[1], p[2] - 0.04]
+        } else {
+            OBJ1
+        };
+        square(o1, 0.06, 8, [200.0, 60.0, 60.0], &mut pts);
+        square(OBJ2, 0.14, 16, [60.0, 60.0, 200.0], &mut pts);
+        square(
+            [p[0], p[1] - 0.025, p[2] + 0.03],
+            0.04,
+            8,
+            [180.0, 180.0, 180.0],
+            &mut pts,
+        );
+        square(
+            [p[0], p[1] + 0.025, p[2] + 0.03],
+            0.04,
+            8,
+            [90.0, 90.0, 90.0],
+            &mut pts,
+        );
+        assert_eq!(pts.len() - before, N * 6);
+        let r = [0.01 * t as f32, -0.5 + 0.02 * t as f32, 0.003 * t as f32];
+        let g = if held { 1.0 } else { -1.0 };
+        let s = [p[0], p[1], p[2], r[0], r[1], r[2], g];
+        st.extend_from_slice(&s);
+        let mut a: Vec<f32> = (0..6).map(|c| s[c] - prev[c]).collect();
+        a.push(g);
+        ac.extend_from_slice(&a);
+        prev = [s[0], s[1], s[2], s[3], s[4], s[5]];
+    }
+    (pts, st, ac)
+}
+
+fn task() -> CloudTask {
+    let camera = CloudTask::load("mug").unwrap().camera;
+    let bx = |c: [f32; 3], a: f32| {
+        let h = f64::from(a / 2.0) + 0.01;
+        [
+            [f64::from(c[0]) - 0.01, f64::from(c[1]) - h, 0.0],
+            [
+                f64::from(c[0]) + 0.01,
+                f64::from(c[1]) + h,
+                f64::from(c[2]) + h,
+            ],
+        ]
+    };
+    CloudTask {
+        task: "synthetic".into(),
+        camera,
+        objects: vec![
+            CloudObject {
+                id: 1,
+                name: "small".into(),
+                range: [[-0.1, -0.05], [0.1, 0.05]],
+                boxes: vec![bx(OBJ1, 0.06); 2],
+            },
+            CloudObject {
+                id: 2,
+                name: "large".into(),
+                range: [[-0.05, -0.05], [0.05, 0.05]],
+                boxes: vec![bx(OBJ2, 0.14); 2],
+            },
+        ],
+        segments: vec![
+            CloudSegment {
+                kind: SegmentKind::Motion,
+                first: 0,
+                target: vec![],
+                hand: vec![],
+            },
+            CloudSegment {
+                kind: SegmentKind::Skill,
+                first: 10,
+                target: vec![1],
+                hand: vec![],
+            },
+            CloudSegment {
+                kind: SegmentKind::Motion,
+                first: 20,
+                target: vec![],
+                hand: vec![],
+            },
+            CloudSegment {
+                kind: SegmentKind::Skill,
+                first: 30,
+                target: vec![2],
+                hand: vec![1],
+            },
+        ],
+        imported: None,
+    }
+}
+
+/// Writes the two-episode source zarr (DP3 layout) at `dir`.
+fn write_zarr(dir: &Path) {
+    let mut w = ZarrWriter::create(dir, N, D, Codec::default(), false).unwrap();
+    for (frames, jitter) in [(40, 0.0), (43, 0.004)] {
+        let (p, s, a) = episode(frames, jitter);
+        w.push_episode(frames, &p, &s, &a).unwrap();
+    }
+    w.finish(&[]).unwrap();
+}
+
+fn imported(name: &str) -> (PathBuf, CloudSource) {
+    let d = tmp(name);
+    write_zarr(&d.join("src.zarr"));
+    let task = task();
+    std::fs::write(d.join("task.toml"), toml::to_string(&task).unwrap()).unwrap();
+    import_demogen(&d.join("src.zarr"), &task, &d.join("cloud"), false).unwrap();
+    let src = CloudSource::read(&d.join("cloud")).unwrap();
+    (d, src)
+}
+
+fn row(v: &[f32], t: usize, w: usize) -> &[f32] {
+    &v[t * w..(t + 1) * w]
+}
+
+#[test]
+fn import_keeps_every_value_of_every_frame() {
+    let (d, src) = imported("roundtrip");
+    assert_eq!(src.episodes.len(), 2);
+    assert_eq!(src.points_per_frame, N);
+    for (e, (frames, jitter)) in [(40, 0.0), (43, 0.004)].into_iter().enumerate() {
+        let (p, s, a) = episode(frames, jitter);
+        let ep = &src.episodes[e];
+        assert_eq!(ep.frames, frames);
+        assert_eq!(ep.points, p, "episode {e} points");
+        assert_eq!(ep.state, s, "episode {e} state");
+        assert_eq!(ep.action, a, "episode {e} action");
+    }
+    let text = std::fs::read_to_string(d.join("cloud/cloud_source.toml")).unwrap();
+    let back: CloudTask = toml::from_str(&text).unwrap();
+    let o = back.imported.expect("provenance");
+    assert_eq!((o.episodes, o.frames), (2, 83));
+    assert!(o.action_residual < 1e-6, "{}", o.action_residual);
+    // an existing source is left alone without replace
+    let again = import_demogen(&d.join("src.zarr"), &task(), &d.join("cloud"), false).unwrap_err();
+    assert!(again.to_string().contains("exists"), "{again}");
+    import_demogen(&d.join("src.zarr"), &task(), &d.join("cloud"), true).unwrap();
+}
+
+#[test]
+fn import_refuses_what_does_not_fit_naming_the_field_and_frame() {
+    let d = tmp("refuse");
+    write_zarr(&d.join("src.zarr"));
+    let out = d.join("cloud");
+    let err = |t: &CloudTask, z: &Path| import_demogen(z, t, &out, false).unwrap_err().to_string();
+    // boxes for three episodes, the zarr has two
+    let mut t = task();
+    for o in &mut t.objects {
+        o.boxes.push(o.boxes[0]);
+    }
+    let e = err(&t, &d.join("src.zarr"));
+    assert!(
+        e.contains("meta/episode_ends") && e.contains("2 episodes"),
+        "{e}"
+    );
+    // a segment past the end of an episode
+    let mut t = task();
+    t.segments[3].first = 41;
+    let e = err(&t, &d.join("src.zarr"));
+    assert!(
+        e.contains("segment[3] starts at frame 41, but episode 0 has 40 frames"),
+        "{e}"
+    );
+    // boxes that hold nothing of the first frame (another task's)
+    let mut t = task();
+    t.objects[1].boxes[1] = [[1.0, 1.0, 0.0], [1.1, 1.1, 0.1]];
+    let e = err(&t, &d.join("src.zarr"));
+    assert!(
+        e.contains("episode 1: object 2 (large)'s box") && e.contains("frame 40"),
+        "{e}"
+    );
+    // a missing path
+    let e = err(&task(), &d.join("nope.zarr"));
+    assert!(e.contains("nope.zarr"), "{e}");
+    // a NaN point in frame 45 (episode 1, frame 5)
+    let bad = d.join("nan.zarr");
+    let mut w = ZarrWriter::create(&bad, N, D, Codec::default(), false).unwrap();
+    for (k, (frames, jitter)) in [(40, 0.0), (43, 0.004)].into_iter().enumerate() {
+        let (mut p, s, a) = episode(frames, jitter);
+        if k == 1 {
+            p[5 * N * 6 + 7 * 6 + 1] = f32::NAN; // frame 5, point 7, y
+        }
+        w.push_episode(frames, &p, &s, &a).unwrap();
+    }
+    w.finish(&[]).unwrap();
+    let e = err(&task(), &bad);
+    assert!(
+        e.contains("data/point_cloud") && e.contains("frame 45") && e.contains("point 7"),
+        "{e}"
+    );
+    // six state columns
+    let six = d.join("six.zarr");
+    let mut w = ZarrWriter::create(&six, N, 6, Codec::default(), false).unwrap();
+    let (p, s, a) = episode(40, 0.0);
+    let cut = |v: &[f32]| {
+        v.chunks(7)
+            .flat_map(|r| r[..6].to_vec())
+            .collect::<Vec<f32>>()
+    };
+    w.push_episode(40, &p, &cut(&s), &cut(&a)).unwrap();
+    w.finish(&[]).unwrap();
+    let mut t = task();
+    for o in &mut t.objects {
+        o.boxes.truncate(1);
+    }
+    let e = err(&t, &six);
+    assert!(e.contains("data/state") && e.contains("6 columns"), "{e}");
+    // a corrupt chunk
+    let corrupt = d.join("corrupt.zarr");
+    write_zarr(&corrupt);
+    std::fs::write(corrupt.join("data/point_cloud/0.0.0"), b"not blosc").unwrap();
+    let e = err(&task(), &corrupt);
+    assert!(e.contains("point_cloud"), "{e}");
+    assert!(!out.exists(), "nothing half-written");
+    // task files: ids out of order, a box with min >= max
+    let mut t = task();
+    t.objects[1].id = 3;
+    let e = CloudTask::parse(Path::new("t.toml"), &toml::to_string(&t).unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("t.toml") && e.contains("object[1] (large).id"),
+        "{e}"
+    );
+    let mut t = task();
+    t.objects[0].boxes[1][1][2] = -1.0;
+    let e = CloudTask::parse(Path::new("t.toml"), &toml::to_string(&t).unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("object[0] (small).boxes[1]"), "{e}");
+    let e = CloudTask::load("no-such-task").unwrap_err().to_string();
+    assert!(e.contains("egg, sauce, flower, mug"), "{e}");
+}
+
+fn no_cap() -> CloudOptions {
+    CloudOptions {
+        cap: false,
+        ..CloudOptions::default()
+    }
+}
+
+/// The source's per-frame end-effector steps (metres), all episodes.
+fn max_step(state: &[f32], frames: usize) -> f32 {
+    (1..frames)
+        .map(|t| {
+            (0..3)
+                .map(|c| (state[t * D + c] - state[(t - 1) * D + c]).powi(2))
+                .sum::<f32>()
+                .sqrt()
+        })
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn groups_move_with_their_skill_and_the_arm_follows_the_correction() {
+    let (_d, src) = imported("physics");
+    let mut cg = CloudGenerator::new(&src, no_cap()).unwrap();
+    let (s1, s2) = ([0.08, 0.04], [-0.05, 0.03]);
+    let spec = CloudSpec {
+        source: 1,
+        index: 0,
+        shift: vec![s1, s2],
+    };
+    let ep = cg.generate(&spec).unwrap();
+    let s = &src.episodes[1];
+    let near = |a: f32, b: f64| (f64::from(a) - b).abs() < 1e-6;
+    // the skills keep their frames; the motions gain K = ceil(|dX| / v) frames
+    let skill1: Vec<usize> = (0..ep.frames)
+        .filter(|g| (10..=19).contains(&ep.source_frame[*g]))
+        .collect();
+    let skill2: Vec<usize> = (0..ep.frames)
+        .filter(|g| ep.source_frame[*g] >= 30)
+        .collect();
+    assert_eq!(skill1.len(), 10);
+    assert_eq!(skill2.len(), 13);
+    assert!(ep.frames > 43, "re-timed motions add frames: {}", ep.frames);
+    // every frame: the state relation, the rotation and gripper columns of its source frame
+    for g in 0..ep.frames {
+        let t = ep.source_frame[g];
+        let (st, src_st) = (row(&ep.state, g, D), row(&s.state, t, D));
+        assert_eq!(
+            &st[2..],
+            &src_st[2..],
+            "frame {g}: z, rotation and gripper are the source's"
+        );
+        assert_eq!(
+            row(&ep.action, g, D)[6],
+            row(&s.action, t, D)[6],
+            "frame {g}: gripper action"
+        );
+        if g > 0 {
+            let p = row(&ep.state, g - 1, D);
+            for c in 0..6 {
+                assert_eq!(
+                    row(&ep.action, g, D)[c],
+                    st[c] - p[c],
+                    "frame {g} column {c}: state[t] = state[t-1] + action[t]"
+                );
+            }
+        }
+    }
+    assert_eq!(
+        row(&ep.action, 0, D),
+        row(&s.action, 0, D),
+        "the first action is the source's"
+    );
+    assert_eq!(
+        row(&ep.state, 0, D),
+        row(&s.state, 0, D),
+        "the robot starts where the source did"
+    );
+    // frame 0: object 1 rests at X1 and object 2 at X2, the robot unmoved
+    let p0 = row(&ep.points, 0, N * 6);
+    let q0 = row(&s.points, 0, N * 6);
+    for i in 0..N {
+        let (p, q) = (&p0[i * 6..i * 6 + 6], &q0[i * 6..i * 6 + 6]);
+        let x = match i {
+            0..64 => s1,
+            64..320 => s2,
+            _ => [0.0, 0.0],
+        };
+        assert!(
+            near(p[0], f64::from(q[0]) + x[0]) && near(p[1], f64::from(q[1]) + x[1]),
+            "frame 0 point {i}: {p:?} from {q:?}"
+        );
+        assert_eq!(&p[2..], &q[2..], "frame 0 point {i}: z and colour kept");
+    }
+    // skill 1: everything moved by X1 except the resting object 2 (X2)
+    for &g in &skill1 {
+        let t = ep.source_frame[g];
+        let (p, q) = (row(&ep.points, g, N * 6), row(&s.points, t, N * 6));
+        assert!(near(
+            row(&ep.state, g, D)[0],
+            f64::from(row(&s.state, t, D)[0]) + s1[0]
+        ));
+        for i in 0..N {
+            let x = if (64..320).contains(&i) { s2 } else { s1 };
+            assert!(
+                near(p[i * 6], f64::from(q[i * 6]) + x[0])
+                    && near(p[i * 6 + 1], f64::from(q[i * 6 + 1]) + x[1]),
+                "skill-1 frame {g} point {i}"
+            );
+        }
+    }
+    // skill 2: the whole scene by X2
+    for &g in &skill2 {
+        let t = ep.source_frame[g];
+        let (p, q) = (row(&ep.points, g, N * 6), row(&s.points, t, N * 6));
+        for i in 0..N {
+            assert!(
+                near(p[i * 6], f64::from(q[i * 6]) + s2[0])
+                    && near(p[i * 6 + 1], f64::from(q[i * 6 + 1]) + s2[1]),
+                "skill-2 frame {g} point {i}"
+            );
+        }
+    }
+    // no generated step is faster than the source's fastest
+    let fastest = max_step(&s.state, s.frames);
+    assert!(
+        max_step(&ep.state, ep.frames) <= fastest + 1e-6,
+        "{} > {fastest}",
+        max_step(&ep.state, ep.frames)
+    );
+    // without re-timing (DemoGen's way) the frame count is the source's and steps get faster
+    let mut dg = CloudGenerator::new(
+        &src,
+        CloudOptions {
+            retime: false,
+            ..no_cap()
+        },
+    )
+    .unwrap();
+    let fast = dg.generate(&spec).unwrap();
+    assert_eq!(fast.frames, 43);
+    assert!(max_step(&fast.state, fast.frames) > fastest + 0.002);
+}
+
+#[test]
+fn the_camera_keeps_what_it_saw_and_hides_what_is_behind() {
+    let (_d, src) = imported("cap");
+    let mut cg = CloudGenerator::new(&src, CloudOptions::default()).unwrap();
+    // unmoved: every point of every frame stays (the squares face the camera)
+    let ep = cg
+        .generate(&CloudSpec {
+            source: 0,
+            index: 0,
+            shift: vec![[0.0; 2]; 2],
+        })
+        .unwrap();
+    let least = ep.visible.iter().min().copied().unwrap();
+    assert!(
+        least >= N * 98 / 100,
+        "unmoved frames keep what the camera saw: {least} of {N}"
+    );
+    // object 1 moved right behind object 2 (from the camera): hidden, rejected
+    let r = cg
+        .generate(&CloudSpec {
+            source: 0,
+            index: 1,
+            shift: vec![[-0.10, -0.31], [0.0, 0.0]],
+        })
+        .unwrap_err();
+    assert!(
+        matches!(r, CloudRejection::ObjectHidden { object: 1, .. }),
+        "{r:?}"
+    );
+    assert_eq!(r.name(), "object_hidden");
+    // out of the image: rejected
+    let r = cg
+        .generate(&CloudSpec {
+            source: 0,
+            index: 3,
+            shift: vec![[0.0, 1.5], [0.0, 0.0]],
+        })
+        .unwrap_err();
+    assert!(
+        matches!(r, CloudRejection::ObjectHidden { object: 1, .. }),
+        "{r:?}"
+    );
+    // onto object 2: the boxes overlap
+    let r = cg
+        .generate(&CloudSpec {
+            source: 0,
+            index: 4,
+            shift: vec![[0.0, -0.30], [0.0, 0.0]],
+        })
+        .unwrap_err();
+    assert!(
+        matches!(
+            r,
+            CloudRejection::ObjectsOverlap {
+                a: 1,
+                b: 2,
+                frame: 0
+            }
+        ),
+        "{r:?}"
+    );
+    // the same with the camera-aware processing off: written, hidden points kept
+    let mut raw = CloudGenerator::new(&src, no_cap()).unwrap();
+    let behind = CloudSpec {
+        source: 0,
+        index: 1,
+        shift: vec![[-0.10, -0.31], [0.0, 0.0]],
+    };
+    let kept = raw.generate(&behind).unwrap();
+    let v = measure_visibility(&src, &kept.points[..N * 6 * 5], N).unwrap();
+    assert!(
+        v.hidden > 0.9 * 64.0 / N as f64,
+        "DemoGen's behaviour keeps the hidden square (64 of {N} points): {v:?}"
+    );
+    // a spec that does not fit the source
+    let r = cg
+        .generate(&CloudSpec {
+            source: 2,
+            index: 5,
+            shift: vec![[0.0; 2]; 2],
+        })
+        .unwrap_err();
+    assert_eq!(r.name(), "bad_spec");
+}
+
+#[test]
+fn every_frame_has_n_points_from_what_stayed_visible() {
+    let (_d, src) = imported("resample");
+    let mut cg = CloudGenerator::new(&src, CloudOptions::default()).unwrap();
+    // object 1 partly behind object 2: fewer than N visible, filled with duplicates of visible points
+    let spec = CloudSpec {
+        source: 0,
+        index: 7,
+        shift: vec![[-0.10, -0.24], [0.0, 0.0]],
+    };
+    let ep = cg.generate(&spec).unwrap();
+    assert!(
+        ep.visible[0] < N - 16 && ep.visible[0] > N - 56,
+        "about half of object 1 hidden: {}",
+        ep.visible[0]
+    );
+    let f0 = row(&ep.points, 0, N * 6);
+    let mut distinct: Vec<[u32; 6]> = f0
+        .chunks(6)
+        .map(|p| std::array::from_fn(|i| p[i].to_bits()))
+        .collect();
+    distinct.sort_unstable();
+    distinct.dedup();
+    assert_eq!(
+        distinct.len(),
+        ep.visible[0],
+        "distinct points are exactly the visible ones"
+    );
+    assert!(
+        f0.chunks(6).all(|p| p[..3] != [0.0, 0.0, 0.0]),
+        "no zero padding"
+    );
+    assert_eq!(ep.points.len(), ep.frames * N * 6);
+}
+
+#[test]
+fn grids_span_the_ranges_end_to_end_and_random_draws_stay_inside() {
+    let (_d, src) = imported("grid");
+    // two fresh transforms (skill 1: object 1; skill 2: object 2 with 1 in hand)
+    let cg = CloudGenerator::new(
+        &src,
+        CloudOptions {
+            grid: Some(16),
+            ..CloudOptions::default()
+        },
+    )
+    .unwrap();
+    let specs = cg.specs();
+    assert_eq!(specs.len(), 32);
+    let firsts: std::collections::BTreeSet<[i64; 2]> = specs
+        .iter()
+        .map(|s| {
+            [
+                (s.shift[0][0] * 1000.0).round() as i64,
+                (s.shift[0][1] * 1000.0).round() as i64,
+            ]
+        })
+        .collect();
+    let seconds: std::collections::BTreeSet<[i64; 2]> = specs
+        .iter()
+        .map(|s| {
+            [
+                (s.shift[1][0] * 1000.0).round() as i64,
+                (s.shift[1][1] * 1000.0).round() as i64,
+            ]
+        })
+        .collect();
+    assert_eq!(
+        firsts.into_iter().collect::<Vec<_>>(),
+        vec![[-100, -50], [-100, 50], [100, -50], [100, 50]]
+    );
+    assert_eq!(
+        seconds.into_iter().collect::<Vec<_>>(),
+        vec![[-50, -50], [-50, 50], [50, -50], [50, 50]]
+    );
+    assert!(
+        CloudGenerator::new(
+            &src,
+            CloudOptions {
+                grid: Some(9),
+                ..CloudOptions::default()
+            }
+        )
+        .is_err(),
+        "9 is not s^4"
+    );
+    let r = CloudGenerator::new(
+        &src,
+        CloudOptions {
+            per_source: 50,
+            seed: 3,
+            ..CloudOptions::default()
+        },
+    )
+    .unwrap();
+    let specs = r.specs();
+    assert_eq!(specs.len(), 100);
+    for s in &specs {
+        assert!((-0.1..=0.1).contains(&s.shift[0][0]) && (-0.05..=0.05).contains(&s.shift[0][1]));
+        assert!((-0.05..=0.05).contains(&s.shift[1][0]) && (-0.05..=0.05).contains(&s.shift[1][1]));
+    }
+    assert_eq!(specs, r.specs(), "same seed, same draws");
+    let other = CloudGenerator::new(
+        &src,
+        CloudOptions {
+            per_source: 50,
+            seed: 4,
+            ..CloudOptions::default()
+        },
+    )
+    .unwrap();
+    assert_ne!(specs, other.specs());
+}
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_r2rgen"))
+}
+
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for sub in [
+        "data/point_cloud",
+        "data/state",
+        "data/action",
+        "meta/episode_ends",
+    ] {
+        let mut names: Vec<_> = std::fs::read_dir(dir.join(sub))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        names.sort();
+        for n in names {
+            out.push((
+                n.strip_prefix(dir).unwrap().display().to_string(),
+                std::fs::read(&n).unwrap(),
+            ));
+        }
+    }
+    out
+}
+
+#[test]
+fn the_commands_import_generate_and_measure_deterministically() {
+    let d = tmp("cli");
+    write_zarr(&d.join("src.zarr"));
+    std::fs::write(d.join("task.toml"), toml::to_string(&task()).unwrap()).unwrap();
+    let ok = |args: &[&str]| {
+        let o = bin().args(args).output().unwrap();
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        o
+    };
+    let p = |x: &str| d.join(x).display().to_string();
+    ok(&[
+        "import",
+        "demogen",
+        &p("src.zarr"),
+        "--task-boxes",
+        &p("task.toml"),
+        "--out",
+        &p("cloud"),
+    ]);
+    for out in ["a.zarr", "b.zarr"] {
+        ok(&[
+            "generate",
+            "--source",
+            &p("cloud"),
+            "--layouts",
+            "4",
+            "--seed",
+            "7",
+            "--out",
+            &p(out),
+        ]);
+    }
+    assert_eq!(
+        files(&d.join("a.zarr")),
+        files(&d.join("b.zarr")),
+        "one seed, one dataset"
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("a.zarr/report.json")).unwrap()).unwrap();
+    let rd = DatasetReader::open(&d.join("a.zarr")).unwrap();
+    assert_eq!(
+        report["written"].as_u64().unwrap() as usize,
+        rd.episode_ends.len()
+    );
+    let rejected: u64 = report["rejections"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(report["written"].as_u64().unwrap() + rejected, 8);
+    // --force replaces a dataset r2rgen wrote
+    ok(&[
+        "generate",
+        "--source",
+        &p("cloud"),
+        "--layouts",
+        "4",
+        "--seed",
+        "8",
+        "--out",
+        &p("a.zarr"),
+        "--force",
+    ]);
+    assert_ne!(files(&d.join("a.zarr")), files(&d.join("b.zarr")));
+    // the measure reads DemoGen's name for the state, too
+    std::fs::rename(d.join("b.zarr/data/state"), d.join("b.zarr/data/agent_pos")).unwrap();
+    let o = ok(&["eval", "clouds", &p("b.zarr"), "--source", &p("cloud")]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["out_of_view"].as_f64(), Some(0.0), "{v}");
+    assert!(v["frames"].as_u64().unwrap() > 0);
+    // user errors: exit 2, naming what is wrong
+    let fails = |args: &[&str], want: &str| {
+        let o = bin().args(args).output().unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {e}");
+        assert!(e.contains(want), "{args:?}: {e}");
+    };
+    fails(
+        &[
+            "import",
+            "demogen",
+            &p("missing.zarr"),
+            "--task-boxes",
+            "mug",
+            "--out",
+            &p("x"),
+        ],
+        "missing.zarr",
+    );
+    fails(
+        &[
+            "import",
+            "demogen",
+            &p("src.zarr"),
+            "--task-boxes",
+            "mug",
+            "--out",
+            &p("x"),
+        ],
+        "boxes for 3",
+    );
+    fails(
+        &[
+            "generate",
+            "--source",
+            &p("cloud"),
+            "--camera",
+            "exterior",
+            "--out",
+            &p("c.zarr"),
+        ],
+        "--camera does not apply",
+    );
+    fails(
+        &[
+            "generate",
+            "--source",
+            &p("cloud"),
+            "--grid",
+            "9",
+            "--out",
+            &p("c.zarr"),
+        ],
+        "--grid 9",
+    );
+    fails(
+        &[
+            "generate",
+            "--source",
+            &p("cloud"),
+            "--layouts",
+            "4",
+            "--seed",
+            "7",
+            "--out",
+            &p("b.zarr"),
+        ],
+        "b.zarr",
+    );
+    assert!(!d.join("x").exists() && !d.join("c.zarr").exists());
+}
+
+/// The four DemoGen datasets in `../shared/reference/demogen` (CI has
+/// them; a user's checkout does not, and then this says so and passes).
+#[test]
+fn demogen_real_datasets_import_and_generate() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/reference/demogen");
+    if !dir.is_dir() {
+        eprintln!(
+            "SKIPPED demogen_real_datasets_import_and_generate: {} is absent",
+            dir.display()
+        );
+        return;
+    }
+    let d = tmp("real");
+    for (name, grid) in [("egg", 9), ("sauce", 9), ("flower", 16), ("mug", 16)] {
+        let task = CloudTask::load(name).unwrap();
+        import_demogen(
+            &dir.join(format!("{name}.zarr")),
+            &task,
+            &d.join(name),
+            false,
+        )
+        .unwrap();
+        let src = CloudSource::read(&d.join(name)).unwrap();
+        // what the camera saw stays seen: the source through the same processing
+        let all: Vec<f32> = src.episodes.iter().flat_map(|e| e.points.clone()).collect();
+        let own = measure_visibility(&src, &all, src.points_per_frame).unwrap();
+        assert!(
+            own.hidden < 0.03,
+            "{name}: the source hides {:.3} of itself",
+            own.hidden
+        );
+        let mut cg = CloudGenerator::new(
+            &src,
+            CloudOptions {
+                grid: Some(grid),
+                ..CloudOptions::default()
+            },
+        )
+        .unwrap();
+        let (mut written, mut frames) = (0, 0);
+        for spec in cg.specs() {
+            let Ok(ep) = cg.generate(&spec) else { continue };
+            let s = &src.episodes[spec.source];
+            assert!(
+                max_step(&ep.state, ep.frames) <= max_step(&s.state, s.frames) + 1e-6,
+                "{name} demo {}",
+                spec.index
+            );
+            for g in 1..ep.frames {
+                for c in 0..6 {
+                    assert_eq!(
+                        row(&ep.action, g, D)[c],
+                        row(&ep.state, g, D)[c] - row(&ep.state, g - 1, D)[c]
+                    );
+                }
+            }
+            let v = measure_visibility(&src, &ep.points, src.points_per_frame).unwrap();
+            assert_eq!(v.out_of_view, 0.0, "{name} demo {}", spec.index);
+            assert!(v.hidden < 0.01, "{name} demo {}: {v:?}", spec.index);
+            written += 1;
+            frames += ep.frames;
+        }
+        eprintln!("{name}: {written} demos, {frames} frames");
+        assert!(
+            written * 10 >= cg.specs().len() * 8,
+            "{name}: {written} of {}",
+            cg.specs().len()
+        );
+    }
+}

@@ -769,8 +769,15 @@ fn the_commands_import_generate_and_measure_deterministically() {
         "--force",
     ]);
     assert_ne!(files(&d.join("a.zarr")), files(&d.join("b.zarr")));
-    // the measure reads DemoGen's name for the state, too
-    std::fs::rename(d.join("b.zarr/data/state"), d.join("b.zarr/data/agent_pos")).unwrap();
+    // the state is also there under DemoGen's name, byte for byte
+    for f in ["data/state/.zarray", "data/state/0.0"] {
+        assert_eq!(
+            std::fs::read(d.join("b.zarr").join(f)).unwrap(),
+            std::fs::read(d.join("b.zarr").join(f.replace("state", "agent_pos"))).unwrap()
+        );
+    }
+    // and the measure reads a dataset that has only agent_pos (DemoGen's output)
+    std::fs::remove_dir_all(d.join("b.zarr/data/state")).unwrap();
     let o = ok(&["eval", "clouds", &p("b.zarr"), "--source", &p("cloud")]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["out_of_view"].as_f64(), Some(0.0), "{v}");
@@ -845,6 +852,12 @@ fn the_commands_import_generate_and_measure_deterministically() {
         "b.zarr",
     );
     assert!(!d.join("x").exists() && !d.join("c.zarr").exists());
+    // CI keeps a copy for tools/check_zarr.py (Python zarr 2.x and 3.x)
+    if let Ok(keep) = std::env::var("R2RGEN_CLOUD_DATASET_OUT") {
+        let keep = PathBuf::from(keep);
+        let _ = std::fs::remove_dir_all(&keep);
+        std::fs::rename(d.join("a.zarr"), &keep).unwrap();
+    }
 }
 
 /// The four DemoGen datasets in `../shared/reference/demogen` (CI has

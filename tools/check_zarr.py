@@ -42,6 +42,10 @@ def main(path):
         c = meta["compressor"]
         if c["id"] != "blosc" or c["cname"] != cname or c["clevel"] != int(clevel) or c["shuffle"] != 1:
             fail(f"{name}: compressor {c}, expected blosc {cname} clevel {clevel} shuffle 1")
+    # cloud sources' outputs also carry the state as DemoGen's agent_pos
+    if "agent_pos" in root["data"]:
+        if not np.array_equal(root["data/agent_pos"][:], state[:]):
+            fail("data/agent_pos differs from data/state")
     for name, a in [("data/state", state), ("data/action", action)]:
         rows = a[:]
         if not np.all(np.isfinite(rows)):

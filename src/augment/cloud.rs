@@ -826,3 +826,72 @@ pub fn measure_visibility(
         distinct_per_frame: frac(total, frames),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(k: usize, step: f32, copies: usize) -> Vec<f32> {
+        let mut v = Vec::new();
+        for i in 0..k {
+            for j in 0..k {
+                for _ in 0..copies {
+                    v.extend_from_slice(&[i as f32 * step, j as f32 * step, 0.5, 0.0, 0.0, 0.0]);
+                }
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn point_spacing_is_the_median_nearest_neighbour_distance() {
+        let g = grid(10, 0.01, 1);
+        assert!((point_spacing(&g, 100) - 0.01).abs() < 1e-6);
+        let g = grid(10, 0.007, 1);
+        assert!((point_spacing(&g, 100) - 0.007).abs() < 1e-6);
+        // duplicates (resampled clouds) are not their own neighbours
+        let g = grid(10, 0.01, 2);
+        assert!((point_spacing(&g, 200) - 0.01).abs() < 1e-6);
+        // one point has no neighbour: the 1 cm default
+        assert_eq!(point_spacing(&grid(1, 0.01, 1), 1), 0.01);
+    }
+
+    #[test]
+    fn grid_sides_are_whole_roots_of_at_least_two() {
+        assert_eq!(grid_side(9, 1), Some(3));
+        assert_eq!(grid_side(100, 1), Some(10));
+        assert_eq!(grid_side(16, 1), Some(4));
+        assert_eq!(grid_side(16, 2), Some(2));
+        assert_eq!(grid_side(81, 2), Some(3));
+        assert_eq!(grid_side(9, 2), None);
+        assert_eq!(grid_side(10, 1), None);
+        assert_eq!(grid_side(1, 1), None);
+        assert_eq!(grid_side(0, 1), None);
+    }
+
+    #[test]
+    fn resampling_chooses_without_replacement_or_fills_with_visible_duplicates() {
+        let kept: Vec<u32> = (0..50).map(|i| i * 3).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let few = resample(&kept, 20, &mut rng);
+        assert_eq!(few.len(), 20);
+        assert!(
+            few.windows(2).all(|w| w[0] < w[1]),
+            "distinct, in input order"
+        );
+        assert!(few.iter().all(|i| kept.contains(i)));
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        assert_eq!(resample(&kept, 20, &mut rng), few, "one seed, one choice");
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let many = resample(&kept, 80, &mut rng);
+        assert_eq!(many.len(), 80);
+        assert_eq!(
+            &many[..50],
+            &kept[..],
+            "every visible point, then duplicates"
+        );
+        assert!(many[50..].iter().all(|i| kept.contains(i)));
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        assert_eq!(resample(&kept, 50, &mut rng), kept);
+    }
+}

@@ -76,6 +76,7 @@ struct CloudReport {
     cap: bool,
     retime: bool,
     seed: u64,
+    codec: String,
     candidates: usize,
     written: usize,
     frames: usize,
@@ -143,6 +144,8 @@ pub fn generate(args: &GenerateArgs, source: &std::path::Path) -> anyhow::Result
     let specs = cg.specs();
     let n = src.points_per_frame;
     let mut w = ZarrWriter::create_claimed(claim, n, CLOUD_STATE_DIMS, codec)?;
+    // DemoGen's own training code reads the state as agent_pos
+    w.alias_state("agent_pos");
     let bar = indicatif::ProgressBar::new(specs.len() as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} demos ({eta})")
@@ -201,6 +204,7 @@ pub fn generate(args: &GenerateArgs, source: &std::path::Path) -> anyhow::Result
         cap: opts.cap,
         retime: opts.retime,
         seed: args.seed,
+        codec: codec.to_string(),
         candidates: specs.len(),
         written: w.episodes(),
         frames,

@@ -435,6 +435,8 @@ pub struct ZarrWriter {
     /// Set when the dataset was renamed into place; until then dropping
     /// the writer removes the partial directory.
     finished: bool,
+    /// Further names of `data/state` (copies written at [`Self::finish`]).
+    state_aliases: Vec<String>,
     store: Arc<FilesystemStore>,
     codec: Codec,
     points: Stream,
@@ -505,6 +507,7 @@ impl ZarrWriter {
             out: out.into(),
             partial,
             finished: false,
+            state_aliases: Vec::new(),
             claim,
             episode_ends: Vec::new(),
         })
@@ -537,6 +540,13 @@ impl ZarrWriter {
         Ok(())
     }
 
+    /// Also writes `data/state` as `data/NAME` (a byte-for-byte copy, made
+    /// before the dataset moves into place): DemoGen's training code reads
+    /// the state as `agent_pos`, DP3 and iDP3 as `state`.
+    pub fn alias_state(&mut self, name: &str) {
+        self.state_aliases.push(name.to_string());
+    }
+
     /// Episodes so far.
     pub fn episodes(&self) -> usize {
         self.episode_ends.len()
@@ -562,6 +572,24 @@ impl ZarrWriter {
         self.points.finish()?;
         self.state.finish()?;
         self.action.finish()?;
+        for alias in &self.state_aliases {
+            let (from, to) = (
+                self.partial.join("data/state"),
+                self.partial.join("data").join(alias),
+            );
+            let copy = || -> std::io::Result<()> {
+                std::fs::create_dir_all(&to)?;
+                for entry in std::fs::read_dir(&from)? {
+                    let entry = entry?;
+                    std::fs::copy(entry.path(), to.join(entry.file_name()))?;
+                }
+                Ok(())
+            };
+            copy().map_err(|error| ZarrError::Io {
+                path: to.clone(),
+                error,
+            })?;
+        }
         let e = self.episode_ends.len().max(1) as u64;
         let meta = v2_meta(
             &[self.episode_ends.len() as u64],

@@ -459,7 +459,47 @@ fn groups_move_with_their_skill_and_the_arm_follows_the_correction() {
         "{} > {fastest}",
         max_step(&ep.state, ep.frames)
     );
-    // without re-timing (DemoGen's way) the frame count is the source's and steps get faster
+    // the correction of each motion frame (state minus its source frame's):
+    // on the line from the previous skill's shift to the next one's, never
+    // going back, from exactly the previous shift to exactly the next
+    let corr = |e: &r2rgen::augment::cloud::CloudEpisode, g: usize| {
+        let (a, b) = (row(&e.state, g, D), row(&s.state, e.source_frame[g], D));
+        [
+            f64::from(a[0]) - f64::from(b[0]),
+            f64::from(a[1]) - f64::from(b[1]),
+        ]
+    };
+    for (first, last, from, to) in [(0, 9, [0.0, 0.0], s1), (20, 29, s1, s2)] {
+        let frames: Vec<usize> = (0..ep.frames)
+            .filter(|g| (first..=last).contains(&ep.source_frame[*g]))
+            .collect();
+        let param = |c: [f64; 2]| {
+            let d = [to[0] - from[0], to[1] - from[1]];
+            let u =
+                ((c[0] - from[0]) * d[0] + (c[1] - from[1]) * d[1]) / (d[0] * d[0] + d[1] * d[1]);
+            let off = (c[0] - from[0] - u * d[0]).hypot(c[1] - from[1] - u * d[1]);
+            assert!(off < 1e-5, "frame {frames:?}: off the line by {off}");
+            u
+        };
+        let us: Vec<f64> = frames.iter().map(|g| param(corr(&ep, *g))).collect();
+        assert!(
+            us[0].abs() < 1e-5 && (us[us.len() - 1] - 1.0).abs() < 1e-5,
+            "motion {first}-{last}: {us:?}"
+        );
+        assert!(
+            us.windows(2).all(|w| w[1] >= w[0] - 1e-5),
+            "motion {first}-{last} goes back: {us:?}"
+        );
+        let src_frames: Vec<usize> = frames.iter().map(|g| ep.source_frame[*g]).collect();
+        assert!(
+            src_frames
+                .windows(2)
+                .all(|w| w[1] == w[0] || w[1] == w[0] + 1),
+            "{src_frames:?}"
+        );
+    }
+    // without re-timing (DemoGen's way) the frame count is the source's, the
+    // correction grows by equal steps over the motion's frames, and steps get faster
     let mut dg = CloudGenerator::new(
         &src,
         CloudOptions {
@@ -470,6 +510,23 @@ fn groups_move_with_their_skill_and_the_arm_follows_the_correction() {
     .unwrap();
     let fast = dg.generate(&spec).unwrap();
     assert_eq!(fast.frames, 43);
+    assert_eq!(fast.source_frame, (0..43).collect::<Vec<_>>());
+    for g in 0..43 {
+        let want = match g {
+            0..=9 => [s1[0] * g as f64 / 10.0, s1[1] * g as f64 / 10.0],
+            10..=19 => s1,
+            20..=29 => {
+                let u = (g - 20) as f64 / 10.0;
+                [s1[0] + (s2[0] - s1[0]) * u, s1[1] + (s2[1] - s1[1]) * u]
+            }
+            _ => s2,
+        };
+        let c = corr(&fast, g);
+        assert!(
+            (c[0] - want[0]).abs() < 1e-6 && (c[1] - want[1]).abs() < 1e-6,
+            "frame {g}: {c:?} != {want:?}"
+        );
+    }
     assert!(max_step(&fast.state, fast.frames) > fastest + 0.002);
 }
 
@@ -596,6 +653,8 @@ fn every_frame_has_n_points_from_what_stayed_visible() {
 #[test]
 fn grids_span_the_ranges_end_to_end_and_random_draws_stay_inside() {
     let (_d, src) = imported("grid");
+    let cg = CloudGenerator::new(&src, CloudOptions::default()).unwrap();
+    assert!(format!("{cg:?}").contains("synthetic"), "{cg:?}");
     // two fresh transforms (skill 1: object 1; skill 2: object 2 with 1 in hand)
     let cg = CloudGenerator::new(
         &src,

@@ -78,7 +78,8 @@ fn ee(t: usize, frames: usize) -> ([f32; 3], bool) {
         }
         20..=29 => (lerp(above1, above2, (t - 19) as f32 / 10.0), true),
         _ => {
-            let s = ((t - 29) as f32 / 5.0).min(1.0);
+            // the step into the place (4 cm) is faster than the motion's (3 cm)
+            let s = 0.8 + 0.2 * ((t - 30) as f32 / 4.0).min(1.0);
             (lerp(above2, at2, s), t < frames - 3)
         }
     }
@@ -473,6 +474,22 @@ fn groups_move_with_their_skill_and_the_arm_follows_the_correction() {
         let frames: Vec<usize> = (0..ep.frames)
             .filter(|g| (first..=last).contains(&ep.source_frame[*g]))
             .collect();
+        // K = ceil(|dX| / v) frames added, v the fastest source step of the
+        // motion and into the next skill (at least 5 mm)
+        let v = ((first.max(1))..=last + 1)
+            .map(|t| {
+                (0..3)
+                    .map(|c| f64::from(s.state[t * D + c] - s.state[(t - 1) * D + c]).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .fold(0.005, f64::max);
+        let k = ((to[0] - from[0]).hypot(to[1] - from[1]) / v).ceil() as usize;
+        assert_eq!(
+            frames.len(),
+            last - first + 1 + k,
+            "motion {first}-{last}: v {v}"
+        );
         let param = |c: [f64; 2]| {
             let d = [to[0] - from[0], to[1] - from[1]];
             let u =
@@ -527,7 +544,7 @@ fn groups_move_with_their_skill_and_the_arm_follows_the_correction() {
             "frame {g}: {c:?} != {want:?}"
         );
     }
-    assert!(max_step(&fast.state, fast.frames) > fastest + 0.002);
+    assert!(max_step(&fast.state, fast.frames) > fastest + 0.001);
 }
 
 #[test]

@@ -522,7 +522,9 @@ impl<'a> CloudGenerator<'a> {
             // re-timed: K correction steps of at most the motion's fastest
             // source step, spread evenly among its M source steps, so no
             // generated step is faster than the source's
-            let v = (seg.first.max(1)..=(seg.last + 1).min(ep.frames - 1))
+            // (a motion with a next skill ends before the episode does, so
+            // `seg.last + 1` is a frame)
+            let v = (seg.first.max(1)..=seg.last + 1)
                 .map(|t| {
                     (0..3)
                         .map(|c| f64::from(ep.state[t * d + c] - ep.state[(t - 1) * d + c]).powi(2))

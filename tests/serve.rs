@@ -752,8 +752,13 @@ fn the_python_eclipse_zenoh_client_docks() {
             String::from_utf8_lossy(&out.stderr),
             svc.log()
         );
-        let last: Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
-        assert_eq!(last["result"]["outcome"], "success");
+        // the result line (a status delivered on another thread may race it)
+        let result = stdout
+            .lines()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .find(|v| v.get("result").is_some())
+            .unwrap_or_else(|| panic!("no result line:\n{stdout}\nserve:\n{}", svc.log()));
+        assert_eq!(result["result"]["outcome"], "success", "{stdout}");
         assert!(stdout.lines().any(|l| l.contains("\"status\"")));
     }
 }

@@ -57,7 +57,11 @@ def main() -> int:
 
     with zenoh.open(conf) as session:
         def on_status(sample):
-            print(json.dumps({"status": json.loads(sample.payload.to_bytes())}), flush=True)
+            # status and result arrive on different subscribers' threads: a
+            # status published before the result can be delivered after it;
+            # the result stays the last line printed
+            if not done.is_set():
+                print(json.dumps({"status": json.loads(sample.payload.to_bytes())}), flush=True)
 
         def on_ack(sample):
             ack = json.loads(sample.payload.to_bytes())

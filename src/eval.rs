@@ -189,6 +189,8 @@ pub fn demo_fidelity(
     .map_err(|e| err(e.to_string()))?;
     let cam = pipe.camera;
     let mut processor = CameraAwareProcessor::new(pipe.intrinsics, pipe.processing.clone())?;
+    // the sensor side's dense cloud is scored too
+    processor.set_keep_dense(true);
     let k = pipe.intrinsics;
     let mut soup = TriangleSoup::default();
     let mut target = RenderTarget::new(k.width, k.height);

@@ -542,7 +542,13 @@ fn live_frames_keep_the_whole_image_with_expand_fill_and_the_rectangle_with_shri
         let mut proc_ = CameraAwareProcessor::new(k, cfg).unwrap();
         let mut out = PointCloud::new();
         proc_.process_depth(&depth, None, 0, &mut out).unwrap();
+        // deployment's processor keeps no dense cloud
+        assert!(proc_.last_kept_indices().is_empty());
+        proc_.set_keep_dense(true);
+        let mut dense = PointCloud::new();
+        proc_.process_depth(&depth, None, 0, &mut dense).unwrap();
         assert_eq!(out.len(), 4096);
+        assert_eq!(dense, out, "the dense cloud changes nothing");
         proc_.last_kept_indices().to_vec()
     };
     let inside = |i: &u32| rect.contains(i % k.width, i / k.width);

@@ -28,11 +28,23 @@ use r2rgen::source::cloud::{CloudObject, CloudSegment, CloudSource, CloudTask, i
 const N: usize = 64 + 256 + 128;
 const D: usize = 7;
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("r2rgen-cloud-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A scratch directory, removed when the test ends (passing or failing).
+struct Scratch(tempfile::TempDir);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        self.0.path()
+    }
+}
+
+fn tmp(name: &str) -> Scratch {
+    Scratch(
+        tempfile::Builder::new()
+            .prefix(&format!("r2rgen-cloud-{name}-"))
+            .tempdir()
+            .unwrap(),
+    )
 }
 
 /// A square of k x k points facing +x (the camera), centre `c`, side `a`.
@@ -198,7 +210,7 @@ fn write_zarr(dir: &Path) {
     w.finish(&[]).unwrap();
 }
 
-fn imported(name: &str) -> (PathBuf, CloudSource) {
+fn imported(name: &str) -> (Scratch, CloudSource) {
     let d = tmp(name);
     write_zarr(&d.join("src.zarr"));
     let task = task();

@@ -180,6 +180,7 @@ fn a_sim_depth_frame_gives_the_same_points_through_the_live_and_the_generation_p
         let mut cfg = profile.processing();
         cfg.zbuffer_radius_px = radius;
         let mut live = CameraAwareProcessor::new(k, cfg.clone()).unwrap();
+        live.set_keep_dense(true);
         let mut out_live = PointCloud::new();
         live.process_depth(&depth, Some(&frame.colour), 7, &mut out_live)
             .unwrap();
@@ -252,6 +253,7 @@ fn the_live_path_on_the_image_equals_the_cloud_path_bit_for_bit() {
             cfg.shrink = None;
         }
         let mut live = CameraAwareProcessor::new(k, cfg.clone()).unwrap();
+        live.set_keep_dense(true);
         let mut out_live = PointCloud::new();
         live.process_depth(&depth, Some(&frame.colour), 11, &mut out_live)
             .unwrap();
@@ -269,7 +271,7 @@ fn the_live_path_on_the_image_equals_the_cloud_path_bit_for_bit() {
             .collect();
         assert_eq!(valid.len(), cloud.len());
         cloud.rgb = Some(valid.iter().map(|i| frame.colour[*i]).collect());
-        let mut gen_p = CameraAwareProcessor::new(k, cfg).unwrap();
+        let mut gen_p = CameraAwareProcessor::new(k, cfg.clone()).unwrap();
         let mut out_gen = PointCloud::new();
         gen_p
             .process_points(&cloud, CapSteps::default(), 11, &mut out_gen)
@@ -297,6 +299,29 @@ fn the_live_path_on_the_image_equals_the_cloud_path_bit_for_bit() {
             .collect();
         assert_eq!(live.last_kept_indices(), &px[..]);
         assert!(px.iter().all(|p| (*p as usize) < w * k.height as usize));
+        // deployment's processor keeps no dense cloud, and gives the same
+        // bytes; so does one whose voxel box is too large for the fused
+        // pass's bitset (0.2 mm voxels), on the general voxel grid
+        let mut lean = CameraAwareProcessor::new(k, cfg.clone()).unwrap();
+        let mut out_lean = PointCloud::new();
+        lean.process_depth(&depth, Some(&frame.colour), 11, &mut out_lean)
+            .unwrap();
+        assert_eq!(out_lean, out_gen, "frame {f}: without the dense cloud");
+        assert_eq!(lean.last_voxels(), gen_p.last_voxels());
+        assert!(lean.last_kept_indices().is_empty());
+        assert!(lean.last_cropped().is_empty());
+        let mut fine = cfg.clone();
+        fine.voxel_m = 0.0002;
+        let mut live = CameraAwareProcessor::new(k, fine.clone()).unwrap();
+        let mut gen_p = CameraAwareProcessor::new(k, fine).unwrap();
+        let (mut a, mut g) = (PointCloud::new(), PointCloud::new());
+        live.process_depth(&depth, Some(&frame.colour), 11, &mut a)
+            .unwrap();
+        gen_p
+            .process_points(&cloud, CapSteps::default(), 11, &mut g)
+            .unwrap();
+        assert_eq!(live.last_voxels(), gen_p.last_voxels(), "frame {f}: 0.2 mm");
+        assert_eq!(a, g, "frame {f}: 0.2 mm");
     }
 }
 

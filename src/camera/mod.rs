@@ -6,6 +6,7 @@
 mod depth;
 mod expand;
 mod intrinsics;
+mod live;
 mod mount;
 mod process;
 mod profile;

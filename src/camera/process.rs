@@ -28,6 +28,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::live::{LiveBand, Sweep, VoxelBox};
 use super::static_env::{Geometry, MAX_KEY_CELL, PrefixView, StaticEnv};
 use super::{CameraError, DepthImage, DepthUnprojector, PinholeIntrinsics};
 use crate::geom::{PointCloud, Rgb, VoxelDownsampler, uniform_sample_exact};
@@ -276,8 +277,14 @@ pub struct CameraAwareProcessor {
     voxel: VoxelDownsampler,
     scratch: Vec<usize>,
     timings: CapTimings,
-    /// Live path: the second half of the rows.
-    band: Band,
+    /// Live path: the two bands of rows of the fused pass.
+    live: [LiveBand; 2],
+    /// Live path: the first pixel of every voxel, row-major.
+    live_keep: Vec<u32>,
+    /// Live path: whether the dense cloud is materialised.
+    keep_dense: bool,
+    /// Live path: whether the last frame's voxels came from the fused pass.
+    last_fused: bool,
     /// The static prefix the caller declared for the next calls.
     prefix: Option<StaticPrefix>,
     /// Sample spacing of the input points (metres), if declared.
@@ -322,61 +329,6 @@ struct PrefixCache {
     /// wrist camera's, never pays for it).
     env: StaticEnv,
     env_ready: bool,
-}
-
-/// The second half of a live frame's rows, gathered on its own thread.
-#[derive(Debug, Default)]
-struct Band {
-    cloud: PointCloud,
-    index: Vec<u32>,
-}
-
-impl Band {
-    fn clear(&mut self) {
-        self.cloud.clear();
-        self.index.clear();
-    }
-}
-
-/// What the live gather reads.
-struct Rows<'a> {
-    zmin: &'a [f32],
-    zpatch: &'a [f32],
-    ray_x: &'a [f32],
-    ray_y: &'a [f32],
-    colour: Option<&'a [Rgb]>,
-    w: usize,
-    g: Window,
-}
-
-impl Rows<'_> {
-    /// Back-projects the pixels of `rows` that pass the tests, row-major.
-    fn gather(
-        &self,
-        rows: std::ops::Range<usize>,
-        xyz: &mut Vec<glam::Vec3>,
-        idx: &mut Vec<u32>,
-        rgb: &mut Vec<Rgb>,
-    ) {
-        let (g, w) = (self.g, self.w);
-        let grey = [128u8; 3];
-        for v in rows {
-            let ry = self.ray_y[v];
-            let row = v * w;
-            let zr = &self.zmin[row + g.u0..row + g.u1];
-            let zp = &self.zpatch[row + g.u0..row + g.u1];
-            for (j, ((&z, &zmin), rx)) in zr.iter().zip(zp).zip(&self.ray_x[g.u0..g.u1]).enumerate()
-            {
-                // the same tests, in the same order of points, as process_points
-                if z >= g.near && z <= g.far && z <= zmin + g.margin {
-                    let i = row + g.u0 + j;
-                    xyz.push(glam::Vec3::new(rx * z, ry * z, z));
-                    idx.push(i as u32);
-                    rgb.push(self.colour.and_then(|c| c.get(i)).copied().unwrap_or(grey));
-                }
-            }
-        }
-    }
 }
 
 /// The image window and depth tests of a live frame.
@@ -426,7 +378,10 @@ impl CameraAwareProcessor {
             voxel: VoxelDownsampler::new(),
             scratch: Vec::new(),
             timings: CapTimings::default(),
-            band: Band::default(),
+            live: Default::default(),
+            live_keep: Vec::new(),
+            keep_dense: false,
+            last_fused: false,
             prefix: None,
             spacing: None,
             prefix_spacing: None,
@@ -527,8 +482,10 @@ impl CameraAwareProcessor {
     /// pixel) but works on the image: a back-projected pixel projects onto
     /// itself, so the z-buffer image is the depth image, and only pixels
     /// inside the shrink rectangle, the near/far range and the z-buffer
-    /// test are back-projected at all. [`Self::last_kept_indices`] then
-    /// holds pixel indices.
+    /// test are back-projected at all, and only the first pixel of each
+    /// voxel ([`Self::last_voxels`]) unless [`Self::set_keep_dense`] asks
+    /// for the dense cloud ([`Self::last_kept_indices`] then holds pixel
+    /// indices).
     pub fn process_depth(
         &mut self,
         depth: &DepthImage,
@@ -597,9 +554,50 @@ impl CameraAwareProcessor {
         };
         self.cropped.clear();
         self.cropped_index.clear();
-        self.gather_dense(colour, window);
+        let fused = self.sweep(window);
+        self.last_fused = fused;
         let t1 = std::time::Instant::now();
-        self.voxel_grid()?;
+        let grey = [128u8; 3];
+        let (ray_x, ray_y) = self.unprojector.rays();
+        let zmin = &self.zmin;
+        // pixels' points as the general path back-projects them; `pixels`
+        // ascend (row-major), so the row is found by walking, not dividing
+        let gather = |pixels: &[u32], cloud: &mut PointCloud| {
+            cloud.clear();
+            let (mut v, mut start) = (0usize, 0usize);
+            cloud.xyz.extend(pixels.iter().map(|&i| {
+                let i = i as usize;
+                if i < start {
+                    (v, start) = (i / w, i / w * w);
+                }
+                while i >= start + w {
+                    (v, start) = (v + 1, start + w);
+                }
+                let z = zmin[i];
+                glam::Vec3::new(ray_x[i - start] * z, ray_y[v] * z, z)
+            }));
+            let rgb = cloud.rgb.get_or_insert_with(Vec::new);
+            match colour {
+                Some(c) => rgb.extend(
+                    pixels
+                        .iter()
+                        .map(|&i| c.get(i as usize).copied().unwrap_or(grey)),
+                ),
+                None => rgb.resize(pixels.len(), grey),
+            }
+        };
+        if self.keep_dense || !fused {
+            gather(&self.cropped_index, &mut self.cropped);
+        }
+        if fused {
+            gather(&self.live_keep, &mut self.voxels);
+        } else {
+            self.voxel_grid()?;
+        }
+        if !self.keep_dense {
+            self.cropped.clear();
+            self.cropped_index.clear();
+        }
         self.sample(seed, out);
         self.timings = CapTimings {
             cap_s: (t1 - t0).as_secs_f64(),
@@ -608,39 +606,78 @@ impl CameraAwareProcessor {
         Ok(())
     }
 
-    /// Live path: every pixel passing the tests, back-projected, into
-    /// `self.cropped` (row-major, pixel indices in `cropped_index`); the two
-    /// halves of the rows on two threads, then joined in order.
-    fn gather_dense(&mut self, colour: Option<&[Rgb]>, g: Window) {
+    /// Whether [`Self::process_depth`] also materialises the dense cloud
+    /// ([`Self::last_cropped`]: every pixel that passed, back-projected,
+    /// and [`Self::last_kept_indices`]: their pixel indices). Off by
+    /// default: deployment reads only the output points (and
+    /// [`Self::last_voxels`]), so the live path stores neither and both
+    /// are empty after it. Generation ([`Self::process_points`]) always
+    /// materialises them.
+    pub fn set_keep_dense(&mut self, keep: bool) {
+        self.keep_dense = keep;
+    }
+
+    /// Live path: the fused pass (`live.rs`) over the two halves of the
+    /// window's rows on two threads. Fills `cropped_index` and, when it
+    /// returns `true`, `live_keep` (the voxel grid's pixels); `false`: the
+    /// voxel grid is the general one's to do (a window too large for the
+    /// bitset, or a point outside the camera's box).
+    fn sweep(&mut self, g: Window) -> bool {
         let w = self.intrinsics.width as usize;
+        let inv = 1.0 / self.config.voxel_m;
         let (ray_x, ray_y) = self.unprojector.rays();
-        let rows = Rows {
+        let vbox = VoxelBox::new(&ray_x[g.u0..g.u1], &ray_y[g.v0..g.v1], g.near, g.far, inv);
+        // the general path's pixels: every one that passes, row-major
+        let plain = |out: &mut Vec<u32>, zmin: &[f32], zpatch: &[f32]| {
+            out.clear();
+            for v in g.v0..g.v1 {
+                for u in g.u0..g.u1 {
+                    let i = v * w + u;
+                    let z = zmin[i];
+                    if z >= g.near && z <= g.far && z <= zpatch[i] + g.margin {
+                        out.push(i as u32);
+                    }
+                }
+            }
+        };
+        let Some(vbox) = vbox else {
+            plain(&mut self.cropped_index, &self.zmin, &self.zpatch);
+            return false;
+        };
+        let sweep = Sweep {
             zmin: &self.zmin,
             zpatch: &self.zpatch,
             ray_x,
             ray_y,
-            colour,
             w,
-            g,
+            u0: g.u0,
+            u1: g.u1,
+            near: g.near,
+            far: g.far,
+            margin: g.margin,
+            inv,
+            vbox,
+            dense: self.keep_dense,
         };
-        let mid = g.v0 + (g.v1.saturating_sub(g.v0)) / 2;
-        let mut second = std::mem::take(&mut self.band);
-        let rgb = self.cropped.rgb.get_or_insert_with(Vec::new);
-        let (first_xyz, first_idx) = (&mut self.cropped.xyz, &mut self.cropped_index);
-        rayon::join(
-            || rows.gather(g.v0..mid, first_xyz, first_idx, rgb),
-            || {
-                second.clear();
-                let c = second.cloud.rgb.get_or_insert_with(Vec::new);
-                rows.gather(mid..g.v1, &mut second.cloud.xyz, &mut second.index, c)
-            },
-        );
-        self.cropped.xyz.extend_from_slice(&second.cloud.xyz);
-        self.cropped_index.extend_from_slice(&second.index);
-        if let (Some(dst), Some(src)) = (self.cropped.rgb.as_mut(), second.cloud.rgb.as_ref()) {
-            dst.extend_from_slice(src);
+        let mid = g.v0 + (g.v1 - g.v0) / 2;
+        let [a, b] = &mut self.live;
+        rayon::join(|| sweep.run(g.v0..mid, a), || sweep.run(mid..g.v1, b));
+        let fused = !(a.escaped() || b.escaped());
+        self.live_keep.clear();
+        if fused {
+            if self.keep_dense {
+                self.cropped_index.extend_from_slice(a.dense());
+                self.cropped_index.extend_from_slice(b.dense());
+            }
+            self.live_keep.extend_from_slice(a.keep());
+            a.later_firsts(b, &mut self.live_keep);
+        } else {
+            // the bands dropped the pixels outside the box
+            plain(&mut self.cropped_index, &self.zmin, &self.zpatch);
         }
-        self.band = second;
+        a.clear();
+        b.clear();
+        fused
     }
 
     /// The generation path: `points` (optical frame of the deployment
@@ -893,7 +930,9 @@ impl CameraAwareProcessor {
     }
 
     /// Input indices (ascending) of the points that survived the CAP steps
-    /// and the near/far crop in the last call, before downsampling.
+    /// and the near/far crop in the last call, before downsampling (pixel
+    /// indices after [`Self::process_depth`], empty there unless
+    /// [`Self::set_keep_dense`]).
     pub fn last_kept_indices(&self) -> &[u32] {
         &self.cropped_index
     }
@@ -1097,6 +1136,101 @@ pub fn xyzrgb_rows(cloud: &PointCloud, out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A 640×576 frame in millimetres: holes, depths nearer than near and
+    /// beyond far, steps, a slanted wall and a fine random texture.
+    fn awkward_depth(k: &PinholeIntrinsics, seed: u64) -> DepthImage {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let (w, h) = (k.width as usize, k.height as usize);
+        let data = (0..w * h)
+            .map(|i| {
+                let (u, v) = (i % w, i / w);
+                if rng.random_range(0..13) == 0 {
+                    return 0;
+                }
+                let base = match (u / 80 + v / 96) % 5 {
+                    0 => 300 + (u as u32 % 150),   // nearer than 0.5 m
+                    1 => 2_000 + (v as u32 % 700), // mostly beyond 2 m
+                    2 => 600 + 2 * u as u32,       // a slanted wall
+                    _ => 900 + 300 * ((u / 40) as u32 % 3),
+                };
+                (base + rng.random_range(0..6)) as u16
+            })
+            .collect();
+        DepthImage::Millimetres {
+            width: k.width,
+            height: k.height,
+            data,
+        }
+    }
+
+    #[test]
+    fn the_fused_live_pass_is_taken_on_awkward_frames_and_equals_the_cloud_path() {
+        // one processor per camera and setting over several frames: what a
+        // frame leaves behind must not change the next
+        for (name, keep) in [
+            ("femto_bolt_nfov", false),
+            ("femto_bolt_nfov", true),
+            ("femto_bolt_wfov_binned", false),
+        ] {
+            let p = crate::camera::builtin_profile(name).unwrap();
+            let k = p.intrinsics;
+            let mut live = CameraAwareProcessor::new(k, p.processing()).unwrap();
+            live.set_keep_dense(keep);
+            for seed in 1..4u64 {
+                let depth = awkward_depth(&k, seed);
+                let DepthImage::Millimetres { data, .. } = &depth else {
+                    unreachable!()
+                };
+                let colour: Vec<Rgb> = (0..data.len())
+                    .map(|i| [(i % 251) as u8, (i % 241) as u8, (i / 640 % 239) as u8])
+                    .collect();
+                let mut out = PointCloud::new();
+                live.process_depth(&depth, Some(&colour), seed, &mut out)
+                    .unwrap();
+                assert!(live.last_fused, "{name} seed {seed}: the general path ran");
+                // the same frame as a back-projected cloud, through the cloud path
+                let range = super::super::DepthRange {
+                    min_m: f32::MIN_POSITIVE,
+                    max_m: f32::MAX,
+                };
+                let mut cloud = PointCloud::new();
+                DepthUnprojector::new(k, range)
+                    .unproject(&depth, &mut cloud)
+                    .unwrap();
+                let valid: Vec<usize> = (0..data.len()).filter(|i| data[*i] > 0).collect();
+                cloud.rgb = Some(valid.iter().map(|i| colour[*i]).collect());
+                let mut gen_p = CameraAwareProcessor::new(k, p.processing()).unwrap();
+                let mut want = PointCloud::new();
+                gen_p
+                    .process_points(&cloud, CapSteps::default(), seed, &mut want)
+                    .unwrap();
+                assert!(
+                    gen_p.last_voxels().len() > 5_000,
+                    "{name}: {}",
+                    gen_p.last_voxels().len()
+                );
+                assert_eq!(
+                    live.last_voxels(),
+                    gen_p.last_voxels(),
+                    "{name} seed {seed}"
+                );
+                assert_eq!(out, want, "{name} seed {seed}");
+                if keep {
+                    assert_eq!(live.last_cropped(), gen_p.last_cropped(), "{name}");
+                    let px: Vec<u32> = gen_p
+                        .last_kept_indices()
+                        .iter()
+                        .map(|j| valid[*j as usize] as u32)
+                        .collect();
+                    assert_eq!(live.last_kept_indices(), &px[..], "{name}");
+                } else {
+                    assert!(live.last_cropped().is_empty() && live.last_kept_indices().is_empty());
+                }
+            }
+        }
+    }
 
     /// The branchy per-point projection the vectorised one replaced.
     fn reference(k: &PinholeIntrinsics, p: &glam::Vec3) -> u32 {

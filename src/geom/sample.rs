@@ -236,9 +236,29 @@ pub(crate) fn voxel_cell(p: Vec3, inv: f32) -> (i32, i32, i32) {
 /// `floor(x)` as `i32` (saturating), without the libm call that `f32::floor`
 /// becomes on baseline x86-64.
 #[inline(always)]
-fn floor_i32(x: f32) -> i32 {
+pub(crate) fn floor_i32(x: f32) -> i32 {
     let t = x as i32;
-    t - ((x < t as f32) as i32)
+    // wrapping: -inf and x below -2^31 give i32::MAX (as release builds
+    // always did) instead of a debug build's overflow panic; callers drop
+    // non-finite points and check cells against their box
+    t.wrapping_sub((x < t as f32) as i32)
+}
+
+/// Largest |x| for which [`floor_i32_fast`] equals [`floor_i32`].
+pub(crate) const FAST_FLOOR_LIMIT: f32 = (1u32 << 30) as f32;
+
+/// `floor(x)` as [`floor_i32`] gives it for |x| <= 2^30 (and NaN as
+/// -2^30, a larger |x| as ±2^30), without the saturating cast's NaN and
+/// range checks, so that a loop of them vectorises.
+#[inline(always)]
+pub(crate) fn floor_i32_fast(x: f32) -> i32 {
+    // not clamp: it keeps a NaN, and the cast below needs a number
+    #[allow(clippy::manual_clamp)]
+    let c = x.max(-FAST_FLOOR_LIMIT).min(FAST_FLOOR_LIMIT);
+    // SAFETY: `c` is finite (max returns the other operand for a NaN) and
+    // within ±2^30, so its truncation fits an i32
+    let t: i32 = unsafe { c.to_int_unchecked() };
+    t - (c < t as f32) as i32
 }
 
 /// Samples exactly `n` points from `input` into `out`, iDP3's rule: with at
@@ -317,4 +337,55 @@ pub fn farthest_point_indices(
         cur = best.0;
     }
     Ok(chosen)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_fast_floor_is_the_floor_within_its_limit_and_a_number_beyond() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        use rand::SeedableRng;
+        let mut xs: Vec<f32> = (0..20_000)
+            .map(|i| {
+                let m = [1.0f32, 300.0, 1e5, 1e9][i % 4];
+                rng.random_range(-m..m)
+            })
+            .collect();
+        // integers, their neighbours, and both limits
+        for v in [
+            0.0f32,
+            1.0,
+            -1.0,
+            2.5,
+            -2.5,
+            1e-30,
+            -1e-30,
+            FAST_FLOOR_LIMIT,
+            -FAST_FLOOR_LIMIT,
+        ] {
+            xs.extend([
+                v,
+                f32::from_bits(v.to_bits() + 1),
+                f32::from_bits(v.to_bits().wrapping_sub(1)),
+            ]);
+        }
+        for &x in xs.iter().filter(|x| x.abs() <= FAST_FLOOR_LIMIT) {
+            assert_eq!(floor_i32_fast(x), floor_i32(x), "{x}");
+            assert_eq!(floor_i32(x) as f64, (x as f64).floor(), "{x}");
+        }
+        let limit = FAST_FLOOR_LIMIT as i32;
+        for (x, want) in [
+            (f32::NAN, -limit),
+            (f32::INFINITY, limit),
+            (f32::NEG_INFINITY, -limit),
+            (3e9, limit),
+            (-3e9, -limit),
+        ] {
+            assert_eq!(floor_i32_fast(x), want, "{x}");
+        }
+        // the general floor wraps instead of panicking on -inf
+        assert_eq!(floor_i32(f32::NEG_INFINITY), i32::MAX);
+    }
 }

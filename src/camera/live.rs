@@ -150,9 +150,15 @@ impl Sweep<'_> {
     fn run_into<const DENSE: bool>(&self, rows: std::ops::Range<usize>, band: &mut LiveBand) {
         let (w, u0, u1) = (self.w, self.u0, self.u1);
         let pixels = rows.len() * (u1 - u0);
-        for v in [&mut band.dense, &mut band.keep, &mut band.code] {
-            if v.len() < pixels {
-                v.resize(pixels, 0);
+        // the dense list only when it is recorded (a lean band never writes it)
+        let dense_len = if DENSE { pixels } else { 0 };
+        for (v, n) in [
+            (&mut band.dense, dense_len),
+            (&mut band.keep, pixels),
+            (&mut band.code, pixels),
+        ] {
+            if v.len() < n {
+                v.resize(n, 0);
             }
         }
         if band.bits.len() < self.vbox.words {

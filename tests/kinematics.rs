@@ -210,11 +210,14 @@ fn ur5e_unreachable_pose_is_an_error_with_target_and_residual() {
         other => panic!("expected Unreachable, got {other:?}"),
     }
     assert!(ik.solve_all(&far, &[0.0; 6]).is_empty());
-    // inside the wrist's dead zone (closer to the base axis than d4 allows)
-    assert!(
-        ik.solve(&Isometry3::translation(0.0, 0.0, 0.3), &[0.0; 6])
-            .is_err()
-    );
+    // inside the wrist's dead zone (closer to the base axis than d4 allows):
+    // on the axis, and 5 cm off it (the wrist centre, d6 below a flange
+    // facing up, then lies 0.05 m from the axis, inside d4 = 0.1333 m)
+    for x in [0.0, 0.05, -0.08] {
+        let inside = Isometry3::translation(x, 0.02, 0.3);
+        assert!(ik.solve(&inside, &[0.0; 6]).is_err(), "x = {x}");
+        assert!(ik.solve_all(&inside, &[0.0; 6]).is_empty(), "x = {x}");
+    }
 }
 
 #[test]
@@ -362,4 +365,165 @@ fn geometric_jacobian_matches_finite_differences() {
             }
         }
     }
+}
+
+/// The PiPER's damped-least-squares solver on fewer poses than
+/// `piper_dls_ik_round_trip_with_success_rate` (fast enough for a mutation
+/// run at opt-level 0): seeded next to the generating configuration it
+/// converges to that configuration (the seeded attempt comes first and
+/// moves downhill); seeded from home it solves almost every reachable pose
+/// within its tolerance and the limits; far away it reports a finite best
+/// residual; a short seed is refused; the same call gives the same answer.
+#[test]
+fn dls_ik_converges_next_to_its_seed_and_reports_what_it_could_not_reach() {
+    let rig = builtin_rig("piper").unwrap();
+    let arm = &rig.arms[0];
+    let chain = &arm.chain;
+    let params = r2rgen::robot::DlsParams::default();
+    let ik = r2rgen::robot::DlsIk::new(chain.clone(), params);
+    let no_restart = r2rgen::robot::DlsIk::new(
+        chain.clone(),
+        r2rgen::robot::DlsParams {
+            restarts: 0,
+            ..params
+        },
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let mut from_home = 0usize;
+    let n = 60;
+    for k in 0..n {
+        // well inside the limits, so a perturbed seed stays a valid one
+        let q: Vec<f64> = chain
+            .joints
+            .iter()
+            .map(|j| {
+                let m = 0.1 * (j.upper - j.lower);
+                rng.random_range(j.lower + m..=j.upper - m)
+            })
+            .collect();
+        let target = chain.fk(&q).unwrap();
+        let seed: Vec<f64> = q
+            .iter()
+            .map(|v| v + rng.random_range(-0.05..0.05))
+            .collect();
+        // next to the answer the seeded attempt alone converges: no restart
+        let s = no_restart.solve(&target, &seed).unwrap();
+        chain.check_limits(&s, 1e-12).unwrap();
+        let (dt, dr) = pose_error(&chain.fk(&s).unwrap(), &target);
+        assert!(
+            dt <= params.tol_m * 1.0001 && dr <= params.tol_rad * 1.0001,
+            "pose {k}: residual {dt:e} m / {dr:e} rad"
+        );
+        let d = s
+            .iter()
+            .zip(&q)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            d < 1e-3,
+            "pose {k}: converged {d} rad away from the configuration next to the seed"
+        );
+        if let Ok(h) = ik.solve(&target, &arm.home) {
+            chain.check_limits(&h, 1e-12).unwrap();
+            let (dt, dr) = pose_error(&chain.fk(&h).unwrap(), &target);
+            assert!(dt <= params.tol_m * 1.0001 && dr <= params.tol_rad * 1.0001);
+            from_home += 1;
+        }
+    }
+    assert!(
+        from_home >= n - 1,
+        "{from_home} of {n} poses solved from home"
+    );
+    // out of reach: the error carries the target and the best attempt's finite residual
+    let far = Isometry3::translation(0.9, 0.0, 0.2);
+    let from_home_m =
+        (far.translation.vector - chain.fk(&arm.home).unwrap().translation.vector).norm();
+    match ik.solve(&far, &arm.home) {
+        Err(IkError::Unreachable {
+            target,
+            residual_m,
+            residual_rad,
+            ..
+        }) => {
+            assert_eq!(target, far);
+            assert!(residual_m.is_finite() && residual_rad.is_finite());
+            // the best attempt got nearer than the home pose it started from
+            // (0.38 m against 0.56 when written), but not into reach
+            assert!(
+                residual_m > 0.1 && residual_m < 0.9 * from_home_m,
+                "residual {residual_m}"
+            );
+        }
+        other => panic!("expected Unreachable, got {other:?}"),
+    }
+    assert!(matches!(
+        ik.solve(&far, &arm.home[..5]),
+        Err(IkError::SeedLength {
+            expected: 6,
+            got: 5
+        })
+    ));
+    let t = chain.fk(&arm.home).unwrap() * Isometry3::translation(0.03, -0.02, 0.01);
+    assert_eq!(
+        ik.solve(&t, &arm.home).unwrap(),
+        ik.solve(&t, &arm.home).unwrap()
+    );
+}
+
+/// `UrDhParams::UR5E` is Universal Robots' published UR5e table, the
+/// built-in rig uses it, and its FK is the independent DH chain above.
+#[test]
+fn the_ur5e_dh_constant_is_the_published_table() {
+    let p = r2rgen::robot::UrDhParams::UR5E;
+    assert_eq!(
+        [p.d1, p.a2, p.a3, p.d4, p.d5, p.d6],
+        [0.1625, -0.425, -0.3922, 0.1333, 0.0997, 0.0996]
+    );
+    let rig = builtin_rig("ur5e").unwrap();
+    let r2rgen::robot::IkConfig::UrAnalytic { dh, .. } = &rig.arms[0].ik else {
+        panic!("ur5e must be analytic")
+    };
+    assert_eq!(*dh, p);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for _ in 0..200 {
+        let q: [f64; 6] = std::array::from_fn(|_| rng.random_range(-PI..PI));
+        let (dt, dr) = pose_error(&p.fk(&q), &ur5e_standard_dh(&q));
+        assert!(dt < 1e-12 && dr < 1e-12, "{dt:e} m / {dr:e} rad at {q:?}");
+    }
+}
+
+/// Each joint of each closed-form solution is, of its values 2π apart
+/// within the limits (the UR5e's span ±2π), the one nearest the seed; seeds
+/// near ±π put another value within reach on the other side.
+#[test]
+fn ur5e_solutions_take_the_turn_nearest_the_seed() {
+    let (ik, chain) = ur5e_solver();
+    let (lower, upper) = chain.limits();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut shifted = 0usize;
+    for n in 0..2000 {
+        let q = random_q(&mut rng, &chain);
+        let target = chain.fk(&q).unwrap();
+        let seed: [f64; 6] = std::array::from_fn(|_| {
+            let s = if rng.random_bool(0.5) { PI } else { -PI };
+            s + rng.random_range(-0.4..0.4)
+        });
+        for s in ik.solve_all(&target, &seed) {
+            for i in 0..6 {
+                for k in [-2.0, -1.0, 1.0, 2.0] {
+                    let v = s[i] + k * 2.0 * PI;
+                    if v >= lower[i] && v <= upper[i] {
+                        shifted += 1;
+                        assert!(
+                            (v - seed[i]).abs() >= (s[i] - seed[i]).abs() - 1e-9,
+                            "pose {n} joint {i}: {} taken, {v} is nearer the seed {}",
+                            s[i],
+                            seed[i]
+                        );
+                    }
+                }
+            }
+        }
+    }
+    assert!(shifted > 1000, "{shifted} alternatives within the limits");
 }

@@ -399,6 +399,21 @@ fn rig_file_errors_name_the_file_and_field() {
         (a.near_m, a.far_m, a.voxel_m),
         (b.near_m, b.far_m, b.voxel_m)
     );
+    // the same arm with the numerical solver and its parameters loads
+    let start = good.find("kind = \"ur_analytic\"").unwrap();
+    let end = good[start..].find("\n[").unwrap() + start + 1;
+    let dls = format!(
+        "{}kind = \"dls\"\nparams = {{ damping = 0.05, restarts = 3 }}\n{}",
+        &good[..start],
+        &good[end..]
+    );
+    std::fs::write(&path, &dls).unwrap();
+    let d = Rig::load(&path, &[]).unwrap();
+    let r2rgen::robot::IkConfig::Dls(p) = d.arms[0].ik else {
+        panic!("the arm's solver is {:?}", d.arms[0].ik)
+    };
+    assert_eq!((p.damping, p.restarts), (0.05, 3));
+    assert_eq!(p.max_iters, r2rgen::robot::DlsParams::default().max_iters);
     std::fs::write(&path, &good).unwrap();
     for (bad, needle) in [
         (
@@ -429,8 +444,26 @@ fn rig_file_errors_name_the_file_and_field() {
             ),
             "home",
         ),
-    ] {
-        std::fs::write(&path, bad).unwrap();
+    ]
+    .into_iter()
+    .chain(
+        // the numerical solver's parameters: a zero damping would never recover
+        // from a failed factorisation, a zero tolerance never converge
+        [
+            ("damping = 0.0", "ik.params.damping"),
+            ("tol_m = -1e-7", "ik.params.tol_m"),
+            ("tol_rad = nan", "ik.params.tol_rad"),
+            ("max_step = 0.0", "ik.params.max_step"),
+            ("max_iters = 0", "ik.params.max_iters"),
+        ]
+        .map(|(param, needle)| {
+            let dls = format!("kind = \"dls\"\nparams = {{ {param} }}\n");
+            let start = good.find("kind = \"ur_analytic\"").unwrap();
+            let end = good[start..].find("\n[").unwrap() + start + 1;
+            (format!("{}{dls}{}", &good[..start], &good[end..]), needle)
+        }),
+    ) {
+        std::fs::write(&path, &bad).unwrap();
         let e = Rig::load(&path, &[]).unwrap_err().to_string();
         assert!(
             e.contains("rig.toml") && e.contains(needle),

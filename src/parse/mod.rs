@@ -667,26 +667,24 @@ fn template_colour(
     cam_from_obj: &[Isometry3<f64>],
     frames: &[crate::source::Frame],
 ) -> Option<Rgb> {
-    let (w, h) = (k.width as usize, k.height as usize);
+    let w = k.width as usize;
     for (pose, frame) in cam_from_obj.iter().zip(frames) {
         let m = crate::geom::affine_f32(pose);
         let mut sum = [0u64; 3];
         let mut n = 0u64;
         for p in &template.xyz {
-            let c = m.transform_point3(*p);
-            if c.z <= 0.05 {
-                continue;
-            }
-            let (u, v) = pixel(k, c);
-            if u >= w || v >= h {
-                continue;
-            }
-            let (Some(&d), Some(rgb)) =
-                (frame.depth_mm.get(v * w + u), frame.colour.get(v * w + u))
+            // a point 5 cm or more in front of the lens, on the image
+            let Some((u, v, z)) = k
+                .project_to_pixel(m.transform_point3(*p))
+                .filter(|q| q.2 > 0.05)
             else {
                 continue;
             };
-            if d > 0 && (d as f32 * 1e-3 - c.z).abs() < 0.01 {
+            let i = v as usize * w + u as usize;
+            let (Some(&d), Some(rgb)) = (frame.depth_mm.get(i), frame.colour.get(i)) else {
+                continue;
+            };
+            if d > 0 && (d as f32 * 1e-3 - z).abs() < 0.01 {
                 for i in 0..3 {
                     sum[i] += rgb[i] as u64;
                 }

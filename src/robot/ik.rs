@@ -431,6 +431,29 @@ impl Default for DlsParams {
     }
 }
 
+impl DlsParams {
+    /// Refuses parameters the solver cannot work with, naming the field:
+    /// no iterations, a damping that is not positive (a failed
+    /// factorisation multiplies it, so 0 would never recover), tolerances
+    /// or a step limit that are not positive and finite.
+    pub fn check(&self) -> Result<(), String> {
+        if self.max_iters == 0 {
+            return Err("max_iters: must be at least 1".into());
+        }
+        for (name, v) in [
+            ("damping", self.damping),
+            ("tol_m", self.tol_m),
+            ("tol_rad", self.tol_rad),
+            ("max_step", self.max_step),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("{name}: must be positive and finite, got {v}"));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Damped-least-squares IK for any chain: Levenberg-Marquardt steps
 /// `dq = Jᵀ (J Jᵀ + λ² I)⁻¹ e` on the 6-D pose error in the base frame,
 /// projected onto the joint limits, from the seed first and then from
@@ -605,4 +628,65 @@ pub fn solve_trajectory(
         out.push(q);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One iteration of [`DlsIk`] from a seed 2 cm and a few degrees off
+    /// the target is the Levenberg-Marquardt step of its doc,
+    /// `dq = Jᵀ (J Jᵀ + λ² I)⁻¹ e`, with `J` taken here by central
+    /// differences of the forward kinematics and `e` the position error and
+    /// the rotation vector of `R_target R⁻¹`, both in the base frame.
+    #[test]
+    fn one_iteration_is_the_damped_least_squares_step() {
+        let rig = crate::robot::builtin_rig("piper").unwrap();
+        let chain = rig.arms[0].chain.clone();
+        let q0 = rig.arms[0].home.clone();
+        let start = chain.fk(&q0).unwrap();
+        let target = Isometry3::new(Vector3::new(0.02, -0.01, 0.01), Vector3::zeros())
+            * start
+            * UnitQuaternion::from_scaled_axis(Vector3::new(0.03, 0.0, -0.04));
+        for damping in [1e-2, 0.3] {
+            let params = DlsParams {
+                max_iters: 1,
+                restarts: 0,
+                max_step: 10.0,
+                damping,
+                ..Default::default()
+            };
+            let mut q = q0.clone();
+            let mut jac = Matrix6xX::zeros(chain.dof());
+            DlsIk::new(chain.clone(), params).attempt(&target, &mut q, &mut jac);
+            let h = 1e-6;
+            let mut j = Matrix6xX::<f64>::zeros(chain.dof());
+            for c in 0..chain.dof() {
+                let (mut qp, mut qm) = (q0.clone(), q0.clone());
+                qp[c] += h;
+                qm[c] -= h;
+                let (tp, tm) = (chain.fk(&qp).unwrap(), chain.fk(&qm).unwrap());
+                let lin = (tp.translation.vector - tm.translation.vector) / (2.0 * h);
+                let ang = (tp.rotation * tm.rotation.inverse()).scaled_axis() / (2.0 * h);
+                for r in 0..3 {
+                    j[(r, c)] = lin[r];
+                    j[(r + 3, c)] = ang[r];
+                }
+            }
+            let dp = target.translation.vector - start.translation.vector;
+            let dr = (target.rotation * start.rotation.inverse()).scaled_axis();
+            let e = Vector6::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z);
+            let a = &j * j.transpose() + Matrix6::identity() * (damping * damping);
+            let dq = j.transpose() * a.try_inverse().unwrap() * e;
+            for c in 0..chain.dof() {
+                assert!(
+                    (q[c] - q0[c] - dq[c]).abs() < 1e-5,
+                    "damping {damping}, joint {c}: stepped {} against {}",
+                    q[c] - q0[c],
+                    dq[c]
+                );
+            }
+            assert!(dq.amax() > 1e-2, "the step is not trivial: {dq}");
+        }
+    }
 }

@@ -416,7 +416,10 @@ impl Rig {
                     dh: *dh,
                     base_from_dh0: iso_from_xyz_rpy([0.0; 3], *base_from_dh0_rpy),
                 },
-                IkFile::Dls { params } => IkConfig::Dls(*params),
+                IkFile::Dls { params } => {
+                    params.check().map_err(|w| aerr(format!("ik.params.{w}")))?;
+                    IkConfig::Dls(*params)
+                }
             };
             let gripper = match &a.gripper {
                 Some(g) => {

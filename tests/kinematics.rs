@@ -456,6 +456,20 @@ fn dls_ik_converges_next_to_its_seed_and_reports_what_it_could_not_reach() {
         }
         other => panic!("expected Unreachable, got {other:?}"),
     }
+    // one tolerance met alone is no solution: accepting any rotation, a
+    // target out of reach is still refused
+    let any_rotation = r2rgen::robot::DlsIk::new(
+        chain.clone(),
+        r2rgen::robot::DlsParams {
+            tol_rad: 4.0,
+            restarts: 2,
+            ..params
+        },
+    );
+    assert!(matches!(
+        any_rotation.solve(&far, &arm.home),
+        Err(IkError::Unreachable { .. })
+    ));
     assert!(matches!(
         ik.solve(&far, &arm.home[..5]),
         Err(IkError::SeedLength {

@@ -687,6 +687,21 @@ mod tests {
                 );
             }
             assert!(dq.amax() > 1e-2, "the step is not trivial: {dq}");
+            // a step limit below the step scales the whole step down to it
+            let limited = DlsParams {
+                max_step: 0.2 * dq.amax(),
+                ..params
+            };
+            let mut ql = q0.clone();
+            DlsIk::new(chain.clone(), limited).attempt(&target, &mut ql, &mut jac);
+            for c in 0..chain.dof() {
+                let want = dq[c] * limited.max_step / dq.amax();
+                assert!(
+                    (ql[c] - q0[c] - want).abs() < 1e-6,
+                    "damping {damping}, joint {c}: limited step {} against {want}",
+                    ql[c] - q0[c]
+                );
+            }
         }
     }
 }

@@ -226,6 +226,24 @@ fn bundle(setup: CameraSetup, replays: usize) -> Bundle {
     }
 }
 
+/// The row-major index of the pixel a world point falls in (the nearest
+/// pixel centre) and its range, or `None` behind the camera or off the image.
+fn pixel_of(
+    k: &r2rgen::camera::PinholeIntrinsics,
+    world_from_cam: &Isometry3<f64>,
+    w: Point3<f64>,
+) -> Option<(usize, f64)> {
+    let c = world_from_cam.inverse() * w;
+    let (u, v) = (
+        (c.x / c.z * k.fx + k.cx).round(),
+        (c.y / c.z * k.fy + k.cy).round(),
+    );
+    if c.z <= 0.0 || u < 0.0 || v < 0.0 || u >= k.width as f64 || v >= k.height as f64 {
+        return None;
+    }
+    Some((v as usize * k.width as usize + u as usize, c.z))
+}
+
 fn parse(b: &Bundle, opts: &ParseOptions) -> Result<ParsedSource, String> {
     ParsedSource::new(b, builtin_rig("ur5e").unwrap(), opts).map_err(|e| e.to_string())
 }
@@ -401,22 +419,11 @@ fn the_environment_is_the_scene_without_the_robot_or_the_box() {
                 .iter()
                 .zip(&colours)
                 .any(|((world_from_cam, depth), colour)| {
-                    let c = world_from_cam.inverse() * w;
-                    let (u, v) = (
-                        (c.x / c.z * k.fx + k.cx).round(),
-                        (c.y / c.z * k.fy + k.cy).round(),
-                    );
-                    if c.z <= 0.0
-                        || u < 0.0
-                        || v < 0.0
-                        || u >= k.width as f64
-                        || v >= k.height as f64
-                    {
+                    let Some((px, z)) = pixel_of(&k, world_from_cam, w) else {
                         return false;
-                    }
-                    let px = v as usize * k.width as usize + u as usize;
+                    };
                     let d = depth[px] as f64 * 1e-3;
-                    (d - c.z).abs() < 1e-4 && colour[px] == rgb[i]
+                    (d - z).abs() < 1e-4 && colour[px] == rgb[i]
                 });
             assert!(
                 on_a_view,
@@ -493,22 +500,10 @@ fn the_environment_is_the_scene_without_the_robot_or_the_box() {
             let best = views
                 .iter()
                 .filter_map(|(world_from_cam, depth)| {
-                    let c =
-                        world_from_cam.inverse() * Point3::new(p.x as f64, p.y as f64, p.z as f64);
-                    let (u, v) = (
-                        (c.x / c.z * k.fx + k.cx).round(),
-                        (c.y / c.z * k.fy + k.cy).round(),
-                    );
-                    if c.z <= 0.0
-                        || u < 0.0
-                        || v < 0.0
-                        || u >= k.width as f64
-                        || v >= k.height as f64
-                    {
-                        return None;
-                    }
-                    let d = depth[v as usize * k.width as usize + u as usize] as f64 * 1e-3;
-                    (d > 0.0 && (d - c.z).abs() < 0.005).then_some(d / f)
+                    let w = Point3::new(p.x as f64, p.y as f64, p.z as f64);
+                    let (px, z) = pixel_of(&k, world_from_cam, w)?;
+                    let d = depth[px] as f64 * 1e-3;
+                    (d > 0.0 && (d - z).abs() < 0.005).then_some(d / f)
                 })
                 .fold(f64::INFINITY, f64::min);
             let want = voxel + best.max(voxel);

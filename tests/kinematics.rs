@@ -541,3 +541,163 @@ fn ur5e_solutions_take_the_turn_nearest_the_seed() {
     }
     assert!(shifted > 1000, "{shifted} alternatives within the limits");
 }
+
+/// At a wrist singularity (θ5 = 0 or π: joint axes 4 and 6 in line) the
+/// pose leaves one degree of freedom (θ6, with θ2-θ4 following), and the
+/// solver keeps the seed's θ6 so a trajectory through the singularity does
+/// not spin the wrist. Just off
+/// it (|sin θ5| from 1e-8 up) θ6 is determined again and the solution is
+/// the generating one, whatever the seed's θ6.
+#[test]
+fn ur5e_at_a_wrist_singularity_keeps_the_seeds_wrist_roll() {
+    let (ik, chain) = ur5e_solver();
+    let (lower, upper) = chain.limits();
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let (mut on, mut near, mut kept) = (0usize, 0usize, 0usize);
+    for n in 0..400 {
+        let mut q = random_q(&mut rng, &chain);
+        let off: f64 = [0.0, 1e-8, 1e-6, 1e-4][n % 4];
+        q[4] = if rng.random_bool(0.5) { 0.0 } else { PI } + off;
+        let target = chain.fk(&q).unwrap();
+        // the seed: the generating configuration with the wrist rolled by up to
+        // ±1.5 rad on the singularity (often where it has no solution), ±0.5 off it
+        let roll = if off == 0.0 {
+            rng.random_range(-1.5..1.5)
+        } else {
+            rng.random_range(-0.5..0.5)
+        };
+        let mut seed: [f64; 6] = q.clone().try_into().unwrap();
+        seed[5] = (seed[5] + roll).clamp(lower[5], upper[5]);
+        let s = ik
+            .solve(&target, &seed)
+            .unwrap_or_else(|e| panic!("pose {n}, θ5 = {}: {e}", q[4]));
+        let (dt, dr) = pose_error(&chain.fk(&s).unwrap(), &target);
+        assert!(
+            dt < 1e-9 && dr < 1e-9,
+            "pose {n}: residual {dt:e} m / {dr:e} rad"
+        );
+        if off == 0.0 {
+            let d: Vec<f64> = (0..6).map(|i| s[i] - q[i]).collect();
+            on += 1;
+            // only θ1 and θ5 are fixed there (joints 2-4 move the wrist to
+            // where the roll puts it: joint 4's axis is parallel to 2 and 3);
+            // θ6 is the seed's, or where that has no solution within reach
+            // and limits, one nearer it than the generating configuration's
+            // (or another branch is nearer the seed)
+            let branch = d[0].abs() < 1e-7 && d[4].abs() < 1e-7;
+            // whichever θ6 it takes, the generating configuration's branch
+            // is never lost (q shows it has solutions), and no solution is
+            // there twice (the two wrist branches are one there)
+            let all = ik.solve_all(&target, &seed);
+            for (i, a) in all.iter().enumerate() {
+                for b in &all[..i] {
+                    let d = (0..6).map(|j| (a[j] - b[j]).abs()).fold(0.0, f64::max);
+                    assert!(d > 1e-6, "pose {n}: {a:?} twice in {all:?}");
+                }
+            }
+            assert!(
+                all.iter()
+                    .any(|s| (s[0] - q[0]).abs() < 1e-7 && (s[4] - q[4]).abs() < 1e-7),
+                "pose {n}: no solution on q's branch: {all:?} for {q:?}"
+            );
+            let (got, had) = ((s[5] - seed[5]).abs(), (q[5] - seed[5]).abs());
+            if got < 1e-9 {
+                kept += 1;
+                assert!(
+                    branch,
+                    "pose {n}: θ6 kept on another branch: {s:?} for {q:?}"
+                );
+            } else if branch {
+                assert!(
+                    got <= had + 1e-9,
+                    "pose {n}, θ5 = {}: θ6 = {} for the seed's {} (q {q:?})",
+                    q[4],
+                    s[5],
+                    seed[5]
+                );
+            }
+        } else {
+            near += 1;
+            // off the singularity the pose fixes θ6 again: whatever the
+            // seed's roll, one solution is the generating configuration, to
+            // what the pose says of θ6 (a roll δ moves it by about δ·θ5, and
+            // the URDF's chain equals the DH table to about 1e-12)
+            let tol = (1e-11 / off).max(1e-6);
+            let sols = ik.solve_all(&target, &seed);
+            assert!(
+                sols.iter()
+                    .any(|s| (0..6).all(|i| (s[i] - q[i]).abs() < tol)),
+                "pose {n}, θ5 off by {off:e}: {sols:?} miss {q:?}"
+            );
+        }
+    }
+    eprintln!("{kept} of {on} poses on the singularity keep the seed's θ6");
+    assert!(
+        on == 100 && near == 300,
+        "{on} on, {near} near the singularity"
+    );
+    assert!(kept >= 50, "only {kept} of {on} keep the seed's θ6");
+}
+
+/// The elbow straight (θ3 = 0: the 2R problem at the edge of its reach,
+/// where cos θ3 rounds to either side of 1) is solved, not refused.
+#[test]
+fn ur5e_with_the_elbow_straight_is_solved() {
+    let (ik, chain) = ur5e_solver();
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    for n in 0..300 {
+        let mut q = random_q(&mut rng, &chain);
+        q[2] = 0.0;
+        let target = chain.fk(&q).unwrap();
+        let s = ik
+            .solve(&target, &q)
+            .unwrap_or_else(|e| panic!("pose {n}: {e}"));
+        let d = s
+            .iter()
+            .zip(&q)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(d < 1e-6, "pose {n}: {s:?} for {q:?}");
+    }
+}
+
+/// The same at the singularity when joint 4's limits (narrowed to ±1.2
+/// rad, as a user's rig may) rather than the reach rule the seed's θ6 out:
+/// the solver searches on, so no branch that has solutions is lost.
+#[test]
+fn ur5e_singular_wrist_within_narrow_limits_keeps_every_branch() {
+    let rig = builtin_rig("ur5e").unwrap();
+    let arm = &rig.arms[0];
+    let r2rgen::robot::IkConfig::UrAnalytic { dh, base_from_dh0 } = &arm.ik else {
+        panic!("ur5e must be analytic")
+    };
+    let mut chain = arm.chain.clone();
+    chain.joints[3].lower = -1.2;
+    chain.joints[3].upper = 1.2;
+    let ik = UrAnalyticIk::new(chain.clone(), *dh, *base_from_dh0).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut searched = 0;
+    for n in 0..300 {
+        let mut q = random_q(&mut rng, &chain);
+        q[4] = if rng.random_bool(0.5) { 0.0 } else { PI };
+        let target = chain.fk(&q).unwrap();
+        let mut seed: [f64; 6] = q.clone().try_into().unwrap();
+        seed[5] += rng.random_range(-1.5..1.5);
+        let all = ik.solve_all(&target, &seed);
+        assert!(
+            all.iter()
+                .any(|s| (s[0] - q[0]).abs() < 1e-7 && (s[4] - q[4]).abs() < 1e-7),
+            "pose {n}: no solution on q's branch: {all:?} for {q:?}"
+        );
+        for s in &all {
+            assert!(s[3].abs() <= 1.2, "pose {n}: θ4 = {} outside ±1.2", s[3]);
+            let (dt, dr) = pose_error(&chain.fk(s).unwrap(), &target);
+            assert!(dt < 1e-9 && dr < 1e-9, "pose {n}: {dt:e} m / {dr:e} rad");
+        }
+        searched += usize::from(
+            all.iter()
+                .any(|s| (s[0] - q[0]).abs() < 1e-7 && (s[5] - seed[5]).abs() > 1e-9),
+        );
+    }
+    assert!(searched > 20, "only {searched} poses needed the search");
+}

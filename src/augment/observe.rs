@@ -339,8 +339,8 @@ impl Observer {
         self.filled
     }
 
-    /// Per object, points of its cloud that survived the CAP steps in the
-    /// last frame (before the near/far crop and downsampling).
+    /// Per object, points of its cloud that survived the CAP steps and the
+    /// near/far crop in the last frame (before downsampling).
     pub fn visible_object_points(&self) -> &[usize] {
         &self.visible
     }

@@ -237,8 +237,10 @@ impl UrAnalyticIk {
     /// All closed-form solutions for `base_from_tip` = `target` that lie
     /// within the joint limits (up to 8, one per branch: shoulder, wrist,
     /// elbow), each joint shifted by multiples of 2π to the value nearest
-    /// `seed` that the limits allow. At a wrist singularity (sin θ5 ≈ 0) θ6
-    /// is taken from the seed. Returns an empty vector when unreachable.
+    /// `seed` that the limits allow. At a wrist singularity (|sin θ5| below
+    /// 1e-9: joint axes 4 and 6 in line, θ6 free) θ6 is the seed's, or the
+    /// nearest to it that has a solution. Returns an empty vector when
+    /// unreachable.
     pub fn solve_all(&self, target: &Isometry3<f64>, seed: &[f64; 6]) -> Vec<[f64; 6]> {
         let mut out = Vec::with_capacity(8);
         self.solve_all_into(target, seed, &mut out);
@@ -278,43 +280,123 @@ impl UrAnalyticIk {
             // frame 1 from frame 0: inverse of Rz(t1) Tz(d1) Rx(π/2)
             let a1_inv = dh_inverse(st1, ct1, 0.0, dh.d1, 1.0, 0.0);
             let t16 = a1_inv * t06;
-            for s5 in [1.0, -1.0] {
-                let t5 = s5 * a5;
-                let st5 = s5 * s5abs;
-                let t6 = if st5.abs() < 1e-10 {
-                    seed[5]
+            // rows 0 and 1 of R06 are the x and y axes of frame 0 seen from
+            // frame 6: (yn, xn) = sin θ5 (sin θ6, cos θ6) for the upper
+            // branch, read off the pose to rounding (1e-16); near θ5 = 0 or π,
+            // acos(c5) is not (its error is about 1e-16 / θ5, and c5 rounds
+            // to ±1 below θ5 = 1e-8), so there |sin θ5| comes from them
+            let yn = -t06[(0, 1)] * st1 + t06[(1, 1)] * ct1;
+            let xn = t06[(0, 0)] * st1 - t06[(1, 0)] * ct1;
+            let n = yn.hypot(xn);
+            // at the singularity the two wrist branches are one (θ5 = ±0, or
+            // ±π, one turn apart)
+            let wrists: &[f64] = if n < WRIST_SINGULAR {
+                &[1.0]
+            } else {
+                &[1.0, -1.0]
+            };
+            for &s5 in wrists {
+                let (t5, st5) = if n < 1e-4 {
+                    ((s5 * n).atan2(c5), s5 * n)
                 } else {
-                    // rows 0 and 1 of R06 are the x and y axes of frame 0 seen from frame 6
-                    let ny = (-t06[(0, 1)] * st1 + t06[(1, 1)] * ct1) / st5;
-                    let nx = (t06[(0, 0)] * st1 - t06[(1, 0)] * ct1) / st5;
-                    ny.atan2(nx)
+                    (s5 * a5, s5 * s5abs)
                 };
-                let (st6, ct6) = t6.sin_cos();
-                // planar 2R problem for joints 2-4 in frame 1: T14 = A1⁻¹ T06 A6⁻¹ A5⁻¹
-                let a6_inv = dh_inverse(st6, ct6, 0.0, dh.d6, 0.0, 1.0);
-                let a5_inv = dh_inverse(st5, c5, 0.0, dh.d5, -1.0, 0.0);
-                let t14 = t16 * a6_inv * a5_inv;
-                let (x, y) = (t14[(0, 3)], t14[(1, 3)]);
-                let c3 = (x * x + y * y - dh.a2 * dh.a2 - dh.a3 * dh.a3) / (2.0 * dh.a2 * dh.a3);
-                if c3.abs() > 1.0 + 1e-12 {
+                let wrist = Wrist { t1, t5, st5, c5 };
+                if n >= WRIST_SINGULAR {
+                    let t6 = (yn / st5).atan2(xn / st5);
+                    self.elbow_solutions(&t16, &wrist, t6, seed, out);
+                } else {
+                    // joint axes 4 and 6 in line: θ6 is free (joints 2-4 follow
+                    // it), so keep the seed's, or the nearest to it with a solution
+                    self.singular_wrist_solutions(&t16, &wrist, seed, out);
+                }
+            }
+        }
+    }
+
+    /// Pushes the (up to two, one per elbow branch) solutions for a given
+    /// shoulder and wrist branch and θ6 that lie within the limits; returns
+    /// how many.
+    fn elbow_solutions(
+        &self,
+        t16: &Matrix4<f64>,
+        w: &Wrist,
+        t6: f64,
+        seed: &[f64; 6],
+        out: &mut Vec<[f64; 6]>,
+    ) -> usize {
+        let dh = &self.dh;
+        let before = out.len();
+        let (st6, ct6) = t6.sin_cos();
+        // planar 2R problem for joints 2-4 in frame 1: T14 = A1⁻¹ T06 A6⁻¹ A5⁻¹
+        let a6_inv = dh_inverse(st6, ct6, 0.0, dh.d6, 0.0, 1.0);
+        let a5_inv = dh_inverse(w.st5, w.c5, 0.0, dh.d5, -1.0, 0.0);
+        let t14 = t16 * a6_inv * a5_inv;
+        let (x, y) = (t14[(0, 3)], t14[(1, 3)]);
+        let c3 = (x * x + y * y - dh.a2 * dh.a2 - dh.a3 * dh.a3) / (2.0 * dh.a2 * dh.a3);
+        if c3.abs() > 1.0 + 1e-12 {
+            return 0;
+        }
+        let c3 = c3.clamp(-1.0, 1.0);
+        let a3 = c3.acos();
+        let s3abs = (1.0 - c3 * c3).max(0.0).sqrt();
+        let t234 = t14[(1, 0)].atan2(t14[(0, 0)]);
+        let gamma = y.atan2(x);
+        // atan2(-y, x) = -atan2(y, x): one call serves both elbow branches
+        let beta = (dh.a3 * s3abs).atan2(dh.a2 + dh.a3 * c3);
+        // the elbow straight or folded (θ3 = 0 or π): the two branches are one
+        let elbows: &[f64] = if s3abs == 0.0 { &[1.0] } else { &[1.0, -1.0] };
+        for &s3 in elbows {
+            let t3 = s3 * a3;
+            let t2 = gamma - s3 * beta;
+            let t4 = t234 - t2 - t3;
+            let raw = [w.t1, t2, t3, t4, w.t5, t6];
+            if let Some(q) = self.fit_limits(&raw, seed) {
+                out.push(q);
+            }
+        }
+        out.len() - before
+    }
+
+    /// At a wrist singularity: the solutions for the seed's θ6 (clamped to
+    /// its limits) when it has any, else for the θ6 nearest it that has:
+    /// searched in steps of 5° to either side, then bisected to 1e-9 rad
+    /// towards the seed.
+    fn singular_wrist_solutions(
+        &self,
+        t16: &Matrix4<f64>,
+        w: &Wrist,
+        seed: &[f64; 6],
+        out: &mut Vec<[f64; 6]>,
+    ) {
+        // a seed outside the limits keeps the nearest θ6 inside them
+        let t6 = seed[5].clamp(self.lower[5], self.upper[5]);
+        if self.elbow_solutions(t16, w, t6, seed, out) > 0 {
+            return;
+        }
+        let mut scratch = Vec::with_capacity(2);
+        let mut has = |t6: f64| {
+            scratch.clear();
+            self.elbow_solutions(t16, w, t6, seed, &mut scratch) > 0
+        };
+        const STEP: f64 = PI / 36.0;
+        for k in 1..=36 {
+            for dir in [1.0, -1.0] {
+                let (mut lo, mut hi) = (k as f64 - 1.0, k as f64);
+                if !has(t6 + dir * hi * STEP) {
                     continue;
                 }
-                let c3 = c3.clamp(-1.0, 1.0);
-                let a3 = c3.acos();
-                let s3abs = (1.0 - c3 * c3).max(0.0).sqrt();
-                let t234 = t14[(1, 0)].atan2(t14[(0, 0)]);
-                let gamma = y.atan2(x);
-                // atan2(-y, x) = -atan2(y, x): one call serves both elbow branches
-                let beta = (dh.a3 * s3abs).atan2(dh.a2 + dh.a3 * c3);
-                for s3 in [1.0, -1.0] {
-                    let t3 = s3 * a3;
-                    let t2 = gamma - s3 * beta;
-                    let t4 = t234 - t2 - t3;
-                    let raw = [t1, t2, t3, t4, t5, t6];
-                    if let Some(q) = self.fit_limits(&raw, seed) {
-                        out.push(q);
+                // lo has none, hi has some: close in on the boundary
+                while (hi - lo) * STEP > 1e-9 {
+                    let mid = 0.5 * (lo + hi);
+                    if has(t6 + dir * mid * STEP) {
+                        hi = mid;
+                    } else {
+                        lo = mid;
                     }
                 }
+                self.elbow_solutions(t16, w, t6 + dir * hi * STEP, seed, out);
+                return;
             }
         }
     }
@@ -340,6 +422,21 @@ impl UrAnalyticIk {
         Some(q)
     }
 }
+
+/// One shoulder and wrist branch of the closed form: θ1, θ5 and the sine
+/// and cosine of θ5 (the sine signed by the branch).
+struct Wrist {
+    t1: f64,
+    t5: f64,
+    st5: f64,
+    c5: f64,
+}
+
+/// `|sin θ5|` below which [`UrAnalyticIk`] treats the wrist as singular
+/// (joint axes 4 and 6 in line) and keeps the seed's θ6. Far above the
+/// rounding of the pose (about 1e-16) and far below what matters: keeping
+/// the seed's θ6 there errs by at most `π · 1e-9` rad.
+const WRIST_SINGULAR: f64 = 1e-9;
 
 /// Inverse of the standard-DH link transform `Rz(θ) Tz(d) Tx(a) Rx(α)`
 /// given `sin θ, cos θ, a, d, sin α, cos α`, as a 4x4 matrix.

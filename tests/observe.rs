@@ -183,23 +183,8 @@ fn sources(
     // every sample of the robot, at full density and without the cull: a
     // superset of what the observer draws (the falloff keeps a prefix of
     // each cluster, the cull drops whole clusters)
-    let mut sampler = Observer::robot_sampler(&src.rig).unwrap();
-    sampler.set_falloff(None);
     let mut robot = PointCloud::default();
-    let q: Vec<Vec<f64>> = demo.arms.iter().map(|a| a.q[t].clone()).collect();
-    let w: Vec<f64> = demo.arms.iter().map(|a| a.width[t]).collect();
-    sampler
-        .sample_into(
-            &src.rig,
-            &demo.world_from_mobile_base,
-            src.lift,
-            &q,
-            &w,
-            true,
-            &cam_from_world,
-            &mut robot,
-        )
-        .unwrap();
+    robot_at(src, demo, t, &cam_from_world, false, &mut robot);
     let near = Lookup::around(&obs.xyz);
     let (env, object, object_src, robot) = (
         Lookup::new(&env.xyz, &near),
@@ -224,6 +209,37 @@ fn sources(
         }
     }
     s
+}
+
+/// Appends the robot's samples at frame `t` of `demo` in the camera
+/// `cam_from_world` to `out`: those the observer draws (`falloff`, the
+/// density thinning with distance), or all of them, never culled.
+fn robot_at(
+    src: &ParsedSource,
+    demo: &AugmentedDemo,
+    t: usize,
+    cam_from_world: &Isometry3<f64>,
+    falloff: bool,
+    out: &mut PointCloud,
+) {
+    let mut sampler = Observer::robot_sampler(&src.rig).unwrap();
+    if !falloff {
+        sampler.set_falloff(None);
+    }
+    let q: Vec<Vec<f64>> = demo.arms.iter().map(|a| a.q[t].clone()).collect();
+    let w: Vec<f64> = demo.arms.iter().map(|a| a.width[t]).collect();
+    sampler
+        .sample_into(
+            &src.rig,
+            &demo.world_from_mobile_base,
+            src.lift,
+            &q,
+            &w,
+            true,
+            cam_from_world,
+            out,
+        )
+        .unwrap();
 }
 
 /// The box moved 6 cm along the table and turned by 0.3 rad about its own
@@ -547,21 +563,7 @@ fn the_observation_is_the_processing_of_the_whole_scene() {
                 );
                 ranges.push(begin..scene.len());
             }
-            let mut robot = Observer::robot_sampler(&src.rig).unwrap();
-            let q: Vec<Vec<f64>> = demo.arms.iter().map(|a| a.q[t].clone()).collect();
-            let w: Vec<f64> = demo.arms.iter().map(|a| a.width[t]).collect();
-            robot
-                .sample_into(
-                    &src.rig,
-                    &demo.world_from_mobile_base,
-                    src.lift,
-                    &q,
-                    &w,
-                    true,
-                    &cam_from_world,
-                    &mut scene,
-                )
-                .unwrap();
+            robot_at(src, &demo, t, &cam_from_world, true, &mut scene);
             let mut p = CameraAwareProcessor::new(src.profile.intrinsics, config.clone()).unwrap();
             p.set_point_spacing(Some(spacing));
             p.set_prefix_spacing(Some(env_spacing.clone()));

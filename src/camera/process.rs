@@ -561,15 +561,14 @@ impl CameraAwareProcessor {
         let (ray_x, ray_y) = self.unprojector.rays();
         let zmin = &self.zmin;
         // pixels' points as the general path back-projects them; `pixels`
-        // ascend (row-major), so the row is found by walking, not dividing
+        // ascend (row-major: the bands' dense and first pixels, band after
+        // band), so the row is found by walking, not dividing
         let gather = |pixels: &[u32], cloud: &mut PointCloud| {
             cloud.clear();
             let (mut v, mut start) = (0usize, 0usize);
             cloud.xyz.extend(pixels.iter().map(|&i| {
                 let i = i as usize;
-                if i < start {
-                    (v, start) = (i / w, i / w * w);
-                }
+                debug_assert!(i >= start, "pixels ascend");
                 while i >= start + w {
                     (v, start) = (v + 1, start + w);
                 }

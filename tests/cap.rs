@@ -18,7 +18,7 @@ use std::sync::Arc;
 use glam::Vec3;
 use r2rgen::camera::{
     CameraAwareProcessor, CapSteps, DepthImage, DepthRange, DepthUnprojector, FillMode,
-    PinholeIntrinsics, PixelRect, ProcessingConfig, StaticPrefix, xyzrgb_rows,
+    PinholeIntrinsics, PixelRect, ProcessingConfig, StaticEnvFrame, StaticPrefix, xyzrgb_rows,
 };
 use r2rgen::geom::{PointCloud, Rgb};
 use rand::{Rng, SeedableRng};
@@ -651,6 +651,122 @@ fn a_static_prefix_and_its_spacing_over_frames_equal_the_definition() {
     }
 }
 
+/// A compact box moving across the view in front of the static
+/// environment: the tiles it writes lie away from the image's edges and
+/// move from frame to frame, so each frame must restore the last one's
+/// z-buffer, filter only its own tiles (their left and top columns
+/// included) and re-test the candidates there. The loose points of
+/// [`dynamic`] mark every tile, which these frames avoid.
+#[test]
+fn a_compact_box_moving_over_a_static_prefix_equals_the_definition() {
+    let mut rng = ChaCha8Rng::seed_from_u64(74);
+    let mut env = environment(&mut rng);
+    // and a wall inside the far crop: the floor mostly hides itself, and
+    // the default rectangle leaves out its nearest rows
+    for a in 0..100 {
+        for b in 0..65 {
+            let p = Vec3::new(-1.0 + a as f32 * 0.02, -0.8 + b as f32 * 0.02, 1.5);
+            env.push(p, Some([a as u8, b as u8, 99]));
+        }
+    }
+    let n_env = env.len();
+    for (name, cfg) in configs() {
+        let mut hidden_frames = 0;
+        let inv = 1.0 / cfg.voxel_m;
+        let cell = |p: Vec3| {
+            (
+                (p.x * inv).floor() as i32,
+                (p.y * inv).floor() as i32,
+                (p.z * inv).floor() as i32,
+            )
+        };
+        for spacing in [None, Some(0.012)] {
+            let mut p = CameraAwareProcessor::new(K, cfg.clone()).unwrap();
+            p.set_point_spacing(spacing);
+            let mut fast_frames = 0;
+            // the candidates: what passes every step against the environment alone
+            let declared = Declared {
+                spacing,
+                prefix: n_env,
+                prefix_spacing: None,
+            };
+            let alone = reference(&K, &cfg, CapSteps::default(), declared, &env).kept;
+            // low and high in the view, from left to right, then back,
+            // then gone (the corner rectangle holds the high ones)
+            let centres = [
+                Vec3::new(-0.2, 0.29, 0.7),
+                Vec3::new(-0.1, 0.0, 0.7),
+                Vec3::new(0.0, -0.05, 0.68),
+                Vec3::new(0.12, 0.29, 0.7),
+                Vec3::new(0.25, 0.3, 0.72),
+                Vec3::new(-0.05, -0.08, 0.8),
+                Vec3::new(-0.08, 0.28, 0.7),
+            ];
+            for (f, c) in centres.iter().copied().map(Some).chain([None]).enumerate() {
+                let mut scene = env.clone();
+                if let Some(c) = c {
+                    let mut d = PointCloud::with_capacity(0, true);
+                    let half = Vec3::new(0.05, 0.04, 0.03);
+                    box_samples(c - half, c + half, 0.012, [9, 90, 200], &mut d);
+                    // the box lies inside the image, clear of the left and top tiles
+                    let (u, v) = (
+                        K.fx * (c.x / c.z) as f64 + K.cx,
+                        K.fy * (c.y / c.z) as f64 + K.cy,
+                    );
+                    assert!(u > 20.0 && v > 20.0 && u < 80.0, "frame {f}: ({u}, {v})");
+                    scene.extend_from(&d, [0; 3]);
+                }
+                p.set_static_prefix(Some(StaticPrefix {
+                    version: 1,
+                    len: n_env,
+                }));
+                let mut out = PointCloud::new();
+                p.process_points(&scene, CapSteps::default(), f as u64, &mut out)
+                    .unwrap();
+                let want = reference(&K, &cfg, CapSteps::default(), declared, &scene);
+                let what = format!("{name}, spacing {spacing:?}, frame {f}");
+                assert_matches(&p, &want, &out, &what);
+                if let Some(e) = p.last_static_env() {
+                    fast_frames += 1;
+                    hidden_frames += (e.hidden > 0) as usize;
+                    // its counts: candidates the box hid; voxels whose first
+                    // candidate it hid, passed on to a later visible one or
+                    // left with none
+                    let visible: HashSet<u32> = want.kept.iter().copied().collect();
+                    let mut first = HashMap::new();
+                    let mut some_visible = HashSet::new();
+                    for &j in &alone {
+                        let c = cell(env.xyz[j as usize]);
+                        first.entry(c).or_insert(j);
+                        if visible.contains(&j) {
+                            some_visible.insert(c);
+                        }
+                    }
+                    let hidden_first = first.iter().filter(|(_, j)| !visible.contains(j));
+                    let passed_on = hidden_first
+                        .clone()
+                        .filter(|(c, _)| some_visible.contains(*c));
+                    let counts = StaticEnvFrame {
+                        hidden: alone.iter().filter(|j| !visible.contains(j)).count(),
+                        passed_on: passed_on.count(),
+                        vacated: hidden_first
+                            .filter(|(c, _)| !some_visible.contains(*c))
+                            .count(),
+                    };
+                    assert_eq!(e, counts, "{what}: the static environment's counts");
+                }
+            }
+            // every frame after the first takes the static environment's path
+            assert_eq!(fast_frames, centres.len(), "{name}, spacing {spacing:?}");
+        }
+        // the box hides candidates in most frames of every setting
+        assert!(
+            hidden_frames >= 6,
+            "{name}: {hidden_frames} frames hid candidates"
+        );
+    }
+}
+
 #[test]
 fn a_prefix_longer_than_the_points_is_ignored() {
     let mut rng = ChaCha8Rng::seed_from_u64(73);
@@ -777,9 +893,16 @@ fn a_depth_frame_equals_the_definition_on_its_back_projected_pixels() {
                 );
                 let want = reference(&K, &cfg, CapSteps::default(), Declared::NONE, &cloud);
                 let what = format!("{name}, frame {f}, dense {keep_dense}");
-                assert_same(p.last_voxels(), &want.voxels, &format!("{what}: voxels"));
+                // the lean path makes only the sampled points: the voxel
+                // cloud is there with the dense one
+                assert_eq!(
+                    p.last_voxel_count(),
+                    want.voxels.len(),
+                    "{what}: voxel count"
+                );
                 check_sample(&out, &want.voxels, cfg.points, &what);
                 if keep_dense {
+                    assert_same(p.last_voxels(), &want.voxels, &format!("{what}: voxels"));
                     let pixels: Vec<u32> = want
                         .kept
                         .iter()
@@ -789,6 +912,7 @@ fn a_depth_frame_equals_the_definition_on_its_back_projected_pixels() {
                     assert_same(p.last_cropped(), &want.dense, &format!("{what}: dense"));
                 } else {
                     assert!(p.last_kept_indices().is_empty() && p.last_cropped().is_empty());
+                    assert!(p.last_voxels().is_empty(), "{what}: voxels made");
                 }
                 hidden += want.hidden;
                 outside += want.outside_rect;

@@ -307,12 +307,14 @@ fn the_live_path_on_the_image_equals_the_cloud_path_bit_for_bit() {
         lean.process_depth(&depth, Some(&frame.colour), 11, &mut out_lean)
             .unwrap();
         assert_eq!(out_lean, out_gen, "frame {f}: without the dense cloud");
-        assert_eq!(lean.last_voxels(), gen_p.last_voxels());
+        assert_eq!(lean.last_voxel_count(), gen_p.last_voxels().len());
+        assert!(lean.last_voxels().is_empty());
         assert!(lean.last_kept_indices().is_empty());
         assert!(lean.last_cropped().is_empty());
         let mut fine = cfg.clone();
         fine.voxel_m = 0.0002;
         let mut live = CameraAwareProcessor::new(k, fine.clone()).unwrap();
+        live.set_keep_dense(true);
         let mut gen_p = CameraAwareProcessor::new(k, fine).unwrap();
         let (mut a, mut g) = (PointCloud::new(), PointCloud::new());
         live.process_depth(&depth, Some(&frame.colour), 11, &mut a)

@@ -41,18 +41,37 @@ impl PinholeIntrinsics {
         ))
     }
 
-    /// Projects to the integer pixel that the ray falls in (`round` of the
-    /// continuous coordinates), or `None` when it is behind the camera or
-    /// outside the image.
+    /// Projects to the integer pixel whose centre is nearest the ray, or
+    /// `None` when it is behind the camera, not finite or outside the
+    /// image. This is the one pixel rule of the processing (its z-buffer,
+    /// fill and colours): `floor(x·(1/z)·fx + cx + 0.5)` and the same for
+    /// `v`, in `f32` in that order, so every caller puts a point on a pixel
+    /// boundary in the same pixel.
     #[inline]
     pub fn project_to_pixel(&self, p_cam: Vec3) -> Option<(u32, u32, f32)> {
-        let (u, v, z) = self.project(p_cam)?;
-        let (ur, vr) = (u.round(), v.round());
-        if ur >= 0.0 && vr >= 0.0 && ur < self.width as f32 && vr < self.height as f32 {
-            Some((ur as u32, vr as u32, z))
-        } else {
-            None
-        }
+        let (u, v) = self.pixel_coords(p_cam);
+        let z = p_cam.z;
+        // every comparison is false for NaN
+        let ok = z > 0.0
+            && z <= f32::MAX
+            && u >= 0.0
+            && v >= 0.0
+            && u < self.width as f32
+            && v < self.height as f32;
+        ok.then_some((u as u32, v as u32, z))
+    }
+
+    /// The continuous pixel coordinates plus one half of [`Self::project_to_pixel`]
+    /// (their `floor` is the pixel): `x·(1/z)·fx + cx + 0.5`, `y·(1/z)·fy +
+    /// cy + 0.5`, in `f32`. Plain multiply-add (`f32::mul_add` is a libm
+    /// call on CPUs built without FMA), so a loop of them vectorises.
+    #[inline(always)]
+    pub(crate) fn pixel_coords(&self, p_cam: Vec3) -> (f32, f32) {
+        let iz = 1.0 / p_cam.z;
+        (
+            p_cam.x * iz * self.fx as f32 + self.cx as f32 + 0.5,
+            p_cam.y * iz * self.fy as f32 + self.cy as f32 + 0.5,
+        )
     }
 
     /// Back-projects pixel `(u, v)` at depth `z` metres to the optical frame.

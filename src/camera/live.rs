@@ -149,6 +149,8 @@ impl Sweep<'_> {
     /// [`Self::run`], with the dense pixels recorded or not.
     fn run_into<const DENSE: bool>(&self, rows: std::ops::Range<usize>, band: &mut LiveBand) {
         let (w, u0, u1) = (self.w, self.u0, self.u1);
+        // the last pass's bits cleared here, on the band's own thread
+        band.clear();
         let pixels = rows.len() * (u1 - u0);
         // the dense list only when it is recorded (a lean band never writes it)
         let dense_len = if DENSE { pixels } else { 0 };
@@ -279,11 +281,12 @@ impl LiveBand {
     }
 
     /// Clears the bits the last pass set (every one is a kept pixel's
-    /// voxel: the sentinel is never set).
-    pub fn clear(&mut self) {
+    /// voxel: the sentinel is never set); the next pass does it first.
+    fn clear(&mut self) {
         for &c in &self.code[..self.n_keep] {
             self.bits[(c >> 6) as usize] = 0;
         }
+        self.n_keep = 0;
     }
 }
 

@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use super::live::{LiveBand, Sweep, VoxelBox};
 use super::static_env::{Geometry, MAX_KEY_CELL, PrefixView, StaticEnv};
 use super::{CameraError, DepthImage, DepthUnprojector, PinholeIntrinsics};
-use crate::geom::{PointCloud, Rgb, VoxelDownsampler, uniform_sample_exact};
+use crate::geom::{PointCloud, Rgb, VoxelDownsampler, uniform_sample_exact, uniform_sample_order};
 
 /// A pixel rectangle `[u0, u1) × [v0, v1)` of the image (pixels).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -285,6 +285,12 @@ pub struct CameraAwareProcessor {
     keep_dense: bool,
     /// Live path: whether the last frame's voxels came from the fused pass.
     last_fused: bool,
+    /// Whether the last call was a live frame without
+    /// [`Self::set_keep_dense`]: the voxel cloud is not kept (the fused
+    /// pass does not even make it), only its count.
+    lean_live: bool,
+    /// The voxel count of the last live frame.
+    live_voxel_count: usize,
     /// The static prefix the caller declared for the next calls.
     prefix: Option<StaticPrefix>,
     /// Sample spacing of the input points (metres), if declared.
@@ -382,6 +388,8 @@ impl CameraAwareProcessor {
             live_keep: Vec::new(),
             keep_dense: false,
             last_fused: false,
+            lean_live: false,
+            live_voxel_count: 0,
             prefix: None,
             spacing: None,
             prefix_spacing: None,
@@ -482,9 +490,10 @@ impl CameraAwareProcessor {
     /// pixel) but works on the image: a back-projected pixel projects onto
     /// itself, so the z-buffer image is the depth image, and only pixels
     /// inside the shrink rectangle, the near/far range and the z-buffer
-    /// test are back-projected at all, and only the first pixel of each
-    /// voxel ([`Self::last_voxels`]) unless [`Self::set_keep_dense`] asks
-    /// for the dense cloud ([`Self::last_kept_indices`] then holds pixel
+    /// test are tested at all, and only the first pixel of each voxel is
+    /// kept, and of those only the `config.points` sampled are
+    /// back-projected, unless [`Self::set_keep_dense`] asks for the
+    /// intermediate clouds ([`Self::last_kept_indices`] then holds pixel
     /// indices).
     pub fn process_depth(
         &mut self,
@@ -588,7 +597,12 @@ impl CameraAwareProcessor {
         if self.keep_dense || !fused {
             gather(&self.cropped_index, &mut self.cropped);
         }
-        if fused {
+        // without the intermediate clouds, the fused pass back-projects
+        // only the pixels it samples
+        self.lean_live = !self.keep_dense;
+        if fused && self.lean_live {
+            self.voxels.clear();
+        } else if fused {
             gather(&self.live_keep, &mut self.voxels);
         } else {
             self.voxel_grid()?;
@@ -597,7 +611,16 @@ impl CameraAwareProcessor {
             self.cropped.clear();
             self.cropped_index.clear();
         }
-        self.sample(seed, out);
+        if fused && self.lean_live {
+            self.sample_pixels(seed, colour, out);
+            self.live_voxel_count = self.live_keep.len();
+        } else {
+            self.sample(seed, out);
+            self.live_voxel_count = self.voxels.len();
+            if self.lean_live {
+                self.voxels.clear();
+            }
+        }
         self.timings = CapTimings {
             cap_s: (t1 - t0).as_secs_f64(),
             downsample_s: t1.elapsed().as_secs_f64(),
@@ -605,12 +628,14 @@ impl CameraAwareProcessor {
         Ok(())
     }
 
-    /// Whether [`Self::process_depth`] also materialises the dense cloud
-    /// ([`Self::last_cropped`]: every pixel that passed, back-projected,
-    /// and [`Self::last_kept_indices`]: their pixel indices). Off by
-    /// default: deployment reads only the output points (and
-    /// [`Self::last_voxels`]), so the live path stores neither and both
-    /// are empty after it. Generation ([`Self::process_points`]) always
+    /// Whether [`Self::process_depth`] also materialises the intermediate
+    /// clouds: the dense cloud ([`Self::last_cropped`]: every pixel that
+    /// passed, back-projected, and [`Self::last_kept_indices`]: their pixel
+    /// indices) and the voxel grid ([`Self::last_voxels`]). Off by default:
+    /// deployment reads only the output points (and
+    /// [`Self::last_voxel_count`]), so the live path back-projects only the
+    /// pixels it samples, and the three are empty after it. The output is
+    /// the same either way. Generation ([`Self::process_points`]) always
     /// materialises them.
     pub fn set_keep_dense(&mut self, keep: bool) {
         self.keep_dense = keep;
@@ -674,8 +699,6 @@ impl CameraAwareProcessor {
             // the bands dropped the pixels outside the box
             plain(&mut self.cropped_index, &self.zmin, &self.zpatch);
         }
-        a.clear();
-        b.clear();
         fused
     }
 
@@ -690,6 +713,7 @@ impl CameraAwareProcessor {
         out: &mut PointCloud,
     ) -> Result<(), CameraError> {
         let t0 = std::time::Instant::now();
+        self.lean_live = false;
         let fast = self.cap(points, steps);
         let t1 = std::time::Instant::now();
         // the fast path's voxel grid counts as downsampling
@@ -913,6 +937,38 @@ impl CameraAwareProcessor {
             })
     }
 
+    /// Exactly N points of the live path's first pixels (`self.live_keep`,
+    /// the voxel grid's points) into `out`, as [`Self::sample`] takes them
+    /// from the back-projected voxel cloud: the same draws, and only the
+    /// chosen pixels back-projected (grey without a colour image, black for
+    /// padding).
+    fn sample_pixels(&mut self, seed: u64, colour: Option<&[Rgb]>, out: &mut PointCloud) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let m = self.live_keep.len();
+        uniform_sample_order(m, self.config.points, &mut rng, &mut self.scratch);
+        let w = self.intrinsics.width as usize;
+        let (ray_x, ray_y) = self.unprojector.rays();
+        let grey = [128u8; 3];
+        out.xyz.clear();
+        let rgb = out.rgb.get_or_insert_with(Vec::new);
+        rgb.clear();
+        for &k in &self.scratch {
+            match self.live_keep.get(k) {
+                Some(&i) => {
+                    let i = i as usize;
+                    let z = self.zmin[i];
+                    out.xyz
+                        .push(glam::Vec3::new(ray_x[i % w] * z, ray_y[i / w] * z, z));
+                    rgb.push(colour.map_or(grey, |c| c.get(i).copied().unwrap_or(grey)));
+                }
+                None => {
+                    out.xyz.push(glam::Vec3::ZERO);
+                    rgb.push([0, 0, 0]);
+                }
+            }
+        }
+    }
+
     /// Exactly N points of `self.voxels` into `out`.
     fn sample(&mut self, seed: u64, out: &mut PointCloud) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -943,7 +999,9 @@ impl CameraAwareProcessor {
     }
 
     /// The voxel-grid cloud of the last call (camera frame), before the
-    /// random choice of N points: the deterministic part of the preprocessing.
+    /// random choice of N points: the deterministic part of the
+    /// preprocessing. Empty after [`Self::process_depth`] unless
+    /// [`Self::set_keep_dense`] (its count is [`Self::last_voxel_count`]).
     pub fn last_voxels(&self) -> &PointCloud {
         &self.voxels
     }
@@ -951,7 +1009,11 @@ impl CameraAwareProcessor {
     /// Number of points after the voxel grid in the last call (before
     /// sampling or padding to N).
     pub fn last_voxel_count(&self) -> usize {
-        self.voxels.len()
+        if self.lean_live {
+            self.live_voxel_count
+        } else {
+            self.voxels.len()
+        }
     }
 
     /// What the static environment's path did in the last
@@ -1058,24 +1120,31 @@ fn splat(
 
 /// The pixel (row-major index) each point of the optical frame `pts`
 /// falls in, or `u32::MAX` behind the camera, outside the image or not
-/// finite, into `out` (cleared first). Pixel centres sit at integer
-/// coordinates (the unprojector's convention), so a point belongs to the
-/// nearest one. Plain multiply-add (`f32::mul_add` is a libm call on CPUs
-/// built without FMA) and no branches: the loop vectorises.
+/// finite, into `out` (cleared first): [`PinholeIntrinsics::project_to_pixel`]'s
+/// rule, computed alike (pixel centres sit at integer coordinates, the
+/// unprojector's convention, so a point belongs to the nearest one), with
+/// no branches: the loop vectorises.
 fn project_into(k: &PinholeIntrinsics, pts: &[glam::Vec3], out: &mut Vec<u32>) {
-    let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
     let (wf, hf, w) = (k.width as f32, k.height as f32, k.width as i32);
     out.clear();
     out.extend(pts.iter().map(|p| {
-        let iz = 1.0 / p.z;
-        let u = p.x * iz * fx + cx + 0.5;
-        let v = p.y * iz * fy + cy + 0.5;
+        let (u, v) = k.pixel_coords(*p);
         // every comparison is false for NaN; an infinite x or y gives an
         // infinite or NaN u or v, an infinite z is tested apart
         let ok = (p.z > 0.0) & (p.z <= f32::MAX) & (u >= 0.0) & (v >= 0.0) & (u < wf) & (v < hf);
         let i = (v as i32).wrapping_mul(w).wrapping_add(u as i32) as u32;
         if ok { i } else { u32::MAX }
     }));
+}
+
+/// The smaller of two depths of a z-buffer image (metres; `+inf` for
+/// nothing there). The images never hold NaN (splats and depth frames
+/// write positive finite depths or `+inf`), so this equals `a.min(b)` on
+/// them; it compiles to one `minps` lane, where `f32::min`'s NaN rule
+/// costs a compare and a blend more per pixel.
+#[inline(always)]
+pub(super) fn depth_min(a: f32, b: f32) -> f32 {
+    if b < a { b } else { a }
 }
 
 /// Square-window minimum filter of half-width `r` over a `w × h` image:
@@ -1093,10 +1162,10 @@ fn patch_min(src: &[f32], row: &mut [f32], out: &mut [f32], w: usize, h: usize, 
             for k in 1..=r.min(w - 1) {
                 // d[u] = min(d[u], s[u-k], s[u+k])
                 for (a, b) in d[k..].iter_mut().zip(&s[..w - k]) {
-                    *a = a.min(*b);
+                    *a = depth_min(*a, *b);
                 }
                 for (a, b) in d[..w - k].iter_mut().zip(&s[k..]) {
-                    *a = a.min(*b);
+                    *a = depth_min(*a, *b);
                 }
             }
         }
@@ -1113,7 +1182,7 @@ fn patch_min(src: &[f32], row: &mut [f32], out: &mut [f32], w: usize, h: usize, 
             d.copy_from_slice(&row[lo * w..lo * w + w]);
             for rr in lo + 1..=hi {
                 for (a, b) in d.iter_mut().zip(&row[rr * w..rr * w + w]) {
-                    *a = a.min(*b);
+                    *a = depth_min(*a, *b);
                 }
             }
         }
@@ -1211,12 +1280,17 @@ mod tests {
                     gen_p.last_voxels().len()
                 );
                 assert_eq!(
-                    live.last_voxels(),
-                    gen_p.last_voxels(),
+                    live.last_voxel_count(),
+                    gen_p.last_voxels().len(),
                     "{name} seed {seed}"
                 );
                 assert_eq!(out, want, "{name} seed {seed}");
                 if keep {
+                    assert_eq!(
+                        live.last_voxels(),
+                        gen_p.last_voxels(),
+                        "{name} seed {seed}"
+                    );
                     assert_eq!(live.last_cropped(), gen_p.last_cropped(), "{name}");
                     let px: Vec<u32> = gen_p
                         .last_kept_indices()
@@ -1226,6 +1300,7 @@ mod tests {
                     assert_eq!(live.last_kept_indices(), &px[..], "{name}");
                 } else {
                     assert!(live.last_cropped().is_empty() && live.last_kept_indices().is_empty());
+                    assert!(live.last_voxels().is_empty());
                 }
             }
         }

@@ -26,6 +26,7 @@
 
 use glam::Vec3;
 
+use super::process::depth_min;
 use crate::geom::{PointCloud, Rgb, voxel_cell};
 
 /// A rectangle of pixels `[u0, u1) × [v0, v1)`, possibly empty.
@@ -644,14 +645,14 @@ fn patch_min_rect(
             let a = u0.max(k);
             if a < u1 {
                 for (x, y) in d[a - u0..].iter_mut().zip(&s[a - k..u1 - k]) {
-                    *x = x.min(*y);
+                    *x = depth_min(*x, *y);
                 }
             }
             // d[u] = min(d[u], s[u + k]) for u + k < w
             let b = u1.min(w - k);
             if b > u0 {
                 for (x, y) in d[..b - u0].iter_mut().zip(&s[u0 + k..b + k]) {
-                    *x = x.min(*y);
+                    *x = depth_min(*x, *y);
                 }
             }
         }
@@ -663,7 +664,7 @@ fn patch_min_rect(
         d.copy_from_slice(&row[lo * w + u0..lo * w + u1]);
         for rr in lo + 1..=hi {
             for (x, y) in d.iter_mut().zip(&row[rr * w + u0..rr * w + u1]) {
-                *x = x.min(*y);
+                *x = depth_min(*x, *y);
             }
         }
     }

@@ -21,7 +21,10 @@ pub use nn::{ChamferStats, NearestNeighbors, ProximityGrid, chamfer, chamfer_aga
 pub use plane::{Plane, PlaneFit, RansacParams, fit_plane_ransac};
 pub use ply::{PlyFormat, read_ply, read_ply_mesh, write_ply};
 pub(crate) use sample::{FAST_FLOOR_LIMIT, floor_i32, floor_i32_fast, voxel_cell};
-pub use sample::{VoxelDownsampler, farthest_point_indices, uniform_sample_exact};
+pub use sample::{
+    SAMPLE_PAD, VoxelDownsampler, farthest_point_indices, uniform_sample_exact,
+    uniform_sample_order,
+};
 pub use se3::{
     affine_f32, iso_from_matrix4, iso_from_xyz_rpy, look_at, pose_error, rpy_from_rotation,
 };

@@ -261,10 +261,46 @@ pub(crate) fn floor_i32_fast(x: f32) -> i32 {
     t - (c < t as f32) as i32
 }
 
+/// The entry of [`uniform_sample_order`] that stands for a zero point
+/// (origin, black) padding a cloud of fewer than `n` points.
+pub const SAMPLE_PAD: usize = usize::MAX;
+
+/// The order in which [`uniform_sample_exact`] takes a cloud of `m` points
+/// into `n`, into `order` (cleared first): `n` entries, each an input index
+/// below `m` or [`SAMPLE_PAD`]. It draws from `rng` exactly as
+/// `uniform_sample_exact` does, so a caller that can make the chosen points
+/// itself (the live path back-projects only the chosen pixels) gets the
+/// same points in the same order.
+pub fn uniform_sample_order<R: Rng + ?Sized>(
+    m: usize,
+    n: usize,
+    rng: &mut R,
+    order: &mut Vec<usize>,
+) {
+    order.clear();
+    order.extend(0..m);
+    if m >= n {
+        // partial Fisher-Yates: the first n entries become a uniform random n-subset in random order
+        for i in 0..n {
+            let j = rng.random_range(i..m);
+            order.swap(i, j);
+        }
+        order.truncate(n);
+    } else {
+        // all points, then the padding, shuffled together
+        order.resize(n, SAMPLE_PAD);
+        for i in (1..n).rev() {
+            let j = rng.random_range(0..=i);
+            order.swap(i, j);
+        }
+    }
+}
+
 /// Samples exactly `n` points from `input` into `out`, iDP3's rule: with at
 /// least `n` points, a uniform random choice of `n` distinct points;
 /// with fewer, all points followed by zero points (origin, black) up to `n`;
 /// then the result is shuffled. `scratch` holds indices between calls.
+/// `out` has colours when `input` has.
 pub fn uniform_sample_exact<R: Rng + ?Sized>(
     input: &PointCloud,
     n: usize,
@@ -272,30 +308,24 @@ pub fn uniform_sample_exact<R: Rng + ?Sized>(
     scratch: &mut Vec<usize>,
     out: &mut PointCloud,
 ) {
-    let m = input.len();
-    scratch.clear();
-    scratch.extend(0..m);
-    if m >= n {
-        // partial Fisher-Yates: the first n entries become a uniform random n-subset in random order
-        for i in 0..n {
-            let j = rng.random_range(i..m);
-            scratch.swap(i, j);
+    uniform_sample_order(input.len(), n, rng, scratch);
+    out.xyz.clear();
+    out.xyz.extend(
+        scratch
+            .iter()
+            .map(|&i| input.xyz.get(i).copied().unwrap_or(Vec3::ZERO)),
+    );
+    match &input.rgb {
+        Some(c) => {
+            let oc = out.rgb.get_or_insert_with(Vec::new);
+            oc.clear();
+            oc.extend(
+                scratch
+                    .iter()
+                    .map(|&i| c.get(i).copied().unwrap_or([0, 0, 0])),
+            );
         }
-        scratch.truncate(n);
-        input.select_into(scratch, out);
-    } else {
-        input.select_into(scratch, out);
-        out.xyz.resize(n, Vec3::ZERO);
-        if let Some(c) = out.rgb.as_mut() {
-            c.resize(n, [0, 0, 0]);
-        }
-        for i in (1..n).rev() {
-            let j = rng.random_range(0..=i);
-            out.xyz.swap(i, j);
-            if let Some(c) = out.rgb.as_mut() {
-                c.swap(i, j);
-            }
-        }
+        None => out.rgb = None,
     }
 }
 

@@ -172,3 +172,53 @@ impl DepthRange {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_point_takes_the_pixel_whose_centre_is_nearest_and_the_image_ends_at_its_edge() {
+        // fx = fy = 1, cx = cy = 0 at z = 1: the continuous coordinate is x
+        // itself, so the half-pixel edges are exact in f32
+        let k = PinholeIntrinsics {
+            width: 4,
+            height: 3,
+            fx: 1.0,
+            fy: 1.0,
+            cx: 0.0,
+            cy: 0.0,
+        };
+        let at = |x: f32, y: f32| {
+            k.project_to_pixel(Vec3::new(x, y, 1.0))
+                .map(|(u, v, _)| (u, v))
+        };
+        // a point on the edge between two pixels takes the later one
+        assert_eq!(at(0.5, 0.5), Some((1, 1)));
+        assert_eq!(at(0.4999, 1.4999), Some((0, 1)));
+        // the image's first pixel reaches half a pixel left of its centre
+        assert_eq!(at(-0.5, -0.5), Some((0, 0)));
+        assert_eq!(at(-0.5001, 0.0), None);
+        assert_eq!(at(0.0, -0.5001), None);
+        // and its last one half a pixel right of its centre, not including the edge
+        assert_eq!(at(3.4999, 2.4999), Some((3, 2)));
+        assert_eq!(at(3.5, 0.0), None);
+        assert_eq!(at(0.0, 2.5), None);
+        // behind the camera, on its plane, not finite
+        for p in [
+            Vec3::new(0.0, 0.0, -1.0),
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(0.0, 0.0, f32::INFINITY),
+            Vec3::new(0.0, 0.0, f32::NAN),
+            Vec3::new(f32::NAN, 0.0, 1.0),
+            Vec3::new(0.0, f32::INFINITY, 1.0),
+        ] {
+            assert_eq!(k.project_to_pixel(p), None, "{p}");
+        }
+        // the depth comes back as given
+        assert_eq!(
+            k.project_to_pixel(Vec3::new(2.0, 1.0, 2.0)),
+            Some((1, 1, 2.0))
+        );
+    }
+}

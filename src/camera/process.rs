@@ -285,12 +285,9 @@ pub struct CameraAwareProcessor {
     keep_dense: bool,
     /// Live path: whether the last frame's voxels came from the fused pass.
     last_fused: bool,
-    /// Whether the last call was a live frame without
-    /// [`Self::set_keep_dense`]: the voxel cloud is not kept (the fused
-    /// pass does not even make it), only its count.
-    lean_live: bool,
-    /// The voxel count of the last live frame.
-    live_voxel_count: usize,
+    /// The voxel count of the last call (a live frame without
+    /// [`Self::set_keep_dense`] keeps no voxel cloud, only this).
+    voxel_count: usize,
     /// The static prefix the caller declared for the next calls.
     prefix: Option<StaticPrefix>,
     /// Sample spacing of the input points (metres), if declared.
@@ -388,8 +385,7 @@ impl CameraAwareProcessor {
             live_keep: Vec::new(),
             keep_dense: false,
             last_fused: false,
-            lean_live: false,
-            live_voxel_count: 0,
+            voxel_count: 0,
             prefix: None,
             spacing: None,
             prefix_spacing: None,
@@ -599,8 +595,8 @@ impl CameraAwareProcessor {
         }
         // without the intermediate clouds, the fused pass back-projects
         // only the pixels it samples
-        self.lean_live = !self.keep_dense;
-        if fused && self.lean_live {
+        let lean = !self.keep_dense;
+        if fused && lean {
             self.voxels.clear();
         } else if fused {
             gather(&self.live_keep, &mut self.voxels);
@@ -611,13 +607,13 @@ impl CameraAwareProcessor {
             self.cropped.clear();
             self.cropped_index.clear();
         }
-        if fused && self.lean_live {
+        if fused && lean {
             self.sample_pixels(seed, colour, out);
-            self.live_voxel_count = self.live_keep.len();
+            self.voxel_count = self.live_keep.len();
         } else {
             self.sample(seed, out);
-            self.live_voxel_count = self.voxels.len();
-            if self.lean_live {
+            self.voxel_count = self.voxels.len();
+            if lean {
                 self.voxels.clear();
             }
         }
@@ -713,7 +709,6 @@ impl CameraAwareProcessor {
         out: &mut PointCloud,
     ) -> Result<(), CameraError> {
         let t0 = std::time::Instant::now();
-        self.lean_live = false;
         let fast = self.cap(points, steps);
         let t1 = std::time::Instant::now();
         // the fast path's voxel grid counts as downsampling
@@ -721,6 +716,7 @@ impl CameraAwareProcessor {
         if !fast {
             self.voxel_grid()?;
         }
+        self.voxel_count = self.voxels.len();
         self.sample(seed, out);
         self.timings = CapTimings {
             cap_s: (t1 - t0).as_secs_f64() - moved,
@@ -1009,11 +1005,7 @@ impl CameraAwareProcessor {
     /// Number of points after the voxel grid in the last call (before
     /// sampling or padding to N).
     pub fn last_voxel_count(&self) -> usize {
-        if self.lean_live {
-            self.live_voxel_count
-        } else {
-            self.voxels.len()
-        }
+        self.voxel_count
     }
 
     /// What the static environment's path did in the last

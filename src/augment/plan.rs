@@ -130,13 +130,11 @@ impl MotionPlanner {
         }
         let objects = ObstacleGrid::from_points(&pts.xyz, self.cell_m, 0.02);
         // speed and height of the source motion
-        let mut steps = 1usize;
         let mut v = Vec::with_capacity(narms);
         let mut w = Vec::with_capacity(narms);
         let mut z_safe = f64::MIN;
         for k in 0..narms {
             let p = &req.source_path[k];
-            steps = steps.max(p.len().saturating_sub(1));
             let (mut len, mut ang) = (0.0, 0.0);
             for pair in p.windows(2) {
                 let (dt, dr) = crate::geom::pose_error(&pair[0], &pair[1]);
@@ -197,7 +195,9 @@ impl MotionPlanner {
                 q,
                 candidate: 3,
             }),
-            // the Cartesian failure says more when it was not a collision
+            // a goal without an IK solution says the most; then the
+            // Cartesian failure, when it was not a collision
+            Err(PlanFailure::Unreachable) => Err(PlanFailure::Unreachable),
             Err(_) if last != PlanFailure::Collision => Err(last),
             Err(f) => Err(f),
         }
@@ -647,4 +647,371 @@ fn along(path: &[Vec<f64>], s: f64) -> Vec<f64> {
         d -= l;
     }
     path[0].clone()
+}
+
+#[cfg(test)]
+mod tests {
+    //! The path primitives against their definitions: arc length walked
+    //! here independently, every checked configuration recorded, and joint
+    //! spaces with walls whose gaps the planner must find.
+    use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    fn pose(t: [f64; 3], axis_angle: [f64; 3]) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(t[0], t[1], t[2]),
+            UnitQuaternion::from_scaled_axis(Vector3::from(axis_angle)),
+        )
+    }
+
+    /// The point at arc length `d` of the polyline `pts`, walked segment by segment.
+    fn on_polyline(pts: &[Vector3<f64>], mut d: f64) -> Vector3<f64> {
+        for w in pts.windows(2) {
+            let l = (w[1] - w[0]).norm();
+            if d <= l {
+                return if l > 0.0 {
+                    w[0] + (w[1] - w[0]) * (d / l)
+                } else {
+                    w[0]
+                };
+            }
+            d -= l;
+        }
+        pts[pts.len() - 1]
+    }
+
+    fn assert_pose(
+        got: &Isometry3<f64>,
+        want_t: &Vector3<f64>,
+        want_r: &UnitQuaternion<f64>,
+        at: f64,
+    ) {
+        let dt = (got.translation.vector - want_t).norm();
+        let dr = got.rotation.angle_to(want_r);
+        assert!(dt < 1e-12 && dr < 1e-9, "s = {at}: {dt} m, {dr} rad off");
+    }
+
+    #[test]
+    fn a_lifted_path_rises_turns_only_while_crossing_and_descends_at_even_arc_length() {
+        let begin = pose([0.1, -0.2, 0.3], [0.0, 0.0, 0.2]);
+        let goal = pose([0.4, 0.2, 0.25], [0.3, 0.0, 1.0]);
+        let path = CartesianPath::new(&begin, &goal, Some(0.5));
+        // up 0.2 m, across 0.5 m (a 0.3-0.4-0.5 triangle), down 0.25 m
+        let corners = [
+            Vector3::new(0.1, -0.2, 0.3),
+            Vector3::new(0.1, -0.2, 0.5),
+            Vector3::new(0.4, 0.2, 0.5),
+            Vector3::new(0.4, 0.2, 0.25),
+        ];
+        assert!((path.length - 0.95).abs() < 1e-12, "{}", path.length);
+        let turn = (begin.rotation.inverse() * goal.rotation).angle();
+        assert!((path.angle - turn).abs() < 1e-12);
+        for i in 0..=190 {
+            let s = i as f64 / 190.0;
+            let d = s * 0.95;
+            let r = ((d - 0.2) / 0.5).clamp(0.0, 1.0);
+            let rot = begin.rotation.slerp(&goal.rotation, r);
+            assert_pose(&path.at(s), &on_polyline(&corners, d), &rot, s);
+        }
+    }
+
+    #[test]
+    fn a_lift_takes_each_end_no_lower_than_it_is() {
+        let begin = pose([0.0, 0.0, 0.3], [0.0, 0.0, 0.0]);
+        let goal = pose([0.3, 0.0, 0.2], [0.0, 0.0, 0.5]);
+        // above the goal, below the start: no rise, then a 5 cm drop at the end
+        let path = CartesianPath::new(&begin, &goal, Some(0.25));
+        let corners = [
+            Vector3::new(0.0, 0.0, 0.3),
+            Vector3::new(0.3, 0.0, 0.25),
+            Vector3::new(0.3, 0.0, 0.2),
+        ];
+        let across: f64 = (corners[1] - corners[0]).norm();
+        assert!((path.length - across - 0.05).abs() < 1e-12);
+        for i in 0..=50 {
+            let s = i as f64 / 50.0;
+            let d = s * path.length;
+            let rot = begin.rotation.slerp(&goal.rotation, (d / across).min(1.0));
+            assert_pose(&path.at(s), &on_polyline(&corners, d), &rot, s);
+        }
+        // below both ends the lift is the straight line
+        let low = CartesianPath::new(&begin, &goal, Some(0.1));
+        let straight = CartesianPath::new(&begin, &goal, None);
+        assert!((low.length - straight.length).abs() < 1e-12);
+        for i in 0..=20 {
+            let s = i as f64 / 20.0;
+            let (a, b) = (low.at(s), straight.at(s));
+            assert_pose(&a, &b.translation.vector, &b.rotation, s);
+        }
+    }
+
+    #[test]
+    fn a_straight_path_moves_and_turns_in_proportion() {
+        let begin = pose([0.2, 0.1, 0.4], [0.0, 0.4, 0.0]);
+        let goal = pose([-0.1, 0.5, 0.2], [0.0, -0.3, 2.0]);
+        let path = CartesianPath::new(&begin, &goal, None);
+        let (a, b) = (begin.translation.vector, goal.translation.vector);
+        assert!((path.length - (b - a).norm()).abs() < 1e-12);
+        for i in 0..=40 {
+            let s = i as f64 / 40.0;
+            let rot = begin.rotation.slerp(&goal.rotation, s);
+            assert_pose(&path.at(s), &(a + (b - a) * s), &rot, s);
+        }
+    }
+
+    #[test]
+    fn a_turn_in_place_turns_over_the_whole_path() {
+        let begin = pose([0.2, 0.1, 0.4], [0.0, 0.0, 0.0]);
+        let goal = pose([0.2, 0.1, 0.4], [0.0, 0.0, 1.2]);
+        for lift in [None, Some(0.5)] {
+            let path = CartesianPath::new(&begin, &goal, lift);
+            // lifted: 0.1 m up and back down, with no horizontal transfer to turn over
+            let corners = [
+                Vector3::new(0.2, 0.1, 0.4),
+                Vector3::new(0.2, 0.1, 0.5),
+                Vector3::new(0.2, 0.1, 0.4),
+            ];
+            let want_len = if lift.is_some() { 0.2 } else { 0.0 };
+            assert!((path.length - want_len).abs() < 1e-12, "{lift:?}");
+            for i in 0..=30 {
+                let s = i as f64 / 30.0;
+                let rot = begin.rotation.slerp(&goal.rotation, s);
+                assert_pose(&path.at(s), &on_polyline(&corners, s * want_len), &rot, s);
+            }
+        }
+    }
+
+    #[test]
+    fn a_turn_too_small_to_slerp_keeps_an_end_orientation() {
+        // nalgebra refuses to slerp rotations closer than its epsilon
+        let begin = pose([0.0; 3], [0.0, 0.0, 0.0]);
+        let goal = pose([0.1, 0.0, 0.0], [0.0, 0.0, 1e-12]);
+        let path = CartesianPath::new(&begin, &goal, None);
+        for i in 0..=10 {
+            let s = i as f64 / 10.0;
+            let p = path.at(s);
+            assert!(p.rotation.angle_to(&begin.rotation) < 1e-11, "s = {s}");
+            assert!((p.translation.x - 0.1 * s).abs() < 1e-12, "s = {s}");
+        }
+    }
+
+    #[test]
+    fn the_largest_joint_difference_and_the_blend() {
+        assert_eq!(max_norm(&[0.0, 1.0, -2.0], &[0.5, 0.0, 1.0]), 3.0);
+        assert_eq!(max_norm(&[1.0, 2.0], &[1.0, 2.0]), 0.0);
+        assert_eq!(lerp(&[1.0, -2.0], &[3.0, 2.0], 0.25), vec![1.5, -1.0]);
+    }
+
+    #[test]
+    fn an_edge_is_checked_at_its_end_and_never_further_apart_than_the_edge_step() {
+        let (a, b) = (vec![0.0, 0.0, 0.3], vec![0.1, -0.05, 0.3]);
+        let mut seen = Vec::new();
+        let ok = edge_free(&a, &b, &mut |q| {
+            seen.push(q.to_vec());
+            Ok(true)
+        })
+        .unwrap();
+        assert!(ok);
+        // 0.1 rad in the widest joint: three checks, the last at b
+        assert_eq!(seen.len(), 3);
+        assert_eq!(seen.last(), Some(&b));
+        let mut prev = a.clone();
+        for q in &seen {
+            let step = max_norm(&prev, q);
+            assert!(step > 0.0 && step <= EDGE_STEP + 1e-15, "{step}");
+            prev = q.clone();
+        }
+        // the first blocked configuration ends the edge
+        let mut calls = 0;
+        let ok = edge_free(&a, &b, &mut |_| {
+            calls += 1;
+            Ok(calls < 2)
+        })
+        .unwrap();
+        assert!(!ok);
+        assert_eq!(calls, 2);
+        // a zero-length edge checks its end once
+        let mut calls = 0;
+        edge_free(&a, &a, &mut |q| {
+            calls += 1;
+            assert_eq!(q, &a[..]);
+            Ok(true)
+        })
+        .unwrap();
+        assert_eq!(calls, 1);
+        // a failure of the check is passed on
+        let err = edge_free(&a, &b, &mut |_| Err(PlanFailure::Unreachable));
+        assert_eq!(err, Err(PlanFailure::Unreachable));
+    }
+
+    #[test]
+    fn a_tree_extends_from_its_nearest_node_by_at_most_one_step() {
+        let mut t = Tree(vec![(vec![0.0, 0.0], 0)]);
+        let free = &mut |_: &[f64]| Ok(true);
+        // far away: one RRT_STEP (max-norm) toward the sample
+        let i = t.extend(&[1.0, 0.5], free).unwrap().unwrap();
+        assert_eq!(i, 1);
+        let n = &t.0[1].0;
+        assert!((n[0] - RRT_STEP).abs() < 1e-15 && (n[1] - RRT_STEP / 2.0).abs() < 1e-15);
+        assert_eq!(t.0[1].1, 0);
+        // near: the sample itself
+        let j = t.extend(&[0.3, 0.15], free).unwrap().unwrap();
+        assert_eq!(t.0[j].0, vec![0.3, 0.15]);
+        assert_eq!(t.0[j].1, 1, "grown from the nearest node");
+        // nearest is Euclidean: (0.35, 0) is nearer the origin than (0.3, 0.3)
+        let u = Tree(vec![
+            (vec![0.3, 0.3], 0),
+            (vec![0.35, 0.0], 0),
+            (vec![0.0, 0.5], 0),
+        ]);
+        assert_eq!(u.nearest(&[0.0, 0.0]), 1);
+        assert_eq!(u.nearest(&[0.0, 0.6]), 2);
+        assert_eq!(u.nearest(&[0.3, 0.31]), 0);
+        // a blocked step adds nothing
+        let before = t.0.len();
+        assert_eq!(t.extend(&[-1.0, 0.0], &mut |_| Ok(false)).unwrap(), None);
+        assert_eq!(t.0.len(), before);
+        assert_eq!(
+            t.path_to(j),
+            vec![vec![0.0, 0.0], t.0[1].0.clone(), vec![0.3, 0.15]]
+        );
+        assert_eq!(t.path_to(0), vec![vec![0.0, 0.0]]);
+    }
+
+    /// A wall across the first joint, `|q0| <= 0.1`, open only where `q1 > 0.8`.
+    fn wall(q: &[f64]) -> Result<bool, PlanFailure> {
+        Ok(!(q[0].abs() <= 0.1 && q[1] <= 0.8))
+    }
+
+    /// Every edge of `path`, sampled every milliradian, outside the wall
+    /// shrunk by half an [`EDGE_STEP`]: a point between two checked free
+    /// configurations lies within half a step (max-norm) of one of them.
+    fn checked_free(path: &[Vec<f64>]) -> bool {
+        let m = EDGE_STEP / 2.0 + 1e-9;
+        path.windows(2).all(|w| {
+            let n = (max_norm(&w[0], &w[1]) / 0.001).ceil().max(1.0) as usize;
+            (0..=n).all(|i| {
+                let q = lerp(&w[0], &w[1], i as f64 / n as f64);
+                !(q[0].abs() <= 0.1 - m && q[1] <= 0.8 - m)
+            })
+        })
+    }
+
+    #[test]
+    fn rrt_connect_finds_the_gap_in_a_wall_from_either_tree() {
+        let (start, goal) = (vec![-0.5, 0.0, 0.2], vec![0.5, 0.0, 0.2]);
+        // the third joint is pinned: hi == lo
+        let bounds = [(-1.0, 1.0), (-1.0, 1.0), (0.2, 0.2)];
+        for seed in 0..12 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let path = rrt_connect(&start, &goal, &bounds, &mut rng, &mut wall).unwrap();
+            assert_eq!(path.first(), Some(&start), "seed {seed}");
+            assert_eq!(path.last(), Some(&goal), "seed {seed}");
+            assert!(checked_free(&path), "seed {seed}: {path:?}");
+            for w in path.windows(2) {
+                let step = max_norm(&w[0], &w[1]);
+                assert!(
+                    step > 1e-9 && step <= RRT_STEP + 1e-12,
+                    "seed {seed}: step {step}"
+                );
+            }
+            for q in &path {
+                assert!(
+                    q.iter()
+                        .zip(&bounds)
+                        .all(|(x, (lo, hi))| lo <= x && x <= hi),
+                    "{q:?}"
+                );
+            }
+            // the only way through is above 0.8
+            assert!(path.iter().any(|q| q[1] > 0.8), "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn rrt_connect_takes_a_free_straight_edge_and_gives_up_on_an_enclosed_goal() {
+        let (start, goal) = (vec![-0.5, 0.0], vec![0.5, 0.0]);
+        let bounds = [(-1.0, 1.0), (-1.0, 1.0)];
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let path = rrt_connect(&start, &goal, &bounds, &mut rng, &mut |_| Ok(true)).unwrap();
+        assert_eq!(path, vec![start.clone(), goal.clone()]);
+        // a closed ring around the goal
+        let mut ring = |q: &[f64]| Ok(!(0.2..=0.3).contains(&max_norm(q, &[0.5, 0.0])));
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let r = rrt_connect(&start, &goal, &bounds, &mut rng, &mut ring);
+        assert_eq!(r, Err(PlanFailure::Collision));
+    }
+
+    #[test]
+    fn shortcuts_keep_the_ends_and_a_free_path_and_drop_what_free_space_allows() {
+        // a zigzag of 40 nodes in free space: each shortcut drops at least one node
+        let zigzag: Vec<Vec<f64>> = (0..40)
+            .map(|i| vec![i as f64 * 0.05, if i % 2 == 0 { 0.0 } else { 0.1 }])
+            .collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let short = shortcut(zigzag.clone(), &mut rng, &mut |_| Ok(true)).unwrap();
+        assert_eq!(short, vec![zigzag[0].clone(), zigzag[39].clone()]);
+        // around the wall: a subsequence of the nodes, both ends, every edge free
+        let around = vec![
+            vec![-0.5, 0.0],
+            vec![-0.5, 0.5],
+            vec![-0.4, 0.9],
+            vec![-0.2, 0.9],
+            vec![0.0, 0.95],
+            vec![0.2, 0.9],
+            vec![0.4, 0.9],
+            vec![0.5, 0.5],
+            vec![0.5, 0.0],
+        ];
+        assert!(checked_free(&around));
+        for seed in 0..8 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let short = shortcut(around.clone(), &mut rng, &mut wall).unwrap();
+            assert_eq!(short.first(), around.first());
+            assert_eq!(short.last(), around.last());
+            assert!(checked_free(&short), "seed {seed}: {short:?}");
+            let mut at = 0;
+            for q in &short {
+                at += around[at..]
+                    .iter()
+                    .position(|p| p == q)
+                    .expect("a node of the path");
+            }
+            assert!(short.len() < around.len(), "seed {seed}: nothing shortened");
+        }
+        // two nodes stay two
+        let two = vec![vec![0.0], vec![1.0]];
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        assert_eq!(
+            shortcut(two.clone(), &mut rng, &mut |_| Ok(false)).unwrap(),
+            two
+        );
+    }
+
+    #[test]
+    fn along_a_joint_path_is_proportional_to_its_max_norm_length() {
+        // lengths 1, 0 (a repeated node) and 2: total 3
+        let path = vec![
+            vec![0.0, 0.0],
+            vec![1.0, 0.5],
+            vec![1.0, 0.5],
+            vec![1.0, 2.5],
+        ];
+        let cases: [(f64, [f64; 2]); 7] = [
+            (0.0, [0.0, 0.0]),
+            (1.0 / 6.0, [0.5, 0.25]),
+            (1.0 / 3.0, [1.0, 0.5]),
+            (0.5, [1.0, 1.0]),
+            (1.0, [1.0, 2.5]),
+            (-0.5, [0.0, 0.0]),
+            (1.5, [1.0, 2.5]),
+        ];
+        for (s, want) in cases {
+            let q = along(&path, s);
+            assert!(max_norm(&q, &want) < 1e-12, "s = {s}: {q:?}, want {want:?}");
+        }
+        // a path of one repeated node stays there
+        let still = vec![vec![0.3], vec![0.3]];
+        assert_eq!(along(&still, 0.7), vec![0.3]);
+    }
 }

@@ -1,0 +1,599 @@
+//! Demo augmentation (`sample_specs`, `augment`) on the small sim bundle of
+//! `tests/common`, annotated as a pick and place: reach, grasp the box
+//! (skill 1), carry it, place it on a second object (skill 2, the box in
+//! hand), retreat (the copy after the last skill). Every column of every
+//! frame of an augmented demo is checked against the method's equations
+//! written here: skill frames `X_i · world_from_ee · turn`, the base moved
+//! by `X_b`, objects at rest under the transform of their next skill, held
+//! objects with the hand, widths held through motions, joints that reach
+//! every pose; each rejection against a sample built to cause it; the
+//! samples against their regions. Runs in seconds unoptimised (a mutation
+//! run's build).
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::f64::consts::PI;
+use std::sync::OnceLock;
+
+use common::*;
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use r2rgen::augment::{
+    AugmentOptions, AugmentedDemo, DemoSpec, MotionPlanner, PlanarRange, ROTATION_SHELL_RAD,
+    Rejection, SkillPlan, TransformOrigin, Workspace, augment, planar_about, sample_specs,
+};
+use r2rgen::geom::pose_error;
+use r2rgen::parse::{ParseOptions, ParsedSource, SourceObject};
+use r2rgen::robot::builtin_rig;
+use r2rgen::source::{CameraSetup, Segment, SegmentKind};
+
+/// Where the second object (the place target) starts, world (metres).
+const PLATE: [f64; 3] = [0.1, -0.15, 0.04];
+
+/// The pick-and-place source: two replays (the second 1 cm higher, its
+/// gripper 5 mm wider), the box (id 1) and a second object (id 2) that
+/// drifts 1 cm in x a frame.
+fn source() -> &'static ParsedSource {
+    static SRC: OnceLock<ParsedSource> = OnceLock::new();
+    SRC.get_or_init(|| {
+        let mut b = bundle(CameraSetup::Exterior, 2);
+        let seg = |frame, kind, target: Vec<u32>, hand: Vec<u32>| Segment {
+            frame,
+            kind,
+            target,
+            hand,
+            left_hand: vec![],
+            right_hand: vec![],
+        };
+        b.annotation.annotations = vec![
+            seg(0, SegmentKind::Motion, vec![], vec![]),
+            seg(1, SegmentKind::Skill, vec![1], vec![]),
+            seg(2, SegmentKind::Motion, vec![], vec![]),
+            seg(4, SegmentKind::Skill, vec![], vec![1]),
+            seg(5, SegmentKind::Motion, vec![], vec![]),
+        ];
+        let rig = builtin_rig("ur5e").unwrap();
+        let mut src = ParsedSource::new(&b, rig, &ParseOptions::default()).unwrap();
+        let frames = src.frames;
+        src.objects.push(SourceObject {
+            id: 2,
+            cloud: src.objects[0].cloud.clone(),
+            world_from_obj: (0..frames)
+                .map(|t| Isometry3::translation(PLATE[0] + 0.01 * t as f64, PLATE[1], PLATE[2]))
+                .collect(),
+        });
+        // the place lands on object 2
+        src.segments[3].segment.target = vec![2];
+        // the second replay: 1 cm higher, 5 mm wider
+        let world_from_base =
+            src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
+        let solver = src.rig.arms[0].ik_solver().unwrap();
+        let arm = &mut src.replays[1].arms[0];
+        for t in 0..frames {
+            let up = Isometry3::translation(0.0, 0.0, 0.01);
+            arm.world_from_ee[t] = up * arm.world_from_ee[t];
+            arm.action_world_from_ee[t] = up * arm.action_world_from_ee[t];
+            arm.joints[t] = solver
+                .solve(
+                    &(world_from_base.inverse() * arm.world_from_ee[t]),
+                    &arm.joints[t],
+                )
+                .unwrap();
+            arm.width[t] += 0.005;
+            arm.action_width[t] += 0.005;
+        }
+        src
+    })
+}
+
+fn workspace() -> Workspace {
+    Workspace {
+        regions: BTreeMap::from([
+            (
+                1,
+                PlanarRange {
+                    x: [-0.2, 0.0],
+                    y: [-0.1, 0.1],
+                    yaw: [-0.5, 0.5],
+                },
+            ),
+            (
+                2,
+                PlanarRange {
+                    x: [0.05, 0.15],
+                    y: [-0.25, -0.1],
+                    yaw: [-0.3, 0.3],
+                },
+            ),
+        ]),
+        base: PlanarRange {
+            x: [-0.05, 0.05],
+            y: [-0.1, 0.1],
+            yaw: [-0.15, 0.15],
+        },
+    }
+}
+
+/// A planner that checks no collisions: the composition is under test here
+/// (`tests/plan.rs` tests the planner), and this bundle's "held" box rests
+/// on the table 40 cm from the gripper.
+fn planner(src: &ParsedSource) -> MotionPlanner {
+    let mut p = MotionPlanner::new(src, 0.01).unwrap();
+    p.check_collisions = false;
+    p
+}
+
+fn spec(x: [Isometry3<f64>; 2], base_x: Isometry3<f64>, replay: usize) -> DemoSpec {
+    DemoSpec {
+        layout: 0,
+        perturbation: 0,
+        replay,
+        skill_x: x.to_vec(),
+        base_x,
+        seed: 1,
+    }
+}
+
+fn assert_pose(got: &Isometry3<f64>, want: &Isometry3<f64>, tol: f64, what: &str) {
+    let (dt, dr) = pose_error(got, want);
+    assert!(dt < tol && dr < tol, "{what}: {dt} m, {dr} rad off");
+}
+
+/// The half turn about the TCP's approach (z) axis.
+fn half_turn() -> Isometry3<f64> {
+    Isometry3::rotation(Vector3::z() * PI)
+}
+
+/// Angle of a TCP orientation (world) from the arm's home orientation (its base frame).
+fn from_home(
+    src: &ParsedSource,
+    world_from_base: &Isometry3<f64>,
+    world_from_ee: &Isometry3<f64>,
+) -> f64 {
+    let home = src.rig.arms[0].home_base_from_ee().rotation;
+    home.angle_to(&(world_from_base.inverse() * world_from_ee).rotation)
+}
+
+/// The grasp turn both skills share (the box is carried from one to the
+/// next): the half turn when the gripper is symmetric and it keeps the
+/// worst frame of both skills nearer the home orientation.
+fn expected_turn(
+    src: &ParsedSource,
+    s: &DemoSpec,
+    world_from_base: &Isometry3<f64>,
+) -> Isometry3<f64> {
+    let symmetric = src.rig.arms[0]
+        .gripper
+        .as_ref()
+        .is_some_and(|g| g.half_turn_symmetric);
+    let tr = &src.replays[s.replay].arms[0];
+    let worst = |turn: &Isometry3<f64>| {
+        [(0, 1..=1), (1, 3..=4)]
+            .into_iter()
+            .flat_map(|(i, ts)| ts.map(move |t| (i, t)))
+            .map(|(i, t)| {
+                from_home(
+                    src,
+                    world_from_base,
+                    &(s.skill_x[i] * tr.world_from_ee[t] * turn),
+                )
+            })
+            .fold(0.0, f64::max)
+    };
+    if symmetric && worst(&half_turn()) < worst(&Isometry3::identity()) {
+        half_turn()
+    } else {
+        Isometry3::identity()
+    }
+}
+
+/// Every column of every frame of `d` against the method's equations.
+fn check_demo(src: &ParsedSource, s: &DemoSpec, opts: &AugmentOptions, d: &AugmentedDemo) {
+    assert_eq!(&d.spec, s);
+    let tr = &src.replays[s.replay].arms[0];
+    let world_from_mobile_base = s.base_x * src.world_from_mobile_base;
+    assert_pose(
+        &d.world_from_mobile_base,
+        &world_from_mobile_base,
+        1e-12,
+        "the mobile base",
+    );
+    let world_from_base = world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
+    assert_eq!(d.arms.len(), 1);
+    let a = &d.arms[0];
+    assert_pose(&a.world_from_base, &world_from_base, 1e-12, "the arm base");
+    let n = d.len();
+    for (what, len) in [
+        ("widths", a.width.len()),
+        ("actions", a.action_width.len()),
+        ("joints", a.q.len()),
+    ] {
+        assert_eq!(len, n, "{what}");
+    }
+    // the segments: source order, back to back, covering every frame
+    let kinds: Vec<SegmentKind> = d.segments.iter().map(|s| s.0).collect();
+    use SegmentKind::{Motion, Skill};
+    assert_eq!(kinds, [Motion, Skill, Motion, Skill, Motion]);
+    assert_eq!(d.segments[0].1, 0);
+    for w in d.segments.windows(2) {
+        assert_eq!(w[1].1, w[0].2 + 1, "{:?}", d.segments);
+    }
+    assert_eq!(d.segments[4].2, n - 1);
+    let turn = expected_turn(src, s, &world_from_base);
+    let [x1, x2] = [s.skill_x[0], s.skill_x[1]];
+    // skills and the copy after the last: the source frames, moved and turned
+    for (seg, x, frames) in [(1, x1, 1..=1), (3, x2, 3..=4), (4, x2, 5..=5)] {
+        let first = d.segments[seg].1;
+        assert_eq!(
+            d.segments[seg].2 + 1 - first,
+            frames.clone().count(),
+            "segment {seg}"
+        );
+        for (j, t) in frames.enumerate() {
+            let f = first + j;
+            let want = x * tr.world_from_ee[t] * turn;
+            assert_pose(
+                &a.world_from_ee[f],
+                &want,
+                1e-12,
+                &format!("frame {f} (source {t})"),
+            );
+            assert_eq!(
+                (a.width[f], a.action_width[f]),
+                (tr.width[t], tr.action_width[t]),
+                "frame {f}"
+            );
+        }
+    }
+    // the reach starts where the source did, moved with the base
+    assert_pose(
+        &a.world_from_ee[0],
+        &(s.base_x * tr.world_from_ee[0]),
+        1e-9,
+        "the first frame",
+    );
+    // motions hold the width the segment began with
+    for (seg, t) in [(0, 0), (2, 1)] {
+        for f in d.segments[seg].1..=d.segments[seg].2 {
+            assert_eq!(
+                (a.width[f], a.action_width[f]),
+                (tr.width[t], tr.action_width[t]),
+                "frame {f}"
+            );
+        }
+    }
+    // objects: the box rests under X1 until it is picked, is carried with the
+    // grip it has at the place's first frame, then moves with X2
+    let (bx, plate) = (
+        &src.objects[0].world_from_obj,
+        &src.objects[1].world_from_obj,
+    );
+    let grip = turn.inverse() * tr.world_from_ee[3].inverse() * bx[3];
+    let seg_of = |f: usize| {
+        d.segments
+            .iter()
+            .position(|s| s.1 <= f && f <= s.2)
+            .unwrap()
+    };
+    let mut source_frame = BTreeMap::new();
+    for (seg, frames) in [(1, 1..=1), (3, 3..=4), (4, 5..=5)] {
+        for (j, t) in frames.enumerate() {
+            source_frame.insert(d.segments[seg].1 + j, t);
+        }
+    }
+    assert_eq!(d.world_from_obj.len(), 2);
+    for f in 0..n {
+        let (want_box, want_plate) = match (seg_of(f), source_frame.get(&f)) {
+            (0, _) => (x1 * bx[0], x2 * plate[0]),
+            (1, Some(&t)) => (x1 * bx[t], x2 * plate[t]),
+            (2, _) => (a.world_from_ee[f] * grip, x2 * plate[2]),
+            (3 | 4, Some(&t)) => (x2 * bx[t], x2 * plate[t]),
+            other => panic!("frame {f}: {other:?}"),
+        };
+        assert_pose(
+            &d.world_from_obj[0][f],
+            &want_box,
+            1e-9,
+            &format!("the box at frame {f}"),
+        );
+        assert_pose(
+            &d.world_from_obj[1][f],
+            &want_plate,
+            1e-12,
+            &format!("object 2 at frame {f}"),
+        );
+    }
+    // joints: they reach every pose, within limits, no step above the limit
+    let chain = &src.rig.arms[0].chain;
+    let (lo, hi) = chain.limits();
+    for f in 0..n {
+        let reached = world_from_base * chain.fk(&a.q[f]).unwrap();
+        assert_pose(
+            &reached,
+            &a.world_from_ee[f],
+            1e-5,
+            &format!("the joints at frame {f}"),
+        );
+        for (i, v) in a.q[f].iter().enumerate() {
+            assert!(lo[i] <= *v && *v <= hi[i], "frame {f}: joint {i} at {v}");
+            if f > 0 {
+                let step = (v - a.q[f - 1][i]).abs();
+                assert!(
+                    step <= opts.max_joint_step,
+                    "frame {f}: joint {i} steps {step}"
+                );
+            }
+        }
+        let angle = from_home(src, &world_from_base, &a.world_from_ee[f]);
+        assert!(
+            angle <= ROTATION_SHELL_RAD,
+            "frame {f}: {angle} rad from home"
+        );
+    }
+    // a motion ends a frame short of the next skill's first pose
+    for seg in [0, 2] {
+        let (last, next) = (d.segments[seg].2, d.segments[seg].2 + 1);
+        let (dt, dr) = pose_error(&a.world_from_ee[last], &a.world_from_ee[next]);
+        assert!(
+            dt > 1e-6 || dr > 1e-6,
+            "segment {seg} ends on the skill's first pose"
+        );
+    }
+    // the command is the next frame's pose, the last frame holding
+    assert_eq!(a.action_world_from_ee(0), a.world_from_ee[1]);
+    assert_eq!(a.action_world_from_ee(n - 1), a.world_from_ee[n - 1]);
+    assert_eq!(a.action_world_from_ee(n + 5), a.world_from_ee[n - 1]);
+}
+
+/// `opts` with every object free to go anywhere on a 4 m square.
+fn wide(opts: &AugmentOptions) -> AugmentOptions {
+    let mut wide = opts.clone();
+    for r in wide.workspace.regions.values_mut() {
+        *r = PlanarRange {
+            x: [-2.0, 2.0],
+            y: [-2.0, 2.0],
+            yaw: [-PI, PI],
+        };
+    }
+    wide
+}
+
+/// A turn by `yaw` about the vertical through the grasp's TCP (source frame 1).
+fn about_grasp(src: &ParsedSource, yaw: f64) -> Isometry3<f64> {
+    let c = src.replays[0].arms[0].world_from_ee[1].translation.vector;
+    planar_about([c.x, c.y], [0.0, 0.0], yaw)
+}
+
+#[test]
+fn an_augmented_demo_follows_the_method_in_every_column_of_every_frame() {
+    let src = source();
+    let plan = SkillPlan::new(src).unwrap();
+    assert_eq!(plan.segment_of, vec![1, 3]);
+    assert_eq!(plan.backtrack.origin, vec![TransformOrigin::Fresh; 2]);
+    let p = planner(src);
+    let opts = AugmentOptions::new(workspace(), 4, 7);
+    let yaw = |c: [f64; 3], t: [f64; 2], a: f64| planar_about([c[0], c[1]], t, a);
+    let box0 = src.objects[0].world_from_obj[0].translation.vector;
+    let b = src.world_from_mobile_base.translation.vector;
+    let cases = [
+        spec([Isometry3::identity(); 2], Isometry3::identity(), 0),
+        // both objects moved and turned, the base moved and turned, the second replay
+        spec(
+            [
+                yaw(box0.into(), [-0.05, 0.04], 0.3),
+                yaw(PLATE, [0.02, -0.03], -0.2),
+            ],
+            planar_about([b.x, b.y], [0.03, -0.06], 0.1),
+            1,
+        ),
+        // turned so far about the grasp that the grasp turns by half
+        spec([about_grasp(src, 0.95 * PI); 2], Isometry3::identity(), 0),
+    ];
+    let mut turned = 0;
+    for (i, s) in cases.iter().enumerate() {
+        let d =
+            augment(src, &plan, &p, s, &wide(&opts)).unwrap_or_else(|r| panic!("case {i}: {r:?}"));
+        check_demo(src, s, &wide(&opts), &d);
+        let wfb = d.arms[0].world_from_base;
+        turned += usize::from(expected_turn(src, s, &wfb) != Isometry3::identity());
+    }
+    assert_eq!(turned, 1, "only the half-turned case takes the turn");
+    // and the samples the generator draws
+    let plan = SkillPlan::new(src).unwrap();
+    let specs = sample_specs(src, &plan, &opts);
+    let mut written = 0;
+    for s in &specs {
+        if let Ok(d) = augment(src, &plan, &p, s, &opts) {
+            check_demo(src, s, &opts, &d);
+            written += 1;
+        }
+    }
+    assert!(
+        written * 2 > specs.len(),
+        "{written} of {} written",
+        specs.len()
+    );
+}
+
+#[test]
+fn each_rejection_comes_from_a_sample_that_breaks_its_rule() {
+    let src = source();
+    let plan = SkillPlan::new(src).unwrap();
+    let p = planner(src);
+    let opts = AugmentOptions::new(workspace(), 1, 7);
+    let id = Isometry3::identity();
+    let run = |s: &DemoSpec, o: &AugmentOptions| augment(src, &plan, &p, s, o).map(|_| ());
+    assert_eq!(run(&spec([id; 2], id, 0), &opts), Ok(()));
+    // the box 30 cm out of its region, or object 2 out of its own
+    let out = Isometry3::translation(0.3, 0.0, 0.0);
+    assert_eq!(
+        run(&spec([out, id], id, 0), &opts),
+        Err(Rejection::OutsideWorkspace)
+    );
+    assert_eq!(
+        run(&spec([id, out], id, 0), &opts),
+        Err(Rejection::OutsideWorkspace)
+    );
+    // with room everywhere: the box onto object 2 (footprints 4.2 cm in radius, 5 mm apart at least)
+    let wide = wide(&opts);
+    let box0 = src.objects[0].world_from_obj[0].translation.vector;
+    let onto = |d: f64| Isometry3::translation(PLATE[0] - box0.x - d, PLATE[1] - box0.y, 0.0);
+    assert_eq!(
+        run(&spec([onto(0.088), id], id, 0), &wide),
+        Err(Rejection::ObjectsOverlap)
+    );
+    assert_eq!(run(&spec([onto(0.092), id], id, 0), &wide), Ok(()));
+    // objects that touched in the source may go on touching
+    let mut touching = src.clone();
+    touching.objects[1].world_from_obj[0].translation.vector = box0 + Vector3::new(0.08, 0.0, 0.0);
+    let tp = planner(&touching);
+    let close = spec([Isometry3::translation(0.0, 0.0, 0.0), id], id, 0);
+    assert_eq!(
+        augment(&touching, &plan, &tp, &close, &wide).map(|_| ()),
+        Ok(())
+    );
+    // 1.5 m away: no UR5e reaches there
+    let far = Isometry3::translation(1.5, 0.0, 0.0);
+    assert_eq!(
+        run(&spec([far, far], id, 0), &wide),
+        Err(Rejection::Unreachable)
+    );
+    // joints that may step only a milliradian: the source's own skill frames jump
+    let mut tight = opts.clone();
+    tight.max_joint_step = 1e-3;
+    assert_eq!(
+        run(&spec([id; 2], id, 0), &tight),
+        Err(Rejection::JointJump)
+    );
+    // turned 0.95 π about the approach axis: outside the shell unless the gripper may turn by half
+    let s = spec([about_grasp(src, 0.95 * PI); 2], id, 0);
+    assert_eq!(run(&s, &wide), Ok(()));
+    let mut plain = src.clone();
+    plain.rig.arms[0]
+        .gripper
+        .as_mut()
+        .unwrap()
+        .half_turn_symmetric = false;
+    let pp = planner(&plain);
+    assert_eq!(
+        augment(&plain, &plan, &pp, &s, &wide).map(|_| ()),
+        Err(Rejection::RotationShell)
+    );
+}
+
+#[test]
+fn samples_land_their_anchors_in_the_regions_and_share_what_a_layout_shares() {
+    let src = source();
+    let plan = SkillPlan::new(src).unwrap();
+    let ws = workspace();
+    let opts = AugmentOptions::new(ws.clone(), 60, 11);
+    let specs = sample_specs(src, &plan, &opts);
+    // layouts × perturbations × replays
+    assert_eq!(specs.len(), 60 * 3 * 2);
+    assert_eq!(
+        sample_specs(src, &plan, &opts),
+        specs,
+        "one seed, one sample set"
+    );
+    let mut other = opts.clone();
+    other.seed = 12;
+    assert_ne!(sample_specs(src, &plan, &other), specs);
+    let mut seeds: Vec<u64> = specs.iter().map(|s| s.seed).collect();
+    seeds.sort_unstable();
+    seeds.dedup();
+    assert_eq!(
+        seeds.len(),
+        specs.len(),
+        "every demo its own observation seed"
+    );
+    let start = |k: usize, s: &DemoSpec| s.skill_x[k] * src.objects[k].world_from_obj[0];
+    let yaw = |p: &Isometry3<f64>| {
+        let x = p.rotation * Vector3::x();
+        x.y.atan2(x.x)
+    };
+    let mut xs = Vec::new();
+    for (i, s) in specs.iter().enumerate() {
+        let (l, p, r) = (i / 6, (i / 2) % 3, i % 2);
+        assert_eq!((s.layout, s.perturbation, s.replay), (l, p, r), "spec {i}");
+        // each object's starting pose in its region, within the yaw range widened by the perturbation
+        for (k, id) in [(0, 1), (1, 2)] {
+            let region = &ws.regions[&id];
+            let q = start(k, s);
+            assert!(
+                region.contains_xy(q.translation.x, q.translation.y),
+                "spec {i}: object {id} at {q}"
+            );
+            let y = yaw(&q);
+            let slack = opts.perturb_yaw_rad + 1e-9;
+            assert!(
+                region.yaw[0] - slack <= y && y <= region.yaw[1] + slack,
+                "spec {i}: yaw {y}"
+            );
+            // the transform is planar: the object stays on the table
+            assert!(
+                (q.translation.z - src.objects[k].world_from_obj[0].translation.z).abs() < 1e-12
+            );
+        }
+        xs.push(start(0, s).translation.x);
+        // the replays of a perturbation share everything but the replay
+        if r == 1 {
+            assert_eq!(s.skill_x, specs[i - 1].skill_x);
+            assert_eq!(s.base_x, specs[i - 1].base_x);
+        }
+        // the perturbations of a layout share the base and lie within 2 × 1.5 cm, 2 × 20° of each other
+        if p > 0 {
+            let q = &specs[i - 2];
+            assert_eq!(s.base_x, q.base_x, "spec {i}");
+            for k in 0..2 {
+                let (dt, dr) = pose_error(&start(k, s), &start(k, q));
+                assert!(dt <= 2.0 * opts.perturb_radius_m + 1e-9, "spec {i}: {dt} m");
+                assert!(
+                    dr <= 2.0 * opts.perturb_yaw_rad + 1e-9,
+                    "spec {i}: {dr} rad"
+                );
+            }
+            assert_ne!(s.skill_x, q.skill_x, "spec {i}: perturbed");
+        }
+        // the base: moved within its range, about its own origin
+        let moved = s.base_x * src.world_from_mobile_base;
+        let d = moved.translation.vector - src.world_from_mobile_base.translation.vector;
+        let turn = yaw(&moved) - yaw(&src.world_from_mobile_base);
+        assert!(
+            ws.base.contains_xy(d.x, d.y) && d.z.abs() < 1e-12,
+            "spec {i}: base moved {d}"
+        );
+        assert!(
+            ws.base.yaw[0] - 1e-9 <= turn && turn <= ws.base.yaw[1] + 1e-9,
+            "spec {i}: {turn}"
+        );
+    }
+    // uniform over the region's x, kept 1.5 cm inside: mean and spread of [-0.185, -0.015]
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+    assert!((mean + 0.1).abs() < 0.015, "mean {mean}");
+    let uniform_sd = 0.17 / 12f64.sqrt();
+    assert!(
+        (sd - uniform_sd).abs() < 0.2 * uniform_sd,
+        "sd {sd} for {uniform_sd}"
+    );
+    // the base ablation leaves it where it was
+    let mut still = opts.clone();
+    still.move_base = false;
+    assert!(
+        sample_specs(src, &plan, &still)
+            .iter()
+            .all(|s| s.base_x == Isometry3::identity())
+    );
+    // the transform itself: a turn about the vertical through c, then a shift
+    let x = planar_about([0.3, -0.2], [0.1, 0.05], 0.7);
+    assert_pose(
+        &(x * Isometry3::translation(0.3, -0.2, 0.5)),
+        &Isometry3::from_parts(
+            nalgebra::Translation3::new(0.4, -0.15, 0.5),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.7),
+        ),
+        1e-12,
+        "planar_about",
+    );
+}

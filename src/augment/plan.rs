@@ -989,6 +989,42 @@ mod tests {
     }
 
     #[test]
+    fn a_shortcut_is_tried_between_any_two_nodes_of_the_path() {
+        // pillars (disks of 0.4) block every chord but the one from node 4 to node 6
+        let pillars = [[1.0, 0.0], [2.0, 1.0], [3.0, 0.0], [4.0, 1.0]];
+        let mut free = |q: &[f64]| {
+            Ok(pillars
+                .iter()
+                .all(|p| (q[0] - p[0]).hypot(q[1] - p[1]) > 0.4))
+        };
+        let weave: Vec<Vec<f64>> = [
+            [0.0, 0.0],
+            [1.0, 1.0],
+            [2.0, 0.0],
+            [3.0, 1.0],
+            [4.0, 0.0],
+            [5.0, 0.3],
+            [6.0, 0.0],
+        ]
+        .iter()
+        .map(|p| p.to_vec())
+        .collect();
+        for (i, a) in weave.iter().enumerate() {
+            for (j, b) in weave.iter().enumerate().skip(i + 1) {
+                let open = edge_free(a, b, &mut free).unwrap();
+                assert_eq!(open, j == i + 1 || (i, j) == (4, 6), "chord {i}-{j}");
+            }
+        }
+        for seed in 0..4 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let short = shortcut(weave.clone(), &mut rng, &mut free).unwrap();
+            let mut want = weave.clone();
+            want.remove(5);
+            assert_eq!(short, want, "seed {seed}");
+        }
+    }
+
+    #[test]
     fn along_a_joint_path_is_proportional_to_its_max_norm_length() {
         // lengths 1, 0 (a repeated node) and 2: total 3
         let path = vec![

@@ -139,6 +139,12 @@ pub(super) struct Sweep<'a> {
 impl Sweep<'_> {
     /// The fused pass over rows `rows` into `band`.
     pub fn run(&self, rows: std::ops::Range<usize>, band: &mut LiveBand) {
+        sweep_run(self, rows, band)
+    }
+
+    /// [`Self::run`] for the features the caller was compiled with.
+    #[inline(always)]
+    fn run_any(&self, rows: std::ops::Range<usize>, band: &mut LiveBand) {
         if self.dense {
             self.run_into::<true>(rows, band)
         } else {
@@ -147,6 +153,7 @@ impl Sweep<'_> {
     }
 
     /// [`Self::run`], with the dense pixels recorded or not.
+    #[inline(always)]
     fn run_into<const DENSE: bool>(&self, rows: std::ops::Range<usize>, band: &mut LiveBand) {
         let (w, u0, u1) = (self.w, self.u0, self.u1);
         // the last pass's bits cleared here, on the band's own thread
@@ -245,6 +252,11 @@ impl Sweep<'_> {
     }
 }
 
+avx2_dispatch! {
+    /// [`Sweep::run`], AVX2 where the CPU has it.
+    fn sweep_run(s: &Sweep<'_>, rows: std::ops::Range<usize>, band: &mut LiveBand) => Sweep::run_any
+}
+
 impl LiveBand {
     /// Passing pixels, row-major (all of them only when not
     /// [`Self::escaped`]; none unless the sweep was `dense`).
@@ -294,6 +306,80 @@ impl LiveBand {
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn the_sweep_finds_the_same_pixels_whatever_the_cpu_runs() {
+        // the dispatched pass (AVX2 on a CPU that has it) against the one
+        // compiled for the target, on a random frame with holes, depths
+        // beyond both ends and a patch minimum that hides some pixels
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let (w, h) = (97usize, 61usize);
+        let rx: Vec<f32> = (0..w).map(|u| (u as f32 - 48.3) / 600.0).collect();
+        let ry: Vec<f32> = (0..h).map(|v| (v as f32 - 30.1) / 600.0).collect();
+        // a smooth surface (neighbours share voxels) with holes, patches
+        // nearer than near and beyond far
+        let zmin: Vec<f32> = (0..w * h)
+            .map(|i| match rng.random_range(0..12) {
+                0 => f32::INFINITY,
+                1 => rng.random_range(0.1f32..0.3),
+                2 => rng.random_range(2.5f32..4.0),
+                _ => 0.9 + 0.5 * ((i % w) as f32 / 13.0).sin() + rng.random_range(0.0..0.002),
+            })
+            .collect();
+        let zpatch: Vec<f32> = zmin
+            .iter()
+            .map(|z| z - rng.random_range(0.0f32..0.03))
+            .collect();
+        let (near, far, inv) = (0.3, 2.5, 200.0);
+        let vbox = VoxelBox::new(&rx[3..90], &ry, near, far, inv).unwrap();
+        for dense in [false, true] {
+            let sweep = Sweep {
+                zmin: &zmin,
+                zpatch: &zpatch,
+                ray_x: &rx,
+                ray_y: &ry,
+                w,
+                u0: 3,
+                u1: 90,
+                near,
+                far,
+                margin: 0.02,
+                inv,
+                vbox,
+                dense,
+            };
+            let (mut a, mut b) = (LiveBand::default(), LiveBand::default());
+            // twice: a band's second pass starts from a cleared bitset
+            for rows in [5..58, 0..h] {
+                sweep.run(rows.clone(), &mut a);
+                sweep.run_any(rows.clone(), &mut b);
+                assert_eq!(a.keep(), b.keep());
+                assert_eq!(a.dense(), b.dense());
+                assert!(!a.escaped() && !b.escaped());
+                // every passing pixel, from the tests' definition
+                let passing: Vec<u32> = rows
+                    .flat_map(|v| (3..90).map(move |u| v * w + u))
+                    .filter(|&i| {
+                        let z = zmin[i];
+                        z >= near && z <= far && z <= zpatch[i] + 0.02
+                    })
+                    .map(|i| i as u32)
+                    .collect();
+                assert!(
+                    passing.len() > 1000 && a.keep().len() < passing.len(),
+                    "{} passing, {} kept",
+                    passing.len(),
+                    a.keep().len()
+                );
+                if dense {
+                    assert_eq!(a.dense(), &passing[..]);
+                } else {
+                    assert!(a.dense().is_empty());
+                }
+            }
+        }
+    }
 
     #[test]
     fn the_box_holds_every_point_the_depth_test_passes() {

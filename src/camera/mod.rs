@@ -3,6 +3,32 @@
 //! ↔ cloud conversion in the camera's optical frame (x right, y down, z
 //! forward, metres) and camera mounts (exterior on the base, or wrist).
 
+/// Defines `fn $name(args) -> R` that runs `$imp(args)` (an
+/// `#[inline(always)]` function) compiled for AVX2 where the CPU has it,
+/// and as compiled for the target otherwise. The loops of the live path
+/// and the z-buffer vectorise eight lanes wide then, where baseline x86-64
+/// has four; the same IEEE operations in the same order (Rust never fuses
+/// a multiply and an add on its own), so the same bits either way.
+macro_rules! avx2_dispatch {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident: $t:ty),* $(,)?) $(-> $r:ty)? => $imp:path) => {
+        $(#[$m])*
+        $vis fn $name($($a: $t),*) $(-> $r)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                fn avx2($($a: $t),*) $(-> $r)? {
+                    $imp($($a),*)
+                }
+                if std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2
+                    return unsafe { avx2($($a),*) };
+                }
+            }
+            $imp($($a),*)
+        }
+    };
+}
+
 mod depth;
 mod expand;
 mod intrinsics;

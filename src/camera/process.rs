@@ -511,29 +511,28 @@ impl CameraAwareProcessor {
                 want_h: k.height,
             });
         }
-        // the per-pixel z-buffer is the depth itself (no return: infinitely far)
+        // the per-pixel z-buffer is the depth itself (no return: infinitely
+        // far), each row converted as the patch minimum's rows pass reaches it
+        let r = self.config.zbuffer_radius_px as usize;
+        let (zmin, zrow, zpatch) = (&mut self.zmin, &mut self.zrow, &mut self.zpatch);
         match depth {
             DepthImage::Millimetres { data, .. } => {
-                for (z, d) in self.zmin.iter_mut().zip(data) {
-                    *z = if *d > 0 {
-                        *d as f32 * 1e-3
-                    } else {
-                        f32::INFINITY
-                    };
-                }
+                patch_min_filled(zmin, zrow, zpatch, w, h, r, |v, z| {
+                    mm_to_metres(&data[v * w..v * w + w], z)
+                })
             }
             DepthImage::Metres { data, .. } => {
-                for (z, d) in self.zmin.iter_mut().zip(data) {
-                    *z = if *d > 0.0 && *d <= f32::MAX {
-                        *d
-                    } else {
-                        f32::INFINITY
-                    };
-                }
+                patch_min_filled(zmin, zrow, zpatch, w, h, r, |v, z| {
+                    for (z, d) in z.iter_mut().zip(&data[v * w..v * w + w]) {
+                        *z = if *d > 0.0 && *d <= f32::MAX {
+                            *d
+                        } else {
+                            f32::INFINITY
+                        };
+                    }
+                })
             }
         }
-        let r = self.config.zbuffer_radius_px as usize;
-        patch_min(&self.zmin, &mut self.zrow, &mut self.zpatch, w, h, r);
         // live frames run every step
         let rect = self.shrink_rect(CapSteps::default()).unwrap_or(PixelRect {
             u0: 0,
@@ -1143,44 +1142,126 @@ pub(super) fn depth_min(a: f32, b: f32) -> f32 {
 /// rows first into `row`, then columns into `out` (both vectorise; each
 /// pass on two threads, by halves of the image).
 fn patch_min(src: &[f32], row: &mut [f32], out: &mut [f32], w: usize, h: usize, r: usize) {
-    if r == 0 {
-        out.copy_from_slice(src);
-        return;
-    }
     let half = h.div_ceil(2) * w;
-    let rows_pass = |s: &[f32], d: &mut [f32]| {
-        for (s, d) in s.chunks_exact(w).zip(d.chunks_exact_mut(w)) {
-            d.copy_from_slice(s);
-            for k in 1..=r.min(w - 1) {
-                // d[u] = min(d[u], s[u-k], s[u+k])
-                for (a, b) in d[k..].iter_mut().zip(&s[..w - k]) {
-                    *a = depth_min(*a, *b);
-                }
-                for (a, b) in d[..w - k].iter_mut().zip(&s[k..]) {
-                    *a = depth_min(*a, *b);
-                }
-            }
-        }
-    };
     let (s0, s1) = src.split_at(half);
     let (r0, r1) = row.split_at_mut(half);
-    rayon::join(|| rows_pass(s0, r0), || rows_pass(s1, r1));
-    let row: &[f32] = row;
-    let cols_pass = |first_row: usize, dst: &mut [f32]| {
-        for (k, d) in dst.chunks_exact_mut(w).enumerate() {
-            let v = first_row + k;
-            let lo = v.saturating_sub(r);
-            let hi = (v + r).min(h - 1);
-            d.copy_from_slice(&row[lo * w..lo * w + w]);
-            for rr in lo + 1..=hi {
-                for (a, b) in d.iter_mut().zip(&row[rr * w..rr * w + w]) {
-                    *a = depth_min(*a, *b);
-                }
-            }
+    let rows_pass = |s: &[f32], d: &mut [f32]| {
+        for (s, d) in s.chunks_exact(w).zip(d.chunks_exact_mut(w)) {
+            min_row(s, d, r);
         }
     };
+    rayon::join(|| rows_pass(s0, r0), || rows_pass(s1, r1));
+    cols_pass(row, out, w, h, r);
+}
+
+/// [`patch_min`] of the image that `fill(v, src_row)` writes row by row
+/// into `src`, each row just before the rows pass reads it (a depth
+/// frame's conversion: the row is then still in L1 cache, where the
+/// conversion and the rows pass were two sweeps over 1.5 MB each).
+fn patch_min_filled(
+    src: &mut [f32],
+    row: &mut [f32],
+    out: &mut [f32],
+    w: usize,
+    h: usize,
+    r: usize,
+    fill: impl Fn(usize, &mut [f32]) + Sync,
+) {
+    let half = h.div_ceil(2) * w;
+    let (s0, s1) = src.split_at_mut(half);
+    let (r0, r1) = row.split_at_mut(half);
+    let rows_pass = |first: usize, s: &mut [f32], d: &mut [f32]| {
+        for (k, (s, d)) in s.chunks_exact_mut(w).zip(d.chunks_exact_mut(w)).enumerate() {
+            fill(first + k, s);
+            min_row(s, d, r);
+        }
+    };
+    rayon::join(|| rows_pass(0, s0, r0), || rows_pass(half / w, s1, r1));
+    cols_pass(row, out, w, h, r);
+}
+
+/// [`patch_min`]'s columns pass over the rows pass's image, by halves on
+/// two threads.
+fn cols_pass(row: &[f32], out: &mut [f32], w: usize, h: usize, r: usize) {
+    let half = h.div_ceil(2) * w;
     let (o0, o1) = out.split_at_mut(half);
-    rayon::join(|| cols_pass(0, o0), || cols_pass(half / w, o1));
+    rayon::join(
+        || min_cols(row, 0, o0, w, h, r),
+        || min_cols(row, half / w, o1, w, h, r),
+    );
+}
+
+avx2_dispatch! {
+    /// Depth frame millimetres into metres (`+inf` for no return, 0).
+    fn mm_to_metres(data: &[u16], out: &mut [f32]) => mm_to_metres_any
+}
+
+#[inline(always)]
+fn mm_to_metres_any(data: &[u16], out: &mut [f32]) {
+    for (z, d) in out.iter_mut().zip(data) {
+        *z = if *d > 0 {
+            *d as f32 * 1e-3
+        } else {
+            f32::INFINITY
+        };
+    }
+}
+
+/// `d[i] = depth_min(a[i], b[i])`.
+#[inline(always)]
+fn min_of(d: &mut [f32], a: &[f32], b: &[f32]) {
+    for ((d, a), b) in d.iter_mut().zip(a).zip(b) {
+        *d = depth_min(*a, *b);
+    }
+}
+
+/// `d[i] = depth_min(d[i], b[i])`.
+#[inline(always)]
+fn min_in(d: &mut [f32], b: &[f32]) {
+    for (d, b) in d.iter_mut().zip(b) {
+        *d = depth_min(*d, *b);
+    }
+}
+
+/// [`patch_min`]'s rows pass over one row: `d[u]` the minimum of
+/// `s[u - r..=u + r]` within the row. Not compiled for AVX2: there LLVM
+/// turns `*a = depth_min(*a, *b)` into masked stores (`vmaskmovps`),
+/// which on AMD Zen made the pass three times slower.
+fn min_row(s: &[f32], d: &mut [f32], r: usize) {
+    let w = s.len();
+    if r == 0 || w < 2 {
+        d.copy_from_slice(s);
+        return;
+    }
+    // the copy and the first step in one pass: d[u] = min(s[u], s[u-1])
+    d[0] = s[0];
+    min_of(&mut d[1..], &s[1..], &s[..w - 1]);
+    min_in(&mut d[..w - 1], &s[1..]);
+    for k in 2..=r.min(w - 1) {
+        // d[u] = min(d[u], s[u-k], s[u+k])
+        min_in(&mut d[k..], &s[..w - k]);
+        min_in(&mut d[..w - k], &s[k..]);
+    }
+}
+
+/// [`patch_min`]'s columns pass: rows `first_row..` of the output
+/// (`dst`) from the rows pass's image `row` (`w × h`); baseline x86-64
+/// as [`min_row`].
+fn min_cols(row: &[f32], first_row: usize, dst: &mut [f32], w: usize, h: usize, r: usize) {
+    let at = |v: usize| &row[v * w..v * w + w];
+    for (k, d) in dst.chunks_exact_mut(w).enumerate() {
+        let v = first_row + k;
+        let lo = v.saturating_sub(r);
+        let hi = (v + r).min(h - 1);
+        if hi > lo {
+            min_of(d, at(lo), at(lo + 1));
+        } else {
+            d.copy_from_slice(at(lo));
+        }
+        for rr in lo + 2..=hi {
+            min_in(d, at(rr));
+        }
+    }
 }
 
 /// Converts processed points to the dataset's per-point record
@@ -1196,6 +1277,58 @@ pub fn xyzrgb_rows(cloud: &PointCloud, out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The patch minimum, from its definition: the smallest depth of the
+    /// `(2r+1)²` window clipped to the image.
+    fn window_min(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
+        let mut out = vec![f32::NAN; w * h];
+        for v in 0..h {
+            for u in 0..w {
+                let mut m = f32::INFINITY;
+                for vv in v.saturating_sub(r)..=(v + r).min(h - 1) {
+                    for uu in u.saturating_sub(r)..=(u + r).min(w - 1) {
+                        m = m.min(src[vv * w + uu]);
+                    }
+                }
+                out[v * w + u] = m;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_patch_minimum_is_the_windows_smallest_depth() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        // thin, odd and square images, windows wider than the image
+        for (w, h) in [(1, 1), (1, 9), (9, 1), (2, 3), (17, 11), (64, 40)] {
+            let src: Vec<f32> = (0..w * h)
+                .map(|_| match rng.random_range(0..6) {
+                    0 => f32::INFINITY,
+                    _ => rng.random_range(0.2f32..4.0),
+                })
+                .collect();
+            for r in 0..=5 {
+                let want = window_min(&src, w, h, r);
+                let (mut row, mut out) = (vec![0.0; w * h], vec![0.0; w * h]);
+                patch_min(&src, &mut row, &mut out, w, h, r);
+                assert_eq!(out, want, "{w}x{h} r {r}");
+                // filled row by row as a depth frame is
+                let (mut filled, mut out2) = (vec![0.0; w * h], vec![0.0; w * h]);
+                patch_min_filled(&mut filled, &mut row, &mut out2, w, h, r, |v, z| {
+                    z.copy_from_slice(&src[v * w..v * w + w])
+                });
+                assert_eq!((&filled, &out2), (&src, &want), "{w}x{h} r {r}");
+            }
+        }
+        // millimetres: 0 is no return
+        let mut z = [0.0f32; 4];
+        mm_to_metres_any(&[0, 1, 1500, u16::MAX], &mut z);
+        assert_eq!(z, [f32::INFINITY, 1e-3, 1500.0 * 1e-3, 65535.0 * 1e-3]);
+        let mut z2 = [0.0f32; 4];
+        mm_to_metres(&[0, 1, 1500, u16::MAX], &mut z2);
+        assert_eq!(z2, z);
+    }
 
     /// A 640×576 frame in millimetres: holes, depths nearer than near and
     /// beyond far, steps, a slanted wall and a fine random texture.

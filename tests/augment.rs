@@ -7,8 +7,12 @@
 //! by `X_b`, objects at rest under the transform of their next skill, held
 //! objects with the hand, widths held through motions, joints that reach
 //! every pose; each rejection against a sample built to cause it; the
-//! samples against their regions. Runs in seconds unoptimised (a mutation
-//! run's build).
+//! samples against their regions and their laws (uniform over each range,
+//! perturbations uniform over their disc and yaw range, independent of the
+//! layout's draws); objects stacked at the start tied to their support;
+//! one half-turn choice for skills an arm carries an object between; on
+//! the dual PiPER, the left hand carrying what the left hand holds. Runs
+//! in seconds unoptimised (a mutation run's build).
 
 mod common;
 
@@ -595,5 +599,465 @@ fn samples_land_their_anchors_in_the_regions_and_share_what_a_layout_shares() {
         ),
         1e-12,
         "planar_about",
+    );
+}
+
+/// Mean and standard deviation.
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    (
+        m,
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt(),
+    )
+}
+
+/// `v` uniform over `[a, b]`: inside it, mean within 4 standard errors of
+/// the middle, spread within 5 % of `(b - a) / sqrt(12)`.
+fn assert_uniform(v: &[f64], [a, b]: [f64; 2], what: &str) {
+    assert!(
+        v.iter().all(|x| a - 1e-9 <= *x && *x <= b + 1e-9),
+        "{what}: outside [{a}, {b}]"
+    );
+    let (m, sd) = mean_sd(v);
+    let want = (b - a) / 12f64.sqrt();
+    let se = want / (v.len() as f64).sqrt();
+    assert!((m - 0.5 * (a + b)).abs() < 4.0 * se, "{what}: mean {m}");
+    assert!(
+        (sd - want).abs() < 0.05 * want,
+        "{what}: sd {sd} for {want}"
+    );
+}
+
+/// Yaw of a pose about the world's vertical.
+fn yaw_of(p: &Isometry3<f64>) -> f64 {
+    let x = p.rotation * Vector3::x();
+    x.y.atan2(x.x)
+}
+
+/// The source with object 2 turned by 0.25 rad (so a draw's yaw is not the
+/// source's plus the drawn one).
+fn turned_source() -> ParsedSource {
+    let mut src = source().clone();
+    for p in &mut src.objects[1].world_from_obj {
+        p.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.25);
+    }
+    src
+}
+
+#[test]
+fn without_perturbation_every_draw_is_uniform_over_its_range() {
+    // each object's start and the base's move, drawn uniformly over their
+    // ranges (x, y and yaw, absolute for objects, relative for the base)
+    let src = turned_source();
+    let plan = SkillPlan::new(&src).unwrap();
+    let ws = workspace();
+    let mut opts = AugmentOptions::new(ws.clone(), 2000, 5);
+    opts.perturb_radius_m = 0.0;
+    opts.perturb_yaw_rad = 0.0;
+    let specs = sample_specs(&src, &plan, &opts);
+    let firsts: Vec<&DemoSpec> = specs
+        .iter()
+        .filter(|s| s.perturbation == 0 && s.replay == 0)
+        .collect();
+    assert_eq!(firsts.len(), 2000);
+    for (k, id) in [(0, 1), (1, 2)] {
+        let region = &ws.regions[&id];
+        let starts: Vec<Isometry3<f64>> = firsts
+            .iter()
+            .map(|s| s.skill_x[k] * src.objects[k].world_from_obj[0])
+            .collect();
+        let col = |f: &dyn Fn(&Isometry3<f64>) -> f64| starts.iter().map(f).collect::<Vec<_>>();
+        assert_uniform(&col(&|p| p.translation.x), region.x, &format!("{id} x"));
+        assert_uniform(&col(&|p| p.translation.y), region.y, &format!("{id} y"));
+        assert_uniform(&col(&yaw_of), region.yaw, &format!("{id} yaw"));
+    }
+    let b0 = src.world_from_mobile_base;
+    let moved: Vec<Isometry3<f64>> = firsts.iter().map(|s| s.base_x * b0).collect();
+    let col = |f: &dyn Fn(&Isometry3<f64>) -> f64| moved.iter().map(f).collect::<Vec<_>>();
+    assert_uniform(
+        &col(&|p| p.translation.x - b0.translation.x),
+        ws.base.x,
+        "base x",
+    );
+    assert_uniform(
+        &col(&|p| p.translation.y - b0.translation.y),
+        ws.base.y,
+        "base y",
+    );
+    assert_uniform(&col(&|p| yaw_of(p) - yaw_of(&b0)), ws.base.yaw, "base yaw");
+}
+
+#[test]
+fn perturbations_are_uniform_over_their_disc_and_yaw_range() {
+    // regions that are a point at yaw 0 (narrower than the perturbation:
+    // the draw is the point), so each start is the perturbation itself
+    let src = turned_source();
+    let plan = SkillPlan::new(&src).unwrap();
+    let mut ws = workspace();
+    let at = |k: usize| {
+        src.objects[k].world_from_obj[0].translation.vector + Vector3::new(0.01, -0.02, 0.0)
+    };
+    for (k, id) in [(0usize, 1u32), (1, 2)] {
+        let p = at(k);
+        ws.regions.insert(
+            id,
+            PlanarRange {
+                x: [p.x, p.x],
+                y: [p.y, p.y],
+                yaw: [0.0, 0.0],
+            },
+        );
+    }
+    let opts = AugmentOptions::new(ws, 1500, 3);
+    let (r, y) = (opts.perturb_radius_m, opts.perturb_yaw_rad);
+    let specs = sample_specs(&src, &plan, &opts);
+    for k in 0..2 {
+        let mut offsets = Vec::new();
+        let mut yaws = Vec::new();
+        for s in specs.iter().filter(|s| s.replay == 0) {
+            let q = s.skill_x[k] * src.objects[k].world_from_obj[0];
+            let d = q.translation.vector - at(k);
+            assert!(d.z.abs() < 1e-12 && d.xy().norm() <= r + 1e-12, "{d}");
+            offsets.push(d.xy());
+            yaws.push(yaw_of(&q));
+        }
+        let n = offsets.len() as f64;
+        assert_eq!(n, 1500.0 * 3.0);
+        // uniform over the disc: mean 0, E|d|² = r²/2, spread r/2 in each axis
+        let xs: Vec<f64> = offsets.iter().map(|d| d.x).collect();
+        let ys: Vec<f64> = offsets.iter().map(|d| d.y).collect();
+        for (v, what) in [(&xs, "x"), (&ys, "y")] {
+            let (m, sd) = mean_sd(v);
+            assert!(
+                m.abs() < 4.0 * 0.5 * r / n.sqrt(),
+                "object {k} {what}: mean {m}"
+            );
+            assert!(
+                (sd - 0.5 * r).abs() < 0.05 * 0.5 * r,
+                "object {k} {what}: sd {sd}"
+            );
+        }
+        let r2 = offsets.iter().map(|d| d.norm_squared()).sum::<f64>() / n;
+        assert!(
+            (r2 - 0.5 * r * r).abs() < 0.05 * 0.5 * r * r,
+            "object {k}: E|d|² {r2}"
+        );
+        assert_uniform(&yaws, [-y, y], &format!("object {k} yaw"));
+        // every layout and perturbation its own draw
+        let mut keys: Vec<(i64, i64)> = offsets
+            .iter()
+            .map(|d| ((d.x * 1e9) as i64, (d.y * 1e9) as i64))
+            .collect();
+        keys.sort_unstable();
+        keys.dedup();
+        assert_eq!(keys.len() as f64, n, "object {k}: repeated perturbations");
+    }
+    // each perturbation's draws independent of the layout's (the base's
+    // move here: the regions, being points, draw nothing)
+    let b0 = src.world_from_mobile_base.translation.vector;
+    for p in 0..3 {
+        let pairs: Vec<(f64, f64)> = specs
+            .iter()
+            .filter(|s| s.replay == 0 && s.perturbation == p)
+            .map(|s| {
+                let q = s.skill_x[0] * src.objects[0].world_from_obj[0];
+                let d = (q.translation.vector - at(0)).xy();
+                (
+                    (s.base_x * src.world_from_mobile_base).translation.x - b0.x,
+                    d.norm_squared(),
+                )
+            })
+            .collect();
+        let (a, b): (Vec<f64>, Vec<f64>) = pairs.into_iter().unzip();
+        let ((ma, sa), (mb, sb)) = (mean_sd(&a), mean_sd(&b));
+        let corr = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - ma) * (y - mb))
+            .sum::<f64>()
+            / (a.len() as f64 * sa * sb);
+        assert!(
+            corr.abs() < 0.15,
+            "perturbation {p}: correlation {corr} with the layout's draws"
+        );
+    }
+}
+
+#[test]
+fn ranges_hold_their_edges_and_the_workspace_its_defaults() {
+    let r = PlanarRange {
+        x: [-0.2, 0.1],
+        y: [0.05, 0.3],
+        yaw: [0.0, 0.0],
+    };
+    for (x, y) in [
+        (-0.2, 0.05),
+        (0.1, 0.3),
+        (-0.2, 0.3),
+        (0.1, 0.05),
+        (0.0, 0.1),
+    ] {
+        assert!(r.contains_xy(x, y), "({x}, {y}) is inside");
+    }
+    for (x, y) in [
+        (-0.200001, 0.1),
+        (0.100001, 0.1),
+        (0.0, 0.049999),
+        (0.0, 0.300001),
+    ] {
+        assert!(!r.contains_xy(x, y), "({x}, {y}) is outside");
+    }
+    // a task without a [generation] base range: the docking spread
+    let task = r2rgen::sim::task::TaskSpec::builtin("place_bottle").unwrap();
+    assert!(task.generation.base.is_none());
+    let ws = Workspace::of_task(&task);
+    assert_eq!(
+        ws.base,
+        PlanarRange {
+            x: [-0.05, 0.05],
+            y: [-0.10, 0.10],
+            yaw: [-0.15, 0.15],
+        }
+    );
+    for o in &task.objects {
+        assert_eq!(ws.regions[&o.id].x, o.region.x);
+        assert_eq!(ws.regions[&o.id].y, o.region.y);
+        assert_eq!(ws.regions[&o.id].yaw, o.region.yaw);
+    }
+    assert_eq!(ws.regions.len(), task.objects.len());
+    // a demo without frames is empty, one with frames is not
+    let src = source();
+    let plan = SkillPlan::new(src).unwrap();
+    let id = Isometry3::identity();
+    let d = augment(
+        src,
+        &plan,
+        &planner(src),
+        &spec([id; 2], id, 0),
+        &AugmentOptions::new(workspace(), 1, 7),
+    )
+    .unwrap();
+    assert!(!d.is_empty() && d.len() == d.arms[0].q.len());
+    let none = AugmentedDemo {
+        arms: vec![],
+        ..d.clone()
+    };
+    assert!(none.is_empty());
+    assert_eq!(none.len(), 0);
+}
+
+/// The bundle as three skills, one per object (ids 1, 2, 3: the box and
+/// two copies of its cloud), objects 2 and 3 starting at `offsets` from
+/// the box (world, metres) and staying there.
+fn three_objects(offsets: [Vector3<f64>; 2]) -> ParsedSource {
+    let mut b = bundle(CameraSetup::Exterior, 1);
+    let seg = |frame, kind, target: Vec<u32>| Segment {
+        frame,
+        kind,
+        target,
+        hand: vec![],
+        left_hand: vec![],
+        right_hand: vec![],
+    };
+    b.annotation.annotations = vec![
+        seg(0, SegmentKind::Motion, vec![]),
+        seg(1, SegmentKind::Skill, vec![1]),
+        seg(2, SegmentKind::Motion, vec![]),
+        seg(3, SegmentKind::Skill, vec![1]),
+        seg(4, SegmentKind::Motion, vec![]),
+        seg(5, SegmentKind::Skill, vec![1]),
+    ];
+    let rig = builtin_rig("ur5e").unwrap();
+    let mut src = ParsedSource::new(&b, rig, &ParseOptions::default()).unwrap();
+    let box0 = src.objects[0].world_from_obj[0];
+    for (id, d) in [(2u32, offsets[0]), (3, offsets[1])] {
+        let at = Isometry3::from_parts((box0.translation.vector + d).into(), box0.rotation);
+        src.objects.push(SourceObject {
+            id,
+            cloud: src.objects[0].cloud.clone(),
+            world_from_obj: vec![at; src.frames],
+        });
+        src.segments[2 * id as usize - 1].segment.target = vec![id];
+    }
+    src
+}
+
+#[test]
+fn an_object_resting_on_another_starts_under_its_supports_transform() {
+    // objects 2 and 3 drawn into a spot far from the box: wherever the box
+    // goes, what rests on it must go with it, not there
+    let mut ws = workspace();
+    let spot = PlanarRange {
+        x: [0.3, 0.3],
+        y: [0.3, 0.3],
+        yaw: [0.0, 0.0],
+    };
+    ws.regions.insert(2, spot);
+    ws.regions.insert(3, spot);
+    let opts = AugmentOptions::new(ws.clone(), 40, 2);
+    let near_spot = |q: &Isometry3<f64>| {
+        (q.translation.vector.xy() - nalgebra::Vector2::new(0.3, 0.3)).norm()
+            <= opts.perturb_radius_m + 1e-9
+    };
+    // a brick on the box (3 cm higher, 3 cm aside) and a brick on that one
+    let up = |x: f64, y: f64, z: f64| Vector3::new(x, y, z);
+    let stacked = three_objects([up(0.03, 0.0, 0.03), up(0.03, 0.03, 0.06)]);
+    let plan = SkillPlan::new(&stacked).unwrap();
+    assert_eq!(plan.backtrack.origin, vec![TransformOrigin::Fresh; 3]);
+    let specs = sample_specs(&stacked, &plan, &opts);
+    for s in &specs {
+        assert_eq!(s.skill_x[1], s.skill_x[0], "the brick on the box");
+        assert_eq!(
+            s.skill_x[2], s.skill_x[0],
+            "the brick on the brick: to the root"
+        );
+        let q = s.skill_x[0] * stacked.objects[0].world_from_obj[0];
+        assert!(
+            ws.regions[&1].contains_xy(q.translation.x, q.translation.y),
+            "the box is the one drawn, in its own region"
+        );
+    }
+    assert!(specs.iter().any(|s| s.skill_x[0] != Isometry3::identity()));
+    // not on top: 3 mm higher (less than 5 mm), or higher but 30 cm aside;
+    // each is drawn on its own, into the spot
+    let apart = three_objects([up(0.02, 0.0, 0.003), up(0.3, 0.0, 0.03)]);
+    let plan = SkillPlan::new(&apart).unwrap();
+    for s in &sample_specs(&apart, &plan, &opts) {
+        for k in 1..3 {
+            assert_ne!(s.skill_x[k], s.skill_x[0]);
+            assert!(near_spot(
+                &(s.skill_x[k] * apart.objects[k].world_from_obj[0])
+            ));
+        }
+        let q = s.skill_x[0] * apart.objects[0].world_from_obj[0];
+        assert!(ws.regions[&1].contains_xy(q.translation.x, q.translation.y));
+    }
+}
+
+#[test]
+fn skills_an_arm_carries_between_share_one_turn() {
+    // the grasp turned 0.95 π (the half turn brings it near home), the
+    // place not (the half turn takes it away): the box in hand between
+    // them, one choice must serve both, and either leaves one skill outside
+    // the shell; turned apart, each skill would be near home
+    let src = source();
+    let plan = SkillPlan::new(src).unwrap();
+    let p = planner(src);
+    let wide = wide(&AugmentOptions::new(workspace(), 1, 7));
+    let id = Isometry3::identity();
+    let s = spec([about_grasp(src, 0.95 * PI), id], id, 0);
+    let wfb = src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
+    let tr = &src.replays[0].arms[0];
+    let worst = |i: usize, ts: std::ops::RangeInclusive<usize>, turn: &Isometry3<f64>| {
+        ts.map(|t| from_home(src, &wfb, &(s.skill_x[i] * tr.world_from_ee[t] * turn)))
+            .fold(0.0, f64::max)
+    };
+    // alone, the grasp takes the turn and the place does not, both inside the shell
+    assert!(worst(0, 1..=1, &half_turn()) < worst(0, 1..=1, &id));
+    assert!(worst(1, 3..=4, &id) < worst(1, 3..=4, &half_turn()));
+    assert!(worst(0, 1..=1, &half_turn()).max(worst(1, 3..=4, &id)) < ROTATION_SHELL_RAD);
+    // together, either choice leaves one of them outside
+    for turn in [id, half_turn()] {
+        assert!(worst(0, 1..=1, &turn).max(worst(1, 3..=4, &turn)) > ROTATION_SHELL_RAD);
+    }
+    assert_eq!(
+        augment(src, &plan, &p, &s, &wide).map(|_| ()),
+        Err(Rejection::RotationShell)
+    );
+}
+
+/// The pick and place on the dual PiPER: each arm's replay moves its
+/// joints away from home by its own steps (left forward, right back), and
+/// the left hand carries the box to the place.
+fn dual_source() -> ParsedSource {
+    let mut src = source().clone();
+    src.rig = builtin_rig("dual_piper").unwrap();
+    src.lift = src.rig.lift_position(None).unwrap();
+    assert_eq!(src.rig.arms[0].name, "left");
+    src.segments[3].segment.hand = vec![];
+    src.segments[3].segment.left_hand = vec![1];
+    let n = src.frames;
+    for r in &mut src.replays {
+        let width = r.arms[0].width.clone();
+        r.arms = (0..2)
+            .map(|k| {
+                let arm = &src.rig.arms[k];
+                let world_from_base =
+                    src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(k, src.lift);
+                let sign = if k == 0 { 1.0 } else { -1.0 };
+                let joints: Vec<Vec<f64>> = (0..n)
+                    .map(|t| {
+                        arm.home
+                            .iter()
+                            .enumerate()
+                            .map(|(j, h)| h + sign * 0.03 * t as f64 * (1.0 + 0.3 * j as f64))
+                            .collect()
+                    })
+                    .collect();
+                let world_from_ee: Vec<Isometry3<f64>> = joints
+                    .iter()
+                    .map(|q| world_from_base * arm.chain.fk(q).unwrap())
+                    .collect();
+                let next = |t: usize| (t + 1).min(n - 1);
+                r2rgen::parse::ArmTrack {
+                    name: arm.name.clone(),
+                    action_world_from_ee: (0..n).map(|t| world_from_ee[next(t)]).collect(),
+                    action_width: (0..n).map(|t| width[next(t)]).collect(),
+                    world_from_ee,
+                    width: width.clone(),
+                    joints,
+                }
+            })
+            .collect();
+    }
+    src
+}
+
+#[test]
+fn on_two_arms_the_left_hand_carries_what_the_left_hand_holds() {
+    let src = dual_source();
+    let plan = SkillPlan::new(&src).unwrap();
+    let p = planner(&src);
+    let id = Isometry3::identity();
+    let d = augment(
+        &src,
+        &plan,
+        &p,
+        // the place 8 cm aside: a carry of several frames
+        &spec([id, Isometry3::translation(0.0, 0.08, 0.0)], id, 0),
+        &wide(&AugmentOptions::new(workspace(), 1, 7)),
+    )
+    .unwrap();
+    assert_eq!(d.arms.len(), 2);
+    // the carry: the motion into the place
+    let (kind, a, b) = d.segments[2];
+    assert_eq!(kind, SegmentKind::Motion);
+    let place = d.segments[3].1;
+    let grip =
+        |arm: usize, t: usize| d.arms[arm].world_from_ee[t].inverse() * d.world_from_obj[0][t];
+    let rel = |t: usize| d.arms[0].world_from_ee[t].inverse() * d.arms[1].world_from_ee[t];
+    let mut apart = 0.0f64;
+    for t in a..=b {
+        // the box keeps the left hand's grip at the place
+        let (dt, dr) = pose_error(&grip(0, t), &grip(0, place));
+        assert!(
+            dt < 1e-9 && dr < 1e-9,
+            "frame {t}: {dt} m, {dr} rad from the left grip"
+        );
+        // object 2 rests
+        assert_pose(
+            &d.world_from_obj[1][t],
+            &d.world_from_obj[1][a],
+            1e-12,
+            "object 2",
+        );
+        // the right hand holds nothing: it goes its own way
+        apart = apart.max(pose_error(&rel(t), &rel(a)).0);
+    }
+    assert!(
+        b >= a + 2 && apart > 0.005,
+        "frames {a}..={b}: the hands moved {apart} m apart; {:?}",
+        d.segments
     );
 }

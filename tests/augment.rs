@@ -490,10 +490,10 @@ fn samples_land_their_anchors_in_the_regions_and_share_what_a_layout_shares() {
     let src = source();
     let plan = SkillPlan::new(src).unwrap();
     let ws = workspace();
-    let opts = AugmentOptions::new(ws.clone(), 60, 11);
+    let opts = AugmentOptions::new(ws.clone(), 2000, 11);
     let specs = sample_specs(src, &plan, &opts);
     // layouts × perturbations × replays
-    assert_eq!(specs.len(), 60 * 3 * 2);
+    assert_eq!(specs.len(), 2000 * 3 * 2);
     assert_eq!(
         sample_specs(src, &plan, &opts),
         specs,
@@ -571,16 +571,17 @@ fn samples_land_their_anchors_in_the_regions_and_share_what_a_layout_shares() {
             "spec {i}: {turn}"
         );
     }
-    // uniform over the region's x, kept 1.5 cm inside: mean and spread of [-0.185, -0.015]
-    let n = xs.len() as f64;
-    let mean = xs.iter().sum::<f64>() / n;
-    let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
-    assert!((mean + 0.1).abs() < 0.015, "mean {mean}");
+    // uniform over the region's x kept 1.5 cm inside, [-0.185, -0.015],
+    // plus the perturbation (mean 0, spread r/2): the mean within 4
+    // standard errors of the 2000 layouts' draws, the spread within 5 %
+    let (mean, sd) = mean_sd(&xs);
     let uniform_sd = 0.17 / 12f64.sqrt();
     assert!(
-        (sd - uniform_sd).abs() < 0.2 * uniform_sd,
-        "sd {sd} for {uniform_sd}"
+        (mean + 0.1).abs() < 4.0 * uniform_sd / 2000f64.sqrt(),
+        "mean {mean}"
     );
+    let want = (uniform_sd.powi(2) + (0.5 * opts.perturb_radius_m).powi(2)).sqrt();
+    assert!((sd - want).abs() < 0.05 * want, "sd {sd} for {want}");
     // the base ablation leaves it where it was
     let mut still = opts.clone();
     still.move_base = false;

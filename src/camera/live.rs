@@ -231,7 +231,11 @@ impl Sweep<'_> {
                 pcode[n] = c;
                 n += (c != sentinel) as usize;
             }
-            // first pixel per voxel, in row-major order
+            // first pixel per voxel, in row-major order; neighbouring
+            // pixels mostly share a brick, so its word stays in a register
+            // while they do (a store and a reload of the same word per
+            // pixel made a chain through memory)
+            let (mut at, mut word) = (usize::MAX, 0u64);
             for (&j, &c) in passed[..n].iter().zip(&pcode[..n]) {
                 let i = row as u32 + j;
                 if DENSE {
@@ -239,11 +243,19 @@ impl Sweep<'_> {
                     nd += 1;
                 }
                 let (wd, bit) = ((c >> 6) as usize, 1u64 << (c & 63));
-                let word = bits[wd];
-                bits[wd] = word | bit;
+                if wd != at {
+                    if at != usize::MAX {
+                        bits[at] = word;
+                    }
+                    (at, word) = (wd, bits[wd]);
+                }
                 keep[nk] = i;
                 code[nk] = c;
                 nk += (word & bit == 0) as usize;
+                word |= bit;
+            }
+            if at != usize::MAX {
+                bits[at] = word;
             }
         }
         band.n_dense = nd;

@@ -920,6 +920,25 @@ fn an_object_resting_on_another_starts_under_its_supports_transform() {
         );
     }
     assert!(specs.iter().any(|s| s.skill_x[0] != Isometry3::identity()));
+    // footprints (the largest horizontal reach of the cloud) within the
+    // gap of each other count as on top, beyond it not
+    let r = stacked.objects[0]
+        .cloud
+        .xyz
+        .iter()
+        .map(|p| (p.x as f64).hypot(p.y as f64))
+        .fold(0.0, f64::max);
+    for (f, tied) in [(0.5, true), (1.5, false)] {
+        let edge = three_objects([
+            up(2.0 * r + f * opts.min_gap_m, 0.0, 0.03),
+            up(0.3, 0.3, 0.03),
+        ]);
+        let plan = SkillPlan::new(&edge).unwrap();
+        for s in &sample_specs(&edge, &plan, &opts) {
+            assert_eq!(s.skill_x[1] == s.skill_x[0], tied, "{f} gaps apart");
+            assert_ne!(s.skill_x[2], s.skill_x[0]);
+        }
+    }
     // not on top: 3 mm higher (less than 5 mm), or higher but 30 cm aside;
     // each is drawn on its own, into the spot
     let apart = three_objects([up(0.02, 0.0, 0.003), up(0.3, 0.0, 0.03)]);
@@ -1060,5 +1079,85 @@ fn on_two_arms_the_left_hand_carries_what_the_left_hand_holds() {
         b >= a + 2 && apart > 0.005,
         "frames {a}..={b}: the hands moved {apart} m apart; {:?}",
         d.segments
+    );
+}
+
+#[test]
+fn rejections_carry_the_names_the_report_documents_and_replays_clamp() {
+    // docs/cli.md's counted reasons, in the report's order
+    let names: Vec<&str> = Rejection::ALL.iter().map(|r| r.name()).collect();
+    assert_eq!(
+        names,
+        [
+            "outside_workspace",
+            "objects_overlap",
+            "inconsistent_groups",
+            "unreachable",
+            "joint_jump",
+            "collision",
+            "unseen",
+            "rotation_shell"
+        ]
+    );
+    // a replay index past the source's replays takes its last one
+    let src = source();
+    let plan = SkillPlan::new(src).unwrap();
+    let p = planner(src);
+    let opts = AugmentOptions::new(workspace(), 1, 7);
+    let id = Isometry3::identity();
+    let last = augment(src, &plan, &p, &spec([id; 2], id, 1), &opts).unwrap();
+    let past = augment(src, &plan, &p, &spec([id; 2], id, 7), &opts).unwrap();
+    assert_eq!(past.arms, last.arms);
+    assert_eq!(past.world_from_obj, last.world_from_obj);
+}
+
+#[test]
+fn a_motion_with_nothing_to_do_adds_no_segment() {
+    // the place's first pose where the grasp ended: the carry has no frame,
+    // and the place follows the grasp directly
+    let src = source();
+    let plan = SkillPlan::new(src).unwrap();
+    let tr = &src.replays[0].arms[0];
+    let id = Isometry3::identity();
+    let x2 = tr.world_from_ee[1] * tr.world_from_ee[3].inverse();
+    let s = spec([id, x2], id, 0);
+    let opts = wide(&AugmentOptions::new(workspace(), 1, 7));
+    let d = augment(src, &plan, &planner(src), &s, &opts).unwrap();
+    use SegmentKind::{Motion, Skill};
+    assert_eq!(
+        d.segments,
+        [(Motion, 0, 1), (Skill, 2, 2), (Skill, 3, 4), (Motion, 5, 5)]
+    );
+    assert_eq!(d.len(), 6);
+}
+
+#[test]
+fn the_rotation_shell_holds_at_its_edge() {
+    // a gripper that may not turn by half, the grasp turned about its
+    // approach axis: 0.85 π from the source is inside the 0.9 π shell
+    // (every frame checked by the definition), 0.92 π is not
+    let src = source();
+    let mut plain = src.clone();
+    plain.rig.arms[0]
+        .gripper
+        .as_mut()
+        .unwrap()
+        .half_turn_symmetric = false;
+    let plan = SkillPlan::new(&plain).unwrap();
+    let opts = wide(&AugmentOptions::new(workspace(), 1, 7));
+    let id = Isometry3::identity();
+    let inside = spec([about_grasp(src, 0.85 * PI); 2], id, 0);
+    let d = augment(&plain, &plan, &planner(&plain), &inside, &opts).unwrap();
+    let wfb = d.arms[0].world_from_base;
+    let worst = d.arms[0]
+        .world_from_ee
+        .iter()
+        .map(|p| from_home(&plain, &wfb, p))
+        .fold(0.0, f64::max);
+    assert!(worst > 0.8 * PI && worst <= ROTATION_SHELL_RAD, "{worst}");
+    let outside = spec([about_grasp(src, 0.92 * PI); 2], id, 0);
+    assert_eq!(
+        augment(&plain, &plan, &planner(&plain), &outside, &opts).map(|_| ()),
+        Err(Rejection::RotationShell)
     );
 }

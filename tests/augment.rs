@@ -362,6 +362,17 @@ fn wide(opts: &AugmentOptions) -> AugmentOptions {
     wide
 }
 
+/// `src` with a gripper that may not turn by half.
+fn not_symmetric(src: &ParsedSource) -> ParsedSource {
+    let mut plain = src.clone();
+    plain.rig.arms[0]
+        .gripper
+        .as_mut()
+        .unwrap()
+        .half_turn_symmetric = false;
+    plain
+}
+
 /// A turn by `yaw` about the vertical through the grasp's TCP (source frame 1).
 fn about_grasp(src: &ParsedSource, yaw: f64) -> Isometry3<f64> {
     let c = src.replays[0].arms[0].world_from_ee[1].translation.vector;
@@ -472,12 +483,7 @@ fn each_rejection_comes_from_a_sample_that_breaks_its_rule() {
     // turned 0.95 π about the approach axis: outside the shell unless the gripper may turn by half
     let s = spec([about_grasp(src, 0.95 * PI); 2], id, 0);
     assert_eq!(run(&s, &wide), Ok(()));
-    let mut plain = src.clone();
-    plain.rig.arms[0]
-        .gripper
-        .as_mut()
-        .unwrap()
-        .half_turn_symmetric = false;
+    let plain = not_symmetric(src);
     let pp = planner(&plain);
     assert_eq!(
         augment(&plain, &plan, &pp, &s, &wide).map(|_| ()),
@@ -853,21 +859,13 @@ fn ranges_hold_their_edges_and_the_workspace_its_defaults() {
 /// the box (world, metres) and staying there.
 fn three_objects(offsets: [Vector3<f64>; 2]) -> ParsedSource {
     let mut b = bundle(CameraSetup::Exterior, 1);
-    let seg = |frame, kind, target: Vec<u32>| Segment {
-        frame,
-        kind,
-        target,
-        hand: vec![],
-        left_hand: vec![],
-        right_hand: vec![],
-    };
     b.annotation.annotations = vec![
-        seg(0, SegmentKind::Motion, vec![]),
-        seg(1, SegmentKind::Skill, vec![1]),
-        seg(2, SegmentKind::Motion, vec![]),
-        seg(3, SegmentKind::Skill, vec![1]),
-        seg(4, SegmentKind::Motion, vec![]),
-        seg(5, SegmentKind::Skill, vec![1]),
+        segment(0, SegmentKind::Motion, vec![]),
+        segment(1, SegmentKind::Skill, vec![1]),
+        segment(2, SegmentKind::Motion, vec![]),
+        segment(3, SegmentKind::Skill, vec![1]),
+        segment(4, SegmentKind::Motion, vec![]),
+        segment(5, SegmentKind::Skill, vec![1]),
     ];
     let rig = builtin_rig("ur5e").unwrap();
     let mut src = ParsedSource::new(&b, rig, &ParseOptions::default()).unwrap();
@@ -1137,12 +1135,7 @@ fn the_rotation_shell_holds_at_its_edge() {
     // approach axis: 0.85 π from the source is inside the 0.9 π shell
     // (every frame checked by the definition), 0.92 π is not
     let src = source();
-    let mut plain = src.clone();
-    plain.rig.arms[0]
-        .gripper
-        .as_mut()
-        .unwrap()
-        .half_turn_symmetric = false;
+    let plain = not_symmetric(src);
     let plan = SkillPlan::new(&plain).unwrap();
     let opts = wide(&AugmentOptions::new(workspace(), 1, 7));
     let id = Isometry3::identity();
@@ -1159,5 +1152,48 @@ fn the_rotation_shell_holds_at_its_edge() {
     assert_eq!(
         augment(&plain, &plan, &planner(&plain), &outside, &opts).map(|_| ()),
         Err(Rejection::RotationShell)
+    );
+}
+
+#[test]
+fn the_rotation_shell_is_measured_in_the_turned_arm_base() {
+    // the base turned ±0.15 rad and the grasp turned about its approach
+    // axis near the shell's edge: the verdict is the skill frames' largest
+    // angle from home in the arm's own (turned) base frame
+    let src = not_symmetric(source());
+    let plan = SkillPlan::new(&src).unwrap();
+    let p = planner(&src);
+    let opts = wide(&AugmentOptions::new(workspace(), 1, 7));
+    let tr = &src.replays[0].arms[0];
+    let b = src.world_from_mobile_base.translation.vector;
+    let (mut inside, mut outside) = (0, 0);
+    for psi in [-0.15, 0.15] {
+        let base_x = planar_about([b.x, b.y], [0.0, 0.0], psi);
+        let wfb =
+            base_x * src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
+        for f in 75..95 {
+            let x = about_grasp(&src, f as f64 * 0.01 * PI);
+            let s = spec([x; 2], base_x, 0);
+            let worst = [1, 3, 4, 5]
+                .iter()
+                .map(|&t| from_home(&src, &wfb, &(x * tr.world_from_ee[t])))
+                .fold(0.0, f64::max);
+            let got = augment(&src, &plan, &p, &s, &opts).map(|_| ());
+            if worst < ROTATION_SHELL_RAD - 0.01 {
+                assert_eq!(got, Ok(()), "base {psi}, grasp {f}% of π: {worst}");
+                inside += 1;
+            } else if worst > ROTATION_SHELL_RAD + 0.01 {
+                assert_eq!(
+                    got,
+                    Err(Rejection::RotationShell),
+                    "base {psi}, {f}%: {worst}"
+                );
+                outside += 1;
+            }
+        }
+    }
+    assert!(
+        inside > 4 && outside > 4,
+        "{inside} inside, {outside} outside"
     );
 }

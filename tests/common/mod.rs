@@ -173,14 +173,6 @@ pub fn bundle(setup: CameraSetup, replays: usize) -> Bundle {
             (world_from_base * chain.fk(&q_at(&rig, 0)).unwrap()).inverse() * cams[0]
         }
     };
-    let segment = |frame, kind, target: Vec<u32>| Segment {
-        frame,
-        kind,
-        target,
-        hand: vec![],
-        left_hand: vec![],
-        right_hand: vec![],
-    };
     Bundle {
         setup: Setup {
             robot: "ur5e".into(),
@@ -220,5 +212,17 @@ pub fn bundle(setup: CameraSetup, replays: usize) -> Bundle {
             colour: t.rgb.clone(),
             views: vec![],
         },
+    }
+}
+
+/// An annotation segment starting at `frame` on `target`, nothing in hand.
+pub fn segment(frame: usize, kind: SegmentKind, target: Vec<u32>) -> Segment {
+    Segment {
+        frame,
+        kind,
+        target,
+        hand: vec![],
+        left_hand: vec![],
+        right_hand: vec![],
     }
 }

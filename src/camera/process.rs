@@ -1383,6 +1383,16 @@ mod tests {
                 live.process_depth(&depth, Some(&colour), seed, &mut out)
                     .unwrap();
                 assert!(live.last_fused, "{name} seed {seed}: the general path ran");
+                // the same frame in metres (0 still no return) gives the same points
+                let metres = DepthImage::Metres {
+                    width: k.width,
+                    height: k.height,
+                    data: data.iter().map(|d| *d as f32 * 1e-3).collect(),
+                };
+                let mut out_m = PointCloud::new();
+                live.process_depth(&metres, Some(&colour), seed, &mut out_m)
+                    .unwrap();
+                assert_eq!(out_m, out, "{name} seed {seed}: metres");
                 // the same frame as a back-projected cloud, through the cloud path
                 let range = super::super::DepthRange {
                     min_m: f32::MIN_POSITIVE,

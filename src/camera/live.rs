@@ -324,7 +324,6 @@ mod tests {
         // the dispatched pass (AVX2 on a CPU that has it) against the one
         // compiled for the target, on a random frame with holes, depths
         // beyond both ends and a patch minimum that hides some pixels
-        use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         let (w, h) = (97usize, 61usize);
         let rx: Vec<f32> = (0..w).map(|u| (u as f32 - 48.3) / 600.0).collect();

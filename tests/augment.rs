@@ -517,10 +517,7 @@ fn samples_land_their_anchors_in_the_regions_and_share_what_a_layout_shares() {
         "every demo its own observation seed"
     );
     let start = |k: usize, s: &DemoSpec| s.skill_x[k] * src.objects[k].world_from_obj[0];
-    let yaw = |p: &Isometry3<f64>| {
-        let x = p.rotation * Vector3::x();
-        x.y.atan2(x.x)
-    };
+    let yaw = yaw_of;
     let mut xs = Vec::new();
     for (i, s) in specs.iter().enumerate() {
         let (l, p, r) = (i / 6, (i / 2) % 3, i % 2);

@@ -11,8 +11,10 @@
 //! perturbations uniform over their disc and yaw range, independent of the
 //! layout's draws); objects stacked at the start tied to their support;
 //! one half-turn choice for skills an arm carries an object between; on
-//! the dual PiPER, the left hand carrying what the left hand holds. Runs
-//! in seconds unoptimised (a mutation run's build).
+//! the dual PiPER, the left hand carrying what the left hand holds; with
+//! collisions checked, resting objects in the hand's way and held ones
+//! not; the half-turn choice against a home that is not a level flip.
+//! Runs in seconds unoptimised (a mutation run's build).
 
 mod common;
 
@@ -1156,41 +1158,145 @@ fn the_rotation_shell_holds_at_its_edge() {
 fn the_rotation_shell_is_measured_in_the_turned_arm_base() {
     // the base turned ±0.15 rad and the grasp turned about its approach
     // axis near the shell's edge: the verdict is the skill frames' largest
-    // angle from home in the arm's own (turned) base frame
-    let src = not_symmetric(source());
-    let plan = SkillPlan::new(&src).unwrap();
-    let p = planner(&src);
-    let opts = wide(&AugmentOptions::new(workspace(), 1, 7));
-    let tr = &src.replays[0].arms[0];
-    let b = src.world_from_mobile_base.translation.vector;
-    let (mut inside, mut outside) = (0, 0);
-    for psi in [-0.15, 0.15] {
-        let base_x = planar_about([b.x, b.y], [0.0, 0.0], psi);
-        let wfb =
-            base_x * src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
-        for f in 75..95 {
-            let x = about_grasp(&src, f as f64 * 0.01 * PI);
-            let s = spec([x; 2], base_x, 0);
-            let worst = [1, 3, 4, 5]
-                .iter()
-                .map(|&t| from_home(&src, &wfb, &(x * tr.world_from_ee[t])))
-                .fold(0.0, f64::max);
-            let got = augment(&src, &plan, &p, &s, &opts).map(|_| ());
-            if worst < ROTATION_SHELL_RAD - 0.01 {
-                assert_eq!(got, Ok(()), "base {psi}, grasp {f}% of π: {worst}");
-                inside += 1;
-            } else if worst > ROTATION_SHELL_RAD + 0.01 {
-                assert_eq!(
-                    got,
-                    Err(Rejection::RotationShell),
-                    "base {psi}, {f}%: {worst}"
-                );
-                outside += 1;
+    // angle from home in the arm's own (turned) base frame; with the home a
+    // level flip and the base turned about the vertical, that angle is the
+    // same composed either way round, so also with the wrist's home turned
+    let level = not_symmetric(source());
+    for src in [off_level_home(&level, [0.0, 1.5]), level] {
+        let plan = SkillPlan::new(&src).unwrap();
+        let p = planner(&src);
+        let opts = wide(&AugmentOptions::new(workspace(), 1, 7));
+        let tr = &src.replays[0].arms[0];
+        let b = src.world_from_mobile_base.translation.vector;
+        let (mut inside, mut outside) = (0, 0);
+        for psi in [-0.15, 0.15] {
+            let base_x = planar_about([b.x, b.y], [0.0, 0.0], psi);
+            let wfb = base_x
+                * src.world_from_mobile_base
+                * src.rig.mobile_base_from_arm_base(0, src.lift);
+            for f in 60..100 {
+                let x = about_grasp(&src, f as f64 * 0.01 * PI);
+                let s = spec([x; 2], base_x, 0);
+                let worst = [1, 3, 4, 5]
+                    .iter()
+                    .map(|&t| from_home(&src, &wfb, &(x * tr.world_from_ee[t])))
+                    .fold(0.0, f64::max);
+                let got = augment(&src, &plan, &p, &s, &opts).map(|_| ());
+                if worst < ROTATION_SHELL_RAD - 0.01 {
+                    assert_eq!(got, Ok(()), "base {psi}, grasp {f}% of π: {worst}");
+                    inside += 1;
+                } else if worst > ROTATION_SHELL_RAD + 0.01 {
+                    assert_eq!(
+                        got,
+                        Err(Rejection::RotationShell),
+                        "base {psi}, {f}%: {worst}"
+                    );
+                    outside += 1;
+                }
             }
         }
+        assert!(
+            inside > 4 && outside > 4,
+            "{inside} inside, {outside} outside"
+        );
     }
-    assert!(
-        inside > 4 && outside > 4,
-        "{inside} inside, {outside} outside"
+}
+
+/// `src` with the arm's home wrist turned (joints 4 and 5 by `wrist`,
+/// radians): its TCP orientation is no longer a half turn about a
+/// horizontal axis.
+fn off_level_home(src: &ParsedSource, wrist: [f64; 2]) -> ParsedSource {
+    let mut out = src.clone();
+    out.rig.arms[0].home[3] += wrist[0];
+    out.rig.arms[0].home[4] += wrist[1];
+    out
+}
+
+/// The pick and place with the box in the gripper from the grasp on (5 cm
+/// out along the tool axis, as a real pick holds it) and, if `third` is
+/// given, a third object (id 3, the box's cloud) resting there untouched
+/// (world, identity rotation).
+fn held_source(third: Option<Vector3<f64>>) -> ParsedSource {
+    let mut src = source().clone();
+    let tr = src.replays[0].arms[0].world_from_ee.clone();
+    src.objects[0].world_from_obj = (0..src.frames)
+        .map(|t| tr[t.max(1)] * Isometry3::translation(0.0, 0.0, 0.05))
+        .collect();
+    if let Some(at) = third {
+        src.objects.push(SourceObject {
+            id: 3,
+            cloud: src.objects[0].cloud.clone(),
+            world_from_obj: vec![Isometry3::translation(at.x, at.y, at.z); src.frames],
+        });
+    }
+    src
+}
+
+#[test]
+fn resting_objects_are_obstacles_where_they_rest_and_held_ones_are_not() {
+    // collisions on: the planner under the composition, with what
+    // `augment` says rests and where
+    let opts = wide(&AugmentOptions::new(workspace(), 4, 7));
+    let s = spec([Isometry3::identity(); 2], Isometry3::identity(), 0);
+    let run = |src: &ParsedSource| {
+        let plan = SkillPlan::new(src).unwrap();
+        let p = MotionPlanner::new(src, 0.01).unwrap();
+        augment(src, &plan, &p, &s, &opts)
+    };
+    // the box in the hand is carried, not in the hand's way
+    let held = held_source(None);
+    let d = run(&held).expect("the held box is no obstacle");
+    assert_eq!(d.segments.len(), 5);
+    // where the box is carried, world
+    let carried = held.objects[0].world_from_obj[2].translation.vector;
+    // a third object resting there: every motion passes through it
+    assert_eq!(
+        run(&held_source(Some(carried))).err(),
+        Some(Rejection::Collision),
+        "an object resting in the carry's way"
+    );
+    // the same object at the point's mirror through the origin (under the
+    // table, where an inverted pose would take the one above): no obstacle
+    run(&held_source(Some(-carried))).expect("an object resting out of the way");
+}
+
+#[test]
+fn the_half_turn_is_chosen_against_a_home_that_is_not_a_level_flip() {
+    // with the TCP's home a half turn about a horizontal axis and every
+    // skill transform a turn about the vertical, the choice comes out the
+    // same whichever way round the frames are composed; so here the wrist
+    // is turned out of that home, the grasp tilted 0.3 rad about y and
+    // spun 1 rad about its axis, and the grasp turned -2.88 rad about the
+    // vertical
+    let mut src = off_level_home(source(), [0.3, 0.5]);
+    let tilt = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.3);
+    let spin = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.0);
+    let world_from_base =
+        src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
+    let solver = src.rig.arms[0].ik_solver().unwrap();
+    let arm = &mut src.replays[0].arms[0];
+    for p in arm
+        .world_from_ee
+        .iter_mut()
+        .chain(&mut arm.action_world_from_ee)
+    {
+        p.rotation = tilt * p.rotation * spin;
+    }
+    for t in 0..src.frames {
+        let base_from_ee = world_from_base.inverse() * arm.world_from_ee[t];
+        arm.joints[t] = solver.solve(&base_from_ee, &arm.joints[t]).unwrap();
+    }
+    let plan = SkillPlan::new(&src).unwrap();
+    let s = spec(
+        [about_grasp(&src, -2.88), Isometry3::identity()],
+        Isometry3::identity(),
+        0,
+    );
+    let opts = wide(&AugmentOptions::new(workspace(), 1, 7));
+    let d = augment(&src, &plan, &planner(&src), &s, &opts).unwrap();
+    check_demo(&src, &s, &opts, &d);
+    assert_eq!(
+        expected_turn(&src, &s, &d.arms[0].world_from_base),
+        half_turn()
     );
 }

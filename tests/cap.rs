@@ -273,12 +273,13 @@ fn assert_matches(p: &CameraAwareProcessor, want: &Reference, out: &PointCloud, 
     check_sample(out, &want.voxels, p.config().points, what);
 }
 
-/// The last call's timings: two parts of the call's `wall` seconds, neither
-/// negative (a lower bound would be flaky on a loaded machine).
+/// The last call's timings: two parts of the call's `wall` seconds, each
+/// above zero, as any work measured by a monotonic clock is (a larger lower
+/// bound would be flaky on a loaded machine).
 fn check_timings(p: &CameraAwareProcessor, wall: f64, what: &str) {
     let t = p.timings();
     assert!(
-        t.cap_s >= 0.0 && t.downsample_s >= 0.0 && t.cap_s + t.downsample_s <= wall,
+        t.cap_s > 0.0 && t.downsample_s > 0.0 && t.cap_s + t.downsample_s <= wall,
         "{what}: {t:?} in {wall} s"
     );
 }
@@ -472,7 +473,11 @@ fn processing_points_equals_its_definition_for_every_setting_and_step() {
         let mut p = CameraAwareProcessor::new(K, cfg.clone()).unwrap();
         for (s, scene) in scenes.iter().chain([&grey]).enumerate() {
             for steps in all_steps() {
-                for spacing in [None, Some(0.012), Some(0.03)] {
+                // and, on the first scene, spacings that are not a
+                // positive number, which declare nothing
+                let odd = [Some(0.0), Some(-0.01), Some(f32::INFINITY), Some(f32::NAN)];
+                let odd = odd.iter().take(if s == 0 { odd.len() } else { 0 });
+                for &spacing in [None, Some(0.012), Some(0.03)].iter().chain(odd) {
                     p.set_point_spacing(spacing);
                     let declared = Declared {
                         spacing,

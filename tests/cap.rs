@@ -954,6 +954,71 @@ fn a_depth_frame_equals_the_definition_on_its_back_projected_pixels() {
 }
 
 #[test]
+fn a_depth_frame_of_another_size_is_refused_naming_both_sizes() {
+    let mut rng = ChaCha8Rng::seed_from_u64(75);
+    let (w, h) = (K.width, K.height);
+    let n = (w * h) as usize;
+    let unprojector = DepthUnprojector::new(
+        K,
+        DepthRange {
+            min_m: 0.1,
+            max_m: 5.0,
+        },
+    );
+    let mut p = CameraAwareProcessor::new(K, configs().remove(0).1).unwrap();
+    // images of another width, another height, width and height swapped
+    // (the same count), and sizes their pixels do not fill (a count that
+    // is the camera's with another width, one pixel short), in
+    // millimetres and metres
+    let sizes = [
+        (w + 1, h, n + h as usize),
+        (w, h - 1, n - w as usize),
+        (h, w, n),
+        (w + 1, h, n),
+        (w, h, n - 1),
+    ];
+    for metres in [false, true] {
+        for (gw, gh, len) in sizes {
+            let depth = if metres {
+                DepthImage::Metres {
+                    width: gw,
+                    height: gh,
+                    data: vec![0.8; len],
+                }
+            } else {
+                DepthImage::Millimetres {
+                    width: gw,
+                    height: gh,
+                    data: vec![800; len],
+                }
+            };
+            let what = format!("{gw}x{gh} with {len} pixels, metres {metres}");
+            let mut out = PointCloud::new();
+            let err = p.process_depth(&depth, None, 1, &mut out).unwrap_err();
+            let msg = err.to_string();
+            assert_eq!(
+                msg,
+                format!("depth image is {gw}x{gh} with {len} pixels, camera expects {w}x{h}"),
+                "{what}"
+            );
+            assert_eq!(
+                unprojector
+                    .unproject(&depth, &mut out)
+                    .unwrap_err()
+                    .to_string(),
+                msg,
+                "{what}: the unprojector"
+            );
+        }
+        // and the processor goes on with a frame of the right size
+        let mut out = PointCloud::new();
+        p.process_depth(&depth_frame(&mut rng, metres), None, 2, &mut out)
+            .unwrap();
+        assert_eq!(out.len(), p.config().points);
+    }
+}
+
+#[test]
 fn the_view_frustum_holds_everything_that_changes_the_output_and_little_else() {
     let mut rng = ChaCha8Rng::seed_from_u64(75);
     let mut culled_total = 0;

@@ -656,6 +656,76 @@ fn a_static_prefix_and_its_spacing_over_frames_equal_the_definition() {
     }
 }
 
+#[test]
+fn the_static_path_keys_voxels_only_when_every_kept_cell_is_in_their_range() {
+    // the static environment's path keys a voxel by its cells, each within
+    // ±(2^20 - 2) (static_env.rs); where the crop keeps a point beyond that,
+    // the path must not run. Wide cameras with their principal point far
+    // off centre see up to 1.9 times their depth sideways: at 600k-700k
+    // cells to the far plane, their far corners lie beyond the range
+    let max_cell = f64::from((1 << 20) - 2);
+    let camera = |fx, fy, cx, cy| PinholeIntrinsics {
+        width: 96,
+        height: 80,
+        fx,
+        fy,
+        cx,
+        cy,
+    };
+    let wide_x = camera(45.5, 120.0, 86.0, 40.0);
+    let wide_y = camera(120.0, 38.6, 48.0, 75.0);
+    let base = ProcessingConfig {
+        voxel_m: 1.0,
+        ..configs().remove(1).1
+    };
+    let cells = |c: f32| ProcessingConfig {
+        voxel_m: base.far_m / c,
+        ..base.clone()
+    };
+    let cases = [
+        (wide_x, cells(700_000.0), false),
+        (wide_y, cells(600_000.0), false),
+        // and a depth where even these corners stay inside: the path runs
+        (wide_x, cells(100_000.0), true),
+        (wide_y, cells(100_000.0), true),
+        (K, cells(349_525.0), true),
+    ];
+    for (n, (k, cfg, runs)) in cases.into_iter().enumerate() {
+        // the far plane seen through every third pixel
+        let mut env = PointCloud::with_capacity(0, true);
+        for (v, u) in (0..k.height)
+            .step_by(3)
+            .flat_map(|v| (0..k.width).step_by(3).map(move |u| (v, u)))
+        {
+            let z = 0.999 * cfg.far_m;
+            let x = (u as f32 - k.cx as f32) / k.fx as f32 * z;
+            let y = (v as f32 - k.cy as f32) / k.fy as f32 * z;
+            env.push(Vec3::new(x, y, z), Some([1, 2, 3]));
+        }
+        let mut p = CameraAwareProcessor::new(k, cfg.clone()).unwrap();
+        p.set_static_prefix(Some(StaticPrefix {
+            version: 1,
+            len: env.len(),
+        }));
+        let mut out = PointCloud::new();
+        for f in 0..2 {
+            p.process_points(&env, CapSteps::default(), f, &mut out)
+                .unwrap();
+        }
+        let inv = 1.0 / f64::from(cfg.voxel_m);
+        let widest = p
+            .last_cropped()
+            .xyz
+            .iter()
+            .flat_map(|q| q.to_array())
+            .map(|c| (f64::from(c) * inv).floor().abs())
+            .fold(0.0, f64::max);
+        let what = format!("case {n}: widest kept cell {widest}");
+        assert_eq!(widest > max_cell, !runs, "{what}");
+        assert_eq!(p.last_static_env().is_some(), runs, "{what}");
+    }
+}
+
 /// A compact box moving across the view in front of the static
 /// environment: the tiles it writes lie away from the image's edges and
 /// move from frame to frame, so each frame must restore the last one's

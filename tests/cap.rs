@@ -925,9 +925,21 @@ fn a_depth_frame_equals_the_definition_on_its_back_projected_pixels() {
         far_m: 500.0,
         ..configs().remove(0).1
     };
-    let settings = configs()
-        .into_iter()
-        .chain([("beyond the fused pass's bitset", deep)]);
+    // and a rectangle in the image's lower right, whose first row lies
+    // below a third of the image: the two threads' bands split its rows
+    let low = ProcessingConfig {
+        shrink: Some(PixelRect {
+            u0: 30,
+            v0: 52,
+            u1: 96,
+            v1: 80,
+        }),
+        ..configs().remove(0).1
+    };
+    let settings = configs().into_iter().chain([
+        ("beyond the fused pass's bitset", deep),
+        ("a rectangle in the image's lower right", low),
+    ]);
     for (name, cfg) in settings {
         for keep_dense in [false, true] {
             let mut p = CameraAwareProcessor::new(K, cfg.clone()).unwrap();

@@ -71,25 +71,31 @@ fn source() -> &'static ParsedSource {
         // the place lands on object 2
         src.segments[3].segment.target = vec![2];
         // the second replay: 1 cm higher, 5 mm wider
-        let world_from_base =
-            src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
-        let solver = src.rig.arms[0].ik_solver().unwrap();
         let arm = &mut src.replays[1].arms[0];
         for t in 0..frames {
             let up = Isometry3::translation(0.0, 0.0, 0.01);
             arm.world_from_ee[t] = up * arm.world_from_ee[t];
             arm.action_world_from_ee[t] = up * arm.action_world_from_ee[t];
-            arm.joints[t] = solver
-                .solve(
-                    &(world_from_base.inverse() * arm.world_from_ee[t]),
-                    &arm.joints[t],
-                )
-                .unwrap();
             arm.width[t] += 0.005;
             arm.action_width[t] += 0.005;
         }
+        solve_replay_joints(&mut src, 1);
         src
     })
+}
+
+/// Re-solves replay `r`'s joints for its (edited) TCP poses, each frame
+/// seeded by its old joints.
+fn solve_replay_joints(src: &mut ParsedSource, r: usize) {
+    let world_from_base =
+        src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
+    let solver = src.rig.arms[0].ik_solver().unwrap();
+    let arm = &mut src.replays[r].arms[0];
+    for (q, world_from_ee) in arm.joints.iter_mut().zip(&arm.world_from_ee) {
+        *q = solver
+            .solve(&(world_from_base.inverse() * world_from_ee), q)
+            .unwrap();
+    }
 }
 
 fn workspace() -> Workspace {
@@ -1271,9 +1277,6 @@ fn the_half_turn_is_chosen_against_a_home_that_is_not_a_level_flip() {
     let mut src = off_level_home(source(), [0.3, 0.5]);
     let tilt = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.3);
     let spin = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.0);
-    let world_from_base =
-        src.world_from_mobile_base * src.rig.mobile_base_from_arm_base(0, src.lift);
-    let solver = src.rig.arms[0].ik_solver().unwrap();
     let arm = &mut src.replays[0].arms[0];
     for p in arm
         .world_from_ee
@@ -1282,10 +1285,7 @@ fn the_half_turn_is_chosen_against_a_home_that_is_not_a_level_flip() {
     {
         p.rotation = tilt * p.rotation * spin;
     }
-    for t in 0..src.frames {
-        let base_from_ee = world_from_base.inverse() * arm.world_from_ee[t];
-        arm.joints[t] = solver.solve(&base_from_ee, &arm.joints[t]).unwrap();
-    }
+    solve_replay_joints(&mut src, 0);
     let plan = SkillPlan::new(&src).unwrap();
     let s = spec(
         [about_grasp(&src, -2.88), Isometry3::identity()],

@@ -395,6 +395,56 @@ fn policy_info_run_and_their_errors() {
     assert_eq!(info["state_dim"], 7);
     assert_eq!(info["global_cond_dim"], 384);
     assert_eq!(info["reduced"]["int8"]["unet"], "unet_int8.onnx");
+    // the default UNet is the native float16 one; float32 is a flag away
+    let backend = info["backend"].as_str().unwrap_or_default();
+    assert!(backend.starts_with("native float16 UNet"), "{backend}");
+    let (code, stdout, err) = r2rgen(&[
+        "policy",
+        "info",
+        model,
+        "--threads",
+        "1",
+        "--precision",
+        "f32",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let backend = json(&stdout)["backend"]
+        .as_str()
+        .unwrap_or_default()
+        .to_string();
+    assert!(backend.starts_with("ort ("), "{backend}");
+    // the float16 predictions against float32's, column by column
+    let (code, stdout, err) = r2rgen(&[
+        "policy",
+        "accuracy",
+        model,
+        "--threads",
+        "1",
+        "--draws",
+        "3",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let acc = json(stdout.trim_start_matches(|c| c != '{'));
+    assert_eq!(acc["precision"], "float16");
+    assert_eq!(acc["draws"], 3);
+    assert_eq!(acc["within_goal"], true, "{stdout}");
+    let cols = acc["columns"].as_array().unwrap();
+    let names: Vec<&str> = cols.iter().map(|c| c["column"].as_str().unwrap()).collect();
+    assert_eq!(names, ["x", "y", "z", "rx", "ry", "rz", "gripper"]);
+    for c in cols {
+        let (max, mean) = (c["max"].as_f64().unwrap(), c["mean"].as_f64().unwrap());
+        assert!(max > 0.0 && mean > 0.0 && mean <= max, "{c}");
+        assert!(max <= c["goal"].as_f64().unwrap(), "{c}");
+    }
+    for bad in [
+        ["--precision", "f32"],
+        ["--draws", "0"],
+        ["--precision", "f8"],
+    ] {
+        let (code, _, err) = r2rgen(&["policy", "accuracy", model, bad[0], bad[1]]);
+        assert_eq!(code, 2, "{bad:?}: {err}");
+        assert!(err.contains(bad[0]), "{bad:?}: {err}");
+    }
     // a recorded UR5e bundle through the live path
     let dir = tempfile::tempdir().unwrap();
     let bundle = dir.path().join("bottle");

@@ -13,7 +13,7 @@ use r2rgen::camera::CameraAwareProcessor;
 use r2rgen::dataset::{Rotation, StateLayout};
 use r2rgen::drivers::sim::SimBackend;
 use r2rgen::drivers::{Clock, VirtualClock, WallClock};
-use r2rgen::policy::{LoadOptions, Policy, PolicyError, PolicySpec};
+use r2rgen::policy::{LoadOptions, Policy, PolicyError, PolicySpec, Precision};
 use r2rgen::runtime::config::{ClockKind, DeployConfig, MergeKind};
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::idp3::Idp3Policy;
@@ -67,6 +67,9 @@ pub struct DeployArgs {
     /// Intra-op threads of an iDP3 model.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// UNet weights of an iDP3 model: f16 (default: r2rgen's half-precision UNet, checked against f32 at load), f32, int8, int4.
+    #[arg(long)]
+    pub precision: Option<String>,
     /// Task (built-in name or task TOML).
     #[arg(long)]
     pub task: Option<String>,
@@ -154,6 +157,9 @@ fn apply_flags(c: &mut DeployConfig, a: &DeployArgs) -> anyhow::Result<()> {
     }
     if let Some(v) = a.threads {
         c.threads = v;
+    }
+    if let Some(v) = &a.precision {
+        c.precision = v.clone();
     }
     if let Some(v) = &a.task {
         c.task = v.clone();
@@ -446,6 +452,12 @@ pub(super) fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
     if c.threads == 0 || c.threads > 64 {
         return Err(at("threads", format!("{}: need 1 to 64", c.threads)));
     }
+    if Precision::parse(&c.precision).is_none() {
+        return Err(at(
+            "precision",
+            format!("{:?}: expected f16, f32, int8 or int4", c.precision),
+        ));
+    }
     if c.episodes == 0 || c.episodes > 10_000 {
         return Err(at("episodes", format!("{}: need 1 to 10000", c.episodes)));
     }
@@ -651,7 +663,7 @@ pub(super) fn one_episode(p: &Plan, r: EpisodeRun<'_>) -> anyhow::Result<Episode
             owned.as_mut()
         }
         (None, Some(dir)) => {
-            owned = load_model(dir, c.threads, &layout, &processor, seed)?;
+            owned = load_model(dir, c.threads, &c.precision, &layout, &processor, seed)?;
             owned.as_mut()
         }
     };
@@ -706,7 +718,7 @@ fn hardware_episode(p: &Plan, r: EpisodeRun<'_>, seed: u64) -> anyhow::Result<Ep
     let policy: &mut dyn ChunkPolicy = match (r.policy, &p.model) {
         (Some(kept), _) => kept,
         (None, Some(dir)) => {
-            owned = load_model(dir, c.threads, &layout, &processor, seed)?;
+            owned = load_model(dir, c.threads, &c.precision, &layout, &processor, seed)?;
             owned.as_mut()
         }
         (None, None) => return Err(user(anyhow!("policy: hardware needs an iDP3 model"))),
@@ -814,18 +826,25 @@ pub(super) fn fake_drivers<C: Clock + Clone + 'static>(
     }
 }
 
-/// The iDP3 model in `dir` on `threads` intra-op threads, checked against
-/// the loop's rows and processing. A missing onnxruntime or a runtime
+/// The iDP3 model in `dir` on `threads` intra-op threads with `precision`
+/// UNet weights (validated with the config), checked against the loop's
+/// rows and processing. A missing onnxruntime or a runtime
 /// failure is exit 1; a model that does not fit is the user's (exit 2).
 pub(super) fn load_model(
     dir: &Path,
     threads: usize,
+    precision: &str,
     layout: &StateLayout,
     processor: &CameraAwareProcessor,
     seed: u64,
 ) -> anyhow::Result<Box<dyn ChunkPolicy>> {
     let opts = LoadOptions {
         threads,
+        precision: Precision::parse(precision).ok_or_else(|| {
+            user(anyhow!(
+                "precision {precision:?}: expected f16, f32, int8 or int4"
+            ))
+        })?,
         ..LoadOptions::default()
     };
     let m = Policy::load(dir, opts).map_err(|e| match e {
@@ -971,7 +990,7 @@ fn replay_bundle(a: &DeployArgs, dir: &Path) -> anyhow::Result<()> {
     let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
     let inner: Box<dyn ChunkPolicy> = match &model {
         None => Box::new(RecordedActions::new(recorded_rows.clone(), c.chunk)),
-        Some(m) => load_model(m, c.threads, &layout, &processor, c.seed)?,
+        Some(m) => load_model(m, c.threads, &c.precision, &layout, &processor, c.seed)?,
     };
     let mut policy = AgainstRecorded::new(inner, recorded_rows, &layout);
     let clock = VirtualClock::default();
@@ -1111,7 +1130,7 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
                 format!("{}: not a model directory (no policy.json in it)", c.policy),
             ));
         }
-        load_model(&dir, c.threads, &layout, &processor, c.seed)?
+        load_model(&dir, c.threads, &c.precision, &layout, &processor, c.seed)?
     };
     let mut config = config;
     // the recording's length bounds the replay

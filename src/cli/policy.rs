@@ -19,6 +19,8 @@ pub enum PolicyCmd {
     Run(RunArgs),
     /// Latency of the encoder, one UNet step and the full prediction (median and p99), and of the live preprocessing of one depth frame.
     Bench(BenchArgs),
+    /// How far a reduced precision's full predictions are from float32's: the largest and mean |difference| per action column over many random observations and noises, in the action's units.
+    Accuracy(AccuracyArgs),
 }
 
 #[derive(Args)]
@@ -29,8 +31,8 @@ pub struct Backend {
     /// Intra-op threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// UNet weights: f32 (exact, the default), int8 or int4 (weight-only graphs made by tools/weight_quantize.py).
-    #[arg(long, default_value = "f32")]
+    /// UNet weights: f16 (the float32 graph's weights in half precision, run by r2rgen's own kernels: half the bytes per step, checked against f32 at load; the default), f32 (the float32 graph itself), int8 or int4 (weight-only graphs made by tools/weight_quantize.py).
+    #[arg(long, default_value = "f16")]
     precision: String,
 }
 
@@ -40,7 +42,7 @@ impl Backend {
             .ok_or_else(|| user(anyhow!("--backend {}: expected ort or tract", self.backend)))?;
         let precision = Precision::parse(&self.precision).ok_or_else(|| {
             user(anyhow!(
-                "--precision {}: expected f32, int8 or int4",
+                "--precision {}: expected f32, f16, int8 or int4",
                 self.precision
             ))
         })?;
@@ -98,6 +100,21 @@ pub struct BenchArgs {
     backend: Backend,
 }
 
+#[derive(Args)]
+pub struct AccuracyArgs {
+    /// Model directory.
+    model: PathBuf,
+    /// Random observation windows (each with its own noise).
+    #[arg(long, default_value_t = 64)]
+    draws: usize,
+    /// Seed of the observations and noises.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The precision compared with float32 (--precision) and how it runs.
+    #[command(flatten)]
+    backend: Backend,
+}
+
 /// Loads a policy; a missing runtime or a broken directory is the user's to fix.
 fn load(model: &std::path::Path, b: &Backend) -> anyhow::Result<Policy> {
     Policy::load(model, b.options()?).map_err(|e| match e {
@@ -111,7 +128,153 @@ pub fn policy(cmd: &PolicyCmd) -> anyhow::Result<()> {
         PolicyCmd::Info(a) => info(a),
         PolicyCmd::Run(a) => run(a),
         PolicyCmd::Bench(a) => bench(a),
+        PolicyCmd::Accuracy(a) => accuracy(a),
     }
+}
+
+/// Goal bounds of r2rgen's action layout (per arm: x y z in metres, the
+/// rotation vector in radians, gripper width in metres).
+const ACCURACY_GOAL: [(&str, f32); 7] = [
+    ("x", 1e-3),
+    ("y", 1e-3),
+    ("z", 1e-3),
+    ("rx", 5e-3),
+    ("ry", 5e-3),
+    ("rz", 5e-3),
+    ("gripper", 5e-4),
+];
+
+fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
+    use rand::{Rng, SeedableRng};
+    if a.draws == 0 {
+        return Err(user(anyhow!("--draws 0: at least 1")));
+    }
+    let options = a.backend.options()?;
+    if options.precision == Precision::Float32 {
+        return Err(user(anyhow!(
+            "--precision f32 is the reference; name the one to compare (f16, int8 or int4)"
+        )));
+    }
+    let mut reduced = load(&a.model, &a.backend)?;
+    let mut exact = Policy::load(
+        &a.model,
+        LoadOptions {
+            precision: Precision::Float32,
+            ..options
+        },
+    )
+    .map_err(|e| match e {
+        PolicyError::Runtime { .. } => anyhow::Error::new(e),
+        other => user(other),
+    })?;
+    let spec = exact.spec().clone();
+    let da = spec.action_dim;
+    let pre = &spec.preprocess;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
+    let (mut max, mut sum) = (vec![0.0f64; da], vec![0.0f64; da]);
+    let mut chunk = vec![0.0; spec.n_action_steps * da];
+    let mut noise = Vec::new();
+    let mut values = 0usize;
+    let bar = indicatif::ProgressBar::new(a.draws as u64);
+    for k in 0..a.draws {
+        // points inside the model's own near/far crop, states inside its
+        // normalizer's limits (normalized [-1, 1])
+        let frames: Vec<(Vec<glam::Vec3>, Vec<f32>)> = (0..spec.n_obs_steps)
+            .map(|_| {
+                let pts = (0..spec.num_points)
+                    .map(|_| {
+                        let z = rng.random_range(pre.near_m..pre.far_m);
+                        glam::Vec3::new(
+                            rng.random_range(-0.4..0.4) * z,
+                            rng.random_range(-0.3..0.3) * z,
+                            z,
+                        )
+                    })
+                    .collect();
+                let st = &spec.normalizer.agent_pos;
+                let state = st
+                    .scale
+                    .iter()
+                    .zip(&st.offset)
+                    .map(|(s, o)| (rng.random_range(-1.0f32..1.0) - o) / s)
+                    .collect();
+                (pts, state)
+            })
+            .collect();
+        let p: Vec<&[glam::Vec3]> = frames.iter().map(|f| f.0.as_slice()).collect();
+        let s: Vec<&[f32]> = frames.iter().map(|f| f.1.as_slice()).collect();
+        exact.noise(
+            a.seed.wrapping_mul(1_000_003).wrapping_add(k as u64),
+            &mut noise,
+        );
+        exact.predict_window(&p, &s, &noise, &mut chunk)?;
+        let want = exact.action_pred().to_vec();
+        reduced.predict_window(&p, &s, &noise, &mut chunk)?;
+        for (i, (x, y)) in reduced.action_pred().iter().zip(&want).enumerate() {
+            let d = f64::from((x - y).abs());
+            max[i % da] = max[i % da].max(d);
+            sum[i % da] += d;
+        }
+        values += want.len() / da;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let layout = da % 7 == 0;
+    println!(
+        "{} against float32, {} draws of {} steps ({}):",
+        options.precision.name(),
+        a.draws,
+        spec.horizon,
+        reduced.backend().describe()
+    );
+    println!(
+        "{:<10} {:>14} {:>14} {:>10}",
+        "column", "max |diff|", "mean |diff|", "goal"
+    );
+    let mut within = true;
+    let mut cols = Vec::new();
+    for c in 0..da {
+        let (name, goal) = if layout {
+            let (n, g) = ACCURACY_GOAL[c % 7];
+            (
+                format!(
+                    "{}{n}",
+                    if da > 7 {
+                        format!("arm{} ", c / 7)
+                    } else {
+                        String::new()
+                    }
+                ),
+                Some(g),
+            )
+        } else {
+            (format!("{c}"), None)
+        };
+        let mean = sum[c] / values as f64;
+        if let Some(g) = goal {
+            within &= max[c] <= f64::from(g);
+        }
+        println!(
+            "{name:<10} {:>14.3e} {:>14.3e} {:>10}",
+            max[c],
+            mean,
+            goal.map_or("-".to_string(), |g| format!("{g:.0e}"))
+        );
+        cols.push(serde_json::json!({"column": name, "max": max[c], "mean": mean, "goal": goal}));
+    }
+    if layout {
+        println!(
+            "within the goal (1 mm, 0.005 rad, 0.5 mm gripper) in every column: {}",
+            if within { "yes" } else { "no" }
+        );
+    }
+    print_json(&serde_json::json!({
+        "precision": options.precision.name(),
+        "draws": a.draws,
+        "backend": reduced.backend().describe(),
+        "columns": cols,
+        "within_goal": layout.then_some(within),
+    }))
 }
 
 fn range(v: &[f32]) -> [f32; 2] {
@@ -371,8 +534,13 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             &mut out,
         )?)
     })?;
+    // the frames alternate between two clouds 1 mm apart, so that every
+    // prediction has a new global condition (as live frames do)
+    let shifted: Vec<glam::Vec3> = pts.iter().map(|p| *p + glam::Vec3::Z * 1e-3).collect();
+    let mut flip = false;
     let full = time(a.runs, || {
-        policy.push_points(&pts, &state)?;
+        flip = !flip;
+        policy.push_points(if flip { &shifted } else { &pts }, &state)?;
         Ok(policy.predict(&noise, &mut chunk)?)
     })?;
     let window: Vec<&[glam::Vec3]> = (0..spec.n_obs_steps).map(|_| pts.as_slice()).collect();

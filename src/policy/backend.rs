@@ -38,7 +38,6 @@ impl BackendKind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Precision {
     /// The exact float32 graph (`unet` in policy.json).
-    #[default]
     Float32,
     /// The 8-bit weight-only graph (`reduced.int8.unet`, made by
     /// `tools/weight_quantize.py`): float32 activations, weights dequantized
@@ -46,24 +45,34 @@ pub enum Precision {
     Int8,
     /// The 4-bit weight-only graph (`reduced.int4.unet`, `--bits 4`).
     Int4,
+    /// The float32 graph's weights rounded to IEEE half precision, run by
+    /// r2rgen's own UNet kernels (float32 activations and accumulation;
+    /// see [`crate::policy::NativeUnet`]); needs no file beyond `unet.onnx`.
+    /// The default: over 64 random observations of a default-size model its
+    /// full predictions stay within 0.34 mm, 0.95 mrad and 0.034 mm of
+    /// gripper of float32's (docs/benchmarks.md).
+    #[default]
+    Float16,
 }
 
 impl Precision {
-    /// Parses `f32` / `float32`, `int8` or `int4`.
+    /// Parses `f32` / `float32`, `f16` / `float16`, `int8` or `int4`.
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "f32" | "float32" => Some(Self::Float32),
+            "f16" | "float16" => Some(Self::Float16),
             "int8" => Some(Self::Int8),
             "int4" => Some(Self::Int4),
             _ => None,
         }
     }
 
-    /// `float32`, `int8` or `int4`; for a reduced precision also its key in
-    /// policy.json's `reduced`.
+    /// `float32`, `float16`, `int8` or `int4`; for a weight-only graph also
+    /// its key in policy.json's `reduced`.
     pub fn name(&self) -> &'static str {
         match self {
             Self::Float32 => "float32",
+            Self::Float16 => "float16",
             Self::Int8 => "int8",
             Self::Int4 => "int4",
         }
@@ -94,6 +103,10 @@ pub trait Backend: Send {
         global_cond: &[f32],
         out: &mut [f32],
     ) -> Result<(), PolicyError>;
+    /// Frees the UNet graph once another implementation runs the steps
+    /// (the native float16 UNet keeps only the encoder); [`Self::denoise`]
+    /// fails afterwards. The default keeps it.
+    fn release_unet(&mut self) {}
 }
 
 /// The I/O a graph must have: (name, shape) per input, then the output.

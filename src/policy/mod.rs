@@ -10,7 +10,9 @@
 
 mod backend;
 mod ddim;
+mod native;
 mod normalizer;
+mod onnx;
 #[cfg(feature = "ort")]
 mod ort_backend;
 mod spec;
@@ -21,6 +23,7 @@ use std::path::{Path, PathBuf};
 
 pub use backend::{Backend, BackendKind, Precision};
 pub use ddim::{DdimScheduler, PredictionType, SampleDirection};
+pub use native::{LOAD_CHECKS, NativeBackend, NativeUnet, WeightFormat};
 pub use normalizer::Normalizer;
 #[cfg(feature = "ort")]
 pub use ort_backend::{OrtBackend, OrtSearch, locate_onnxruntime};
@@ -125,7 +128,9 @@ pub struct LoadOptions {
     pub backend: BackendKind,
     /// Intra-op threads (≥ 1).
     pub threads: usize,
-    /// Which UNet weights run (float32 unless asked).
+    /// Which UNet weights run (default: float16, r2rgen's native UNet,
+    /// checked against the float32 graph at load; float32 is the graph
+    /// itself).
     pub precision: Precision,
 }
 
@@ -134,7 +139,7 @@ impl Default for LoadOptions {
         Self {
             backend: BackendKind::Ort,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
-            precision: Precision::Float32,
+            precision: Precision::Float16,
         }
     }
 }
@@ -149,6 +154,11 @@ pub struct PredictTimings {
     /// UNet evaluations.
     pub unet_steps: usize,
 }
+
+/// Largest difference (normalized action units) from the float32 graph
+/// that the native float16 UNet may show in its load-time check
+/// ([`NativeBackend::verified`]) before the load is refused.
+pub const FLOAT16_LOAD_TOLERANCE: f32 = 0.05;
 
 /// Most intra-op threads per available core a policy may be loaded with:
 /// more only contend (and a typo such as 100000 would spawn threads for
@@ -222,7 +232,8 @@ impl Policy {
     /// graphs' inputs and outputs are checked against policy.json.
     pub fn load(dir: &Path, options: LoadOptions) -> Result<Self, PolicyError> {
         let mut spec = PolicySpec::load(dir)?;
-        if options.precision != Precision::Float32 {
+        let weight_only = matches!(options.precision, Precision::Int8 | Precision::Int4);
+        if weight_only {
             let key = options.precision.name();
             let r = spec.reduced.get(key).ok_or_else(|| PolicyError::Spec {
                 path: dir.join("policy.json"),
@@ -240,7 +251,7 @@ impl Policy {
                 return Err(PolicyError::Missing { path: p });
             }
         }
-        if options.precision != Precision::Float32 {
+        if weight_only {
             refuse_activation_quantization(&dir.join(&spec.unet))?;
         }
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -254,10 +265,34 @@ impl Policy {
                 ),
             });
         }
-        let backend: Box<dyn Backend> = match options.backend {
-            BackendKind::Ort => ort_backend_load(dir, &spec, options.threads)?,
+        let mut backend: Box<dyn Backend> = match options.backend {
+            // onnxruntime's idle threads spin only where it runs the steps
+            BackendKind::Ort => ort_backend_load(
+                dir,
+                &spec,
+                options.threads,
+                options.precision != Precision::Float16,
+            )?,
             BackendKind::Tract => tract_backend_load(dir, &spec, options.threads)?,
         };
+        if options.precision == Precision::Float16 {
+            let path = dir.join(&spec.unet);
+            let unet = NativeUnet::load(
+                &path,
+                spec.horizon,
+                spec.action_dim,
+                spec.n_obs_steps * spec.feature_dim,
+                WeightFormat::Float16,
+                options.threads,
+            )?;
+            backend = Box::new(NativeBackend::verified(
+                backend,
+                unet,
+                &spec,
+                &path,
+                FLOAT16_LOAD_TOLERANCE,
+            )?);
+        }
         Ok(Self::with_backend(spec, dir, backend))
     }
 
@@ -515,12 +550,18 @@ fn ort_backend_load(
     dir: &Path,
     spec: &PolicySpec,
     threads: usize,
+    spin: bool,
 ) -> Result<Box<dyn Backend>, PolicyError> {
-    Ok(Box::new(OrtBackend::load(dir, spec, threads)?))
+    Ok(Box::new(OrtBackend::load_with(dir, spec, threads, spin)?))
 }
 
 #[cfg(not(feature = "ort"))]
-fn ort_backend_load(_: &Path, _: &PolicySpec, _: usize) -> Result<Box<dyn Backend>, PolicyError> {
+fn ort_backend_load(
+    _: &Path,
+    _: &PolicySpec,
+    _: usize,
+    _: bool,
+) -> Result<Box<dyn Backend>, PolicyError> {
     Err(PolicyError::Runtime {
         backend: "ort",
         why: "not compiled in (build with the `ort` cargo feature, on by default)".into(),

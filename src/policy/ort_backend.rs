@@ -132,13 +132,14 @@ struct OrtEnv {
     lib: PathBuf,
     version: String,
     threads: usize,
+    spin: bool,
 }
 
 static ENV: std::sync::OnceLock<Result<OrtEnv, String>> = std::sync::OnceLock::new();
 
 /// The environment; the library loads and the pool is made once per
 /// process, with the `threads` of the first caller.
-fn environment(threads: usize) -> Result<&'static OrtEnv, PolicyError> {
+fn environment(threads: usize, spin: bool) -> Result<&'static OrtEnv, PolicyError> {
     let r = ENV.get_or_init(|| {
         let lib = locate_onnxruntime(&OrtSearch::from_env()).map_err(|e| e.to_string())?;
         let name = lib.display().to_string();
@@ -148,7 +149,7 @@ fn environment(threads: usize) -> Result<&'static OrtEnv, PolicyError> {
         let pool = ort::environment::GlobalThreadPoolOptions::default()
             .with_intra_threads(threads)
             .and_then(|p| p.with_inter_threads(1))
-            .and_then(|p| p.with_spin_control(true))
+            .and_then(|p| p.with_spin_control(spin))
             .map_err(|e| format!("{name}: thread pool: {e}"))?;
         let env = builder
             .with_name("r2rgen")
@@ -166,6 +167,7 @@ fn environment(threads: usize) -> Result<&'static OrtEnv, PolicyError> {
             lib,
             version,
             threads,
+            spin,
         })
     });
     let env = r.as_ref().map_err(|why| PolicyError::Runtime {
@@ -178,11 +180,18 @@ fn environment(threads: usize) -> Result<&'static OrtEnv, PolicyError> {
             env.threads
         );
     }
+    if env.spin != spin {
+        tracing::debug!(
+            "ort: the process-wide pool's idle threads {} spin; the policy loaded now would have them {}",
+            if env.spin { "do" } else { "do not" },
+            if spin { "spin" } else { "sleep" }
+        );
+    }
     Ok(env)
 }
 
-fn session(path: &Path, threads: usize) -> Result<Session, PolicyError> {
-    let env = environment(threads)?;
+fn session(path: &Path, threads: usize, spin: bool) -> Result<Session, PolicyError> {
+    let env = environment(threads, spin)?;
     if !path.is_file() {
         return Err(PolicyError::Missing {
             path: path.to_path_buf(),
@@ -221,19 +230,25 @@ fn check(path: &Path, s: &Session, io: &GraphIo) -> Result<(), PolicyError> {
     )
 }
 
-/// The ONNX Runtime backend (see the module docs).
-pub struct OrtBackend {
-    encoder: Session,
-    unet: Session,
-    enc_bind: IoBinding,
-    unet_bind: IoBinding,
-    points: Tensor<f32>,
-    state: Tensor<f32>,
-    features: Tensor<f32>,
+/// The UNet graph's session with its bound tensors.
+struct OrtUnet {
+    session: Session,
+    bind: IoBinding,
     sample: Tensor<f32>,
     timestep: Tensor<i64>,
     cond: Tensor<f32>,
     x0: Tensor<f32>,
+}
+
+/// The ONNX Runtime backend (see the module docs).
+pub struct OrtBackend {
+    encoder: Session,
+    enc_bind: IoBinding,
+    points: Tensor<f32>,
+    state: Tensor<f32>,
+    features: Tensor<f32>,
+    /// `None` after [`Backend::release_unet`].
+    unet: Option<OrtUnet>,
     threads: usize,
     library: String,
 }
@@ -242,57 +257,70 @@ impl OrtBackend {
     /// Loads `dir`'s graphs with `threads` intra-op threads and checks
     /// their inputs and outputs against `spec`.
     pub fn load(dir: &Path, spec: &PolicySpec, threads: usize) -> Result<Self, PolicyError> {
+        Self::load_with(dir, spec, threads, true)
+    }
+
+    /// [`Self::load`], choosing whether the process-wide pool's idle
+    /// threads spin (`spin`): fastest when onnxruntime runs every UNet
+    /// step (21.9 against 17.6 ms per default-size step here without it),
+    /// but when the native UNet runs the steps, spinning threads left by
+    /// the encoder take its cores (a float16 prediction 134 against 106
+    /// ms). The first load in a process sets it.
+    pub fn load_with(
+        dir: &Path,
+        spec: &PolicySpec,
+        threads: usize,
+        spin: bool,
+    ) -> Result<Self, PolicyError> {
         let enc_path = dir.join(&spec.encoder);
         let unet_path = dir.join(&spec.unet);
-        let encoder = session(&enc_path, threads)?;
-        let unet = session(&unet_path, threads)?;
+        let encoder = session(&enc_path, threads, spin)?;
+        let session_u = session(&unet_path, threads, spin)?;
         let (eio, uio) = (encoder_io(spec), unet_io(spec));
         check(&enc_path, &encoder, &eio)?;
-        check(&unet_path, &unet, &uio)?;
+        check(&unet_path, &session_u, &uio)?;
         let alloc = Allocator::default();
         let f32t = |shape: &[i64]| Tensor::<f32>::new(&alloc, shape.to_vec()).map_err(run_err);
         let points = f32t(&eio.inputs[0].1)?;
         let state = f32t(&eio.inputs[1].1)?;
         let features = f32t(&eio.output.1)?;
-        let sample = f32t(&uio.inputs[0].1)?;
-        let timestep = Tensor::<i64>::new(&alloc, vec![1_i64]).map_err(run_err)?;
-        let cond = f32t(&uio.inputs[2].1)?;
-        let x0 = f32t(&uio.output.1)?;
+        let mut unet = OrtUnet {
+            bind: session_u.create_binding().map_err(run_err)?,
+            session: session_u,
+            sample: f32t(&uio.inputs[0].1)?,
+            timestep: Tensor::<i64>::new(&alloc, vec![1_i64]).map_err(run_err)?,
+            cond: f32t(&uio.inputs[2].1)?,
+            x0: f32t(&uio.output.1)?,
+        };
+        unet.bind
+            .bind_input("sample", &unet.sample)
+            .map_err(run_err)?;
+        unet.bind
+            .bind_input("timestep", &unet.timestep)
+            .map_err(run_err)?;
+        unet.bind
+            .bind_input("global_cond", &unet.cond)
+            .map_err(run_err)?;
+        unet.bind.bind_output("x0", &mut unet.x0).map_err(run_err)?;
         let mut enc_bind = encoder.create_binding().map_err(run_err)?;
         enc_bind
             .bind_input("point_cloud", &points)
             .map_err(run_err)?;
         enc_bind.bind_input("agent_pos", &state).map_err(run_err)?;
-        let mut unet_bind = unet.create_binding().map_err(run_err)?;
-        unet_bind.bind_input("sample", &sample).map_err(run_err)?;
-        unet_bind
-            .bind_input("timestep", &timestep)
-            .map_err(run_err)?;
-        unet_bind
-            .bind_input("global_cond", &cond)
-            .map_err(run_err)?;
         let mut me = Self {
             encoder,
-            unet,
             enc_bind,
-            unet_bind,
             points,
             state,
             features,
-            sample,
-            timestep,
-            cond,
-            x0,
+            unet: Some(unet),
             threads,
             library: String::new(),
         };
         me.enc_bind
             .bind_output("features", &mut me.features)
             .map_err(run_err)?;
-        me.unet_bind
-            .bind_output("x0", &mut me.x0)
-            .map_err(run_err)?;
-        let env = environment(threads)?;
+        let env = environment(threads, spin)?;
         me.library = format!("{} from {}", env.version, env.lib.display());
         me.threads = env.threads;
         Ok(me)
@@ -331,14 +359,22 @@ impl Backend for OrtBackend {
         global_cond: &[f32],
         out: &mut [f32],
     ) -> Result<(), PolicyError> {
-        copy_checked("unet sample", sample, self.sample.extract_tensor_mut().1)?;
-        self.timestep.extract_tensor_mut().1[0] = timestep;
+        let u = self
+            .unet
+            .as_mut()
+            .ok_or_else(|| run_err("the UNet session was released"))?;
+        copy_checked("unet sample", sample, u.sample.extract_tensor_mut().1)?;
+        u.timestep.extract_tensor_mut().1[0] = timestep;
         copy_checked(
             "unet global_cond",
             global_cond,
-            self.cond.extract_tensor_mut().1,
+            u.cond.extract_tensor_mut().1,
         )?;
-        self.unet.run_binding(&self.unet_bind).map_err(run_err)?;
-        copy_checked("unet output", self.x0.extract_tensor().1, out)
+        u.session.run_binding(&u.bind).map_err(run_err)?;
+        copy_checked("unet output", u.x0.extract_tensor().1, out)
+    }
+
+    fn release_unet(&mut self) {
+        self.unet = None;
     }
 }

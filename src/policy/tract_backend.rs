@@ -77,7 +77,8 @@ fn load(path: &Path, io: &GraphIo) -> Result<Graph, PolicyError> {
 /// The tract backend (see the module docs).
 pub struct TractBackend {
     encoder: Graph,
-    unet: Graph,
+    /// `None` after [`Backend::release_unet`].
+    unet: Option<Graph>,
     spec: PolicySpec,
 }
 
@@ -87,7 +88,7 @@ impl TractBackend {
     pub fn load(dir: &Path, spec: &PolicySpec, _threads: usize) -> Result<Self, PolicyError> {
         Ok(Self {
             encoder: load(&dir.join(&spec.encoder), &encoder_io(spec))?,
-            unet: load(&dir.join(&spec.unet), &unet_io(spec))?,
+            unet: Some(load(&dir.join(&spec.unet), &unet_io(spec))?),
             spec: spec.clone(),
         })
     }
@@ -158,6 +159,14 @@ impl Backend for TractBackend {
         let t = Tensor::from_shape(&[1], &[timestep]).map_err(run_err)?;
         let c = Tensor::from_shape(&[1, s.n_obs_steps * s.feature_dim], global_cond)
             .map_err(run_err)?;
-        run(&self.unet, vec![x, t, c], out, "unet output")
+        let unet = self
+            .unet
+            .as_ref()
+            .ok_or_else(|| run_err("the UNet graph was released"))?;
+        run(unet, vec![x, t, c], out, "unet output")
+    }
+
+    fn release_unet(&mut self) {
+        self.unet = None;
     }
 }

@@ -200,6 +200,10 @@ pub struct DeployConfig {
     pub chunk: usize,
     /// Intra-op threads of an iDP3 model.
     pub threads: usize,
+    /// UNet weights of an iDP3 model: `f16` (r2rgen's native half-precision
+    /// UNet, checked against float32 at load) or `f32` (the float32 graph),
+    /// `int8` / `int4` (weight-only graphs).
+    pub precision: String,
     /// The driver's servo rate (Hz); default by rig.
     pub servo_hz: Option<f64>,
     /// Rates and thresholds.
@@ -224,6 +228,7 @@ impl Default for DeployConfig {
             rotation: None,
             chunk: 8,
             threads: 2,
+            precision: "f16".into(),
             servo_hz: None,
             loop_: LoopSection::default(),
             limits: LimitsSection::default(),

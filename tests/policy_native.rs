@@ -433,12 +433,16 @@ fn a_file_that_is_not_the_unet_it_knows_is_refused_naming_the_file() {
     );
     // dims that disagree with the policy: action, horizon, global condition
     let e = load_err(&ok, 16, 8, 384);
-    assert!(e.contains("reads 7 channels, gets 8"), "{e}");
+    assert!(
+        e.contains("reads 7 action channels; policy.json's action_dim is 8"),
+        "{e}"
+    );
     let e = load_err(&ok, 10, 7, 384);
     assert!(e.contains("must halve evenly"), "{e}");
     let e = load_err(&ok, 16, 7, 380);
     assert!(
-        e.contains("FiLM Linear reads 448") && e.contains("global_cond (380)"),
+        e.contains("FiLM Linear reads 448") && e.contains("global condition of 384"),
         "{e}"
     );
+    assert!(e.contains("n_obs_steps × feature_dim is 380"), "{e}");
 }

@@ -265,31 +265,33 @@ impl Policy {
                 ),
             });
         }
-        let mut backend: Box<dyn Backend> = match options.backend {
-            // onnxruntime's idle threads spin only where it runs the steps
-            BackendKind::Ort => ort_backend_load(
-                dir,
-                &spec,
-                options.threads,
-                options.precision != Precision::Float16,
-            )?,
-            BackendKind::Tract => tract_backend_load(dir, &spec, options.threads)?,
-        };
-        if options.precision == Precision::Float16 {
+        // the native UNet is read before the float32 graph loads beside it
+        // for the check: the file's decoded weights are gone by then
+        // (903 MB peak the other way round, on the default-size model)
+        let native = if options.precision == Precision::Float16 {
             let path = dir.join(&spec.unet);
-            let unet = NativeUnet::load(
+            Some(NativeUnet::load(
                 &path,
                 spec.horizon,
                 spec.action_dim,
                 spec.n_obs_steps * spec.feature_dim,
                 WeightFormat::Float16,
                 options.threads,
-            )?;
+            )?)
+        } else {
+            None
+        };
+        let mut backend: Box<dyn Backend> = match options.backend {
+            // onnxruntime's idle threads spin only where it runs the steps
+            BackendKind::Ort => ort_backend_load(dir, &spec, options.threads, native.is_none())?,
+            BackendKind::Tract => tract_backend_load(dir, &spec, options.threads)?,
+        };
+        if let Some(unet) = native {
             backend = Box::new(NativeBackend::verified(
                 backend,
                 unet,
                 &spec,
-                &path,
+                &dir.join(&spec.unet),
                 FLOAT16_LOAD_TOLERANCE,
             )?);
         }

@@ -1045,11 +1045,12 @@ impl NativeUnet {
         for b in all_res {
             if film_in(b) != self.cond_dim {
                 return bad(format!(
-                    "a FiLM Linear reads {} values; the step embedding ({}) and global_cond ({}) make {}",
+                    "a FiLM Linear reads {} values: the step embedding's {} and a global condition of {}, \
+                     where policy.json's n_obs_steps × feature_dim is {}",
                     film_in(b),
                     self.step2.rows,
-                    self.cond_dim - self.step2.rows,
-                    self.cond_dim
+                    film_in(b).saturating_sub(self.step2.rows),
+                    self.cond_dim - self.step2.rows
                 ));
             }
         }
@@ -1064,6 +1065,12 @@ impl NativeUnet {
             }
             Ok(b.cout())
         };
+        if self.down[0].blocks[0].b0.conv.cin != c {
+            return bad(format!(
+                "the network reads {} action channels; policy.json's action_dim is {c}",
+                self.down[0].blocks[0].b0.conv.cin
+            ));
+        }
         for (k, d) in self.down.iter().enumerate() {
             c = block(&d.blocks[0], c, &format!("down stage {k}"))?;
             c = block(&d.blocks[1], c, &format!("down stage {k}"))?;

@@ -446,3 +446,42 @@ fn a_file_that_is_not_the_unet_it_knows_is_refused_naming_the_file() {
     );
     assert!(e.contains("n_obs_steps × feature_dim is 380"), "{e}");
 }
+
+/// With the tract backend the encoder (and the load-time check's float32
+/// graph) is tract's; the steps are the same native UNet.
+#[cfg(feature = "tract")]
+#[test]
+fn the_native_unet_runs_beside_the_tract_encoder() {
+    let opts = |precision| LoadOptions {
+        backend: BackendKind::Tract,
+        threads: 1,
+        precision,
+    };
+    let dir = fixture("tiny_ur5e");
+    let mut exact = Policy::load(&dir, opts(Precision::Float32)).unwrap();
+    let mut half = Policy::load(&dir, opts(Precision::Float16)).unwrap();
+    let d = half.backend().describe();
+    assert!(
+        d.contains("native float16 UNet") && d.contains("tract"),
+        "{d}"
+    );
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let spec = exact.spec().clone();
+    let mut chunk = vec![0.0; spec.n_action_steps * spec.action_dim];
+    let mut noise = Vec::new();
+    for k in 0..4 {
+        let frames: Vec<(Vec<Vec3>, Vec<f32>)> = (0..spec.n_obs_steps)
+            .map(|_| observation(&mut rng, &exact))
+            .collect();
+        let p: Vec<&[Vec3]> = frames.iter().map(|f| f.0.as_slice()).collect();
+        let s: Vec<&[f32]> = frames.iter().map(|f| f.1.as_slice()).collect();
+        exact.noise(k, &mut noise);
+        exact.predict_window(&p, &s, &noise, &mut chunk).unwrap();
+        let want = exact.action_pred().to_vec();
+        half.predict_window(&p, &s, &noise, &mut chunk).unwrap();
+        let e = column_errors(half.action_pred(), &want, spec.action_dim);
+        assert!(e[..3].iter().all(|v| *v <= 1e-3), "{e:?}");
+        assert!(e[3..6].iter().all(|v| *v <= 5e-3), "{e:?}");
+        assert!(e[6] <= 5e-4, "{e:?}");
+    }
+}

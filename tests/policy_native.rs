@@ -314,6 +314,12 @@ fn len_field(field: u64, body: &[u8], out: &mut Vec<u8>) {
 /// singular message field into the first): one float32 initializer
 /// `name` of `values` and an `Add` node that reads it.
 fn appended_weight(name: &str, values: &[f32], reads: &str) -> Vec<u8> {
+    appended_tensor(name, values, reads, &[])
+}
+
+/// [`appended_weight`] with `extra` TensorProto fields after the others
+/// (a later scalar field overrides, a later repeated one appends).
+fn appended_tensor(name: &str, values: &[f32], reads: &str, extra: &[u8]) -> Vec<u8> {
     let mut tensor = Vec::new();
     key(1, 0, &mut tensor);
     put_varint(values.len() as u64, &mut tensor);
@@ -322,6 +328,7 @@ fn appended_weight(name: &str, values: &[f32], reads: &str) -> Vec<u8> {
     let raw: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
     len_field(8, name.as_bytes(), &mut tensor);
     len_field(9, &raw, &mut tensor);
+    tensor.extend_from_slice(extra);
     let mut node = Vec::new();
     len_field(1, reads.as_bytes(), &mut node);
     len_field(1, name.as_bytes(), &mut node);
@@ -431,6 +438,34 @@ fn a_file_that_is_not_the_unet_it_knows_is_refused_naming_the_file() {
         e.contains("final_conv.1.bias") && e.contains("3 values for 7 channels"),
         "{e}"
     );
+    // initializers r2rgen cannot read, named: stored outside the file
+    // (TensorProto field 14, data_location EXTERNAL), of another type
+    // (field 2: DOUBLE), with fewer bytes than their dims (field 1 again)
+    let varint_field = |field: u64, v: u64| {
+        let mut b = Vec::new();
+        key(field, 0, &mut b);
+        put_varint(v, &mut b);
+        b
+    };
+    for (extra, want) in [
+        (varint_field(14, 1), "stored in an external file"),
+        (varint_field(2, 11), "data type 11"),
+        (varint_field(1, 2), "8 bytes of data for shape [2, 2]"),
+    ] {
+        let mut bad = unet.clone();
+        bad.extend(appended_tensor(
+            "final_conv.1.bias",
+            &[0.5, 0.5],
+            "/Transpose_output_0",
+            &extra,
+        ));
+        let e = load_err(&at("bad_tensor.onnx", &bad), 16, 7, 384);
+        assert!(
+            e.contains("bad_tensor.onnx") && e.contains("final_conv.1.bias"),
+            "{e}"
+        );
+        assert!(e.contains(want), "{want}: {e}");
+    }
     // dims that disagree with the policy: action, horizon, global condition
     let e = load_err(&ok, 16, 8, 384);
     assert!(

@@ -197,6 +197,8 @@ pub fn demo_fidelity(
     let n = pipe.processing.points;
     let mut truth = PointCloud::with_capacity(n, true);
     let mut observer = pipe.observer()?;
+    // the generated dense cloud is scored too
+    observer.set_keep_dense(true);
     let mut scratch = PointCloud::with_capacity(n, true);
     let exact_sensor = SensorModel::exact(sensor.range);
     let mut sums = [StatsSum::default(), StatsSum::default()];

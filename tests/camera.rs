@@ -217,6 +217,9 @@ fn a_declared_static_prefix_changes_nothing_but_the_work() {
     let frames: Vec<PointCloud> = (0..4).map(|_| cloud(8_000, 0.6..1.2)).collect();
     let mut plain = CameraAwareProcessor::new(k, profile.processing()).unwrap();
     let mut cached = CameraAwareProcessor::new(k, profile.processing()).unwrap();
+    // the dense clouds are compared too
+    plain.set_keep_dense(true);
+    cached.set_keep_dense(true);
     // two frames on environment A, then the camera moves (B, a new version), then back to A
     for (step, (env, version)) in [
         (&env_a, 1u64),
@@ -336,6 +339,9 @@ fn the_static_environment_path_equals_the_full_path_frame_after_frame() {
     };
     let mut plain = CameraAwareProcessor::new(k, profile.processing()).unwrap();
     let mut cached = CameraAwareProcessor::new(k, profile.processing()).unwrap();
+    // the dense clouds are compared too
+    plain.set_keep_dense(true);
+    cached.set_keep_dense(true);
     // footprints: a declared spacing, and per-point ones for part of the table
     let spacing: Arc<[f32]> = (0..env_len / 2)
         .map(|i| 0.003 + 0.001 * (i % 3) as f32)
@@ -671,6 +677,7 @@ fn a_declared_sample_spacing_lets_a_sparse_near_surface_hide_what_is_behind_it()
     let far_from_card =
         |p: &Vec3| p.z > 0.9 && ((p.x / p.z).abs() > 0.07 / 0.3 || (p.y / p.z).abs() > 0.07 / 0.3);
     let mut proc_ = CameraAwareProcessor::new(k, config).unwrap();
+    proc_.set_keep_dense(true);
     let mut out = PointCloud::new();
     let count = |proc_: &CameraAwareProcessor, f: &dyn Fn(&Vec3) -> bool| {
         proc_.last_cropped().xyz.iter().filter(|p| f(p)).count()

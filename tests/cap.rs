@@ -471,6 +471,7 @@ fn processing_points_equals_its_definition_for_every_setting_and_step() {
         // one processor per setting over every scene and step: what a call
         // leaves behind must not change the next
         let mut p = CameraAwareProcessor::new(K, cfg.clone()).unwrap();
+        p.set_keep_dense(true);
         for (s, scene) in scenes.iter().chain([&grey]).enumerate() {
             for steps in all_steps() {
                 // and, on the first scene, spacings that are not a
@@ -568,6 +569,9 @@ fn a_static_prefix_and_its_spacing_over_frames_equal_the_definition() {
     ]);
     for (name, cfg, fast_expected) in settings {
         let mut p = CameraAwareProcessor::new(K, cfg.clone()).unwrap();
+        p.set_keep_dense(true);
+        // the same frames without the dense cloud's points: the same answer otherwise
+        let mut lean = CameraAwareProcessor::new(K, cfg.clone()).unwrap();
         let mut fast_frames = 0;
         let all = CapSteps::default();
         let no_fill = CapSteps { fill: false, ..all };
@@ -613,13 +617,16 @@ fn a_static_prefix_and_its_spacing_over_frames_equal_the_definition() {
                 (fr.env, fr.version, fr.spacing, fr.prefix_spacing, fr.steps);
             let mut scene = envs[e].clone();
             scene.extend_from(&dynamic(&mut rng), [0; 3]);
-            p.set_static_prefix(Some(StaticPrefix {
-                version,
-                len: n_env,
-            }));
-            p.set_point_spacing(spacing);
+            for q in [&mut p, &mut lean] {
+                q.set_static_prefix(Some(StaticPrefix {
+                    version,
+                    len: n_env,
+                }));
+                q.set_point_spacing(spacing);
+            }
             if f == 0 || ps.map(Arc::as_ptr) != last_ps.map(Arc::as_ptr) {
                 p.set_prefix_spacing(ps.cloned());
+                lean.set_prefix_spacing(ps.cloned());
                 last_ps = ps;
             }
             let declared = Declared {
@@ -638,6 +645,22 @@ fn a_static_prefix_and_its_spacing_over_frames_equal_the_definition() {
             let want = reference(&K, &cfg, steps, declared, &scene);
             let what = format!("{name}, frame {f}, env {e} v{version}, {steps:?}");
             assert_matches(&p, &want, &out, &what);
+            let mut lean_out = PointCloud::new();
+            lean.process_points(&scene, steps, f as u64, &mut lean_out)
+                .unwrap();
+            assert_eq!(lean_out, out, "{what}: lean output");
+            assert_eq!(
+                lean.last_kept_indices(),
+                p.last_kept_indices(),
+                "{what}: lean kept indices"
+            );
+            assert_eq!(lean.last_voxels(), p.last_voxels(), "{what}: lean voxels");
+            assert_eq!(
+                lean.last_static_env(),
+                p.last_static_env(),
+                "{what}: lean path"
+            );
+            assert!(lean.last_cropped().is_empty(), "{what}: lean dense points");
             if let Some(env) = p.last_static_env() {
                 fast_frames += 1;
                 assert!(
@@ -703,6 +726,7 @@ fn the_static_path_keys_voxels_only_when_every_kept_cell_is_in_their_range() {
             env.push(Vec3::new(x, y, z), Some([1, 2, 3]));
         }
         let mut p = CameraAwareProcessor::new(k, cfg.clone()).unwrap();
+        p.set_keep_dense(true);
         p.set_static_prefix(Some(StaticPrefix {
             version: 1,
             len: env.len(),
@@ -757,6 +781,7 @@ fn a_compact_box_moving_over_a_static_prefix_equals_the_definition() {
         };
         for spacing in [None, Some(0.012)] {
             let mut p = CameraAwareProcessor::new(K, cfg.clone()).unwrap();
+            p.set_keep_dense(true);
             p.set_point_spacing(spacing);
             let mut fast_frames = 0;
             // the candidates: what passes every step against the environment alone
@@ -849,6 +874,7 @@ fn a_prefix_longer_than_the_points_is_ignored() {
     scene.extend_from(&dynamic(&mut rng), [0; 3]);
     let cfg = configs().remove(0).1;
     let mut p = CameraAwareProcessor::new(K, cfg.clone()).unwrap();
+    p.set_keep_dense(true);
     p.set_static_prefix(Some(StaticPrefix {
         version: 1,
         len: scene.len() + 1,
@@ -1106,6 +1132,7 @@ fn the_view_frustum_holds_everything_that_changes_the_output_and_little_else() {
     let mut culled_total = 0;
     for (name, cfg) in configs() {
         let mut p = CameraAwareProcessor::new(K, cfg.clone()).unwrap();
+        p.set_keep_dense(true);
         for spacing in [None, Some(0.03)] {
             p.set_point_spacing(spacing);
             for steps in all_steps() {

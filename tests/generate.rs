@@ -194,6 +194,7 @@ fn a_sim_depth_frame_gives_the_same_points_through_the_live_and_the_generation_p
         let mut cam = PointCloud::new();
         cam.extend_transformed(&world, &frame.world_from_cam.inverse(), [128; 3]);
         let mut gen_p = CameraAwareProcessor::new(k, cfg).unwrap();
+        gen_p.set_keep_dense(true);
         let mut out_gen = PointCloud::new();
         gen_p
             .process_points(&cam, CapSteps::default(), 7, &mut out_gen)
@@ -272,6 +273,7 @@ fn the_live_path_on_the_image_equals_the_cloud_path_bit_for_bit() {
         assert_eq!(valid.len(), cloud.len());
         cloud.rgb = Some(valid.iter().map(|i| frame.colour[*i]).collect());
         let mut gen_p = CameraAwareProcessor::new(k, cfg.clone()).unwrap();
+        gen_p.set_keep_dense(true);
         let mut out_gen = PointCloud::new();
         gen_p
             .process_points(&cloud, CapSteps::default(), 11, &mut out_gen)
@@ -316,6 +318,7 @@ fn the_live_path_on_the_image_equals_the_cloud_path_bit_for_bit() {
         let mut live = CameraAwareProcessor::new(k, fine.clone()).unwrap();
         live.set_keep_dense(true);
         let mut gen_p = CameraAwareProcessor::new(k, fine).unwrap();
+        gen_p.set_keep_dense(true);
         let (mut a, mut g) = (PointCloud::new(), PointCloud::new());
         live.process_depth(&depth, Some(&frame.colour), 11, &mut a)
             .unwrap();

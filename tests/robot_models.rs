@@ -549,6 +549,7 @@ fn culling_the_robot_to_the_view_changes_nothing_the_camera_keeps() {
     let profile = &rig.cameras[cam].profile;
     let mut processor =
         CameraAwareProcessor::new(profile.intrinsics, profile.processing()).unwrap();
+    processor.set_keep_dense(true);
     let mut sampler = RigCloudSampler::new(&rig, 160_000.0, 3).unwrap();
     sampler.set_falloff(Some(DensityFalloff {
         base_per_m2: 40_000.0,

@@ -236,6 +236,13 @@ impl Observer {
         &self.processor
     }
 
+    /// Whether the processor keeps each frame's dense cloud's points
+    /// ([`CameraAwareProcessor::set_keep_dense`]; off by default: only
+    /// evaluation reads them).
+    pub fn set_keep_dense(&mut self, keep: bool) {
+        self.processor.set_keep_dense(keep);
+    }
+
     /// Synthesizes the observation of frame `t` into `out` (camera frame,
     /// `config.points` points), seeded by `seed`.
     pub fn observe(

@@ -631,7 +631,10 @@ impl CameraAwareProcessor {
     /// [`Self::last_voxel_count`]), so the live path back-projects only the
     /// pixels it samples, and the three are empty after it. The output is
     /// the same either way. Generation ([`Self::process_points`]) always
-    /// materialises them.
+    /// keeps the voxel grid and the kept indices (it counts each object's
+    /// visible points from them) and keeps the dense cloud's points only
+    /// with this set: they are a copy of about a hundred thousand points a
+    /// frame that only evaluation reads.
     pub fn set_keep_dense(&mut self, keep: bool) {
         self.keep_dense = keep;
     }
@@ -714,6 +717,10 @@ impl CameraAwareProcessor {
         let moved = if fast { self.fast_voxel_s } else { 0.0 };
         if !fast {
             self.voxel_grid()?;
+            if !self.keep_dense {
+                // as the fast path: the indices only
+                self.cropped.clear();
+            }
         }
         self.voxel_count = self.voxels.len();
         self.sample(seed, out);
@@ -860,9 +867,14 @@ impl CameraAwareProcessor {
             self.voxels.clear();
             env.emit_voxels(&mut self.voxels);
             env.emit_dynamic_voxels(&vis.xyz, vis_rgb, &mut self.voxels);
-            // the dense cloud: the visible candidates, then the dynamic points
-            env.emit_dense(&mut self.cropped, &mut self.cropped_index);
-            self.cropped.extend_from(vis, grey);
+            // the dense cloud (its indices always, its points when asked):
+            // the visible candidates, then the dynamic points
+            let dense = self.keep_dense.then_some(&mut self.cropped);
+            let kept_dense = dense.is_some();
+            env.emit_dense(dense, &mut self.cropped_index);
+            if kept_dense {
+                self.cropped.extend_from(vis, grey);
+            }
             self.cropped_index
                 .extend_from_slice(&self.visible_dynamic_index);
             self.visible_dynamic_index.clear();
@@ -988,7 +1000,8 @@ impl CameraAwareProcessor {
     }
 
     /// Points that survived the CAP steps and the near/far crop in the last
-    /// call, before the voxel grid (camera frame): the dense cloud.
+    /// call, before the voxel grid (camera frame): the dense cloud; empty
+    /// unless [`Self::set_keep_dense`].
     pub fn last_cropped(&self) -> &PointCloud {
         &self.cropped
     }
@@ -1116,16 +1129,38 @@ fn splat(
 /// unprojector's convention, so a point belongs to the nearest one), with
 /// no branches: the loop vectorises.
 fn project_into(k: &PinholeIntrinsics, pts: &[glam::Vec3], out: &mut Vec<u32>) {
-    let (wf, hf, w) = (k.width as f32, k.height as f32, k.width as i32);
     out.clear();
-    out.extend(pts.iter().map(|p| {
+    out.resize(pts.len(), 0);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above)
+        unsafe { project_avx2(k, pts, out) };
+        return;
+    }
+    project_body(k, pts, out);
+}
+
+/// [`project_body`] compiled for AVX2: the same operations eight lanes
+/// wide (Rust never fuses a multiply and an add on its own, so the pixels
+/// are the portable code's, bit for bit).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn project_avx2(k: &PinholeIntrinsics, pts: &[glam::Vec3], out: &mut [u32]) {
+    project_body(k, pts, out);
+}
+
+/// The pixel of each point into `out` (as long as `pts`).
+#[inline(always)]
+fn project_body(k: &PinholeIntrinsics, pts: &[glam::Vec3], out: &mut [u32]) {
+    let (wf, hf, w) = (k.width as f32, k.height as f32, k.width as i32);
+    for (o, p) in out.iter_mut().zip(pts) {
         let (u, v) = k.pixel_coords(*p);
         // every comparison is false for NaN; an infinite x or y gives an
         // infinite or NaN u or v, an infinite z is tested apart
         let ok = (p.z > 0.0) & (p.z <= f32::MAX) & (u >= 0.0) & (v >= 0.0) & (u < wf) & (v < hf);
         let i = (v as i32).wrapping_mul(w).wrapping_add(u as i32) as u32;
-        if ok { i } else { u32::MAX }
-    }));
+        *o = if ok { i } else { u32::MAX };
+    }
 }
 
 /// The smaller of two depths of a z-buffer image (metres; `+inf` for
@@ -1405,6 +1440,7 @@ mod tests {
                 let valid: Vec<usize> = (0..data.len()).filter(|i| data[*i] > 0).collect();
                 cloud.rgb = Some(valid.iter().map(|i| colour[*i]).collect());
                 let mut gen_p = CameraAwareProcessor::new(k, p.processing()).unwrap();
+                gen_p.set_keep_dense(true);
                 let mut want = PointCloud::new();
                 gen_p
                     .process_points(&cloud, CapSteps::default(), seed, &mut want)

@@ -263,6 +263,9 @@ pub(super) struct StaticEnv {
     by_px: Vec<u32>,
     by_px_px: Vec<u32>,
     by_px_z: Vec<f32>,
+    /// Per image row `v`, the first entry of `by_px_px` in row `v` or below
+    /// (`h + 1` entries): a dirty run's row is searched within its own row.
+    row_start: Vec<u32>,
     /// The frame's z-buffer image (equal to the prefix's own outside `dirty`) and
     /// patch minimum (the frame's inside `dirty`; outside, whatever an
     /// earlier frame left: nothing reads it there, since every dynamic
@@ -364,6 +367,11 @@ impl StaticEnv {
         self.by_px_z.clear();
         self.by_px_z
             .extend(self.by_px.iter().map(|&p| self.xyz[p as usize].z));
+        self.row_start.clear();
+        self.row_start.extend((0..=h).map(|v| {
+            let a = (v * w) as u32;
+            self.by_px_px.partition_point(|&q| q < a) as u32
+        }));
         // images
         self.zmin.clear();
         self.zmin.extend_from_slice(view.zmin);
@@ -468,8 +476,9 @@ impl StaticEnv {
         for out in &self.dirty {
             for v in out.v0..out.v1 {
                 let (a, b) = ((v * w + out.u0) as u32, (v * w + out.u1) as u32);
-                let mut k = self.by_px_px.partition_point(|&q| q < a);
-                while k < self.by_px_px.len() && self.by_px_px[k] < b {
+                let (r0, r1) = (self.row_start[v] as usize, self.row_start[v + 1] as usize);
+                let mut k = r0 + self.by_px_px[r0..r1].partition_point(|&q| q < a);
+                while k < r1 && self.by_px_px[k] < b {
                     let i = self.by_px_px[k] as usize;
                     if self.by_px_z[k] > self.zpatch[i] + self.margin {
                         set_bit(&mut self.hidden_bits, self.by_px[k]);
@@ -490,10 +499,9 @@ impl StaticEnv {
         &self.zpatch
     }
 
-    /// Appends the visible candidates (ascending) to `dense`, their input
-    /// indices to `index`.
-    pub fn emit_dense(&self, dense: &mut PointCloud, index: &mut Vec<u32>) {
-        let rgb = dense.rgb.get_or_insert_with(Vec::new);
+    /// Appends the input indices of the visible candidates (ascending) to
+    /// `index`, and with `dense` their points and colours to it.
+    pub fn emit_dense(&self, mut dense: Option<&mut PointCloud>, index: &mut Vec<u32>) {
         let mut from = 0usize;
         for &p in self
             .hidden
@@ -501,8 +509,12 @@ impl StaticEnv {
             .chain(std::iter::once(&(self.idx.len() as u32)))
         {
             let p = p as usize;
-            dense.xyz.extend_from_slice(&self.xyz[from..p]);
-            rgb.extend_from_slice(&self.rgb[from..p]);
+            if let Some(d) = dense.as_deref_mut() {
+                d.xyz.extend_from_slice(&self.xyz[from..p]);
+                d.rgb
+                    .get_or_insert_with(Vec::new)
+                    .extend_from_slice(&self.rgb[from..p]);
+            }
             index.extend_from_slice(&self.idx[from..p]);
             from = p + 1;
         }

@@ -155,7 +155,7 @@ pub fn chamfer_against(
 #[derive(Debug, Clone)]
 pub struct ProximityGrid {
     radius: f32,
-    cells: std::collections::HashMap<(i32, i32, i32), Vec<Vec3>>,
+    cells: rustc_hash::FxHashMap<(i32, i32, i32), Vec<Vec3>>,
 }
 
 impl ProximityGrid {
@@ -167,8 +167,7 @@ impl ProximityGrid {
                 why: format!("must be a positive distance, got {radius}"),
             });
         }
-        let mut cells: std::collections::HashMap<(i32, i32, i32), Vec<Vec3>> =
-            std::collections::HashMap::new();
+        let mut cells = rustc_hash::FxHashMap::<(i32, i32, i32), Vec<Vec3>>::default();
         for (i, p) in points.iter().enumerate() {
             if !p.is_finite() {
                 return Err(GeomError::InvalidArgument {

@@ -2,8 +2,6 @@
 //! sampling to exactly N points (zero padding when short, iDP3's rule) and
 //! farthest-point sampling.
 
-use std::collections::HashSet;
-
 use glam::Vec3;
 use rand::Rng;
 
@@ -22,7 +20,7 @@ const MAX_BITSET_CELLS: u64 = 1 << 27;
 /// allocate once warmed up.
 #[derive(Debug, Default)]
 pub struct VoxelDownsampler {
-    keys: HashSet<(i32, i32, i32)>,
+    keys: rustc_hash::FxHashSet<(i32, i32, i32)>,
     halves: [Occupancy; 2],
 }
 

@@ -184,7 +184,7 @@ fn sources(
     // superset of what the observer draws (the falloff keeps a prefix of
     // each cluster, the cull drops whole clusters)
     let mut robot = PointCloud::default();
-    robot_at(src, demo, t, &cam_from_world, false, &mut robot);
+    robot_at(src, demo, t, &cam_from_world, false, true, &mut robot);
     let near = Lookup::around(&obs.xyz);
     let (env, object, object_src, robot) = (
         Lookup::new(&env.xyz, &near),
@@ -213,19 +213,22 @@ fn sources(
 
 /// Appends the robot's samples at frame `t` of `demo` in the camera
 /// `cam_from_world` to `out`: those the observer draws (`falloff`, the
-/// density thinning with distance), or all of them, never culled.
+/// density thinning with distance), or all of them, never culled by the
+/// view; the far side of its solids only with `back_faces`.
 fn robot_at(
     src: &ParsedSource,
     demo: &AugmentedDemo,
     t: usize,
     cam_from_world: &Isometry3<f64>,
     falloff: bool,
+    back_faces: bool,
     out: &mut PointCloud,
 ) {
     let mut sampler = Observer::robot_sampler(&src.rig).unwrap();
     if !falloff {
         sampler.set_falloff(None);
     }
+    sampler.set_back_faces(back_faces);
     let q: Vec<Vec<f64>> = demo.arms.iter().map(|a| a.q[t].clone()).collect();
     let w: Vec<f64> = demo.arms.iter().map(|a| a.width[t]).collect();
     sampler
@@ -269,7 +272,7 @@ fn every_point_comes_from_the_scene_at_its_augmented_pose() {
         let demo = augmented(src, object_x(src), base_x());
         let camera = DeployCamera::of_rig(src, &src.camera_name).unwrap();
         let mut obs = observer(src, camera, SceneParts::default());
-        let (mut robot_points, mut env_points) = (0, 0);
+        let (mut robot_points, mut env_points, mut frames_with_box) = (0, 0, 0);
         for t in 0..demo.len() {
             let world_from_cam = match setup {
                 // the source camera's calibration, carried by the moved base
@@ -301,11 +304,14 @@ fn every_point_comes_from_the_scene_at_its_augmented_pose() {
             let s = sources(src, &demo, t, &world_from_cam, &out);
             assert_eq!(s.unknown, 0, "{setup:?} frame {t}: {s:?}");
             assert_eq!(s.object_at_source_pose, 0, "{setup:?} frame {t}: {s:?}");
+            // the box is in view and not hidden in every frame; a few of its
+            // voxels among thousands may all escape the 1024 draws
+            let visible = obs.visible_object_points()[0];
             assert!(
-                s.object >= 1,
+                visible >= 1,
                 "{setup:?} frame {t}: the box is not seen: {s:?}"
             );
-            let visible = obs.visible_object_points()[0];
+            frames_with_box += usize::from(s.object >= 1);
             assert!(
                 visible >= s.object && visible <= src.objects[0].cloud.len(),
                 "{setup:?} frame {t}: {visible} visible box points, {} in the observation, {} in its cloud",
@@ -318,6 +324,11 @@ fn every_point_comes_from_the_scene_at_its_augmented_pose() {
         assert!(
             env_points > 1000,
             "{setup:?}: {env_points} environment points"
+        );
+        assert!(
+            2 * frames_with_box >= demo.len(),
+            "{setup:?}: the box is drawn in {frames_with_box} of {} frames",
+            demo.len()
         );
         if setup == CameraSetup::Exterior {
             // the exterior camera sees the arm; the wrist camera at most its fingers
@@ -563,7 +574,9 @@ fn the_observation_is_the_processing_of_the_whole_scene() {
                 );
                 ranges.push(begin..scene.len());
             }
-            robot_at(src, &demo, t, &cam_from_world, true, &mut scene);
+            // the robot as the observer draws it with the z-buffer on: its
+            // near side
+            robot_at(src, &demo, t, &cam_from_world, true, false, &mut scene);
             let mut p = CameraAwareProcessor::new(src.profile.intrinsics, config.clone()).unwrap();
             p.set_point_spacing(Some(spacing));
             p.set_prefix_spacing(Some(env_spacing.clone()));

@@ -7,7 +7,9 @@ use glam::Vec3;
 use nalgebra::Isometry3;
 use r2rgen::camera::CameraMount;
 use r2rgen::geom::PointCloud;
-use r2rgen::robot::{ArmCloudSampler, Rig, RobotModel, builtin_rig, resolve_mesh_path};
+use r2rgen::robot::{
+    ArmCloudSampler, Rig, RobotModel, TriMesh, builtin_rig, is_closed_outward, resolve_mesh_path,
+};
 
 /// A binary STL of an axis-aligned box `size` centred on the origin.
 fn write_box_stl(path: &Path, size: [f32; 3]) {
@@ -593,5 +595,204 @@ fn culling_the_robot_to_the_view_changes_nothing_the_camera_keeps() {
         .unwrap();
     assert!(dense.len() > 1_000, "the camera sees the arm");
     assert_eq!(&dense, processor.last_cropped());
+    assert_eq!(a, b);
+}
+
+/// The triangles of `m` reversed (seen from outside, clockwise).
+fn inside_out(m: &TriMesh) -> TriMesh {
+    TriMesh {
+        vertices: m.vertices.clone(),
+        triangles: m.triangles.iter().map(|&[a, b, c]| [a, c, b]).collect(),
+    }
+}
+
+/// `m` with every triangle on its own three vertices (as an STL stores them).
+fn unshared(m: &TriMesh) -> TriMesh {
+    let vertices: Vec<Vec3> = m
+        .triangles
+        .iter()
+        .flat_map(|t| t.map(|i| m.vertices[i as usize]))
+        .collect();
+    let triangles = (0..m.triangles.len() as u32)
+        .map(|k| [3 * k, 3 * k + 1, 3 * k + 2])
+        .collect();
+    TriMesh {
+        vertices,
+        triangles,
+    }
+}
+
+#[test]
+fn only_closed_outward_surfaces_have_a_back_to_cull() {
+    for (name, m) in [
+        ("box", TriMesh::cuboid([0.1, 0.2, 0.3])),
+        ("cylinder", TriMesh::cylinder(0.05, 0.2, 32)),
+        ("sphere", TriMesh::sphere(0.05, 32, 0.0, 0)),
+    ] {
+        assert!(is_closed_outward(&m), "{name}");
+        assert!(
+            is_closed_outward(&unshared(&m)),
+            "{name}, STL-style vertices"
+        );
+        assert!(!is_closed_outward(&inside_out(&m)), "{name} inside out");
+        let mut open = m.clone();
+        open.triangles.pop();
+        assert!(!is_closed_outward(&open), "{name} with a hole");
+        let mut twice = m.clone();
+        twice.triangles.push(m.triangles[0]);
+        assert!(!is_closed_outward(&twice), "{name} with a triangle twice");
+        let mut flipped = m.clone();
+        let [a, b, c] = flipped.triangles[0];
+        flipped.triangles[0] = [a, c, b];
+        assert!(
+            !is_closed_outward(&flipped),
+            "{name} with one triangle flipped"
+        );
+    }
+    // a single-sided plate has no inside
+    let plate = TriMesh {
+        vertices: vec![Vec3::ZERO, Vec3::X, Vec3::new(1.0, 1.0, 0.0), Vec3::Y],
+        triangles: vec![[0, 1, 2], [0, 2, 3]],
+    };
+    assert!(!is_closed_outward(&plate));
+    assert!(!is_closed_outward(&TriMesh::default()));
+    // every visual of the built-in rigs is a solid, so their far sides are culled
+    for name in r2rgen::robot::builtin_rig_names() {
+        let rig = builtin_rig(name).unwrap();
+        let models = rig
+            .arms
+            .iter()
+            .map(|a| &a.model)
+            .chain(rig.base_model.as_ref());
+        for model in models {
+            for (li, parts) in model
+                .visual_meshes(&rig.search_path)
+                .unwrap()
+                .iter()
+                .enumerate()
+            {
+                for (k, (m, _)) in parts.iter().enumerate() {
+                    assert!(is_closed_outward(m), "{name}: link {li}, visual {k}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn a_camera_is_given_the_near_side_of_each_solid_and_never_its_far_side() {
+    // one link: a box 0.2 × 0.3 × 0.4 m, seen from cameras around it
+    let urdf = r#"<robot name="b"><link name="box"><visual><geometry>
+        <box size="0.2 0.3 0.4"/></geometry></visual></link></robot>"#;
+    let model = RobotModel::from_urdf_str(urdf, Path::new("box.urdf")).unwrap();
+    let s = ArmCloudSampler::new(&model, &[], 200_000.0, 5).unwrap();
+    let poses = model.link_poses(&[]).unwrap();
+    let h = Vec3::new(0.1, 0.15, 0.2);
+    // the face a box point lies on (its outward normal), from its coordinates
+    let face = |p: Vec3| -> Vec3 {
+        let d = (p.abs() - h).abs();
+        if d.x <= d.y && d.x <= d.z {
+            Vec3::X * p.x.signum()
+        } else if d.y <= d.z {
+            Vec3::Y * p.y.signum()
+        } else {
+            Vec3::Z * p.z.signum()
+        }
+    };
+    for (k, eye) in [
+        Vec3::new(1.0, 0.0, 0.0),
+        Vec3::new(-0.6, 0.8, 0.5),
+        Vec3::new(0.3, -0.4, -1.2),
+        Vec3::new(0.05, 0.05, 0.9),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        // the camera at `eye` (its frame's origin), looking anywhere: the
+        // test is the side of each face, not the view
+        let root_from_cam = Isometry3::new(
+            nalgebra::Vector3::new(eye.x as f64, eye.y as f64, eye.z as f64),
+            nalgebra::Vector3::new(0.3, -0.2, 0.1 * k as f64),
+        );
+        let cam_from_root = root_from_cam.inverse();
+        let mut all = PointCloud::with_capacity(0, true);
+        s.sample_into_with(&poses, &cam_from_root, None, None, true, &mut all);
+        let mut near = PointCloud::with_capacity(0, true);
+        s.sample_into_with(&poses, &cam_from_root, None, None, false, &mut near);
+        assert_eq!(all.len(), s.len());
+        // the same samples in the same order, less those on a face whose
+        // outward normal points away from the eye
+        let back = |q: &Vec3| {
+            let p = root_from_cam
+                .transform_point(&nalgebra::Point3::new(q.x as f64, q.y as f64, q.z as f64));
+            let p = Vec3::new(p.x as f32, p.y as f32, p.z as f32);
+            face(p).dot(p - eye) > 0.0
+        };
+        let want: Vec<(Vec3, [u8; 3])> = all
+            .xyz
+            .iter()
+            .zip(all.rgb.as_ref().unwrap())
+            .filter(|(q, _)| !back(q))
+            .map(|(q, c)| (*q, *c))
+            .collect();
+        let got: Vec<(Vec3, [u8; 3])> = near
+            .xyz
+            .iter()
+            .copied()
+            .zip(near.rgb.as_ref().unwrap().iter().copied())
+            .collect();
+        assert_eq!(got.len(), want.len(), "eye {eye}");
+        assert_eq!(got, want, "eye {eye}");
+        // at most three faces are seen, at least one; about their area's share
+        let seen = got.len() as f64 / all.len() as f64;
+        assert!((0.05..0.6).contains(&seen), "eye {eye}: {seen}");
+        // with a falloff, from far away: the same rule on the falloff's share
+        let falloff = Some(r2rgen::robot::DensityFalloff {
+            base_per_m2: 40_000.0,
+            at_m: 1.0,
+        });
+        let far_from_root = Isometry3::translation(0.0, 0.0, -3.0) * cam_from_root;
+        let eye_far = root_from_cam.transform_point(&nalgebra::Point3::new(0.0, 0.0, 3.0));
+        let eye_far = Vec3::new(eye_far.x as f32, eye_far.y as f32, eye_far.z as f32);
+        let (mut thin, mut thin_near) = (
+            PointCloud::with_capacity(0, true),
+            PointCloud::with_capacity(0, true),
+        );
+        s.sample_into_with(&poses, &far_from_root, falloff, None, true, &mut thin);
+        s.sample_into_with(&poses, &far_from_root, falloff, None, false, &mut thin_near);
+        assert!(
+            thin.len() < all.len() / 4,
+            "{} of {}",
+            thin.len(),
+            all.len()
+        );
+        let to_root = |q: &Vec3| {
+            let p = far_from_root.inverse_transform_point(&nalgebra::Point3::new(
+                q.x as f64, q.y as f64, q.z as f64,
+            ));
+            Vec3::new(p.x as f32, p.y as f32, p.z as f32)
+        };
+        let want: Vec<Vec3> = thin
+            .xyz
+            .iter()
+            .filter(|q| {
+                let p = to_root(q);
+                face(p).dot(p - eye_far) <= 0.0
+            })
+            .copied()
+            .collect();
+        assert_eq!(thin_near.xyz, want, "eye {eye_far}, falloff");
+    }
+    // nearer than the falloff's density reaches (sqrt(40k / 200k) = 0.45 m
+    // here) the samples are too few for the near side alone: all are drawn
+    let falloff = Some(r2rgen::robot::DensityFalloff {
+        base_per_m2: 40_000.0,
+        at_m: 1.0,
+    });
+    let cam_from_root = Isometry3::translation(-0.3, 0.0, 0.0);
+    let (mut a, mut b) = (PointCloud::new(), PointCloud::new());
+    s.sample_into_with(&poses, &cam_from_root, falloff, None, true, &mut a);
+    s.sample_into_with(&poses, &cam_from_root, falloff, None, false, &mut b);
+    assert_eq!(a.len(), s.len());
     assert_eq!(a, b);
 }

@@ -210,8 +210,13 @@ impl Observer {
     ) -> Result<Self, CameraError> {
         let processor = CameraAwareProcessor::new(intrinsics, config)?;
         let mut robot = robot.clone();
-        // clusters of the robot that the crop would drop are never drawn
+        // clusters of the robot that the crop would drop are never drawn,
+        // nor, with the z-buffer on, the far side of its closed surfaces,
+        // which its near side hides from a depth camera (where the samples
+        // are dense enough to cover the pixels without it:
+        // `ArmCloudSampler::sample_into_with`)
         robot.set_cull(processor.view_frustum(parts.steps));
+        robot.set_back_faces(!parts.steps.zbuffer);
         Ok(Self {
             processor,
             camera,

@@ -23,6 +23,11 @@ pub struct LinkSamples {
     pub points: Vec<Vec3>,
     /// Colour of each sample (the visual's material colour).
     pub rgb: Vec<Rgb>,
+    /// Outward unit normal of the surface at each sample (link frame);
+    /// zero where the sample's mesh is not a closed, outward-oriented
+    /// surface ([`is_closed_outward`]), whose back cannot be told from its
+    /// front.
+    pub normals: Vec<Vec3>,
     /// The spatial clusters of `points` (cells of [`CLUSTER_M`]).
     pub clusters: Vec<SampleCluster>,
 }
@@ -100,9 +105,14 @@ impl ArmCloudSampler {
                 ChaCha8Rng::seed_from_u64(seed ^ (li as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
             let mut points = Vec::new();
             let mut rgb = Vec::new();
+            let mut normals = Vec::new();
             for (mesh, colour) in parts {
                 let before = points.len();
-                sample_surface(mesh, density_per_m2, &mut rng, &mut points);
+                let oriented = is_closed_outward(mesh);
+                sample_surface_with(mesh, density_per_m2, &mut rng, &mut points, &mut normals);
+                if !oriented {
+                    normals[before..].fill(Vec3::ZERO);
+                }
                 rgb.resize(points.len().max(before), *colour);
             }
             if !points.is_empty() {
@@ -113,13 +123,15 @@ impl ArmCloudSampler {
                     let j = rng.random_range(0..=i);
                     points.swap(i, j);
                     rgb.swap(i, j);
+                    normals.swap(i, j);
                 }
-                let (points, rgb, clusters) = cluster(points, rgb);
+                let (points, rgb, normals, clusters) = cluster(points, rgb, normals);
                 total += points.len();
                 links.push(LinkSamples {
                     link: li,
                     points,
                     rgb,
+                    normals,
                     clusters,
                 });
             }
@@ -171,19 +183,35 @@ impl ArmCloudSampler {
         frame_from_root: &Isometry3<f64>,
         out: &mut PointCloud,
     ) {
-        self.sample_into_with(root_from_link, frame_from_root, self.falloff, None, out);
+        self.sample_into_with(
+            root_from_link,
+            frame_from_root,
+            self.falloff,
+            None,
+            true,
+            out,
+        );
     }
 
     /// [`Self::sample_into`] with the falloff given here instead of this
     /// sampler's own (for samples shared between cameras), skipping the
     /// clusters wholly outside `cull` (in `frame`, a camera's optical
-    /// frame: points a crop to that view would drop anyway).
+    /// frame: points a crop to that view would drop anyway) and, with
+    /// `back_faces` false, the samples whose surface faces away from the
+    /// frame's origin (the camera: a closed surface's far side, which its
+    /// near side hides from a depth camera; samples without a normal are
+    /// kept). A cluster nearer than the falloff's density reaches (all of
+    /// its samples fall short of what its distance calls for) keeps its far
+    /// side: the near side's samples alone would leave gaps for what lies
+    /// behind to show through. The falloff counts a cluster's samples
+    /// before either skip.
     pub fn sample_into_with(
         &self,
         root_from_link: &[Isometry3<f64>],
         frame_from_root: &Isometry3<f64>,
         falloff: Option<DensityFalloff>,
         cull: Option<&ViewFrustum>,
+        back_faces: bool,
         out: &mut PointCloud,
     ) {
         // the falloff's fractional counts carried from cluster to cluster,
@@ -194,19 +222,22 @@ impl ArmCloudSampler {
                 continue;
             };
             let m = affine_f32(&(frame_from_root * pose));
+            let eye = m.inverse().transform_point3(Vec3::ZERO);
             for c in &ls.clusters {
                 let centre = m.transform_point3(c.centre);
                 let len = (c.end - c.begin) as usize;
-                let n = match falloff {
+                // the cluster's share of its samples, and whether all of
+                // them fall short of the density its distance calls for
+                let (n, short) = match falloff {
                     Some(f) => {
                         let d = (centre.length() - c.radius).max(0.05) as f64;
-                        let want = (f.base_per_m2 * (f.at_m / d).powi(2) / self.density).min(1.0);
-                        let exact = want * len as f64 + carry;
+                        let want = f.base_per_m2 * (f.at_m / d).powi(2) / self.density;
+                        let exact = want.min(1.0) * len as f64 + carry;
                         let n = (exact.floor().max(0.0) as usize).min(len);
                         carry = exact - n as f64;
-                        n
+                        (n, want > 1.0)
                     }
-                    None => len,
+                    None => (len, false),
                 };
                 // culled after the count, so the carry (and every other
                 // cluster's points) is the same as without the cull
@@ -214,23 +245,54 @@ impl ArmCloudSampler {
                     continue;
                 }
                 let range = c.begin as usize..c.begin as usize + n;
-                out.xyz.extend(
-                    ls.points[range.clone()]
-                        .iter()
-                        .map(|p| m.transform_point3(*p)),
-                );
-                if let Some(rgb) = out.rgb.as_mut() {
-                    rgb.extend_from_slice(&ls.rgb[range]);
+                // a cluster nearer than its density reaches keeps its far
+                // side: its near side's samples alone leave gaps between
+                // them that the far side's close (as a depth camera's
+                // surface would), and what lies behind must stay hidden
+                if back_faces || short {
+                    out.xyz.extend(
+                        ls.points[range.clone()]
+                            .iter()
+                            .map(|p| m.transform_point3(*p)),
+                    );
+                    if let Some(rgb) = out.rgb.as_mut() {
+                        rgb.extend_from_slice(&ls.rgb[range]);
+                    }
+                    continue;
+                }
+                // facing away: the outward normal points along the ray from
+                // the eye (the frame's origin, here in the link frame)
+                let pts = &ls.points[range.clone()];
+                let normals = &ls.normals[range.clone()];
+                let away = |p: &Vec3, n: &Vec3| n.dot(*p - eye) > 0.0;
+                match out.rgb.as_mut() {
+                    Some(rgb) => {
+                        for ((p, n), c) in pts.iter().zip(normals).zip(&ls.rgb[range]) {
+                            if !away(p, n) {
+                                out.xyz.push(m.transform_point3(*p));
+                                rgb.push(*c);
+                            }
+                        }
+                    }
+                    None => out.xyz.extend(
+                        pts.iter()
+                            .zip(normals)
+                            .filter(|(p, n)| !away(p, n))
+                            .map(|(p, _)| m.transform_point3(*p)),
+                    ),
                 }
             }
         }
     }
 }
 
-/// Groups `points` (and their colours) by [`CLUSTER_M`] cell, keeping
-/// their order within each cell; returns them cluster by cluster with the
-/// clusters' bounding spheres.
-fn cluster(points: Vec<Vec3>, rgb: Vec<Rgb>) -> (Vec<Vec3>, Vec<Rgb>, Vec<SampleCluster>) {
+/// A link's samples grouped into clusters: points, colours, normals, clusters.
+type Clustered = (Vec<Vec3>, Vec<Rgb>, Vec<Vec3>, Vec<SampleCluster>);
+
+/// Groups `points` (and their colours and normals) by [`CLUSTER_M`] cell,
+/// keeping their order within each cell; returns them cluster by cluster
+/// with the clusters' bounding spheres.
+fn cluster(points: Vec<Vec3>, rgb: Vec<Rgb>, normals: Vec<Vec3>) -> Clustered {
     let cell = |p: &Vec3| {
         let c = (*p / CLUSTER_M).floor();
         (c.x as i32, c.y as i32, c.z as i32)
@@ -241,6 +303,7 @@ fn cluster(points: Vec<Vec3>, rgb: Vec<Rgb>) -> (Vec<Vec3>, Vec<Rgb>, Vec<Sample
     order.sort_by_key(|&i| keys[i as usize]);
     let mut xyz = Vec::with_capacity(points.len());
     let mut col = Vec::with_capacity(points.len());
+    let mut nor = Vec::with_capacity(points.len());
     let mut clusters: Vec<SampleCluster> = Vec::new();
     let mut begin = 0usize;
     while begin < order.len() {
@@ -261,6 +324,7 @@ fn cluster(points: Vec<Vec3>, rgb: Vec<Rgb>) -> (Vec<Vec3>, Vec<Rgb>, Vec<Sample
             .fold(0.0f32, f32::max);
         xyz.extend(members.iter().map(|&i| points[i as usize]));
         col.extend(members.iter().map(|&i| rgb[i as usize]));
+        nor.extend(members.iter().map(|&i| normals[i as usize]));
         clusters.push(SampleCluster {
             begin: begin as u32,
             end: end as u32,
@@ -269,7 +333,7 @@ fn cluster(points: Vec<Vec3>, rgb: Vec<Rgb>) -> (Vec<Vec3>, Vec<Rgb>, Vec<Sample
         });
         begin = end;
     }
-    (xyz, col, clusters)
+    (xyz, col, nor, clusters)
 }
 
 /// Appends `round(density × area)` points drawn uniformly by area on the
@@ -279,6 +343,21 @@ pub fn sample_surface<R: Rng + ?Sized>(
     density_per_m2: f64,
     rng: &mut R,
     out: &mut Vec<Vec3>,
+) {
+    let mut normals = Vec::new();
+    sample_surface_with(mesh, density_per_m2, rng, out, &mut normals);
+}
+
+/// [`sample_surface`] (the same draws) with the unit normal of each
+/// sample's triangle appended to `normals`: `(b - a) × (c - a)`, outward
+/// for a triangle counter-clockwise seen from outside; zero for a
+/// degenerate one.
+fn sample_surface_with<R: Rng + ?Sized>(
+    mesh: &super::TriMesh,
+    density_per_m2: f64,
+    rng: &mut R,
+    out: &mut Vec<Vec3>,
+    normals: &mut Vec<Vec3>,
 ) {
     let areas: Vec<f64> = mesh
         .triangles
@@ -297,6 +376,7 @@ pub fn sample_surface<R: Rng + ?Sized>(
         cdf.push(acc / area);
     }
     out.reserve(n);
+    normals.reserve(n);
     for _ in 0..n {
         let u: f64 = rng.random();
         let k = cdf.partition_point(|c| *c < u).min(cdf.len() - 1);
@@ -304,7 +384,83 @@ pub fn sample_surface<R: Rng + ?Sized>(
         let (r1, r2): (f32, f32) = (rng.random(), rng.random());
         let s = r1.sqrt();
         out.push(a * (1.0 - s) + b * (s * (1.0 - r2)) + c * (s * r2));
+        normals.push((b - a).cross(c - a).normalize_or_zero());
     }
+}
+
+/// Vertices closer than this are one vertex for [`is_closed_outward`]
+/// (metres): a tessellation's seam and a mesh file's float rounding put
+/// one corner a few ulps from itself.
+const WELD_M: f32 = 1e-6;
+
+/// Whether `mesh` bounds a solid with its triangles counter-clockwise seen
+/// from outside: vertices welded within [`WELD_M`], every directed edge of
+/// a non-degenerate triangle is met once the other way round and never
+/// twice the same way (a closed, consistently oriented surface), and the
+/// enclosed signed volume is positive (outward, not inward). Only then is
+/// a sample's triangle normal known to point out of the solid.
+pub fn is_closed_outward(mesh: &super::TriMesh) -> bool {
+    // welding: a grid of cells 2 × WELD_M, each vertex to the first welded
+    // one within WELD_M in its cell's neighbourhood
+    let cell = |v: Vec3| {
+        let c = (v / (2.0 * WELD_M)).floor();
+        (c.x as i64, c.y as i64, c.z as i64)
+    };
+    let mut grid = rustc_hash::FxHashMap::<(i64, i64, i64), Vec<u32>>::default();
+    let mut welded: Vec<Vec3> = Vec::new();
+    let mut id = Vec::with_capacity(mesh.vertices.len());
+    for v in &mesh.vertices {
+        if !v.is_finite() {
+            return false;
+        }
+        let (x, y, z) = cell(*v);
+        let mut found = None;
+        'search: for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(ids) = grid.get(&(x + dx, y + dy, z + dz))
+                        && let Some(&w) = ids
+                            .iter()
+                            .find(|&&w| welded[w as usize].distance(*v) <= WELD_M)
+                    {
+                        found = Some(w);
+                        break 'search;
+                    }
+                }
+            }
+        }
+        let w = found.unwrap_or_else(|| {
+            let w = welded.len() as u32;
+            welded.push(*v);
+            grid.entry((x, y, z)).or_default().push(w);
+            w
+        });
+        id.push(w);
+    }
+    let mut edges = rustc_hash::FxHashMap::<(u32, u32), u32>::default();
+    let mut volume = 0.0f64;
+    for t in &mesh.triangles {
+        let Some(w) = t
+            .iter()
+            .map(|&i| id.get(i as usize).copied())
+            .collect::<Option<Vec<u32>>>()
+        else {
+            return false;
+        };
+        if w[0] == w[1] || w[1] == w[2] || w[0] == w[2] {
+            continue;
+        }
+        let [a, b, c] = t.map(|i| mesh.vertices[i as usize].as_dvec3());
+        volume += a.dot(b.cross(c)) / 6.0;
+        for (p, q) in [(w[0], w[1]), (w[1], w[2]), (w[2], w[0])] {
+            let e = edges.entry((p, q)).or_insert(0);
+            *e += 1;
+            if *e > 1 {
+                return false;
+            }
+        }
+    }
+    !edges.is_empty() && edges.keys().all(|&(p, q)| edges.contains_key(&(q, p))) && volume > 0.0
 }
 
 impl RobotModel {

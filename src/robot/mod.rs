@@ -20,7 +20,8 @@ mod snapshot;
 
 pub use chain::{Chain, ChainJoint, JointKind};
 pub use cloud::{
-    ArmCloudSampler, CLUSTER_M, DensityFalloff, LinkSamples, SampleCluster, sample_surface,
+    ArmCloudSampler, CLUSTER_M, DensityFalloff, LinkSamples, SampleCluster, is_closed_outward,
+    sample_surface,
 };
 pub use geometry::{TriMesh, VisualShape, resolve_mesh_path};
 pub use ik::{

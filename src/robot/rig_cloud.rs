@@ -17,6 +17,7 @@ pub struct RigCloudSampler {
     base: Option<Arc<ArmCloudSampler>>,
     falloff: Option<DensityFalloff>,
     cull: Option<ViewFrustum>,
+    back_faces: bool,
     poses: Vec<Isometry3<f64>>,
 }
 
@@ -46,6 +47,7 @@ impl RigCloudSampler {
             base: base.map(Arc::new),
             falloff: None,
             cull: None,
+            back_faces: true,
             poses: Vec::new(),
         })
     }
@@ -60,6 +62,13 @@ impl RigCloudSampler {
     /// outside `frustum` (in `sample_into`'s frame, a camera's optical frame).
     pub fn set_cull(&mut self, frustum: Option<ViewFrustum>) {
         self.cull = frustum;
+    }
+
+    /// Whether samples on the far side of the rig's closed surfaces (facing
+    /// away from `sample_into`'s frame origin, a camera) are drawn; on by
+    /// default ([`ArmCloudSampler::sample_into_with`]).
+    pub fn set_back_faces(&mut self, draw: bool) {
+        self.back_faces = draw;
     }
 
     /// Points of one full rig cloud.
@@ -104,6 +113,7 @@ impl RigCloudSampler {
                 &frame_from_root,
                 self.falloff,
                 self.cull.as_ref(),
+                self.back_faces,
                 out,
             );
         }
@@ -114,6 +124,7 @@ impl RigCloudSampler {
                 &(frame_from_world * world_from_mobile_base),
                 self.falloff,
                 self.cull.as_ref(),
+                self.back_faces,
                 out,
             );
         }

@@ -796,3 +796,32 @@ fn a_camera_is_given_the_near_side_of_each_solid_and_never_its_far_side() {
     assert_eq!(a.len(), s.len());
     assert_eq!(a, b);
 }
+
+#[test]
+fn an_open_visual_keeps_both_sides_beside_a_solid_that_loses_its_far_side() {
+    let dir = tempfile::tempdir().unwrap();
+    let (urdf, share) = mesh_robot(dir.path());
+    let model = RobotModel::load(&urdf).unwrap();
+    let sampler = ArmCloudSampler::new(&model, &[share], 50_000.0, 1).unwrap();
+    let poses = model.link_poses(&[0.7]).unwrap();
+    // link 1 holds the tetrahedron (a solid) and the COLLADA square at
+    // z = 1.5, which has no inside: seen from above and from below, all of
+    // its 2000 samples stay; the solids lose their far sides
+    for eye in [Vec3::new(0.05, 0.05, 3.0), Vec3::new(0.05, 0.05, -2.0)] {
+        let cam_from_root = Isometry3::translation(-eye.x as f64, -eye.y as f64, -eye.z as f64);
+        let mut near = PointCloud::new();
+        sampler.sample_into_with(&poses, &cam_from_root, None, None, false, &mut near);
+        let plate = near
+            .xyz
+            .iter()
+            .filter(|q| (q.z + eye.z - 1.5).abs() < 1e-5)
+            .count();
+        assert_eq!(plate, 2000, "eye {eye}");
+        assert!(
+            near.len() < sampler.len() - 2000,
+            "eye {eye}: {} of {}",
+            near.len(),
+            sampler.len()
+        );
+    }
+}

@@ -460,7 +460,8 @@ pub fn is_closed_outward(mesh: &super::TriMesh) -> bool {
             }
         }
     }
-    !edges.is_empty() && edges.keys().all(|&(p, q)| edges.contains_key(&(q, p))) && volume > 0.0
+    // an empty or flat mesh encloses no volume
+    edges.keys().all(|&(p, q)| edges.contains_key(&(q, p))) && volume > 0.0
 }
 
 impl RobotModel {

@@ -221,10 +221,10 @@ impl ArmCloudSampler {
             let Some(pose) = root_from_link.get(ls.link) else {
                 continue;
             };
-            let m = affine_f32(&(frame_from_root * pose));
-            let eye = m.inverse().transform_point3(Vec3::ZERO);
+            let frame_from_link = affine_f32(&(frame_from_root * pose));
+            let eye = frame_from_link.inverse().transform_point3(Vec3::ZERO);
             for c in &ls.clusters {
-                let centre = m.transform_point3(c.centre);
+                let centre = frame_from_link.transform_point3(c.centre);
                 let len = (c.end - c.begin) as usize;
                 // the cluster's share of its samples, and whether all of
                 // them fall short of the density its distance calls for
@@ -253,7 +253,7 @@ impl ArmCloudSampler {
                     out.xyz.extend(
                         ls.points[range.clone()]
                             .iter()
-                            .map(|p| m.transform_point3(*p)),
+                            .map(|p| frame_from_link.transform_point3(*p)),
                     );
                     if let Some(rgb) = out.rgb.as_mut() {
                         rgb.extend_from_slice(&ls.rgb[range]);
@@ -269,7 +269,7 @@ impl ArmCloudSampler {
                     Some(rgb) => {
                         for ((p, n), c) in pts.iter().zip(normals).zip(&ls.rgb[range]) {
                             if !away(p, n) {
-                                out.xyz.push(m.transform_point3(*p));
+                                out.xyz.push(frame_from_link.transform_point3(*p));
                                 rgb.push(*c);
                             }
                         }
@@ -278,7 +278,7 @@ impl ArmCloudSampler {
                         pts.iter()
                             .zip(normals)
                             .filter(|(p, n)| !away(p, n))
-                            .map(|(p, _)| m.transform_point3(*p)),
+                            .map(|(p, _)| frame_from_link.transform_point3(*p)),
                     ),
                 }
             }

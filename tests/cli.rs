@@ -383,17 +383,19 @@ fn policy_info_run_and_their_errors() {
     let model = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny_ur5e");
     let dual = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny_dual_piper");
     let (code, stdout, err) = r2rgen(&["policy", "info", model, "--threads", "1"]);
-    if code != 0
-        && err.contains("onnxruntime shared library was not found")
-        && std::env::var("R2RGEN_REQUIRE_ORT").as_deref() != Ok("1")
-    {
-        eprintln!("SKIPPED: no onnxruntime library: {err}");
-        return;
-    }
     assert_eq!(code, 0, "{err}");
     let info = json(&stdout);
     assert_eq!(info["state_dim"], 7);
     assert_eq!(info["global_cond_dim"], 384);
+    // without the library, `info` still describes the model from policy.json (exit 0, a note,
+    // no backend); the rest needs the library
+    if err.contains("onnxruntime shared library was not found")
+        && std::env::var("R2RGEN_REQUIRE_ORT").as_deref() != Ok("1")
+    {
+        assert!(info["backend"].is_null(), "{stdout}");
+        eprintln!("SKIPPED: no onnxruntime library: {err}");
+        return;
+    }
     assert_eq!(info["reduced"]["int8"]["unet"], "unet_int8.onnx");
     // the default UNet is the native float16 one; float32 is a flag away
     let backend = info["backend"].as_str().unwrap_or_default();

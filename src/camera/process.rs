@@ -1124,12 +1124,13 @@ fn splat(
 
 /// The pixel (row-major index) each point of the optical frame `pts`
 /// falls in, or `u32::MAX` behind the camera, outside the image or not
-/// finite, into `out` (cleared first): [`PinholeIntrinsics::project_to_pixel`]'s
+/// finite, into `out` (as long as `pts`): [`PinholeIntrinsics::project_to_pixel`]'s
 /// rule, computed alike (pixel centres sit at integer coordinates, the
 /// unprojector's convention, so a point belongs to the nearest one), with
 /// no branches: the loop vectorises.
 fn project_into(k: &PinholeIntrinsics, pts: &[glam::Vec3], out: &mut Vec<u32>) {
-    out.clear();
+    // every entry is written below: only a longer vector's new tail is zeroed
+    out.truncate(pts.len());
     out.resize(pts.len(), 0);
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {

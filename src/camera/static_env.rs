@@ -263,9 +263,9 @@ pub(super) struct StaticEnv {
     by_px: Vec<u32>,
     by_px_px: Vec<u32>,
     by_px_z: Vec<f32>,
-    /// Per image row `v`, the first entry of `by_px_px` in row `v` or below
-    /// (`h + 1` entries): a dirty run's row is searched within its own row.
-    row_start: Vec<u32>,
+    /// Per pixel `i`, the first entry of `by_px_px` at pixel `i` or after
+    /// (`w × h + 1` entries): a dirty run's candidates are found without a search.
+    px_start: Vec<u32>,
     /// The frame's z-buffer image (equal to the prefix's own outside `dirty`) and
     /// patch minimum (the frame's inside `dirty`; outside, whatever an
     /// earlier frame left: nothing reads it there, since every dynamic
@@ -367,11 +367,17 @@ impl StaticEnv {
         self.by_px_z.clear();
         self.by_px_z
             .extend(self.by_px.iter().map(|&p| self.xyz[p as usize].z));
-        self.row_start.clear();
-        self.row_start.extend((0..=h).map(|v| {
-            let a = (v * w) as u32;
-            self.by_px_px.partition_point(|&q| q < a) as u32
-        }));
+        self.px_start.clear();
+        self.px_start.resize(w * h + 1, 0);
+        for &q in &self.by_px_px {
+            // pixels past the image are never in a dirty run
+            if let Some(c) = self.px_start.get_mut(q as usize + 1) {
+                *c += 1;
+            }
+        }
+        for i in 0..w * h {
+            self.px_start[i + 1] += self.px_start[i];
+        }
         // images
         self.zmin.clear();
         self.zmin.extend_from_slice(view.zmin);
@@ -475,15 +481,12 @@ impl StaticEnv {
         // only candidates inside the grown runs can have lost their test
         for out in &self.dirty {
             for v in out.v0..out.v1 {
-                let (a, b) = ((v * w + out.u0) as u32, (v * w + out.u1) as u32);
-                let (r0, r1) = (self.row_start[v] as usize, self.row_start[v + 1] as usize);
-                let mut k = r0 + self.by_px_px[r0..r1].partition_point(|&q| q < a);
-                while k < r1 && self.by_px_px[k] < b {
+                let (a, b) = (v * w + out.u0, v * w + out.u1);
+                for k in self.px_start[a] as usize..self.px_start[b] as usize {
                     let i = self.by_px_px[k] as usize;
                     if self.by_px_z[k] > self.zpatch[i] + self.margin {
                         set_bit(&mut self.hidden_bits, self.by_px[k]);
                     }
-                    k += 1;
                 }
             }
         }

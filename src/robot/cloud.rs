@@ -217,6 +217,8 @@ impl ArmCloudSampler {
         // the falloff's fractional counts carried from cluster to cluster,
         // so many small clusters round to the right total
         let mut carry = 0.0f64;
+        // the samples of a cluster that face the eye (positions in it)
+        let mut facing: Vec<u32> = Vec::new();
         for ls in &self.links {
             let Some(pose) = root_from_link.get(ls.link) else {
                 continue;
@@ -261,25 +263,33 @@ impl ArmCloudSampler {
                     continue;
                 }
                 // facing away: the outward normal points along the ray from
-                // the eye (the frame's origin, here in the link frame)
+                // the eye (the frame's origin, here in the link frame). The
+                // side test first lists the samples that face the eye, with
+                // no branch to mispredict on a cluster's mixed sides; only
+                // those are transformed.
                 let pts = &ls.points[range.clone()];
                 let normals = &ls.normals[range.clone()];
-                let away = |p: &Vec3, n: &Vec3| n.dot(*p - eye) > 0.0;
-                match out.rgb.as_mut() {
-                    Some(rgb) => {
-                        for ((p, n), c) in pts.iter().zip(normals).zip(&ls.rgb[range]) {
-                            if !away(p, n) {
-                                out.xyz.push(frame_from_link.transform_point3(*p));
-                                rgb.push(*c);
-                            }
-                        }
-                    }
-                    None => out.xyz.extend(
-                        pts.iter()
-                            .zip(normals)
-                            .filter(|(p, n)| !away(p, n))
-                            .map(|(p, _)| frame_from_link.transform_point3(*p)),
-                    ),
+                // (not `<= 0`: a NaN side is drawn, as it always was)
+                #[allow(clippy::neg_cmp_op_on_partial_ord)]
+                let faces = |p: &Vec3, n: &Vec3| usize::from(!(n.dot(*p - eye) > 0.0));
+                // every entry up to `kept` is written below: only grown
+                if facing.len() < pts.len() {
+                    facing.resize(pts.len(), 0);
+                }
+                let mut kept = 0usize;
+                for (j, (p, n)) in pts.iter().zip(normals).enumerate() {
+                    facing[kept] = j as u32;
+                    kept += faces(p, n);
+                }
+                let facing = &facing[..kept];
+                out.xyz.extend(
+                    facing
+                        .iter()
+                        .map(|&j| frame_from_link.transform_point3(pts[j as usize])),
+                );
+                if let Some(rgb) = out.rgb.as_mut() {
+                    let col = &ls.rgb[range];
+                    rgb.extend(facing.iter().map(|&j| col[j as usize]));
                 }
             }
         }

@@ -382,6 +382,17 @@ fn sim_render_writes_a_picture() {
 fn policy_info_run_and_their_errors() {
     let model = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny_ur5e");
     let dual = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny_dual_piper");
+    // a device that is no device, and float16 (r2rgen's CPU UNet) on a GPU, are the user's
+    for (args, says) in [
+        (&["--device", "gpu"][..], "--device gpu"),
+        (&["--device", "cuda", "--precision", "f16"][..], "f32"),
+    ] {
+        let mut a = vec!["policy", "info", model, "--threads", "1"];
+        a.extend_from_slice(args);
+        let (code, _, err) = r2rgen(&a);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
     let (code, stdout, err) = r2rgen(&["policy", "info", model, "--threads", "1"]);
     assert_eq!(code, 0, "{err}");
     let info = json(&stdout);

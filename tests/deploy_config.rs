@@ -198,10 +198,19 @@ fn deploy_runs_a_shipped_config_and_refuses_bad_ones_with_exit_2() {
         ("--episodes", "0"),
         ("--policy", "no/such/model"),
         ("--camera", "nope"),
+        ("--device", "gpu"),
+        ("--device", "cuda:x"),
     ] {
         let (code, _, err) = r2rgen(&["deploy", flag, value]);
         assert_eq!(code, 2, "{flag} {value}: {err}");
     }
+    // the native float16 UNet (the default precision) runs on the CPU only
+    let (code, _, err) = r2rgen(&["deploy", "--device", "cuda"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("precision") && err.contains("\"f32\""),
+        "{err}"
+    );
 }
 
 #[test]

@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 
 use glam::Vec3;
 use r2rgen::policy::{
-    Backend, BackendKind, LoadOptions, OrtSearch, Policy, PolicyError, PolicySpec, Precision,
-    locate_onnxruntime,
+    Backend, BackendKind, Device, LoadOptions, OrtSearch, Policy, PolicyError, PolicySpec,
+    Precision, locate_onnxruntime,
 };
 
 #[derive(serde::Deserialize)]
@@ -59,6 +59,7 @@ fn load_with(name: &str, backend: BackendKind, precision: Precision) -> Option<P
         backend,
         threads: 2,
         precision,
+        ..LoadOptions::default()
     };
     match Policy::load(&fixture(name), opts) {
         Ok(p) => Some(p),
@@ -84,9 +85,14 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 }
 
 fn golden(name: &str, backend: BackendKind) {
-    let Some(mut policy) = load(name, backend) else {
+    let Some(policy) = load(name, backend) else {
         return;
     };
+    golden_of(name, policy);
+}
+
+/// The fixture's full prediction against PyTorch's, from `policy`.
+fn golden_of(name: &str, mut policy: Policy) {
     let dir = fixture(name);
     let r = reference(&dir);
     let spec = policy.spec().clone();
@@ -119,6 +125,107 @@ fn golden(name: &str, backend: BackendKind) {
         &policy.action_pred()[start..start + chunk.len()],
         &chunk[..]
     );
+}
+
+#[test]
+fn device_names_parse_and_nothing_else_does() {
+    for (s, d) in [
+        ("cpu", Device::Cpu),
+        ("cuda", Device::Cuda(0)),
+        ("cuda:0", Device::Cuda(0)),
+        ("cuda:3", Device::Cuda(3)),
+        ("cuda:63", Device::Cuda(63)),
+        ("tensorrt", Device::TensorRt(0)),
+        ("tensorrt:1", Device::TensorRt(1)),
+    ] {
+        assert_eq!(Device::parse(s), Some(d), "{s}");
+        assert_eq!(Device::parse(&d.name()), Some(d), "{}", d.name());
+        assert_eq!(d.is_gpu(), s != "cpu", "{s}");
+    }
+    assert_eq!(Device::Cuda(2).name(), "cuda:2");
+    assert_eq!(Device::TensorRt(0).name(), "tensorrt:0");
+    for bad in [
+        "",
+        "gpu",
+        "CUDA",
+        "cpu:0",
+        "cuda:",
+        "cuda:-1",
+        "cuda:+1",
+        "cuda: 1",
+        "cuda:64",
+        "cuda:1:2",
+        "cuda:x",
+        "tensorrt:",
+        "rocm",
+        "cuda0",
+    ] {
+        assert_eq!(Device::parse(bad), None, "{bad:?} accepted");
+    }
+}
+
+/// On a GPU (`--device cuda`) onnxruntime runs both graphs, in float32: the
+/// full prediction is PyTorch's as on the CPU. Where onnxruntime is a CPU
+/// build, or the GPU does not start, the load is one error naming the
+/// device and what to install, never a silent CPU run; the test then says
+/// it skipped, unless `R2RGEN_REQUIRE_CUDA=1` (set on a GPU machine) makes
+/// that a failure.
+#[test]
+fn a_gpu_device_gives_pytorchs_prediction_or_one_clear_error() {
+    let gpu = |backend, precision| LoadOptions {
+        backend,
+        threads: 1,
+        precision,
+        device: Device::Cuda(0),
+    };
+    let dir = fixture("tiny_ur5e");
+    // the native float16 UNet runs on the CPU: refused before anything loads
+    match Policy::load(&dir, gpu(BackendKind::Ort, Precision::Float16)) {
+        Err(PolicyError::Invalid {
+            name: "precision",
+            why,
+        }) => assert!(why.contains("f32") && why.contains("cuda:0"), "{why}"),
+        Err(e) => panic!("float16 on cuda: {e}"),
+        Ok(_) => panic!("float16 on cuda loaded"),
+    }
+    match Policy::load(&dir, gpu(BackendKind::Tract, Precision::Float32)) {
+        Err(PolicyError::Invalid {
+            name: "device",
+            why,
+        }) => {
+            assert!(why.contains("ort"), "{why}")
+        }
+        Err(e) => panic!("tract on cuda: {e}"),
+        Ok(_) => panic!("tract on cuda loaded"),
+    }
+    let require = std::env::var("R2RGEN_REQUIRE_CUDA").as_deref() == Ok("1");
+    for name in ["tiny_ur5e", "tiny_dual_piper"] {
+        match Policy::load(&fixture(name), gpu(BackendKind::Ort, Precision::Float32)) {
+            Ok(p) => {
+                let d = p.backend().describe();
+                assert!(d.contains("on cuda:0"), "{d}");
+                golden_of(name, p);
+            }
+            Err(e @ PolicyError::OrtLibrary { .. })
+                if std::env::var("R2RGEN_REQUIRE_ORT").as_deref() != Ok("1") =>
+            {
+                eprintln!("SKIPPED: no onnxruntime library: {e}");
+                return;
+            }
+            Err(PolicyError::Device { device, why }) if !require => {
+                assert_eq!(device, "cuda:0");
+                // a CPU build says what to install; a GPU build that does not start says why
+                assert!(
+                    why.contains("pip install onnxruntime-gpu") || why.contains("did not start"),
+                    "{why}"
+                );
+                eprintln!(
+                    "SKIPPED: {name} on cuda:0 (no GPU here; R2RGEN_REQUIRE_CUDA=1 makes this a failure): {why}"
+                );
+            }
+            Err(e) => panic!("{name} on cuda:0: {e}"),
+        }
+    }
 }
 
 #[test]
@@ -186,6 +293,7 @@ fn reduced_precision_needs_its_graph_and_refuses_quantized_activations() {
         backend: BackendKind::Ort,
         threads: 1,
         precision,
+        ..LoadOptions::default()
     };
     // a model without reduced graphs says which key and how to make it
     let d = copy_fixture("tiny_ur5e");
@@ -471,6 +579,7 @@ fn broken_model_directories_are_named_errors() {
         backend: BackendKind::Ort,
         threads: 1,
         precision: Precision::Float32,
+        ..LoadOptions::default()
     };
     // a missing graph
     let d = copy_fixture("tiny_ur5e");
@@ -516,6 +625,7 @@ fn dims_in_policy_json_that_disagree_with_the_graphs_are_refused() {
         backend: BackendKind::Ort,
         threads: 1,
         precision: Precision::Float32,
+        ..LoadOptions::default()
     };
     match Policy::load(d.path(), opts) {
         Err(PolicyError::Graph { path, why }) => {

@@ -31,6 +31,7 @@ fn load(dir: &Path, precision: Precision, threads: usize) -> Option<Policy> {
         backend: BackendKind::Ort,
         threads,
         precision,
+        ..LoadOptions::default()
     };
     match Policy::load(dir, opts) {
         Ok(p) => Some(p),
@@ -491,6 +492,7 @@ fn the_native_unet_runs_beside_the_tract_encoder() {
         backend: BackendKind::Tract,
         threads: 1,
         precision,
+        ..LoadOptions::default()
     };
     let dir = fixture("tiny_ur5e");
     let mut exact = Policy::load(&dir, opts(Precision::Float32)).unwrap();

@@ -544,6 +544,7 @@ fn tiny_at(dir: &std::path::Path) -> Option<r2rgen::policy::Policy> {
         backend: BackendKind::Ort,
         threads: 2,
         precision: Precision::Float32,
+        ..LoadOptions::default()
     };
     match Policy::load(dir, opts) {
         Ok(p) => Some(p),

@@ -13,7 +13,7 @@ use r2rgen::camera::CameraAwareProcessor;
 use r2rgen::dataset::{Rotation, StateLayout};
 use r2rgen::drivers::sim::SimBackend;
 use r2rgen::drivers::{Clock, VirtualClock, WallClock};
-use r2rgen::policy::{LoadOptions, Policy, PolicyError, PolicySpec, Precision};
+use r2rgen::policy::{Device, LoadOptions, Policy, PolicyError, PolicySpec, Precision};
 use r2rgen::runtime::config::{ClockKind, DeployConfig, MergeKind};
 use r2rgen::runtime::expert::ExpertPolicy;
 use r2rgen::runtime::idp3::Idp3Policy;
@@ -70,6 +70,9 @@ pub struct DeployArgs {
     /// UNet weights of an iDP3 model: f16 (default: r2rgen's half-precision UNet, checked against f32 at load), f32, int8, int4.
     #[arg(long)]
     pub precision: Option<String>,
+    /// Where onnxruntime runs an iDP3 model: cpu (default), cuda[:N], tensorrt[:N] (onnxruntime-gpu; there the precision is f32, int8 or int4).
+    #[arg(long)]
+    pub device: Option<String>,
     /// Task (built-in name or task TOML).
     #[arg(long)]
     pub task: Option<String>,
@@ -160,6 +163,9 @@ fn apply_flags(c: &mut DeployConfig, a: &DeployArgs) -> anyhow::Result<()> {
     }
     if let Some(v) = &a.precision {
         c.precision = v.clone();
+    }
+    if let Some(v) = &a.device {
+        c.device = v.clone();
     }
     if let Some(v) = &a.task {
         c.task = v.clone();
@@ -452,10 +458,29 @@ pub(super) fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
     if c.threads == 0 || c.threads > 64 {
         return Err(at("threads", format!("{}: need 1 to 64", c.threads)));
     }
-    if Precision::parse(&c.precision).is_none() {
+    let Some(precision) = Precision::parse(&c.precision) else {
         return Err(at(
             "precision",
             format!("{:?}: expected f16, f32, int8 or int4", c.precision),
+        ));
+    };
+    let Some(device) = Device::parse(&c.device) else {
+        return Err(at(
+            "device",
+            format!(
+                "{:?}: expected cpu, cuda, cuda:N, tensorrt or tensorrt:N",
+                c.device
+            ),
+        ));
+    };
+    if device.is_gpu() && precision == Precision::Float16 {
+        return Err(at(
+            "precision",
+            format!(
+                "{:?} is r2rgen's own UNet, which runs on the CPU; with device {:?} onnxruntime \
+                 runs the graphs: set precision to \"f32\" (or a weight-only \"int8\" / \"int4\")",
+                c.precision, c.device
+            ),
         ));
     }
     if c.episodes == 0 || c.episodes > 10_000 {
@@ -663,7 +688,15 @@ pub(super) fn one_episode(p: &Plan, r: EpisodeRun<'_>) -> anyhow::Result<Episode
             owned.as_mut()
         }
         (None, Some(dir)) => {
-            owned = load_model(dir, c.threads, &c.precision, &layout, &processor, seed)?;
+            owned = load_model(
+                dir,
+                c.threads,
+                &c.precision,
+                &c.device,
+                &layout,
+                &processor,
+                seed,
+            )?;
             owned.as_mut()
         }
     };
@@ -718,7 +751,15 @@ fn hardware_episode(p: &Plan, r: EpisodeRun<'_>, seed: u64) -> anyhow::Result<Ep
     let policy: &mut dyn ChunkPolicy = match (r.policy, &p.model) {
         (Some(kept), _) => kept,
         (None, Some(dir)) => {
-            owned = load_model(dir, c.threads, &c.precision, &layout, &processor, seed)?;
+            owned = load_model(
+                dir,
+                c.threads,
+                &c.precision,
+                &c.device,
+                &layout,
+                &processor,
+                seed,
+            )?;
             owned.as_mut()
         }
         (None, None) => return Err(user(anyhow!("policy: hardware needs an iDP3 model"))),
@@ -827,13 +868,16 @@ pub(super) fn fake_drivers<C: Clock + Clone + 'static>(
 }
 
 /// The iDP3 model in `dir` on `threads` intra-op threads with `precision`
-/// UNet weights (validated with the config), checked against the loop's
-/// rows and processing. A missing onnxruntime or a runtime
-/// failure is exit 1; a model that does not fit is the user's (exit 2).
+/// UNet weights on `device` (both validated with the config), checked
+/// against the loop's rows and processing. A missing onnxruntime, a GPU
+/// that does not start or a runtime failure is exit 1; a model that does
+/// not fit is the user's (exit 2).
+#[allow(clippy::too_many_arguments)]
 pub(super) fn load_model(
     dir: &Path,
     threads: usize,
     precision: &str,
+    device: &str,
     layout: &StateLayout,
     processor: &CameraAwareProcessor,
     seed: u64,
@@ -845,10 +889,17 @@ pub(super) fn load_model(
                 "precision {precision:?}: expected f16, f32, int8 or int4"
             ))
         })?,
+        device: Device::parse(device).ok_or_else(|| {
+            user(anyhow!(
+                "device {device:?}: expected cpu, cuda, cuda:N, tensorrt or tensorrt:N"
+            ))
+        })?,
         ..LoadOptions::default()
     };
     let m = Policy::load(dir, opts).map_err(|e| match e {
-        PolicyError::Runtime { .. } | PolicyError::OrtLibrary { .. } => anyhow::Error::new(e),
+        PolicyError::Runtime { .. }
+        | PolicyError::OrtLibrary { .. }
+        | PolicyError::Device { .. } => anyhow::Error::new(e),
         other => user(other),
     })?;
     Ok(Box::new(
@@ -990,7 +1041,15 @@ fn replay_bundle(a: &DeployArgs, dir: &Path) -> anyhow::Result<()> {
     let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
     let inner: Box<dyn ChunkPolicy> = match &model {
         None => Box::new(RecordedActions::new(recorded_rows.clone(), c.chunk)),
-        Some(m) => load_model(m, c.threads, &c.precision, &layout, &processor, c.seed)?,
+        Some(m) => load_model(
+            m,
+            c.threads,
+            &c.precision,
+            &c.device,
+            &layout,
+            &processor,
+            c.seed,
+        )?,
     };
     let mut policy = AgainstRecorded::new(inner, recorded_rows, &layout);
     let clock = VirtualClock::default();
@@ -1130,7 +1189,15 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
                 format!("{}: not a model directory (no policy.json in it)", c.policy),
             ));
         }
-        load_model(&dir, c.threads, &c.precision, &layout, &processor, c.seed)?
+        load_model(
+            &dir,
+            c.threads,
+            &c.precision,
+            &c.device,
+            &layout,
+            &processor,
+            c.seed,
+        )?
     };
     let mut config = config;
     // the recording's length bounds the replay

@@ -6,7 +6,9 @@ use anyhow::{Context, anyhow};
 use clap::{Args, Subcommand};
 use r2rgen::camera::{CameraAwareProcessor, DepthImage};
 use r2rgen::dataset::{Rotation, StateLayout};
-use r2rgen::policy::{BackendKind, LoadOptions, Policy, PolicyError, PolicySpec, Precision};
+use r2rgen::policy::{
+    BackendKind, Device, LoadOptions, Policy, PolicyError, PolicySpec, Precision,
+};
 use r2rgen::source::Bundle;
 
 use super::{print_json, user};
@@ -31,24 +33,35 @@ pub struct Backend {
     /// Intra-op threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// UNet weights: f16 (the float32 graph's weights in half precision, run by r2rgen's own kernels: half the bytes per step, checked against f32 at load; the default), f32 (the float32 graph itself), int8 or int4 (weight-only graphs made by tools/weight_quantize.py).
-    #[arg(long, default_value = "f16")]
-    precision: String,
+    /// UNet weights: f16 (the float32 graph's weights in half precision, run by r2rgen's own kernels: half the bytes per step, checked against f32 at load; the default on the CPU), f32 (the float32 graph itself; the default on a GPU), int8 or int4 (weight-only graphs made by tools/weight_quantize.py).
+    #[arg(long)]
+    precision: Option<String>,
+    /// Where onnxruntime runs the graphs: cpu (default), cuda[:N] or tensorrt[:N] (an NVIDIA GPU through the onnxruntime-gpu build; an error, not a CPU run, where that build or the GPU is missing).
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 impl Backend {
     fn options(&self) -> anyhow::Result<LoadOptions> {
         let backend = BackendKind::parse(&self.backend)
             .ok_or_else(|| user(anyhow!("--backend {}: expected ort or tract", self.backend)))?;
-        let precision = Precision::parse(&self.precision).ok_or_else(|| {
+        let device = Device::parse(&self.device).ok_or_else(|| {
             user(anyhow!(
-                "--precision {}: expected f32, f16, int8 or int4",
-                self.precision
+                "--device {}: expected cpu, cuda, cuda:N, tensorrt or tensorrt:N",
+                self.device
             ))
         })?;
+        let precision = match &self.precision {
+            Some(p) => Precision::parse(p)
+                .ok_or_else(|| user(anyhow!("--precision {p}: expected f32, f16, int8 or int4")))?,
+            // r2rgen's float16 UNet runs on the CPU; on a GPU onnxruntime runs the float32 graph
+            None if device.is_gpu() => Precision::Float32,
+            None => Precision::Float16,
+        };
         let mut o = LoadOptions {
             backend,
             precision,
+            device,
             ..LoadOptions::default()
         };
         if let Some(t) = self.threads {

@@ -242,6 +242,7 @@ mod imp {
                 dir,
                 plan.c.threads,
                 &plan.c.precision,
+                &plan.c.device,
                 &layout,
                 &processor,
                 plan.c.seed,

@@ -79,6 +79,61 @@ impl Precision {
     }
 }
 
+/// Where onnxruntime runs the graphs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Device {
+    /// The CPU (onnxruntime's CPU execution provider, or r2rgen's own
+    /// float16 UNet kernels).
+    #[default]
+    Cpu,
+    /// An NVIDIA GPU through onnxruntime's `CUDAExecutionProvider` (the
+    /// `onnxruntime-gpu` build), by CUDA device index.
+    Cuda(i32),
+    /// An NVIDIA GPU through onnxruntime's `TensorrtExecutionProvider`,
+    /// with the CUDA provider for the nodes TensorRT does not take, by CUDA
+    /// device index. The first load builds TensorRT engines (minutes).
+    TensorRt(i32),
+}
+
+impl Device {
+    /// Parses `cpu`, `cuda`, `cuda:N`, `tensorrt` or `tensorrt:N` (`N`: a
+    /// CUDA device index, 0 to 63; none: 0).
+    pub fn parse(s: &str) -> Option<Self> {
+        let (kind, index) = match s.split_once(':') {
+            Some((k, i)) => (k, Some(i)),
+            None => (s, None),
+        };
+        let index = match index {
+            None => 0,
+            // digits only: no sign, no spaces
+            Some(i) if !i.is_empty() && i.bytes().all(|b| b.is_ascii_digit()) => {
+                i.parse::<i32>().ok().filter(|&n| n < 64)?
+            }
+            Some(_) => return None,
+        };
+        match kind {
+            "cpu" if s == "cpu" => Some(Self::Cpu),
+            "cuda" => Some(Self::Cuda(index)),
+            "tensorrt" => Some(Self::TensorRt(index)),
+            _ => None,
+        }
+    }
+
+    /// `cpu`, `cuda:N` or `tensorrt:N`.
+    pub fn name(&self) -> String {
+        match self {
+            Self::Cpu => "cpu".into(),
+            Self::Cuda(i) => format!("cuda:{i}"),
+            Self::TensorRt(i) => format!("tensorrt:{i}"),
+        }
+    }
+
+    /// Whether this is a GPU (where only onnxruntime runs the graphs).
+    pub fn is_gpu(&self) -> bool {
+        !matches!(self, Self::Cpu)
+    }
+}
+
 /// The two graphs of a policy, run one frame / one step at a time. All
 /// buffers are flat row-major f32 (timestep i64), batch 1.
 pub trait Backend: Send {

@@ -21,7 +21,7 @@ mod tract_backend;
 
 use std::path::{Path, PathBuf};
 
-pub use backend::{Backend, BackendKind, Precision};
+pub use backend::{Backend, BackendKind, Device, Precision};
 pub use ddim::{DdimScheduler, PredictionType, SampleDirection};
 pub use native::{LOAD_CHECKS, NativeBackend, NativeUnet, WeightFormat};
 pub use normalizer::Normalizer;
@@ -108,6 +108,16 @@ pub enum PolicyError {
         /// Where it looked.
         looked: Vec<String>,
     },
+    /// The onnxruntime library cannot run on the requested GPU: it is a
+    /// build without that execution provider, or the provider failed to
+    /// start (no GPU, driver, CUDA or cuDNN library).
+    #[error("--device {device}: {why}")]
+    Device {
+        /// The device asked for (`cuda:0`, ...).
+        device: String,
+        /// Why it cannot run there, and what to install.
+        why: String,
+    },
     /// A backend failed at run time (or is not compiled in).
     #[error("{backend} backend: {why}")]
     Runtime {
@@ -132,6 +142,10 @@ pub struct LoadOptions {
     /// checked against the float32 graph at load; float32 is the graph
     /// itself).
     pub precision: Precision,
+    /// Where onnxruntime runs the graphs (default: the CPU). On a GPU both
+    /// graphs run in onnxruntime, so the precision is a graph's (`Float32`,
+    /// `Int8`, `Int4`), not the native float16 UNet, which runs on the CPU.
+    pub device: Device,
 }
 
 impl Default for LoadOptions {
@@ -140,6 +154,7 @@ impl Default for LoadOptions {
             backend: BackendKind::Ort,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             precision: Precision::Float16,
+            device: Device::Cpu,
         }
     }
 }
@@ -265,6 +280,27 @@ impl Policy {
                 ),
             });
         }
+        if options.device.is_gpu() {
+            if options.backend != BackendKind::Ort {
+                return Err(PolicyError::Invalid {
+                    name: "device",
+                    why: format!(
+                        "{}: only the ort backend runs on a GPU (onnxruntime-gpu)",
+                        options.device.name()
+                    ),
+                });
+            }
+            if options.precision == Precision::Float16 {
+                return Err(PolicyError::Invalid {
+                    name: "precision",
+                    why: format!(
+                        "float16 is r2rgen's own UNet, which runs on the CPU; on {} onnxruntime runs \
+                         the graphs: use f32 (or a weight-only int8 / int4 graph)",
+                        options.device.name()
+                    ),
+                });
+            }
+        }
         // the native UNet is read before the float32 graph loads beside it
         // for the check: the file's decoded weights are gone by then
         // (903 MB peak the other way round, on the default-size model)
@@ -283,7 +319,13 @@ impl Policy {
         };
         let mut backend: Box<dyn Backend> = match options.backend {
             // onnxruntime's idle threads spin only where it runs the steps
-            BackendKind::Ort => ort_backend_load(dir, &spec, options.threads, native.is_none())?,
+            BackendKind::Ort => ort_backend_load(
+                dir,
+                &spec,
+                options.threads,
+                native.is_none(),
+                options.device,
+            )?,
             BackendKind::Tract => tract_backend_load(dir, &spec, options.threads)?,
         };
         if let Some(unet) = native {
@@ -553,8 +595,11 @@ fn ort_backend_load(
     spec: &PolicySpec,
     threads: usize,
     spin: bool,
+    device: Device,
 ) -> Result<Box<dyn Backend>, PolicyError> {
-    Ok(Box::new(OrtBackend::load_with(dir, spec, threads, spin)?))
+    Ok(Box::new(OrtBackend::load_on(
+        dir, spec, threads, spin, device,
+    )?))
 }
 
 #[cfg(not(feature = "ort"))]
@@ -563,6 +608,7 @@ fn ort_backend_load(
     _: &PolicySpec,
     _: usize,
     _: bool,
+    _: Device,
 ) -> Result<Box<dyn Backend>, PolicyError> {
     Err(PolicyError::Runtime {
         backend: "ort",

@@ -10,7 +10,7 @@ use ort::session::{IoBinding, Session, builder::GraphOptimizationLevel};
 use ort::value::Tensor;
 
 use super::backend::{Backend, GraphIo, check_io, copy_checked, encoder_io, unet_io};
-use super::{PolicyError, PolicySpec};
+use super::{Device, PolicyError, PolicySpec};
 
 /// Where [`locate_onnxruntime`] looks, made explicit so it can be tested.
 #[derive(Debug, Clone)]
@@ -190,19 +190,102 @@ fn environment(threads: usize, spin: bool) -> Result<&'static OrtEnv, PolicyErro
     Ok(env)
 }
 
-fn session(path: &Path, threads: usize, spin: bool) -> Result<Session, PolicyError> {
+/// The CUDA execution provider on device `i`, in float32: TF32 (on by
+/// default in onnxruntime on Ampere and later, a 10-bit mantissa in every
+/// convolution and matrix product) is off, so `f32` means what it says.
+fn cuda(i: i32) -> ort::ep::ExecutionProviderDispatch {
+    ort::ep::CUDA::default()
+        .with_device_id(i)
+        .with_tf32(false)
+        .build()
+        .error_on_failure()
+}
+
+/// The execution providers of `device` (none for the CPU), each made to
+/// fail the session rather than fall back to the CPU: a user who asked for
+/// a GPU and got the CPU would see a 20× slower policy with no error.
+fn providers(
+    env: &OrtEnv,
+    device: Device,
+) -> Result<Vec<ort::ep::ExecutionProviderDispatch>, PolicyError> {
+    use ort::ep::ExecutionProvider;
+    let missing = |name: &str| PolicyError::Device {
+        device: device.name(),
+        why: format!(
+            "{} has no {name} (a CPU build of onnxruntime); install the GPU build \
+             (`pip install onnxruntime-gpu`, which r2rgen finds like the CPU one) or point \
+             ORT_DYLIB_PATH at its libonnxruntime.so",
+            env.lib.display()
+        ),
+    };
+    let available = |ok: ort::Result<bool>, name: &str| match ok {
+        Ok(true) => Ok(()),
+        Ok(false) => Err(missing(name)),
+        Err(e) => Err(PolicyError::Device {
+            device: device.name(),
+            why: format!("{}: asking for {name}: {e}", env.lib.display()),
+        }),
+    };
+    match device {
+        Device::Cpu => Ok(Vec::new()),
+        Device::Cuda(i) => {
+            available(ort::ep::CUDA::is_available(), ort::ep::CUDA::NAME)?;
+            Ok(vec![cuda(i)])
+        }
+        Device::TensorRt(i) => {
+            available(ort::ep::TensorRT::is_available(), ort::ep::TensorRT::NAME)?;
+            available(ort::ep::CUDA::is_available(), ort::ep::CUDA::NAME)?;
+            Ok(vec![
+                ort::ep::TensorRT::default()
+                    .with_device_id(i)
+                    .build()
+                    .error_on_failure(),
+                cuda(i),
+            ])
+        }
+    }
+}
+
+fn session(
+    path: &Path,
+    threads: usize,
+    spin: bool,
+    device: Device,
+) -> Result<Session, PolicyError> {
     let env = environment(threads, spin)?;
     if !path.is_file() {
         return Err(PolicyError::Missing {
             path: path.to_path_buf(),
         });
     }
-    Session::builder(&env.env)
+    let eps = providers(env, device)?;
+    let builder = Session::builder(&env.env)
         .map_err(|e| ort_err(path, e))?
         .with_optimization_level(GraphOptimizationLevel::Level3)
-        .map_err(|e| ort_err(path, e))?
-        .commit_from_file(path)
-        .map_err(|e| ort_err(path, e))
+        .map_err(|e| ort_err(path, e))?;
+    let gpu_failed = |e: &dyn std::fmt::Display| PolicyError::Device {
+        device: device.name(),
+        why: format!(
+            "{}: the execution provider did not start ({e}); is there an NVIDIA GPU with its \
+             driver, and the CUDA and cuDNN libraries onnxruntime-gpu needs?",
+            path.display()
+        ),
+    };
+    let mut builder = if eps.is_empty() {
+        builder
+    } else {
+        builder
+            .with_execution_providers(eps)
+            .map_err(|e| gpu_failed(&e))?
+    };
+    // on a GPU the provider starts (and may fail) with the session
+    builder.commit_from_file(path).map_err(|e| {
+        if device.is_gpu() {
+            gpu_failed(&e)
+        } else {
+            ort_err(path, e)
+        }
+    })
 }
 
 fn declared(s: &Session, outputs: bool) -> Vec<(String, Vec<i64>)> {
@@ -251,6 +334,7 @@ pub struct OrtBackend {
     unet: Option<OrtUnet>,
     threads: usize,
     library: String,
+    device: Device,
 }
 
 impl OrtBackend {
@@ -272,10 +356,25 @@ impl OrtBackend {
         threads: usize,
         spin: bool,
     ) -> Result<Self, PolicyError> {
+        Self::load_on(dir, spec, threads, spin, Device::Cpu)
+    }
+
+    /// [`Self::load_with`] on `device`: on a GPU both graphs run in
+    /// onnxruntime's CUDA (or TensorRT) execution provider, with the
+    /// inputs and outputs in host memory (onnxruntime copies them across
+    /// each run). A library without the provider, or a provider that does
+    /// not start, is [`PolicyError::Device`], never a silent CPU run.
+    pub fn load_on(
+        dir: &Path,
+        spec: &PolicySpec,
+        threads: usize,
+        spin: bool,
+        device: Device,
+    ) -> Result<Self, PolicyError> {
         let enc_path = dir.join(&spec.encoder);
         let unet_path = dir.join(&spec.unet);
-        let encoder = session(&enc_path, threads, spin)?;
-        let session_u = session(&unet_path, threads, spin)?;
+        let encoder = session(&enc_path, threads, spin, device)?;
+        let session_u = session(&unet_path, threads, spin, device)?;
         let (eio, uio) = (encoder_io(spec), unet_io(spec));
         check(&enc_path, &encoder, &eio)?;
         check(&unet_path, &session_u, &uio)?;
@@ -316,6 +415,7 @@ impl OrtBackend {
             unet: Some(unet),
             threads,
             library: String::new(),
+            device,
         };
         me.enc_bind
             .bind_output("features", &mut me.features)
@@ -329,7 +429,10 @@ impl OrtBackend {
 
 impl Backend for OrtBackend {
     fn describe(&self) -> String {
-        format!("ort ({})", self.library)
+        match self.device {
+            Device::Cpu => format!("ort ({})", self.library),
+            d => format!("ort ({}, on {})", self.library, d.name()),
+        }
     }
 
     fn threads(&self) -> usize {

@@ -204,6 +204,10 @@ pub struct DeployConfig {
     /// UNet, checked against float32 at load) or `f32` (the float32 graph),
     /// `int8` / `int4` (weight-only graphs).
     pub precision: String,
+    /// Where onnxruntime runs an iDP3 model: `cpu`, `cuda[:N]` or
+    /// `tensorrt[:N]` (the onnxruntime-gpu build; on a GPU the precision
+    /// is a graph's: `f32`, `int8` or `int4`).
+    pub device: String,
     /// The driver's servo rate (Hz); default by rig.
     pub servo_hz: Option<f64>,
     /// Rates and thresholds.
@@ -229,6 +233,7 @@ impl Default for DeployConfig {
             chunk: 8,
             threads: 2,
             precision: "f16".into(),
+            device: "cpu".into(),
             servo_hz: None,
             loop_: LoopSection::default(),
             limits: LimitsSection::default(),

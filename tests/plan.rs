@@ -424,12 +424,10 @@ fn joints_that_cannot_step_so_little_go_to_the_joint_space_planner() {
     assert_eq!(p.plan(r.get(src)), Err(PlanFailure::JointJump));
 }
 
-#[test]
-fn a_wall_no_lift_clears_is_passed_in_joint_space() {
-    let mut src = parsed().clone();
-    let r = Request::new(&src, [0.0, 0.25, 0.0], 0.0, 10, 0.0);
-    // a 12 cm wide, 2 cm thin wall across the middle of the way, from the
-    // table to 15 cm above the TCP: 7 cm above the highest lift
+/// `src` with a 12 cm wide, 2 cm thin wall across the middle of `r`'s way,
+/// from the table to 15 cm above the TCP (7 cm above the highest lift).
+fn walled(src: &ParsedSource, r: &Request) -> ParsedSource {
+    let mut src = src.clone();
     let top = r.begin.translation.z + 0.15;
     let (a, g) = (r.begin.translation.vector, r.goal.translation.vector);
     let mid = 0.5 * (a + g);
@@ -446,6 +444,90 @@ fn a_wall_no_lift_clears_is_passed_in_joint_space() {
             }
         }
     }
+    src
+}
+
+/// The joint-space planner's frames keep the source's pace in all three
+/// measures: the TCP's path at the source's speed, its rotation at the
+/// source's turn rate, the joints within the step limit. Over the wall
+/// after a source of two steps (12.5 cm a frame, the turn rate at its
+/// 0.1 rad floor) with a 1 rad step limit, the turn is what bounds it.
+#[test]
+fn a_joint_space_move_turns_no_faster_than_the_source() {
+    let base = parsed();
+    let mut r = Request::new(base, [0.0, 0.25, 0.0], 0.0, 2, 0.0);
+    r.max_joint_step = 1.0;
+    let src = walled(base, &r);
+    let p = planner(&src);
+    let m = p.plan(r.get(&src)).unwrap();
+    assert_eq!(m.candidate, 3, "every Cartesian candidate crosses the wall");
+    let (v, w) = source_rates(&r.source_path);
+    // the frames sample the path from the begin up to the goal, which the next frame takes
+    let poses: Vec<Isometry3<f64>> = m
+        .world_from_ee
+        .iter()
+        .map(|x| x[0])
+        .chain([r.goal])
+        .collect();
+    let len: f64 = poses.windows(2).map(|p| pose_error(&p[0], &p[1]).0).sum();
+    let ang: f64 = poses.windows(2).map(|p| pose_error(&p[0], &p[1]).1).sum();
+    let joint: f64 = m.q.windows(2).map(|q| max_diff(&q[0][0], &q[1][0])).sum();
+    let frames = m.q.len() as f64;
+    eprintln!(
+        "{frames} frames: {len:.3} m at {v:.3} m/frame, {ang:.3} rad at {w:.3}, {joint:.3} rad of joints"
+    );
+    assert!(frames >= len / v - 1e-9, "faster than the source's speed");
+    assert!(
+        frames >= ang / w - 1e-9,
+        "faster than the source's turn rate"
+    );
+    // the turn is the binding limit here: a planner that ignored it would be seen
+    assert!(
+        ang / w > (len / v).max(joint / (0.7 * r.max_joint_step)) + 1.0,
+        "the turn does not bound this motion"
+    );
+}
+
+/// The joint-space planner searches beyond the box its two ends span: a
+/// move of the base joint alone, whose straight joint line crosses a wall,
+/// can only pass it by moving joints that are equal at both ends (up and
+/// over, or around).
+#[test]
+fn a_wall_across_a_base_joint_move_is_passed_with_the_other_joints() {
+    let base = parsed();
+    let mut r = Request::new(base, [0.0, 0.0, 0.0], 0.0, 10, 0.0);
+    let chain = &base.rig.arms[0].chain;
+    let mut goal_q = r.seed.clone();
+    goal_q[0] += 0.5;
+    r.goal = r.world_from_base * chain.fk(&goal_q).unwrap();
+    r.source_path = path(&r.begin, &r.goal, 10, 0.0);
+    let src = walled(base, &r);
+    let p = planner(&src);
+    let m = p.plan(r.get(&src)).unwrap();
+    assert_eq!(m.candidate, 3, "every Cartesian candidate crosses the wall");
+    // the straight joint line is blocked, so some joint other than the base's leaves its value
+    let left =
+        m.q.iter()
+            .map(|q| max_diff(&q[0][1..], &r.seed[1..]))
+            .fold(0.0, f64::max);
+    assert!(left > 0.05, "the other joints moved at most {left} rad");
+
+    let last = m.world_from_ee.last().unwrap()[0];
+    assert!(
+        (last.translation.vector - r.goal.translation.vector).norm() < 0.08,
+        "ends next to the goal"
+    );
+}
+
+#[test]
+fn a_wall_no_lift_clears_is_passed_in_joint_space() {
+    let r = Request::new(parsed(), [0.0, 0.25, 0.0], 0.0, 10, 0.0);
+    let src = walled(parsed(), &r);
+    let top = r.begin.translation.z + 0.15;
+    let (a, g) = (r.begin.translation.vector, r.goal.translation.vector);
+    let mid = 0.5 * (a + g);
+    let along = Vector3::new(g.x - a.x, g.y - a.y, 0.0).normalize();
+    let across = Vector3::new(-along.y, along.x, 0.0);
     let p = planner(&src);
     let m = p.plan(r.get(&src)).unwrap();
     assert_eq!(m.candidate, 3, "every Cartesian candidate crosses the wall");

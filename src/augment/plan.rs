@@ -341,14 +341,7 @@ impl MotionPlanner {
                 return Err(PlanFailure::Collision);
             }
             let (lo, hi) = arm.chain.limits();
-            let bounds: Vec<(f64, f64)> = (0..start.len())
-                .map(|i| {
-                    (
-                        (start[i].min(goal[i]) - 1.0).max(lo[i]),
-                        (start[i].max(goal[i]) + 1.0).min(hi[i]),
-                    )
-                })
-                .collect();
+            let bounds = search_box(&start, &goal, &lo, &hi);
             let path = rrt_connect(&start, &goal, &bounds, &mut rng, &mut free)?;
             let path = shortcut(path, &mut rng, &mut free)?;
             // frames: the TCP at the source's speed, joints within the step limit
@@ -612,6 +605,25 @@ fn rrt_connect(
 
 /// Random shortcuts: a straight free edge between two path nodes replaces
 /// the nodes between them.
+/// Margin of the joint-space search beyond the box its two ends span
+/// (radians, per joint): a detour often moves a joint that is equal at
+/// both ends (lifting over an obstacle, for a move of the base joint).
+const SEARCH_MARGIN_RAD: f64 = 1.0;
+
+/// The joint-space search box: per joint, the range `start` and `goal`
+/// span, widened by [`SEARCH_MARGIN_RAD`] on both sides and clipped to the
+/// joint limits `lo`, `hi` (radians).
+fn search_box(start: &[f64], goal: &[f64], lo: &[f64], hi: &[f64]) -> Vec<(f64, f64)> {
+    (0..start.len())
+        .map(|i| {
+            (
+                (start[i].min(goal[i]) - SEARCH_MARGIN_RAD).max(lo[i]),
+                (start[i].max(goal[i]) + SEARCH_MARGIN_RAD).min(hi[i]),
+            )
+        })
+        .collect()
+}
+
 fn shortcut(
     mut path: Vec<Vec<f64>>,
     rng: &mut ChaCha8Rng,
@@ -1022,6 +1034,19 @@ mod tests {
             want.remove(5);
             assert_eq!(short, want, "seed {seed}");
         }
+    }
+
+    #[test]
+    fn the_search_box_is_the_ends_span_a_radian_wider_each_side_within_the_limits() {
+        let (lo, hi) = ([-6.0, -1.0, -3.0], [6.0, 1.0, 3.0]);
+        // joint 0: apart, free; 1: equal, clipped above; 2: reversed, clipped below
+        let b = search_box(&[0.5, 0.2, -2.5], &[-0.25, 0.2, 1.0], &lo, &hi);
+        assert_eq!(b, vec![(-1.25, 1.5), (-0.8, 1.0), (-3.0, 2.0)]);
+        // equal ends far from the limits: a 2 rad box around them
+        assert_eq!(
+            search_box(&[0.3], &[0.3], &[-9.0], &[9.0]),
+            vec![(-0.7, 1.3)]
+        );
     }
 
     #[test]

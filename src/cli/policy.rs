@@ -165,7 +165,12 @@ fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
     let options = a.backend.options()?;
     if options.precision == Precision::Float32 {
         return Err(user(anyhow!(
-            "--precision f32 is the reference; name the one to compare (f16, int8 or int4)"
+            "--precision f32 is the reference; name the one to compare ({})",
+            if options.device.is_gpu() {
+                "int8 or int4: f16 runs on the CPU only"
+            } else {
+                "f16, int8 or int4"
+            }
         )));
     }
     let mut reduced = load(&a.model, &a.backend)?;

@@ -393,6 +393,20 @@ fn policy_info_run_and_their_errors() {
         assert_eq!(code, 2, "{args:?}: {err}");
         assert!(err.contains(says), "{args:?}: {err}");
     }
+    // on a GPU the default precision is float32 (the graph), so the load goes as far as
+    // the runtime: described on the GPU, or its failure there named, never a CPU load
+    let (code, stdout, err) = r2rgen(&["policy", "info", model, "--device", "cuda"]);
+    assert!(!err.contains("precision"), "{err}");
+    if code == 0 {
+        let backend = json(&stdout)["backend"].clone();
+        assert!(
+            backend.is_null() || backend.as_str().unwrap_or_default().contains("on cuda:0"),
+            "{backend}"
+        );
+    } else {
+        assert_eq!(code, 2, "{err}");
+        assert!(err.contains("--device cuda:0"), "{err}");
+    }
     let (code, stdout, err) = r2rgen(&["policy", "info", model, "--threads", "1"]);
     assert_eq!(code, 0, "{err}");
     let info = json(&stdout);

@@ -211,6 +211,32 @@ fn deploy_runs_a_shipped_config_and_refuses_bad_ones_with_exit_2() {
         err.contains("precision") && err.contains("\"f32\""),
         "{err}"
     );
+    // a model on a GPU this machine lacks: the runtime's failure (exit 1), naming the
+    // device, not a run on the CPU; where a GPU is there, it runs
+    let (code, _, err) = r2rgen(&[
+        "deploy",
+        "--policy",
+        "models/tiny_ur5e",
+        "--device",
+        "cuda",
+        "--precision",
+        "f32",
+        "--episodes",
+        "1",
+        "--max-ticks",
+        "2",
+    ]);
+    // whether this machine runs a model on cuda at all, from the policy command
+    let (gpu, _, gpu_err) = r2rgen(&["policy", "info", "models/tiny_ur5e", "--device", "cuda"]);
+    if err.contains("onnxruntime shared library was not found") {
+        eprintln!("SKIPPED: a model on cuda: no onnxruntime library: {err}");
+    } else if gpu == 0 {
+        assert_eq!(code, 0, "{err}");
+    } else {
+        assert!(gpu_err.contains("--device cuda:0"), "{gpu_err}");
+        assert_eq!(code, 1, "{err}");
+        assert!(err.contains("--device cuda:0"), "{err}");
+    }
 }
 
 #[test]

@@ -164,6 +164,27 @@ fn device_names_parse_and_nothing_else_does() {
     }
 }
 
+/// Whether the onnxruntime library r2rgen loads has the CUDA provider, as
+/// Python's `onnxruntime` package (the same library when `ORT_DYLIB_PATH` is
+/// unset) reports it; `None` when that cannot be told.
+fn python_onnxruntime_has_cuda() -> Option<bool> {
+    if std::env::var_os("ORT_DYLIB_PATH").is_some() {
+        return None;
+    }
+    let out = std::process::Command::new("python3")
+        .args([
+            "-c",
+            "import onnxruntime; print('CUDAExecutionProvider' in onnxruntime.get_available_providers())",
+        ])
+        .output()
+        .ok()?;
+    match String::from_utf8_lossy(&out.stdout).trim() {
+        "True" => Some(true),
+        "False" => Some(false),
+        _ => None,
+    }
+}
+
 /// On a GPU (`--device cuda`) onnxruntime runs both graphs, in float32: the
 /// full prediction is PyTorch's as on the CPU. Where onnxruntime is a CPU
 /// build, or the GPU does not start, the load is one error naming the
@@ -199,9 +220,16 @@ fn a_gpu_device_gives_pytorchs_prediction_or_one_clear_error() {
         Ok(_) => panic!("tract on cuda loaded"),
     }
     let require = std::env::var("R2RGEN_REQUIRE_CUDA").as_deref() == Ok("1");
+    let has_cuda = python_onnxruntime_has_cuda();
     for name in ["tiny_ur5e", "tiny_dual_piper"] {
         match Policy::load(&fixture(name), gpu(BackendKind::Ort, Precision::Float32)) {
             Ok(p) => {
+                // a library without the provider must not have loaded (a CPU run)
+                assert_ne!(
+                    has_cuda,
+                    Some(false),
+                    "{name} loaded on cuda:0 from a CPU build"
+                );
                 let d = p.backend().describe();
                 assert!(d.contains("on cuda:0"), "{d}");
                 golden_of(name, p);
@@ -214,6 +242,9 @@ fn a_gpu_device_gives_pytorchs_prediction_or_one_clear_error() {
             }
             Err(PolicyError::Device { device, why }) if !require => {
                 assert_eq!(device, "cuda:0");
+                if has_cuda == Some(false) {
+                    assert!(why.contains("has no CUDAExecutionProvider"), "{why}");
+                }
                 // a CPU build says what to install; a GPU build that does not start says why
                 assert!(
                     why.contains("pip install onnxruntime-gpu") || why.contains("did not start"),

@@ -203,7 +203,7 @@ fn cuda(i: i32) -> ort::ep::ExecutionProviderDispatch {
 
 /// The execution providers of `device` (none for the CPU), each made to
 /// fail the session rather than fall back to the CPU: a user who asked for
-/// a GPU and got the CPU would see a 20× slower policy with no error.
+/// a GPU and got the CPU would see a slower policy and no error.
 fn providers(
     env: &OrtEnv,
     device: Device,

@@ -1074,5 +1074,9 @@ mod tests {
         // a path of one repeated node stays there
         let still = vec![vec![0.3], vec![0.3]];
         assert_eq!(along(&still, 0.7), vec![0.3]);
+        // the end, where the lengths do not subtract exactly (0.6 - 0.1 - 0.2 leaves
+        // 0.30000000000000004 for a last segment of 0.3): the last node, not the first
+        let uneven = vec![vec![0.0], vec![0.1], vec![0.3], vec![0.6]];
+        assert_eq!(along(&uneven, 1.0), vec![0.6]);
     }
 }

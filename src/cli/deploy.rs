@@ -688,15 +688,7 @@ pub(super) fn one_episode(p: &Plan, r: EpisodeRun<'_>) -> anyhow::Result<Episode
             owned.as_mut()
         }
         (None, Some(dir)) => {
-            owned = load_model(
-                dir,
-                c.threads,
-                &c.precision,
-                &c.device,
-                &layout,
-                &processor,
-                seed,
-            )?;
+            owned = load_model(dir, c, &layout, &processor, seed)?;
             owned.as_mut()
         }
     };
@@ -751,15 +743,7 @@ fn hardware_episode(p: &Plan, r: EpisodeRun<'_>, seed: u64) -> anyhow::Result<Ep
     let policy: &mut dyn ChunkPolicy = match (r.policy, &p.model) {
         (Some(kept), _) => kept,
         (None, Some(dir)) => {
-            owned = load_model(
-                dir,
-                c.threads,
-                &c.precision,
-                &c.device,
-                &layout,
-                &processor,
-                seed,
-            )?;
+            owned = load_model(dir, c, &layout, &processor, seed)?;
             owned.as_mut()
         }
         (None, None) => return Err(user(anyhow!("policy: hardware needs an iDP3 model"))),
@@ -867,31 +851,30 @@ pub(super) fn fake_drivers<C: Clock + Clone + 'static>(
     }
 }
 
-/// The iDP3 model in `dir` on `threads` intra-op threads with `precision`
-/// UNet weights on `device` (both validated with the config), checked
-/// against the loop's rows and processing. A missing onnxruntime, a GPU
-/// that does not start or a runtime failure is exit 1; a model that does
-/// not fit is the user's (exit 2).
-#[allow(clippy::too_many_arguments)]
+/// The iDP3 model in `dir` on the config's `threads` intra-op threads
+/// with its `precision` UNet weights on its `device` (validated with the
+/// config), checked against the loop's rows and processing. A missing
+/// onnxruntime, a GPU that does not start or a runtime failure is exit 1;
+/// a model that does not fit is the user's (exit 2).
 pub(super) fn load_model(
     dir: &Path,
-    threads: usize,
-    precision: &str,
-    device: &str,
+    c: &DeployConfig,
     layout: &StateLayout,
     processor: &CameraAwareProcessor,
     seed: u64,
 ) -> anyhow::Result<Box<dyn ChunkPolicy>> {
     let opts = LoadOptions {
-        threads,
-        precision: Precision::parse(precision).ok_or_else(|| {
+        threads: c.threads,
+        precision: Precision::parse(&c.precision).ok_or_else(|| {
             user(anyhow!(
-                "precision {precision:?}: expected f16, f32, int8 or int4"
+                "precision {:?}: expected f16, f32, int8 or int4",
+                c.precision
             ))
         })?,
-        device: Device::parse(device).ok_or_else(|| {
+        device: Device::parse(&c.device).ok_or_else(|| {
             user(anyhow!(
-                "device {device:?}: expected cpu, cuda, cuda:N, tensorrt or tensorrt:N"
+                "device {:?}: expected cpu, cuda, cuda:N, tensorrt or tensorrt:N",
+                c.device
             ))
         })?,
         ..LoadOptions::default()
@@ -1041,15 +1024,7 @@ fn replay_bundle(a: &DeployArgs, dir: &Path) -> anyhow::Result<()> {
     let processor = CameraAwareProcessor::new(profile.intrinsics, processing).map_err(user)?;
     let inner: Box<dyn ChunkPolicy> = match &model {
         None => Box::new(RecordedActions::new(recorded_rows.clone(), c.chunk)),
-        Some(m) => load_model(
-            m,
-            c.threads,
-            &c.precision,
-            &c.device,
-            &layout,
-            &processor,
-            c.seed,
-        )?,
+        Some(m) => load_model(m, &c, &layout, &processor, c.seed)?,
     };
     let mut policy = AgainstRecorded::new(inner, recorded_rows, &layout);
     let clock = VirtualClock::default();
@@ -1189,15 +1164,7 @@ fn replay(a: &DeployArgs, file: &Path) -> anyhow::Result<()> {
                 format!("{}: not a model directory (no policy.json in it)", c.policy),
             ));
         }
-        load_model(
-            &dir,
-            c.threads,
-            &c.precision,
-            &c.device,
-            &layout,
-            &processor,
-            c.seed,
-        )?
+        load_model(&dir, &c, &layout, &processor, c.seed)?
     };
     let mut config = config;
     // the recording's length bounds the replay

@@ -238,16 +238,8 @@ mod imp {
                 r2rgen::camera::CameraAwareProcessor::new(plan.profile.intrinsics, processing)
                     .map_err(|e| at(e.into()))?;
             let t = Instant::now();
-            let mut m = deploy::load_model(
-                dir,
-                plan.c.threads,
-                &plan.c.precision,
-                &plan.c.device,
-                &layout,
-                &processor,
-                plan.c.seed,
-            )
-            .map_err(at)?;
+            let mut m =
+                deploy::load_model(dir, &plan.c, &layout, &processor, plan.c.seed).map_err(at)?;
             load_ms = Some(t.elapsed().as_secs_f64() * 1e3);
             // warmed once on a neutral observation (the points at 1 m in
             // front of the camera, a zero row): the first dock pays nothing

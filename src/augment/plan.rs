@@ -603,8 +603,6 @@ fn rrt_connect(
     Err(PlanFailure::Collision)
 }
 
-/// Random shortcuts: a straight free edge between two path nodes replaces
-/// the nodes between them.
 /// Margin of the joint-space search beyond the box its two ends span
 /// (radians, per joint): a detour often moves a joint that is equal at
 /// both ends (lifting over an obstacle, for a move of the base joint).
@@ -624,6 +622,8 @@ fn search_box(start: &[f64], goal: &[f64], lo: &[f64], hi: &[f64]) -> Vec<(f64, 
         .collect()
 }
 
+/// Random shortcuts: a straight free edge between two path nodes replaces
+/// the nodes between them.
 fn shortcut(
     mut path: Vec<Vec<f64>>,
     rng: &mut ChaCha8Rng,

@@ -473,13 +473,12 @@ pub(super) fn plan(c: DeployConfig, path: &Path) -> anyhow::Result<Plan> {
             ),
         ));
     };
-    if device.is_gpu() && precision == Precision::Float16 {
+    if let Some(why) = device.refuses(precision) {
         return Err(at(
             "precision",
             format!(
-                "{:?} is r2rgen's own UNet, which runs on the CPU; with device {:?} onnxruntime \
-                 runs the graphs: set precision to \"f32\" (or a weight-only \"int8\" / \"int4\")",
-                c.precision, c.device
+                "{:?}: {why} (in a config: precision = \"f32\")",
+                c.precision
             ),
         ));
     }

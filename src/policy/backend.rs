@@ -132,6 +132,19 @@ impl Device {
     pub fn is_gpu(&self) -> bool {
         !matches!(self, Self::Cpu)
     }
+
+    /// Why `precision` cannot run here, if it cannot: on a GPU onnxruntime
+    /// runs the graphs, and float16 is r2rgen's own UNet, which runs on the
+    /// CPU.
+    pub fn refuses(&self, precision: Precision) -> Option<String> {
+        (self.is_gpu() && precision == Precision::Float16).then(|| {
+            format!(
+                "float16 is r2rgen's own UNet, which runs on the CPU; on {} onnxruntime runs \
+                 the graphs: use f32 (or a weight-only int8 / int4 graph)",
+                self.name()
+            )
+        })
+    }
 }
 
 /// The two graphs of a policy, run one frame / one step at a time. All

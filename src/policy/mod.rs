@@ -280,26 +280,20 @@ impl Policy {
                 ),
             });
         }
-        if options.device.is_gpu() {
-            if options.backend != BackendKind::Ort {
-                return Err(PolicyError::Invalid {
-                    name: "device",
-                    why: format!(
-                        "{}: only the ort backend runs on a GPU (onnxruntime-gpu)",
-                        options.device.name()
-                    ),
-                });
-            }
-            if options.precision == Precision::Float16 {
-                return Err(PolicyError::Invalid {
-                    name: "precision",
-                    why: format!(
-                        "float16 is r2rgen's own UNet, which runs on the CPU; on {} onnxruntime runs \
-                         the graphs: use f32 (or a weight-only int8 / int4 graph)",
-                        options.device.name()
-                    ),
-                });
-            }
+        if options.device.is_gpu() && options.backend != BackendKind::Ort {
+            return Err(PolicyError::Invalid {
+                name: "device",
+                why: format!(
+                    "{}: only the ort backend runs on a GPU (onnxruntime-gpu)",
+                    options.device.name()
+                ),
+            });
+        }
+        if let Some(why) = options.device.refuses(options.precision) {
+            return Err(PolicyError::Invalid {
+                name: "precision",
+                why,
+            });
         }
         // the native UNet is read before the float32 graph loads beside it
         // for the check: the file's decoded weights are gone by then

@@ -800,6 +800,9 @@ fn a_compact_box_moving_over_a_static_prefix_equals_the_definition() {
                 Vec3::new(0.12, 0.29, 0.7),
                 Vec3::new(0.25, 0.3, 0.72),
                 Vec3::new(-0.05, -0.08, 0.8),
+                // over the image's top edge, away from its left: dirty runs in row 0
+                // that do not start at column 0
+                Vec3::new(0.1, -0.36, 0.7),
                 Vec3::new(-0.08, 0.28, 0.7),
             ];
             for (f, c) in centres.iter().copied().map(Some).chain([None]).enumerate() {
@@ -808,12 +811,18 @@ fn a_compact_box_moving_over_a_static_prefix_equals_the_definition() {
                     let mut d = PointCloud::with_capacity(0, true);
                     let half = Vec3::new(0.05, 0.04, 0.03);
                     box_samples(c - half, c + half, 0.012, [9, 90, 200], &mut d);
-                    // the box lies inside the image, clear of the left and top tiles
+                    // the box lies inside the image, clear of the left tiles, and
+                    // of the top ones but in the frame meant to cross them
                     let (u, v) = (
                         K.fx * (c.x / c.z) as f64 + K.cx,
                         K.fy * (c.y / c.z) as f64 + K.cy,
                     );
-                    assert!(u > 20.0 && v > 20.0 && u < 80.0, "frame {f}: ({u}, {v})");
+                    let top = c.y < -0.3;
+                    assert!(u > 20.0 && u < 80.0, "frame {f}: ({u}, {v})");
+                    assert!(
+                        if top { v < 5.0 } else { v > 20.0 },
+                        "frame {f}: ({u}, {v})"
+                    );
                     scene.extend_from(&d, [0; 3]);
                 }
                 p.set_static_prefix(Some(StaticPrefix {

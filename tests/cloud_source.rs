@@ -76,7 +76,9 @@ fn ee(t: usize, frames: usize) -> ([f32; 3], bool) {
     let above2 = [OBJ2[0] + 0.02, OBJ2[1], OBJ2[2] + 0.15];
     let at2 = [OBJ2[0] + 0.02, OBJ2[1], OBJ2[2] + 0.10];
     match t {
-        0..=9 => (lerp(HOME, above1, (t + 1) as f32 / 10.0), false),
+        // decelerating: the motion's first step (0 -> 1, 2.1 cm) is its fastest,
+        // faster than the steps into and within the grasp (1.6 cm)
+        0..=9 => (lerp(HOME, above1, ((t + 1) as f32 / 10.0).sqrt()), false),
         10..=19 => {
             let s = (t - 9) as f32 / 5.0;
             (
@@ -519,6 +521,17 @@ fn groups_move_with_their_skill_and_the_arm_follows_the_correction() {
             us.windows(2).all(|w| w[1] >= w[0] - 1e-5),
             "motion {first}-{last} goes back: {us:?}"
         );
+        // the k corrections spread evenly over the motion's transitions: after
+        // j of them, j k / (frames - 1) corrections done, to within one
+        let inner = (frames.len() - 1) as f64;
+        for (j, u) in us.iter().enumerate() {
+            let due = j as f64 * k as f64 / inner;
+            assert!(
+                (u * k as f64 - due).abs() < 1.0 + 1e-6,
+                "motion {first}-{last}, frame {j}: {} corrections done, {due} due",
+                u * k as f64
+            );
+        }
         let src_frames: Vec<usize> = frames.iter().map(|g| ep.source_frame[*g]).collect();
         assert!(
             src_frames
@@ -721,6 +734,41 @@ fn grids_span_the_ranges_end_to_end_and_random_draws_stay_inside() {
         seconds.into_iter().collect::<Vec<_>>(),
         vec![[-50, -50], [-50, 50], [50, -50], [50, 50]]
     );
+    // a side of 3 (81 = 3^4): the ends and the middle on each axis, every
+    // combination of the two transforms' nodes once per source episode
+    let cg3 = CloudGenerator::new(
+        &src,
+        CloudOptions {
+            grid: Some(81),
+            ..CloudOptions::default()
+        },
+    )
+    .unwrap();
+    let specs3 = cg3.specs();
+    assert_eq!(specs3.len(), 162);
+    let nodes: std::collections::BTreeSet<[i64; 4]> = specs3
+        .iter()
+        .map(|s| {
+            let mm = |v: f64| (v * 1000.0).round() as i64;
+            [
+                mm(s.shift[0][0]),
+                mm(s.shift[0][1]),
+                mm(s.shift[1][0]),
+                mm(s.shift[1][1]),
+            ]
+        })
+        .collect();
+    let mut want = std::collections::BTreeSet::new();
+    for a in [-100, 0, 100] {
+        for b in [-50, 0, 50] {
+            for c in [-50, 0, 50] {
+                for d in [-50, 0, 50] {
+                    want.insert([a, b, c, d]);
+                }
+            }
+        }
+    }
+    assert_eq!(nodes, want);
     assert!(
         CloudGenerator::new(
             &src,

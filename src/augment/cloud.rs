@@ -856,6 +856,34 @@ mod tests {
         assert!((point_spacing(&g, 200) - 0.01).abs() < 1e-6);
         // one point has no neighbour: the 1 cm default
         assert_eq!(point_spacing(&grid(1, 0.01, 1), 1), 0.01);
+        // a row of 13 mm along x, away from the origin and coloured: each point's x, y and z
+        // come from its own six values, not from a neighbour's colour
+        let row: Vec<f32> = (0..40)
+            .flat_map(|i| [0.3 + i as f32 * 0.013, 0.2, 0.7, 0.9, 0.1, 0.4])
+            .collect();
+        assert!((point_spacing(&row, 40) - 0.013).abs() < 1e-6);
+        // 61 random coloured points: the median (the 31st) of each point's distance to
+        // its nearest other point, by brute force
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let cloud: Vec<f32> = (0..61 * 6).map(|_| rng.random::<f32>() * 0.2).collect();
+        let xyz = |i: usize| [cloud[i * 6], cloud[i * 6 + 1], cloud[i * 6 + 2]];
+        let mut nearest: Vec<f64> = (0..61)
+            .map(|i| {
+                (0..61)
+                    .filter(|&j| j != i)
+                    .map(|j| {
+                        let (a, b) = (xyz(i), xyz(j));
+                        (0..3)
+                            .map(|c| (f64::from(a[c]) - f64::from(b[c])).powi(2))
+                            .sum::<f64>()
+                            .sqrt()
+                    })
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect();
+        nearest.sort_by(f64::total_cmp);
+        let got = f64::from(point_spacing(&cloud, 61));
+        assert!((got - nearest[30]).abs() < 1e-6, "{got} vs {}", nearest[30]);
     }
 
     #[test]

@@ -684,3 +684,59 @@ fn patch_min_rect(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The block set holds exactly the `4³`-voxel blocks with a point: every
+    /// voxel of the cloud's bounding box and a margin around it, tested
+    /// against the blocks computed here by floor division.
+    #[test]
+    fn block_set_holds_exactly_the_blocks_with_a_point() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let inv = 1.0 / 0.005;
+        for case in 0..4 {
+            // a sparse cloud, off the origin, uneven extents (some cases negative)
+            let o = Vec3::new(-0.3 + 0.2 * case as f32, 0.1, -0.05 * case as f32);
+            let ext = Vec3::new(0.21, 0.13, 0.09);
+            let pts: Vec<Vec3> = (0..40)
+                .map(|_| {
+                    o + Vec3::new(
+                        rng.random::<f32>() * ext.x,
+                        rng.random::<f32>() * ext.y,
+                        rng.random::<f32>() * ext.z,
+                    )
+                })
+                .collect();
+            let block_of =
+                |c: (i32, i32, i32)| (c.0.div_euclid(4), c.1.div_euclid(4), c.2.div_euclid(4));
+            let full: std::collections::HashSet<_> =
+                pts.iter().map(|p| block_of(voxel_cell(*p, inv))).collect();
+            let mut set = BlockSet::default();
+            set.build(&pts, inv);
+            let lo = voxel_cell(o, inv);
+            let hi = voxel_cell(o + ext, inv);
+            let mut hits = 0;
+            for x in lo.0 - 9..=hi.0 + 9 {
+                for y in lo.1 - 9..=hi.1 + 9 {
+                    for z in lo.2 - 9..=hi.2 + 9 {
+                        let want = full.contains(&block_of((x, y, z)));
+                        assert_eq!(
+                            set.contains((x, y, z)),
+                            want,
+                            "case {case}: voxel ({x}, {y}, {z})"
+                        );
+                        hits += usize::from(want);
+                    }
+                }
+            }
+            assert_eq!(hits, full.len() * 64, "case {case}: 64 voxels per block");
+        }
+        // no points: no blocks
+        let mut set = BlockSet::default();
+        set.build(&[], inv);
+        assert!(!set.contains((0, 0, 0)));
+    }
+}

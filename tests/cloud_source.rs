@@ -633,6 +633,37 @@ fn the_camera_keeps_what_it_saw_and_hides_what_is_behind() {
         ),
         "{r:?}"
     );
+    // object 2 moved onto object 1 (object 2's box moves with its own shift): the same
+    let r = cg
+        .generate(&CloudSpec {
+            source: 0,
+            index: 5,
+            shift: vec![[0.0, 0.0], [0.0, 0.30]],
+        })
+        .unwrap_err();
+    assert!(
+        matches!(
+            r,
+            CloudRejection::ObjectsOverlap {
+                a: 1,
+                b: 2,
+                frame: 0
+            }
+        ),
+        "{r:?}"
+    );
+    // and moved past it, 1 cm clear of its far edge (object 2's box: 16 cm wide,
+    // object 1's: 8 cm): no overlap
+    let past = cg.generate(&CloudSpec {
+        source: 0,
+        index: 6,
+        shift: vec![[0.0, 0.0], [0.0, 0.43]],
+    });
+    assert!(
+        !matches!(past, Err(CloudRejection::ObjectsOverlap { .. })),
+        "{:?}",
+        past.err()
+    );
     // the same with the camera-aware processing off: written, hidden points kept
     let mut raw = CloudGenerator::new(&src, no_cap()).unwrap();
     let behind = CloudSpec {

@@ -728,35 +728,26 @@ fn grids_span_the_ranges_end_to_end_and_random_draws_stay_inside() {
     let (_d, src) = imported("grid");
     let cg = CloudGenerator::new(&src, CloudOptions::default()).unwrap();
     assert!(format!("{cg:?}").contains("synthetic"), "{cg:?}");
+    // a grid's specs, and a shift in whole millimetres
+    let grid = |g: usize| {
+        CloudGenerator::new(
+            &src,
+            CloudOptions {
+                grid: Some(g),
+                ..CloudOptions::default()
+            },
+        )
+        .unwrap()
+        .specs()
+    };
+    let mm = |v: [f64; 2]| v.map(|c| (c * 1000.0).round() as i64);
     // two fresh transforms (skill 1: object 1; skill 2: object 2 with 1 in hand)
-    let cg = CloudGenerator::new(
-        &src,
-        CloudOptions {
-            grid: Some(16),
-            ..CloudOptions::default()
-        },
-    )
-    .unwrap();
-    let specs = cg.specs();
+    let specs = grid(16);
     assert_eq!(specs.len(), 32);
-    let firsts: std::collections::BTreeSet<[i64; 2]> = specs
-        .iter()
-        .map(|s| {
-            [
-                (s.shift[0][0] * 1000.0).round() as i64,
-                (s.shift[0][1] * 1000.0).round() as i64,
-            ]
-        })
-        .collect();
-    let seconds: std::collections::BTreeSet<[i64; 2]> = specs
-        .iter()
-        .map(|s| {
-            [
-                (s.shift[1][0] * 1000.0).round() as i64,
-                (s.shift[1][1] * 1000.0).round() as i64,
-            ]
-        })
-        .collect();
+    let firsts: std::collections::BTreeSet<[i64; 2]> =
+        specs.iter().map(|s| mm(s.shift[0])).collect();
+    let seconds: std::collections::BTreeSet<[i64; 2]> =
+        specs.iter().map(|s| mm(s.shift[1])).collect();
     assert_eq!(
         firsts.into_iter().collect::<Vec<_>>(),
         vec![[-100, -50], [-100, 50], [100, -50], [100, 50]]
@@ -767,26 +758,13 @@ fn grids_span_the_ranges_end_to_end_and_random_draws_stay_inside() {
     );
     // a side of 3 (81 = 3^4): the ends and the middle on each axis, every
     // combination of the two transforms' nodes once per source episode
-    let cg3 = CloudGenerator::new(
-        &src,
-        CloudOptions {
-            grid: Some(81),
-            ..CloudOptions::default()
-        },
-    )
-    .unwrap();
-    let specs3 = cg3.specs();
+    let specs3 = grid(81);
     assert_eq!(specs3.len(), 162);
     let nodes: std::collections::BTreeSet<[i64; 4]> = specs3
         .iter()
         .map(|s| {
-            let mm = |v: f64| (v * 1000.0).round() as i64;
-            [
-                mm(s.shift[0][0]),
-                mm(s.shift[0][1]),
-                mm(s.shift[1][0]),
-                mm(s.shift[1][1]),
-            ]
+            let ([a, b], [c, d]) = (mm(s.shift[0]), mm(s.shift[1]));
+            [a, b, c, d]
         })
         .collect();
     let mut want = std::collections::BTreeSet::new();

@@ -614,44 +614,31 @@ fn the_camera_keeps_what_it_saw_and_hides_what_is_behind() {
         matches!(r, CloudRejection::ObjectHidden { object: 1, .. }),
         "{r:?}"
     );
-    // onto object 2: the boxes overlap
-    let r = cg
-        .generate(&CloudSpec {
-            source: 0,
-            index: 4,
-            shift: vec![[0.0, -0.30], [0.0, 0.0]],
-        })
-        .unwrap_err();
-    assert!(
-        matches!(
-            r,
-            CloudRejection::ObjectsOverlap {
-                a: 1,
-                b: 2,
-                frame: 0
-            }
-        ),
-        "{r:?}"
-    );
-    // object 2 moved onto object 1 (object 2's box moves with its own shift): the same
-    let r = cg
-        .generate(&CloudSpec {
-            source: 0,
-            index: 5,
-            shift: vec![[0.0, 0.0], [0.0, 0.30]],
-        })
-        .unwrap_err();
-    assert!(
-        matches!(
-            r,
-            CloudRejection::ObjectsOverlap {
-                a: 1,
-                b: 2,
-                frame: 0
-            }
-        ),
-        "{r:?}"
-    );
+    // object 1 moved onto object 2, and object 2 onto object 1 (its box moves
+    // with its own shift): the boxes overlap
+    for (index, shift) in [
+        (4, [[0.0, -0.30], [0.0, 0.0]]),
+        (5, [[0.0, 0.0], [0.0, 0.30]]),
+    ] {
+        let r = cg
+            .generate(&CloudSpec {
+                source: 0,
+                index,
+                shift: shift.to_vec(),
+            })
+            .unwrap_err();
+        assert!(
+            matches!(
+                r,
+                CloudRejection::ObjectsOverlap {
+                    a: 1,
+                    b: 2,
+                    frame: 0
+                }
+            ),
+            "{shift:?}: {r:?}"
+        );
+    }
     // and moved past it, 1 cm clear of its far edge (object 2's box: 16 cm wide,
     // object 1's: 8 cm): no overlap
     let past = cg.generate(&CloudSpec {

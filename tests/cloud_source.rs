@@ -21,9 +21,11 @@ use std::process::Command;
 use r2rgen::augment::cloud::{
     CloudGenerator, CloudOptions, CloudRejection, CloudSpec, measure_visibility,
 };
-use r2rgen::dataset::zarr::{Codec, DatasetReader, ZarrWriter};
+use r2rgen::dataset::zarr::{Codec, DatasetReader, EpisodeRows, ZarrWriter};
 use r2rgen::source::SegmentKind;
-use r2rgen::source::cloud::{CloudObject, CloudSegment, CloudSource, CloudTask, import_demogen};
+use r2rgen::source::cloud::{
+    CloudCamera, CloudObject, CloudSegment, CloudSource, CloudTask, import_demogen,
+};
 
 const N: usize = 64 + 256 + 128;
 const D: usize = 7;
@@ -341,6 +343,22 @@ fn import_refuses_what_does_not_fit_naming_the_field_and_frame() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("object[0] (small).boxes[1]"), "{e}");
+    // object 1 first in hand in segment[3], the skill before (its grasp) on object 2
+    let mut t = task();
+    t.segments[1].target = vec![2];
+    let e = CloudTask::parse(Path::new("t.toml"), &toml::to_string(&t).unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("segment[1].target")
+            && e.contains("object 1 (small)")
+            && e.contains("segment[3]"),
+        "{e}"
+    );
+    // held from the first skill on, there is no grasp to name
+    let mut t = task();
+    t.segments[1].hand = vec![2];
+    CloudTask::parse(Path::new("t.toml"), &toml::to_string(&t).unwrap()).unwrap();
     let e = CloudTask::load("no-such-task").unwrap_err().to_string();
     assert!(e.contains("egg, sauce, flower, mug"), "{e}");
 }
@@ -802,6 +820,438 @@ fn grids_span_the_ranges_end_to_end_and_random_draws_stay_inside() {
     )
     .unwrap();
     assert_ne!(specs, other.specs());
+}
+
+// Small scenes built in memory, each isolating one rule of `generate`, seen
+// by a camera of their own: at (0, 0, 0.3) in the base frame looking along
+// base +x (optical x = base -y, optical y = base -z), 320 x 240 pixels with
+// a focal length of 300 (150 at the default downscale of 2), so a square at
+// base x faces it at depth x.
+
+/// The scenes' camera.
+fn ahead() -> CloudCamera {
+    CloudCamera {
+        width: 320,
+        height: 240,
+        fx: 300.0,
+        fy: 300.0,
+        cx: 159.5,
+        cy: 119.5,
+        base_from_cam: [
+            [0.0, 0.0, 1.0, 0.0],
+            [-1.0, 0.0, 0.0, 0.0],
+            [0.0, -1.0, 0.0, 0.3],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
+        origin: None,
+    }
+}
+
+/// A box 2 cm deep around a square facing the camera (centre `c`, side `a`), 1 cm wider.
+fn square_box(c: [f32; 3], a: f32) -> [[f64; 3]; 2] {
+    let h = f64::from(a / 2.0) + 0.01;
+    let c = c.map(f64::from);
+    [
+        [c[0] - 0.01, c[1] - h, c[2] - h],
+        [c[0] + 0.01, c[1] + h, c[2] + h],
+    ]
+}
+
+/// A scene's task: its objects (id order, boxes for one episode, no range to
+/// sample) and its segments (kind, first frame, targets, held objects).
+fn scene_task(
+    objects: &[[[f64; 3]; 2]],
+    segments: &[(SegmentKind, usize, &[u32], &[u32])],
+) -> CloudTask {
+    CloudTask {
+        task: "scene".into(),
+        camera: ahead(),
+        objects: objects
+            .iter()
+            .enumerate()
+            .map(|(i, b)| CloudObject {
+                id: i as u32 + 1,
+                name: format!("o{}", i + 1),
+                range: [[0.0; 2]; 2],
+                boxes: vec![*b],
+            })
+            .collect(),
+        segments: segments
+            .iter()
+            .map(|(kind, first, target, hand)| CloudSegment {
+                kind: *kind,
+                first: *first,
+                target: target.to_vec(),
+                hand: hand.to_vec(),
+            })
+            .collect(),
+        imported: None,
+    }
+}
+
+/// A one-episode source of `task` whose frame `t` holds `points(t)` (the
+/// same count every frame) with the end effector at `ee(t)`, rotation zero,
+/// gripper closed; actions are the state's steps (the first zero).
+fn scene(
+    task: CloudTask,
+    frames: usize,
+    points: impl Fn(usize) -> Vec<f32>,
+    ee: impl Fn(usize) -> [f32; 3],
+) -> CloudSource {
+    // the task as a file would give it: the annotation rules hold
+    CloudTask::parse(Path::new("scene.toml"), &toml::to_string(&task).unwrap()).unwrap();
+    let n = points(0).len() / 6;
+    let (mut pts, mut state, mut action) = (Vec::new(), Vec::new(), Vec::new());
+    for t in 0..frames {
+        let p = points(t);
+        assert_eq!(p.len(), n * 6, "frame {t}");
+        pts.extend(p);
+        let (e, prev) = (ee(t), ee(t.saturating_sub(1)));
+        state.extend([e[0], e[1], e[2], 0.0, 0.0, 0.0, 1.0]);
+        action.extend([
+            e[0] - prev[0],
+            e[1] - prev[1],
+            e[2] - prev[2],
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        ]);
+    }
+    CloudSource {
+        dir: PathBuf::new(),
+        task,
+        episodes: vec![EpisodeRows {
+            frames,
+            points: pts,
+            state,
+            action,
+        }],
+        points_per_frame: n,
+    }
+}
+
+/// The distinct points of frame `g` (bit patterns of x, y, z).
+fn drawn(
+    ep: &r2rgen::augment::cloud::CloudEpisode,
+    n: usize,
+    g: usize,
+) -> std::collections::HashSet<[u32; 3]> {
+    row(&ep.points, g, n * 6)
+        .chunks(6)
+        .map(|p| [p[0].to_bits(), p[1].to_bits(), p[2].to_bits()])
+        .collect()
+}
+
+/// Whether `drawn` holds the point `p` (a source row).
+fn holds(drawn: &std::collections::HashSet<[u32; 3]>, p: &[f32]) -> bool {
+    drawn.contains(&[p[0].to_bits(), p[1].to_bits(), p[2].to_bits()])
+}
+
+#[test]
+fn the_first_frame_must_show_each_object_and_later_frames_need_not() {
+    // object 1: a 12 cm square of 4 x 4 points (4 cm apart) 0.8 m ahead; its
+    // columns at y = -6, -2, 2, 6 cm lie at 7.5 px from each other in the image.
+    // In front of it, 0.4 m ahead: a square of 1 cm spacing (the scene's
+    // measured spacing, its points the most), reaching 2 px beyond its edge.
+    // Covering y >= -8 cm up to 2 cm at 0.4 m, it ends midway between the
+    // object's third and fourth columns (3.75 px from each) and hides 12 of
+    // the 16 points; up to 6 cm, all 16. Where it is absent, it is parked
+    // 1 m to the side, out of the image.
+    let (obj, side) = ([0.8, 0.0, 0.3], 0.12);
+    let task = scene_task(
+        &[square_box(obj, side)],
+        &[
+            (SegmentKind::Motion, 0, &[], &[]),
+            (SegmentKind::Skill, 5, &[1], &[]),
+        ],
+    );
+    // with `blocker`, one more point in front of the object's 13th (fourth column, lowest)
+    let source = |k: usize, present: fn(usize) -> bool, blocker: bool| {
+        // a (k - 1) cm wide square from y = -8 cm
+        let a = (k - 1) as f32 / 100.0;
+        scene(
+            task.clone(),
+            10,
+            |t| {
+                let mut p = Vec::new();
+                square(obj, side, 4, [200.0, 60.0, 60.0], &mut p);
+                let y = if present(t) { -0.08 + a / 2.0 } else { 1.0 };
+                square([0.4, y, 0.3], a, k, [90.0; 3], &mut p);
+                if blocker {
+                    // halfway from the camera (0, 0, 0.3) to (0.8, 0.06, 0.24)
+                    p.extend([0.4, 0.03, 0.27, 90.0, 90.0, 90.0]);
+                }
+                p
+            },
+            |_| HOME,
+        )
+    };
+    let generate_seeded = |src: &CloudSource, index: usize, seed: u64| {
+        CloudGenerator::new(
+            src,
+            CloudOptions {
+                seed,
+                ..CloudOptions::default()
+            },
+        )
+        .unwrap()
+        .generate(&CloudSpec {
+            source: 0,
+            index,
+            shift: vec![[0.0; 2]],
+        })
+    };
+    let generate = |src: &CloudSource, index: usize| generate_seeded(src, index, 0);
+    let run = |k: usize, present: fn(usize) -> bool, blocker: bool| {
+        let src = source(k, present, blocker);
+        let ep = generate(&src, 0);
+        (src, ep)
+    };
+    // exactly a quarter of the object seen: kept, with its fourth column alone
+    let (src, ep) = run(11, |_| true, false);
+    let (ep, n) = (ep.unwrap(), src.points_per_frame);
+    assert_eq!(n, 16 + 121);
+    let seen = drawn(&ep, n, 0);
+    for (i, p) in row(&src.episodes[0].points, 0, n * 6)[..16 * 6]
+        .chunks(6)
+        .enumerate()
+    {
+        assert_eq!(
+            holds(&seen, p),
+            i >= 12,
+            "object point {i} (column {})",
+            i / 4
+        );
+    }
+    // the scene never changes and 12 of its 137 points are hidden: each frame of
+    // each demo fills the 12 with its own draws of the 125 seen, the same on a rerun
+    let frame = |ep: &r2rgen::augment::cloud::CloudEpisode, g: usize| {
+        let mut v: Vec<[u32; 6]> = row(&ep.points, g, n * 6)
+            .chunks(6)
+            .map(|p| std::array::from_fn(|i| p[i].to_bits()))
+            .collect();
+        v.sort_unstable();
+        v
+    };
+    // (any seed: one with every bit set too)
+    for seed in [0, u64::MAX] {
+        let mut firsts = Vec::new();
+        for index in 0..4 {
+            let e = generate_seeded(&src, index, seed).unwrap();
+            assert_eq!(e.visible, vec![125; 10], "demo {index}");
+            let frames: Vec<_> = (0..e.frames).map(|g| frame(&e, g)).collect();
+            for a in 0..frames.len() {
+                for b in a + 1..frames.len() {
+                    assert_ne!(
+                        frames[a], frames[b],
+                        "seed {seed}, demo {index}: frames {a} and {b} drew alike"
+                    );
+                }
+            }
+            firsts.push(frames[0].clone());
+        }
+        for a in 0..4 {
+            for b in a + 1..4 {
+                assert_ne!(
+                    firsts[a], firsts[b],
+                    "seed {seed}: demos {a} and {b} drew alike"
+                );
+            }
+        }
+    }
+    assert_eq!(generate(&src, 0).unwrap(), ep, "one seed, one output");
+    // one point fewer, 3 of 16 (18.75 %): refused, saying how much was seen
+    let r = run(11, |_| true, true).1.unwrap_err();
+    assert!(
+        matches!(r, CloudRejection::ObjectHidden { object: 1, visible } if visible == 18.75),
+        "{r:?}"
+    );
+    // all of it covered in the first frame only: rejected, nothing of it seen
+    let r = run(15, |t| t == 0, false).1.unwrap_err();
+    assert!(
+        matches!(r, CloudRejection::ObjectHidden { object: 1, visible } if visible == 0.0),
+        "{r:?}"
+    );
+    // covered from frame 3 on (the robot in front of it later): kept, and hidden there
+    let (src, ep) = run(15, |t| t >= 3, false);
+    let (ep, n) = (ep.unwrap(), src.points_per_frame);
+    for g in 0..ep.frames {
+        let seen = drawn(&ep, n, g);
+        let t = ep.source_frame[g];
+        let object = &row(&src.episodes[0].points, t, n * 6)[..16 * 6];
+        let shown = object.chunks(6).filter(|p| holds(&seen, p)).count();
+        assert_eq!(
+            shown,
+            if t >= 3 { 0 } else { 16 },
+            "frame {g} (source frame {t})"
+        );
+    }
+}
+
+#[test]
+fn the_footprint_scales_how_far_each_sample_hides_what_is_behind() {
+    // a 20 cm wall of 21 x 21 points (1 cm apart, the measured spacing) 0.8 m
+    // ahead, and in front of it, 0.4 m ahead, object 1: an 8 cm square of
+    // 5 x 5 points 2 cm apart, 7.5 px from each other in the image. Each
+    // sample hides what is deeper within ceil(0.5 x footprint x 1 cm x 375 px/m)
+    // pixels: at a footprint of 0.25, 1 px, so the wall shows through the
+    // gaps; at 4, 8 px, so the square is solid and hides the 17 x 17 wall
+    // points behind it (|y|, |z - 0.3| <= 8 cm).
+    let obj = [0.4, 0.0, 0.3];
+    let task = scene_task(
+        &[square_box(obj, 0.08)],
+        &[
+            (SegmentKind::Motion, 0, &[], &[]),
+            (SegmentKind::Skill, 1, &[1], &[]),
+        ],
+    );
+    let src = scene(
+        task,
+        3,
+        |_| {
+            let mut p = Vec::new();
+            square(obj, 0.08, 5, [200.0, 60.0, 60.0], &mut p);
+            square([0.8, 0.0, 0.3], 0.2, 21, [90.0; 3], &mut p);
+            p
+        },
+        |_| HOME,
+    );
+    let n = 25 + 441;
+    let wall = &row(&src.episodes[0].points, 0, n * 6)[25 * 6..];
+    let behind = |p: &[f32]| p[1].abs() <= 0.08 + 1e-4 && (p[2] - 0.3).abs() <= 0.08 + 1e-4;
+    assert_eq!(wall.chunks(6).filter(|p| behind(p)).count(), 17 * 17);
+    let shown = |footprint: f32| {
+        let mut cg = CloudGenerator::new(
+            &src,
+            CloudOptions {
+                footprint,
+                ..CloudOptions::default()
+            },
+        )
+        .unwrap();
+        let ep = cg
+            .generate(&CloudSpec {
+                source: 0,
+                index: 0,
+                shift: vec![[0.0; 2]],
+            })
+            .unwrap();
+        let seen = drawn(&ep, n, 0);
+        let object = &row(&src.episodes[0].points, 0, n * 6)[..25 * 6];
+        assert!(
+            object.chunks(6).all(|p| holds(&seen, p)),
+            "footprint {footprint}: the object is in front"
+        );
+        let far = |p: &[f32]| p[1].abs() > 0.12 || (p[2] - 0.3).abs() > 0.12;
+        assert!(
+            wall.chunks(6).filter(|p| far(p)).all(|p| holds(&seen, p)),
+            "footprint {footprint}: the wall beyond the object's reach is seen"
+        );
+        (
+            wall.chunks(6)
+                .filter(|p| behind(p) && holds(&seen, p))
+                .count(),
+            ep.visible[0],
+        )
+    };
+    let ((thin, _), (wide, _)) = (shown(0.25), shown(4.0));
+    assert!(
+        thin > 17 * 17 / 2,
+        "footprint 0.25: {thin} of 289 wall points behind the object seen"
+    );
+    assert_eq!(wide, 0, "footprint 4: the object hides the wall behind it");
+    // `eval clouds` hides by the same z-buffer, at the default footprint of 1:
+    // on the source's own frame it hides exactly what generation hides
+    let (between, visible) = shown(1.0);
+    assert!(between > 0 && between < 17 * 17, "footprint 1: {between}");
+    let v = measure_visibility(&src, row(&src.episodes[0].points, 0, n * 6), n).unwrap();
+    assert_eq!(v.out_of_view, 0.0);
+    assert_eq!(v.hidden, (n - visible) as f64 / n as f64, "{v:?}");
+    // the source's own points, its box's corners among them, lie in its box; 3
+    // moved 10 cm beyond its farthest x and 2 below its lowest z do not
+    assert_eq!((v.outside_source_box, v.points, v.frames), (0.0, n, 1));
+    let mut moved = row(&src.episodes[0].points, 0, n * 6).to_vec();
+    for (i, (a, to)) in [(0, 0.9), (0, 0.9), (0, 0.9), (2, 0.15), (2, 0.15)]
+        .into_iter()
+        .enumerate()
+    {
+        moved[(25 + i * 20) * 6 + a] = to;
+    }
+    let v = measure_visibility(&src, &moved, n).unwrap();
+    assert_eq!(v.outside_source_box, 5.0 / n as f64, "{v:?}");
+}
+
+#[test]
+fn an_object_held_from_the_start_moves_with_the_arm_and_its_box_never_classifies() {
+    // object 1, a 4 cm square, hangs 5 cm under the end effector, which starts
+    // above object 2 (a 10 cm square on the table, 0.5 m ahead) and lowers
+    // object 1 onto it over frames 0..9 (the skill: frames 5..9, target 2 in
+    // hand 1). Object 1's box, at its first frame, is over object 2's in x
+    // and y: held, it must neither classify points nor count as resting.
+    let ee = |t: usize| [0.5, 0.0, 0.40 - 0.01 * t as f32];
+    let held = |t: usize| {
+        let e = ee(t);
+        [e[0], e[1], e[2] - 0.05]
+    };
+    let plate = [0.5, 0.0, 0.12];
+    let task = scene_task(
+        &[square_box(held(0), 0.04), square_box(plate, 0.10)],
+        &[
+            (SegmentKind::Motion, 0, &[], &[]),
+            (SegmentKind::Skill, 5, &[2], &[1]),
+        ],
+    );
+    let src = scene(
+        task,
+        10,
+        |t| {
+            let mut p = Vec::new();
+            square(held(t), 0.04, 4, [200.0, 60.0, 60.0], &mut p);
+            square(plate, 0.10, 6, [60.0, 60.0, 200.0], &mut p);
+            square(ee(t), 0.04, 4, [90.0; 3], &mut p);
+            p
+        },
+        ee,
+    );
+    let n = 16 + 36 + 16;
+    let x = [0.03, 0.02];
+    let mut cg = CloudGenerator::new(&src, no_cap()).unwrap();
+    let ep = cg
+        .generate(&CloudSpec {
+            source: 0,
+            index: 0,
+            shift: vec![x],
+        })
+        .unwrap();
+    // per frame: the plate at X, the robot and what it holds at its correction
+    let s = &src.episodes[0];
+    for g in 0..ep.frames {
+        let t = ep.source_frame[g];
+        let c = [
+            f64::from(row(&ep.state, g, D)[0]) - f64::from(row(&s.state, t, D)[0]),
+            f64::from(row(&ep.state, g, D)[1]) - f64::from(row(&s.state, t, D)[1]),
+        ];
+        if g == 0 || t >= 5 {
+            let want = if t >= 5 { x } else { [0.0; 2] };
+            assert!(
+                (c[0] - want[0]).abs() < 1e-6 && (c[1] - want[1]).abs() < 1e-6,
+                "frame {g}: {c:?}"
+            );
+        }
+        let (p, q) = (row(&ep.points, g, n * 6), row(&s.points, t, n * 6));
+        for i in 0..n {
+            let shift = if (16..52).contains(&i) { x } else { c };
+            for a in 0..2 {
+                assert!(
+                    (f64::from(p[i * 6 + a]) - (f64::from(q[i * 6 + a]) + shift[a])).abs() < 1e-6,
+                    "frame {g} point {i} axis {a}: {} from {}",
+                    p[i * 6 + a],
+                    q[i * 6 + a]
+                );
+            }
+        }
+    }
 }
 
 fn bin() -> Command {

@@ -303,6 +303,7 @@ impl<'a> CloudGenerator<'a> {
             );
         }
         // a box classifies until the skill before the first that holds the object ends
+        // (its grasp, which the task file's check requires to target it)
         let box_until = task
             .objects
             .iter()
@@ -691,7 +692,8 @@ impl<'a> CloudGenerator<'a> {
             s[0] = (f64::from(s[0]) + c[0]) as f32;
             s[1] = (f64::from(s[1]) + c[1]) as f32;
             let a: Vec<f32> = if g == 0 {
-                ep.action[t * d..(t + 1) * d].to_vec()
+                // the first frame is the source's first (the first segment starts at 0)
+                ep.action[..d].to_vec()
             } else {
                 let p = &state[(g - 1) * d..g * d];
                 let mut a: Vec<f32> = (0..6).map(|c| s[c] - p[c]).collect();

@@ -325,6 +325,32 @@ impl CloudTask {
         self.annotation(last + 1)
             .validate(last + 1)
             .map_err(|w| bad("segment".into(), w.replace("annotations[", "segment[")))?;
+        // an object first in hand in a later skill was grasped in the skill
+        // before, which must act on it: the generator's box classifies the
+        // object until that grasp ends, resting where that skill's transform
+        // puts it (held from the first skill on, it never classifies)
+        let skills: Vec<(usize, &CloudSegment)> = self
+            .segments
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.kind == SegmentKind::Skill)
+            .collect();
+        for o in &self.objects {
+            let Some(h) = skills.iter().position(|(_, s)| s.hand.contains(&o.id)) else {
+                continue;
+            };
+            if let Some(&(g, grasp)) = h.checked_sub(1).map(|g| &skills[g])
+                && !grasp.target.contains(&o.id)
+            {
+                return Err(bad(
+                    format!("segment[{g}].target"),
+                    format!(
+                        "object {} ({}) is first in hand in segment[{}], so the skill before (its grasp) must target it; targets {:?}",
+                        o.id, o.name, skills[h].0, grasp.target
+                    ),
+                ));
+            }
+        }
         Ok(())
     }
 

@@ -330,6 +330,19 @@ proptest::proptest! {
 }
 
 #[test]
+fn wrap_to_pi_keeps_pi_and_maps_minus_pi_to_it() {
+    use r2rgen::robot::wrap_to_pi;
+    // the interval (-π, π] holds π and not -π, exactly
+    assert_eq!(wrap_to_pi(PI), PI);
+    assert_eq!(wrap_to_pi(-PI), PI);
+    for k in -5..=5 {
+        let a = PI + f64::from(k) * 2.0 * PI;
+        let r = wrap_to_pi(a);
+        assert!(r > -PI && r <= PI, "{a} -> {r}");
+    }
+}
+
+#[test]
 fn geometric_jacobian_matches_finite_differences() {
     for robot in ["ur5e", "piper"] {
         let rig = builtin_rig(robot).unwrap();

@@ -270,21 +270,20 @@ impl UrAnalyticIk {
         for s1 in [1.0, -1.0] {
             let t1 = psi + s1 * phi + PI / 2.0;
             let (st1, ct1) = t1.sin_cos();
-            let c5 = (px * st1 - py * ct1 - dh.d4) / dh.d6;
-            if c5.abs() > 1.0 + 1e-12 {
-                continue;
-            }
-            let c5 = c5.clamp(-1.0, 1.0);
+            // (st1, -ct1) is the unit vector along which the wrist centre
+            // lies d4 from axis 1 (cos φ = d4 / ρ), so c5 is z6 dotted with
+            // it: never beyond ±1 but by rounding, which the clamp takes
+            let c5 = ((px * st1 - py * ct1 - dh.d4) / dh.d6).clamp(-1.0, 1.0);
             let a5 = c5.acos();
-            let s5abs = (1.0 - c5 * c5).max(0.0).sqrt();
             // frame 1 from frame 0: inverse of Rz(t1) Tz(d1) Rx(π/2)
             let a1_inv = dh_inverse(st1, ct1, 0.0, dh.d1, 1.0, 0.0);
             let t16 = a1_inv * t06;
             // rows 0 and 1 of R06 are the x and y axes of frame 0 seen from
             // frame 6: (yn, xn) = sin θ5 (sin θ6, cos θ6) for the upper
-            // branch, read off the pose to rounding (1e-16); near θ5 = 0 or π,
-            // acos(c5) is not (its error is about 1e-16 / θ5, and c5 rounds
-            // to ±1 below θ5 = 1e-8), so there |sin θ5| comes from them
+            // branch, read off the pose to rounding (1e-16), so |sin θ5| is
+            // their norm; near θ5 = 0 or π acos(c5) is not that close (its
+            // error is about 1e-16 / θ5, and c5 rounds to ±1 below θ5 = 1e-8),
+            // so there θ5 comes from them too
             let yn = -t06[(0, 1)] * st1 + t06[(1, 1)] * ct1;
             let xn = t06[(0, 0)] * st1 - t06[(1, 0)] * ct1;
             let n = yn.hypot(xn);
@@ -296,11 +295,8 @@ impl UrAnalyticIk {
                 &[1.0, -1.0]
             };
             for &s5 in wrists {
-                let (t5, st5) = if n < 1e-4 {
-                    ((s5 * n).atan2(c5), s5 * n)
-                } else {
-                    (s5 * a5, s5 * s5abs)
-                };
+                let st5 = s5 * n;
+                let t5 = if n < 1e-4 { st5.atan2(c5) } else { s5 * a5 };
                 let wrist = Wrist { t1, t5, st5, c5 };
                 if n >= WRIST_SINGULAR {
                     let t6 = (yn / st5).atan2(xn / st5);
@@ -330,6 +326,9 @@ impl UrAnalyticIk {
         let (st6, ct6) = t6.sin_cos();
         // planar 2R problem for joints 2-4 in frame 1: T14 = A1⁻¹ T06 A6⁻¹ A5⁻¹
         let a6_inv = dh_inverse(st6, ct6, 0.0, dh.d6, 0.0, 1.0);
+        // (only the sign of sin θ5 reaches what is read below: A5⁻¹ moves by
+        // (0, d5, 0) whatever θ5, and its rotation's error lands in the
+        // third row of T14's first column, which Rx(α4) keeps out of θ234)
         let a5_inv = dh_inverse(w.st5, w.c5, 0.0, dh.d5, -1.0, 0.0);
         let t14 = t16 * a6_inv * a5_inv;
         let (x, y) = (t14[(0, 3)], t14[(1, 3)]);

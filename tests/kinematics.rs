@@ -497,6 +497,119 @@ fn dls_ik_converges_next_to_its_seed_and_reports_what_it_could_not_reach() {
     );
 }
 
+/// Each tolerance is a bound on its own: with a loose position tolerance and
+/// a tight rotation one (and the other way round) the seeded attempt keeps
+/// going until both hold. And a failed solve reports its best attempt, not
+/// its first.
+#[test]
+fn dls_ik_meets_each_tolerance_on_its_own_and_reports_its_best_attempt() {
+    let (_, chain) = ur5e_solver();
+    let params = r2rgen::robot::DlsParams::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    for (tol_m, tol_rad) in [(1e-3, 1e-10), (1e-10, 1e-1)] {
+        let ik = r2rgen::robot::DlsIk::new(
+            chain.clone(),
+            r2rgen::robot::DlsParams {
+                restarts: 0,
+                tol_m,
+                tol_rad,
+                ..params
+            },
+        );
+        for k in 0..30 {
+            let q: Vec<f64> = chain
+                .joints
+                .iter()
+                .map(|j| rng.random_range(j.lower * 0.8..=j.upper * 0.8))
+                .collect();
+            let target = chain.fk(&q).unwrap();
+            let seed: Vec<f64> = q.iter().map(|v| v + rng.random_range(-0.1..0.1)).collect();
+            let s = ik
+                .solve(&target, &seed)
+                .unwrap_or_else(|e| panic!("tolerances {tol_m} m, {tol_rad} rad, pose {k}: {e}"));
+            let (dt, dr) = pose_error(&chain.fk(&s).unwrap(), &target);
+            assert!(
+                dt <= tol_m * 1.0001 && dr <= tol_rad * 1.0001,
+                "tolerances {tol_m} m, {tol_rad} rad, pose {k}: residual {dt:e} m / {dr:e} rad"
+            );
+        }
+    }
+    // three iterations per attempt cannot turn the arm half round from home:
+    // every attempt fails, and of the 31 some random start ends nearer than
+    // the home seed's own attempt does
+    let arm = &builtin_rig("ur5e").unwrap().arms[0];
+    let mut q = arm.home.clone();
+    q[0] += 2.5;
+    q[1] -= 0.6;
+    let target = chain.fk(&q).unwrap();
+    let residual = |restarts: usize| {
+        let ik = r2rgen::robot::DlsIk::new(
+            chain.clone(),
+            r2rgen::robot::DlsParams {
+                max_iters: 3,
+                restarts,
+                ..params
+            },
+        );
+        match ik.solve(&target, &arm.home) {
+            Err(IkError::Unreachable {
+                residual_m,
+                residual_rad,
+                ..
+            }) => residual_m + 0.1 * residual_rad,
+            other => panic!("expected Unreachable in 3 iterations, got {other:?}"),
+        }
+    };
+    let (seed_only, best) = (residual(0), residual(30));
+    assert!(
+        best < 0.5 * seed_only,
+        "best of 31 attempts {best} against the seed's {seed_only}"
+    );
+}
+
+/// The closed form's answer is checked by FK against the solver's own
+/// tolerances, each on its own: a tolerance below the rounding of a double
+/// refuses some answers, and what is refused reports its residual.
+#[test]
+fn ur5e_closed_form_refuses_an_answer_past_either_tolerance() {
+    let (mut ik, chain) = ur5e_solver();
+    let mut rng = ChaCha8Rng::seed_from_u64(32);
+    for (tol_m, tol_rad) in [(1e-16, 1.0), (1.0, 1e-16)] {
+        (ik.tol_m, ik.tol_rad) = (tol_m, tol_rad);
+        let mut refused = 0;
+        for n in 0..200 {
+            let q = random_q(&mut rng, &chain);
+            let target = chain.fk(&q).unwrap();
+            match ik.solve(&target, &q) {
+                Ok(s) => {
+                    let (dt, dr) = pose_error(&chain.fk(&s).unwrap(), &target);
+                    assert!(
+                        dt <= tol_m && dr <= tol_rad,
+                        "pose {n}: {dt:e} m / {dr:e} rad"
+                    );
+                }
+                Err(IkError::Unreachable {
+                    residual_m,
+                    residual_rad,
+                    ..
+                }) => {
+                    assert!(
+                        residual_m > tol_m || residual_rad > tol_rad,
+                        "pose {n}: refused at {residual_m:e} m / {residual_rad:e} rad"
+                    );
+                    assert!(residual_m < 1e-9 && residual_rad < 1e-9, "pose {n}");
+                    refused += 1;
+                }
+                Err(e) => panic!("pose {n}: {e}"),
+            }
+        }
+        assert!(
+            refused > 0,
+            "tolerances {tol_m} m, {tol_rad} rad: nothing refused"
+        );
+    }
+}
+
 /// `UrDhParams::UR5E` is Universal Robots' published UR5e table, the
 /// built-in rig uses it, and its FK is the independent DH chain above.
 #[test]
@@ -531,9 +644,18 @@ fn ur5e_solutions_take_the_turn_nearest_the_seed() {
     for n in 0..2000 {
         let q = random_q(&mut rng, &chain);
         let target = chain.fk(&q).unwrap();
+        // seeds near ±π, where the turn taken flips; near ±2π, where the
+        // nearest turn lies past a limit of five joints and the one a turn
+        // back must be taken; and beyond the limits (2π to 3.5π), where it
+        // can be two turns back
+        let centre = [PI, 2.0 * PI, 2.75 * PI][n % 3];
         let seed: [f64; 6] = std::array::from_fn(|_| {
-            let s = if rng.random_bool(0.5) { PI } else { -PI };
-            s + rng.random_range(-0.4..0.4)
+            let s = if rng.random_bool(0.5) {
+                centre
+            } else {
+                -centre
+            };
+            s + rng.random_range(-0.4..0.4) * (1 + n % 3) as f64
         });
         for s in ik.solve_all(&target, &seed) {
             for i in 0..6 {
@@ -553,6 +675,35 @@ fn ur5e_solutions_take_the_turn_nearest_the_seed() {
         }
     }
     assert!(shifted > 1000, "{shifted} alternatives within the limits");
+}
+
+/// A configuration with one joint exactly at a limit is solved to itself:
+/// the closed form's value may round a hair past the limit, and must be
+/// taken there, not a turn away.
+#[test]
+fn ur5e_a_joint_at_its_limit_is_solved_to_itself() {
+    let (ik, chain) = ur5e_solver();
+    let (lower, upper) = chain.limits();
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    for i in 0..6 {
+        for limit in [lower[i], upper[i]] {
+            for n in 0..50 {
+                let mut q = random_q(&mut rng, &chain);
+                q[i] = limit;
+                let target = chain.fk(&q).unwrap();
+                let got = ik.solve(&target, &q).unwrap();
+                let d = got
+                    .iter()
+                    .zip(&q)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max);
+                assert!(
+                    d < 1e-6,
+                    "joint {i} at {limit}, pose {n}: {got:?} for {q:?}"
+                );
+            }
+        }
+    }
 }
 
 /// At a wrist singularity (θ5 = 0 or π: joint axes 4 and 6 in line) the

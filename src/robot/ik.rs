@@ -276,7 +276,7 @@ impl UrAnalyticIk {
             let c5 = ((px * st1 - py * ct1 - dh.d4) / dh.d6).clamp(-1.0, 1.0);
             let a5 = c5.acos();
             // frame 1 from frame 0: inverse of Rz(t1) Tz(d1) Rx(π/2)
-            let a1_inv = dh_inverse(st1, ct1, 0.0, dh.d1, 1.0, 0.0);
+            let a1_inv = dh_inverse(st1, ct1, dh.d1, 1.0, 0.0);
             let t16 = a1_inv * t06;
             // rows 0 and 1 of R06 are the x and y axes of frame 0 seen from
             // frame 6: (yn, xn) = sin θ5 (sin θ6, cos θ6) for the upper
@@ -325,11 +325,11 @@ impl UrAnalyticIk {
         let before = out.len();
         let (st6, ct6) = t6.sin_cos();
         // planar 2R problem for joints 2-4 in frame 1: T14 = A1⁻¹ T06 A6⁻¹ A5⁻¹
-        let a6_inv = dh_inverse(st6, ct6, 0.0, dh.d6, 0.0, 1.0);
+        let a6_inv = dh_inverse(st6, ct6, dh.d6, 0.0, 1.0);
         // (only the sign of sin θ5 reaches what is read below: A5⁻¹ moves by
         // (0, d5, 0) whatever θ5, and its rotation's error lands in the
         // third row of T14's first column, which Rx(α4) keeps out of θ234)
-        let a5_inv = dh_inverse(w.st5, w.c5, 0.0, dh.d5, -1.0, 0.0);
+        let a5_inv = dh_inverse(w.st5, w.c5, dh.d5, -1.0, 0.0);
         let t14 = t16 * a6_inv * a5_inv;
         let (x, y) = (t14[(0, 3)], t14[(1, 3)]);
         let c3 = (x * x + y * y - dh.a2 * dh.a2 - dh.a3 * dh.a3) / (2.0 * dh.a2 * dh.a3);
@@ -437,13 +437,14 @@ struct Wrist {
 /// the seed's θ6 there errs by at most `π · 1e-9` rad.
 const WRIST_SINGULAR: f64 = 1e-9;
 
-/// Inverse of the standard-DH link transform `Rz(θ) Tz(d) Tx(a) Rx(α)`
-/// given `sin θ, cos θ, a, d, sin α, cos α`, as a 4x4 matrix.
+/// Inverse of the standard-DH link transform `Rz(θ) Tz(d) Rx(α)` (a link
+/// with `a = 0`: UR's links 1, 5 and 6, the ones the closed form inverts)
+/// given `sin θ, cos θ, d, sin α, cos α`, as a 4x4 matrix.
 #[inline]
-fn dh_inverse(st: f64, ct: f64, a: f64, d: f64, sa: f64, ca: f64) -> Matrix4<f64> {
-    // A = [R p; 0 1] with R = [[ct, -st ca, st sa], [st, ct ca, -ct sa], [0, sa, ca]], p = (a ct, a st, d)
+fn dh_inverse(st: f64, ct: f64, d: f64, sa: f64, ca: f64) -> Matrix4<f64> {
+    // A = [R p; 0 1] with R = [[ct, -st ca, st sa], [st, ct ca, -ct sa], [0, sa, ca]], p = (0, 0, d)
     let r = Matrix3::new(ct, -st * ca, st * sa, st, ct * ca, -ct * sa, 0.0, sa, ca);
-    let p = Vector3::new(a * ct, a * st, d);
+    let p = Vector3::new(0.0, 0.0, d);
     let rt = r.transpose();
     let t = -(rt * p);
     let mut m = Matrix4::identity();

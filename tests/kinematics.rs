@@ -657,7 +657,15 @@ fn ur5e_solutions_take_the_turn_nearest_the_seed() {
             };
             s + rng.random_range(-0.4..0.4) * (1 + n % 3) as f64
         });
-        for s in ik.solve_all(&target, &seed) {
+        // every angle has a turn within the limits (each spans at least
+        // 2π), so no seed, inside the limits or not, loses a branch
+        let sols = ik.solve_all(&target, &seed);
+        assert_eq!(
+            sols.len(),
+            ik.solve_all(&target, &[0.0; 6]).len(),
+            "pose {n}: seed {seed:?}"
+        );
+        for s in sols {
             for i in 0..6 {
                 for k in [-2.0, -1.0, 1.0, 2.0] {
                     let v = s[i] + k * 2.0 * PI;

@@ -56,6 +56,14 @@ fn piper_modified_dh(q: &[f64]) -> Isometry3<f64> {
     })
 }
 
+/// The largest difference between two configurations, joint by joint.
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
 fn random_q(rng: &mut ChaCha8Rng, chain: &r2rgen::robot::Chain) -> Vec<f64> {
     chain
         .joints
@@ -176,11 +184,7 @@ fn ur5e_analytic_ik_round_trip_10000_poses() {
         );
         // seeded with the generating configuration, solve() returns exactly it
         let best = ik.solve(&target, &q).unwrap();
-        let d = best
-            .iter()
-            .zip(&q)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
+        let d = max_abs_diff(&best, &q);
         assert!(
             d < 1e-6,
             "pose {n}: nearest-to-seed solution differs by {d}"
@@ -290,11 +294,7 @@ fn trajectory_ik_is_continuous_and_reports_branch_flips() {
     let qs = solve_trajectory(&ik, &targets, &home, 0.2).unwrap();
     assert_eq!(qs.len(), 40);
     for w in qs.windows(2) {
-        let step = w[0]
-            .iter()
-            .zip(&w[1])
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
+        let step = max_abs_diff(&w[0], &w[1]);
         assert!(step < 0.2, "step {step}");
     }
     // seeded on another branch (elbow down) the first frame still solves, but
@@ -427,11 +427,7 @@ fn dls_ik_converges_next_to_its_seed_and_reports_what_it_could_not_reach() {
             dt <= params.tol_m * 1.0001 && dr <= params.tol_rad * 1.0001,
             "pose {k}: residual {dt:e} m / {dr:e} rad"
         );
-        let d = s
-            .iter()
-            .zip(&q)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
+        let d = max_abs_diff(&s, &q);
         assert!(
             d < 1e-3,
             "pose {k}: converged {d} rad away from the configuration next to the seed"
@@ -700,11 +696,7 @@ fn ur5e_a_joint_at_its_limit_is_solved_to_itself() {
                 q[i] = limit;
                 let target = chain.fk(&q).unwrap();
                 let got = ik.solve(&target, &q).unwrap();
-                let d = got
-                    .iter()
-                    .zip(&q)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0, f64::max);
+                let d = max_abs_diff(&got, &q);
                 assert!(
                     d < 1e-6,
                     "joint {i} at {limit}, pose {n}: {got:?} for {q:?}"
@@ -763,7 +755,7 @@ fn ur5e_at_a_wrist_singularity_keeps_the_seeds_wrist_roll() {
             let all = ik.solve_all(&target, &seed);
             for (i, a) in all.iter().enumerate() {
                 for b in &all[..i] {
-                    let d = (0..6).map(|j| (a[j] - b[j]).abs()).fold(0.0, f64::max);
+                    let d = max_abs_diff(a, b);
                     assert!(d > 1e-6, "pose {n}: {a:?} twice in {all:?}");
                 }
             }
@@ -824,11 +816,7 @@ fn ur5e_with_the_elbow_straight_is_solved() {
         let s = ik
             .solve(&target, &q)
             .unwrap_or_else(|e| panic!("pose {n}: {e}"));
-        let d = s
-            .iter()
-            .zip(&q)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
+        let d = max_abs_diff(&s, &q);
         assert!(d < 1e-6, "pose {n}: {s:?} for {q:?}");
     }
 }

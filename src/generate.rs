@@ -673,6 +673,10 @@ pub fn run_claimed(
         intrinsics: pipe.intrinsics,
         shard: pipe.opts.shard,
         sample_digest,
+        processing: Some(crate::dataset::report::ReportProcessing::of(
+            &pipe.processing,
+        )),
+        recorded_from: Vec::new(),
     };
     let preview =
         crate::dataset::preview::preview_png(&previews, &preview_layouts, n, &pipe.intrinsics)

@@ -72,6 +72,8 @@ enum Command {
 enum DatasetCmd {
     /// Join the parts of `generate --shard K/N` (every K once, any order) into the dataset the unsharded run writes.
     Merge(generate::MergeArgs),
+    /// Recorded demonstrations as they are (every recording of every bundle an episode, its frames through the live path): the baselines a generated dataset is compared with.
+    FromBundles(generate::FromBundlesArgs),
 }
 
 #[derive(Subcommand)]
@@ -113,6 +115,7 @@ fn main() -> ExitCode {
         Command::Export(cmd) => import::export_cmd(cmd),
         Command::Generate(args) => generate::generate(&args),
         Command::Dataset(DatasetCmd::Merge(args)) => generate::merge(&args),
+        Command::Dataset(DatasetCmd::FromBundles(args)) => generate::from_bundles(&args),
         Command::Deploy(args) => deploy::deploy(&args),
         Command::Serve(args) => serve::serve(&args),
         Command::Driver(cmd) => driver::driver(&cmd),

@@ -838,3 +838,103 @@ fn policy_json_limits_are_refused_at_their_boundaries() {
         "no clipping, no range to check"
     );
 }
+
+/// A stand-in encoder that keeps every cloud it was given.
+struct Recorder {
+    seen: std::sync::Arc<std::sync::Mutex<Vec<Vec<f32>>>>,
+}
+
+impl Backend for Recorder {
+    fn describe(&self) -> String {
+        "recorder".into()
+    }
+    fn threads(&self) -> usize {
+        1
+    }
+    fn encode(&mut self, p: &[f32], _s: &[f32], out: &mut [f32]) -> Result<(), PolicyError> {
+        self.seen.lock().unwrap().push(p.to_vec());
+        out.iter_mut().for_each(|o| *o = 0.0);
+        Ok(())
+    }
+    fn denoise(
+        &mut self,
+        x: &[f32],
+        _t: i64,
+        _c: &[f32],
+        out: &mut [f32],
+    ) -> Result<(), PolicyError> {
+        out.copy_from_slice(x);
+        Ok(())
+    }
+}
+
+#[test]
+fn an_encoder_on_fewer_points_takes_a_uniform_subset_of_each_live_cloud() {
+    // iDP3's encoder (point_downsample) and its training loader take a
+    // uniform random num_points of the frame's points: a model trained on
+    // 64 of the live path's 4096 must get 64 distinct points of each frame,
+    // a fresh subset per frame, the same subsets after a reset
+    let dir = fixture("tiny_ur5e");
+    let mut spec = PolicySpec::load(&dir).unwrap();
+    assert_eq!(spec.preprocess.num_points, 4096);
+    spec.num_points = 64;
+    spec.validate(&dir.join("policy.json")).unwrap();
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let mut p = Policy::with_backend(
+        spec.clone(),
+        &dir,
+        Box::new(Recorder { seen: seen.clone() }),
+    );
+    // point i carries its index in x (the point normalizer is the identity)
+    assert_eq!(spec.normalizer.point_cloud.scale, vec![1.0; 3]);
+    let pts: Vec<Vec3> = (0..4096).map(|i| Vec3::new(i as f32, 0.5, 1.0)).collect();
+    let state = vec![0.3; spec.state_dim];
+    let frames = 50;
+    for _ in 0..frames {
+        p.push_points(&pts, &state).unwrap();
+    }
+    let first: Vec<Vec<f32>> = seen.lock().unwrap().drain(..).collect();
+    assert_eq!(first.len(), frames);
+    let mut low = 0;
+    for cloud in &first {
+        assert_eq!(cloud.len(), 64 * 3);
+        let mut idx: Vec<u32> = cloud.chunks(3).map(|c| c[0] as u32).collect();
+        for c in cloud.chunks(3) {
+            assert_eq!((c[1], c[2]), (0.5, 1.0), "a point of the frame, whole");
+            assert_eq!(c[0].fract(), 0.0);
+            assert!(c[0] < 4096.0);
+        }
+        low += idx.iter().filter(|&&i| i < 2048).count();
+        idx.sort_unstable();
+        idx.dedup();
+        assert_eq!(idx.len(), 64, "drawn without replacement");
+    }
+    assert_ne!(first[0], first[1], "a fresh subset per frame");
+    // 3,200 draws, half of them below 2048 if uniform (sd 28)
+    assert!(
+        (1500..=1700).contains(&low),
+        "{low} of 3200 in the lower half"
+    );
+    p.reset();
+    for _ in 0..frames {
+        p.push_points(&pts, &state).unwrap();
+    }
+    assert_eq!(
+        *seen.lock().unwrap(),
+        first,
+        "an episode draws the same subsets"
+    );
+    // the encoder's own count passes through whole; any other is refused
+    seen.lock().unwrap().clear();
+    p.push_points(&pts[..64], &state).unwrap();
+    assert_eq!(seen.lock().unwrap()[0][..3], [0.0, 0.5, 1.0]);
+    let e = p.push_points(&pts[..100], &state).unwrap_err();
+    assert!(
+        e.to_string().contains("points: 100 values, expected 4096"),
+        "{e}"
+    );
+    // a live path delivering fewer than the encoder takes is refused at load
+    spec.preprocess.num_points = 32;
+    let e = spec.validate(&dir.join("policy.json")).unwrap_err();
+    assert!(e.to_string().contains("preprocess.num_points"), "{e}");
+}

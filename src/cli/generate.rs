@@ -128,6 +128,78 @@ pub fn merge(args: &MergeArgs) -> anyhow::Result<()> {
     print_json(&report)
 }
 
+/// `r2rgen dataset from-bundles` arguments.
+#[derive(Args)]
+pub struct FromBundlesArgs {
+    /// Output dataset directory (.zarr); refused if it exists, unless --force
+    /// and it is a dataset r2rgen wrote.
+    pub out: PathBuf,
+    /// Source bundles (`sim record`, `record`, `import rosbag`): every
+    /// recording of each is one episode, in the order given.
+    #[arg(required = true)]
+    pub bundles: Vec<PathBuf>,
+    /// State/action rotation: rotvec_home (default), rot6d, quat.
+    #[arg(long, default_value = "rotvec_home")]
+    pub rotation: String,
+    /// Seed of the per-frame point sampling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Blosc codec of the dataset's arrays, NAME:LEVEL.
+    #[arg(long, default_value_t = r2rgen::dataset::zarr::DEFAULT_CODEC.to_string())]
+    pub codec: String,
+    /// Replace an existing output.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// `r2rgen dataset from-bundles`: recordings through the live path into a dataset.
+pub fn from_bundles(args: &FromBundlesArgs) -> anyhow::Result<()> {
+    use r2rgen::dataset::from_bundles::{FromBundlesError, FromBundlesOptions, write_from_bundles};
+    let t0 = std::time::Instant::now();
+    let rotation = Rotation::parse(&args.rotation).ok_or_else(|| {
+        user(anyhow!(
+            "--rotation {}: expected rotvec_home, rot6d or quat",
+            args.rotation
+        ))
+    })?;
+    let opts = FromBundlesOptions {
+        rotation,
+        seed: args.seed,
+        codec: parse_codec(&args.codec)?,
+        replace: args.force,
+    };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("recordings [{bar:30}] {pos}/{len} ({eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut last = usize::MAX;
+    let report = write_from_bundles(&args.bundles, &args.out, &opts, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+        if !terminal && done != last {
+            last = done;
+            eprintln!("from-bundles: {done}/{total} recordings");
+        }
+    })
+    .map_err(|e| match e {
+        FromBundlesError::Interrupted => super::interrupted(),
+        e if e.is_user_error() => user(e),
+        e => e.into(),
+    })?;
+    bar.finish_and_clear();
+    eprintln!(
+        "wrote {}: {} episodes ({} frames) from {} bundles in {:.1} s",
+        args.out.display(),
+        report.written,
+        report.frames,
+        args.bundles.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    print_json(&report)
+}
+
 /// Loads a task by built-in name or TOML path.
 pub fn load_task(name: &str) -> anyhow::Result<TaskSpec> {
     let p = PathBuf::from(name);

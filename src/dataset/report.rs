@@ -130,6 +130,43 @@ pub struct Report {
     /// The part of a sharded run (`--shard K/N`), `null` for a whole run
     /// (and for a merged one, which equals it).
     pub shard: Option<Shard>,
-    /// [`crate::generate::Pipeline::sample_digest`] of the run's whole sample set.
+    /// [`crate::generate::Pipeline::sample_digest`] of the run's whole sample set
+    /// (empty for a dataset of recordings, [`crate::dataset::from_bundles`]).
     pub sample_digest: String,
+    /// The live preprocessing the clouds went through (the deployment
+    /// camera profile's crop range, voxel and points), which a policy
+    /// trained on them must be deployed with; absent in reports written
+    /// before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub processing: Option<ReportProcessing>,
+    /// The source bundles whose recordings are the episodes, in order
+    /// ([`crate::dataset::from_bundles`]); empty for a generated dataset.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub recorded_from: Vec<PathBuf>,
+}
+
+/// The preprocessing of a dataset's clouds (`report.json` `processing`):
+/// what `policy.json` `preprocess` of a model trained on it must say.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ReportProcessing {
+    /// Nearest optical-axis depth kept (metres).
+    pub near_m: f32,
+    /// Farthest optical-axis depth kept (metres).
+    pub far_m: f32,
+    /// Voxel edge of the downsampling (metres).
+    pub voxel_m: f32,
+    /// Points per frame.
+    pub points: usize,
+}
+
+impl ReportProcessing {
+    /// The fields of a camera profile's processing.
+    pub fn of(p: &crate::camera::ProcessingConfig) -> Self {
+        Self {
+            near_m: p.near_m,
+            far_m: p.far_m,
+            voxel_m: p.voxel_m,
+            points: p.points,
+        }
+    }
 }

@@ -214,6 +214,10 @@ fn refuse_activation_quantization(path: &Path) -> Result<(), PolicyError> {
     Ok(())
 }
 
+/// Seed of the encoder's uniform subsampling (mixed with the observation's
+/// index within the episode).
+const SUBSAMPLE_SEED: u64 = 0x1D93_5A3B_0F2C_44E1;
+
 /// A loaded iDP3 policy with its observation history.
 ///
 /// Push one observation per control tick ([`Self::push_points`] or
@@ -239,6 +243,12 @@ pub struct Policy {
     model_out: Vec<f32>,
     action_pred: Vec<f32>,
     cloud: PointCloud,
+    /// Index scratch of the encoder's uniform subsampling (capacity: the
+    /// live path's points).
+    subsample: Vec<u32>,
+    /// Observations pushed since the last [`Self::reset`]: the
+    /// subsampling's seed, so an episode draws the same subsets each run.
+    pushes: u64,
     timings: PredictTimings,
 }
 
@@ -349,7 +359,9 @@ impl Policy {
             sample: vec![0.0; a],
             model_out: vec![0.0; a],
             action_pred: vec![0.0; a],
-            cloud: PointCloud::with_capacity(spec.num_points, true),
+            cloud: PointCloud::with_capacity(spec.preprocess.num_points, true),
+            subsample: Vec::with_capacity(spec.preprocess.num_points),
+            pushes: 0,
             timings: PredictTimings::default(),
             dir: dir.to_path_buf(),
             scheduler,
@@ -394,6 +406,7 @@ impl Policy {
     /// Forgets the history (a new episode).
     pub fn reset(&mut self) {
         self.filled = 0;
+        self.pushes = 0;
     }
 
     /// Refuses a processor whose near/far crop, voxel or point count differs
@@ -472,12 +485,34 @@ impl Policy {
         points: &[glam::Vec3],
         state: &[f32],
     ) -> Result<(), PolicyError> {
-        backend::check_len("points", points.len(), self.spec.num_points)?;
+        let (n, live) = (self.spec.num_points, self.spec.preprocess.num_points);
+        if points.len() != n {
+            backend::check_len("points", points.len(), live)?;
+        }
         backend::check_len("state", state.len(), self.spec.state_dim)?;
         self.points.clear();
-        for p in points {
-            self.points.extend_from_slice(&[p.x, p.y, p.z]);
+        if points.len() == n {
+            for p in points {
+                self.points.extend_from_slice(&[p.x, p.y, p.z]);
+            }
+        } else {
+            // iDP3's encoder (point_downsample) and its training loader take
+            // a uniform random n of the frame's points: a partial
+            // Fisher-Yates shuffle, seeded by the observation's index
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+                SUBSAMPLE_SEED ^ self.pushes.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
+            self.subsample.clear();
+            self.subsample.extend(0..points.len() as u32);
+            for i in 0..n {
+                let j = rng.random_range(i..points.len());
+                self.subsample.swap(i, j);
+                let p = points[self.subsample[i] as usize];
+                self.points.extend_from_slice(&[p.x, p.y, p.z]);
+            }
         }
+        self.pushes += 1;
         self.point_norm.normalize("points", &mut self.points)?;
         self.state.clear();
         self.state.extend_from_slice(state);

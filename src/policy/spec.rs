@@ -76,7 +76,11 @@ pub struct PreprocessSpec {
     pub far_m: f32,
     /// Voxel edge (metres).
     pub voxel_m: f32,
-    /// Points per observation.
+    /// Points per observation the live path delivers (the camera profile's
+    /// `[processing] points`, what the training clouds hold). When it is
+    /// more than the encoder's `num_points`, the policy takes a uniform
+    /// random `num_points` of them, as iDP3's encoder does
+    /// (`point_downsample`) and as its training data loader did.
     pub num_points: usize,
 }
 
@@ -161,6 +165,11 @@ pub struct PolicySpec {
     /// one representation whose row width is `state_dim`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rotation: Option<crate::dataset::Rotation>,
+    /// How the weights were trained (`tools/train_idp3.py`: the dataset,
+    /// the preset and its hyperparameters, the steps, the best validation
+    /// loss, the official code's commit); free-form, shown by `policy info`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training: Option<serde_json::Value>,
 }
 
 fn bad(path: &Path, field: &str, why: impl Into<String>) -> PolicyError {
@@ -292,12 +301,12 @@ impl PolicySpec {
                 format!("{}: only xyz (3) is supported", self.point_dim),
             ));
         }
-        if self.preprocess.num_points != self.num_points {
+        if self.preprocess.num_points < self.num_points {
             return Err(bad(
                 path,
                 "preprocess.num_points",
                 format!(
-                    "{} but num_points is {}",
+                    "{} but the encoder takes num_points = {}: the live path must deliver at least as many",
                     self.preprocess.num_points, self.num_points
                 ),
             ));

@@ -517,11 +517,11 @@ fn write_mcap(rec: &Recording, setup: &Setup) -> Result<Vec<u8>, String> {
     Ok(cursor.into_inner())
 }
 
-/// The setup's values that the TOML types cannot check: the rate, the
-/// replay count and the camera profile (intrinsics, depth range,
-/// processing, exactly as a profile file is checked). `Err((field, why))`.
-/// `setup.toml` of the bundle in `dir`, parsed and checked.
-fn read_setup(dir: &Path) -> Result<Setup, SourceError> {
+/// `setup.toml` of the bundle in `dir`, parsed and checked: the values the
+/// TOML types cannot check too (the rate, the replay count and the camera
+/// profile: intrinsics, depth range, processing, exactly as a profile file
+/// is checked).
+pub fn read_setup(dir: &Path) -> Result<Setup, SourceError> {
     let path = dir.join("setup.toml");
     let field = |field: &str, what: String| SourceError::Field {
         path: path.clone(),

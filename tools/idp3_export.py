@@ -48,6 +48,12 @@ import torch.nn.functional as F
 FORMAT = "r2rgen-idp3"
 VERSION = 1
 
+# the TorchScript-based exporter: torch >= 2.5 needs `dynamo=False` to pick it,
+# torch 2.1 (the official iDP3 code's pin) has no such argument and uses it anyway
+import inspect  # noqa: E402
+
+LEGACY_EXPORTER = {"dynamo": False} if "dynamo" in inspect.signature(torch.onnx.export).parameters else {}
+
 
 # ---------------------------------------------------------------- network
 
@@ -496,14 +502,14 @@ def export(sd, c, out, args, label):
         st = torch.zeros(1, d_s)
         torch.onnx.export(
             enc_graph, (pc, st), str(out / "encoder.onnx"), opset_version=17,
-            input_names=["point_cloud", "agent_pos"], output_names=["features"], dynamo=False,
+            input_names=["point_cloud", "agent_pos"], output_names=["features"], **LEGACY_EXPORTER,
         )
         sample = torch.zeros(1, tp, d_a)
         step = torch.zeros(1, dtype=torch.int64)
         cond = torch.zeros(1, to * c["feature_dim"])
         torch.onnx.export(
             policy.model, (sample, step, cond), str(out / "unet.onnx"), opset_version=17,
-            input_names=["sample", "timestep", "global_cond"], output_names=["x0"], dynamo=False,
+            input_names=["sample", "timestep", "global_cond"], output_names=["x0"], **LEGACY_EXPORTER,
         )
     params = sum(p.numel() for p in policy.parameters())
     spec = {
@@ -523,7 +529,8 @@ def export(sd, c, out, args, label):
         "unet": "unet.onnx",
         "scheduler": sch,
         "normalizer": norm,
-        "preprocess": {"near_m": args.near, "far_m": args.far, "voxel_m": 0.005, "num_points": n},
+        "preprocess": {"near_m": args.near, "far_m": args.far, "voxel_m": 0.005,
+                       "num_points": args.preprocess_points or n},
     }
     if args.rotation:
         spec["rotation"] = args.rotation
@@ -628,7 +635,11 @@ def main():
                     "diffusers' (epsilon without diffusers)")
     ap.add_argument("--horizon", type=int, default=16, help="prediction horizon Tp when the checkpoint has no cfg")
     ap.add_argument("--n-action-steps", type=int, default=8, help="Ta when the checkpoint has no cfg")
-    ap.add_argument("--num-points", type=int, default=4096)
+    ap.add_argument("--num-points", type=int, default=4096, help="points the encoder takes (the checkpoint's cfg wins)")
+    ap.add_argument("--preprocess-points", type=int,
+                    help="points per frame the live path delivers (the camera profile's [processing] points, the "
+                    "dataset's N); more than the encoder's: r2rgen takes a uniform random subset, as iDP3's encoder "
+                    "does (default: the encoder's)")
     ap.add_argument("--n-groups", type=int, default=8)
     ap.add_argument("--train-steps", type=int, default=50)
     ap.add_argument("--inference-steps", type=int, default=10)

@@ -358,6 +358,7 @@ fn info(a: &InfoArgs) -> anyhow::Result<()> {
         "preprocess": s.preprocess,
         "unet": s.unet,
         "reduced": s.reduced,
+        "training": s.training,
     }))
 }
 

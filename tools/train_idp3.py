@@ -267,7 +267,7 @@ def main():
     class Run(BaseWorkspace):
         """The official workspace's checkpoint format (cfg, state_dicts of
         model, ema_model and optimizer; global_step and epoch pickled)."""
-        include_keys = ("global_step", "epoch", "best_val", "best_step", "history")
+        include_keys = ("global_step", "epoch", "best_val", "best_step", "history", "train_seconds")
 
     seed = args.seed
     torch.manual_seed(seed)
@@ -278,7 +278,7 @@ def main():
     run.ema_model = copy.deepcopy(run.model)
     run.optimizer = hydra.utils.instantiate(cfg.optimizer, params=run.model.parameters())
     run.global_step, run.epoch = 0, 0
-    run.best_val, run.best_step, run.history = math.inf, None, []
+    run.best_val, run.best_step, run.history, run.train_seconds = math.inf, None, [], 0.0
     latest = work / "checkpoints" / "latest.ckpt"
     if latest.is_file():
         print(f"train_idp3: resuming from {latest}", file=sys.stderr)
@@ -332,6 +332,7 @@ def main():
 
     log = open(work / "train_log.jsonl", "a")
     t0 = time.time()
+    base_s = run.train_seconds  # the seconds of the runs this one resumes
     done = run.global_step >= steps_total
     losses = []
     every = p["val_every_steps"]
@@ -350,8 +351,9 @@ def main():
             last = run.global_step >= steps_total
             if run.global_step % every == 0 or last:
                 val = validate()
+                run.train_seconds = base_s + time.time() - t0
                 row = {"step": run.global_step, "epoch": run.epoch, "train_loss": float(np.mean(losses)),
-                       "val_loss": val, "lr": lr_scheduler.get_last_lr()[0], "seconds": time.time() - t0}
+                       "val_loss": val, "lr": lr_scheduler.get_last_lr()[0], "seconds": run.train_seconds}
                 losses = []
                 run.history.append(row)
                 log.write(json.dumps(row) + "\n")
@@ -378,7 +380,10 @@ def main():
         "best_step": run.best_step,
         "best_val_loss": run.best_val,
         "val_episodes": val_eps,
+        # summed over resumed runs (None: a checkpoint from before they were kept)
+        "train_seconds": run.train_seconds or None,
         "train_seconds_this_run": train_s,
+        "threads": torch.get_num_threads(),
         "seed": seed,
         "idp3_commit": commit,
         "torch": torch.__version__,

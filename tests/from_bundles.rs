@@ -151,6 +151,14 @@ fn bundles_that_do_not_fit_together_are_refused_and_nothing_is_left() {
         msg.starts_with(&format!("{}: task", s.join("setup.toml").display())),
         "{msg}"
     );
+    // one bundle twice (here through another spelling of its path) is refused
+    let again = t.path().join(".").join("a");
+    let e = write_from_bundles(&[a.clone(), again.clone()], &out, &opts(0), |_, _| {}).unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with(&format!("{}: bundles: given twice", again.display())),
+        "{e}"
+    );
     // a missing bundle is named
     let e = write_from_bundles(
         &[a.clone(), t.path().join("nope")],

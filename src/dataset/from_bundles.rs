@@ -119,8 +119,21 @@ pub fn write_from_bundles(
     let claim = OutputClaim::new(out, opts.replace)?;
     // each bundle's setup first: a mismatch is found before any frame is processed
     let mut setups = Vec::with_capacity(bundles.len());
+    let mut seen: Vec<(PathBuf, &PathBuf)> = Vec::with_capacity(bundles.len());
     for b in bundles {
         let s = crate::source::bundle::read_setup(b)?;
+        // one bundle twice would silently double its weight in training
+        if let Ok(c) = std::fs::canonicalize(b) {
+            if let Some((_, first)) = seen.iter().find(|(x, _)| *x == c) {
+                return Err(FromBundlesError::Field {
+                    path: b.clone(),
+                    field: "bundles".into(),
+                    frame: None,
+                    what: format!("given twice (also as {})", first.display()),
+                });
+            }
+            seen.push((c, b));
+        }
         let field = |field: &str, what: String| FromBundlesError::Field {
             path: b.join("setup.toml"),
             field: field.into(),

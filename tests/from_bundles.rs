@@ -20,10 +20,21 @@ use r2rgen::source::Bundle;
 /// `task` recorded by the expert at the layout of `seed` with `replays`
 /// recordings, written to `dir/name`.
 fn recorded(dir: &Path, name: &str, task: &str, seed: u64, replays: usize) -> PathBuf {
+    recorded_with(dir, name, task, "exterior", seed, replays)
+}
+
+fn recorded_with(
+    dir: &Path,
+    name: &str,
+    task: &str,
+    camera: &str,
+    seed: u64,
+    replays: usize,
+) -> PathBuf {
     let task = TaskSpec::builtin(task).unwrap();
     let rig = builtin_rig(&task.robot).unwrap();
     let opts = RecordOptions {
-        camera: "exterior".into(),
+        camera: camera.into(),
         replays,
         seed,
         layout: None,
@@ -150,6 +161,21 @@ fn bundles_that_do_not_fit_together_are_refused_and_nothing_is_left() {
     assert!(
         msg.starts_with(&format!("{}: task", s.join("setup.toml").display())),
         "{msg}"
+    );
+    // another camera (the wrist's, another image size) and another rig
+    let w = recorded_with(t.path(), "w", "place_bottle", "wrist", 1, 1);
+    let e = write_from_bundles(&[a.clone(), w.clone()], &out, &opts(0), |_, _| {}).unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with(&format!("{}: camera", w.join("setup.toml").display())),
+        "{e}"
+    );
+    let g = recorded_with(t.path(), "g", "grasp_box", "head", 1, 1);
+    let e = write_from_bundles(&[a.clone(), g.clone()], &out, &opts(0), |_, _| {}).unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with(&format!("{}: robot", g.join("setup.toml").display())),
+        "{e}"
     );
     // one bundle twice (here through another spelling of its path) is refused
     let again = t.path().join(".").join("a");

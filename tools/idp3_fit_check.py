@@ -26,6 +26,9 @@ def main():
     ap.add_argument("--dataset", type=pathlib.Path, help="another dataset of the same shapes (default: its own)")
     ap.add_argument("--samples", type=int, default=24)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--draws", type=int, default=1,
+                    help="predictions per sample; the error is the nearest draw's (a multimodal target, e.g. an "
+                    "unobservable grasp yaw, makes one draw's error large even for a model that fits)")
     args = ap.parse_args()
     for d in (args.idp3 / "Improved-3D-Diffusion-Policy", args.idp3):
         if (d / "diffusion_policy_3d").is_dir():
@@ -61,13 +64,17 @@ def main():
     with torch.no_grad():
         for i in np.linspace(0, len(ds) - 1, args.samples).astype(int):
             b = ds[int(i)]
-            obs = {k: v[None, :to] for k, v in b["obs"].items()}
-            pred = policy.predict_action(obs)["action"][0]
-            errs.append((pred - b["action"][to - 1 : to - 1 + ta]).abs().numpy())
+            k = max(args.draws, 1)
+            obs = {n: v[None, :to].expand(k, *v[:to].shape) for n, v in b["obs"].items()}
+            pred = policy.predict_action(obs)["action"]  # [k, Ta, D]
+            err = (pred - b["action"][None, to - 1 : to - 1 + ta]).abs()
+            nearest = int(torch.linalg.norm(err[..., :3], dim=-1).mean(dim=-1).argmin())
+            errs.append(err[nearest].numpy())
     e = np.stack(errs)
     cols = " ".join(f"{v:.4f}" for v in e.mean(axis=(0, 1)))
     pos = 1000 * np.linalg.norm(e[..., :3], axis=-1).mean()
-    print(f"{dcfg.zarr_path}: {args.samples} samples, mean |error| per action column [{cols}], "
+    print(f"{dcfg.zarr_path}: {args.samples} samples (the nearest of {max(args.draws, 1)} draws each), "
+          f"mean |error| per action column [{cols}], "
           f"TCP position {pos:.1f} mm (first arm)")
 
 

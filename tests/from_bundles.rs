@@ -164,19 +164,13 @@ fn bundles_that_do_not_fit_together_are_refused_and_nothing_is_left() {
     );
     // another camera (the wrist's, another image size) and another rig
     let w = recorded_with(t.path(), "w", "place_bottle", "wrist", 1, 1);
-    let e = write_from_bundles(&[a.clone(), w.clone()], &out, &opts(0), |_, _| {}).unwrap_err();
-    assert!(
-        e.to_string()
-            .starts_with(&format!("{}: camera", w.join("setup.toml").display())),
-        "{e}"
-    );
     let g = recorded_with(t.path(), "g", "grasp_box", "head", 1, 1);
-    let e = write_from_bundles(&[a.clone(), g.clone()], &out, &opts(0), |_, _| {}).unwrap_err();
-    assert!(
-        e.to_string()
-            .starts_with(&format!("{}: robot", g.join("setup.toml").display())),
-        "{e}"
-    );
+    for (other, field) in [(&w, "camera"), (&g, "robot")] {
+        let e =
+            write_from_bundles(&[a.clone(), other.clone()], &out, &opts(0), |_, _| {}).unwrap_err();
+        let want = format!("{}: {field}", other.join("setup.toml").display());
+        assert!(e.to_string().starts_with(&want), "{e}");
+    }
     // one bundle twice (here through another spelling of its path) is refused
     let again = t.path().join(".").join("a");
     let e = write_from_bundles(&[a.clone(), again.clone()], &out, &opts(0), |_, _| {}).unwrap_err();

@@ -25,24 +25,13 @@ use crate::source::{Bundle, SourceError, bundle_rig};
 /// Why [`write_from_bundles`] wrote nothing.
 #[derive(Debug, thiserror::Error)]
 pub enum FromBundlesError {
-    /// A bundle could not be read (the file, field and frame named).
+    /// A bundle could not be read, the bundles do not fit together or a
+    /// frame does not fit its bundle (the file, field and frame named).
     #[error(transparent)]
     Source(#[from] SourceError),
     /// The output could not be claimed or written.
     #[error(transparent)]
     Zarr(#[from] ZarrError),
-    /// The bundles do not fit together or a frame does not fit its bundle.
-    #[error("{path}: {field}{}: {what}", frame.map(|f| format!(" (frame {f})")).unwrap_or_default())]
-    Field {
-        /// The bundle file.
-        path: PathBuf,
-        /// The field.
-        field: String,
-        /// The frame, when the problem is in one.
-        frame: Option<usize>,
-        /// What is wrong.
-        what: String,
-    },
     /// Ctrl-C or SIGTERM: the partial output was removed.
     #[error("interrupted; the partial output was removed")]
     Interrupted,
@@ -52,11 +41,26 @@ impl FromBundlesError {
     /// Whether the user can fix it (a bad path, file, field or output).
     pub fn is_user_error(&self) -> bool {
         match self {
-            Self::Source(_) | Self::Field { .. } => true,
+            Self::Source(_) => true,
             Self::Zarr(e) => e.is_user_error(),
             Self::Interrupted => false,
         }
     }
+}
+
+/// A [`SourceError::Field`] naming `path`, `field` and `frame`.
+fn field_error(
+    path: impl Into<PathBuf>,
+    field: impl Into<String>,
+    frame: Option<usize>,
+    what: impl Into<String>,
+) -> FromBundlesError {
+    FromBundlesError::Source(SourceError::Field {
+        path: path.into(),
+        field: field.into(),
+        frame,
+        what: what.into(),
+    })
 }
 
 /// Settings of [`write_from_bundles`].
@@ -86,12 +90,7 @@ pub fn write_from_bundles(
 ) -> Result<Report, FromBundlesError> {
     let t0 = Instant::now();
     let Some(first) = bundles.first() else {
-        return Err(FromBundlesError::Field {
-            path: out.into(),
-            field: "bundles".into(),
-            frame: None,
-            what: "no bundle given".into(),
-        });
+        return Err(field_error(out, "bundles", None, "no bundle given"));
     };
     let setup0 = crate::source::bundle::read_setup(first)?;
     let rig = bundle_rig(first, &setup0)?;
@@ -106,12 +105,12 @@ pub fn write_from_bundles(
     let processing = profile.processing();
     let mut processor =
         CameraAwareProcessor::new(profile.intrinsics, processing.clone()).map_err(|e| {
-            FromBundlesError::Field {
-                path: first.join("setup.toml"),
-                field: "camera.profile".into(),
-                frame: None,
-                what: e.to_string(),
-            }
+            field_error(
+                first.join("setup.toml"),
+                "camera.profile",
+                None,
+                e.to_string(),
+            )
         })?;
     let layout = StateLayout::for_rig(&rig, opts.rotation);
     let dims = layout.dims();
@@ -125,21 +124,17 @@ pub fn write_from_bundles(
         // one bundle twice would silently double its weight in training
         if let Ok(c) = std::fs::canonicalize(b) {
             if let Some((_, first)) = seen.iter().find(|(x, _)| *x == c) {
-                return Err(FromBundlesError::Field {
-                    path: b.clone(),
-                    field: "bundles".into(),
-                    frame: None,
-                    what: format!("given twice (also as {})", first.display()),
-                });
+                return Err(field_error(
+                    b.clone(),
+                    "bundles",
+                    None,
+                    format!("given twice (also as {})", first.display()),
+                ));
             }
             seen.push((c, b));
         }
-        let field = |field: &str, what: String| FromBundlesError::Field {
-            path: b.join("setup.toml"),
-            field: field.into(),
-            frame: None,
-            what,
-        };
+        let field =
+            |field: &str, what: String| field_error(b.join("setup.toml"), field, None, what);
         if bundle_rig(b, &s)?.name != rig.name {
             return Err(field(
                 "robot",
@@ -201,12 +196,7 @@ pub fn write_from_bundles(
                 if crate::interrupt::requested() {
                     return Err(FromBundlesError::Interrupted);
                 }
-                let bad = |what: String| FromBundlesError::Field {
-                    path: rec_file.clone(),
-                    field: "frame".into(),
-                    frame: Some(t),
-                    what,
-                };
+                let bad = |what: String| field_error(rec_file.clone(), "frame", Some(t), what);
                 if frame.depth_mm.len() != (w * h) as usize {
                     return Err(bad(format!(
                         "{} depth pixels, the camera has {w}x{h}",
@@ -244,12 +234,12 @@ pub fn write_from_bundles(
                 progress(done_recordings, total_recordings);
             }
             if let Some(t) = state.iter().chain(&action).position(|v| !v.is_finite()) {
-                return Err(FromBundlesError::Field {
-                    path: rec_file,
-                    field: "state/action".into(),
-                    frame: Some(t / (2 * dims).max(1)),
-                    what: "a value that is not finite".into(),
-                });
+                return Err(field_error(
+                    rec_file,
+                    "state/action",
+                    Some(t / (2 * dims).max(1)),
+                    "a value that is not finite",
+                ));
             }
             writer.push_episode(rec.frames.len(), &points, &state, &action)?;
             frames_total += rec.frames.len() as u64;
@@ -299,12 +289,8 @@ pub fn write_from_bundles(
         processing: Some(ReportProcessing::of(&processing)),
         recorded_from: bundles.to_vec(),
     };
-    let json = serde_json::to_vec_pretty(&report).map_err(|e| FromBundlesError::Field {
-        path: out.join("report.json"),
-        field: "report".into(),
-        frame: None,
-        what: e.to_string(),
-    })?;
+    let json = serde_json::to_vec_pretty(&report)
+        .map_err(|e| field_error(out.join("report.json"), "report", None, e.to_string()))?;
     writer.finish(&[("report.json", json)])?;
     Ok(report)
 }

@@ -64,6 +64,21 @@ pub fn read_regular(path: &Path, max: u64) -> std::io::Result<Vec<u8>> {
     Ok(out)
 }
 
+/// Largest text file (a config, task, site, rig, URDF, profile, JSON
+/// metadata) a reader loads: 64 MiB, far above any real one.
+pub const MAX_TEXT_BYTES: u64 = 64 << 20;
+
+/// Largest ONNX graph a policy loads: 2 GiB, protobuf's own message limit.
+pub const MAX_MODEL_BYTES: u64 = 2 << 30;
+
+/// A text file read as every r2rgen reader reads one: a regular file
+/// (symlinks followed) of at most [`MAX_TEXT_BYTES`], UTF-8. A FIFO, a
+/// device such as `/dev/zero` or a directory is refused before it is
+/// opened, so nothing blocks or grows without bound.
+pub fn read_text(path: &Path) -> std::io::Result<String> {
+    read_regular_to_string(path, MAX_TEXT_BYTES)
+}
+
 /// [`read_regular`] as UTF-8 text.
 pub fn read_regular_to_string(path: &Path, max: u64) -> std::io::Result<String> {
     String::from_utf8(read_regular(path, max)?)

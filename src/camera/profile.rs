@@ -92,7 +92,7 @@ impl CameraProfile {
 
     /// Loads and validates a profile file.
     pub fn load(path: &Path) -> Result<Self, CameraError> {
-        let text = std::fs::read_to_string(path).map_err(|source| CameraError::Io {
+        let text = crate::fsutil::read_text(path).map_err(|source| CameraError::Io {
             path: path.into(),
             error: source,
         })?;

@@ -205,7 +205,7 @@ pub fn load_task(name: &str) -> anyhow::Result<TaskSpec> {
     let p = PathBuf::from(name);
     // a directory of that name (a bundle called after its task) is not a task file
     if p.extension().is_some_and(|e| e == "toml") || p.is_file() {
-        let text = std::fs::read_to_string(&p)
+        let text = r2rgen::fsutil::read_text(&p)
             .with_context(|| format!("{}: cannot read the task file", p.display()))
             .map_err(user)?;
         TaskSpec::from_toml_str(&text, &p).map_err(user)
@@ -430,6 +430,10 @@ pub fn generate_with(
         )));
     }
     check_layouts(args.layouts)?;
+    // a task file is read before any work (the default source is recorded first)
+    if let Some(t) = args.task.as_deref() {
+        load_task(t)?;
+    }
     let shard = args
         .shard
         .as_deref()

@@ -119,7 +119,7 @@ fn is_our_dataset(dir: &Path) -> bool {
     if !dir.join(".zgroup").is_file() {
         return false;
     }
-    let Ok(text) = std::fs::read_to_string(dir.join("report.json")) else {
+    let Ok(text) = crate::fsutil::read_text(&dir.join("report.json")) else {
         return false;
     };
     let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else {
@@ -747,16 +747,103 @@ pub struct DatasetSummary {
     pub action_range: Vec<[f32; 2]>,
 }
 
+/// The arrays of an iDP3 dataset (DemoGen names the state `agent_pos`).
+const DATASET_ARRAYS: [&str; 5] = [
+    "data/state",
+    "data/agent_pos",
+    "data/action",
+    "data/point_cloud",
+    "meta/episode_ends",
+];
+
+/// Refuses zarr metadata (`.zgroup`, `.zattrs`, `.zarray` of the root, the
+/// `data` and `meta` groups and `arrays`) that is not a regular file of at
+/// most [`crate::fsutil::MAX_TEXT_BYTES`], before the zarr reader opens it:
+/// a FIFO would block it, a device such as `/dev/zero` never ends.
+fn guard_metadata(dir: &Path, arrays: &[&str]) -> Result<(), ZarrError> {
+    let groups = ["", "data", "meta"];
+    let files = groups
+        .iter()
+        .flat_map(|g| [".zgroup", ".zattrs"].map(|f| Path::new(g).join(f)))
+        .chain(arrays.iter().flat_map(|a| {
+            let a = a.trim_start_matches('/');
+            [".zarray", ".zattrs"].map(|f| Path::new(a).join(f))
+        }));
+    for rel in files {
+        let p = dir.join(&rel);
+        if std::fs::symlink_metadata(&p).is_err() {
+            continue; // absent: the zarr reader says what is missing
+        }
+        crate::fsutil::open_regular(&p, crate::fsutil::MAX_TEXT_BYTES).map_err(|e| {
+            ZarrError::Zarr {
+                path: p.display().to_string(),
+                what: e.to_string(),
+            }
+        })?;
+    }
+    Ok(())
+}
+
+/// Refuses an array of `frames` frames in chunks of `chunk` frames where a
+/// chunk file is missing (zarr would read it as zeros), naming the first:
+/// the check stops there, so a shape that claims 10^15 frames over one
+/// chunk on disk is refused at once instead of read as fill values.
+fn chunks_present(
+    dir: &Path,
+    name: &str,
+    inner: &str,
+    frames: u64,
+    chunk: u64,
+) -> Result<(), ZarrError> {
+    let name = name.trim_start_matches('/');
+    for c in 0..frames.div_ceil(chunk.max(1)) {
+        let file = dir.join(name).join(format!("{c}{inner}"));
+        if !std::fs::metadata(&file).is_ok_and(|m| m.is_file()) {
+            return Err(ZarrError::Zarr {
+                path: format!("{}/{name}", dir.display()),
+                what: format!(
+                    "chunk {c}{inner} (frames {}..) is missing: {frames} frames declared",
+                    c * chunk
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Frames per chunk of `array` as it declares them (r2rgen: 100, like DP3 and DemoGen).
+fn chunk_frames<S: ?Sized>(array: &Array<S>) -> u64 {
+    array
+        .chunk_shape(&vec![0; array.dimensionality()])
+        .ok()
+        .and_then(|c| c.first().map(|n| n.get()))
+        .unwrap_or(CHUNK_FRAMES as u64)
+}
+
 /// Reads the shapes, the episode ends and the state/action columns of the
 /// iDP3 zarr at `dataset` (the point clouds are not read).
 pub fn summarize(dataset: &Path) -> Result<DatasetSummary, ZarrError> {
+    guard_metadata(dataset, &DATASET_ARRAYS)?;
     let disk = Arc::new(FilesystemStore::new(dataset).map_err(|e| zerr("store", e))?);
     let cols = |name: &str| -> Result<(Vec<u64>, Vec<[f32; 2]>), ZarrError> {
         let array = Array::open(disk.clone(), name).map_err(|e| zerr(name, e))?;
         let shape = array.shape().to_vec();
-        let d = shape.get(1).copied().unwrap_or(0) as usize;
+        if shape.len() != 2 {
+            return Err(zerr(name, format!("shape {shape:?}, expected (T, D)")));
+        }
+        let frames = shape[0];
+        if chunk_frames(&array) != CHUNK_FRAMES as u64 {
+            return Err(zerr(
+                name,
+                format!(
+                    "chunks of {} frames, expected {CHUNK_FRAMES} (the iDP3 replay buffer's)",
+                    chunk_frames(&array)
+                ),
+            ));
+        }
+        chunks_present(dataset, name, ".0", frames, CHUNK_FRAMES as u64)?;
+        let d = shape[1] as usize;
         let mut range = vec![[f32::INFINITY, f32::NEG_INFINITY]; d];
-        let frames = shape.first().copied().unwrap_or(0);
         for c in 0..frames.div_ceil(CHUNK_FRAMES as u64) {
             let data: Vec<f32> = array.retrieve_chunk(&[c, 0]).map_err(|e| zerr(name, e))?;
             // the last chunk is padded past the frame count
@@ -787,6 +874,16 @@ pub fn summarize(dataset: &Path) -> Result<DatasetSummary, ZarrError> {
         .map_err(|e| zerr("/meta/episode_ends", e))?
         .shape()
         .to_vec();
+    if ends.first().copied().unwrap_or(0) > state_shape[0] {
+        return Err(zerr(
+            "/meta/episode_ends",
+            format!(
+                "{} episodes over {} frames",
+                ends.first().copied().unwrap_or(0),
+                state_shape[0]
+            ),
+        ));
+    }
     if state_shape != action_shape || points.first() != state_shape.first() {
         return Err(ZarrError::Zarr {
             path: "/data".into(),
@@ -859,6 +956,7 @@ impl DatasetReader {
             path: format!("{}/{}", dir.display(), name.trim_start_matches('/')),
             what,
         };
+        guard_metadata(dir, &DATASET_ARRAYS)?;
         let disk = Arc::new(FilesystemStore::new(dir).map_err(|e| err("", e.to_string()))?);
         let open =
             |name: &str| Array::open(disk.clone(), name).map_err(|e| err(name, e.to_string()));
@@ -892,7 +990,25 @@ impl DatasetReader {
                 format!("shapes disagree: point_cloud {ps:?}, state {ss:?}, action {as_:?}"),
             ));
         }
+        // zarr reads a missing chunk as the fill value (zeros): a part
+        // copied incompletely must fail here, not merge as empty clouds;
+        // checked before anything is read, so a shape that lies is refused
+        // at its first missing chunk
+        for (name, inner, array) in [
+            ("data/point_cloud", ".0.0", &points),
+            (state_name, ".0", &state),
+            ("data/action", ".0", &action),
+        ] {
+            chunks_present(dir, name, inner, ps[0], chunk_frames(array))?;
+        }
         let e = ends.shape().first().copied().unwrap_or(0);
+        if e > ps[0] {
+            return Err(err(
+                "/meta/episode_ends",
+                format!("{e} episodes over {} frames", ps[0]),
+            ));
+        }
+        chunks_present(dir, "meta/episode_ends", "", e, chunk_frames(&ends))?;
         let episode_ends: Vec<i64> = if e == 0 {
             Vec::new()
         } else {
@@ -919,29 +1035,6 @@ impl DatasetReader {
                     ps[0]
                 ),
             ));
-        }
-        // zarr reads a missing chunk as the fill value (zeros): a part
-        // copied incompletely must fail here, not merge as empty clouds
-        for (name, inner, array) in [
-            ("data/point_cloud", ".0.0", &points),
-            (state_name, ".0", &state),
-            ("data/action", ".0", &action),
-        ] {
-            // frames per chunk as the array declares them (r2rgen: 100, like DP3 and DemoGen)
-            let chunk = array
-                .chunk_shape(&vec![0; array.dimensionality()])
-                .ok()
-                .and_then(|c| c.first().map(|n| n.get()))
-                .unwrap_or(CHUNK_FRAMES as u64);
-            for c in 0..ps[0].div_ceil(chunk) {
-                let file = dir.join(name).join(format!("{c}{inner}"));
-                if !std::fs::metadata(&file).is_ok_and(|m| m.is_file()) {
-                    return Err(err(
-                        name,
-                        format!("chunk {c}{inner} (frames {}..) is missing", c * chunk),
-                    ));
-                }
-            }
         }
         Ok(Self {
             dir: dir.to_path_buf(),

@@ -168,10 +168,13 @@ fn image(data: &[u8], topic: &str, i: usize) -> Result<(RawImage, u64), String> 
 impl Recording {
     /// Reads the deployment log at `path`.
     pub fn read(path: &Path) -> Result<Self, ReplayError> {
-        let bytes = std::fs::read(path).map_err(|e| ReplayError {
-            path: path.into(),
-            what: e.to_string(),
-        })?;
+        let bytes =
+            crate::fsutil::read_regular(path, crate::fsutil::MAX_FILE_BYTES).map_err(|e| {
+                ReplayError {
+                    path: path.into(),
+                    what: e.to_string(),
+                }
+            })?;
         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| Self::parse(&bytes)))
             .unwrap_or_else(|_| Err("corrupt MCAP file (the reader failed)".into()))
             .map(|mut r| {

@@ -194,9 +194,11 @@ const ACTIVATION_QUANT_OPS: [&[u8]; 3] =
 /// An ONNX file stores each node's op type as a plain protobuf string, so a
 /// byte search finds them without parsing the graph.
 fn refuse_activation_quantization(path: &Path) -> Result<(), PolicyError> {
-    let bytes = std::fs::read(path).map_err(|e| PolicyError::Io {
-        path: path.to_path_buf(),
-        why: e.to_string(),
+    let bytes = crate::fsutil::read_regular(path, crate::fsutil::MAX_MODEL_BYTES).map_err(|e| {
+        PolicyError::Io {
+            path: path.to_path_buf(),
+            why: e.to_string(),
+        }
     })?;
     for op in ACTIVATION_QUANT_OPS {
         if bytes.windows(op.len()).any(|w| w == op) {
@@ -272,8 +274,20 @@ impl Policy {
         }
         for f in [&spec.encoder, &spec.unet] {
             let p = dir.join(f);
-            if !p.is_file() {
+            if !p.exists() {
                 return Err(PolicyError::Missing { path: p });
+            }
+            // a FIFO would block onnxruntime's open, a device never ends
+            let (_, len) = crate::fsutil::open_regular(&p, crate::fsutil::MAX_MODEL_BYTES)
+                .map_err(|e| PolicyError::Io {
+                    path: p.clone(),
+                    why: e.to_string(),
+                })?;
+            if len == 0 {
+                return Err(PolicyError::Io {
+                    path: p,
+                    why: "an empty file, not an ONNX graph".into(),
+                });
             }
         }
         if weight_only {

@@ -113,10 +113,13 @@ pub(crate) struct Graph {
 impl Graph {
     /// Reads and decodes `path`.
     pub fn load(path: &Path) -> Result<Self, PolicyError> {
-        let bytes = std::fs::read(path).map_err(|e| PolicyError::Io {
-            path: path.to_path_buf(),
-            why: e.to_string(),
-        })?;
+        let bytes =
+            crate::fsutil::read_regular(path, crate::fsutil::MAX_MODEL_BYTES).map_err(|e| {
+                PolicyError::Io {
+                    path: path.to_path_buf(),
+                    why: e.to_string(),
+                }
+            })?;
         Self::decode(path, &bytes)
     }
 

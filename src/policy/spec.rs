@@ -184,11 +184,9 @@ impl PolicySpec {
     /// Reads and validates `dir/policy.json`.
     pub fn load(dir: &Path) -> Result<Self, PolicyError> {
         let path = dir.join("policy.json");
-        let text = crate::fsutil::read_regular_to_string(&path, 64 << 20).map_err(|e| {
-            PolicyError::Io {
-                path: path.clone(),
-                why: e.to_string(),
-            }
+        let text = crate::fsutil::read_text(&path).map_err(|e| PolicyError::Io {
+            path: path.clone(),
+            why: e.to_string(),
         })?;
         let mut spec: Self =
             serde_json::from_str(&text).map_err(|e| bad(&path, "-", e.to_string()))?;

@@ -79,7 +79,7 @@ pub struct RobotModel {
 impl RobotModel {
     /// Loads a URDF file.
     pub fn load(path: &Path) -> Result<Self, RobotError> {
-        let text = std::fs::read_to_string(path).map_err(|source| RobotError::Io {
+        let text = crate::fsutil::read_text(path).map_err(|source| RobotError::Io {
             path: path.into(),
             error: source,
         })?;

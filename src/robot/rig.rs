@@ -360,7 +360,7 @@ impl Rig {
     /// Loads `rig.toml` and the URDFs it names (paths relative to it);
     /// meshes resolve through `search_path`.
     pub fn load(path: &Path, search_path: &[PathBuf]) -> Result<Self, RobotError> {
-        Self::load_with(path, search_path, &|p: &Path| std::fs::read_to_string(p))
+        Self::load_with(path, search_path, &|p: &Path| crate::fsutil::read_text(p))
     }
 
     /// [`Rig::load`] reading every file (rig.toml, URDFs, camera profiles)

@@ -244,7 +244,7 @@ impl Default for DeployConfig {
 impl DeployConfig {
     /// Reads `path`.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+        let text = crate::fsutil::read_text(path).map_err(|e| ConfigError {
             path: path.into(),
             field: "file".into(),
             why: e.to_string(),

@@ -198,7 +198,7 @@ fn key_chunks_error(s: &str) -> Option<String> {
 impl SiteConfig {
     /// Reads and checks the site file at `path`.
     pub fn load(path: &Path) -> Result<Self, SiteError> {
-        let text = std::fs::read_to_string(path).map_err(|e| SiteError {
+        let text = crate::fsutil::read_text(path).map_err(|e| SiteError {
             path: path.into(),
             field: "file".into(),
             why: e.to_string(),

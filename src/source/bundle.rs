@@ -580,8 +580,8 @@ fn check_setup(setup: &Setup) -> Result<(), (&'static str, String)> {
     Ok(())
 }
 
-/// Largest text file of a bundle (setup, annotation, poses, view files): 64 MiB.
-const TEXT_FILE_BYTES: u64 = 64 << 20;
+/// Largest text file of a bundle (setup, annotation, poses, view files).
+const TEXT_FILE_BYTES: u64 = crate::fsutil::MAX_TEXT_BYTES;
 
 /// [`read_mcap`] with its chunk CRCs checked, and a panic inside the mcap
 /// crate on a corrupt file turned into an error naming the file (a

@@ -207,7 +207,7 @@ impl CloudTask {
             return Self::parse(Path::new(&format!("<built-in {name}>")), text);
         }
         let path = Path::new(name_or_path);
-        let text = std::fs::read_to_string(path).map_err(|error| SourceError::Io {
+        let text = crate::fsutil::read_text(path).map_err(|error| SourceError::Io {
             path: path.to_path_buf(),
             error: if error.kind() == std::io::ErrorKind::NotFound {
                 std::io::Error::new(
@@ -642,7 +642,7 @@ impl CloudSource {
     /// Reads the cloud source at `dir`, checking it as the importer did.
     pub fn read(dir: &Path) -> Result<Self, SourceError> {
         let file = dir.join(CLOUD_SOURCE_FILE);
-        let text = std::fs::read_to_string(&file).map_err(|error| SourceError::Io {
+        let text = crate::fsutil::read_text(&file).map_err(|error| SourceError::Io {
             path: file.clone(),
             error,
         })?;

@@ -473,11 +473,10 @@ fn add_mask_to_annotation(dir: &Path, id: u32) -> Result<(), SourceError> {
     if !ap.exists() {
         return Ok(());
     }
-    let text =
-        crate::fsutil::read_regular_to_string(&ap, 64 << 20).map_err(|e| SourceError::Io {
-            path: ap.clone(),
-            error: e,
-        })?;
+    let text = crate::fsutil::read_text(&ap).map_err(|e| SourceError::Io {
+        path: ap.clone(),
+        error: e,
+    })?;
     let mut a: super::Annotation =
         serde_json::from_str(&text).map_err(|e| err(&ap, "json", None, e.to_string()))?;
     if a.masks.contains_key(&id) {

@@ -217,6 +217,8 @@ fn deploy_runs_a_shipped_config_and_refuses_bad_ones_with_exit_2() {
         "deploy",
         "--policy",
         "models/tiny_ur5e",
+        "--clock",
+        "wall",
         "--device",
         "cuda",
         "--precision",
@@ -512,4 +514,155 @@ fn deploy_replays_a_source_bundle_against_its_recorded_actions() {
     assert!(e["rows"].as_u64().unwrap() > 0, "{e}");
     let worst = e["max_position_m"][0].as_f64().unwrap();
     assert!(worst.is_finite() && worst > 1e-4, "{e}");
+}
+
+/// `configs/deploy/NAME.toml` with `table.key` set to `value`.
+fn shipped_with(name: &str, table: Option<&str>, key: &str, value: toml::Value) -> String {
+    let text = std::fs::read_to_string(root().join(format!("configs/deploy/{name}.toml"))).unwrap();
+    let mut t: toml::Table = text.parse().unwrap();
+    match table {
+        Some(tb) => {
+            t.entry(tb)
+                .or_insert_with(|| toml::Value::Table(Default::default()))
+                .as_table_mut()
+                .unwrap()
+                .insert(key.into(), value);
+        }
+        None => {
+            t.insert(key.into(), value);
+        }
+    }
+    toml::to_string(&t).unwrap()
+}
+
+#[test]
+fn absurd_values_in_a_shipped_config_are_refused_naming_the_field_and_the_rigs_limit() {
+    use r2rgen::runtime::config::RigBounds;
+    let p = Path::new("absurd.toml");
+    // the bounds come from the rig's own description
+    let ur = builtin_rig("ur5e").unwrap();
+    let b = RigBounds::of(&ur);
+    assert!(
+        (b.joint_speed - std::f64::consts::PI).abs() < 1e-12,
+        "{b:?}"
+    );
+    // UR5e: 0.85 m reach; its links' offsets base to TCP sum to more
+    assert!(b.length_m > 0.85 && b.length_m < 2.0, "{b:?}");
+    assert!((b.tcp_speed - b.length_m * b.joint_speed).abs() < 1e-12);
+    let piper = builtin_rig("dual_piper").unwrap();
+    assert!((RigBounds::of(&piper).joint_speed - 3.0).abs() < 1e-12);
+    let f = toml::Value::Float;
+    for (name, rig) in [("ur5e", &ur), ("dual_piper", &piper)] {
+        // the shipped file itself passes, and so do the defaults on this rig
+        let ok = DeployConfig::load(&root().join(format!("configs/deploy/{name}.toml"))).unwrap();
+        ok.loop_config(rig, p).unwrap();
+        let l = DeployConfig::default().loop_config(rig, p).unwrap();
+        assert!(l.limits.max_joint_speed <= RigBounds::of(rig).joint_speed + 1e-12);
+        for (table, key, v, field) in [
+            (
+                Some("limits"),
+                "max_tcp_speed",
+                f(1e9),
+                "limits.max_tcp_speed",
+            ),
+            (
+                Some("limits"),
+                "max_joint_speed",
+                f(1e9),
+                "limits.max_joint_speed",
+            ),
+            (
+                Some("limits"),
+                "max_joint_speed",
+                f(3.3),
+                "limits.max_joint_speed",
+            ),
+            (Some("limits"), "reach_m", f(1e9), "limits.reach_m"),
+            (
+                Some("limits"),
+                "max_row_step_m",
+                f(1e9),
+                "limits.max_row_step_m",
+            ),
+            (Some("loop"), "rate_hz", f(1e-9), "loop.rate_hz"),
+            (Some("loop"), "rate_hz", f(1e4), "loop.rate_hz"),
+            (None, "servo_hz", f(1e12), "servo_hz"),
+            (
+                Some("loop"),
+                "inference_budget_ms",
+                f(1e9),
+                "loop.inference_budget_ms",
+            ),
+            (
+                Some("loop"),
+                "max_frame_age_ms",
+                f(1e9),
+                "loop.max_frame_age_ms",
+            ),
+            (
+                Some("loop"),
+                "inference_latency_ms",
+                f(1e9),
+                "loop.inference_latency_ms",
+            ),
+            (Some("loop"), "ensemble_m", f(1e9), "loop.ensemble_m"),
+            (
+                Some("loop"),
+                "max_ticks",
+                toml::Value::Integer(1 << 40),
+                "loop.max_ticks",
+            ),
+        ] {
+            let text = shipped_with(name, table, key, v.clone());
+            let e = DeployConfig::parse(&text, p)
+                .unwrap()
+                .loop_config(rig, p)
+                .map(drop)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with(&format!("absurd.toml: {field}: "))
+                    && (e.contains("above") || e.contains("outside")),
+                "{name}: {key} = {v}: {e}"
+            );
+        }
+    }
+    // a box corner a kilometre away
+    let text = "[[limits.box]]\nmin = [-1000.0, -0.5, -0.5]\nmax = [0.5, 0.5, 0.5]\n";
+    let e = DeployConfig::parse(text, p)
+        .unwrap()
+        .loop_config(&ur, p)
+        .unwrap_err()
+        .to_string();
+    assert!(e.starts_with("absurd.toml: limits.box[0]: "), "{e}");
+    // the CLI refuses it with exit 2 before anything runs, for the sim and
+    // for hardware alike
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("fast.toml");
+    std::fs::write(
+        &bad,
+        shipped_with("ur5e", Some("limits"), "max_joint_speed", f(1e9)),
+    )
+    .unwrap();
+    for extra in [
+        &[][..],
+        &[
+            "--backend",
+            "ur5e",
+            "--host",
+            "127.0.0.1:1",
+            "--policy",
+            "models/tiny_ur5e",
+            "--clock",
+            "wall",
+            "--episodes",
+            "1",
+        ][..],
+    ] {
+        let mut args = vec!["deploy", "--config", bad.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let (code, _, err) = r2rgen(&args);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains("limits.max_joint_speed"), "{args:?}: {err}");
+    }
 }

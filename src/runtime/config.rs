@@ -124,7 +124,8 @@ pub struct LimitsSection {
     pub boxes: Vec<BoxLimits>,
     /// Largest TCP speed (m/s).
     pub max_tcp_speed: f64,
-    /// Largest joint speed (rad/s).
+    /// Largest joint speed (rad/s); default π (180°/s) or the rig's
+    /// fastest URDF joint limit where that is lower, and never above it.
     pub max_joint_speed: f64,
     /// Largest TCP distance between consecutive rows (metres).
     pub max_row_step_m: f64,
@@ -241,6 +242,63 @@ impl Default for DeployConfig {
     }
 }
 
+/// Highest policy rate (Hz) a config may ask for: ACT-style policies run at 50.
+pub const MAX_RATE_HZ: f64 = 100.0;
+/// Lowest policy rate (Hz): a slower loop is a paused one.
+pub const MIN_RATE_HZ: f64 = 0.5;
+/// Highest servo rate (Hz): UR e-Series RTDE streams at 500, a PiPER's CAN loop at about 200.
+pub const MAX_SERVO_HZ: f64 = 2000.0;
+/// Longest budget, frame age or simulated latency (ms): a minute.
+pub const MAX_WAIT_MS: f64 = 60_000.0;
+/// Largest temporal-ensembling decay `m` (ACT: 0.01; at 100 older rows weigh nothing).
+pub const MAX_ENSEMBLE_M: f64 = 100.0;
+/// Longest episode (ticks): 55 hours at 5 Hz.
+pub const MAX_TICKS: usize = 1_000_000;
+
+/// What a rig can physically do, the ceiling of the limits a config may set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RigBounds {
+    /// The longest arm's length base to TCP (metres): the sum of its
+    /// chain's link offsets, at least its reach.
+    pub length_m: f64,
+    /// The fastest revolute joint's URDF velocity limit (rad/s; 2π where no
+    /// URDF gives one).
+    pub joint_speed: f64,
+    /// The fastest a TCP can move: `length_m · joint_speed` (m/s).
+    pub tcp_speed: f64,
+}
+
+impl RigBounds {
+    /// The bounds of `rig`'s arms.
+    pub fn of(rig: &Rig) -> Self {
+        let mut length_m: f64 = 0.0;
+        let mut joint_speed: f64 = 0.0;
+        for arm in &rig.arms {
+            let c = &arm.chain;
+            let len: f64 = c
+                .joints
+                .iter()
+                .map(|j| j.prev_from_joint.translation.vector.norm())
+                .sum::<f64>()
+                + c.last_from_tip.translation.vector.norm();
+            length_m = length_m.max(len);
+            for j in &c.joints {
+                if j.kind == crate::robot::JointKind::Revolute && j.velocity.is_finite() {
+                    joint_speed = joint_speed.max(j.velocity);
+                }
+            }
+        }
+        if joint_speed <= 0.0 {
+            joint_speed = std::f64::consts::TAU;
+        }
+        Self {
+            length_m,
+            joint_speed,
+            tcp_speed: length_m * joint_speed,
+        }
+    }
+}
+
 impl DeployConfig {
     /// Reads `path`.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -305,6 +363,15 @@ impl DeployConfig {
         if l.max_ticks == 0 {
             return Err(bad("loop.max_ticks", "0: need at least 1".into()));
         }
+        if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&l.rate_hz) {
+            return Err(bad(
+                "loop.rate_hz",
+                format!(
+                    "{} is outside {MIN_RATE_HZ}..{MAX_RATE_HZ} Hz (a policy rate; iDP3 runs at 5)",
+                    l.rate_hz
+                ),
+            ));
+        }
         if let Some(hz) = self.servo_hz
             && !(hz.is_finite() && hz >= l.rate_hz)
         {
@@ -316,6 +383,94 @@ impl DeployConfig {
                 ),
             ));
         }
+        let b = RigBounds::of(rig);
+        let servo = self.servo_hz(rig);
+        // the built-in default (180°/s, the UR5e's) is capped at the rig's
+        // own limit; a value the file sets must be within it
+        let joint_speed = if m.max_joint_speed == LimitsSection::default().max_joint_speed {
+            m.max_joint_speed.min(b.joint_speed)
+        } else {
+            m.max_joint_speed
+        };
+        for (field, v, hi, why) in [
+            (
+                "servo_hz",
+                servo,
+                MAX_SERVO_HZ,
+                "Hz (UR e-Series RTDE: 500, PiPER CAN: about 200)".to_string(),
+            ),
+            (
+                "loop.inference_budget_ms",
+                l.inference_budget_ms,
+                MAX_WAIT_MS,
+                "ms".into(),
+            ),
+            (
+                "loop.max_frame_age_ms",
+                l.max_frame_age_ms,
+                MAX_WAIT_MS,
+                "ms".into(),
+            ),
+            (
+                "loop.inference_latency_ms",
+                l.inference_latency_ms,
+                MAX_WAIT_MS,
+                "ms".into(),
+            ),
+            (
+                "loop.ensemble_m",
+                l.ensemble_m,
+                MAX_ENSEMBLE_M,
+                "(ACT uses 0.01)".into(),
+            ),
+            (
+                "loop.max_ticks",
+                l.max_ticks as f64,
+                MAX_TICKS as f64,
+                "ticks".into(),
+            ),
+            (
+                "limits.max_joint_speed",
+                joint_speed,
+                b.joint_speed,
+                format!(
+                    "rad/s, the fastest joint velocity limit in rig {}'s URDFs",
+                    rig.name
+                ),
+            ),
+            (
+                "limits.max_tcp_speed",
+                m.max_tcp_speed,
+                b.tcp_speed,
+                format!(
+                    "m/s, the arm's length ({:.2} m) times its fastest joint ({:.2} rad/s)",
+                    b.length_m, b.joint_speed
+                ),
+            ),
+            (
+                "limits.reach_m",
+                m.reach_m,
+                2.0 * b.length_m,
+                format!(
+                    "m, twice the arm's length base to TCP ({:.2} m)",
+                    b.length_m
+                ),
+            ),
+            (
+                "limits.max_row_step_m",
+                m.max_row_step_m,
+                2.0 * b.length_m,
+                format!(
+                    "m, twice the arm's length base to TCP ({:.2} m)",
+                    b.length_m
+                ),
+            ),
+        ] {
+            if v > hi {
+                return Err(bad(field, format!("{v} is above {hi} {why}")));
+            }
+        }
+
         let mut limits = SafetyLimits::for_rig(rig, m.reach_m);
         if !m.boxes.is_empty() {
             if m.boxes.len() != rig.arms.len() {
@@ -329,6 +484,7 @@ impl DeployConfig {
                     ),
                 ));
             }
+            let far = 2.0 * b.length_m;
             for (i, b) in m.boxes.iter().enumerate() {
                 if !(0..3)
                     .all(|j| b.min[j].is_finite() && b.max[j].is_finite() && b.min[j] < b.max[j])
@@ -338,12 +494,21 @@ impl DeployConfig {
                         format!("min {:?} is not below max {:?} on every axis", b.min, b.max),
                     ));
                 }
+                if b.min.iter().chain(&b.max).any(|v| v.abs() > far) {
+                    return Err(bad(
+                        &format!("limits.box[{i}]"),
+                        format!(
+                            "min {:?} / max {:?}: a corner farther than {far:.2} m (twice the arm's length) from the arm base",
+                            b.min, b.max
+                        ),
+                    ));
+                }
             }
             limits.box_min = m.boxes.iter().map(|b| b.min).collect();
             limits.box_max = m.boxes.iter().map(|b| b.max).collect();
         }
         limits.max_tcp_speed = m.max_tcp_speed;
-        limits.max_joint_speed = m.max_joint_speed;
+        limits.max_joint_speed = joint_speed;
         limits.max_row_step_m = m.max_row_step_m;
         Ok(LoopConfig {
             rate_hz: l.rate_hz,

@@ -123,6 +123,7 @@ fn workspace() -> Workspace {
             y: [-0.1, 0.1],
             yaw: [-0.15, 0.15],
         },
+        yaw_symmetric: Default::default(),
     }
 }
 
@@ -1299,4 +1300,55 @@ fn the_half_turn_is_chosen_against_a_home_that_is_not_a_level_flip() {
         expected_turn(&src, &s, &d.arms[0].world_from_base),
         half_turn()
     );
+}
+
+/// Rotation angle about world z of a planar transform (radians).
+fn z_angle(x: &Isometry3<f64>) -> f64 {
+    let v = x.rotation * Vector3::x();
+    v.y.atan2(v.x)
+}
+
+#[test]
+fn a_group_of_yaw_symmetric_targets_turns_only_with_the_base_and_keeps_every_other_draw() {
+    let src = source();
+    let plan = SkillPlan::new(src).unwrap();
+    let base = AugmentOptions::new(workspace(), 6, 11);
+    let plain = sample_specs(src, &plan, &base);
+    // the paper's draws: the skills turn by their own sampled yaws
+    assert!(
+        plain
+            .iter()
+            .any(|s| (z_angle(&s.skill_x[0]) - z_angle(&s.base_x)).abs() > 0.05),
+        "without symmetric objects the groups turn on their own"
+    );
+    for sym in [vec![1u32], vec![2], vec![1, 2]] {
+        let mut opts = base.clone();
+        opts.workspace.yaw_symmetric = sym.iter().copied().collect();
+        let specs = sample_specs(src, &plan, &opts);
+        assert_eq!(specs.len(), plain.len());
+        for (s, p) in specs.iter().zip(&plain) {
+            assert_eq!(s.base_x, p.base_x, "the base draw is unchanged");
+            for (k, id) in [(0usize, 1u32), (1, 2)] {
+                if sym.contains(&id) {
+                    // no yaw of its own: turned exactly as the base
+                    let d = z_angle(&s.skill_x[k]) - z_angle(&s.base_x);
+                    assert!(
+                        d.abs() < 1e-12,
+                        "{sym:?} skill {k}: turned {d} beyond the base"
+                    );
+                    // and its anchor lands where the plain draw put it
+                    let o = src.objects[k].world_from_obj[0];
+                    let (a, b) = (s.skill_x[k] * o, p.skill_x[k] * o);
+                    let off = (a.translation.vector - b.translation.vector).xy().norm();
+                    // (a yaw about the anchor does not move the anchor)
+                    assert!(off < 1e-9, "{sym:?} skill {k}: moved {off} m");
+                } else {
+                    assert_eq!(
+                        s.skill_x[k], p.skill_x[k],
+                        "{sym:?} skill {k}: its draw is kept"
+                    );
+                }
+            }
+        }
+    }
 }

@@ -222,7 +222,14 @@ fn every_column_moves_no_more_than_the_tcp_on_every_task_and_representation() {
 /// were written with a 2π jump).
 #[test]
 fn the_half_turn_symmetry_keeps_large_yaws_away_from_the_wrap() {
-    let task = TaskSpec::builtin("place_bottle").unwrap();
+    let round = TaskSpec::builtin("place_bottle").unwrap();
+    // the paper's draws: the bottle's and coaster's groups turned by their
+    // own sampled yaws over ±π (by default they are yaw-symmetric and turn
+    // with the base only; checked at the end)
+    let mut task = round.clone();
+    for o in &mut task.objects {
+        o.yaw_symmetric = Some(false);
+    }
     let rig = builtin_rig(&task.robot).unwrap();
     assert!(
         rig.arms[0]
@@ -268,5 +275,22 @@ fn the_half_turn_symmetry_keeps_large_yaws_away_from_the_wrap() {
     assert!(
         asym_shell > 0,
         "without the symmetry some yaws reach the wrap"
+    );
+    // yaw-symmetric objects: no group turns relative to the base, so no
+    // written grasp turns the wrist from its source heading (home)
+    let src = source(&round, builtin_rig(&round.robot).unwrap(), 0);
+    let pipe = pipeline(&src, &round, Rotation::RotvecHome);
+    let mut widest = 0.0f64;
+    for spec in pipe.specs() {
+        if let Ok(d) = pipe.augment(&spec) {
+            for p in (0..d.len()).map(|t| poses(&d, t)[0]) {
+                widest = widest.max(home[0].angle_to(&p.rotation));
+            }
+        }
+    }
+    eprintln!("yaw-symmetric place_bottle: widest turn from home {widest:.3} rad");
+    assert!(
+        widest < 0.05,
+        "{widest} rad: a round object's yaw turned the wrist"
     );
 }

@@ -117,6 +117,7 @@ fn workspace(task: &TaskSpec) -> Workspace {
             y: [-0.1, 0.1],
             yaw: [-0.15, 0.15],
         },
+        yaw_symmetric: Default::default(),
     }
 }
 

@@ -403,3 +403,63 @@ fn every_task_records_a_valid_bundle_with_each_camera_it_supports() {
         }
     }
 }
+
+#[test]
+fn the_yaw_symmetric_objects_of_the_built_in_tasks_are_the_round_ones() {
+    let symmetric = |name: &str| -> Vec<String> {
+        let t = TaskSpec::builtin(name).unwrap();
+        let ws = r2rgen::augment::Workspace::of_task(&t);
+        let names: Vec<String> = t
+            .objects
+            .iter()
+            .filter(|o| o.is_yaw_symmetric())
+            .map(|o| o.name.clone())
+            .collect();
+        let ids: Vec<u32> = t
+            .objects
+            .iter()
+            .filter(|o| o.is_yaw_symmetric())
+            .map(|o| o.id)
+            .collect();
+        assert_eq!(
+            ws.yaw_symmetric.iter().copied().collect::<Vec<_>>(),
+            ids,
+            "{name}"
+        );
+        names
+    };
+    assert_eq!(symmetric("place_bottle"), ["bottle", "coaster"]);
+    assert_eq!(symmetric("open_jar"), ["jar", "lid"]);
+    assert_eq!(symmetric("pot_food"), ["pot", "lid"]);
+    for name in [
+        "stack_brick",
+        "hang_cup",
+        "build_bridge",
+        "grasp_box",
+        "store_item",
+    ] {
+        assert!(
+            symmetric(name).is_empty(),
+            "{name}: boxes, handles and hooks show their yaw"
+        );
+    }
+    // the task file's word overrides the inference, both ways
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tasks/place_bottle.toml"),
+    )
+    .unwrap()
+    .replace(
+        "name = \"coaster\"",
+        "name = \"coaster\"\nyaw_symmetric = false",
+    )
+    .replace(
+        "name = \"bottle\"",
+        "name = \"bottle\"\nyaw_symmetric = true",
+    );
+    let t = TaskSpec::from_toml_str(&text, std::path::Path::new("x.toml")).unwrap();
+    let flags: Vec<bool> = t.objects.iter().map(|o| o.is_yaw_symmetric()).collect();
+    assert_eq!(flags, [true, false]);
+    let text = text.replace("yaw_symmetric = true", "yaw_symmetric = false");
+    let t = TaskSpec::from_toml_str(&text, std::path::Path::new("x.toml")).unwrap();
+    assert!(t.objects.iter().all(|o| !o.is_yaw_symmetric()));
+}

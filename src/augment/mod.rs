@@ -13,7 +13,7 @@ pub mod collide;
 pub mod observe;
 pub mod plan;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::f64::consts::PI;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -90,6 +90,14 @@ pub struct Workspace {
     pub regions: BTreeMap<u32, PlanarRange>,
     /// Base displacement range.
     pub base: PlanarRange,
+    /// Objects whose yaw a camera cannot see (rotationally symmetric about
+    /// their vertical axis). A skill whose targets are all such objects
+    /// gets no yaw of its own: its fresh transform turns with the base's
+    /// sampled yaw only (so its motion keeps its heading relative to the
+    /// robot) and its perturbations only translate. A sampled yaw there
+    /// would turn the approach (and the wrist) by an amount no observation
+    /// shows, giving one cloud many target motions.
+    pub yaw_symmetric: BTreeSet<u32>,
 }
 
 impl Workspace {
@@ -118,6 +126,12 @@ impl Workspace {
                     y: [-0.10, 0.10],
                     yaw: [-0.15, 0.15],
                 }),
+            yaw_symmetric: task
+                .objects
+                .iter()
+                .filter(|o| o.is_yaw_symmetric())
+                .map(|o| o.id)
+                .collect(),
         }
     }
 }
@@ -440,11 +454,27 @@ pub fn sample_specs(src: &ParsedSource, plan: &SkillPlan, opts: &AugmentOptions)
     let mut specs = Vec::new();
     let replays = src.replays.len().clamp(1, 3);
     let tie = start_ties(src, plan, opts.min_gap_m);
+    // a fresh transform's yaw is invisible when every object it moves as a
+    // target (over every skill that uses it, start ties included) is
+    // yaw-symmetric: objects in hand ride the motion, whatever its heading
+    let free_yaw = |i: usize| -> bool {
+        let mut targets = plan
+            .backtrack
+            .transform_of
+            .iter()
+            .enumerate()
+            .filter(|(_, x)| tie.get(*x).copied().unwrap_or(**x) == i)
+            .flat_map(|(j, _)| plan.skills[j].target.iter())
+            .peekable();
+        targets.peek().is_some() && targets.all(|t| opts.workspace.yaw_symmetric.contains(t))
+    };
     for l in 0..opts.layouts {
         let mut rng =
             ChaCha8Rng::seed_from_u64(opts.seed ^ (l as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        // fresh transforms per skill, with their anchor positions after the move
+        // fresh transforms per skill, with their anchor positions after the
+        // move; a yaw-free group's rotation is set once the base's is drawn
         let mut fresh: BTreeMap<usize, (Isometry3<f64>, [f64; 2])> = BTreeMap::new();
+        let mut yaw_free: BTreeMap<usize, ([f64; 2], [f64; 2])> = BTreeMap::new();
         for (i, origin) in plan.backtrack.origin.iter().enumerate() {
             if *origin != TransformOrigin::Fresh || tie.contains_key(&i) {
                 continue;
@@ -465,6 +495,9 @@ pub fn sample_specs(src: &ParsedSource, plan: &SkillPlan, opts: &AugmentOptions)
                     let [nx, ny, nyaw] = region.draw_inset(&mut rng, opts.perturb_radius_m);
                     let c = [p.translation.x, p.translation.y];
                     let t = [nx - p0.translation.x, ny - p0.translation.y];
+                    if free_yaw(i) {
+                        yaw_free.insert(i, (c, t));
+                    }
                     let x = planar_about(c, t, wrap(nyaw - yaw_of(&p0)));
                     (x, [c[0] + t[0], c[1] + t[1]])
                 }
@@ -473,6 +506,12 @@ pub fn sample_specs(src: &ParsedSource, plan: &SkillPlan, opts: &AugmentOptions)
             fresh.insert(i, x);
         }
         let base_draw = opts.workspace.base.draw(&mut rng);
+        let base_yaw = if opts.move_base { base_draw[2] } else { 0.0 };
+        for (i, (c, t)) in &yaw_free {
+            if let Some(f) = fresh.get_mut(i) {
+                f.0 = planar_about(*c, *t, base_yaw);
+            }
+        }
         for p in 0..opts.perturbations {
             let mut prng = ChaCha8Rng::seed_from_u64(
                 opts.seed ^ (l as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((p as u64 + 1) << 48),
@@ -482,6 +521,7 @@ pub fn sample_specs(src: &ParsedSource, plan: &SkillPlan, opts: &AugmentOptions)
                 let r = opts.perturb_radius_m * prng.random::<f64>().sqrt();
                 let a = prng.random_range(0.0..2.0 * PI);
                 let yaw = prng.random_range(-opts.perturb_yaw_rad..=opts.perturb_yaw_rad);
+                let yaw = if yaw_free.contains_key(i) { 0.0 } else { yaw };
                 perturbed.insert(*i, planar_about(*c, [r * a.cos(), r * a.sin()], yaw) * x);
             }
             let skill_x: Vec<Isometry3<f64>> = plan

@@ -380,9 +380,38 @@ pub struct ObjectSpec {
     /// it only turns about the support's vertical axis; released, it stays.
     #[serde(default)]
     pub screwed: bool,
+    /// The object looks the same turned by any yaw about its frame's z
+    /// axis (a bottle, a coaster, a plain pot): a camera cannot see its
+    /// yaw, so generation does not turn the skill's motion with a sampled
+    /// yaw ([`crate::augment::Workspace::yaw_symmetric`]). Default:
+    /// inferred from the parts ([`ObjectSpec::is_yaw_symmetric`]).
+    #[serde(default)]
+    pub yaw_symmetric: Option<bool>,
 }
 
 impl ObjectSpec {
+    /// Whether the object looks the same under any yaw about its z axis:
+    /// `yaw_symmetric` when the task file says, else true when every part
+    /// is a cylinder or cup on the z axis (centred at x = y = 0, not
+    /// tilted) and the object has no hooks, handle or handles.
+    pub fn is_yaw_symmetric(&self) -> bool {
+        if let Some(s) = self.yaw_symmetric {
+            return s;
+        }
+        let on_axis = |xyz: &[f64; 3]| xyz[0].abs() < 1e-9 && xyz[1].abs() < 1e-9;
+        !self.parts.is_empty()
+            && self.hooks.is_empty()
+            && self.handle.is_none()
+            && self.handles.is_empty()
+            && self.parts.iter().all(|p| match p {
+                Part::Cylinder { xyz, rpy, .. } => {
+                    on_axis(xyz) && rpy[0].abs() < 1e-9 && rpy[1].abs() < 1e-9
+                }
+                Part::Cup { xyz, .. } => on_axis(xyz),
+                Part::Box { .. } | Part::Tray { .. } => false,
+            })
+    }
+
     /// The object's surface, object frame.
     pub fn mesh(&self) -> TriMesh {
         let mut m = TriMesh::default();

@@ -366,6 +366,18 @@ fn eval_policy_runs_the_grid_and_counts_every_condition() {
     }
     assert_eq!(v["successes"], 4);
     assert!(err.contains("| all | 4/12 (33 %) |"), "{err}");
+    // stderr is a pipe here: progress comes as lines, each tenth and the last
+    let lines: Vec<&str> = err
+        .lines()
+        .filter(|l| l.starts_with("eval policy: "))
+        .collect();
+    assert!(lines.len() >= 10, "{err}");
+    assert!(
+        lines
+            .last()
+            .is_some_and(|l| l.starts_with("eval policy: 12/12 episodes, 4 succeeded (")),
+        "{err}"
+    );
     assert!(
         err.contains("| base 1 (+0.000 m along y) | 4/4 (100 %) |"),
         "{err}"

@@ -1360,6 +1360,12 @@ pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {msg} [{elapsed}]")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    // without a terminal (a log, CI, a pipe) the bar draws nothing: a line
+    // per tenth of the episodes instead
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let t0 = std::time::Instant::now();
+    let mut last_tenth = 0;
+    let mut succeeded = 0;
     let results = with_ctrl_c(|stop| {
         let mut out = Vec::new();
         for (e, cond) in conditions.iter().enumerate() {
@@ -1388,7 +1394,16 @@ pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
                 return Err(super::interrupted());
             }
             bar.inc(1);
+            succeeded += usize::from(ep.as_ref().is_ok_and(|x| x.success == Some(true)));
             out.push(ep);
+            let (done, total) = (e + 1, conditions.len());
+            if !terminal && (done * 10 / total > last_tenth || done == total) {
+                last_tenth = done * 10 / total;
+                eprintln!(
+                    "eval policy: {done}/{total} episodes, {succeeded} succeeded ({:.0} s)",
+                    t0.elapsed().as_secs_f64()
+                );
+            }
         }
         Ok(out)
     });

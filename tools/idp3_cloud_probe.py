@@ -1,0 +1,95 @@
+"""Does a trained iDP3 checkpoint read the point cloud? (PyTorch)
+
+    ~/idp3env/bin/python tools/idp3_cloud_probe.py --idp3 ~/Improved-3D-Diffusion-Policy \\
+        --checkpoint MODEL.train/checkpoints/best.ckpt --dataset DATA.zarr [--frame 1]
+
+At frame `--frame` of each episode (frame 1: the arm still at home, so the
+state is the same in every episode and only the cloud says where to go),
+the official `predict_action` (EMA weights) predicts Ta rows; the last one's
+TCP x, y is compared with the recorded action of that row, across episodes:
+the correlation and the spread of the predictions against the truth's. On
+its own generated data a model that reads the cloud correlates near 1; on
+live frames (`r2rgen dataset from-bundles` of expert recordings at random
+layouts) a low correlation or a collapsed spread means the model does not
+read live clouds the way it reads generated ones (a generated-vs-live gap),
+which no error on its training data shows.
+"""
+import argparse
+import pathlib
+import sys
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--idp3", type=pathlib.Path, required=True, help="the official iDP3 checkout it was trained with")
+    ap.add_argument("--checkpoint", type=pathlib.Path, required=True, help="a tools/train_idp3.py checkpoint")
+    ap.add_argument("--dataset", type=pathlib.Path, required=True, help="an r2rgen dataset (.zarr)")
+    ap.add_argument("--frame", type=int, default=1, help="the window's last frame, from each episode's start")
+    ap.add_argument("--episodes", type=int, default=30, help="at most this many, evenly spaced")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    for d in (args.idp3 / "Improved-3D-Diffusion-Policy", args.idp3):
+        if (d / "diffusion_policy_3d").is_dir():
+            sys.path.insert(0, str(d))
+            break
+    else:
+        sys.exit(f"{args.idp3}: not a checkout of the official iDP3 code")
+    if args.frame < 1:
+        sys.exit("--frame: at least 1 (the window is frames t-1 and t)")
+    import dill
+    import hydra
+    import numpy as np
+    import torch
+    import zarr
+    from omegaconf import OmegaConf
+
+    OmegaConf.register_new_resolver("eval", eval, replace=True)
+    try:
+        payload = torch.load(args.checkpoint, map_location="cpu", pickle_module=dill)
+    except (OSError, RuntimeError) as e:
+        sys.exit(f"{args.checkpoint}: {e}")
+    cfg = payload["cfg"]
+    policy = hydra.utils.instantiate(cfg.policy)
+    policy.load_state_dict(payload["state_dicts"]["ema_model"])
+    policy.eval()
+    try:
+        z = zarr.open(str(args.dataset), "r")
+        states, actions, clouds = z["data/state"], z["data/action"], z["data/point_cloud"]
+        ends = z["meta/episode_ends"][:]
+    except (KeyError, ValueError) as e:
+        sys.exit(f"{args.dataset}: not an r2rgen dataset ({e})")
+    starts = np.r_[0, ends[:-1]]
+    n = cfg.policy.pointcloud_encoder_cfg.num_points
+    rng = np.random.default_rng(args.seed)
+    torch.manual_seed(args.seed)
+    pick = np.unique(np.linspace(0, len(ends) - 1, min(args.episodes, len(ends))).astype(int))
+    truth, pred = [], []
+    for e in pick:
+        t = starts[e] + args.frame
+        if t >= ends[e]:
+            continue
+        window = [t - 1, t]
+        pcs = [clouds[i][rng.choice(clouds.shape[1], n, replace=False)] for i in window]
+        obs = {
+            "point_cloud": torch.from_numpy(np.stack(pcs)[None].astype(np.float32)),
+            "agent_pos": torch.from_numpy(np.stack([states[i] for i in window])[None].astype(np.float32)),
+        }
+        with torch.no_grad():
+            rows = policy.predict_action(obs)["action"][0].numpy()
+        rec = actions[t : min(t + rows.shape[0], ends[e])]
+        truth.append(rec[-1, :2])
+        pred.append(rows[len(rec) - 1, :2])
+    if len(truth) < 3:
+        sys.exit(f"{args.dataset}: {len(truth)} episodes reach frame {args.frame}; need 3")
+    truth, pred = np.array(truth), np.array(pred)
+    err = 1000 * np.linalg.norm(truth - pred, axis=1)
+    print(f"{args.dataset}: {len(truth)} episodes at frame {args.frame}: TCP xy error {err.mean():.1f} mm "
+          f"(predicting the mean: {1000 * np.linalg.norm(truth - truth.mean(0), axis=1).mean():.1f} mm)")
+    for j, name in enumerate("xy"):
+        c = np.corrcoef(pred[:, j], truth[:, j])[0, 1]
+        print(f"  {name}: correlation {c:.3f}, spread {1000 * pred[:, j].std():.1f} mm predicted, "
+              f"{1000 * truth[:, j].std():.1f} mm recorded")
+
+
+if __name__ == "__main__":
+    main()

@@ -467,6 +467,12 @@ impl DeployConfig {
             ),
         ] {
             if v > hi {
+                // whole bounds as they are, derived ones to the millimetre
+                let hi = if hi.fract() == 0.0 {
+                    format!("{hi}")
+                } else {
+                    format!("{hi:.3}")
+                };
                 return Err(bad(field, format!("{v} is above {hi} {why}")));
             }
         }

@@ -195,6 +195,13 @@ fn key_chunks_error(s: &str) -> Option<String> {
     None
 }
 
+/// Largest docking tolerance in x and y (metres): a base a metre off is not docked.
+pub const MAX_TOLERANCE_M: f64 = 1.0;
+/// Largest docking tolerance in yaw (radians): 90°.
+pub const MAX_TOLERANCE_RAD: f64 = std::f64::consts::FRAC_PI_2;
+/// Largest docking-point coordinate (metres): a 10 km map.
+pub const MAX_MAP_M: f64 = 10_000.0;
+
 impl SiteConfig {
     /// Reads and checks the site file at `path`.
     pub fn load(path: &Path) -> Result<Self, SiteError> {
@@ -313,6 +320,16 @@ impl SiteConfig {
             {
                 return Err(at(f("map_from_dock"), format!("{d:?}: not finite")));
             }
+            if let Some(d) = p.map_from_dock
+                && (d[0].abs() > MAX_MAP_M
+                    || d[1].abs() > MAX_MAP_M
+                    || d[2].abs() > std::f64::consts::TAU)
+            {
+                return Err(at(
+                    f("map_from_dock"),
+                    format!("{d:?}: x, y within ±{MAX_MAP_M} m, yaw within ±2π"),
+                ));
+            }
             if let Some(t) = p.tolerance {
                 if p.map_from_dock.is_none() {
                     return Err(at(
@@ -322,6 +339,16 @@ impl SiteConfig {
                 }
                 if t.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
                     return Err(at(f("tolerance"), format!("{t:?}: need finite values ≥ 0")));
+                }
+                // a base that may stop a metre off (or turned 90°) is not
+                // docked: no policy is trained for that spread
+                if t[0] > MAX_TOLERANCE_M || t[1] > MAX_TOLERANCE_M || t[2] > MAX_TOLERANCE_RAD {
+                    return Err(at(
+                        f("tolerance"),
+                        format!(
+                            "{t:?}: at most [{MAX_TOLERANCE_M}, {MAX_TOLERANCE_M}, {MAX_TOLERANCE_RAD:.4}] (m, m, rad)"
+                        ),
+                    ));
                 }
             }
         }
@@ -820,6 +847,37 @@ mod tests {
         );
         assert!(
             one("id = \"a\"\ntask = \"t\"\nmap_from_dock = [0.0, 0.0, 0.0]\ntolerance = [0.0, 0.0, 0.0]")
+                .is_ok()
+        );
+        // absurd spreads and map poses (issue 48: 1e9 was accepted)
+        for (text, field) in [
+            (
+                "map_from_dock = [0.0, 0.0, 0.0]\ntolerance = [1e9, 1e9, 1e9]",
+                "point[0].tolerance",
+            ),
+            (
+                "map_from_dock = [0.0, 0.0, 0.0]\ntolerance = [0.05, 1.01, 0.1]",
+                "point[0].tolerance",
+            ),
+            (
+                "map_from_dock = [0.0, 0.0, 0.0]\ntolerance = [0.05, 0.1, 1.6]",
+                "point[0].tolerance",
+            ),
+            (
+                "map_from_dock = [1e300, 0.0, 0.0]",
+                "point[0].map_from_dock",
+            ),
+            ("map_from_dock = [0.0, 0.0, 7.0]", "point[0].map_from_dock"),
+        ] {
+            assert_eq!(
+                one(&format!("id = \"a\"\ntask = \"t\"\n{text}")).unwrap_err(),
+                field,
+                "{text}"
+            );
+        }
+        // the bounds themselves are allowed
+        assert!(
+            one("id = \"a\"\ntask = \"t\"\nmap_from_dock = [10000.0, -10000.0, 6.28]\ntolerance = [1.0, 1.0, 1.5707]")
                 .is_ok()
         );
     }

@@ -108,6 +108,36 @@ fn special_files_and_lying_headers_are_refused_without_reading_them() {
     assert!(Bundle::read(&b).is_ok(), "the repaired bundle reads again");
 }
 
+/// A recording whose state or action holds an absurd value (a recorded
+/// action at 1e300 m was accepted) is refused naming the recording, the
+/// frame and the value.
+#[test]
+fn absurd_recorded_states_and_actions_are_refused_naming_the_frame() {
+    let t = bundle();
+    let good = Bundle::read(&t.path().join("b")).unwrap();
+    type Edit = fn(&mut r2rgen::source::bundle::ArmFrame);
+    let cases: [(&str, Edit); 5] = [
+        ("beyond 1000 m", |a| {
+            a.action_base_from_ee.translation.x = 1e300
+        }),
+        ("beyond 1000 m", |a| a.base_from_ee.translation.z = -5e3),
+        ("joint 2", |a| a.joints[2] = 1e300),
+        ("action_gripper_width", |a| a.action_gripper_width = 1e300),
+        ("gripper_width", |a| a.gripper_width = -0.5),
+    ];
+    for (k, (what, edit)) in cases.into_iter().enumerate() {
+        let mut b = good.clone();
+        edit(&mut b.recordings[0].frames[4].arms[0]);
+        let dir = t.path().join(format!("bad{k}"));
+        b.write(&dir).unwrap();
+        let e = read_err(&dir);
+        assert!(
+            e.contains("recording.mcap") && e.contains("frame 4") && e.contains(what),
+            "{what}: {e}"
+        );
+    }
+}
+
 #[test]
 fn a_corrupt_recording_is_an_error_naming_it_never_a_panic() {
     let t = bundle();
@@ -195,6 +225,11 @@ fn semantically_invalid_bundles_are_refused_naming_file_and_field() {
         ),
         ("rate_hz", Box::new(|t| t["rate_hz"] = 0.0.into())),
         ("rate_hz", Box::new(|t| t["rate_hz"] = (-5.0).into())),
+        ("rate_hz", Box::new(|t| t["rate_hz"] = 1e300.into())),
+        (
+            "base.world_from_mobile_base",
+            Box::new(|t| t["base"]["world_from_mobile_base"][0][3] = 1e300.into()),
+        ),
         ("replays", Box::new(|t| t["replays"] = 0.into())),
         ("replays", Box::new(|t| t["replays"] = 7.into())),
         (
@@ -257,6 +292,22 @@ fn semantically_invalid_bundles_are_refused_naming_file_and_field() {
     let e = read_err(&b);
     assert!(e.contains(".ply") && e.contains("NaN"), "{e}");
     std::fs::write(&ply, good_ply).unwrap();
+    // a pose file whose translation is 1e300 m
+    let pose = b.join(format!("poses/{}/000003.txt", ids[0]));
+    let good_pose = std::fs::read_to_string(&pose).unwrap();
+    let mut rows: Vec<Vec<String>> = good_pose
+        .lines()
+        .map(|l| l.split_whitespace().map(String::from).collect())
+        .collect();
+    rows[0][3] = "1e300".into();
+    let text: Vec<String> = rows.iter().map(|r| r.join(" ")).collect();
+    std::fs::write(&pose, text.join("\n")).unwrap();
+    let e = read_err(&b);
+    assert!(
+        e.contains("000003.txt") && e.contains("frame 3") && e.contains("beyond 1000 m"),
+        "{e}"
+    );
+    std::fs::write(&pose, good_pose).unwrap();
     assert!(Bundle::read(&b).is_ok(), "the repaired bundle reads again");
 }
 

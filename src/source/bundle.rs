@@ -323,6 +323,13 @@ mod pose_json {
         if p.xyz.iter().chain(&p.quat_xyzw).any(|v| !v.is_finite()) {
             return Err(serde::de::Error::custom("pose has a non-finite value"));
         }
+        if p.xyz.iter().any(|v| v.abs() > super::MAX_POSE_M) {
+            return Err(serde::de::Error::custom(format!(
+                "pose translation {:?} lies beyond {} m: not a pose in a robot's workspace",
+                p.xyz,
+                super::MAX_POSE_M
+            )));
+        }
         let q = Quaternion::new(w, x, y, z);
         if (q.norm() - 1.0).abs() > 1e-3 {
             return Err(serde::de::Error::custom(format!(
@@ -539,6 +546,48 @@ pub fn read_setup(dir: &Path) -> Result<Setup, SourceError> {
     Ok(setup)
 }
 
+/// Largest pose translation a bundle may hold (metres): a robot's
+/// workspace is metres across; 1 km is far beyond any, 1e300 is a corrupt file.
+pub const MAX_POSE_M: f64 = 1000.0;
+
+/// Highest recording rate (frames per second): depth cameras stream at
+/// 5 to 90, a policy runs at 5 to 50.
+pub const MAX_RATE_HZ: f64 = 1000.0;
+
+/// Largest joint value (radians) a recorded arm may report: two turns
+/// either way (the UR5e's joints span ±2π).
+pub const MAX_JOINT_RAD: f64 = 4.0 * std::f64::consts::PI;
+
+/// Largest gripper width (metres) a recording may hold.
+pub const MAX_GRIPPER_WIDTH_M: f64 = 1.0;
+
+/// One recorded arm state and action: finite, joints within
+/// [`MAX_JOINT_RAD`], widths in `[0, MAX_GRIPPER_WIDTH_M]` (the poses were
+/// bounded when they were read).
+fn check_arm_frame(a: &ArmFrame) -> Result<(), String> {
+    if let Some((j, q)) = a
+        .joints
+        .iter()
+        .enumerate()
+        .find(|(_, q)| !(q.is_finite() && q.abs() <= MAX_JOINT_RAD))
+    {
+        return Err(format!(
+            "joint {j} = {q} rad: not within ±{MAX_JOINT_RAD:.3}"
+        ));
+    }
+    for (what, w) in [
+        ("gripper_width", a.gripper_width),
+        ("action_gripper_width", a.action_gripper_width),
+    ] {
+        if !(w.is_finite() && (0.0..=MAX_GRIPPER_WIDTH_M).contains(&w)) {
+            return Err(format!(
+                "{what} = {w} m: not within 0..{MAX_GRIPPER_WIDTH_M}"
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn check_setup(setup: &Setup) -> Result<(), (&'static str, String)> {
     if setup.robot != SNAPSHOT_RIG && !crate::robot::builtin_rig_names().any(|n| n == setup.robot) {
         return Err((
@@ -552,11 +601,11 @@ fn check_setup(setup: &Setup) -> Result<(), (&'static str, String)> {
             ),
         ));
     }
-    if !(setup.rate_hz.is_finite() && setup.rate_hz > 0.0) {
+    if !(setup.rate_hz.is_finite() && setup.rate_hz > 0.0 && setup.rate_hz <= MAX_RATE_HZ) {
         return Err((
             "rate_hz",
             format!(
-                "{}: must be a positive number of frames per second",
+                "{}: must be a number of frames per second in (0, {MAX_RATE_HZ}]",
                 setup.rate_hz
             ),
         ));
@@ -757,6 +806,13 @@ fn read_mcap(bytes: &[u8], setup: &Setup, path: &Path) -> Result<Recording, Sour
                 if vals.iter().any(|v| !v.is_finite()) {
                     return Err(bad(topic, frame, "world -> cam transform has a NaN".into()));
                 }
+                if [tr.x, tr.y, tr.z].iter().any(|v| v.abs() > MAX_POSE_M) {
+                    return Err(bad(
+                        topic,
+                        frame,
+                        format!("world -> cam translation lies beyond {MAX_POSE_M} m"),
+                    ));
+                }
                 let rot = unit_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
                 cams.push(Isometry3::from_parts(
                     Translation3::new(tr.x, tr.y, tr.z),
@@ -766,6 +822,10 @@ fn read_mcap(bytes: &[u8], setup: &Setup, path: &Path) -> Result<Recording, Sour
             "/robot/state" => {
                 let m: ArmsMessage = serde_json::from_slice(&msg.data)
                     .map_err(|e| bad(topic, frame, e.to_string()))?;
+                for a in &m.arms {
+                    check_arm_frame(a)
+                        .map_err(|w| bad(topic, frame, format!("arm {}: {w}", a.name)))?;
+                }
                 arms.push(m.arms);
             }
             _ => {}

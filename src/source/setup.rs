@@ -26,9 +26,17 @@ pub fn rows_from_iso(a_from_b: &Isometry3<f64>) -> Matrix4Rows {
     std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
 }
 
-/// The isometry of matrix rows (checked rigid).
+/// The isometry of matrix rows (checked rigid, its translation within
+/// [`super::bundle::MAX_POSE_M`]).
 pub fn iso_from_rows(rows: &Matrix4Rows) -> Result<Isometry3<f64>, String> {
     let m = Matrix4::from_fn(|r, c| rows[r][c]);
+    let max = super::bundle::MAX_POSE_M;
+    if (0..3).any(|r| rows[r][3].abs() > max) {
+        return Err(format!(
+            "translation [{}, {}, {}] lies beyond {max} m: not a pose in a robot's workspace",
+            rows[0][3], rows[1][3], rows[2][3]
+        ));
+    }
     iso_from_matrix4(&m).map_err(|e| e.to_string())
 }
 

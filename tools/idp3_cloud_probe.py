@@ -34,30 +34,15 @@ def main():
                     "prediction follows: 0 means the model does not look at that object")
     ap.add_argument("--move-m", type=float, default=0.05)
     args = ap.parse_args()
-    for d in (args.idp3 / "Improved-3D-Diffusion-Policy", args.idp3):
-        if (d / "diffusion_policy_3d").is_dir():
-            sys.path.insert(0, str(d))
-            break
-    else:
-        sys.exit(f"{args.idp3}: not a checkout of the official iDP3 code")
     if args.frame < 1:
         sys.exit("--frame: at least 1 (the window is frames t-1 and t)")
-    import dill
-    import hydra
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+    from idp3_fit_check import load_checkpoint
+
+    cfg, policy = load_checkpoint(args.idp3, args.checkpoint)
     import numpy as np
     import torch
     import zarr
-    from omegaconf import OmegaConf
-
-    OmegaConf.register_new_resolver("eval", eval, replace=True)
-    try:
-        payload = torch.load(args.checkpoint, map_location="cpu", pickle_module=dill)
-    except (OSError, RuntimeError) as e:
-        sys.exit(f"{args.checkpoint}: {e}")
-    cfg = payload["cfg"]
-    policy = hydra.utils.instantiate(cfg.policy)
-    policy.load_state_dict(payload["state_dicts"]["ema_model"])
-    policy.eval()
     try:
         z = zarr.open(str(args.dataset), "r")
         states, actions, clouds = z["data/state"], z["data/action"], z["data/point_cloud"]

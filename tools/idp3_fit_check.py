@@ -19,6 +19,32 @@ import pathlib
 import sys
 
 
+def load_checkpoint(idp3, checkpoint):
+    """The config and EMA policy (eval mode) of a tools/train_idp3.py
+    checkpoint, with the official code of the checkout `idp3` importable."""
+    for d in (idp3 / "Improved-3D-Diffusion-Policy", idp3):
+        if (d / "diffusion_policy_3d").is_dir():
+            sys.path.insert(0, str(d))
+            break
+    else:
+        sys.exit(f"{idp3}: not a checkout of the official iDP3 code")
+    import dill
+    import hydra
+    import torch
+    from omegaconf import OmegaConf
+
+    OmegaConf.register_new_resolver("eval", eval, replace=True)
+    try:
+        payload = torch.load(checkpoint, map_location="cpu", pickle_module=dill)
+    except (OSError, RuntimeError) as e:
+        sys.exit(f"{checkpoint}: {e}")
+    cfg = payload["cfg"]
+    policy = hydra.utils.instantiate(cfg.policy)
+    policy.load_state_dict(payload["state_dicts"]["ema_model"])
+    policy.eval()
+    return cfg, policy
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--idp3", type=pathlib.Path, required=True, help="the official iDP3 checkout it was trained with")
@@ -30,27 +56,11 @@ def main():
                     help="predictions per sample; the error is the nearest draw's (a multimodal target, e.g. an "
                     "unobservable grasp yaw, makes one draw's error large even for a model that fits)")
     args = ap.parse_args()
-    for d in (args.idp3 / "Improved-3D-Diffusion-Policy", args.idp3):
-        if (d / "diffusion_policy_3d").is_dir():
-            sys.path.insert(0, str(d))
-            break
-    else:
-        sys.exit(f"{args.idp3}: not a checkout of the official iDP3 code")
-    import dill
+    cfg, policy = load_checkpoint(args.idp3, args.checkpoint)
     import hydra
     import numpy as np
     import torch
     from omegaconf import OmegaConf
-
-    OmegaConf.register_new_resolver("eval", eval, replace=True)
-    try:
-        payload = torch.load(args.checkpoint, map_location="cpu", pickle_module=dill)
-    except (OSError, RuntimeError) as e:
-        sys.exit(f"{args.checkpoint}: {e}")
-    cfg = payload["cfg"]
-    policy = hydra.utils.instantiate(cfg.policy)
-    policy.load_state_dict(payload["state_dicts"]["ema_model"])
-    policy.eval()
     dcfg = cfg.task.dataset
     if args.dataset:
         OmegaConf.set_struct(dcfg, False)

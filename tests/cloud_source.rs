@@ -326,6 +326,57 @@ fn import_refuses_what_does_not_fit_naming_the_field_and_frame() {
     std::fs::write(corrupt.join("data/point_cloud/0.0.0"), b"not blosc").unwrap();
     let e = err(&task(), &corrupt);
     assert!(e.contains("point_cloud"), "{e}");
+    // one flipped byte that still decodes: r2rgen's own zarr names it by its CRC-32
+    let flipped = d.join("flipped.zarr");
+    write_zarr(&flipped);
+    let chunk = flipped.join("data/point_cloud/0.0.0");
+    let mut b = std::fs::read(&chunk).unwrap();
+    let k = b.len() / 2;
+    b[k] ^= 0x01;
+    std::fs::write(&chunk, b).unwrap();
+    let e = err(&task(), &flipped);
+    assert!(
+        e.contains("flipped.zarr/data/point_cloud/0.0.0") && e.contains("CRC-32"),
+        "{e}"
+    );
+    // a foreign zarr (no digests.json) with values a corrupted bit makes:
+    // a fractional or negative colour, a gripper of 0.5
+    let foreign = |name: &str, edit: &dyn Fn(&mut [f32], &mut [f32])| {
+        let z = d.join(name);
+        let mut w = ZarrWriter::create(&z, N, D, Codec::default(), false).unwrap();
+        for (k, (frames, jitter)) in [(40, 0.0), (43, 0.004)].into_iter().enumerate() {
+            let (mut p, mut s, a) = episode(frames, jitter);
+            if k == 1 {
+                edit(&mut p[6 * N * 6..7 * N * 6], &mut s[6 * D..7 * D]);
+            }
+            w.push_episode(frames, &p, &s, &a).unwrap();
+        }
+        w.finish(&[]).unwrap();
+        std::fs::remove_file(z.join("digests.json")).unwrap();
+        err(&task(), &z)
+    };
+    let e = foreign("fraction.zarr", &|p, _| p[3 * 6 + 4] = 60.000004);
+    assert!(
+        e.contains("frame 46") && e.contains("point 3's colour") && e.contains("whole"),
+        "{e}"
+    );
+    let e = foreign("negative.zarr", &|p, _| p[9 * 6 + 5] = -200.0);
+    assert!(
+        e.contains("frame 46") && e.contains("point 9's colour"),
+        "{e}"
+    );
+    let e = foreign("gripper.zarr", &|_, s| s[6] = 0.5);
+    assert!(
+        e.contains("data/state") && e.contains("frame 46") && e.contains("gripper column 0.5"),
+        "{e}"
+    );
+    // a state value off by 1 cm where every other frame holds
+    // state[t] = state[t-1] + action[t] to float rounding
+    let e = foreign("relation.zarr", &|_, s| s[1] += 0.01);
+    assert!(
+        e.contains("data/state|action") && e.contains("frame 46") && e.contains("column 1"),
+        "{e}"
+    );
     assert!(!out.exists(), "nothing half-written");
     // task files: ids out of order, a box with min >= max
     let mut t = task();
@@ -1359,7 +1410,20 @@ fn the_commands_import_generate_and_measure_deterministically() {
         );
     }
     // and the measure reads a dataset that has only agent_pos (DemoGen's output)
+    // (DemoGen writes no digests.json; r2rgen's own, with an array
+    // deleted, is refused as damaged)
     std::fs::remove_dir_all(d.join("b.zarr/data/state")).unwrap();
+    let o = bin()
+        .args(["eval", "clouds", &p("b.zarr"), "--source", &p("cloud")])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("b.zarr/data/state/.zarray") && err.contains("missing"),
+        "{err}"
+    );
+    std::fs::remove_file(d.join("b.zarr/digests.json")).unwrap();
     let o = ok(&["eval", "clouds", &p("b.zarr"), "--source", &p("cloud")]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["out_of_view"].as_f64(), Some(0.0), "{v}");

@@ -51,6 +51,28 @@ fn bundle(dir: &Path, name: &str) -> PathBuf {
     b
 }
 
+/// Regular files under `dir`, recursively.
+fn listing_files(dir: &Path) -> usize {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .map(|p| if p.is_dir() { listing_files(&p) } else { 1 })
+        .sum()
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let t = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_dir(&p, &t);
+        } else {
+            std::fs::copy(&p, &t).unwrap();
+        }
+    }
+}
+
 fn leftovers(dir: &Path) -> Vec<String> {
     listing(dir)
         .into_iter()
@@ -139,6 +161,58 @@ fn force_replaces_only_a_dataset_r2rgen_wrote() {
             lo <= hi && lo > -2.9 && hi < 2.9,
             "rotvec column {col}: {lo}..{hi}"
         );
+    }
+    assert_eq!(
+        v["summary"]["integrity"]["verified"]["files"],
+        listing_files(&out.join("data")) + listing_files(&out.join("meta")) + 1,
+        "every array file and the root .zgroup are checked: {v}"
+    );
+    // damage that decodes: inspect refuses it by the file's CRC-32
+    let damage = |name: &str, edit: &dyn Fn(&Path)| -> (i32, String) {
+        let copy = d.join(name);
+        copy_dir(&out, &copy);
+        edit(&copy);
+        r2rgen_in(d, &["inspect", name])
+    };
+    let flip = |dir: &Path| {
+        let chunk = dir.join("data/state/0.0");
+        let mut b = std::fs::read(&chunk).unwrap();
+        let k = b.len() - 5;
+        b[k] ^= 0x10;
+        std::fs::write(&chunk, b).unwrap();
+    };
+    let (code, err) = damage("flipped.zarr", &flip);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("flipped.zarr/data/state/0.0") && err.contains("CRC-32"),
+        "{err}"
+    );
+    let (code, err) = damage("holed.zarr", &|dir| {
+        std::fs::remove_file(dir.join("data/point_cloud/0.0.0")).unwrap()
+    });
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("holed.zarr/data/point_cloud/0.0.0") && err.contains("missing"),
+        "{err}"
+    );
+    // without digests (another program's zarr) a hole is still found, and
+    // inspect says what it could not check
+    let (code, err) = damage("bare.zarr", &|dir| {
+        std::fs::remove_file(dir.join("digests.json")).unwrap();
+        std::fs::remove_file(dir.join("data/point_cloud/0.0.0")).unwrap()
+    });
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("chunk 0.0.0") && err.contains("missing"),
+        "{err}"
+    );
+    let (code, err) = damage("unchecked.zarr", &|dir| {
+        std::fs::remove_file(dir.join("digests.json")).unwrap()
+    });
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("no digests.json"), "{err}");
+    for name in ["flipped.zarr", "holed.zarr", "bare.zarr", "unchecked.zarr"] {
+        std::fs::remove_dir_all(d.join(name)).unwrap();
     }
     let (code, err) = r2rgen_in(d, &args);
     assert_eq!(code, 2, "{err}");

@@ -265,6 +265,19 @@ fn an_empty_part_merges_and_a_wrong_set_of_parts_is_refused_by_name() {
     ]));
     assert_eq!(code, 2, "{err}");
     assert!(
+        err.contains("broken.zarr/data/state/0.0") && err.contains("missing"),
+        "{err}"
+    );
+    // without digests.json the same loss is still caught by the shapes
+    std::fs::remove_file(broken.join("digests.json")).unwrap();
+    let (code, err) = run(base(&[
+        s(&parts[0]),
+        s(&broken),
+        s(&parts[2]),
+        s(&parts[3]),
+    ]));
+    assert_eq!(code, 2, "{err}");
+    assert!(
         err.contains("broken.zarr/data/state") && err.contains("chunk 0.0"),
         "{err}"
     );
@@ -275,8 +288,29 @@ fn an_empty_part_merges_and_a_wrong_set_of_parts_is_refused_by_name() {
     let bytes = std::fs::read(&chunk).unwrap();
     std::fs::write(&chunk, &bytes[..bytes.len() / 2]).unwrap();
     let (code, err) = run(base(&[s(&parts[0]), s(&bad), s(&parts[2]), s(&parts[3])]));
-    assert_ne!(code, 0, "{err}");
-    assert!(err.contains("bad.zarr/data/point_cloud"), "{err}");
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("bad.zarr/data/point_cloud/0.0.0"), "{err}");
+    // one flipped byte in a state chunk: Blosc still decodes it (to a wrong
+    // value); the CRC in digests.json does not match
+    let flipped = d.join("flipped.zarr");
+    copy_dir(&parts[1], &flipped);
+    let chunk = flipped.join("data/state/0.0");
+    let mut bytes = std::fs::read(&chunk).unwrap();
+    let k = bytes.len() - 5;
+    bytes[k] ^= 0x10;
+    std::fs::write(&chunk, &bytes).unwrap();
+    let (code, err) = run(base(&[
+        s(&parts[0]),
+        s(&flipped),
+        s(&parts[2]),
+        s(&parts[3]),
+    ]));
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("flipped.zarr/data/state/0.0") && err.contains("CRC-32"),
+        "{err}"
+    );
+    assert!(!d.join("out.zarr").exists(), "nothing is written");
     // a corrupt report
     let junk = d.join("junk.zarr");
     copy_dir(&parts[2], &junk);

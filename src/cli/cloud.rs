@@ -57,6 +57,16 @@ pub fn import(a: &DemogenArgs) -> anyhow::Result<()> {
         a.out.display(),
         o.map_or(0.0, |o| o.action_residual)
     );
+    if !a
+        .zarr
+        .join(r2rgen::dataset::digests::DIGESTS_FILE)
+        .is_file()
+    {
+        eprintln!(
+            "note: {} has no digests.json (not written by r2rgen), so its chunks carry no checksum: values were checked finite, positions within 10 m, colours within 0-255 (whole where the first frame's are), but a corrupted value that stays plausible cannot be detected",
+            a.zarr.display()
+        );
+    }
     eprintln!(
         "next: r2rgen generate --source {} --out {}.zarr",
         a.out.display(),

@@ -34,8 +34,15 @@ pub fn inspect_dataset(dir: &std::path::Path) -> anyhow::Result<()> {
         "shape_meta:\n  obs:\n    point_cloud:\n      shape: [{}, {}]\n      type: point_cloud\n    agent_pos:\n      shape: [{}]\n      type: low_dim\n  action:\n    shape: [{}]\n",
         s.point_cloud[0], s.point_cloud[1], s.dims, s.dims
     );
+    let integrity = match s.integrity {
+        r2rgen::dataset::digests::Integrity::Verified { files, bytes } => format!(
+            "{files} files ({:.1} MB) match digests.json",
+            bytes as f64 / 1e6
+        ),
+        r2rgen::dataset::digests::Integrity::Unverified => "no digests.json (not written by r2rgen): chunks decode and are present, but a corrupted value cannot be told from a true one".into(),
+    };
     eprintln!(
-        "{}: {} episodes, {} frames; for the official iDP3 / DP3 training code, the task yaml's\n{yaml}",
+        "{}: {} episodes, {} frames; {integrity}; for the official iDP3 / DP3 training code, the task yaml's\n{yaml}",
         dir.display(),
         s.episodes,
         s.frames

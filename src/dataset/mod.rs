@@ -26,6 +26,7 @@
 //! TCP (the next frame's) and the commanded gripper width.
 
 pub mod demo;
+pub mod digests;
 pub mod from_bundles;
 pub mod mcap;
 pub mod merge;

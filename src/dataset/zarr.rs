@@ -65,6 +65,15 @@ pub enum ZarrError {
         /// Why.
         why: String,
     },
+    /// A file of the dataset is not what r2rgen wrote: its CRC-32 differs
+    /// from [`super::digests::DIGESTS_FILE`]'s, it is missing, or it was added.
+    #[error("{path}: {what}")]
+    Damaged {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        what: String,
+    },
     /// Another run holds the output's lock file.
     #[error(
         "{lock}: another run is writing {out} (its lock is held); wait for it or choose another output"
@@ -82,7 +91,7 @@ impl ZarrError {
     /// be replaced, a held lock, a path that cannot be created): exit code 2.
     pub fn is_user_error(&self) -> bool {
         match self {
-            Self::Refused { .. } | Self::Locked { .. } => true,
+            Self::Refused { .. } | Self::Locked { .. } | Self::Damaged { .. } => true,
             Self::Io { error, .. } => matches!(
                 error.kind(),
                 std::io::ErrorKind::PermissionDenied
@@ -607,6 +616,7 @@ impl ZarrWriter {
                 .map_err(|err| zerr(name, err))?;
         }
         array.store_metadata().map_err(|err| zerr(name, err))?;
+        super::digests::write(&self.partial)?;
         for (file, bytes) in extras {
             let path = self.partial.join(file);
             std::fs::write(&path, bytes).map_err(|error| ZarrError::Io { path, error })?;
@@ -745,6 +755,9 @@ pub struct DatasetSummary {
     pub state_range: Vec<[f32; 2]>,
     /// Per action column `[min, max]`.
     pub action_range: Vec<[f32; 2]>,
+    /// The files checked against the dataset's `digests.json`, or that it
+    /// has none (see [`super::digests`]).
+    pub integrity: super::digests::Integrity,
 }
 
 /// The arrays of an iDP3 dataset (DemoGen names the state `agent_pos`).
@@ -820,10 +833,13 @@ fn chunk_frames<S: ?Sized>(array: &Array<S>) -> u64 {
         .unwrap_or(CHUNK_FRAMES as u64)
 }
 
-/// Reads the shapes, the episode ends and the state/action columns of the
-/// iDP3 zarr at `dataset` (the point clouds are not read).
+/// Checks the files of the iDP3 zarr at `dataset` against its
+/// `digests.json` ([`super::digests::verify`]; every chunk is read once),
+/// then reads the shapes, the episode ends and the state/action columns
+/// (the point clouds are not decoded, only checked present).
 pub fn summarize(dataset: &Path) -> Result<DatasetSummary, ZarrError> {
     guard_metadata(dataset, &DATASET_ARRAYS)?;
+    let integrity = super::digests::verify(dataset)?;
     let disk = Arc::new(FilesystemStore::new(dataset).map_err(|e| zerr("store", e))?);
     let cols = |name: &str| -> Result<(Vec<u64>, Vec<[f32; 2]>), ZarrError> {
         let array = Array::open(disk.clone(), name).map_err(|e| zerr(name, e))?;
@@ -866,10 +882,23 @@ pub fn summarize(dataset: &Path) -> Result<DatasetSummary, ZarrError> {
         };
     let (state_shape, state_range) = cols(state_name)?;
     let (action_shape, action_range) = cols("/data/action")?;
-    let points = Array::open(disk.clone(), "/data/point_cloud")
-        .map_err(|e| zerr("/data/point_cloud", e))?
-        .shape()
-        .to_vec();
+    let cloud =
+        Array::open(disk.clone(), "/data/point_cloud").map_err(|e| zerr("/data/point_cloud", e))?;
+    let points = cloud.shape().to_vec();
+    if points.len() != 3 {
+        return Err(zerr(
+            "/data/point_cloud",
+            format!("shape {points:?}, expected (T, N, 6)"),
+        ));
+    }
+    // a missing point-cloud chunk reads as zeros: an empty cloud
+    chunks_present(
+        dataset,
+        "data/point_cloud",
+        ".0.0",
+        points[0],
+        chunk_frames(&cloud),
+    )?;
     let ends = Array::open(disk.clone(), "/meta/episode_ends")
         .map_err(|e| zerr("/meta/episode_ends", e))?
         .shape()
@@ -902,6 +931,7 @@ pub fn summarize(dataset: &Path) -> Result<DatasetSummary, ZarrError> {
         dims: state_shape.get(1).copied().unwrap_or(0),
         state_range,
         action_range,
+        integrity,
     })
 }
 
@@ -935,6 +965,9 @@ pub struct DatasetReader {
     pub dims: u64,
     /// Frames (`T`).
     pub frames: u64,
+    /// The dataset's files checked against its `digests.json` at
+    /// [`Self::open`], or that it has none.
+    pub integrity: super::digests::Integrity,
 }
 
 impl std::fmt::Debug for DatasetReader {
@@ -950,13 +983,16 @@ impl std::fmt::Debug for DatasetReader {
 impl DatasetReader {
     /// Opens the dataset at `dir`: `data/point_cloud` (T, N, 6),
     /// `data/state` (or DemoGen's `data/agent_pos`) and `data/action` (T, D), `meta/episode_ends` (E,)
-    /// strictly increasing from above 0 to T. Errors name the array.
+    /// strictly increasing from above 0 to T, and every file checked
+    /// against the dataset's `digests.json` where it has one
+    /// ([`super::digests::verify`]). Errors name the array or the file.
     pub fn open(dir: &Path) -> Result<Self, ZarrError> {
         let err = |name: &str, what: String| ZarrError::Zarr {
             path: format!("{}/{}", dir.display(), name.trim_start_matches('/')),
             what,
         };
         guard_metadata(dir, &DATASET_ARRAYS)?;
+        let integrity = super::digests::verify(dir)?;
         let disk = Arc::new(FilesystemStore::new(dir).map_err(|e| err("", e.to_string()))?);
         let open =
             |name: &str| Array::open(disk.clone(), name).map_err(|e| err(name, e.to_string()));
@@ -1046,6 +1082,7 @@ impl DatasetReader {
             points_per_frame: ps[1],
             dims: ss[1],
             frames: ps[0],
+            integrity,
         })
     }
 

@@ -427,10 +427,22 @@ fn zarr_err(e: crate::dataset::zarr::ZarrError) -> SourceError {
     }
 }
 
+/// `state[t] = state[t-1] + action[t]` holds in a frame within this (float32 rounding).
+const RELATION_HOLDS: f64 = 1e-5;
+
+/// A frame that misses the relation by more than this, in a source where
+/// most frames hold it, is refused as corrupted (0.1 mm, 1e-4 rad).
+const RELATION_BROKEN: f64 = 1e-4;
+
 /// Reads a DP3/DemoGen zarr's episodes and checks them against `task`:
 /// 7 state columns, one box per episode, every segment inside every
-/// episode, finite values, the gripper column ±1 (or 0/1), the source's
-/// action relation measured. Errors name the file, the array and the frame.
+/// episode, finite values, positions within 10 m, colours within 0-255
+/// (and whole numbers throughout when the first frame's are), the gripper
+/// column -1, 0 or 1 (±1 or 0/1), the source's action relation measured
+/// (and a frame breaking it refused where most frames hold it); the files
+/// against `digests.json` where the zarr has one (r2rgen's). A foreign zarr
+/// has no checksum: a corrupted value that passes these checks cannot be
+/// told from a true one. Errors name the file, the array and the frame.
 pub fn read_episodes(
     zarr: &Path,
     task: &CloudTask,
@@ -472,6 +484,12 @@ pub fn read_episodes(
     }
     let mut out = Vec::with_capacity(episodes);
     let mut residual = 0f64;
+    // per frame after an episode's first: (frame, column, the largest
+    // |state[t] - state[t-1] - action[t]|)
+    let mut residuals: Vec<(usize, usize, f64)> = Vec::new();
+    // whether the colours are whole numbers (DemoGen's 0-255 are), judged
+    // on the first frame
+    let mut whole = None;
     let mut start = 0usize;
     for e in 0..episodes {
         let ep = rd.episode(e).map_err(zarr_err)?;
@@ -518,6 +536,11 @@ pub fn read_episodes(
             }
         }
         let d = CLOUD_STATE_DIMS;
+        let whole = *whole.get_or_insert_with(|| {
+            ep.points[..n * 6]
+                .chunks_exact(6)
+                .all(|p| p[3..].iter().all(|v| v.fract() == 0.0))
+        });
         for t in 0..frames {
             let g = start + t;
             let (s, a) = (
@@ -526,6 +549,16 @@ pub fn read_episodes(
             );
             if s.iter().chain(a).any(|v| !v.is_finite()) {
                 return Err(bad("data/state|action", Some(g), "not finite".into()));
+            }
+            if let Some((what, v)) = [("data/state", s[6]), ("data/action", a[6])]
+                .into_iter()
+                .find(|(_, v)| ![-1.0, 0.0, 1.0].contains(v))
+            {
+                return Err(bad(
+                    what,
+                    Some(g),
+                    format!("gripper column {v}: DemoGen/DP3 gripper values are -1, 0 or 1"),
+                ));
             }
             if s[..3].iter().any(|v| v.abs() > 10.0) {
                 return Err(bad(
@@ -539,9 +572,11 @@ pub fn read_episodes(
             }
             if t > 0 {
                 let p = &ep.state[(t - 1) * d..t * d];
-                for c in 0..6 {
-                    residual = residual.max(f64::from((s[c] - p[c] - a[c]).abs()));
-                }
+                let (c, r) = (0..6)
+                    .map(|c| (c, f64::from((s[c] - p[c] - a[c]).abs())))
+                    .fold((0, 0.0), |m, x| if x.1 > m.1 { x } else { m });
+                residual = residual.max(r);
+                residuals.push((g, c, r));
             }
             let pts = &ep.points[t * n * 6..(t + 1) * n * 6];
             if let Some(i) = pts.iter().position(|v| !v.is_finite()) {
@@ -549,6 +584,28 @@ pub fn read_episodes(
                     "data/point_cloud",
                     Some(g),
                     format!("point {} is not finite", i / 6),
+                ));
+            }
+            // colours 0-255; whole numbers throughout when the first
+            // frame's are (DemoGen's are): a flipped bit in a colour's
+            // mantissa makes a fraction, one in its sign a negative
+            if let Some(i) = (0..n).find(|i| {
+                pts[i * 6 + 3..i * 6 + 6]
+                    .iter()
+                    .any(|v| !(0.0..=255.0).contains(v) || (whole && v.fract() != 0.0))
+            }) {
+                return Err(bad(
+                    "data/point_cloud",
+                    Some(g),
+                    format!(
+                        "point {i}'s colour {:?} is {}: a corrupted chunk?",
+                        &pts[i * 6 + 3..i * 6 + 6],
+                        if whole {
+                            "not whole numbers 0-255 as every colour of the first frame is"
+                        } else {
+                            "outside 0-255"
+                        }
+                    ),
                 ));
             }
             if let Some(i) = (0..n).find(|i| pts[i * 6..i * 6 + 3].iter().any(|v| v.abs() > 10.0)) {
@@ -564,6 +621,21 @@ pub fn read_episodes(
         }
         start += frames;
         out.push(ep);
+    }
+    // where the relation holds (DemoGen's four zarrs: to 1e-7 in every
+    // frame), a frame that breaks it is a corrupted state or action value
+    let holds = residuals.iter().filter(|r| r.2 < RELATION_HOLDS).count();
+    if holds * 2 > residuals.len()
+        && let Some((g, c, r)) = residuals.iter().find(|r| r.2 > RELATION_BROKEN)
+    {
+        return Err(bad(
+            "data/state|action",
+            Some(*g),
+            format!(
+                "column {c}: |state[t] - state[t-1] - action[t]| = {r:.2e}, where {holds} of {} frames hold it within {RELATION_HOLDS:.0e}: a corrupted value?",
+                residuals.len()
+            ),
+        ));
     }
     Ok((out, rd.points_per_frame as usize, residual))
 }

@@ -326,6 +326,49 @@ fn deploy_replay_reproduces_a_logged_episode_and_says_when_it_does_not() {
     }
 }
 
+/// A log recorded with a model replays with that model to the same
+/// commands: the model's warm-up (before the episode) reads the first
+/// recorded frame without consuming it, as the recorded run's warm-up read
+/// a frame that was never logged.
+#[test]
+fn deploy_replay_with_the_recorded_model_reproduces_its_commands() {
+    let tmp = tempfile::tempdir().unwrap();
+    let logs = tmp.path().join("logs");
+    let (code, _, err) = r2rgen(&[
+        "deploy",
+        "--policy",
+        "models/tiny_ur5e",
+        "--task",
+        "place_bottle",
+        "--episodes",
+        "1",
+        "--log",
+        logs.to_str().unwrap(),
+    ]);
+    if err.contains("onnxruntime shared library was not found")
+        && std::env::var("R2RGEN_REQUIRE_ORT").as_deref() != Ok("1")
+    {
+        eprintln!("SKIPPED: a model's replay: no onnxruntime library: {err}");
+        return;
+    }
+    assert_eq!(code, 0, "{err}");
+    let log = logs.join("episode_0000.mcap");
+    let (code, out, err) = r2rgen(&[
+        "deploy",
+        "--replay",
+        log.to_str().unwrap(),
+        "--policy",
+        "models/tiny_ur5e",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(v["identical"], true, "{err}");
+    let c = &v["comparison"];
+    assert!(c["compared"].as_u64().unwrap() > 0, "{err}");
+    assert_eq!(c["differing"], 0, "{err}");
+    assert_eq!(c["missing"], 0, "{err}");
+}
+
 #[test]
 fn eval_policy_runs_the_grid_and_counts_every_condition() {
     let (code, out, err) = r2rgen(&[
@@ -391,6 +434,55 @@ fn eval_policy_runs_the_grid_and_counts_every_condition() {
         let (code, _, err) = r2rgen(&["eval", "policy", bad[0], bad[1]]);
         assert_eq!(code, 2, "{bad:?}: {err}");
     }
+    // a task whose objects share one region cannot be placed: exit 2, not "0/0"
+    let tmp = tempfile::tempdir().unwrap();
+    let task = tmp.path().join("crowded.toml");
+    let text = std::fs::read_to_string(root().join("configs/tasks/store_item.toml")).unwrap();
+    let mut t: toml::Table = toml::from_str(&text).unwrap();
+    let objects = t["objects"].as_array_mut().unwrap();
+    for key in ["region", "layout"] {
+        let v = objects[0][key].clone();
+        objects[1].as_table_mut().unwrap().insert(key.into(), v);
+    }
+    std::fs::write(&task, toml::to_string(&t).unwrap()).unwrap();
+    let (code, _, err) = r2rgen(&[
+        "eval",
+        "policy",
+        "--config",
+        "configs/deploy/dual_piper.toml",
+        "--task",
+        task.to_str().unwrap(),
+        "--grid",
+        "2",
+        "--rotations",
+        "1",
+        "--bases",
+        "1",
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("none of the 4 placements") && err.contains("cannot place"),
+        "{err}"
+    );
+    // store_item's own protocol places its objects
+    let (code, out, err) = r2rgen(&[
+        "eval",
+        "policy",
+        "--config",
+        "configs/deploy/dual_piper.toml",
+        "--task",
+        "store_item",
+        "--grid",
+        "2",
+        "--rotations",
+        "1",
+        "--bases",
+        "1",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["episodes"], 4, "{err}");
+    assert_eq!(v["successes"], 4, "the expert stores the banana: {err}");
 }
 
 /// A copy of `models/NAME` whose policy.json gets `edit`.

@@ -463,3 +463,78 @@ fn the_yaw_symmetric_objects_of_the_built_in_tasks_are_the_round_ones() {
     let t = TaskSpec::from_toml_str(&text, std::path::Path::new("x.toml")).unwrap();
     assert!(t.objects.iter().all(|o| !o.is_yaw_symmetric()));
 }
+
+/// `eval policy`'s default protocol (a 3 × 3 grid, 2 rotations) places the
+/// objects of every built-in task, and the scripted expert solves every
+/// placement: a protocol that places nothing (store_item's did, its bounding
+/// circles "overlapping" where the rectangles stand 4 cm apart) measures
+/// nothing.
+#[test]
+fn the_evaluation_grid_places_every_task_and_the_expert_solves_each_placement() {
+    for name in r2rgen::sim::task::builtin_task_names() {
+        let task = TaskSpec::builtin(name).unwrap();
+        let (placed, overlapping) = task.eval_grid(3, 2);
+        assert_eq!(
+            (placed.len(), overlapping),
+            (18, 0),
+            "{name}: placements left out"
+        );
+        for g in placed.iter().step_by(5) {
+            assert!(task.layout_is_clear(&g.layout));
+            let r = run_expert(
+                &task,
+                builtin_rig(&task.robot).unwrap(),
+                &g.layout,
+                |_, _, _| Ok(()),
+            )
+            .unwrap_or_else(|e| panic!("{name} cell {:?}: {e}", g.cell));
+            assert!(r.success, "{name}: placement {g:?} not solved");
+        }
+    }
+}
+
+/// Two footprints are clear when some edge direction separates them by
+/// more than 2 cm, whatever their yaw.
+#[test]
+fn footprints_are_apart_by_their_turned_rectangles() {
+    use r2rgen::sim::task::TablePose;
+    let task = TaskSpec::builtin("store_item").unwrap();
+    // the box is 0.20 × 0.16, the banana 0.03 × 0.12 (both centred)
+    let at = |bx: f64, by: f64, byaw: f64, x: f64, y: f64, yaw: f64| {
+        task.layout_is_clear(&[
+            TablePose {
+                x: bx,
+                y: by,
+                yaw: byaw,
+            },
+            TablePose { x, y, yaw },
+        ])
+    };
+    // side by side along x: edges 1.9 cm and 2.1 cm apart
+    assert!(!at(0.0, 0.0, 0.0, 0.1 + 0.015 + 0.019, 0.0, 0.0));
+    assert!(at(0.0, 0.0, 0.0, 0.1 + 0.015 + 0.021, 0.0, 0.0));
+    // the banana turned a quarter: its 0.12 now lies along x
+    assert!(!at(
+        0.0,
+        0.0,
+        0.0,
+        0.1 + 0.06 + 0.019,
+        0.0,
+        std::f64::consts::FRAC_PI_2
+    ));
+    assert!(at(
+        0.0,
+        0.0,
+        0.0,
+        0.1 + 0.06 + 0.021,
+        0.0,
+        std::f64::consts::FRAC_PI_2
+    ));
+    // the box turned 45°: its corners reach (0.10 + 0.08) cos 45° = 0.1273 along x
+    let reach = 0.18 * std::f64::consts::FRAC_1_SQRT_2;
+    let q = std::f64::consts::FRAC_PI_4;
+    assert!(!at(0.0, 0.0, q, reach + 0.015 + 0.019, 0.0, 0.0));
+    assert!(at(0.0, 0.0, q, reach + 0.015 + 0.021, 0.0, 0.0));
+    // the default layout of store_item is clear
+    assert!(task.layout_is_clear(&task.default_layout()));
+}

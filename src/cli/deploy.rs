@@ -1279,15 +1279,6 @@ pub struct EvalPolicyArgs {
     pub base_shift: f64,
 }
 
-/// The centre of cell `i` of `n` over `range` (its first value when the range is empty).
-fn cell(range: [f64; 2], i: usize, n: usize) -> f64 {
-    if range[1] > range[0] {
-        range[0] + (i as f64 + 0.5) / n as f64 * (range[1] - range[0])
-    } else {
-        range[0]
-    }
-}
-
 /// Runs `r2rgen eval policy`: the paper's closed-loop protocol in the sim.
 pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
     use r2rgen::sim::task::TablePose;
@@ -1323,36 +1314,29 @@ pub fn eval_policy(a: &EvalPolicyArgs) -> anyhow::Result<()> {
         base_y_m: f64,
         layout: Vec<TablePose>,
     }
+    let (placements, overlapping) = p.task.eval_grid(a.grid, a.rotations);
+    if placements.is_empty() {
+        return Err(user(anyhow!(
+            "eval policy: none of the {} placements ({} cells × {} rotations) of {}'s objects keeps their footprints {} cm apart: the protocol cannot place them (the regions in its task file overlap cell by cell)",
+            overlapping,
+            a.grid * a.grid,
+            a.rotations,
+            p.task.name,
+            r2rgen::sim::task::FOOTPRINT_GAP_M * 100.0
+        )));
+    }
+    let overlapping = overlapping * a.bases;
     let mut conditions = Vec::new();
-    let mut overlapping = 0;
-    for gx in 0..a.grid {
-        for gy in 0..a.grid {
-            for r in 0..a.rotations {
-                let layout: Vec<TablePose> = p
-                    .task
-                    .objects
-                    .iter()
-                    .map(|o| TablePose {
-                        x: cell(o.region.x, gx, a.grid),
-                        y: cell(o.region.y, gy, a.grid),
-                        yaw: cell(o.region.yaw, r, a.rotations),
-                    })
-                    .collect();
-                if !p.task.layout_is_clear(&layout) {
-                    overlapping += a.bases;
-                    continue;
-                }
-                for b in 0..a.bases {
-                    let base_y_m = (b as f64 - (a.bases - 1) as f64 / 2.0) * a.base_shift;
-                    conditions.push(Condition {
-                        cell: (gx, gy),
-                        rotation: r,
-                        base: b,
-                        base_y_m,
-                        layout: layout.clone(),
-                    });
-                }
-            }
+    for g in placements {
+        for b in 0..a.bases {
+            let base_y_m = (b as f64 - (a.bases - 1) as f64 / 2.0) * a.base_shift;
+            conditions.push(Condition {
+                cell: g.cell,
+                rotation: g.rotation,
+                base: b,
+                base_y_m,
+                layout: g.layout.clone(),
+            });
         }
     }
     let bar = indicatif::ProgressBar::new(conditions.len() as u64);

@@ -408,7 +408,9 @@ fn lock(s: &Arc<Mutex<Shared>>) -> std::sync::MutexGuard<'_, Shared> {
     s.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-/// The replayed camera.
+/// The replayed camera: the recorded frames in order, one per tick once the
+/// replayed robot is active; a frame read before (a policy's warm-up) is the
+/// first recorded frame, not consumed.
 pub struct ReplayCamera {
     shared: Arc<Mutex<Shared>>,
     info: CameraInfo,
@@ -511,7 +513,14 @@ impl CameraDriver for ReplayCamera {
                 why: format!("the recording ends after {k} frames"),
             });
         };
-        s.next_frame += 1;
+        // a frame read before the replayed robot is activated is a policy's
+        // warm-up (the loop warms a model up before the episode): it sees
+        // the first recorded frame, which the episode's first tick then
+        // observes again, as in the recorded run (whose warm-up frame was
+        // not logged); advancing here put the replay one frame behind
+        if s.robot == Lifecycle::Active {
+            s.next_frame += 1;
+        }
         Ok(CameraFrame {
             seq: st.seq,
             stamp_ns: f.stamp_ns,

@@ -172,6 +172,20 @@ fn tray_mesh(size: [f64; 3], wall: f64, floor: f64) -> TriMesh {
     m
 }
 
+/// The least gap between two objects' footprints on the table in a layout (m).
+pub const FOOTPRINT_GAP_M: f64 = 0.02;
+
+/// One placement of the evaluation grid ([`TaskSpec::eval_grid`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GridLayout {
+    /// The position cell `(gx, gy)`.
+    pub cell: (usize, usize),
+    /// The rotation cell.
+    pub rotation: usize,
+    /// One table pose per object (id order; world frame, m and rad).
+    pub layout: Vec<TablePose>,
+}
+
 /// A planar pose on the table: position of the object frame and yaw.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -821,18 +835,108 @@ impl TaskSpec {
     }
 
     /// Whether `layout` (one pose per object) keeps the footprints of the
-    /// objects standing on the table at least 2 cm apart.
+    /// objects standing on the table at least 2 cm apart: each footprint is
+    /// its object's bounding rectangle ([`ObjectSpec::footprint_box`]) turned
+    /// by its yaw, and two are apart when one of the four edge directions
+    /// separates their projections by more than 2 cm (a gap along a
+    /// direction never exceeds the distance, so this never passes a pair
+    /// closer than 2 cm). The evaluation grid places objects by it;
+    /// [`Self::sample_layout`] draws layouts with the wider bounding
+    /// circles, which leaves the expert's fingers room on every side.
     pub fn layout_is_clear(&self, layout: &[TablePose]) -> bool {
-        let radii: Vec<f64> = self.objects.iter().map(|o| o.footprint_radius()).collect();
-        layout.len() == self.objects.len() && self.clear_of(layout, &radii)
+        if layout.len() != self.objects.len() {
+            return false;
+        }
+        let on_table: Vec<usize> = (0..layout.len())
+            .filter(|i| self.objects[*i].rests_on.is_none())
+            .collect();
+        let corners: Vec<[[f64; 2]; 4]> = (0..layout.len())
+            .map(|i| {
+                let (lo, hi) = self.objects[i].footprint_box();
+                let (sn, cs) = layout[i].yaw.sin_cos();
+                [
+                    [lo[0], lo[1]],
+                    [hi[0], lo[1]],
+                    [hi[0], hi[1]],
+                    [lo[0], hi[1]],
+                ]
+                .map(|[x, y]| [layout[i].x + cs * x - sn * y, layout[i].y + sn * x + cs * y])
+            })
+            .collect();
+        let apart = |a: usize, b: usize| {
+            [layout[a].yaw, layout[b].yaw].iter().any(|yaw| {
+                let (sn, cs) = yaw.sin_cos();
+                [[cs, sn], [-sn, cs]].iter().any(|axis| {
+                    let span = |k: usize| {
+                        corners[k]
+                            .iter()
+                            .map(|p| p[0] * axis[0] + p[1] * axis[1])
+                            .fold([f64::INFINITY, f64::NEG_INFINITY], |m, v| {
+                                [m[0].min(v), m[1].max(v)]
+                            })
+                    };
+                    let (sa, sb) = (span(a), span(b));
+                    sb[0] - sa[1] > FOOTPRINT_GAP_M || sa[0] - sb[1] > FOOTPRINT_GAP_M
+                })
+            })
+        };
+        on_table
+            .iter()
+            .enumerate()
+            .all(|(k, &a)| on_table[k + 1..].iter().all(|&b| apart(a, b)))
     }
 
+    /// The placements of the closed-loop evaluation (`r2rgen eval policy`):
+    /// every object at the centre of cell `(gx, gy)` of a `grid × grid`
+    /// division of its own region (all objects in the same cell index),
+    /// at the centre of rotation cell `r` of `rotations` divisions of its
+    /// yaw range; placements whose footprints are not
+    /// [clear](Self::layout_is_clear) are left out and counted (second value).
+    pub fn eval_grid(&self, grid: usize, rotations: usize) -> (Vec<GridLayout>, usize) {
+        let cell = |range: [f64; 2], i: usize, n: usize| {
+            if range[1] > range[0] {
+                range[0] + (i as f64 + 0.5) / n as f64 * (range[1] - range[0])
+            } else {
+                range[0]
+            }
+        };
+        let mut out = Vec::new();
+        let mut overlapping = 0;
+        for gx in 0..grid {
+            for gy in 0..grid {
+                for r in 0..rotations {
+                    let layout: Vec<TablePose> = self
+                        .objects
+                        .iter()
+                        .map(|o| TablePose {
+                            x: cell(o.region.x, gx, grid),
+                            y: cell(o.region.y, gy, grid),
+                            yaw: cell(o.region.yaw, r, rotations),
+                        })
+                        .collect();
+                    if self.layout_is_clear(&layout) {
+                        out.push(GridLayout {
+                            cell: (gx, gy),
+                            rotation: r,
+                            layout,
+                        });
+                    } else {
+                        overlapping += 1;
+                    }
+                }
+            }
+        }
+        (out, overlapping)
+    }
+
+    /// The bounding circles of `layout`'s objects on the table at least
+    /// [`FOOTPRINT_GAP_M`] apart ([`Self::sample_layout`]'s test).
     fn clear_of(&self, layout: &[TablePose], radii: &[f64]) -> bool {
         let on_table = |i: usize| self.objects[i].rests_on.is_none();
         (0..layout.len()).filter(|i| on_table(*i)).all(|i| {
             (i + 1..layout.len()).filter(|j| on_table(*j)).all(|j| {
                 (layout[i].x - layout[j].x).hypot(layout[i].y - layout[j].y)
-                    > radii[i] + radii[j] + 0.02
+                    > radii[i] + radii[j] + FOOTPRINT_GAP_M
             })
         })
     }

@@ -65,6 +65,13 @@ fn the_dual_piper_check_reads_both_arms_and_enables_nothing() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let arms = v["arms"].as_array().unwrap();
     assert_eq!(arms.len(), 2);
+    // the single PiPER (docs/robots.md's command): no task of its own, its
+    // fake body stands at another task's table, seen by its wrist camera
+    let (rc, single, err) = r2rgen(&["driver", "check", "--rig", "piper", "--fake"]);
+    assert_eq!(rc, 0, "{err}");
+    let s: serde_json::Value = serde_json::from_str(&single).unwrap();
+    assert_eq!(s["arms"].as_array().map(Vec::len), Some(1), "{single}");
+    assert_eq!(s["arms"][0]["arm_status_name"], "normal", "{single}");
     for (a, name) in arms.iter().zip(["left", "right"]) {
         assert_eq!(a["arm"], name);
         assert_eq!(a["interface"], format!("mem:{name}"));

@@ -87,7 +87,9 @@ fn check(a: &CheckArgs) -> anyhow::Result<()> {
     }
 }
 
-/// The sim world of `rig`'s default task, its robot as a fake's body.
+/// The sim world of `rig`'s default task, its robot as a fake's body. The
+/// single PiPER has no task of its own: it stands at stack_brick's table,
+/// seen (the camera is not checked here) by its own wrist camera.
 fn sim_body(rig: &Rig, servo_hz: f64) -> anyhow::Result<Box<dyn RobotDriver>> {
     let task = match rig.name.as_str() {
         "ur5e" => "place_bottle",
@@ -95,11 +97,19 @@ fn sim_body(rig: &Rig, servo_hz: f64) -> anyhow::Result<Box<dyn RobotDriver>> {
         _ => "grasp_box",
     };
     let task = TaskSpec::builtin(task)?;
+    let camera = if rig.cameras.iter().any(|c| c.name == task.cameras[0]) {
+        task.cameras[0].clone()
+    } else {
+        rig.cameras
+            .first()
+            .map(|c| c.name.clone())
+            .unwrap_or_else(|| task.cameras[0].clone())
+    };
     let b = SimBackend::new(
         task.clone(),
         rig.clone(),
         task.default_layout(),
-        &task.cameras[0],
+        &camera,
         servo_hz,
     );
     let (_, robot, _) = b.build(r2rgen::drivers::WallClock::default())?;

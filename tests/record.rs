@@ -218,6 +218,25 @@ fn recording_in_the_sim_measures_what_sim_record_wrote_and_completes_into_a_bund
             .contains(&format!("{:06}.txt", g.frames.len() - 1))
     );
     assert!(missing[1].as_str().unwrap().contains("annotation.json"));
+    // what needs only frames and states takes the fresh bundle: its actions
+    // through the loop (the recorded policy gives exactly 0 error)
+    let v = ok(&["deploy", "--replay", p(&rec)]);
+    assert_eq!(v["action_errors"]["max_position_m"][0], 0.0, "{v}");
+    assert!(v["action_errors"]["rows"].as_u64().unwrap() > 0, "{v}");
+    // the sim replay needs the objects' poses: one line saying so, exit 2
+    let (code, _, err) = r2rgen(&["sim", "replay", p(&rec)]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("poses") && err.contains("no annotation.json yet"),
+        "{err}"
+    );
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/models/tiny_ur5e");
+    let (code, _, err) = r2rgen(&["policy", "run", model, "--bundle", p(&rec), "--every", "40"]);
+    if !err.contains("onnxruntime shared library was not found")
+        || std::env::var("R2RGEN_REQUIRE_ORT").as_deref() == Ok("1")
+    {
+        assert_eq!(code, 0, "{err}");
+    }
     // the empty scene: the table without the objects, from the start pose
     complete(&rec, &truth, &done);
     let bt = Bundle::read(&truth).unwrap();

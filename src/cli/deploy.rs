@@ -964,7 +964,9 @@ fn create_log(
 fn replay_bundle(a: &DeployArgs, dir: &Path) -> anyhow::Result<()> {
     use r2rgen::drivers::replay::{self, AgainstRecorded, BundleReplay, RecordedActions};
     use r2rgen::source::bundle::Bundle;
-    let bundle = Bundle::read(dir).map_err(user)?;
+    // frames and measured states are all it needs: a bundle fresh from
+    // `record` (no annotation yet) replays too
+    let bundle = Bundle::read_draft(dir).map_err(user)?.bundle;
     let (mut c, path) = match &a.config {
         Some(p) => (DeployConfig::load(p).map_err(user)?, p.clone()),
         None => (DeployConfig::default(), dir.to_path_buf()),

@@ -83,7 +83,7 @@ pub struct InfoArgs {
 pub struct RunArgs {
     /// Model directory.
     model: PathBuf,
-    /// Source bundle (setup.toml, annotation.json, recordings).
+    /// Source bundle (setup.toml and recordings; annotation.json is not needed).
     #[arg(long)]
     bundle: PathBuf,
     /// Recording of the bundle to feed.
@@ -365,7 +365,9 @@ fn info(a: &InfoArgs) -> anyhow::Result<()> {
 fn run(a: &RunArgs) -> anyhow::Result<()> {
     let mut policy = load(&a.model, &a.backend)?;
     let spec = policy.spec().clone();
-    let bundle = Bundle::read(&a.bundle).map_err(user)?;
+    // frames and measured states are all it needs: a bundle fresh from
+    // `record` (no annotation yet) runs too
+    let bundle = Bundle::read_draft(&a.bundle).map_err(user)?.bundle;
     let rec = bundle.recordings.get(a.recording).ok_or_else(|| {
         user(anyhow!(
             "{}: --recording {} but the bundle holds {}",

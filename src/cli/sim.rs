@@ -287,13 +287,30 @@ pub fn sim_replay(args: &ReplayArgs) -> anyhow::Result<()> {
     use r2rgen::sim::episode::Episode;
     use r2rgen::sim::task::TablePose;
     use r2rgen::source::Bundle;
-    let b = Bundle::read(&args.dir).map_err(user)?;
+    let draft = Bundle::read_draft(&args.dir).map_err(user)?;
+    let b = draft.bundle;
     let task_name = b
         .setup
         .task
         .clone()
         .ok_or_else(|| user(anyhow!("{}: setup.toml names no task", args.dir.display())))?;
     let task = super::generate::load_task(&task_name)?;
+    // the objects are placed where their first-frame poses put them: a
+    // bundle fresh from `record` has none yet
+    if b.objects.len() != task.objects.len() {
+        return Err(user(anyhow!(
+            "{}: the replay places the task's {} objects where their poses (poses/ID/) put them in frame 0, and the bundle has poses for {}{}: add them (import object, annotate), or replay the recording with deploy --replay {}",
+            args.dir.display(),
+            task.objects.len(),
+            b.objects.len(),
+            if draft.complete {
+                ""
+            } else {
+                " (no annotation.json yet)"
+            },
+            args.dir.display()
+        )));
+    }
     let rig = super::bundle_rig(&args.dir, &b.setup)?;
     let frames = &b.recordings[0].frames;
     let first = frames

@@ -429,6 +429,37 @@ fn an_unknown_field_in_policy_json_is_refused() {
     );
 }
 
+/// A model's live preprocessing outside what a camera can deliver is
+/// refused naming the field (`preprocess.near_m = -1` was accepted).
+#[test]
+fn a_models_preprocessing_out_of_range_is_refused_naming_the_field() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/tiny_ur5e");
+    let base: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("policy.json")).unwrap()).unwrap();
+    for (key, value, field) in [
+        ("near_m", -1.0, "preprocess.near_m/far_m"),
+        ("far_m", 1e9, "preprocess.far_m"),
+        ("far_m", 0.1, "preprocess.near_m/far_m"),
+        ("voxel_m", 0.0, "preprocess.voxel_m"),
+        ("voxel_m", 3.0, "preprocess.voxel_m"),
+        ("num_points", 1e8, "preprocess.num_points"),
+    ] {
+        let m = tempfile::tempdir().unwrap();
+        let mut v = base.clone();
+        v["preprocess"][key] = if key == "num_points" {
+            (value as u64).into()
+        } else {
+            value.into()
+        };
+        std::fs::write(m.path().join("policy.json"), v.to_string()).unwrap();
+        let e = PolicySpec::load(m.path()).unwrap_err().to_string();
+        assert!(
+            e.contains("policy.json") && e.contains(field),
+            "{key} = {value}: {e}"
+        );
+    }
+}
+
 // ---- one guarded reader for every file (issue 48): a FIFO, a symlink to
 // /dev/zero or a metadata file that lies about its array's size is refused
 // with one line naming the file, at once, never read until memory runs out
@@ -749,4 +780,30 @@ fn a_model_whose_graph_is_a_fifo_endless_or_empty_is_refused_naming_the_graph() 
         assert!(e.contains(graph) && e.contains("empty"), "{graph}: {e}");
         std::fs::write(dir.join(graph), good).unwrap();
     }
+}
+
+/// A write that fails under the dataset (a full disk, a lost mount; here a
+/// file where the chunk directory should be) names the output's path, not
+/// only the array's.
+#[test]
+fn a_failed_dataset_write_names_the_output() {
+    use r2rgen::dataset::ZarrWriter;
+    use r2rgen::dataset::zarr::Codec;
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("out.zarr");
+    let mut w = ZarrWriter::create(&out, 2, 1, Codec::default(), false).unwrap();
+    let chunks = w.partial_path().join("data/state");
+    let _ = std::fs::remove_dir_all(&chunks);
+    std::fs::write(&chunks, b"in the way").unwrap();
+    let frames = 100;
+    let e = w
+        .push_episode(
+            frames,
+            &vec![0.0; frames * 12],
+            &vec![0.0; frames],
+            &vec![0.0; frames],
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("out.zarr.partial/data/state"), "{e}");
 }

@@ -957,7 +957,7 @@ fn a_depth_frame_equals_the_definition_on_its_back_projected_pixels() {
     // and one whose view is too deep for the fused pass's voxel bitset:
     // the general voxel grid's fallback
     let deep = ProcessingConfig {
-        far_m: 500.0,
+        far_m: 20.0,
         ..configs().remove(0).1
     };
     // and a rectangle in the image's lower right, whose first row lies

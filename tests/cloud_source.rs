@@ -286,7 +286,20 @@ fn import_refuses_what_does_not_fit_naming_the_field_and_frame() {
     );
     // a missing path
     let e = err(&task(), &d.join("nope.zarr"));
-    assert!(e.contains("nope.zarr"), "{e}");
+    assert!(
+        e.contains("nope.zarr") && e.contains("no such file or directory"),
+        "{e}"
+    );
+    // a directory that is no zarr, a file
+    std::fs::create_dir_all(d.join("empty.zarr")).unwrap();
+    let e = err(&task(), &d.join("empty.zarr"));
+    assert!(
+        e.contains("empty.zarr") && e.contains("no data/ group"),
+        "{e}"
+    );
+    std::fs::write(d.join("file.zarr"), "x").unwrap();
+    let e = err(&task(), &d.join("file.zarr"));
+    assert!(e.contains("file.zarr") && e.contains("is a file"), "{e}");
     // a NaN point in frame 45 (episode 1, frame 5)
     let bad = d.join("nan.zarr");
     let mut w = ZarrWriter::create(&bad, N, D, Codec::default(), false).unwrap();

@@ -390,7 +390,17 @@ fn reader_errors_name_file_field_and_frame() {
     // more pose files than frames
     let d = fresh(r, "extra_pose", 1);
     std::fs::copy(d.join("poses/1/000000.txt"), d.join("poses/1/000006.txt")).unwrap();
-    expect_error(&d, &["poses/1", "more pose files"]);
+    expect_error(&d, &["poses/1/000006.txt", "beyond the 6 recorded frames"]);
+    // one far past the end (only the next frame's was looked for), and one
+    // not named for a frame at all
+    for name in ["000050.txt", "pose_extra.txt"] {
+        let d = fresh(r, &format!("extra_{name}"), 1);
+        std::fs::copy(d.join("poses/1/000000.txt"), d.join("poses/1").join(name)).unwrap();
+        expect_error(
+            &d,
+            &[&format!("poses/1/{name}"), "beyond the 6 recorded frames"],
+        );
+    }
     // scan views: a gap in their numbering, an arm the annotation lacks, a wrong size
     let d = fresh(r, "view_gap", 1);
     std::fs::rename(

@@ -43,8 +43,8 @@ pub use expand::{EnvExpander, ExpandParams, ExpandScratch, SourceView, SupportPl
 pub use intrinsics::{DepthRange, PinholeIntrinsics};
 pub use mount::CameraMount;
 pub use process::{
-    CameraAwareProcessor, CapSteps, CapTimings, FillMode, PixelRect, ProcessingConfig,
-    StaticEnvFrame, StaticPrefix, xyzrgb_rows,
+    CameraAwareProcessor, CapSteps, CapTimings, FillMode, MAX_POINTS, MAX_RANGE_M, MAX_VOXEL_M,
+    PixelRect, ProcessingConfig, StaticEnvFrame, StaticPrefix, check_range, xyzrgb_rows,
 };
 pub use profile::{CameraProfile, builtin_profile, builtin_profile_names};
 

@@ -181,21 +181,13 @@ impl ProcessingConfig {
                 self.zbuffer_margin_m
             ));
         }
-        if !(self.near_m.is_finite() && self.near_m > 0.0 && self.far_m > self.near_m) {
-            return Err(format!(
-                "processing.near_m/far_m: need 0 < near < far, got {} and {}",
-                self.near_m, self.far_m
-            ));
-        }
-        if !(self.voxel_m.is_finite() && self.voxel_m > 0.0) {
-            return Err(format!(
-                "processing.voxel_m: must be > 0 m, got {}",
-                self.voxel_m
-            ));
-        }
-        if self.points == 0 {
-            return Err("processing.points: must be > 0".into());
-        }
+        check_range(
+            f64::from(self.near_m),
+            f64::from(self.far_m),
+            f64::from(self.voxel_m),
+            self.points,
+        )
+        .map_err(|(field, why)| format!("processing.{field}: {why}"))?;
         if let Some(r) = self.shrink
             && (r.u0 >= r.u1 || r.v0 >= r.v1 || r.u1 > intrinsics.width || r.v1 > intrinsics.height)
         {
@@ -206,6 +198,50 @@ impl ProcessingConfig {
         }
         Ok(())
     }
+}
+
+/// The farthest depth a profile or a model may keep (m): beyond every
+/// RGB-D camera r2rgen drives (a Femto Bolt's wide mode ends at 5.46 m).
+pub const MAX_RANGE_M: f64 = 20.0;
+
+/// The largest voxel edge (m).
+pub const MAX_VOXEL_M: f64 = 0.5;
+
+/// The most points per observation.
+pub const MAX_POINTS: usize = 1 << 20;
+
+/// Checks a depth range, voxel edge and point count (a camera profile's
+/// `[processing]`, a model's `preprocess`): `0 < near < far <=`
+/// [`MAX_RANGE_M`], `0 < voxel <=` [`MAX_VOXEL_M`], `0 < points <=`
+/// [`MAX_POINTS`]. The error is (field, why).
+pub fn check_range(
+    near_m: f64,
+    far_m: f64,
+    voxel_m: f64,
+    points: usize,
+) -> Result<(), (&'static str, String)> {
+    if !(near_m.is_finite() && near_m > 0.0 && far_m.is_finite() && far_m > near_m) {
+        return Err((
+            "near_m/far_m",
+            format!("need 0 < near < far, got {near_m} and {far_m}"),
+        ));
+    }
+    if far_m > MAX_RANGE_M {
+        return Err((
+            "far_m",
+            format!("{far_m} m: at most {MAX_RANGE_M} m (no depth camera sees farther)"),
+        ));
+    }
+    if !(voxel_m.is_finite() && voxel_m > 0.0 && voxel_m <= MAX_VOXEL_M) {
+        return Err((
+            "voxel_m",
+            format!("must be > 0 and at most {MAX_VOXEL_M} m, got {voxel_m}"),
+        ));
+    }
+    if points == 0 || points > MAX_POINTS {
+        return Err(("points", format!("{points}: need 1 to {MAX_POINTS}")));
+    }
+    Ok(())
 }
 
 /// Which CAP steps run (all of them by default); the ablations of the

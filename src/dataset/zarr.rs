@@ -541,9 +541,12 @@ impl ZarrWriter {
             });
         }
         for t in 0..frames {
-            self.points.push(&points[t * pp..(t + 1) * pp])?;
-            self.state.push(&state[t * sp..(t + 1) * sp])?;
-            self.action.push(&action[t * sp..(t + 1) * sp])?;
+            let pushed = self
+                .points
+                .push(&points[t * pp..(t + 1) * pp])
+                .and_then(|_| self.state.push(&state[t * sp..(t + 1) * sp]))
+                .and_then(|_| self.action.push(&action[t * sp..(t + 1) * sp]));
+            pushed.map_err(|e| located(&self.partial, e))?;
         }
         self.episode_ends.push(self.points.frames() as i64);
         Ok(())
@@ -577,7 +580,12 @@ impl ZarrWriter {
     /// renamed aside, then the new one renamed in, then the old one
     /// deleted: a run killed at any point leaves the old or the new
     /// dataset whole at `out` (and at worst a stale `OUT.old-*` beside it).
-    pub fn finish(mut self, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf, ZarrError> {
+    pub fn finish(self, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf, ZarrError> {
+        let partial = self.partial.clone();
+        self.finish_arrays(extras).map_err(|e| located(&partial, e))
+    }
+
+    fn finish_arrays(mut self, extras: &[(&str, Vec<u8>)]) -> Result<PathBuf, ZarrError> {
         self.points.finish()?;
         self.state.finish()?;
         self.action.finish()?;
@@ -642,6 +650,21 @@ impl ZarrWriter {
             std::fs::remove_dir_all(&old).map_err(|e| io(&old, e))?;
         }
         Ok(self.out.clone())
+    }
+}
+
+/// `e` with an array-relative path (`/data/state`) made the dataset's own
+/// (`OUT.zarr.partial/data/state`): a full disk or a lost mount names the
+/// output, not only the array.
+fn located(dir: &Path, e: ZarrError) -> ZarrError {
+    match e {
+        // the writer's Zarr errors name arrays and its own files, never a
+        // file-system path (those are Io errors, which carry theirs)
+        ZarrError::Zarr { path, what } => ZarrError::Zarr {
+            path: format!("{}/{}", dir.display(), path.trim_start_matches('/')),
+            what,
+        },
+        e => e,
     }
 }
 
@@ -824,6 +847,25 @@ fn chunks_present(
     Ok(())
 }
 
+/// Refuses a `dir` that is no dataset before the zarr reader says "array
+/// metadata is missing": a path that does not exist, a file, a directory
+/// without `data/`.
+fn guard_dir(dir: &Path) -> Result<(), ZarrError> {
+    let what = match std::fs::metadata(dir) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => "no such file or directory",
+        Err(_) => return Ok(()), // the reader says what
+        Ok(m) if !m.is_dir() => "is a file, not a zarr directory",
+        Ok(_) if !dir.join("data").is_dir() => {
+            "holds no data/ group: not an iDP3 / DP3 zarr (data/point_cloud, data/state, data/action, meta/episode_ends)"
+        }
+        Ok(_) => return Ok(()),
+    };
+    Err(ZarrError::Zarr {
+        path: dir.display().to_string(),
+        what: what.into(),
+    })
+}
+
 /// Frames per chunk of `array` as it declares them (r2rgen: 100, like DP3 and DemoGen).
 fn chunk_frames<S: ?Sized>(array: &Array<S>) -> u64 {
     array
@@ -838,6 +880,7 @@ fn chunk_frames<S: ?Sized>(array: &Array<S>) -> u64 {
 /// then reads the shapes, the episode ends and the state/action columns
 /// (the point clouds are not decoded, only checked present).
 pub fn summarize(dataset: &Path) -> Result<DatasetSummary, ZarrError> {
+    guard_dir(dataset)?;
     guard_metadata(dataset, &DATASET_ARRAYS)?;
     let integrity = super::digests::verify(dataset)?;
     let disk = Arc::new(FilesystemStore::new(dataset).map_err(|e| zerr("store", e))?);
@@ -991,6 +1034,7 @@ impl DatasetReader {
             path: format!("{}/{}", dir.display(), name.trim_start_matches('/')),
             what,
         };
+        guard_dir(dir)?;
         guard_metadata(dir, &DATASET_ARRAYS)?;
         let integrity = super::digests::verify(dir)?;
         let disk = Arc::new(FilesystemStore::new(dir).map_err(|e| err("", e.to_string()))?);

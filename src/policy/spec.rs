@@ -299,6 +299,21 @@ impl PolicySpec {
                 format!("{}: only xyz (3) is supported", self.point_dim),
             ));
         }
+        let pre = &self.preprocess;
+        crate::camera::check_range(
+            f64::from(pre.near_m),
+            f64::from(pre.far_m),
+            f64::from(pre.voxel_m),
+            pre.num_points,
+        )
+        .map_err(|(field, why)| {
+            let field = if field == "points" {
+                "num_points"
+            } else {
+                field
+            };
+            bad(path, &format!("preprocess.{field}"), why)
+        })?;
         if self.preprocess.num_points < self.num_points {
             return Err(bad(
                 path,

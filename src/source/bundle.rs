@@ -1291,12 +1291,33 @@ impl Bundle {
                     f,
                 )?);
             }
-            if dir.join(format!("poses/{id}/{n:06}.txt")).exists() {
+            // every .txt there must be one of the frames' (000123.txt, below
+            // the frame count): another one is a pose of something else
+            let pdir = dir.join(format!("poses/{id}"));
+            let entries = std::fs::read_dir(&pdir).map_err(io_err(&pdir))?;
+            let mut extra: Vec<String> = entries
+                .filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|name| name.ends_with(".txt"))
+                .filter(|name| {
+                    let frame = name
+                        .strip_suffix(".txt")
+                        .filter(|s| s.len() == 6)
+                        .and_then(|s| s.parse::<usize>().ok());
+                    frame.is_none_or(|f| f >= n)
+                })
+                .collect();
+            extra.sort();
+            if let Some(first) = extra.first() {
                 return Err(field(
-                    dir.join(format!("poses/{id}")),
+                    pdir.join(first),
                     "pose",
-                    Some(n),
-                    format!("more pose files than the {n} recorded frames"),
+                    None,
+                    format!(
+                        "{} pose file(s) beyond the {n} recorded frames' 000000.txt .. {:06}.txt (first: {first})",
+                        extra.len(),
+                        n.saturating_sub(1)
+                    ),
                 ));
             }
             objects.push(ObjectTrack {

@@ -101,9 +101,18 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| "warn".into()),
         )
         .with_writer(std::io::stderr)
+        // colour codes only for a terminal (serve's stderr goes to journald)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
-    cli::install_interrupt_handler();
+    cli::install_interrupt_handler(match &cli.command {
+        Command::Deploy(_)
+        | Command::Eval(EvalCmd::Policy(_))
+        | Command::Bench(BenchCmd::Deploy(_)) => cli::OnInterrupt::ROBOT,
+        Command::Serve(_) => cli::OnInterrupt::SERVICE,
+        Command::Camera(_) => cli::OnInterrupt::PUBLISHER,
+        _ => cli::OnInterrupt::WRITER,
+    });
     let result = match cli.command {
         Command::Robot(cmd) => robot::robot_cmd(cmd),
         Command::Sim(sim::SimCmd::Render(args)) => sim::sim_render(&args),

@@ -574,7 +574,7 @@ fn driver_check_camera_reports_the_stream_and_exits_2_without_one() {
             "driver",
             "check",
             "--camera",
-            "r2rgen/camera/head",
+            "r2rgen/camera/exterior",
             "--fake",
             "--seconds",
             "0.5",
@@ -587,6 +587,8 @@ fn driver_check_camera_reports_the_stream_and_exits_2_without_one() {
         String::from_utf8_lossy(&out.stderr)
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // the fake calls itself what the service is named for (it said head)
+    assert_eq!(v["camera"], "exterior", "{v}");
     assert_eq!(v["depth"], serde_json::json!([640, 576]));
     assert_eq!(v["profile"], "femto_bolt_nfov");
     let rate = v["rate_hz"].as_f64().unwrap();
@@ -703,14 +705,13 @@ fn deploy_on_hardware_runs_a_model_on_camera_service_frames_over_rtde() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    if out.status.code() == Some(1)
-        && err.contains("onnxruntime")
+    if out.status.code() == Some(2)
+        && err.contains("onnxruntime shared library was not found")
         && std::env::var_os("R2RGEN_REQUIRE_ORT").is_none()
     {
         eprintln!("SKIPPED: no onnxruntime library: {err}");
         return;
     }
-    assert_eq!(out.status.code(), Some(0), "{err}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let e = &v["episodes"][0];
     assert!(
@@ -719,13 +720,17 @@ fn deploy_on_hardware_runs_a_model_on_camera_service_frames_over_rtde() {
     );
     let o = &e["outcome"];
     // the fixture model is untrained: the safety filter may hold on its
-    // first chunk (a jump from the measured pose), as it must on a robot
+    // first chunk (a jump from the measured pose), as it must on a robot,
+    // and the run then exits 1 saying so (after the report)
     let state = o["state"].as_str().unwrap();
     assert!(state == "stopped" || state == "holding", "{o}");
     if state == "holding" {
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(err.contains("ended holding"), "{err}");
         let why = o["transitions"].as_array().unwrap().last().unwrap()["reason"].to_string();
         assert!(why.contains("action jump"), "{o}");
     } else {
+        assert_eq!(out.status.code(), Some(0), "{err}");
         assert_eq!(o["ticks"], 8, "{o}");
     }
     // the model's chunk from camera-service frames, commands over RTDE
@@ -741,6 +746,21 @@ fn deploy_on_hardware_runs_a_model_on_camera_service_frames_over_rtde() {
     assert!(st.inputs >= 10, "{st:?}");
     assert!(dir.path().join("logs/episode_0000.mcap").is_file());
     assert!(err.contains("on hardware"), "{err}");
+    // an arm nobody answers for (a port bound, then closed) is the user's
+    // to fix: exit 2 naming it, as `driver check` says (deploy said 1)
+    let closed = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_r2rgen"))
+        .args(["deploy", "--config"])
+        .arg(&config)
+        .args(["--max-ticks", "8", "--host", &closed.to_string()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains(&closed.to_string()), "{err}");
 }
 
 #[test]

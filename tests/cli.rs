@@ -409,6 +409,8 @@ fn policy_info_run_and_their_errors() {
     }
     let (code, stdout, err) = r2rgen(&["policy", "info", model, "--threads", "1"]);
     assert_eq!(code, 0, "{err}");
+    // the fixture says it is untrained where a user meets it
+    assert!(err.contains("records no training"), "{err}");
     let info = json(&stdout);
     assert_eq!(info["state_dim"], 7);
     assert_eq!(info["global_cond_dim"], 384);
@@ -451,6 +453,8 @@ fn policy_info_run_and_their_errors() {
         "3",
     ]);
     assert_eq!(code, 0, "{err}");
+    // stderr is a pipe: progress comes as lines, the last one at 3/3
+    assert!(err.contains("policy accuracy: 3/3 draws"), "{err}");
     let acc = json(stdout.trim_start_matches(|c| c != '{'));
     assert_eq!(acc["precision"], "float16");
     assert_eq!(acc["draws"], 3);

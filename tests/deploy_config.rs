@@ -324,6 +324,13 @@ fn deploy_replay_reproduces_a_logged_episode_and_says_when_it_does_not() {
         let (code, _, err) = r2rgen(&args);
         assert_eq!(code, 2, "{args:?}: {err}");
     }
+    // the directory of logs instead of a log: the error points at one
+    let (code, _, err) = r2rgen(&["deploy", "--replay", logs.to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("not a source bundle") && err.contains("episode_0000.mcap"),
+        "{err}"
+    );
 }
 
 /// A log recorded with a model replays with that model to the same
@@ -351,7 +358,12 @@ fn deploy_replay_with_the_recorded_model_reproduces_its_commands() {
         eprintln!("SKIPPED: a model's replay: no onnxruntime library: {err}");
         return;
     }
-    assert_eq!(code, 0, "{err}");
+    // the fixture model is untrained: it may hold on its first chunk (an
+    // action jump), and deploy then exits 1 after writing its log
+    assert!(
+        code == 0 || (code == 1 && err.contains("ended holding")),
+        "{err}"
+    );
     let log = logs.join("episode_0000.mcap");
     let (code, out, err) = r2rgen(&[
         "deploy",
@@ -549,14 +561,19 @@ fn the_rows_rotation_comes_from_the_model_and_a_different_one_is_refused() {
             args.extend(["--rotation", r]);
         }
         let (code, out, err) = r2rgen(&args);
-        if code == 1
-            && err.contains("onnxruntime")
+        if code == 2
+            && err.contains("onnxruntime shared library was not found")
             && std::env::var_os("R2RGEN_REQUIRE_ORT").is_none()
         {
             eprintln!("SKIPPED the model half: no onnxruntime ({err})");
             return;
         }
-        assert_eq!(code, 0, "{model}: {err}");
+        // the untrained fixture holds on its first chunk (an action jump):
+        // exit 1 after the report, which still says the rows' rotation
+        assert!(
+            code == 0 || (code == 1 && err.contains("ended holding")),
+            "{model}: {err}"
+        );
         let v: serde_json::Value = serde_json::from_str(&out).unwrap();
         assert_eq!(v["config"]["rotation"], "rotvec_home", "{model}: {out}");
     }
@@ -607,7 +624,9 @@ fn deploy_replays_a_source_bundle_against_its_recorded_actions() {
     // recorded actions (random weights: far from them, but finite)
     let model = root().join("models/tiny_ur5e");
     let (code, out, err) = r2rgen(&["deploy", "--replay", b, "--policy", model.to_str().unwrap()]);
-    if code == 1 && err.contains("onnxruntime") && std::env::var_os("R2RGEN_REQUIRE_ORT").is_none()
+    if code == 2
+        && err.contains("onnxruntime shared library was not found")
+        && std::env::var_os("R2RGEN_REQUIRE_ORT").is_none()
     {
         eprintln!("SKIPPED the model half: no onnxruntime ({err})");
         return;
@@ -769,4 +788,45 @@ fn absurd_values_in_a_shipped_config_are_refused_naming_the_field_and_the_rigs_l
         assert_eq!(code, 2, "{args:?}: {err}");
         assert!(err.contains("limits.max_joint_speed"), "{args:?}: {err}");
     }
+}
+
+/// A one-arm model on a two-arm task is named as a model for another robot
+/// (it was a puzzle of row widths).
+#[test]
+fn a_model_for_another_robot_is_refused_as_such() {
+    let (code, _, err) = r2rgen(&[
+        "deploy",
+        "--policy",
+        "models/tiny_ur5e",
+        "--task",
+        "grasp_box",
+        "--episodes",
+        "1",
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("a model for another robot")
+            && err.contains("7 wide (1 arm(s) in rotvec_home)")
+            && err.contains("2 arm(s)"),
+        "{err}"
+    );
+}
+
+/// A missing onnxruntime is the user's to install: exit 2 with the install
+/// line, in deploy as in policy (deploy said 1).
+#[test]
+fn a_missing_onnxruntime_is_the_users_to_install() {
+    let out = Command::new(env!("CARGO_BIN_EXE_r2rgen"))
+        .args(["deploy", "--policy", "models/tiny_ur5e", "--episodes", "1"])
+        .args(["--max-ticks", "1"])
+        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("onnxruntime shared library was not found") && err.contains("pip install"),
+        "{err}"
+    );
 }

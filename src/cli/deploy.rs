@@ -218,6 +218,30 @@ fn apply_flags(c: &mut DeployConfig, a: &DeployArgs) -> anyhow::Result<()> {
 pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
     if let Some(file) = &a.replay {
         if file.is_dir() {
+            if !file.join("setup.toml").exists() {
+                // a directory of logs (deploy --log DIR) is the usual mix-up
+                let mut logs: Vec<String> = std::fs::read_dir(file)
+                    .map(|d| {
+                        d.filter_map(|e| e.ok())
+                            .map(|e| e.file_name().to_string_lossy().into_owned())
+                            .filter(|n| n.ends_with(".mcap"))
+                            .collect()
+                    })
+                    .unwrap_or_default();
+                logs.sort();
+                return Err(user(anyhow!(
+                    "--replay {}: a directory without setup.toml, so not a source bundle; --replay takes a deployment log (a .mcap file) or a bundle{}",
+                    file.display(),
+                    match logs.first() {
+                        Some(l) => format!(
+                            ": it holds {} log(s), e.g. --replay {}",
+                            logs.len(),
+                            file.join(l).display()
+                        ),
+                        None => String::new(),
+                    }
+                )));
+            }
             return replay_bundle(a, file);
         }
         return replay(a, file);
@@ -237,7 +261,37 @@ pub fn deploy(a: &DeployArgs) -> anyhow::Result<()> {
         "config": c,
         "successes": successes,
         "episodes": episodes,
-    }))
+    }))?;
+    ended_well(&episodes)
+}
+
+/// Exit 1, after the report, when an episode ended holding or faulted (a
+/// safety limit, a stale frame, a driver error): the robot did not finish
+/// what it was asked, whatever the task's predicate says.
+fn ended_well(episodes: &[Episode]) -> anyhow::Result<()> {
+    use r2rgen::runtime::LoopState;
+    let bad: Vec<String> = episodes
+        .iter()
+        .filter(|e| matches!(e.outcome.state, LoopState::Holding | LoopState::Faulted))
+        .map(|e| {
+            let why = e
+                .outcome
+                .transitions
+                .last()
+                .map(|t| t.reason.as_str())
+                .unwrap_or("no reason recorded");
+            let state = format!("{:?}", e.outcome.state).to_lowercase();
+            format!("episode {} ended {state}: {why}", e.episode)
+        })
+        .collect();
+    match bad.first() {
+        None => Ok(()),
+        Some(first) => Err(anyhow!(
+            "{} of {} episode(s) did not end stopped; {first}",
+            bad.len(),
+            episodes.len()
+        )),
+    }
 }
 
 /// Runs `r2rgen bench deploy`: the episodes of [`deploy`] (on the wall
@@ -372,6 +426,38 @@ fn resolve_rotation(
         return Ok(given.unwrap_or_default());
     };
     let spec = PolicySpec::load(dir).map_err(user)?;
+    // a model whose rows fit no representation for this rig's arms is a
+    // model for another robot: say so, not which widths would fit
+    let w = spec.state_dim;
+    let fits = |k: usize| Rotation::ALL.iter().any(|r| k * (4 + r.dims()) == w);
+    if !fits(arms) {
+        let other: Vec<String> = (1..=4)
+            .filter(|k| fits(*k))
+            .map(|k| {
+                let names: Vec<&str> = Rotation::ALL
+                    .iter()
+                    .filter(|r| k * (4 + r.dims()) == w)
+                    .map(|r| r.name())
+                    .collect();
+                format!("{k} arm(s) in {}", names.join(" or "))
+            })
+            .collect();
+        return Err(at(
+            "policy",
+            format!(
+                "{} is a model for another robot: its state rows are {w} wide ({}), and this task's rig has {arms} arm(s) (rows rotvec_home {}, rot6d {}, quat {}); use a model trained on a dataset of this rig, or the task it was trained for",
+                dir.display(),
+                if other.is_empty() {
+                    "no arm count fits".to_string()
+                } else {
+                    other.join(", ")
+                },
+                arms * 7,
+                arms * 10,
+                arms * 8
+            ),
+        ));
+    }
     match (given, spec.rotation) {
         (Some(g), Some(m)) if g != m => Err(at(
             "rotation",
@@ -747,6 +833,11 @@ fn hardware_episode(p: &Plan, r: EpisodeRun<'_>, seed: u64) -> anyhow::Result<Ep
         }
         (None, None) => return Err(user(anyhow!("policy: hardware needs an iDP3 model"))),
     };
+    // an arm that cannot be reached (a wrong address, a cable, a
+    // controller off) is the user's to fix: exit 2, as in `driver check`
+    if robot.lifecycle() == r2rgen::drivers::Lifecycle::Unconfigured {
+        robot.connect().map_err(|e| user(anyhow!("{e}")))?;
+    }
     let mut lp = DeployLoop::new(p.config.clone(), rig, layout, processor, points);
     lp.stop = r.stop.clone();
     if let Some(g) = r.progress {
@@ -878,12 +969,13 @@ pub(super) fn load_model(
         })?,
         ..LoadOptions::default()
     };
+    // a missing onnxruntime is the user's to install (exit 2, as `policy`
+    // says); a runtime or GPU failure is not (exit 1)
     let m = Policy::load(dir, opts).map_err(|e| match e {
-        PolicyError::Runtime { .. }
-        | PolicyError::OrtLibrary { .. }
-        | PolicyError::Device { .. } => anyhow::Error::new(e),
+        PolicyError::Runtime { .. } | PolicyError::Device { .. } => anyhow::Error::new(e),
         other => user(other),
     })?;
+    super::policy::note_untrained(dir, m.spec());
     Ok(Box::new(
         Idp3Policy::new(m, layout, processor, seed).map_err(user)?,
     ))

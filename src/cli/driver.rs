@@ -504,6 +504,16 @@ fn check_camera(a: &CheckArgs) -> anyhow::Result<()> {
     })
 }
 
+/// The camera a service is named for: its last `/` chunk
+/// (`r2rgen/camera/exterior` → `exterior`), `head` for an empty name.
+#[cfg(feature = "iceoryx2")]
+fn service_camera(service: &str) -> String {
+    match service.rsplit('/').next() {
+        Some(c) if !c.is_empty() => c.to_string(),
+        _ => "head".into(),
+    }
+}
+
 /// A private directory for a fake camera service's iceoryx2 files.
 #[cfg(feature = "iceoryx2")]
 fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
@@ -539,15 +549,18 @@ impl FakeStream {
             .collect();
         let publisher = FramePublisher::create(&iox, 2 * depth.len() + colour.len())
             .map_err(|e| anyhow!("{e}"))?;
+        let iox_service = iox.service.clone();
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let flag = stop.clone();
         let thread = std::thread::spawn(move || {
             let t0 = Instant::now();
             let period = Duration::from_secs_f64(1.0 / 30.0);
             let mut seq = 0u64;
+            // the camera the service is named for (r2rgen/camera/exterior: exterior)
+            let name = service_camera(&iox_service);
             while !flag.load(Ordering::Relaxed) {
                 let h = FrameHeader::new(
-                    "head",
+                    &name,
                     "femto_bolt_nfov",
                     &k,
                     30.0,

@@ -56,6 +56,11 @@ pub struct GenerateArgs {
     /// Replace an existing output.
     #[arg(long)]
     pub force: bool,
+    /// Print the whole report (report.json) as JSON on stdout even on a
+    /// terminal, where a short summary is printed otherwise (a pipe or a
+    /// file always gets the JSON).
+    #[arg(long)]
+    pub json: bool,
     /// Also write every written demo as DIR/demo_NNNN.mcap (Foxglove: /points PointCloud, /tf FrameTransforms, /row state+action).
     #[arg(long, value_name = "DIR")]
     pub mcap: Option<PathBuf>,
@@ -546,7 +551,37 @@ pub fn generate_with(
         out.display(),
         t0.elapsed().as_secs_f64()
     );
-    print_json(&report)
+    if args.json || !std::io::IsTerminal::is_terminal(&std::io::stdout()) {
+        return print_json(&report);
+    }
+    // a person at a terminal: what was rejected and where the rest is
+    let rejected: Vec<String> = report
+        .rejected
+        .iter()
+        .filter(|(_, n)| **n > 0)
+        .map(|(why, n)| format!("{n} {why}"))
+        .collect();
+    println!(
+        "{}: {} of {} demos written ({} frames, {} points each, {} state columns, {:.0} frames/s){}",
+        out.display(),
+        report.written,
+        report.candidates,
+        report.frames,
+        report.points_per_frame,
+        report.state_dims,
+        report.frames_per_s,
+        if rejected.is_empty() {
+            String::new()
+        } else {
+            format!("; rejected: {}", rejected.join(", "))
+        }
+    );
+    println!(
+        "the full report: {}/report.json (or --json); next: r2rgen inspect {}",
+        out.display(),
+        out.display()
+    );
+    Ok(())
 }
 
 /// Removes a directory when dropped (the default run's temporary source).

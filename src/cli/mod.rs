@@ -90,8 +90,47 @@ pub struct Interrupted;
 
 impl std::fmt::Display for Interrupted {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "interrupted; the partial output was removed")
+        write!(f, "interrupted; {}", on_interrupt().after)
     }
+}
+
+/// What a first Ctrl-C or SIGTERM means to the running command: what it
+/// does now, and what is left when it has exited (130).
+#[derive(Debug, Clone, Copy)]
+pub struct OnInterrupt {
+    /// Printed at the signal: what stops.
+    pub stopping: &'static str,
+    /// The end of the exit's message: what was kept or removed.
+    pub after: &'static str,
+}
+
+impl OnInterrupt {
+    /// A command that writes an output (a dataset, a bundle, a model).
+    pub const WRITER: Self = Self {
+        stopping: "stopping after the current work; the partial output will be removed",
+        after: "the partial output was removed",
+    };
+    /// A command that moves a robot (the sim's or a real one).
+    pub const ROBOT: Self = Self {
+        stopping: "stopping the episode: the robot holds, then stops",
+        after: "the robot was stopped (a log written so far is complete up to the stop)",
+    };
+    /// The docking-point service.
+    pub const SERVICE: Self = Self {
+        stopping: "stopping the service: a running episode is stopped, then the session closes",
+        after: "the service stopped",
+    };
+    /// A camera publisher.
+    pub const PUBLISHER: Self = Self {
+        stopping: "stopping the publisher after this frame",
+        after: "the publisher stopped",
+    };
+}
+
+static ON_INTERRUPT: std::sync::OnceLock<OnInterrupt> = std::sync::OnceLock::new();
+
+fn on_interrupt() -> OnInterrupt {
+    ON_INTERRUPT.get().copied().unwrap_or(OnInterrupt::WRITER)
 }
 impl std::error::Error for Interrupted {}
 
@@ -99,15 +138,19 @@ pub fn interrupted() -> anyhow::Error {
     anyhow::Error::new(Interrupted)
 }
 
-/// Ctrl-C / SIGTERM: the first asks running work to stop (it removes what
-/// it half-wrote and exits 130); a second one exits at once.
-pub fn install_interrupt_handler() {
+/// Ctrl-C / SIGTERM: the first asks running work to stop (what `on` says
+/// it does; it exits 130); a second one exits at once.
+pub fn install_interrupt_handler(on: OnInterrupt) {
+    let _ = ON_INTERRUPT.set(on);
     let result = ctrlc::set_handler(|| {
         if r2rgen::interrupt::requested() {
             eprintln!("interrupted again: exiting now");
             std::process::exit(130);
         }
-        eprintln!("interrupt: stopping after the current demos (again to exit at once) ...");
+        eprintln!(
+            "interrupt: {} (again to exit at once) ...",
+            on_interrupt().stopping
+        );
         r2rgen::interrupt::request();
     });
     if let Err(e) = result {

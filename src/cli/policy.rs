@@ -194,6 +194,8 @@ fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
     let mut noise = Vec::new();
     let mut values = 0usize;
     let bar = indicatif::ProgressBar::new(a.draws as u64);
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let t0 = std::time::Instant::now();
     for k in 0..a.draws {
         // points inside the model's own near/far crop, states inside its
         // normalizer's limits (normalized [-1, 1])
@@ -235,6 +237,15 @@ fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
         }
         values += want.len() / da;
         bar.inc(1);
+        // the bar draws only on a terminal: a log gets a line per tenth
+        if !terminal && ((k + 1) * 10 / a.draws.max(1) > k * 10 / a.draws.max(1)) {
+            eprintln!(
+                "policy accuracy: {}/{} draws ({:.0} s)",
+                k + 1,
+                a.draws,
+                t0.elapsed().as_secs_f64()
+            );
+        }
     }
     bar.finish_and_clear();
     let layout = da % 7 == 0;
@@ -301,6 +312,18 @@ fn range(v: &[f32]) -> [f32; 2] {
     [lo, hi]
 }
 
+/// A line on stderr when `spec` records no training (the shipped
+/// `models/tiny_*` are random-init fixtures): its actions mean nothing.
+pub(super) fn note_untrained(dir: &std::path::Path, spec: &PolicySpec) {
+    if spec.training.is_none() {
+        eprintln!(
+            "note: {} records no training (policy.json has no `training`; source: {:?}): an untrained fixture has the right shapes and speed but no skill",
+            dir.display(),
+            spec.source
+        );
+    }
+}
+
 fn info(a: &InfoArgs) -> anyhow::Result<()> {
     // the description comes from policy.json; the graphs are loaded and
     // checked against it when the runtime is there, and when it is not
@@ -321,6 +344,7 @@ fn info(a: &InfoArgs) -> anyhow::Result<()> {
         }
         Err(e) => return Err(user(e)),
     };
+    note_untrained(&a.model, &spec);
     let s = &spec;
     // the raw range that maps to [-1, 1]: x = (n - offset) / scale
     let raw = |n: &r2rgen::policy::AffineSpec| -> Vec<[f32; 2]> {

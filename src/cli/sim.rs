@@ -248,9 +248,18 @@ pub fn sim_record(args: &RecordArgs) -> anyhow::Result<()> {
     let bar = indicatif::ProgressBar::new_spinner();
     bar.set_message(format!("recording {} ({} camera)", task.name, camera));
     let t0 = std::time::Instant::now();
+    // the spinner draws only on a terminal: a log gets a line per 25 frames
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let bundle = record(&task, rig, &opts, |done| {
         bar.set_message(format!("recording {}: frame {done}", task.name));
         bar.tick();
+        if !terminal && done > 0 && done % 25 == 0 {
+            eprintln!(
+                "sim record {}: {done} frames ({:.0} s)",
+                task.name,
+                t0.elapsed().as_secs_f64()
+            );
+        }
     })
     .map_err(user)?;
     // a camera that sees little (too close for its depth range, looking away) makes a useless bundle

@@ -135,27 +135,40 @@ struct OrtEnv {
     spin: bool,
 }
 
-static ENV: std::sync::OnceLock<Result<OrtEnv, String>> = std::sync::OnceLock::new();
+/// Why the environment could not be made (kept for every later caller).
+enum InitFailure {
+    /// No library where it was looked for ([`PolicyError::OrtLibrary`]).
+    Missing(Vec<String>),
+    /// The library is there but failed ([`PolicyError::Runtime`]).
+    Failed(String),
+}
+
+static ENV: std::sync::OnceLock<Result<OrtEnv, InitFailure>> = std::sync::OnceLock::new();
 
 /// The environment; the library loads and the pool is made once per
 /// process, with the `threads` of the first caller.
 fn environment(threads: usize, spin: bool) -> Result<&'static OrtEnv, PolicyError> {
     let r = ENV.get_or_init(|| {
-        let lib = locate_onnxruntime(&OrtSearch::from_env()).map_err(|e| e.to_string())?;
+        let lib = locate_onnxruntime(&OrtSearch::from_env()).map_err(|e| match e {
+            PolicyError::OrtLibrary { looked } => InitFailure::Missing(looked),
+            e => InitFailure::Failed(e.to_string()),
+        })?;
         let name = lib.display().to_string();
         let builder = ort::init_from(&lib).map_err(|e| {
-            format!("{name}: {e} (install onnxruntime >= 1.22: pip install onnxruntime)")
+            InitFailure::Failed(format!(
+                "{name}: {e} (install onnxruntime >= 1.22: pip install onnxruntime)"
+            ))
         })?;
         let pool = ort::environment::GlobalThreadPoolOptions::default()
             .with_intra_threads(threads)
             .and_then(|p| p.with_inter_threads(1))
             .and_then(|p| p.with_spin_control(spin))
-            .map_err(|e| format!("{name}: thread pool: {e}"))?;
+            .map_err(|e| InitFailure::Failed(format!("{name}: thread pool: {e}")))?;
         let env = builder
             .with_name("r2rgen")
             .with_global_thread_pool(pool)
             .build()
-            .map_err(|e| format!("{name}: {e}"))?;
+            .map_err(|e| InitFailure::Failed(format!("{name}: {e}")))?;
         let version = lib
             .file_name()
             .and_then(|n| n.to_str())
@@ -170,9 +183,14 @@ fn environment(threads: usize, spin: bool) -> Result<&'static OrtEnv, PolicyErro
             spin,
         })
     });
-    let env = r.as_ref().map_err(|why| PolicyError::Runtime {
-        backend: "ort",
-        why: why.clone(),
+    let env = r.as_ref().map_err(|f| match f {
+        InitFailure::Missing(looked) => PolicyError::OrtLibrary {
+            looked: looked.clone(),
+        },
+        InitFailure::Failed(why) => PolicyError::Runtime {
+            backend: "ort",
+            why: why.clone(),
+        },
     })?;
     if env.threads != threads {
         tracing::warn!(

@@ -734,13 +734,18 @@ fn the_python_eclipse_zenoh_client_docks() {
     let svc = Service::start(40);
     let _c = Client::connect(&svc);
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/zenoh_dock_client.py");
-    for (id, ros2) in [("py1", false), ("py2", true)] {
+    // the last two runs take the default request id: each run a new one
+    // (a fixed default was refused as a repeat on the second run)
+    for (id, ros2) in [(Some("py1"), false), (None, true), (None, false)] {
         let mut cmd = Command::new(&py);
         cmd.arg(script)
             .args(["--connect", &format!("tcp/127.0.0.1:{}", svc.port)])
             .args(["--prefix", "test", "--robot", "bot", "--point", "fast"])
-            .args(["--request-id", id, "--map-from-base", "1.0", "2.0", "0.5"])
+            .args(["--map-from-base", "1.0", "2.0", "0.5"])
             .args(["--timeout", "120"]);
+        if let Some(id) = id {
+            cmd.args(["--request-id", id]);
+        }
         if ros2 {
             cmd.arg("--ros2");
         }
@@ -865,4 +870,26 @@ fn a_dock_runs_through_the_real_can_driver_against_the_fake_pipers() {
         "{}",
         svc.log()
     );
+}
+
+/// The README's command: the built-in deploy config runs on the virtual
+/// clock, which a driver backend refuses; serve runs a point without its
+/// own deploy config on the wall clock there (`serve` exited 1 at start).
+#[test]
+fn a_driver_backend_from_the_flags_runs_on_the_wall_clock() {
+    let dir = tempfile::tempdir().unwrap();
+    let site = dir.path().join("site.toml");
+    std::fs::write(
+        &site,
+        "version = 1\nrobot = \"bot\"\nprefix = \"test\"\n\
+         [[point]]\nid = \"bottle\"\ntask = \"place_bottle\"\npolicy = \"expert\"\n",
+    )
+    .unwrap();
+    let svc = Service::start_with(dir, &site, &["--backend", "ur5e", "--fake"]);
+    let c = Client::connect(&svc);
+    c.dock("u1", "bottle", None);
+    assert_eq!(c.ack_of(Some("u1"))["accepted"], true, "{}", svc.log());
+    let r = c.result_of("u1", Duration::from_secs(180));
+    assert_eq!(r["outcome"], "success", "{r}\n{}", svc.log());
+    assert!(svc.log().contains("backend ur5e (fakes)"), "{}", svc.log());
 }

@@ -9,7 +9,8 @@ result's outcome is the one expected.
     python3 tools/zenoh_dock_client.py --connect tcp/127.0.0.1:7447 \
         --point table_a --map-from-base 0.02 -0.03 0.05
 
-Options: --prefix/--robot (default r2rgen/robot1), --request-id, --seed,
+Options: --prefix/--robot (default r2rgen/robot1), --request-id (default
+py-<time>-<pid>, new each run), --seed,
 --ros2 (send the JSON as a CDR std_msgs/msg/String, as a ROS 2 node does
 through zenoh-bridge-ros2dds), --expect OUTCOME (default success),
 --timeout seconds.
@@ -17,6 +18,7 @@ through zenoh-bridge-ros2dds), --expect OUTCOME (default success),
 
 import argparse
 import json
+import os
 import struct
 import sys
 import threading
@@ -38,13 +40,17 @@ def main() -> int:
     ap.add_argument("--prefix", default="r2rgen")
     ap.add_argument("--robot", default="robot1")
     ap.add_argument("--point", default="table_a")
-    ap.add_argument("--request-id", default="py-client-1")
+    # a fresh id per run: the service refuses an id it has seen (and one
+    # whose log exists), so a fixed default failed on the second run
+    ap.add_argument("--request-id", default=None)
     ap.add_argument("--map-from-base", nargs=3, type=float, default=[0.0, 0.0, 0.0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ros2", action="store_true")
     ap.add_argument("--expect", default="success")
     ap.add_argument("--timeout", type=float, default=300.0)
     a = ap.parse_args()
+    if a.request_id is None:
+        a.request_id = f"py-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
 
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')

@@ -24,6 +24,10 @@ pub struct ServeArgs {
     /// A driver backend against the built-in fakes (site `fake`).
     #[arg(long)]
     pub fake: bool,
+    /// The clock of every point's episodes: virtual or wall (site `clock`;
+    /// default: a point's deploy config's, else wall on a driver backend).
+    #[arg(long, value_parser = ["virtual", "wall"])]
+    pub clock: Option<String>,
     /// zenoh endpoints to listen on, replacing the site's (tcp/HOST:PORT).
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Vec<String>,
@@ -166,6 +170,14 @@ mod imp {
         if a.fake {
             s.fake = true;
         }
+        if let Some(c) = &a.clock {
+            use r2rgen::runtime::config::ClockKind;
+            s.clock = Some(if c == "wall" {
+                ClockKind::Wall
+            } else {
+                ClockKind::Virtual
+            });
+        }
         if !a.listen.is_empty() {
             s.zenoh.listen = Some(a.listen.clone());
         }
@@ -203,6 +215,17 @@ mod imp {
             config: p.deploy.as_ref().map(|d| SiteConfig::resolve(site_path, d)),
             backend: Some(s.backend.clone()),
             fake: s.fake,
+            clock: {
+                use r2rgen::runtime::config::ClockKind;
+                match s.clock {
+                    Some(ClockKind::Wall) => Some("wall".into()),
+                    Some(ClockKind::Virtual) => Some("virtual".into()),
+                    // the built-in deploy config's virtual clock, refused by a
+                    // driver backend: a controller talks in real time
+                    None if p.deploy.is_none() && s.backend != "sim" => Some("wall".into()),
+                    None => None,
+                }
+            },
             task: Some(SiteConfig::resolve_name(site_path, &p.task, &[])),
             policy: p
                 .policy
@@ -309,10 +332,17 @@ mod imp {
         if let Err(e) = session.put(&keys.ack, bytes).wait() {
             tracing::warn!("serve: ack: {e}");
         }
+        // plain text: piped, this goes to journald
+        let id = a.request_id.as_deref().unwrap_or("(none)");
         if a.accepted {
-            tracing::info!(request = ?a.request_id, "serve: accepted {}", a.request);
+            tracing::info!(request = id, "serve: accepted {}", a.request);
         } else {
-            tracing::warn!(request = ?a.request_id, "serve: refused {}: {:?}", a.request, a.reason);
+            tracing::warn!(
+                request = id,
+                "serve: refused {}: {}",
+                a.request,
+                a.reason.as_deref().unwrap_or("no reason given")
+            );
         }
     }
 

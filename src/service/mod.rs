@@ -128,6 +128,13 @@ pub struct SiteConfig {
     /// A driver backend against the built-in fakes (as `deploy --fake`).
     #[serde(default)]
     pub fake: bool,
+    /// The clock of every point's episodes, replacing its deploy config's:
+    /// `virtual` or `wall`. Unset: a point with its own deploy config keeps
+    /// that config's clock; one without runs on the wall clock on a driver
+    /// backend (fakes included: a controller talks in real time) and on the
+    /// built-in config's virtual clock in the sim.
+    #[serde(default)]
+    pub clock: Option<crate::runtime::config::ClockKind>,
     /// Where each request's deployment log goes (`REQUEST_ID.mcap`),
     /// relative to the site file; none when unset.
     #[serde(default)]

@@ -252,3 +252,60 @@ fn deploy_runs_the_rigs_real_drivers_against_the_fakes_and_refuses_what_cannot_r
         assert!(err.contains(want), "{a:?}: {err}");
     }
 }
+
+/// URSim in a container maps its ports elsewhere: `--dashboard-port` and
+/// `--script-port` reach them (the check always dialled 29999 and 30003).
+#[test]
+fn the_ur_check_reaches_a_controller_on_remapped_ports() {
+    use r2rgen::drivers::WallClock;
+    use r2rgen::drivers::sim::SimBackend;
+    use r2rgen::drivers::ur::fake::{Body, FakeUr, FakeWsg};
+    use r2rgen::robot::builtin_rig;
+    use r2rgen::sim::task::TaskSpec;
+    let task = TaskSpec::builtin("place_bottle").unwrap();
+    let rig = builtin_rig(&task.robot).unwrap();
+    let b = SimBackend::new(task.clone(), rig, task.default_layout(), "exterior", 500.0);
+    let (_, robot, _) = b.build(WallClock::default()).unwrap();
+    let body = Body::new(Box::new(robot)).unwrap();
+    let (ur, wsg) = (
+        FakeUr::start(body.clone()).unwrap(),
+        FakeWsg::start(body).unwrap(),
+    );
+    let port = |a: &str| a.rsplit_once(':').unwrap().1.to_string();
+    let (dashboard, script) = (port(&ur.dashboard_addr), port(&ur.script_addr));
+    let (rc, out, err) = r2rgen(&[
+        "driver",
+        "check",
+        "--rig",
+        "ur5e",
+        "--host",
+        &ur.rtde_addr,
+        "--dashboard-port",
+        &dashboard,
+        "--script-port",
+        &script,
+        "--gripper",
+        &wsg.addr,
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    // the fake answered on its own ports (a check powers nothing on)
+    assert_eq!(v["robot_mode"], "POWER_OFF", "{out}");
+    assert!(
+        v["joints_rad"].as_array().is_some_and(|q| q.len() == 6),
+        "{out}"
+    );
+    // without the flag it dials 29999, where nobody answers here
+    let (rc, _, err) = r2rgen(&[
+        "driver",
+        "check",
+        "--rig",
+        "ur5e",
+        "--host",
+        &ur.rtde_addr,
+        "--timeout-ms",
+        "300",
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains(":29999"), "{err}");
+}

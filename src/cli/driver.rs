@@ -46,6 +46,14 @@ pub struct CheckArgs {
     /// script 30003 on the same host).
     #[arg(long)]
     pub host: Option<String>,
+    /// The UR dashboard server's port on --host (default 29999; URSim in
+    /// a container often maps it elsewhere).
+    #[arg(long, value_name = "PORT")]
+    pub dashboard_port: Option<u16>,
+    /// The UR's secondary-client port that takes the control script, on
+    /// --host (default 30003).
+    #[arg(long, value_name = "PORT")]
+    pub script_port: Option<u16>,
     /// The WSG-50, HOST or HOST:PORT (default: --host's host, port 1000).
     #[arg(long)]
     pub gripper: Option<String>,
@@ -170,6 +178,12 @@ fn check_ur(a: &CheckArgs, rig: &Rig) -> anyhow::Result<()> {
         };
         let mut c = UrConfig::for_hosts(h, h);
         c.rtde = format!("{h}:{port}");
+        if let Some(p) = a.dashboard_port {
+            c.dashboard = format!("{h}:{p}");
+        }
+        if let Some(p) = a.script_port {
+            c.script = format!("{h}:{p}");
+        }
         if let Some(g) = &a.gripper {
             c.gripper = if g.contains(':') {
                 g.clone()

@@ -830,3 +830,27 @@ fn a_missing_onnxruntime_is_the_users_to_install() {
         "{err}"
     );
 }
+
+/// The control thread's real-time scheduling is opt-in from the config and
+/// bounded to SCHED_FIFO's priorities.
+#[test]
+fn realtime_scheduling_is_opt_in_and_bounded() {
+    use r2rgen::runtime::config::DeployConfig;
+    let rig = r2rgen::robot::builtin_rig("ur5e").unwrap();
+    let p = std::path::Path::new("rt.toml");
+    let c = DeployConfig::parse("[loop]\nrealtime_priority = 80\nlock_memory = true\n", p).unwrap();
+    let l = c.loop_config(&rig, p).unwrap();
+    let r = l.realtime.expect("asked for");
+    assert_eq!((r.priority, r.lock_memory), (80, true));
+    let c = DeployConfig::parse("", p).unwrap();
+    assert!(
+        c.loop_config(&rig, p).unwrap().realtime.is_none(),
+        "off by default"
+    );
+    let c = DeployConfig::parse("[loop]\nrealtime_priority = 100\n", p).unwrap();
+    let e = c.loop_config(&rig, p).unwrap_err().to_string();
+    assert!(
+        e.contains("rt.toml") && e.contains("loop.realtime_priority"),
+        "{e}"
+    );
+}

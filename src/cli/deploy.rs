@@ -314,10 +314,22 @@ pub fn bench_deploy(a: &DeployArgs) -> anyhow::Result<()> {
             .collect()
     };
     println!(
-        "r2rgen bench deploy: {task}, policy {}, {:?} clock, {} episodes, built {}",
+        "r2rgen bench deploy: {task}, policy {}, {:?} clock, {} episodes, control thread {}, built {}",
         c.policy,
         c.clock,
         episodes.len(),
+        match (c.loop_.realtime_priority, c.loop_.lock_memory) {
+            (0, false) => "at normal priority".to_string(),
+            (p, m) => format!(
+                "asking for {}{} (granted or refused: see the log line)",
+                if p > 0 {
+                    format!("SCHED_FIFO {p}")
+                } else {
+                    "normal priority".into()
+                },
+                if m { " and locked memory" } else { "" }
+            ),
+        },
         if cfg!(debug_assertions) {
             "debug"
         } else {

@@ -84,6 +84,13 @@ pub struct LoopSection {
     pub max_ticks: usize,
     /// A frame older than this holds the arm (milliseconds).
     pub max_frame_age_ms: f64,
+    /// SCHED_FIFO priority of the control thread on the wall clock, 1 to
+    /// 99; 0 (default) runs it at normal priority. Refused by the OS (no
+    /// CAP_SYS_NICE or rtprio limit), the loop says so and runs anyway.
+    pub realtime_priority: u8,
+    /// Lock the process's memory (mlockall) while an episode runs on the
+    /// wall clock: no page fault in the servo stream.
+    pub lock_memory: bool,
 }
 
 impl Default for LoopSection {
@@ -98,6 +105,8 @@ impl Default for LoopSection {
             ensemble_m: 0.01,
             max_ticks: 600,
             max_frame_age_ms: 100.0,
+            realtime_priority: 0,
+            lock_memory: false,
         }
     }
 }
@@ -360,6 +369,15 @@ impl DeployConfig {
                 return Err(bad(field, format!("{v} is not 0 or more")));
             }
         }
+        if l.realtime_priority > 99 {
+            return Err(bad(
+                "loop.realtime_priority",
+                format!(
+                    "{}: SCHED_FIFO priorities are 1 to 99 (0: normal scheduling)",
+                    l.realtime_priority
+                ),
+            ));
+        }
         if l.max_ticks == 0 {
             return Err(bad("loop.max_ticks", "0: need at least 1".into()));
         }
@@ -529,6 +547,12 @@ impl DeployConfig {
             max_ticks: l.max_ticks,
             limits,
             max_frame_age_s: l.max_frame_age_ms / 1e3,
+            realtime: (l.realtime_priority > 0 || l.lock_memory).then(|| {
+                crate::runtime::realtime::Realtime {
+                    priority: i32::from(l.realtime_priority),
+                    lock_memory: l.lock_memory,
+                }
+            }),
         })
     }
 }

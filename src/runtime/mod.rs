@@ -44,6 +44,7 @@ pub mod embed;
 pub mod expert;
 pub mod idp3;
 pub mod log;
+pub mod realtime;
 pub mod record;
 
 use std::collections::VecDeque;
@@ -397,6 +398,9 @@ pub struct LoopConfig {
     pub limits: SafetyLimits,
     /// A frame older than this is stale (seconds): the loop holds.
     pub max_frame_age_s: f64,
+    /// Real-time scheduling of the control thread on the wall clock (none:
+    /// normal priority).
+    pub realtime: Option<realtime::Realtime>,
 }
 
 impl LoopConfig {
@@ -415,6 +419,7 @@ impl LoopConfig {
             max_ticks: 600,
             limits: SafetyLimits::for_rig(rig, 1.2),
             max_frame_age_s: 0.1,
+            realtime: None,
         }
     }
 }
@@ -1626,6 +1631,17 @@ impl<'a> DeployLoop<'a> {
             cycle(&ctx, robot, clock, perception, inference, log, solvers)
         } else {
             let cam: &mut dyn CameraDriver = &mut *camera;
+            // the control thread (this one) asks for real-time scheduling
+            // where the config opts in; restored when the episode ends
+            let _realtime = ctx.cfg.realtime.map(|r| {
+                let g = r.enter();
+                if g.scheduled() {
+                    tracing::info!("control thread: {}", g.report);
+                } else {
+                    tracing::warn!("control thread: {}", g.report);
+                }
+                g
+            });
             std::thread::scope(|s| {
                 let (jobs, job_rx) = mpsc::channel();
                 let (reply_tx, replies) = mpsc::channel();

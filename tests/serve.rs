@@ -47,6 +47,7 @@ fn site_text(dir: &Path, slow_ticks: usize) -> String {
 robot = "bot"
 prefix = "test"
 log_dir = "logs"
+generate_dirs = ["."]
 status_hz = 10.0
 preview_hz = 5.0
 [zenoh]
@@ -789,6 +790,30 @@ fn a_generate_request_runs_generation_on_the_robot_computer() {
             .to_string()
             .into_bytes()
     };
+    // a stranger's paths outside the site's generate_dirs: refused, nothing written
+    for (id, bad, says) in [
+        (
+            "x1",
+            PathBuf::from("/var/tmp/r2rgen_stranger.zarr"),
+            "outside",
+        ),
+        (
+            "x2",
+            svc.dir
+                .path()
+                .join("../../../../var/tmp/r2rgen_stranger.zarr"),
+            "`..`",
+        ),
+    ] {
+        let body = json!({"version":1,"request_id":id,"bundle":bundle,"out":bad,"layouts":1})
+            .to_string()
+            .into_bytes();
+        c.put("generate", body);
+        let a = c.ack_of(Some(id));
+        assert_eq!(a["accepted"], false, "{a}");
+        assert!(a["reason"].as_str().unwrap().contains(says), "{a}");
+    }
+    assert!(!Path::new("/var/tmp/r2rgen_stranger.zarr").exists());
     c.put("generate", req("g1"));
     assert_eq!(c.ack_of(Some("g1"))["accepted"], true);
     // a dock while generating is refused
@@ -837,16 +862,17 @@ fn a_generate_request_runs_generation_on_the_robot_computer() {
     let r = c.result_of("g2", Duration::from_secs(60));
     assert_eq!(r["outcome"], "error");
     assert!(r["reason"].as_str().unwrap().contains("gen.zarr"), "{r}");
-    // a bundle that is not there
+    // a bundle that is not there (inside the site's generate_dirs)
+    let missing = svc.dir.path().join("no/bundle");
     c.put(
         "generate",
-        json!({"version":1,"request_id":"g3","bundle":"/no/bundle","out":svc.dir.path().join("g3.zarr")})
+        json!({"version":1,"request_id":"g3","bundle":missing,"out":svc.dir.path().join("g3.zarr")})
             .to_string()
             .into_bytes(),
     );
     assert_eq!(c.ack_of(Some("g3"))["accepted"], true);
     let r = c.result_of("g3", Duration::from_secs(60));
-    assert!(r["reason"].as_str().unwrap().contains("/no/bundle"), "{r}");
+    assert!(r["reason"].as_str().unwrap().contains("no/bundle"), "{r}");
 }
 
 #[test]

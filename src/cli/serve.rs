@@ -190,6 +190,11 @@ mod imp {
         if let Some(p) = &a.prefix {
             s.prefix = p.clone();
         }
+        s.generate_dirs = s
+            .generate_dirs
+            .iter()
+            .map(|d| SiteConfig::resolve(path.as_deref(), d))
+            .collect();
         if a.log_dir.is_some() {
             s.log_dir = a.log_dir.clone();
         } else if let Some(d) = &s.log_dir {
@@ -303,7 +308,9 @@ mod imp {
             if z.mode == "client" {
                 Vec::new()
             } else {
-                vec!["tcp/0.0.0.0:7447".into()]
+                // loopback unless the site says otherwise: an unauthenticated
+                // peer on the network would dock the robot
+                vec!["tcp/127.0.0.1:7447".into()]
             }
         });
         set(&mut c, "listen/endpoints", serde_json::to_string(&listen)?)?;
@@ -857,9 +864,14 @@ mod imp {
                             continue;
                         }
                     };
+                    // paths a stranger sends are confined to the site's
+                    // generate_dirs (no dataset written as this user anywhere)
+                    let confined = s
+                        .confine("bundle", &r.bundle)
+                        .and_then(|_| s.confine("out", &r.out));
                     let why = {
                         let sh = lock(&shared);
-                        match &sh.busy {
+                        let busy = match &sh.busy {
                             Busy::Idle if seen.contains(&r.request_id) => Some(format!(
                                 "request_id {} was already used in this run",
                                 r.request_id
@@ -871,7 +883,8 @@ mod imp {
                             Busy::Generating { request_id, .. } => {
                                 Some(format!("busy: generation request {request_id} is running"))
                             }
-                        }
+                        };
+                        busy.or_else(|| confined.err())
                     };
                     if let Some(why) = why {
                         ack(

@@ -55,7 +55,8 @@ pub struct ZenohSection {
     #[serde(default = "default_mode")]
     pub mode: String,
     /// Endpoints the session listens on (`tcp/HOST:PORT`); default
-    /// `tcp/0.0.0.0:7447` in peer and router mode, none in client mode.
+    /// `tcp/127.0.0.1:7447` (loopback: other machines must be let in by
+    /// naming an address) in peer and router mode, none in client mode.
     #[serde(default)]
     pub listen: Option<Vec<String>>,
     /// Endpoints it connects to (a router, zenoh-bridge-ros2dds, another
@@ -135,6 +136,11 @@ pub struct SiteConfig {
     /// built-in config's virtual clock in the sim.
     #[serde(default)]
     pub clock: Option<crate::runtime::config::ClockKind>,
+    /// The directories a generation request may read its bundle from and
+    /// write its dataset into (relative to the site file); none (the
+    /// default): generation requests are refused.
+    #[serde(default)]
+    pub generate_dirs: Vec<PathBuf>,
     /// Where each request's deployment log goes (`REQUEST_ID.mcap`),
     /// relative to the site file; none when unset.
     #[serde(default)]
@@ -168,6 +174,59 @@ fn default_status_hz() -> f64 {
 }
 fn default_preview_hz() -> f64 {
     1.0
+}
+
+impl SiteConfig {
+    /// `path` of a generation request (`what`: `bundle`, `out`), checked
+    /// against [`Self::generate_dirs`]: no `..`, and inside one of them
+    /// once made absolute (against the service's working directory) and
+    /// its deepest existing ancestor resolved (a symlink out is outside).
+    /// The error is the ack's reason.
+    pub fn confine(&self, what: &str, path: &Path) -> Result<PathBuf, String> {
+        if self.generate_dirs.is_empty() {
+            return Err("generation requests are off: the site names no generate_dirs".into());
+        }
+        if path
+            .components()
+            .any(|c| matches!(c, std::path::Component::ParentDir))
+        {
+            return Err(format!("{what} {}: `..` is not allowed", path.display()));
+        }
+        let abs = if path.is_absolute() {
+            path.to_path_buf()
+        } else {
+            std::env::current_dir()
+                .map_err(|e| format!("{what}: the working directory: {e}"))?
+                .join(path)
+        };
+        // the deepest ancestor that exists, resolved, and the rest below it
+        let mut base = abs.as_path();
+        let real = loop {
+            if let Ok(r) = std::fs::canonicalize(base) {
+                break r.join(abs.strip_prefix(base).unwrap_or(Path::new("")));
+            }
+            match base.parent() {
+                Some(p) => base = p,
+                None => return Err(format!("{what} {}: no such place", path.display())),
+            }
+        };
+        let inside = self.generate_dirs.iter().any(|d| {
+            std::fs::canonicalize(d).is_ok_and(|root| real.starts_with(&root) && real != root)
+        });
+        if inside {
+            Ok(abs)
+        } else {
+            Err(format!(
+                "{what} {} is outside the site's generate_dirs ({})",
+                path.display(),
+                self.generate_dirs
+                    .iter()
+                    .map(|d| d.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        }
+    }
 }
 
 /// The built-in site (`configs/site/lab.toml`).
@@ -1118,5 +1177,34 @@ mod tests {
                 .unwrap()
                 .contains(" yaw ")
         );
+    }
+
+    /// A generation request's paths stay inside the site's generate_dirs:
+    /// no `..`, no absolute path elsewhere, no symlink out; none named:
+    /// generation is off.
+    #[test]
+    fn generation_paths_are_confined_to_the_sites_directories() {
+        let t = tempfile::tempdir().unwrap();
+        let root = t.path().join("data");
+        std::fs::create_dir_all(root.join("bundles")).unwrap();
+        let mut site = SiteConfig::parse(BUILTIN_SITE, Path::new("lab.toml")).unwrap();
+        let e = site.confine("out", &root.join("x.zarr")).unwrap_err();
+        assert!(e.contains("generation requests are off"), "{e}");
+        site.generate_dirs = vec![root.clone()];
+        // inside, existing or not yet
+        for p in [root.join("bundles"), root.join("new/x.zarr")] {
+            assert_eq!(site.confine("out", &p).unwrap(), p);
+        }
+        // outside: elsewhere, through .., the root itself, through a symlink
+        std::os::unix::fs::symlink("/var/tmp", root.join("escape")).unwrap();
+        for (p, says) in [
+            (PathBuf::from("/var/tmp/x.zarr"), "outside"),
+            (root.join("../../../../var/tmp/x.zarr"), "`..`"),
+            (root.clone(), "outside"),
+            (root.join("escape/x.zarr"), "outside"),
+        ] {
+            let e = site.confine("out", &p).unwrap_err();
+            assert!(e.contains(says) && e.contains("out"), "{p:?}: {e}");
+        }
     }
 }

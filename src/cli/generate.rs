@@ -760,7 +760,21 @@ fn fidelity_rows(
         ablations.push(Some(a.to_string()));
     }
     let mut rows = Vec::new();
-    for ablation in &ablations {
+    let started = std::time::Instant::now();
+    for (k, ablation) in ablations.iter().enumerate() {
+        // after the first variant, the rest's time is known to about its own
+        if k > 0 {
+            let per = started.elapsed().as_secs_f64() / k as f64;
+            eprintln!(
+                "eval fidelity {}: variant {}/{} ({}); about {:.0} s left at {:.0} s a variant",
+                task.name,
+                k + 1,
+                ablations.len(),
+                ablation.as_deref().unwrap_or("full"),
+                per * (ablations.len() - k) as f64,
+                per
+            );
+        }
         let mut parse_opts = ParseOptions::default();
         let mut gen_opts = GenerateOptions::new(
             AugmentOptions::new(Workspace::of_task(task), args.layouts, args.seed),

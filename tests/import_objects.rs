@@ -146,6 +146,11 @@ fn foundationpose_and_sam_outputs_import_for_any_object_id() {
     let (code, stdout, err) = r2rgen(d, &["export", "foundationpose", "src", "--out", "fp"]);
     assert_eq!(code, 0, "{err}");
     assert_eq!(json(&stdout)["frames"], n);
+    // stderr is a pipe: progress lines, the last one at n/n
+    assert!(
+        err.contains(&format!("export foundationpose: {n}/{n} frames")),
+        "{err}"
+    );
     let kt: Vec<f64> = std::fs::read_to_string(d.join("fp/cam_K.txt"))
         .unwrap()
         .split_whitespace()

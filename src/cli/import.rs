@@ -165,7 +165,18 @@ pub fn export_cmd(cmd: ExportCmd) -> anyhow::Result<()> {
                     a.out.display()
                 )));
             }
-            let n = objects::export_frames(&a.bundle, &a.out).map_err(user)?;
+            // the bar draws only on a terminal: a log gets a line per tenth
+            let bar = indicatif::ProgressBar::new(0);
+            let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+            let n = objects::export_frames_with(&a.bundle, &a.out, |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+                if !terminal && (done * 10 / total.max(1) > (done - 1) * 10 / total.max(1)) {
+                    eprintln!("export foundationpose: {done}/{total} frames");
+                }
+            })
+            .map_err(user)?;
+            bar.finish_and_clear();
             eprintln!(
                 "wrote {n} frames to {}: run SAM on rgb/000000.png for each object's mask and FoundationPose on the directory \
                  (its ob_in_cam/ then holds one pose per frame), then r2rgen import object",

@@ -498,6 +498,16 @@ fn add_mask_to_annotation(dir: &Path, id: u32) -> Result<(), SourceError> {
 /// one per frame, which [`read_pose_dir`] reads back frame for frame.
 /// Returns the number of frames.
 pub fn export_frames(bundle: &Path, out: &Path) -> Result<usize, SourceError> {
+    export_frames_with(bundle, out, |_, _| {})
+}
+
+/// [`export_frames`], calling `on_frame(done, total)` after each frame
+/// written (a progress display).
+pub fn export_frames_with(
+    bundle: &Path,
+    out: &Path,
+    mut on_frame: impl FnMut(usize, usize),
+) -> Result<usize, SourceError> {
     let (setup, rec) = super::Bundle::read_recording(bundle, 0)?;
     let k = setup.camera.profile.intrinsics;
     let masks: Vec<(u32, Vec<u8>)> = std::fs::read_dir(bundle.join("masks"))
@@ -536,6 +546,7 @@ pub fn export_frames(bundle: &Path, out: &Path) -> Result<usize, SourceError> {
             let b = super::image::encode_depth_png(k.width, k.height, &fr.depth_mm)
                 .map_err(|w| err(&p, "encode", Some(f), w))?;
             std::fs::write(&p, b).map_err(io(&p))?;
+            on_frame(f + 1, rec.frames.len());
         }
         let kt = format!(
             "{:.6} 0 {:.6}\n0 {:.6} {:.6}\n0 0 1\n",

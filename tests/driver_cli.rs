@@ -295,6 +295,35 @@ fn the_ur_check_reaches_a_controller_on_remapped_ports() {
         v["joints_rad"].as_array().is_some_and(|q| q.len() == 6),
         "{out}"
     );
+    // the arm alone: no WSG-50 dialled (by default its host's port 1000,
+    // where nobody answers here)
+    let arm_only = |extra: &[&str]| {
+        let mut a = vec![
+            "driver",
+            "check",
+            "--rig",
+            "ur5e",
+            "--host",
+            &ur.rtde_addr,
+            "--dashboard-port",
+            &dashboard,
+            "--script-port",
+            &script,
+            "--timeout-ms",
+            "500",
+        ];
+        a.extend_from_slice(extra);
+        r2rgen(&a)
+    };
+    let (rc, out, err) = arm_only(&["--no-gripper"]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["gripper"], "none", "{out}");
+    assert!(v["gripper_width_m"].is_null(), "{out}");
+    assert!(v["rtde_packages_per_s"].as_f64().unwrap() > 100.0, "{out}");
+    let (rc, _, err) = arm_only(&[]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("127.0.0.1:1000"), "{err}");
     // without the flag it dials 29999, where nobody answers here
     let (rc, _, err) = r2rgen(&[
         "driver",

@@ -55,8 +55,11 @@ pub struct CheckArgs {
     #[arg(long, value_name = "PORT")]
     pub script_port: Option<u16>,
     /// The WSG-50, HOST or HOST:PORT (default: --host's host, port 1000).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "no_gripper")]
     pub gripper: Option<String>,
+    /// Check the UR arm alone: no WSG-50 is dialled (its width reads null).
+    #[arg(long)]
+    pub no_gripper: bool,
     /// CAN interfaces, one per arm in rig order (dual_piper: can0,can1).
     #[arg(long, value_delimiter = ',')]
     pub can: Vec<String>,
@@ -143,7 +146,7 @@ fn check_ur(a: &CheckArgs, rig: &Rig) -> anyhow::Result<()> {
         controller_tcp_pose: Vec<f64>,
         /// The rig's TCP (URDF FK of the joints), the arm's base frame: x y z (m).
         base_from_ee_xyz_m: [f64; 3],
-        gripper_width_m: f64,
+        gripper_width_m: Option<f64>,
         rtde_packages_per_s: f64,
         rtde_malformed: u64,
         gripper_reports_per_s: f64,
@@ -195,6 +198,10 @@ fn check_ur(a: &CheckArgs, rig: &Rig) -> anyhow::Result<()> {
     };
     // a check changes nothing: no power-on, no brake release
     cfg.power_on = false;
+    cfg.no_gripper = a.no_gripper;
+    if a.no_gripper {
+        cfg.gripper = "none".into();
+    }
     cfg.connect_timeout_ms = a.timeout_ms;
     cfg.feedback_timeout_ms = a.timeout_ms;
     let (rtde, gripper) = (cfg.rtde.clone(), cfg.gripper.clone());
@@ -230,7 +237,7 @@ fn check_ur(a: &CheckArgs, rig: &Rig) -> anyhow::Result<()> {
             .and_then(|v| v.as_vec6())
             .map_or(Vec::new(), |p| p.to_vec()),
         base_from_ee_xyz_m: [t.x, t.y, t.z],
-        gripper_width_m: arm.gripper_width,
+        gripper_width_m: (!a.no_gripper).then_some(arm.gripper_width),
         rtde_packages_per_s: (p1 - p0) as f64 / dt,
         rtde_malformed: malformed,
         gripper_reports_per_s: (g1 - g0) as f64 / dt,

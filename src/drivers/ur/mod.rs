@@ -137,6 +137,10 @@ pub struct UrConfig {
     pub gripper_force_n: f64,
     /// A gripper target this far from the last one sent is sent (m).
     pub gripper_deadband_m: f64,
+    /// The arm alone, no WSG-50 (`driver check --no-gripper`): nothing is
+    /// dialled at `gripper`, the state's width is 0 and width commands are
+    /// dropped. For checking an arm; a deploy needs its gripper.
+    pub no_gripper: bool,
 }
 
 impl UrConfig {
@@ -157,6 +161,7 @@ impl UrConfig {
             gripper_speed_m_s: 0.1,
             gripper_force_n: 20.0,
             gripper_deadband_m: 0.002,
+            no_gripper: false,
         }
     }
 }
@@ -572,16 +577,22 @@ impl RobotDriver for Ur5eRobot {
         let inputs: Vec<&str> = INPUTS.to_vec();
         let rtde = RtdeClient::connect(&self.cfg.rtde, t, self.cfg.servo_hz, &OUTPUTS, &[&inputs])
             .map_err(|e| self.refused(e.to_string()))?;
-        let gripper = WsgClient::connect(&self.cfg.gripper, t, self.cfg.gripper_force_n, 10)
-            .map_err(|w| self.gone(w))?;
+        let gripper = if self.cfg.no_gripper {
+            None
+        } else {
+            Some(
+                WsgClient::connect(&self.cfg.gripper, t, self.cfg.gripper_force_n, 10)
+                    .map_err(|w| self.gone(w))?,
+            )
+        };
         self.dashboard = Some(d);
         self.rtde = Some(rtde);
-        self.gripper = Some(gripper);
+        self.gripper = gripper;
         // the first package and the first width
         let start = Instant::now();
         loop {
             let width = self.gripper.as_ref().and_then(|g| g.stream().width_m);
-            if self.fresh().is_ok() && width.is_some() {
+            if self.fresh().is_ok() && (width.is_some() || self.cfg.no_gripper) {
                 break;
             }
             if start.elapsed() > t {
@@ -659,17 +670,21 @@ impl RobotDriver for Ur5eRobot {
             1 | 2 => RobotMode::Idle,
             _ => RobotMode::Fault,
         };
-        let g = self
-            .gripper
-            .as_ref()
-            .ok_or_else(|| self.gone("no gripper"))?
-            .stream();
-        if let Some(why) = g.ended {
-            return Err(self.gone(format!("WSG-50 {}: {why}", self.cfg.gripper)));
-        }
-        let width = g
-            .width_m
-            .ok_or_else(|| self.gone(format!("no width from the WSG-50 {}", self.cfg.gripper)))?;
+        let width = if self.cfg.no_gripper {
+            0.0
+        } else {
+            let g = self
+                .gripper
+                .as_ref()
+                .ok_or_else(|| self.gone("no gripper"))?
+                .stream();
+            if let Some(why) = g.ended {
+                return Err(self.gone(format!("WSG-50 {}: {why}", self.cfg.gripper)));
+            }
+            g.width_m.ok_or_else(|| {
+                self.gone(format!("no width from the WSG-50 {}", self.cfg.gripper))
+            })?
+        };
         RobotState::from_joints(
             &self.rig,
             &[q.to_vec()],

@@ -273,31 +273,8 @@ fn the_ur_check_reaches_a_controller_on_remapped_ports() {
     );
     let port = |a: &str| a.rsplit_once(':').unwrap().1.to_string();
     let (dashboard, script) = (port(&ur.dashboard_addr), port(&ur.script_addr));
-    let (rc, out, err) = r2rgen(&[
-        "driver",
-        "check",
-        "--rig",
-        "ur5e",
-        "--host",
-        &ur.rtde_addr,
-        "--dashboard-port",
-        &dashboard,
-        "--script-port",
-        &script,
-        "--gripper",
-        &wsg.addr,
-    ]);
-    assert_eq!(rc, 0, "{err}");
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    // the fake answered on its own ports (a check powers nothing on)
-    assert_eq!(v["robot_mode"], "POWER_OFF", "{out}");
-    assert!(
-        v["joints_rad"].as_array().is_some_and(|q| q.len() == 6),
-        "{out}"
-    );
-    // the arm alone: no WSG-50 dialled (by default its host's port 1000,
-    // where nobody answers here)
-    let arm_only = |extra: &[&str]| {
+    // the check on the fake's own ports, with `extra`
+    let on_ports = |extra: &[&str]| {
         let mut a = vec![
             "driver",
             "check",
@@ -315,13 +292,24 @@ fn the_ur_check_reaches_a_controller_on_remapped_ports() {
         a.extend_from_slice(extra);
         r2rgen(&a)
     };
-    let (rc, out, err) = arm_only(&["--no-gripper"]);
+    let (rc, out, err) = on_ports(&["--gripper", &wsg.addr]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    // the fake answered on its own ports (a check powers nothing on)
+    assert_eq!(v["robot_mode"], "POWER_OFF", "{out}");
+    assert!(
+        v["joints_rad"].as_array().is_some_and(|q| q.len() == 6),
+        "{out}"
+    );
+    // the arm alone: no WSG-50 dialled (by default its host's port 1000,
+    // where nobody answers here)
+    let (rc, out, err) = on_ports(&["--no-gripper"]);
     assert_eq!(rc, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["gripper"], "none", "{out}");
     assert!(v["gripper_width_m"].is_null(), "{out}");
     assert!(v["rtde_packages_per_s"].as_f64().unwrap() > 100.0, "{out}");
-    let (rc, _, err) = arm_only(&[]);
+    let (rc, _, err) = on_ports(&[]);
     assert_eq!(rc, 2, "{err}");
     assert!(err.contains("127.0.0.1:1000"), "{err}");
     // without the flag it dials 29999, where nobody answers here

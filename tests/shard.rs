@@ -253,58 +253,50 @@ fn an_empty_part_merges_and_a_wrong_set_of_parts_is_refused_by_name() {
     let (code, err) = run(base(&[s(&whole)]));
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("field shard: null"), "{err}");
+    // a copy of part 1 damaged by `edit`, merged with the other parts
+    let damaged = |name: &str, edit: &dyn Fn(&Path)| {
+        let copy = d.join(name);
+        if !copy.exists() {
+            copy_dir(&parts[1], &copy);
+        }
+        edit(&copy);
+        run(base(&[s(&parts[0]), s(&copy), s(&parts[2]), s(&parts[3])]))
+    };
     // a part whose chunk went missing in a copy (zarr would read zeros)
-    let broken = d.join("broken.zarr");
-    copy_dir(&parts[1], &broken);
-    std::fs::remove_file(broken.join("data/state/0.0")).unwrap();
-    let (code, err) = run(base(&[
-        s(&parts[0]),
-        s(&broken),
-        s(&parts[2]),
-        s(&parts[3]),
-    ]));
+    let (code, err) = damaged("broken.zarr", &|p| {
+        std::fs::remove_file(p.join("data/state/0.0")).unwrap()
+    });
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("broken.zarr/data/state/0.0") && err.contains("missing"),
         "{err}"
     );
     // without digests.json the same loss is still caught by the shapes
-    std::fs::remove_file(broken.join("digests.json")).unwrap();
-    let (code, err) = run(base(&[
-        s(&parts[0]),
-        s(&broken),
-        s(&parts[2]),
-        s(&parts[3]),
-    ]));
+    let (code, err) = damaged("broken.zarr", &|p| {
+        std::fs::remove_file(p.join("digests.json")).unwrap()
+    });
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("broken.zarr/data/state") && err.contains("chunk 0.0"),
         "{err}"
     );
     // a truncated chunk
-    let bad = d.join("bad.zarr");
-    copy_dir(&parts[1], &bad);
-    let chunk = bad.join("data/point_cloud/0.0.0");
-    let bytes = std::fs::read(&chunk).unwrap();
-    std::fs::write(&chunk, &bytes[..bytes.len() / 2]).unwrap();
-    let (code, err) = run(base(&[s(&parts[0]), s(&bad), s(&parts[2]), s(&parts[3])]));
+    let (code, err) = damaged("bad.zarr", &|p| {
+        let chunk = p.join("data/point_cloud/0.0.0");
+        let bytes = std::fs::read(&chunk).unwrap();
+        std::fs::write(&chunk, &bytes[..bytes.len() / 2]).unwrap();
+    });
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("bad.zarr/data/point_cloud/0.0.0"), "{err}");
     // one flipped byte in a state chunk: Blosc still decodes it (to a wrong
     // value); the CRC in digests.json does not match
-    let flipped = d.join("flipped.zarr");
-    copy_dir(&parts[1], &flipped);
-    let chunk = flipped.join("data/state/0.0");
-    let mut bytes = std::fs::read(&chunk).unwrap();
-    let k = bytes.len() - 5;
-    bytes[k] ^= 0x10;
-    std::fs::write(&chunk, &bytes).unwrap();
-    let (code, err) = run(base(&[
-        s(&parts[0]),
-        s(&flipped),
-        s(&parts[2]),
-        s(&parts[3]),
-    ]));
+    let (code, err) = damaged("flipped.zarr", &|p| {
+        let chunk = p.join("data/state/0.0");
+        let mut bytes = std::fs::read(&chunk).unwrap();
+        let k = bytes.len() - 5;
+        bytes[k] ^= 0x10;
+        std::fs::write(&chunk, &bytes).unwrap();
+    });
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("flipped.zarr/data/state/0.0") && err.contains("CRC-32"),

@@ -457,40 +457,31 @@ fn eval_policy_runs_the_grid_and_counts_every_condition() {
         objects[1].as_table_mut().unwrap().insert(key.into(), v);
     }
     std::fs::write(&task, toml::to_string(&t).unwrap()).unwrap();
-    let (code, _, err) = r2rgen(&[
-        "eval",
-        "policy",
-        "--config",
-        "configs/deploy/dual_piper.toml",
-        "--task",
-        task.to_str().unwrap(),
-        "--grid",
-        "2",
-        "--rotations",
-        "1",
-        "--bases",
-        "1",
-    ]);
+    // a 2 x 2 grid, one rotation, one base pose
+    let eval_once = |task: &str| {
+        r2rgen(&[
+            "eval",
+            "policy",
+            "--config",
+            "configs/deploy/dual_piper.toml",
+            "--task",
+            task,
+            "--grid",
+            "2",
+            "--rotations",
+            "1",
+            "--bases",
+            "1",
+        ])
+    };
+    let (code, _, err) = eval_once(task.to_str().unwrap());
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("none of the 4 placements") && err.contains("cannot place"),
         "{err}"
     );
     // store_item's own protocol places its objects
-    let (code, out, err) = r2rgen(&[
-        "eval",
-        "policy",
-        "--config",
-        "configs/deploy/dual_piper.toml",
-        "--task",
-        "store_item",
-        "--grid",
-        "2",
-        "--rotations",
-        "1",
-        "--bases",
-        "1",
-    ]);
+    let (code, out, err) = eval_once("store_item");
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["episodes"], 4, "{err}");

@@ -342,7 +342,10 @@ fn sim_record_writes_a_bundle_that_inspect_reads() {
             ],
             "top",
         ),
-        (vec!["inspect", "/nonexistent/bundle"], "setup.toml"),
+        (
+            vec!["inspect", "/nonexistent/bundle"],
+            "/nonexistent/bundle: no such file or directory",
+        ),
     ] {
         let (code, _, err) = r2rgen(&args);
         assert_eq!(code, 2, "{args:?}: {err}");

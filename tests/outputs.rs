@@ -211,6 +211,13 @@ fn force_replaces_only_a_dataset_r2rgen_wrote() {
     });
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("no digests.json"), "{err}");
+    // a mistyped path is named as such, not as a bundle missing setup.toml
+    let (code, err) = r2rgen_in(d, &["inspect", "generated/nope.zarr"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("generated/nope.zarr: no such file or directory"),
+        "{err}"
+    );
     for name in ["flipped.zarr", "holed.zarr", "bare.zarr", "unchecked.zarr"] {
         std::fs::remove_dir_all(d.join(name)).unwrap();
     }

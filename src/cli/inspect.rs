@@ -56,6 +56,14 @@ pub fn inspect_dataset(dir: &std::path::Path) -> anyhow::Result<()> {
 
 pub fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
     use r2rgen::source::{Bundle, check};
+    // a mistyped path is neither a dataset nor a bundle: say so, not that
+    // its setup.toml is missing
+    if std::fs::symlink_metadata(&args.dir).is_err() {
+        return Err(user(anyhow!(
+            "{}: no such file or directory (inspect takes a source bundle, a cloud source or a dataset .zarr)",
+            args.dir.display()
+        )));
+    }
     if args.dir.join("data/state/.zarray").is_file()
         || args.dir.join("data/agent_pos/.zarray").is_file()
     {
